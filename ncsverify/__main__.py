@@ -1,0 +1,3 @@
+from ncsverify.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,48 @@
+"""Command line front end: ``python -m ncsverify COMMAND``.
+
+Each subcommand is registered by a small ``_add_<name>`` function that imports its module lazily,
+so ``--help`` stays fast and a missing optional extra only affects its own command.
+Exit codes: 0 success, 1 a verified property failed, 2 bad input or environment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from ncsverify.errors import NcsVerifyError
+
+
+def _add_plant(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plant", help="print the drivetrain modes, shuffle frequencies, steady states")
+    p.add_argument("--gear", type=int, default=1, help="gear number (default 1)")
+
+    def run(args: argparse.Namespace) -> int:
+        from ncsverify.plant.summary import plant_summary
+
+        print(plant_summary(gear=args.gear))
+        return 0
+
+    p.set_defaults(func=run)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ncsverify", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_plant(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except NcsVerifyError as exc:
+        print(f"ncsverify {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
