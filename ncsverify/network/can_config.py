@@ -1,0 +1,345 @@
+"""Load a CAN message set from a TOML bus file or a DBC database (METHOD.md §7).
+
+TOML schema (times in seconds ``*_s`` or milliseconds ``*_ms``, exactly one of the two)::
+
+    [bus]
+    name = "drivetrain"            # optional
+    bitrate_bps = 500_000          # optional here; then it must be given on use
+
+    [[messages]]                   # one table per message
+    name = "engine_speed"
+    id = 0x100                     # 11-bit unless extended = true
+    period_ms = 10                 # period or minimum inter-arrival time
+    bytes = 8                      # 0..8
+    jitter_ms = 0.2                # optional, default 0
+    deadline_ms = 10               # optional, default = period
+    extended = false               # optional
+    node = "ECM"                   # optional: sending node
+
+    [[chains]]                     # optional: control loops over the bus
+    name = "speed_loop"
+    sensor = "wheel_speed"         # sensor → controller message
+    actuator = "torque_request"    # controller → actuator message
+    controller_time_ms = 1.0       # optional, default 0
+
+Errors are :class:`ConfigError` naming the file, the line where tomllib reports a syntax error
+or where the offending key sits, and the field with its value.
+
+DBC (needs the ``can`` extra, cantools): each message's period is its ``GenMsgCycleTime``
+attribute (ms); the bit rate is the database's ``Baudrate`` attribute (or its declared default) if
+present. Jitter is not a DBC attribute and defaults to 0. Parse errors name the file and line.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+from ncsverify._validation import check_known_keys
+from ncsverify.errors import ConfigError, EnvironmentProblem
+from ncsverify.network.can_rta import Chain, Message, MessageSet
+
+_BUS_KEYS = ["name", "bitrate_bps"]
+_MESSAGE_KEYS = [
+    "name",
+    "id",
+    "period_s",
+    "period_ms",
+    "bytes",
+    "jitter_s",
+    "jitter_ms",
+    "deadline_s",
+    "deadline_ms",
+    "extended",
+    "node",
+]
+_CHAIN_KEYS = ["name", "sensor", "actuator", "controller_time_s", "controller_time_ms"]
+_TOP_KEYS = ["bus", "messages", "chains"]
+
+
+def load_message_set(path: str | Path, *, bitrate_bps: float | None = None) -> MessageSet:
+    """Load ``path`` by its suffix: ``.toml`` or ``.dbc``; ``bitrate_bps`` overrides the file's."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        return load_toml(path, bitrate_bps=bitrate_bps)
+    if suffix == ".dbc":
+        return load_dbc(path, bitrate_bps=bitrate_bps)
+    raise ConfigError(f"{path}: unknown bus file type {suffix!r}; expected .toml or .dbc")
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
+class _Locator:
+    """Finds the line of ``[[array]]`` number i's key (tomllib gives no positions for values)."""
+
+    _header = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_.\"' -]+?)\s*\]\]?")
+
+    def __init__(self, text: str) -> None:
+        self.lines = text.splitlines()
+
+    def line(self, table: str, index: int | None, key: str | None) -> int | None:
+        count = -1
+        inside = False
+        header_line = None
+        for no, raw in enumerate(self.lines, start=1):
+            match = self._header.match(raw)
+            if match:
+                if inside:
+                    break
+                if match.group(1) == table:
+                    count += 1
+                    if index is None or count == index:
+                        inside, header_line = True, no
+                continue
+            if inside and key is not None and re.match(rf"^\s*{re.escape(key)}\s*=", raw):
+                return no
+        return header_line
+
+
+def _time(table: dict, base: str, where: str, *, required: bool) -> float | None:
+    in_s, in_ms = f"{base}_s", f"{base}_ms"
+    given = [k for k in (in_s, in_ms) if k in table]
+    if len(given) > 1:
+        raise ConfigError(f"{where}: give {in_s} or {in_ms}, not both")
+    if not given:
+        if required:
+            raise ConfigError(f"{where}.{in_ms} is required (or {in_s})")
+        return None
+    value = table[given[0]]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{where}.{given[0]} must be a number, got {value!r}")
+    return float(value) * (1e-3 if given[0] == in_ms else 1.0)
+
+
+def _problem_key(text: str, keys: list[str]) -> str | None:
+    """The field a validation message starts with, mapped back to the file's key names."""
+    first = text.split(" ", 1)[0]
+    mapping = {"can_id": "id", "n_bytes": "bytes"}
+    for suffix in ("period", "jitter", "deadline", "controller_time"):
+        mapping[f"{suffix}_s"] = f"{suffix}_s"
+    name = mapping.get(first, first)
+    if name in keys:
+        return name
+    if name.endswith("_s") and name[:-2] + "_ms" in keys:
+        return name[:-2] + "_ms"
+    return None
+
+
+def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageSet:
+    """Load a TOML bus file (schema in the module docstring)."""
+    path = Path(path)
+    text = _read(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    where_file = str(path)
+    locate = _Locator(text)
+
+    def fail(table: str, index: int | None, key: str | None, message: str) -> ConfigError:
+        line = locate.line(table, index, key)
+        at = f" line {line}" if line is not None else ""
+        return ConfigError(f"{where_file}{at}: {message}")
+
+    try:
+        check_known_keys("", data, _TOP_KEYS)
+    except ConfigError as exc:
+        raise ConfigError(f"{where_file}: {exc} (top-level tables: {_TOP_KEYS})") from None
+    bus = data.get("bus", {})
+    if not isinstance(bus, dict):
+        raise fail("bus", None, None, f"bus must be a table, got {bus!r}")
+    try:
+        check_known_keys("bus", bus, _BUS_KEYS)
+    except ConfigError as exc:
+        raise fail("bus", None, None, str(exc)) from None
+    file_rate = bus.get("bitrate_bps")
+    if file_rate is not None and (
+        isinstance(file_rate, bool) or not isinstance(file_rate, int | float)
+    ):
+        raise fail(
+            "bus", None, "bitrate_bps", f"bus.bitrate_bps must be a number, got {file_rate!r}"
+        )
+
+    raw_messages = data.get("messages")
+    if not isinstance(raw_messages, list) or not raw_messages:
+        raise fail("messages", None, None, "messages: need at least one [[messages]] table")
+    messages = []
+    for i, table in enumerate(raw_messages):
+        label = f"messages[{i}]"
+        if not isinstance(table, dict):
+            raise fail("messages", i, None, f"{label} must be a table, got {table!r}")
+        if isinstance(table.get("name"), str):
+            label += f" ({table['name']!r})"
+        try:
+            check_known_keys("", table, _MESSAGE_KEYS)
+        except ConfigError as exc:
+            bad = next(k for k in table if k not in _MESSAGE_KEYS)
+            raise fail("messages", i, bad, f"{label}: {exc}".replace(" .", " ")) from None
+        for key in ("name", "id", "bytes"):
+            if key not in table:
+                raise fail("messages", i, None, f"{label}.{key} is required")
+        try:
+            period = _time(table, "period", label, required=True)
+            jitter = _time(table, "jitter", label, required=False)
+            deadline = _time(table, "deadline", label, required=False)
+            messages.append(
+                Message(
+                    name=table["name"],
+                    can_id=table["id"],
+                    period_s=period,
+                    n_bytes=table["bytes"],
+                    jitter_s=0.0 if jitter is None else jitter,
+                    deadline_s=deadline,
+                    extended=table.get("extended", False),
+                    node=table.get("node", ""),
+                )
+            )
+        except ConfigError as exc:
+            text_ = str(exc)
+            key = _problem_key(text_, list(table))
+            if text_.startswith(label):
+                raise fail("messages", i, key, text_) from None
+            raise fail("messages", i, key, f"{label}.{text_}") from None
+
+    chains = []
+    raw_chains = data.get("chains", [])
+    if not isinstance(raw_chains, list):
+        raise fail("chains", None, None, "chains must be an array of [[chains]] tables")
+    for i, table in enumerate(raw_chains):
+        label = f"chains[{i}]"
+        if not isinstance(table, dict):
+            raise fail("chains", i, None, f"{label} must be a table, got {table!r}")
+        try:
+            check_known_keys("", table, _CHAIN_KEYS)
+        except ConfigError as exc:
+            bad = next(k for k in table if k not in _CHAIN_KEYS)
+            raise fail("chains", i, bad, f"{label}: {exc}".replace(" .", " ")) from None
+        for key in ("name", "sensor", "actuator"):
+            if key not in table:
+                raise fail("chains", i, None, f"{label}.{key} is required")
+        try:
+            ctrl = _time(table, "controller_time", label, required=False)
+            chains.append(
+                Chain(
+                    name=table["name"],
+                    sensor=table["sensor"],
+                    actuator=table["actuator"],
+                    controller_time_s=0.0 if ctrl is None else ctrl,
+                )
+            )
+        except ConfigError as exc:
+            text_ = str(exc)
+            key = _problem_key(text_, list(table))
+            prefix = "" if text_.startswith(label) else f"{label}."
+            raise fail("chains", i, key, f"{prefix}{text_}") from None
+    try:
+        return MessageSet(
+            messages=tuple(messages),
+            bitrate_bps=bitrate_bps if bitrate_bps is not None else file_rate,
+            chains=tuple(chains),
+            name=str(bus.get("name", path.stem)),
+        )
+    except ConfigError as exc:
+        match = re.match(r"chains\[(\d+)\]\.(\w+)", str(exc))
+        if match:
+            raise fail("chains", int(match.group(1)), match.group(2), str(exc)) from None
+        key = "bitrate_bps" if str(exc).startswith("bitrate_bps") else None
+        raise fail("bus" if key else "messages", None, key, str(exc)) from None
+
+
+def _dbc_line(text: str, frame_id_raw: int, name: str) -> int | None:
+    pattern = re.compile(rf"^\s*BO_\s+{frame_id_raw}\s+{re.escape(name)}\s*:")
+    for no, raw in enumerate(text.splitlines(), start=1):
+        if pattern.match(raw):
+            return no
+    return None
+
+
+def load_dbc(
+    path: str | Path, *, bitrate_bps: float | None = None, skip_aperiodic: bool = False
+) -> MessageSet:
+    """Load a DBC file via cantools; periods from ``GenMsgCycleTime`` (ms).
+
+    Parameters
+    ----------
+    bitrate_bps : float, optional
+        Overrides the ``Baudrate`` attribute.
+    skip_aperiodic : bool
+        Drop messages without a positive cycle time instead of failing on them.
+    """
+    try:
+        import cantools
+    except ImportError as exc:  # pragma: no cover - cantools is in the 'can' extra
+        raise EnvironmentProblem(
+            "reading DBC files needs cantools: pip install 'ncsverify[can]'"
+        ) from exc
+    path = Path(path)
+    text = _read(path)
+    try:
+        db = cantools.database.load_string(text, database_format="dbc", strict=True)
+    except cantools.database.UnsupportedDatabaseFormatError as exc:
+        cause = exc.__cause__ or exc
+        raise ConfigError(f"{path}: DBC parse error: {cause}") from None
+    except (cantools.database.Error, ValueError, KeyError) as exc:
+        raise ConfigError(f"{path}: invalid DBC: {exc}") from None
+    file_rate = None
+    attributes = getattr(db.dbc, "attributes", None) or {}
+    definitions = getattr(db.dbc, "attribute_definitions", None) or {}
+    if "Baudrate" in attributes:
+        file_rate = attributes["Baudrate"].value
+    elif "Baudrate" in definitions and definitions["Baudrate"].default_value is not None:
+        file_rate = definitions["Baudrate"].default_value
+    if file_rate is not None:
+        try:
+            file_rate = float(file_rate)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"{path}: Baudrate attribute must be a number, got {file_rate!r}"
+            ) from None
+    messages = []
+    for m in db.messages:
+        raw_id = m.frame_id | (0x80000000 if m.is_extended_frame else 0)
+        line = _dbc_line(text, raw_id, m.name)
+        at = f" line {line}" if line is not None else ""
+        cycle = m.cycle_time
+        if not cycle or cycle <= 0:
+            if skip_aperiodic:
+                continue
+            raise ConfigError(
+                f"{path}{at}: message {m.name!r} ({m.frame_id:#x}) has no GenMsgCycleTime; give it "
+                "a cycle time or load with skip_aperiodic=True"
+            )
+        try:
+            messages.append(
+                Message(
+                    name=m.name,
+                    can_id=m.frame_id,
+                    period_s=cycle * 1e-3,
+                    n_bytes=m.length,
+                    extended=bool(m.is_extended_frame),
+                    node=m.senders[0] if m.senders else "",
+                )
+            )
+        except ConfigError as exc:
+            raise ConfigError(f"{path}{at}: message {m.name!r}: {exc}") from None
+    if not messages:
+        raise ConfigError(f"{path}: no periodic message (GenMsgCycleTime) in the database")
+    try:
+        return MessageSet(
+            messages=tuple(messages),
+            bitrate_bps=bitrate_bps if bitrate_bps is not None else file_rate,
+            name=path.stem,
+        )
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
