@@ -27,10 +27,40 @@ def _add_plant(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_can_bound(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "can-bound", help="worst-case CAN response times and chain tau_max of a bus (TOML or DBC)"
+    )
+    p.add_argument("bus", help="bus file: .toml (ncsverify schema) or .dbc (GenMsgCycleTime)")
+    p.add_argument("--bitrate", type=float, default=None, help="bit/s; overrides the file's")
+    p.add_argument(
+        "--chain", action="append", default=[], metavar="SENSOR,ACTUATOR",
+        help="extra control chain by message names (repeatable)",
+    )
+    p.add_argument(
+        "--controller-time-ms", type=float, default=0.0, help="controller time of --chain chains"
+    )
+
+    def run(args: argparse.Namespace) -> int:
+        from ncsverify.network.summary import can_bound_report
+
+        report = can_bound_report(
+            args.bus,
+            bitrate_bps=args.bitrate,
+            chains=args.chain,
+            controller_time_s=args.controller_time_ms * 1e-3,
+        )
+        print(report.text)
+        return 0 if report.schedulable else 1
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ncsverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_plant(sub)
+    _add_can_bound(sub)
     return parser
 
 
