@@ -78,7 +78,8 @@ def can_bound_report(
         b = chain_bound(result, chain)
         lines.append(
             f"chain {chain.name}: {chain.sensor} -> controller -> {chain.actuator}: "
-            f"tau_sc_max = {b.tau_sc_max_s * 1e3:.3f} ms, tau_ca_max = {b.tau_ca_max_s * 1e3:.3f} ms "
+            f"tau_sc_max = {b.tau_sc_max_s * 1e3:.3f} ms, "
+            f"tau_ca_max = {b.tau_ca_max_s * 1e3:.3f} ms "
             f"(incl. controller {chain.controller_time_s * 1e3:.3f} ms), "
             f"tau_max = {b.tau_max_s * 1e3:.3f} ms"
         )
