@@ -1,0 +1,1265 @@
+"""The campaign TOML schema as frozen, validated dataclasses (data only).
+
+A campaign file names everything a Monte Carlo verification campaign varies: the design, the
+plant and its parameter perturbations, the delay process of each channel (Fig. 1, METHOD.md §4),
+the reference, the controller settings (METHOD.md §6), the simulation fidelity and the invariants
+with their gates (METHOD.md §8). ``parse_campaign`` checks every value and names the full key path
+in each error (``network.sensor_to_controller.tau_max_s must be > 0, got -0.001``); unknown keys at
+any level get a did-you-mean hint. The spec is deeply immutable (tuples, frozen dataclasses):
+expansion and results never write into it.
+
+Numbers vs distributions: a numeric field of the network, reference and controller tables holds
+either a number (fixed for every run) or a tagged distribution table ``{dist = ...}``
+(``distributions.py``); a table is never guessed from its shape. Plant parameter overrides are
+always distribution tables (``{dist = "constant", value = X}`` for a fixed override), so the
+``parameters`` table reads as "what varies, and how".
+
+Compact example::
+
+    name = "example"
+    seed = 1
+    runs = 64
+    design = {kind = "latin-hypercube"}
+    [plant]
+    kind = "drivetrain"
+    gear = 1
+    parameters.k_s = {dist = "uniform-relative", low = -0.1, high = 0.1}
+    [network]
+    design_tau_max_s = 0.017
+    sensor_to_controller.kind = "uniform"
+    sensor_to_controller.tau_max_s = {dist = "uniform", low = 0.005, high = 0.017}
+    controller_to_actuator = {kind = "choice", options = [
+        {kind = "uniform", tau_max_s = 0.017},
+        {kind = "bernoulli_loss", p_loss = 0.01, inner = {kind = "uniform", tau_max_s = 0.017}}]}
+    [reference]
+    kind = "choice"
+    options = [{kind = "named", name = "acceleration"}, {kind = "named", name = "tip-in-out"}]
+    [simulation]
+    fidelity = {dist = "choice", values = ["sampled", "on-arrival"]}
+    [invariants]
+    I7 = {budget_s = 0.002}
+    I8 = {gate = false}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import importlib.util
+import json
+import math
+import tomllib
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ncsverify._validation import (
+    _fmt,
+    _hint,
+    check_choice,
+    check_finite,
+    check_in_range,
+    check_int,
+    check_known_keys,
+    check_nonnegative,
+    check_positive,
+)
+from ncsverify.campaign.distributions import (
+    Choice,
+    Constant,
+    Distribution,
+    Normal,
+    is_distribution_table,
+    parse_distribution,
+)
+from ncsverify.errors import ConfigError
+
+DESIGN_KINDS = ("monte-carlo", "latin-hypercube", "sobol", "grid")
+PLANT_KINDS = ("drivetrain", "dc-servo", "double-integrator")
+FIDELITIES = ("sampled", "on-arrival")
+CHANNELS = ("sensor_to_controller", "controller_to_actuator")
+INVARIANT_NAMES = tuple(f"I{i}" for i in range(1, 10))
+SIDED = ("one-sided", "two-sided")
+
+# A leaf of a parametric table: a fixed value or a distribution to sample.
+Leaf = Any  # float | int | str | bool | Distribution
+Check = Callable[[str, Any], Any]
+
+
+def _check_probability_open_top(name: str, value: Any) -> float:
+    number = check_in_range(name, value, 0.0, 1.0)
+    if number >= 1.0:
+        raise ConfigError(f"{name} must be < 1, got {_fmt(value)}")
+    return number
+
+
+def _check_probability_open_bottom(name: str, value: Any) -> float:
+    number = check_in_range(name, value, 0.0, 1.0)
+    if number <= 0.0:
+        raise ConfigError(f"{name} must be > 0, got {_fmt(value)}")
+    return number
+
+
+def _check_open_unit(name: str, value: Any) -> float:
+    return check_in_range(name, value, 0.0, 1.0, closed=False)
+
+
+def _check_int_ge1(name: str, value: Any) -> int:
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    return check_int(name, value, minimum=1)
+
+
+def _check_bool(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} must be true or false, got {_fmt(value)}")
+    return value
+
+
+def _check_text(name: str, value: Any) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise ConfigError(f"{name} must be a non-empty string, got {_fmt(value)}")
+    return value
+
+
+def _table(where: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where} must be a table, got {_fmt(value)}")
+    return value
+
+
+# Delay process tables (METHOD.md §4) belong to ncsverify.network: a channel's table is exactly
+# what ``ncsverify.network.delay_process_from_config`` takes (``{kind = "uniform", tau_max_s =
+# 0.017}``, nested ``good``/``bad``/``inner`` tables, ...), except that any number in it may be a
+# distribution table. This module checks what it can without the network module (a string
+# ``kind``; finite numbers; by key name: ``tau_max_s`` > 0, other ``*_s`` >= 0, ``p_*``/``loss_*``
+# probabilities in [0, 1]); the network module, when importable, then validates the structure
+# (kinds, unknown keys, orderings) at the median and at both corners of the sampled ranges.
+DELAY_NESTED_KEYS = ("good", "bad", "inner", "interferer")
+
+
+def _delay_number_check(key: str) -> Check:
+    if key == "tau_max_s":
+        return check_positive
+    if key.endswith("_s"):
+        return check_nonnegative
+    if key.startswith(("p_", "loss_")) or key == "probability":
+        return lambda name, value: check_in_range(name, value, 0.0, 1.0)
+    if key.endswith("_bps"):
+        return check_positive
+    return check_finite
+
+
+# Controller settings overrides (METHOD.md §6; defaults live in ncsverify.control): ρ and Δ, M of
+# the ramp (18), q of α3 = ||q P (x − x_ss)||_inf, P's normalisation scale, the open-mode reset
+# reading of §6.5, and the cost weights (scalars times identity).
+CONTROLLER_SETTINGS: dict[str, dict[str, Check]] = {
+    "mpc": {
+        "rho": _check_open_unit,
+        "Delta": check_nonnegative,
+        "M": _check_int_ge1,
+        "q": _check_open_unit,
+        "P_scale": check_positive,
+        "open_mode_reset": _check_bool,
+        "Px": check_positive,
+        "Qx": check_positive,
+        "R": check_positive,
+        "Lambda": check_positive,
+        "Lambda_bar": check_positive,
+    },
+    "baseline": {},
+}
+
+REFERENCE_KINDS: dict[str, tuple[str, ...]] = {
+    "named": ("name",),
+    "step": ("name", "start", "end", "at_s", "duration_s"),
+    "ramp": ("name", "start", "end", "from_s", "to_s", "duration_s"),
+    "piecewise": ("name", "values", "switch_times_s", "duration_s"),
+}
+_REFERENCE_LISTS = ("values", "switch_times_s")
+_REFERENCE_CHECKS: dict[str, Check] = {
+    "start": check_finite,
+    "end": check_finite,
+    "at_s": check_nonnegative,
+    "from_s": check_nonnegative,
+    "to_s": check_nonnegative,
+    "duration_s": check_positive,
+    "values": check_finite,
+    "switch_times_s": check_nonnegative,
+}
+
+# Invariant options (METHOD.md §8). ``tolerance`` is an absolute slack on the signed margin (in the
+# invariant's units); None means the invariants module's own default.
+_INVARIANT_COMMON = ("enabled", "gate", "target_p", "tolerance")
+_INVARIANT_EXTRA: dict[str, tuple[str, ...]] = {
+    "I6": ("window_s", "lambda_tolerance", "tracking_tolerance"),
+    "I7": ("budget_s",),
+}
+# I8 checks the model (12) itself and may fail where I3 and I4 hold (METHOD.md §8): a finding to
+# report, so it does not gate by default.
+_UNGATED_BY_DEFAULT = ("I8",)
+DEFAULT_TARGET_P = 0.01
+DEFAULT_I7_BUDGET_S = 0.002  # the paper's "< 2 ms" per step (Section 5)
+
+
+# ----------------------------------------------------------------------------------- leaves
+def _parse_leaf(where: str, value: Any, check: Check, *, allow_text: bool = False) -> Leaf:
+    """A fixed value (checked) or a distribution whose whole support passes ``check``."""
+    if is_distribution_table(value):
+        dist = parse_distribution(where, value, allow_text=allow_text)
+        _check_support(where, dist, check)
+        return dist
+    if isinstance(value, dict):
+        raise ConfigError(
+            f"{where} must be a number or a distribution table with a 'dist' key, got {_fmt(value)}"
+        )
+    return check(where, value)
+
+
+def _check_support(where: str, dist: Distribution, check: Check) -> None:
+    bounds = dist.bounds()
+    if bounds is None:
+        # An unbounded distribution is only acceptable where any finite number is.
+        try:
+            check(where, -1e300)
+            check(where, 1e300)
+        except ConfigError as exc:
+            raise ConfigError(
+                f"{where}: dist = {dist.kind!r} is unbounded but {exc}; use 'truncnormal'"
+            ) from exc
+        return
+    for name, value in bounds:
+        check(f"{where}.{name}", value)
+
+
+def leaf_extent(leaf: Leaf) -> tuple[float, float]:
+    """Smallest and largest value a numeric leaf can take."""
+    if isinstance(leaf, Normal):
+        return (-math.inf, math.inf)
+    if isinstance(leaf, Choice):
+        return (min(leaf.values), max(leaf.values))  # type: ignore[type-var]
+    if isinstance(leaf, Constant):
+        return (float(leaf.value), float(leaf.value))
+    if hasattr(leaf, "low"):
+        return (float(leaf.low), float(leaf.high))
+    return (float(leaf), float(leaf))
+
+
+def leaf_median(leaf: Leaf) -> Any:
+    """A representative value of a leaf (the median for a distribution), for structure checks."""
+    if isinstance(leaf, Distribution):
+        import numpy as np
+
+        value = leaf.ppf(np.array([0.5]))[0]
+        return value if isinstance(value, str) else float(value)
+    return leaf
+
+
+def _leaf_config(leaf: Leaf) -> Any:
+    if isinstance(leaf, Distribution):
+        return leaf.to_config()
+    if isinstance(leaf, tuple):
+        return [_leaf_config(x) for x in leaf]
+    return leaf
+
+
+# ----------------------------------------------------------------------------------- sections
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DesignSpec:
+    """Sampling design: ``kind`` in DESIGN_KINDS.
+
+    ``levels`` (grid only): number of levels per sampled dimension path; a continuous dimension
+    with L levels is placed at the L midpoints ``(j + 1/2)/L`` of equal-probability strata mapped
+    through its inverse CDF; a ``choice`` takes each of its values once. ``default_levels`` applies
+    to continuous dimensions not listed. ``scramble`` (latin-hypercube/sobol): randomise the
+    points with the design stream (always on by default).
+    """
+
+    kind: str = "monte-carlo"
+    levels: tuple[tuple[str, int], ...] = ()
+    default_levels: int | None = None
+    scramble: bool = True
+
+    def __post_init__(self) -> None:
+        check_choice("design.kind", self.kind, DESIGN_KINDS)
+        for path, n in self.levels:
+            check_int(f"design.levels.{path}", n, minimum=1)
+        if self.default_levels is not None:
+            check_int("design.default_levels", self.default_levels, minimum=1)
+        if self.kind != "grid" and (self.levels or self.default_levels is not None):
+            raise ConfigError(
+                f"design.levels and design.default_levels apply only to kind = 'grid', "
+                f"got kind = {self.kind!r}"
+            )
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "levels": dict(self.levels),
+            "default_levels": self.default_levels,
+            "scramble": self.scramble,
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlantSpec:
+    """Plant model and parameter perturbations ``parameters`` (name -> distribution)."""
+
+    kind: str = "drivetrain"
+    gear: int | None = 1
+    parameters: tuple[tuple[str, Distribution], ...] = ()
+
+    def __post_init__(self) -> None:
+        check_choice("plant.kind", self.kind, PLANT_KINDS)
+        if self.kind == "drivetrain":
+            check_int("plant.gear", self.gear, minimum=1)
+        elif self.gear is not None:
+            raise ConfigError(f"plant.gear applies only to kind = 'drivetrain', got {self.gear!r}")
+
+    def leaves(self) -> Iterator[tuple[str, Leaf]]:
+        for name, dist in self.parameters:
+            yield f"plant.parameters.{name}", dist
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "gear": self.gear,
+            "parameters": {k: d.to_config() for k, d in self.parameters},
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrozenTable:
+    """An immutable nested table: ``items`` are (key, value) with value a leaf (number, string,
+    bool, distribution), a tuple of fixed items (a TOML array) or another FrozenTable."""
+
+    items: tuple[tuple[str, Any], ...]
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return dict(self.items).get(key, default)
+
+    def leaves(self, prefix: str) -> Iterator[tuple[str, Leaf]]:
+        """Numeric/distribution leaves with their key paths (arrays and strings are fixed)."""
+        for key, value in self.items:
+            if isinstance(value, FrozenTable):
+                yield from value.leaves(f"{prefix}.{key}")
+            elif isinstance(value, Distribution) or (
+                isinstance(value, int | float) and not isinstance(value, bool)
+            ):
+                yield f"{prefix}.{key}", value
+
+    def realise(self, prefix: str, value_of: Callable[[str, Leaf], Any]) -> dict[str, Any]:
+        """Plain nested dict with every leaf replaced by ``value_of(path, leaf)``."""
+        out: dict[str, Any] = {}
+        for key, value in self.items:
+            path = f"{prefix}.{key}"
+            if isinstance(value, FrozenTable):
+                out[key] = value.realise(path, value_of)
+            elif isinstance(value, tuple):
+                out[key] = list(value)
+            elif isinstance(value, Distribution) or (
+                isinstance(value, int | float) and not isinstance(value, bool)
+            ):
+                out[key] = value_of(path, value)
+            else:
+                out[key] = value
+        return out
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            k: (v.to_config() if isinstance(v, FrozenTable) else _leaf_config(v))
+            for k, v in self.items
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DelaySpec:
+    """One channel's delay-process table (``ncsverify.network`` format, numbers may be sampled).
+
+    ``kind = "choice"`` (handled here, not by the network module) picks one of ``options`` per
+    run, equally likely unless ``weights``; the choice is the sampled dimension
+    ``network.<channel>`` with the option labels (``labels``: each option's kind, made unique
+    with ``#i``) as values. ``declared_tau_max_s``: the process's own τmax when nothing in the
+    table is sampled and it is known (from the network module, or read off the table), else None.
+    """
+
+    channel: str
+    table: FrozenTable | None = None
+    options: tuple[FrozenTable, ...] = ()
+    labels: tuple[str, ...] = ()
+    weights: tuple[float, ...] | None = None
+    declared_tau_max_s: float | None = None
+
+    def __post_init__(self) -> None:
+        check_choice("network channel", self.channel, CHANNELS)
+        if (self.table is None) == (not self.options):
+            raise ConfigError(f"network.{self.channel} needs either a table or choice options")
+        if self.table is not None:
+            _check_text(f"network.{self.channel}.kind", self.table.get("kind"))
+        elif len(self.labels) != len(self.options):
+            raise ConfigError(f"network.{self.channel}: one label per option is required")
+
+    @property
+    def kind(self) -> str:
+        return "choice" if self.table is None else str(self.table.get("kind"))
+
+    @property
+    def prefix(self) -> str:
+        return f"network.{self.channel}"
+
+    def selector(self) -> Choice | None:
+        """The choice among options (None for a single table)."""
+        if self.table is not None:
+            return None
+        return Choice(values=self.labels, weights=self.weights)
+
+    def leaves(self) -> Iterator[tuple[str, Leaf]]:
+        if self.table is not None:
+            yield from self.table.leaves(self.prefix)
+            return
+        if len(self.options) > 1:
+            yield self.prefix, self.selector()
+        for i, option in enumerate(self.options):
+            yield from option.leaves(f"{self.prefix}.options[{i}]")
+
+    def is_sampled(self) -> bool:
+        return any(isinstance(leaf, Distribution) for _, leaf in self.leaves())
+
+    def realise(self, value_of: Callable[[str, Leaf], Any]) -> dict[str, Any]:
+        """The run's concrete table (for a choice: the chosen option's)."""
+        if self.table is not None:
+            return self.table.realise(self.prefix, value_of)
+        label = value_of(self.prefix, self.selector()) if len(self.options) > 1 else self.labels[0]
+        i = self.labels.index(label)
+        return self.options[i].realise(f"{self.prefix}.options[{i}]", value_of)
+
+    def to_config(self) -> dict[str, Any]:
+        if self.table is not None:
+            return self.table.to_config()
+        out: dict[str, Any] = {"kind": "choice", "options": [o.to_config() for o in self.options]}
+        if self.weights is not None:
+            out["weights"] = list(self.weights)
+        return out
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NetworkSpec:
+    """Both channels of Fig. 1 and the τmax the controller is designed for.
+
+    ``design_tau_max_s`` (seconds) sets a = ⌈τca_max/Ts⌉ and b = ⌈τsc_max/Ts⌉ of (6) and (11) for
+    both channels; None means each channel's own declared τmax (the channel must then be fixed).
+    For a τ-sweep it stays fixed while the realised processes exceed it. ``base_dir`` resolves
+    relative file paths in the tables (traces, bus files); it is not part of the hash.
+    """
+
+    sensor_to_controller: DelaySpec
+    controller_to_actuator: DelaySpec
+    design_tau_max_s: float | None = None
+    base_dir: str | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.design_tau_max_s is not None:
+            check_nonnegative("network.design_tau_max_s", self.design_tau_max_s)
+        else:
+            for ch in (self.sensor_to_controller, self.controller_to_actuator):
+                if ch.declared_tau_max_s is None:
+                    raise ConfigError(
+                        f"network.design_tau_max_s is required: network.{ch.channel} has a "
+                        f"sampled or unknown τmax (the controller is designed for one fixed bound)"
+                    )
+
+    def channel(self, name: str) -> DelaySpec:
+        return {
+            "sensor_to_controller": self.sensor_to_controller,
+            "controller_to_actuator": self.controller_to_actuator,
+        }[name]
+
+    def design_bound(self, name: str) -> float:
+        """The τmax (seconds) the controller assumes for channel ``name``."""
+        if self.design_tau_max_s is not None:
+            return self.design_tau_max_s
+        value = self.channel(name).declared_tau_max_s
+        assert value is not None  # checked in __post_init__
+        return value
+
+    def leaves(self) -> Iterator[tuple[str, Leaf]]:
+        yield from self.sensor_to_controller.leaves()
+        yield from self.controller_to_actuator.leaves()
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            "sensor_to_controller": self.sensor_to_controller.to_config(),
+            "controller_to_actuator": self.controller_to_actuator.to_config(),
+            "design_tau_max_s": self.design_tau_max_s,
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReferenceSpec:
+    """A reference profile table (``ncsverify.sim.references.profile_from_config``) or a choice.
+
+    For ``kind = "choice"`` the run's profile is one of ``options`` (labels ``labels``), equally
+    likely unless ``weights``; the choice is the sampled dimension ``reference``.
+    """
+
+    kind: str
+    params: tuple[tuple[str, Leaf], ...] = ()
+    options: tuple[ReferenceSpec, ...] = ()
+    labels: tuple[str, ...] = ()
+    weights: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        check_choice("reference.kind", self.kind, (*REFERENCE_KINDS, "choice"))
+        if self.kind == "choice" and not self.options:
+            raise ConfigError(
+                "reference.options must list at least one profile for kind = 'choice'"
+            )
+
+    def selector(self) -> Choice | None:
+        if self.kind != "choice":
+            return None
+        return Choice(values=self.labels, weights=self.weights)
+
+    def leaves(self, prefix: str = "reference") -> Iterator[tuple[str, Leaf]]:
+        if self.kind == "choice":
+            sel = self.selector()
+            assert sel is not None
+            if len(self.options) > 1:
+                yield prefix, sel
+            for i, option in enumerate(self.options):
+                yield from option.leaves(f"{prefix}.options[{i}]")
+            return
+        for name, leaf in self.params:
+            if isinstance(leaf, tuple):
+                for i, item in enumerate(leaf):
+                    yield f"{prefix}.{name}[{i}]", item
+            else:
+                yield f"{prefix}.{name}", leaf
+
+    def to_config(self) -> dict[str, Any]:
+        if self.kind == "choice":
+            out: dict[str, Any] = {
+                "kind": "choice",
+                "options": [o.to_config() for o in self.options],
+            }
+            if self.weights is not None:
+                out["weights"] = list(self.weights)
+            return out
+        return {"kind": self.kind, **{k: _leaf_config(v) for k, v in self.params}}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ControllerSpec:
+    """Controller kind, LP solver (METHOD.md §6.2) and settings overrides."""
+
+    kind: str = "mpc"
+    solver: str = "exact"
+    settings: tuple[tuple[str, Leaf], ...] = ()
+
+    def __post_init__(self) -> None:
+        check_choice("controller.kind", self.kind, CONTROLLER_SETTINGS)
+        check_choice("controller.solver", self.solver, ("exact", "cvxpy"))
+
+    def leaves(self) -> Iterator[tuple[str, Leaf]]:
+        for name, leaf in self.settings:
+            yield f"controller.settings.{name}", leaf
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "solver": self.solver,
+            "settings": {k: _leaf_config(v) for k, v in self.settings},
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SimulationSpec:
+    """Actuator fidelity (METHOD.md §4), sampling period ``Ts_s``, plant sub-step, duration."""
+
+    fidelity: str | Choice = "sampled"
+    Ts_s: float = 0.005
+    substep_s: float | None = None
+    duration_s: float | None = None
+
+    def __post_init__(self) -> None:
+        check_positive("simulation.Ts_s", self.Ts_s)
+        if self.substep_s is not None:
+            check_positive("simulation.substep_s", self.substep_s)
+            if self.substep_s > self.Ts_s:
+                raise ConfigError(
+                    f"simulation.substep_s must be <= simulation.Ts_s = {self.Ts_s!r}, "
+                    f"got {self.substep_s!r}"
+                )
+        if self.duration_s is not None:
+            check_positive("simulation.duration_s", self.duration_s)
+
+    def leaves(self) -> Iterator[tuple[str, Leaf]]:
+        yield "simulation.fidelity", self.fidelity
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            "fidelity": _leaf_config(self.fidelity),
+            "Ts_s": self.Ts_s,
+            "substep_s": self.substep_s,
+            "duration_s": self.duration_s,
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class InvariantSpec:
+    """Options of one invariant I1..I9 (METHOD.md §8).
+
+    ``gate``: whether the campaign's verdict depends on it; a gate passes when no run violates
+    the invariant or the Clopper–Pearson upper bound on its violation probability is below
+    ``target_p``. ``tolerance``: absolute slack on the margin (None: the invariant's default).
+    ``budget_s`` (I7): LP solve-time budget per step. ``window_s``, ``lambda_tolerance``,
+    ``tracking_tolerance`` (I6): settling window at the end of each reference segment and the
+    thresholds on λ*_k and on the tracking error inside it.
+    """
+
+    name: str
+    enabled: bool = True
+    gate: bool = True
+    target_p: float = DEFAULT_TARGET_P
+    tolerance: float | None = None
+    budget_s: float | None = None
+    window_s: float | None = None
+    lambda_tolerance: float | None = None
+    tracking_tolerance: float | None = None
+
+    def __post_init__(self) -> None:
+        where = f"invariants.{self.name}"
+        check_choice("invariant name", self.name, INVARIANT_NAMES)
+        _check_bool(f"{where}.enabled", self.enabled)
+        _check_bool(f"{where}.gate", self.gate)
+        _check_open_unit(f"{where}.target_p", self.target_p)
+        for key in ("tolerance", "lambda_tolerance", "tracking_tolerance"):
+            if getattr(self, key) is not None:
+                check_nonnegative(f"{where}.{key}", getattr(self, key))
+        for key in ("budget_s", "window_s"):
+            if getattr(self, key) is not None:
+                check_positive(f"{where}.{key}", getattr(self, key))
+
+    @property
+    def gated(self) -> bool:
+        """Whether this invariant decides the campaign verdict."""
+        return self.enabled and self.gate
+
+    def to_config(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "name"}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class KeepSpec:
+    """Which full traces the runner keeps: the K worst runs per invariant and N random runs."""
+
+    worst_per_invariant: int = 3
+    random_sample: int = 5
+
+    def __post_init__(self) -> None:
+        check_int("keep.worst_per_invariant", self.worst_per_invariant, minimum=0)
+        check_int("keep.random_sample", self.random_sample, minimum=0)
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            "worst_per_invariant": self.worst_per_invariant,
+            "random_sample": self.random_sample,
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StatisticsSpec:
+    """Confidence level of the Clopper–Pearson bounds and whether they are one- or two-sided."""
+
+    confidence: float = 0.95
+    sided: str = "one-sided"
+
+    def __post_init__(self) -> None:
+        check_in_range("statistics.confidence", self.confidence, 0.0, 1.0, closed=False)
+        check_choice("statistics.sided", self.sided, SIDED)
+
+    def to_config(self) -> dict[str, Any]:
+        return {"confidence": self.confidence, "sided": self.sided}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CampaignSpec:
+    """A validated campaign. Build with :func:`parse_campaign` or :func:`load_campaign`.
+
+    ``runs`` is the number of runs (for a grid, the product of the levels). ``source`` names
+    the file it came from and ``text`` is the file's text ("" when parsed from a mapping); neither
+    enters the hash.
+    """
+
+    name: str
+    seed: int
+    runs: int
+    network: NetworkSpec
+    reference: ReferenceSpec
+    description: str = ""
+    design: DesignSpec = field(default_factory=DesignSpec)
+    plant: PlantSpec = field(default_factory=PlantSpec)
+    controller: ControllerSpec = field(default_factory=ControllerSpec)
+    simulation: SimulationSpec = field(default_factory=SimulationSpec)
+    invariants: tuple[InvariantSpec, ...] = tuple(
+        InvariantSpec(
+            name=n,
+            gate=n not in _UNGATED_BY_DEFAULT,
+            budget_s=DEFAULT_I7_BUDGET_S if n == "I7" else None,
+        )
+        for n in INVARIANT_NAMES
+    )
+    keep: KeepSpec = field(default_factory=KeepSpec)
+    statistics: StatisticsSpec = field(default_factory=StatisticsSpec)
+    source: str = "<mapping>"
+    text: str = field(default="", compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        _check_text("name", self.name)
+        check_int("seed", self.seed, minimum=0)
+        check_int("runs", self.runs, minimum=1)
+        names = tuple(i.name for i in self.invariants)
+        if names != INVARIANT_NAMES:
+            raise ConfigError(
+                f"invariants must be {list(INVARIANT_NAMES)} in order, got {list(names)}"
+            )
+
+    def invariant(self, name: str) -> InvariantSpec:
+        """Options of invariant ``name`` (``"I1"`` .. ``"I9"``)."""
+        check_choice("invariant", name, INVARIANT_NAMES)
+        return self.invariants[INVARIANT_NAMES.index(name)]
+
+    def leaves(self) -> Iterator[tuple[str, Leaf]]:
+        """Every parametric leaf (fixed or distribution) with its key path, in a fixed order."""
+        yield from self.plant.leaves()
+        yield from self.network.leaves()
+        yield from self.reference.leaves()
+        yield from self.controller.leaves()
+        yield from self.simulation.leaves()
+
+    def dimensions(self) -> tuple[tuple[str, Distribution], ...]:
+        """The sampled dimensions ``(path, distribution)`` (non-constant distributions)."""
+        return tuple(
+            (path, leaf)
+            for path, leaf in self.leaves()
+            if isinstance(leaf, Distribution) and not isinstance(leaf, Constant)
+        )
+
+    def to_config(self) -> dict[str, Any]:
+        """Canonical plain-data form of the validated spec, defaults filled in."""
+        return {
+            "name": self.name,
+            "description": self.description,
+            "seed": self.seed,
+            "runs": self.runs,
+            "design": self.design.to_config(),
+            "plant": self.plant.to_config(),
+            "network": self.network.to_config(),
+            "reference": self.reference.to_config(),
+            "controller": self.controller.to_config(),
+            "simulation": self.simulation.to_config(),
+            "invariants": {i.name: i.to_config() for i in self.invariants},
+            "keep": self.keep.to_config(),
+            "statistics": self.statistics.to_config(),
+        }
+
+    def canonical_json(self) -> str:
+        """Sorted-key compact JSON of :meth:`to_config` (NaN impossible: values are validated)."""
+        return json.dumps(
+            self.to_config(),
+            sort_keys=True,
+            separators=(",", ":"),
+            allow_nan=False,
+            ensure_ascii=True,
+        )
+
+    def campaign_hash(self) -> str:
+        """sha256 hex digest of :meth:`canonical_json`: equal for equal validated campaigns."""
+        return hashlib.sha256(self.canonical_json().encode("ascii")).hexdigest()
+
+
+# ----------------------------------------------------------------------------------- parsing
+_TOP_KEYS = (
+    "name",
+    "description",
+    "seed",
+    "runs",
+    "design",
+    "plant",
+    "network",
+    "reference",
+    "controller",
+    "simulation",
+    "invariants",
+    "keep",
+    "statistics",
+)
+
+
+def load_campaign(path: str | Path) -> CampaignSpec:
+    """Read and validate a campaign TOML file; a syntax error names the line (tomllib)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(
+            f"cannot read campaign file {str(path)!r}: {exc.strerror or exc}"
+        ) from exc
+    try:
+        mapping = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from exc
+    return parse_campaign(mapping, source=str(path), text=text)
+
+
+def parse_campaign(
+    mapping: Mapping[str, Any], *, source: str = "<mapping>", text: str = ""
+) -> CampaignSpec:
+    """Validate a campaign mapping (as read from TOML) into a :class:`CampaignSpec`.
+
+    Raises
+    ------
+    ConfigError
+        naming the full key path and the offending value.
+    """
+    top = _table("campaign", dict(mapping))
+    for key in top:
+        if key not in _TOP_KEYS:
+            raise ConfigError(f"unknown key {key}{_hint(key, list(_TOP_KEYS))}")
+    for key in ("name", "seed", "network", "reference"):
+        if key not in top:
+            raise ConfigError(f"{key} is required")
+    name = _check_text("name", top["name"])
+    description = top.get("description", "")
+    if not isinstance(description, str):
+        raise ConfigError(f"description must be a string, got {_fmt(description)}")
+    seed = check_int("seed", top["seed"], minimum=0)
+    base_dir = str(Path(source).resolve().parent) if source != "<mapping>" else None
+
+    design = _parse_design(top.get("design", {}))
+    plant = _parse_plant(top.get("plant", {}))
+    network = _parse_network(top["network"], base_dir)
+    reference = _parse_reference("reference", top["reference"])
+    controller = _parse_controller(top.get("controller", {}))
+    simulation = _parse_simulation(top.get("simulation", {}))
+    invariants = _parse_invariants(top.get("invariants", {}))
+    keep = _parse_simple(KeepSpec, "keep", top.get("keep", {}))
+    statistics = _parse_simple(StatisticsSpec, "statistics", top.get("statistics", {}))
+
+    probe = dict(
+        name=name,
+        seed=seed,
+        network=network,
+        reference=reference,
+        description=description,
+        design=design,
+        plant=plant,
+        controller=controller,
+        simulation=simulation,
+        invariants=invariants,
+        keep=keep,
+        statistics=statistics,
+        source=source,
+        text=text,
+    )
+    runs = _resolve_runs(top, design, CampaignSpec(runs=1, **probe).dimensions())
+    spec = CampaignSpec(runs=runs, **probe)
+    _delegate_checks(spec)
+    return spec
+
+
+def _parse_simple(cls: Any, where: str, value: Any) -> Any:
+    table = _table(where, value)
+    check_known_keys(where, table, [f.name for f in dataclasses.fields(cls)])
+    return cls(**table)
+
+
+def _parse_design(value: Any) -> DesignSpec:
+    table = _table("design", value)
+    check_known_keys("design", table, ("kind", "levels", "default_levels", "scramble"))
+    kind = check_choice("design.kind", table.get("kind", "monte-carlo"), DESIGN_KINDS)
+    levels = _table("design.levels", table.get("levels", {}))
+    pairs = tuple(
+        (str(k), check_int(f"design.levels.{k}", v, minimum=1)) for k, v in levels.items()
+    )
+    default = table.get("default_levels")
+    if default is not None:
+        default = check_int("design.default_levels", default, minimum=1)
+    scramble = _check_bool("design.scramble", table.get("scramble", True))
+    return DesignSpec(kind=kind, levels=pairs, default_levels=default, scramble=scramble)
+
+
+def _resolve_runs(
+    top: Mapping[str, Any], design: DesignSpec, dims: tuple[tuple[str, Distribution], ...]
+) -> int:
+    if design.kind != "grid":
+        if "runs" not in top:
+            raise ConfigError(f"runs is required for design.kind = {design.kind!r}")
+        runs = check_int("runs", top["runs"], minimum=0)
+        if runs == 0:
+            raise ConfigError("runs must be >= 1 (an empty design has nothing to verify), got 0")
+        if design.kind == "sobol" and runs & (runs - 1):
+            lower = 1 << (runs.bit_length() - 1)
+            raise ConfigError(
+                f"runs must be a power of 2 for design.kind = 'sobol' (Sobol' balance "
+                f"properties), got {runs}; use {lower} or {lower * 2}"
+            )
+        return runs
+    from ncsverify.campaign.design import grid_levels
+
+    counts = grid_levels(design, dims)
+    runs = math.prod(counts)
+    if "runs" in top:
+        given = check_int("runs", top["runs"], minimum=0)
+        if given != runs:
+            raise ConfigError(
+                f"runs must equal the grid size {' x '.join(map(str, counts))} = {runs} for "
+                f"design.kind = 'grid' (or be omitted), got {given}"
+            )
+    return runs
+
+
+def _parse_plant(value: Any) -> PlantSpec:
+    table = _table("plant", value)
+    check_known_keys("plant", table, ("kind", "gear", "parameters"))
+    kind = check_choice("plant.kind", table.get("kind", "drivetrain"), PLANT_KINDS)
+    if kind == "drivetrain":
+        gear = check_int("plant.gear", table.get("gear", 1), minimum=1)
+    else:
+        if "gear" in table:
+            raise ConfigError(
+                f"plant.gear applies only to kind = 'drivetrain', got kind = {kind!r}"
+            )
+        gear = None
+    params = _table("plant.parameters", table.get("parameters", {}))
+    parsed = []
+    for pname, dist in params.items():
+        where = f"plant.parameters.{pname}"
+        d = parse_distribution(where, dist, allow_relative=True)
+        parsed.append((pname, d))
+    return PlantSpec(kind=kind, gear=gear, parameters=tuple(parsed))
+
+
+def _parse_delay_table(where: str, value: Any) -> FrozenTable:
+    table = _table(where, value)
+    items: list[tuple[str, Any]] = []
+    for key, raw in table.items():
+        path = f"{where}.{key}"
+        if key == "kind":
+            items.append((key, _check_text(path, raw)))
+        elif is_distribution_table(raw):
+            items.append((key, _parse_leaf(path, raw, _delay_number_check(key))))
+        elif isinstance(raw, dict):
+            items.append((key, _parse_delay_table(path, raw)))
+        elif isinstance(raw, list):
+            fixed = []
+            for i, x in enumerate(raw):
+                if isinstance(x, dict | list):
+                    raise ConfigError(f"{path}[{i}] must be a number or a string, got {_fmt(x)}")
+                fixed.append(x if isinstance(x, str) else check_finite(f"{path}[{i}]", x))
+            items.append((key, tuple(fixed)))
+        elif isinstance(raw, bool | str):
+            items.append((key, raw))
+        elif isinstance(raw, int):
+            _delay_number_check(key)(path, raw)
+            items.append((key, raw))  # ints stay ints (CAN ids, byte counts)
+        else:
+            items.append((key, _delay_number_check(key)(path, raw)))
+    return FrozenTable(items=tuple(items))
+
+
+def _corner(leaf: Leaf, u: float) -> Any:
+    if isinstance(leaf, Distribution):
+        import numpy as np
+
+        value = leaf.ppf(np.array([u]))[0]
+        return value if isinstance(value, str) else float(value)
+    return leaf
+
+
+def _heuristic_tau_max(table: Mapping[str, Any]) -> float | None:
+    """A process's τmax read off its table, when the network module is not importable."""
+    if table.get("kind") == "constant" and "delay_s" in table:
+        return float(table["delay_s"])
+    if "tau_max_s" in table:
+        return float(table["tau_max_s"])
+    inner = [_heuristic_tau_max(table[k]) for k in ("good", "bad", "inner") if k in table]
+    if inner and all(x is not None for x in inner):
+        return max(x for x in inner if x is not None)
+    return None
+
+
+def _parse_channel(channel: str, value: Any, base_dir: str | None) -> DelaySpec:
+    where = f"network.{channel}"
+    table = _table(where, value)
+    if "kind" not in table:
+        raise ConfigError(f"{where}.kind is required (a delay process kind such as 'uniform')")
+    if table["kind"] == "choice":
+        check_known_keys(where, table, ("kind", "options", "weights"))
+        options = table.get("options")
+        if not isinstance(options, list) or not options:
+            raise ConfigError(
+                f"{where}.options must be a non-empty list of delay process tables, "
+                f"got {_fmt(options)}"
+            )
+        parsed = []
+        for i, option in enumerate(options):
+            opt_where = f"{where}.options[{i}]"
+            opt = _table(opt_where, option)
+            if opt.get("kind") == "choice":
+                raise ConfigError(f"{opt_where}.kind must not be 'choice' (no nested choices)")
+            if "kind" not in opt:
+                raise ConfigError(f"{opt_where}.kind is required")
+            parsed.append(_parse_delay_table(opt_where, opt))
+            _probe_delay(opt_where, DelaySpec(channel=channel, table=parsed[-1]), base_dir)
+        kinds = [str(o.get("kind")) for o in parsed]
+        labels = tuple(k if kinds.count(k) == 1 else f"{k}#{i}" for i, k in enumerate(kinds))
+        weights = None
+        if "weights" in table:
+            sel = parse_distribution(
+                where,
+                {"dist": "choice", "values": list(labels), "weights": table["weights"]},
+                allow_text=True,
+            )
+            weights = sel.weights  # type: ignore[union-attr]
+        return DelaySpec(channel=channel, options=tuple(parsed), labels=labels, weights=weights)
+    frozen = _parse_delay_table(where, table)
+    probe = DelaySpec(channel=channel, table=frozen)
+    declared = _probe_delay(where, probe, base_dir)
+    return DelaySpec(
+        channel=channel, table=frozen, declared_tau_max_s=None if probe.is_sampled() else declared
+    )
+
+
+def _probe_delay(where: str, probe: DelaySpec, base_dir: str | None) -> float | None:
+    """Validate a single table with the network module (median and both corners); its τmax."""
+    build = _optional("ncsverify.network", "delay_process_from_config")
+    assert probe.table is not None
+    declared: float | None = None
+    for u in (0.5, 0.0, 1.0):
+        concrete = probe.table.realise(where, lambda _p, leaf, u=u: _corner(leaf, u))
+        if build is not None:
+            process = build(concrete, where=where, base_dir=base_dir)
+            if u == 0.5:
+                declared = float(process.tau_max_s)
+        elif u == 0.5:
+            declared = _heuristic_tau_max(concrete)
+        if not probe.is_sampled():
+            break
+    return declared
+
+
+def _parse_network(value: Any, base_dir: str | None) -> NetworkSpec:
+    table = _table("network", value)
+    check_known_keys("network", table, (*CHANNELS, "design_tau_max_s"))
+    for ch in CHANNELS:
+        if ch not in table:
+            raise ConfigError(f"network.{ch} is required (a delay process table with a 'kind')")
+    design = table.get("design_tau_max_s")
+    if design is not None:
+        design = check_nonnegative("network.design_tau_max_s", design)
+    return NetworkSpec(
+        sensor_to_controller=_parse_channel(
+            "sensor_to_controller", table["sensor_to_controller"], base_dir
+        ),
+        controller_to_actuator=_parse_channel(
+            "controller_to_actuator", table["controller_to_actuator"], base_dir
+        ),
+        design_tau_max_s=design,
+        base_dir=base_dir,
+    )
+
+
+def _parse_reference(where: str, value: Any, *, nested: bool = False) -> ReferenceSpec:
+    table = _table(where, value)
+    kinds = tuple(REFERENCE_KINDS) if nested else (*REFERENCE_KINDS, "choice")
+    if "kind" not in table:
+        raise ConfigError(f"{where}.kind is required, one of {list(kinds)}")
+    kind = check_choice(f"{where}.kind", table["kind"], kinds)
+    if kind == "choice":
+        check_known_keys(where, table, ("kind", "options", "weights"))
+        options = table.get("options")
+        if not isinstance(options, list) or not options:
+            raise ConfigError(
+                f"{where}.options must be a non-empty list of profile tables, got {_fmt(options)}"
+            )
+        parsed = tuple(
+            _parse_reference(f"{where}.options[{i}]", o, nested=True) for i, o in enumerate(options)
+        )
+        labels = tuple(_reference_label(o, i) for i, o in enumerate(parsed))
+        if len(set(labels)) != len(labels):
+            raise ConfigError(f"{where}.options must have distinct names, got {list(labels)}")
+        weights = None
+        if "weights" in table:
+            sel = parse_distribution(
+                f"{where}",
+                {"dist": "choice", "values": list(labels), "weights": table["weights"]},
+                allow_text=True,
+            )
+            weights = sel.weights  # type: ignore[union-attr]
+        return ReferenceSpec(kind=kind, options=parsed, labels=labels, weights=weights)
+    check_known_keys(where, table, ("kind", *REFERENCE_KINDS[kind]))
+    params: list[tuple[str, Leaf]] = []
+    for key in REFERENCE_KINDS[kind]:
+        if key not in table:
+            if key == "name" and kind != "named":
+                continue
+            raise ConfigError(f"{where}.{key} is required for kind = {kind!r}")
+        raw = table[key]
+        if key == "name":
+            params.append((key, _check_text(f"{where}.name", raw)))
+        elif key in _REFERENCE_LISTS:
+            if not isinstance(raw, list):
+                raise ConfigError(f"{where}.{key} must be a list, got {_fmt(raw)}")
+            params.append(
+                (
+                    key,
+                    tuple(
+                        _parse_leaf(f"{where}.{key}[{i}]", x, _REFERENCE_CHECKS[key])
+                        for i, x in enumerate(raw)
+                    ),
+                )
+            )
+        else:
+            params.append((key, _parse_leaf(f"{where}.{key}", raw, _REFERENCE_CHECKS[key])))
+    spec = ReferenceSpec(kind=kind, params=tuple(params))
+    # Structure check with representative numbers (medians): counts, orderings, named profiles.
+    from ncsverify.sim.references import profile_from_config
+
+    profile_from_config(
+        realise_reference_table(spec, lambda _p, leaf: leaf_median(leaf), where), where=where
+    )
+    return spec
+
+
+def _reference_label(option: ReferenceSpec, index: int) -> str:
+    name = dict(option.params).get("name")
+    return name if isinstance(name, str) else f"option{index}"
+
+
+def realise_reference_table(
+    spec: ReferenceSpec, value_of: Callable[[str, Leaf], Any], prefix: str = "reference"
+) -> dict[str, Any]:
+    """A concrete reference table: each leaf replaced by ``value_of(path, leaf)``."""
+    out: dict[str, Any] = {"kind": spec.kind}
+    for key, leaf in spec.params:
+        if isinstance(leaf, tuple):
+            out[key] = [value_of(f"{prefix}.{key}[{i}]", x) for i, x in enumerate(leaf)]
+        elif isinstance(leaf, str):
+            out[key] = leaf
+        else:
+            out[key] = value_of(f"{prefix}.{key}", leaf)
+    return out
+
+
+def _parse_controller(value: Any) -> ControllerSpec:
+    table = _table("controller", value)
+    check_known_keys("controller", table, ("kind", "solver", "settings"))
+    kind = check_choice("controller.kind", table.get("kind", "mpc"), CONTROLLER_SETTINGS)
+    if kind != "mpc" and "solver" in table:
+        raise ConfigError(f"controller.solver applies only to kind = 'mpc', got kind = {kind!r}")
+    solver = check_choice("controller.solver", table.get("solver", "exact"), ("exact", "cvxpy"))
+    settings = _table("controller.settings", table.get("settings", {}))
+    known = CONTROLLER_SETTINGS[kind]
+    check_known_keys("controller.settings", settings, known)
+    parsed: list[tuple[str, Leaf]] = []
+    for key, raw in settings.items():
+        where = f"controller.settings.{key}"
+        if known[key] is _check_bool:
+            parsed.append((key, _check_bool(where, raw)))
+        else:
+            parsed.append((key, _parse_leaf(where, raw, known[key])))
+    return ControllerSpec(kind=kind, solver=solver, settings=tuple(parsed))
+
+
+def _check_fidelity(name: str, value: Any) -> str:
+    return check_choice(name, value, FIDELITIES)
+
+
+def _parse_simulation(value: Any) -> SimulationSpec:
+    table = _table("simulation", value)
+    check_known_keys("simulation", table, ("fidelity", "Ts_s", "substep_s", "duration_s"))
+    raw = table.get("fidelity", "sampled")
+    if is_distribution_table(raw):
+        dist = parse_distribution("simulation.fidelity", raw, allow_text=True)
+        if not isinstance(dist, Choice | Constant):
+            raise ConfigError(
+                f"simulation.fidelity must be a string or a 'choice', got {_fmt(raw)}"
+            )
+        _check_support("simulation.fidelity", dist, _check_fidelity)
+        fidelity: str | Choice = dist.value if isinstance(dist, Constant) else dist  # type: ignore[assignment]
+    else:
+        fidelity = _check_fidelity("simulation.fidelity", raw)
+    Ts = check_positive("simulation.Ts_s", table.get("Ts_s", 0.005))
+    sub = table.get("substep_s")
+    dur = table.get("duration_s")
+    return SimulationSpec(
+        fidelity=fidelity,
+        Ts_s=Ts,
+        substep_s=None if sub is None else check_positive("simulation.substep_s", sub),
+        duration_s=None if dur is None else check_positive("simulation.duration_s", dur),
+    )
+
+
+def _parse_invariants(value: Any) -> tuple[InvariantSpec, ...]:
+    table = _table("invariants", value)
+    check_known_keys("invariants", table, INVARIANT_NAMES)
+    out = []
+    for name in INVARIANT_NAMES:
+        where = f"invariants.{name}"
+        opts = _table(where, table.get(name, {}))
+        check_known_keys(where, opts, (*_INVARIANT_COMMON, *_INVARIANT_EXTRA.get(name, ())))
+        kwargs: dict[str, Any] = {"gate": name not in _UNGATED_BY_DEFAULT}
+        if name == "I7":
+            kwargs["budget_s"] = DEFAULT_I7_BUDGET_S
+        kwargs.update(opts)
+        for key in (
+            "target_p",
+            "tolerance",
+            "budget_s",
+            "window_s",
+            "lambda_tolerance",
+            "tracking_tolerance",
+        ):
+            if kwargs.get(key) is not None:
+                check_finite(f"{where}.{key}", kwargs[key])
+        out.append(InvariantSpec(name=name, **kwargs))
+    return tuple(out)
+
+
+# ------------------------------------------------------------------------ lazy delegated checks
+def _optional(module: str, attr: str) -> Any:
+    """``module.attr`` if that module exists and defines it, else None (built in parallel)."""
+    if importlib.util.find_spec(module) is None:
+        return None
+    return getattr(importlib.import_module(module), attr, None)
+
+
+def _delegate_checks(spec: CampaignSpec) -> None:
+    """Ask the plant module, when present, whether the parameter names exist."""
+    load = _optional("ncsverify.plant", "load_drivetrain_params")
+    if load is None or spec.plant.kind != "drivetrain":
+        return
+    try:
+        nominal = load(gear=spec.plant.gear)
+    except ConfigError as exc:
+        raise ConfigError(f"plant.gear: {exc}") from exc
+    if not dataclasses.is_dataclass(nominal):
+        return
+    names = [f.name for f in dataclasses.fields(nominal) if f.name != "gear"]
+    check_known_keys("plant.parameters", dict(spec.plant.parameters), names)
+    # Values at the corners of the sampled ranges must make a valid plant.
+    for u in (0.5, 0.0, 1.0):
+        overrides = {}
+        for name, dist in spec.plant.parameters:
+            value = float(_corner(dist, u))
+            relative = dist.kind == "uniform-relative"
+            overrides[name] = getattr(nominal, name) * (1 + value) if relative else value
+        try:
+            load(gear=spec.plant.gear, overrides=overrides)
+        except ConfigError as exc:
+            raise ConfigError(
+                f"plant.parameters: {exc} (at the sampled values {overrides})"
+            ) from exc
