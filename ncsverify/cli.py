@@ -56,11 +56,25 @@ def _add_can_bound(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_validate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("validate", help="check a campaign file and print what it samples")
+    p.add_argument("file", help="campaign TOML file")
+
+    def run(args: argparse.Namespace) -> int:
+        from ncsverify.campaign.summary import campaign_summary_text
+
+        print(campaign_summary_text(args.file))
+        return 0
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ncsverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_plant(sub)
     _add_can_bound(sub)
+    _add_validate(sub)
     return parser
 
 

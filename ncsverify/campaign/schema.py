@@ -836,6 +836,8 @@ def parse_campaign(
     if not isinstance(description, str):
         raise ConfigError(f"description must be a string, got {_fmt(description)}")
     seed = check_int("seed", top["seed"], minimum=0)
+    if seed >= 2**63:  # stored as int64 in the results table
+        raise ConfigError(f"seed must be < 2**63, got {seed}")
     base_dir = str(Path(source).resolve().parent) if source != "<mapping>" else None
 
     design = _parse_design(top.get("design", {}))

@@ -1,0 +1,43 @@
+"""Human-readable summary of a validated campaign (``python -m ncsverify validate FILE``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ncsverify.campaign.schema import CampaignSpec, load_campaign
+
+
+def describe(spec: CampaignSpec) -> str:
+    """Name, runs, design, sampled dimensions, channels, reference and gates of ``spec``."""
+    dims = spec.dimensions()
+    lines = [
+        f"campaign   {spec.name}  (hash {spec.campaign_hash()[:16]})",
+        f"source     {spec.source}",
+        f"runs       {spec.runs}",
+        f"design     {spec.design.kind}",
+        f"seed       {spec.seed}",
+        f"plant      {spec.plant.kind}" + (f", gear {spec.plant.gear}" if spec.plant.gear else ""),
+        f"controller {spec.controller.kind}"
+        + (f" ({spec.controller.solver})" if spec.controller.kind == "mpc" else ""),
+        f"Ts         {spec.simulation.Ts_s} s",
+    ]
+    for ch in ("sensor_to_controller", "controller_to_actuator"):
+        delay = spec.network.channel(ch)
+        kinds = delay.labels if delay.kind == "choice" else (delay.kind,)
+        lines.append(
+            f"network    {ch}: {' | '.join(kinds)}; design τmax {spec.network.design_bound(ch)} s"
+        )
+    lines.append(f"sampled    {len(dims)} dimension(s)")
+    for path, dist in dims:
+        lines.append(f"  {path} ~ {dist.to_config()}")
+    gated = [i.name for i in spec.invariants if i.gated]
+    lines.append(
+        f"gates      {', '.join(gated) or 'none'} at {spec.statistics.confidence:.0%} "
+        f"({spec.statistics.sided})"
+    )
+    return "\n".join(lines)
+
+
+def campaign_summary_text(path: str | Path) -> str:
+    """Load, validate and describe a campaign file (ConfigError on any problem)."""
+    return describe(load_campaign(path))

@@ -1,0 +1,333 @@
+"""Results tables: one row per run, Parquet chunks written atomically, and the run manifest.
+
+Layout of a results directory::
+
+    OUT/manifest.json            versions, git commit, campaign hash, seed, file text, command line
+    OUT/chunks/chunk-000000.parquet, chunk-000001.parquet, ...
+
+Columns, in this fixed order (:func:`results_columns`):
+
+* ``run_index`` (int64), ``seed_entropy`` (int64), ``seed_spawn_key`` (str, e.g. ``"1,17"``):
+  ``np.random.SeedSequence(seed_entropy, spawn_key=(1, 17))`` rebuilds the run's stream;
+* one column per sampled input, named by its key path (``plant.parameters.k_s``), float or str;
+* per invariant ``I<n>_margin`` (float, signed: > 0 holds, < 0 violated, in the invariant's
+  units; NaN if not checked), ``I<n>_t_worst_s`` (float, time of the smallest margin),
+  ``I<n>_pass`` (nullable boolean; NA if not checked);
+* ``outcome`` in {"pass", "fail", "error"}, ``error`` (text/traceback or None), ``wall_time_s``;
+* ``run_spec_json``: the run's plain-data :class:`~ncsverify.campaign.RunSpec` as JSON, so any row
+  can be replayed without re-expanding the campaign.
+
+A chunk is written to a temporary file in the same directory and renamed with ``os.replace``
+(atomic on POSIX and Windows), so a crash never leaves a partial ``chunk-*.parquet`` behind;
+readers only look at ``chunk-*.parquet``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import subprocess
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ncsverify._validation import check_choice, check_int
+from ncsverify.errors import ConfigError
+
+INVARIANT_NAMES = tuple(f"I{i}" for i in range(1, 10))
+OUTCOMES = ("pass", "fail", "error")
+CHUNKS_DIR = "chunks"
+MANIFEST = "manifest.json"
+_HEAD = ("run_index", "seed_entropy", "seed_spawn_key")
+_TAIL = ("outcome", "error", "wall_time_s", "run_spec_json")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class InvariantRecord:
+    """One invariant's result on one run.
+
+    Attributes
+    ----------
+    margin : float
+        Smallest signed margin over the run (> 0 holds, < 0 violated), invariant's units.
+    t_worst_s : float
+        Time of that margin, seconds (NaN if not meaningful).
+    passed : bool
+        Whether the invariant held on the run (margin ≥ −tolerance, as the invariant decides).
+    """
+
+    margin: float
+    t_worst_s: float
+    passed: bool
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.passed, bool | np.bool_):
+            raise ConfigError(f"InvariantRecord.passed must be a bool, got {self.passed!r}")
+        if math.isnan(float(self.margin)):
+            raise ConfigError("InvariantRecord.margin must not be NaN for a checked invariant")
+
+
+def invariant_columns(name: str) -> tuple[str, str, str]:
+    """``(f"{name}_margin", f"{name}_t_worst_s", f"{name}_pass")``."""
+    return f"{name}_margin", f"{name}_t_worst_s", f"{name}_pass"
+
+
+def results_columns(
+    sampled_paths: Sequence[str], invariants: Sequence[str] = INVARIANT_NAMES
+) -> list[str]:
+    """The fixed column order of a results table."""
+    cols = [*_HEAD, *sampled_paths]
+    for name in invariants:
+        cols.extend(invariant_columns(name))
+    return [*cols, *_TAIL]
+
+
+def outcome_of(records: Mapping[str, InvariantRecord | None], error: str | None) -> str:
+    """ "error" if the run raised, "fail" if any checked invariant failed, else "pass"."""
+    if error is not None:
+        return "error"
+    return "fail" if any(r is not None and not r.passed for r in records.values()) else "pass"
+
+
+def make_row(
+    run: Any,
+    records: Mapping[str, InvariantRecord | None],
+    *,
+    error: str | None = None,
+    wall_time_s: float = math.nan,
+) -> dict[str, Any]:
+    """A results row for ``run`` (a RunSpec) from its invariant records (None = not checked).
+
+    An errored run (``error`` given) has every invariant unchecked whatever ``records`` say.
+    """
+    row: dict[str, Any] = {
+        "run_index": run.index,
+        "seed_entropy": run.seed_entropy,
+        "seed_spawn_key": ",".join(str(x) for x in run.seed_spawn_key),
+        **run.sampled,
+    }
+    for name, record in records.items():
+        check_choice("invariant", name, INVARIANT_NAMES)
+        m, t, p = invariant_columns(name)
+        if record is None or error is not None:
+            row[m], row[t], row[p] = math.nan, math.nan, pd.NA
+        else:
+            row[m], row[t], row[p] = float(record.margin), float(record.t_worst_s), record.passed
+    row["outcome"] = outcome_of(records, error)
+    row["error"] = error
+    row["wall_time_s"] = float(wall_time_s)
+    row["run_spec_json"] = json.dumps(run.to_dict(), sort_keys=True, allow_nan=False)
+    return row
+
+
+def results_frame(
+    rows: Iterable[Mapping[str, Any]],
+    *,
+    sampled_paths: Sequence[str],
+    invariants: Sequence[str] = INVARIANT_NAMES,
+) -> pd.DataFrame:
+    """Rows -> DataFrame with the fixed column order and dtypes (missing cells become NA).
+
+    Raises
+    ------
+    ConfigError
+        On a key that is not a column, or an ``outcome`` outside {"pass", "fail", "error"}.
+    """
+    columns = results_columns(sampled_paths, invariants)
+    rows = list(rows)
+    for i, row in enumerate(rows):
+        for key in row:
+            if key not in columns:
+                raise ConfigError(f"results row {i}: unknown column {key!r}")
+        check_choice(f"results row {i} outcome", row.get("outcome"), OUTCOMES)
+    data: dict[str, Any] = {}
+    for col in columns:
+        values = [row.get(col) for row in rows]
+        if col in ("run_index", "seed_entropy"):
+            data[col] = pd.array(values, dtype="int64")
+        elif col.endswith("_pass"):
+            data[col] = pd.array([pd.NA if v is None else v for v in values], dtype="boolean")
+        elif col.endswith(("_margin", "_t_worst_s")) or col == "wall_time_s":
+            data[col] = np.array([math.nan if v is None else v for v in values], dtype=float)
+        elif col in ("seed_spawn_key", "outcome", "error", "run_spec_json"):
+            data[col] = pd.array(values, dtype=object)
+        else:  # a sampled input: float, or str for a choice of strings
+            text = any(isinstance(v, str) for v in values)
+            data[col] = (
+                pd.array(values, dtype=object)
+                if text
+                else np.array([math.nan if v is None else v for v in values], dtype=float)
+            )
+    return pd.DataFrame(data, columns=columns)
+
+
+def _chunks(out_dir: str | Path) -> Path:
+    return Path(out_dir) / CHUNKS_DIR
+
+
+def chunk_path(out_dir: str | Path, chunk_id: int) -> Path:
+    """``OUT/chunks/chunk-<id:06d>.parquet``."""
+    check_int("chunk_id", chunk_id, minimum=0)
+    return _chunks(out_dir) / f"chunk-{chunk_id:06d}.parquet"
+
+
+def _atomic_write_bytes(target: Path, write: Any) -> Path:
+    """Write via ``write(tmp_path)`` to a hidden temp file next to ``target``, then rename."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return target
+
+
+def write_chunk(out_dir: str | Path, chunk_id: int, df: pd.DataFrame) -> Path:
+    """Write one chunk of rows atomically as Parquet; returns its path.
+
+    Raises
+    ------
+    ConfigError
+        If the frame lacks ``run_index`` or repeats a run index.
+    """
+    if "run_index" not in df.columns:
+        raise ConfigError("a results chunk needs a 'run_index' column")
+    if df["run_index"].duplicated().any():
+        raise ConfigError("a results chunk must not repeat a run_index")
+    target = chunk_path(out_dir, chunk_id)
+    return _atomic_write_bytes(
+        target, lambda tmp: df.to_parquet(tmp, engine="pyarrow", index=False)
+    )
+
+
+def chunk_files(out_dir: str | Path) -> list[Path]:
+    """Finished chunk files (temporary files are ignored), sorted by name."""
+    folder = _chunks(out_dir)
+    return sorted(folder.glob("chunk-*.parquet")) if folder.is_dir() else []
+
+
+def read_results(out_dir: str | Path) -> pd.DataFrame:
+    """All chunks concatenated and sorted by run index (empty frame if there are none).
+
+    Raises
+    ------
+    ConfigError
+        If two chunks hold the same run (a resume bug that would double-count evidence).
+    """
+    files = chunk_files(out_dir)
+    if not files:
+        return pd.DataFrame()
+    frames = [pd.read_parquet(f, engine="pyarrow") for f in files]
+    df = pd.concat(frames, ignore_index=True)
+    dup = df["run_index"][df["run_index"].duplicated()]
+    if len(dup):
+        raise ConfigError(f"{out_dir}: runs {sorted(set(dup.tolist()))[:10]} appear in two chunks")
+    return df.sort_values("run_index", kind="stable").reset_index(drop=True)
+
+
+def finished_runs(out_dir: str | Path) -> frozenset[int]:
+    """Run indices already in a finished chunk (for resume; any outcome counts)."""
+    done: set[int] = set()
+    for f in chunk_files(out_dir):
+        done.update(int(i) for i in pd.read_parquet(f, columns=["run_index"])["run_index"])
+    return frozenset(done)
+
+
+# ----------------------------------------------------------------------------------- manifest
+_PACKAGES = ("numpy", "scipy", "cvxpy", "clarabel", "pandas", "pyarrow", "joblib", "ncsverify")
+
+
+def package_versions(names: Sequence[str] = _PACKAGES) -> dict[str, str | None]:
+    """Installed version of each distribution (None if not installed)."""
+    out: dict[str, str | None] = {}
+    for name in names:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def git_state(cwd: str | Path | None = None) -> dict[str, Any]:
+    """``{"commit": sha or None, "dirty": bool or None}`` of the checkout at ``cwd``; no raise."""
+
+    def run(*args: str) -> str | None:
+        try:
+            res = subprocess.run(
+                ["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10, check=False
+            )
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return res.stdout.strip() if res.returncode == 0 else None
+
+    commit = run("rev-parse", "HEAD")
+    if commit is None:
+        return {"commit": None, "dirty": None}
+    status = run("status", "--porcelain", "--untracked-files=no")
+    return {"commit": commit, "dirty": None if status is None else bool(status)}
+
+
+def write_manifest(
+    out_dir: str | Path,
+    *,
+    campaign_hash: str,
+    seed: int,
+    campaign_text: str,
+    command_line: Sequence[str],
+    timings: Mapping[str, float] | None = None,
+    extra: Mapping[str, Any] | None = None,
+    cwd: str | Path | None = None,
+) -> Path:
+    """Write ``OUT/manifest.json`` atomically; returns its path.
+
+    Parameters
+    ----------
+    campaign_hash, seed, campaign_text :
+        From the CampaignSpec (``campaign_hash()``, ``seed``, ``text``).
+    command_line : sequence of str
+        The exact argv (e.g. ``sys.argv``).
+    timings : mapping
+        Named durations in seconds (e.g. ``{"expand_s": ..., "simulate_s": ...}``).
+    extra : mapping
+        Anything else JSON-serialisable (n_jobs, backend, ...).
+    """
+    manifest = {
+        "format": 1,
+        "campaign_hash": campaign_hash,
+        "seed": seed,
+        "campaign_text": campaign_text,
+        "command_line": list(command_line),
+        "timings_s": dict(timings or {}),
+        "versions": package_versions(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "git": git_state(cwd),
+        **dict(extra or {}),
+    }
+    text = json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False)
+    target = Path(out_dir) / MANIFEST
+    return _atomic_write_bytes(target, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+
+
+def read_manifest(out_dir: str | Path) -> dict[str, Any]:
+    """The manifest written by :func:`write_manifest`."""
+    path = Path(out_dir) / MANIFEST
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"no manifest at {str(path)!r}: not a results directory") from exc
