@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 __all__ = [
     "dc_servo_discrete",
     "message_delays",
+    "problem2_instances",
     "rate_bounded_inputs",
 ]
 
@@ -66,3 +67,89 @@ def dc_servo_discrete(ts_s: float = 0.005):
     b = np.array([[0.0], [1000.0]])
     ad, bd, *_ = cont2discrete((a, b, np.eye(2), np.zeros((2, 1))), ts_s, method="zoh")
     return ad, bd[:, 0]
+
+
+# --- Problem 2 instances (METHOD.md §6) ---------------------------------------------------------
+
+
+@st.composite
+def problem2_instances(draw, *, n_runs: int = 1, max_n: int = 4):
+    """Random raw Problem 2 inputs: keyword arguments of ``control.problem2.build_problem2``.
+
+    Structural choices (sizes, which state bounds and ramp are active, degenerate pieces such as
+    zero weights or a zero input column) are drawn by hypothesis; the numbers come from a
+    ``np.random.Generator`` seeded by hypothesis. Tight state bounds and small ramps make a good
+    share of the instances infeasible (with and without the ramp). ``w_vertices`` are the
+    ``2^{n+1}`` vertices of a random ``Bd·[−w, w] ⊕ box`` (12).
+    """
+    n = draw(st.integers(1, max_n))
+    p = draw(st.integers(n, 2 * n + 2))
+    nx = draw(st.integers(1, n))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    scale_p = draw(st.sampled_from([1.0, 10.0, 1e4]))
+    r = n_runs
+    P = np.vstack([np.eye(n), rng.normal(size=(p - n, n))])[rng.permutation(p)] * scale_p
+    px = rng.normal(size=(nx, n)) * draw(st.sampled_from([1e-4, 0.1, 1.0]))
+    qx = rng.normal(size=(nx, n)) * 0.1
+    ad = rng.normal(size=(r, n, n)) / np.sqrt(n)
+    bd = rng.normal(size=(r, n))
+    if draw(st.booleans()):
+        bd[:, rng.integers(n)] = 0.0  # an unactuated direction
+    fd = rng.normal(size=(r, n)) * 0.1
+    x_hat = rng.normal(size=(r, n))
+    x_ss = rng.normal(size=(r, n)) * 0.5
+    u_min = rng.uniform(-3.0, 0.0, size=r)
+    u_max = u_min + rng.uniform(0.1, 4.0, size=r)
+    du = (u_max - u_min) * rng.uniform(0.05, 1.0, size=r)
+    u_prev = rng.uniform(u_min, u_max)
+    u_ss = rng.uniform(u_min - 0.5, u_max + 0.5)
+    x_pred0 = np.einsum("rij,rj->ri", ad, x_hat) + fd
+    bounds = draw(st.sampled_from(["none", "loose", "tight"]))
+    x_min = np.full((r, n), -np.inf)
+    x_max = np.full((r, n), np.inf)
+    if bounds != "none":
+        width = 3.0 if bounds == "loose" else 0.3
+        rows = rng.random(n) < 0.6
+        centre = x_pred0 + bd * rng.uniform(u_min, u_max)[:, None]
+        x_min[:, rows] = (centre - rng.uniform(0, width, size=(r, n)))[:, rows]
+        x_max[:, rows] = (centre + rng.uniform(0, width, size=(r, n)))[:, rows]
+    dev = x_hat - x_ss
+    v_now = np.abs(dev @ P.T).max(axis=1)
+    q = draw(st.sampled_from([0.0, 0.02, 0.3]))
+    ramp_kind = draw(st.sampled_from(["inf", "large", "small", "zero"]))
+    ramp = {
+        "inf": np.full(r, np.inf),
+        "large": np.full(r, 1e3) * scale_p,
+        "small": rng.uniform(0, 0.5, size=r) * v_now,
+        "zero": np.zeros(r),
+    }[ramp_kind]
+    w = rng.uniform(0, 0.3, size=r) * draw(st.sampled_from([0.0, 1.0]))
+    lo = -rng.uniform(0, 0.2, size=(r, n))
+    hi = rng.uniform(0, 0.2, size=(r, n))
+    corners = np.array(np.meshgrid(*[[0.0, 1.0]] * n, indexing="ij")).reshape(n, -1).T
+    box = lo[:, None, :] + corners[None] * (hi - lo)[:, None, :]
+    seg = np.stack([w[:, None] * bd, -w[:, None] * bd], axis=1)
+    verts = (box[:, :, None, :] + seg[:, None, :, :]).reshape(r, -1, n)
+    return {
+        "x_hat": x_hat,
+        "Ad": ad,
+        "Bd": bd,
+        "fd": fd,
+        "x_ss": x_ss,
+        "u_ss": u_ss,
+        "P": P,
+        "px": px,
+        "qx": qx,
+        "r_weight": draw(st.sampled_from([0.0, 0.25, 1.0])),
+        "lam_weight": draw(st.sampled_from([0.01, 1.0])),
+        "lam_bar_weight": draw(st.sampled_from([0.0, 1.0, 10.0])),
+        "alpha3": q * v_now,
+        "u_min": u_min,
+        "u_max": u_max,
+        "du_max": du,
+        "u_prev": u_prev,
+        "x_min": x_min,
+        "x_max": x_max,
+        "ramp": ramp,
+        "w_vertices": verts,
+    }

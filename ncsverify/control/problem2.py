@@ -1,0 +1,912 @@
+"""Problem 2 of the paper (24)–(25), one sampling instant, batched over runs (METHOD.md §6).
+
+With ``z(u) = A_d x + B_d u + f_d − x_ss`` and ``V_now = ||P (x − x_ss)||_∞``::
+
+    min ε1 + ε2 + ε3 + ε4   over u, λ^1..λ^E ≥ 0, λ ≥ 0
+    (25a) ±[Px z(u)]_j + ||Qx (x − x_ss)||_∞ ≤ ε1
+    (25b) ±R (u − u_ss) ≤ ε2
+    (25c) ±Λ λ^e ≤ ε3            (Λ = c·I, a positive scalar times identity)
+    (25d) Λ̄ λ ≤ ε4
+    (22)  ±[P z(u)]_j − V_now + α3 ≤ λ
+    (23)  ±[P (z(u) + w_e)]_j − V_now + α3 ≤ λ^e,  e = 1..E
+    (20)  u_min ≤ u ≤ u_max, |u − u_{k−1}| ≤ uΔ, x_min ≤ A_d x + B_d u + f_d ≤ x_max
+    (18)  λ ≤ ramp_k = ρ^{1/M} (λ*_{k−1} + ρ^{(k−1)/M} Δ)
+
+**One λ_W instead of λ^1..λ^E (decision).** With ``Λ = c·I`` the cost (25c) is ``c·max_e λ^e``,
+and ``max_e λ^e`` at the optimum equals
+``λ_W = max(0, max_j max(±[P z(u)]_j + h_W(±P_j)) − V_now + α3)`` where ``h_W`` is the support
+function of ``W``, because ``max_e ±[P w_e]_j = h_W(±P_j)`` for ``W = conv{w_e}``. So the problem
+with one variable λ_W and the support function has the same optimal ``u`` and cost. The solvers here
+use the support form; the cvxpy reference can also build the literal vertex form, and the tests
+prove the two agree (and agree with HiGHS on the vertex form written out by hand).
+
+With scalar ``u`` every term is a convex piecewise-linear function of ``u`` once the λ's are
+minimised out (λ = max(0, ·)), and the constraints (20), (22)+(18) carve an interval of ``u``:
+the ``"exact"`` solver minimises that sum over that interval; ``"cvxpy"`` solves the LP.
+
+**Fallback (decision, METHOD.md §6.4).** Infeasible or non-optimal steps never raise. In order:
+(1) the same problem without the ramp (18) (``Fallback.NO_RAMP``); (2) if that fails too, the
+input closest to ``u_ss`` within the box (3) and the rate bound (5), the box winning when the two
+conflict (``Fallback.HOLD_SS``). The record keeps the status of the original problem.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Protocol
+
+import numpy as np
+
+from ncsverify._validation import check_choice, check_int, check_nonnegative
+from ncsverify.errors import ConfigError
+
+__all__ = [
+    "SOLVERS",
+    "CvxpySolver",
+    "ExactSolver",
+    "Fallback",
+    "Problem2Data",
+    "Problem2Solution",
+    "Problem2Solver",
+    "Status",
+    "build_problem2",
+    "evaluate",
+    "feasible_interval",
+    "get_solver",
+    "hold_input",
+    "minimize_pwl_sum",
+    "pwl_terms",
+    "ramp_bound",
+]
+
+_EPS = np.finfo(float).eps
+
+
+class Status(IntEnum):
+    """Solver status of Problem 2 (ARCHITECTURE.md rule 4: "inaccurate" is never success)."""
+
+    OPTIMAL = 0
+    INACCURATE = 1
+    INFEASIBLE = 2
+    UNBOUNDED = 3
+    SOLVER_ERROR = 4
+
+
+class Fallback(IntEnum):
+    """What was applied when Problem 2 was not solved to optimality (METHOD.md §6.4)."""
+
+    NONE = 0
+    NO_RAMP = 1
+    HOLD_SS = 2
+
+
+def ramp_bound(lam_prev, k, *, rho: float, m: int, delta: float):
+    """Upper bound of (18) on λ_k: ``ρ^{1/M} (λ*_{k−1} + ρ^{(k−1)/M} Δ)``.
+
+    Parameters
+    ----------
+    lam_prev : float or array (R,)
+        ``λ*_{k−1}``, the previous optimal relaxation (0 right after a re-initialisation).
+    k : int or int array (R,)
+        Steps since the last re-initialisation, ``k ≥ 1``.
+    rho, m, delta
+        ``ρ ∈ [0, 1)``, ``M ≥ 1``, ``Δ ≥ 0`` of Lemma 1.
+    """
+    k = np.asarray(k)
+    if np.any(k < 1):
+        raise ConfigError(f"k must be >= 1 (steps since re-initialisation), got {k!r}")
+    root = rho ** (1.0 / m)
+    return root * (np.asarray(lam_prev, dtype=float) + root ** (k - 1.0) * delta)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Problem2Data:
+    """One step's Problem 2 for ``R`` runs, frozen. Build it with :func:`build_problem2`.
+
+    Attributes
+    ----------
+    P : ndarray (p, n)
+        CLF matrix of ``V(x) = ||P x||_∞`` (21).
+    px : ndarray (nx, n)
+        Cost weight ``Px`` of (25a).
+    z0 : ndarray (R, n)
+        ``A_d x̂ + f_d − x_ss``: the predicted deviation at ``u = 0``.
+    b : ndarray (R, n)
+        ``B_d``.
+    x_pred0 : ndarray (R, n)
+        ``A_d x̂ + f_d`` (for the state constraints (20)).
+    qx_norm, v_now, alpha3 : ndarray (R,)
+        ``||Qx (x̂ − x_ss)||_∞``, ``||P (x̂ − x_ss)||_∞`` and ``α3``.
+    h_plus, h_minus : ndarray (R, p)
+        Support of ``W`` in ``+P_j`` and ``−P_j`` (23).
+    w_vertices : ndarray (R, E, n) or None
+        Vertices of ``W`` when known (only the cvxpy vertex form and tests use them).
+    u_ss : ndarray (R,)
+    r_weight, lam_weight, lam_bar_weight : float
+        ``R``, ``Λ`` (scalar of ``Λ = c·I``) and ``Λ̄``.
+    u_min, u_max, du_max, u_prev : ndarray (R,)
+        Box (3), rate bound per sample (5), previous computed control ``u_{k−1}``.
+    x_min, x_max : ndarray (R, n)
+        State bounds of (20); ``±inf`` where unbounded.
+    ramp : ndarray (R,)
+        Bound (18) on λ; ``+inf`` disables it.
+    """
+
+    P: np.ndarray
+    px: np.ndarray
+    z0: np.ndarray
+    b: np.ndarray
+    x_pred0: np.ndarray
+    qx_norm: np.ndarray
+    v_now: np.ndarray
+    alpha3: np.ndarray
+    h_plus: np.ndarray
+    h_minus: np.ndarray
+    w_vertices: np.ndarray | None = None
+    u_ss: np.ndarray
+    r_weight: float
+    lam_weight: float
+    lam_bar_weight: float
+    u_min: np.ndarray
+    u_max: np.ndarray
+    du_max: np.ndarray
+    u_prev: np.ndarray
+    x_min: np.ndarray
+    x_max: np.ndarray
+    ramp: np.ndarray
+
+    def __post_init__(self) -> None:
+        r, n = self.z0.shape
+        p = self.P.shape[0]
+        shapes = {
+            "P": (p, n),
+            "b": (r, n),
+            "x_pred0": (r, n),
+            "qx_norm": (r,),
+            "v_now": (r,),
+            "alpha3": (r,),
+            "h_plus": (r, p),
+            "h_minus": (r, p),
+            "u_ss": (r,),
+            "u_min": (r,),
+            "u_max": (r,),
+            "du_max": (r,),
+            "u_prev": (r,),
+            "x_min": (r, n),
+            "x_max": (r, n),
+            "ramp": (r,),
+        }
+        for name, want in shapes.items():
+            got = getattr(self, name).shape
+            if got != want:
+                raise ConfigError(f"Problem2Data.{name} must have shape {want}, got {got}")
+        if self.px.ndim != 2 or self.px.shape[1] != n:
+            raise ConfigError(f"Problem2Data.px must have shape (nx, {n}), got {self.px.shape}")
+        if self.w_vertices is not None and (
+            self.w_vertices.ndim != 3 or self.w_vertices.shape[::2] != (r, n)
+        ):
+            raise ConfigError(
+                f"Problem2Data.w_vertices must have shape ({r}, E, {n}), "
+                f"got {self.w_vertices.shape}"
+            )
+        for name in ("r_weight", "lam_weight", "lam_bar_weight"):
+            check_nonnegative(f"Problem2Data.{name}", getattr(self, name))
+        if not (np.all(np.isfinite(self.u_min)) and np.all(np.isfinite(self.u_max))):
+            raise ConfigError("Problem2Data.u_min and u_max must be finite (the box (3) bounds u)")
+        if np.any(self.du_max < 0):
+            raise ConfigError(f"Problem2Data.du_max must be >= 0, got {self.du_max!r}")
+
+    @property
+    def n_runs(self) -> int:
+        return self.z0.shape[0]
+
+
+def _runs(name, value, r, shape=()):
+    arr = np.asarray(value, dtype=float)
+    try:
+        return np.broadcast_to(arr, (r, *shape)).copy()
+    except ValueError as exc:
+        raise ConfigError(f"{name} must broadcast to {(r, *shape)}, got {arr.shape}") from exc
+
+
+def build_problem2(
+    *,
+    x_hat,
+    Ad,
+    Bd,
+    fd,
+    x_ss,
+    u_ss,
+    P,
+    px,
+    qx,
+    r_weight: float,
+    lam_weight: float,
+    lam_bar_weight: float,
+    alpha3,
+    u_min,
+    u_max,
+    du_max,
+    u_prev,
+    x_min=-np.inf,
+    x_max=np.inf,
+    ramp=np.inf,
+    w_support=None,
+    w_vertices=None,
+) -> Problem2Data:
+    """Freeze one step's Problem 2 for ``R`` runs.
+
+    Parameters
+    ----------
+    x_hat : array (R, n)
+        State the controller uses (``x̂_k``; the caller applies the open-mode reset of §6.5).
+    Ad : array (R, n, n) or (n, n); Bd : (R, n) or (n,); fd : (R, n) or (n,)
+        Prediction model of the current mode.
+    x_ss : array (R, n); u_ss : array (R,)
+        Steady state of the reference (§6.3).
+    P : array (p, n); px : array (nx, n); qx : array (nq, n)
+        CLF matrix and the cost weights ``Px``, ``Qx``.
+    r_weight, lam_weight, lam_bar_weight : float
+        ``R``, ``Λ`` (scalar times identity), ``Λ̄``.
+    alpha3 : array (R,)
+        ``α3`` of (22)–(23), e.g. ``q·||P (x̂ − x_ss)||_∞``.
+    u_min, u_max, du_max, u_prev : float or array (R,)
+        Box (3), rate per sample (5), previous computed control.
+    x_min, x_max : float or array (n,) or (R, n)
+        State bounds (20), ``±inf`` allowed.
+    ramp : float or array (R,)
+        Bound (18) on λ (``inf``: none).
+    w_support : array (R, 2p) or None
+        ``[h_W(P_j)]_j`` then ``[h_W(−P_j)]_j`` (see :func:`ncsverify.disturbance.w_support_pm`).
+    w_vertices : array (R, E, n) or None
+        Vertices of ``W``; used for ``w_support`` when that is not given. Neither: ``W = {0}``.
+    """
+    x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+    r, n = x_hat.shape
+    P = np.asarray(P, dtype=float)
+    Ad = _runs("Ad", Ad, r, (n, n))
+    Bd = _runs("Bd", Bd, r, (n,))
+    fd = _runs("fd", fd, r, (n,))
+    x_ss = _runs("x_ss", x_ss, r, (n,))
+    x_pred0 = np.einsum("rij,rj->ri", Ad, x_hat) + fd
+    dev = x_hat - x_ss
+    p = P.shape[0]
+    if w_support is None and w_vertices is not None:
+        w_vertices = _runs("w_vertices", w_vertices, r, np.shape(w_vertices)[-2:])
+        proj = np.einsum("pn,ren->rpe", P, w_vertices)
+        w_support = np.concatenate([proj.max(axis=2), (-proj).max(axis=2)], axis=1)
+    if w_support is None:
+        w_support = np.zeros((r, 2 * p))
+    w_support = _runs("w_support", w_support, r, (2 * p,))
+    return Problem2Data(
+        P=P,
+        px=np.asarray(px, dtype=float),
+        z0=x_pred0 - x_ss,
+        b=Bd,
+        x_pred0=x_pred0,
+        qx_norm=np.abs(dev @ np.asarray(qx, dtype=float).T).max(axis=1),
+        v_now=np.abs(dev @ P.T).max(axis=1),
+        alpha3=_runs("alpha3", alpha3, r),
+        h_plus=w_support[:, :p],
+        h_minus=w_support[:, p:],
+        w_vertices=None if w_vertices is None else np.asarray(w_vertices, dtype=float),
+        u_ss=_runs("u_ss", u_ss, r),
+        r_weight=float(r_weight),
+        lam_weight=float(lam_weight),
+        lam_bar_weight=float(lam_bar_weight),
+        u_min=_runs("u_min", u_min, r),
+        u_max=_runs("u_max", u_max, r),
+        du_max=_runs("du_max", du_max, r),
+        u_prev=_runs("u_prev", u_prev, r),
+        x_min=_runs("x_min", x_min, r, (n,)),
+        x_max=_runs("x_max", x_max, r, (n,)),
+        ramp=_runs("ramp", ramp, r),
+    )
+
+
+# --- the piecewise-linear view ------------------------------------------------------------------
+
+
+def pwl_terms(data: Problem2Data) -> tuple[np.ndarray, np.ndarray]:
+    """The four cost terms as maxima of lines in ``u``: ``ε_t(u) = max_l (S[t,l] u + C[t,l])``.
+
+    ε1 from (25a), ε2 from (25b), ε3 = Λ·λ_W(u) from (23)+(25c), ε4 = Λ̄·λ(u) from (22)+(25d),
+    with λ_W(u) = max(0, …) and λ(u) = max(0, …) the smallest feasible relaxations. Shorter terms
+    are padded by repeating one of their lines (a duplicate changes neither max nor slope).
+
+    Returns
+    -------
+    S, C : ndarray (R, 4, L)
+        Slopes (cost units per input unit) and intercepts (cost units).
+    """
+    r = data.n_runs
+    pxz = data.z0 @ data.px.T  # (R, nx)
+    pxb = data.b @ data.px.T
+    pz = data.z0 @ data.P.T  # (R, p)
+    pb = data.b @ data.P.T
+    c0 = (data.alpha3 - data.v_now)[:, None]
+    nx, p = pxz.shape[1], pz.shape[1]
+    width = max(2 * nx, 2 * p + 1, 2)
+    S = np.empty((r, 4, width))
+    C = np.empty((r, 4, width))
+
+    def put(t, slopes, inter):
+        k = slopes.shape[1]
+        S[:, t, :k], C[:, t, :k] = slopes, inter
+        S[:, t, k:], C[:, t, k:] = slopes[:, :1], inter[:, :1]
+
+    put(0, np.concatenate([pxb, -pxb], 1), np.concatenate([pxz, -pxz], 1) + data.qx_norm[:, None])
+    rw = data.r_weight
+    put(1, np.full((r, 2), rw) * [1.0, -1.0], (data.u_ss * rw)[:, None] * [-1.0, 1.0])
+    zero = np.zeros((r, 1))
+    lw, lb = data.lam_weight, data.lam_bar_weight
+    put(
+        2,
+        lw * np.concatenate([zero, pb, -pb], 1),
+        lw * np.concatenate([zero, pz + data.h_plus + c0, -pz + data.h_minus + c0], 1),
+    )
+    put(
+        3,
+        lb * np.concatenate([zero, pb, -pb], 1),
+        lb * np.concatenate([zero, pz + c0, -pz + c0], 1),
+    )
+    return S, C
+
+
+def _rows_interval(c, d, s):
+    """Interval of ``u`` with ``c + d u ≤ s`` for every row (last axis); empty when lo > hi."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (s - c) / d
+    upper = np.where(d > 0, t, np.inf)
+    lower = np.where(d < 0, t, -np.inf)
+    bad = (d == 0) & (c > s)  # a row that u cannot fix
+    # NaN rows (inf − inf) only arise from unbounded sides: treat as no constraint.
+    upper = np.where(np.isnan(upper), np.inf, upper)
+    lower = np.where(np.isnan(lower), -np.inf, lower)
+    lo = lower.max(axis=-1)
+    hi = upper.min(axis=-1)
+    hi = np.where(bad.any(axis=-1), -np.inf, hi)
+    return lo, hi
+
+
+def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
+    """Feasible ``u`` of (20), and of (22)+(18) when ``with_ramp``: an interval ``[lo, hi]``.
+
+    (22)+(18) with the minimal ``λ = max(0, g(u))``: feasible iff ``ramp ≥ 0`` and
+    ``|[P z(u)]_j| ≤ ramp + V_now − α3`` for every ``j``.
+
+    Returns
+    -------
+    lo, hi : ndarray (R,)
+        Empty (infeasible) where ``lo > hi``.
+    """
+    lo = np.maximum(data.u_min, data.u_prev - data.du_max)
+    hi = np.minimum(data.u_max, data.u_prev + data.du_max)
+    slo, shi = _rows_interval(
+        np.concatenate([data.x_pred0, -data.x_pred0], 1),
+        np.concatenate([data.b, -data.b], 1),
+        np.concatenate([data.x_max, -data.x_min], 1),
+    )
+    lo, hi = np.maximum(lo, slo), np.minimum(hi, shi)
+    if with_ramp:
+        pz = data.z0 @ data.P.T
+        pb = data.b @ data.P.T
+        slack = (data.ramp + data.v_now - data.alpha3)[:, None] * np.ones_like(pz)
+        rlo, rhi = _rows_interval(
+            np.concatenate([pz, -pz], 1),
+            np.concatenate([pb, -pb], 1),
+            np.concatenate([slack] * 2, 1),
+        )
+        lo, hi = np.maximum(lo, rlo), np.minimum(hi, rhi)
+        hi = np.where(data.ramp < 0, -np.inf, hi)
+    return lo, hi
+
+
+def evaluate(data: Problem2Data, u):
+    """Cost (24) and minimal relaxations at given inputs, ignoring the ramp (18).
+
+    Returns
+    -------
+    cost, lam, lam_w : ndarray (R,)
+        ``Σ ε``, ``λ(u) = max(0, max_j |[P z(u)]_j| − V_now + α3)`` and the support-form λ_W(u).
+    """
+    u = np.asarray(u, dtype=float)
+    S, C = pwl_terms(data)
+    terms = (S * u[:, None, None] + C).max(axis=2)
+    lam = terms[:, 3] / data.lam_bar_weight if data.lam_bar_weight > 0 else _lam(data, u)
+    lam_w = terms[:, 2] / data.lam_weight if data.lam_weight > 0 else _lam_w(data, u)
+    return terms.sum(axis=1), lam, lam_w
+
+
+def _lam(data, u):
+    pz = data.z0 @ data.P.T + (data.b @ data.P.T) * u[:, None]
+    return np.maximum(0.0, np.abs(pz).max(axis=1) - data.v_now + data.alpha3)
+
+
+def _lam_w(data, u):
+    pz = data.z0 @ data.P.T + (data.b @ data.P.T) * u[:, None]
+    g = np.maximum((pz + data.h_plus).max(axis=1), (-pz + data.h_minus).max(axis=1))
+    return np.maximum(0.0, g - data.v_now + data.alpha3)
+
+
+def hold_input(data: Problem2Data):
+    """Fallback input (2): closest to ``u_ss`` in box ∩ rate; the box wins if they conflict."""
+    return np.clip(
+        np.clip(data.u_ss, data.u_prev - data.du_max, data.u_prev + data.du_max),
+        data.u_min,
+        data.u_max,
+    )
+
+
+# --- exact minimisation of a sum of convex PWL functions of a scalar ------------------------------
+
+
+def _eval_points(S, C, U):
+    """f, right and left derivatives and a rounding scale at points ``U`` (R, G)."""
+    vals = S[:, None] * U[:, :, None, None] + C[:, None]  # (R, G, T, L)
+    mx = vals.max(axis=3)  # (R, G, T)
+    # Rounding scale of a line value: |S u| + |C|, bounded per term by the largest of each.
+    mag = np.abs(S).max(axis=2)[:, None, :] * np.abs(U)[:, :, None] + np.abs(C).max(axis=2)[:, None]
+    # Lines within a few ulps of the max count as active: at a computed kink the two lines differ
+    # only by rounding, and both slopes must be seen for the optimality test.
+    active = vals >= (mx - 8.0 * _EPS * mag)[..., None]
+    s_b = np.broadcast_to(S[:, None], vals.shape)
+    dplus = np.where(active, s_b, -np.inf).max(axis=3).sum(axis=2)
+    dminus = np.where(active, s_b, np.inf).min(axis=3).sum(axis=2)
+    return mx.sum(axis=2), dplus, dminus, mag.sum(axis=2)
+
+
+def minimize_pwl_sum(S, C, lo, hi, *, grid: int = 8, max_rounds: int = 100):
+    """Exact minimiser of ``f(u) = Σ_t max_l (S[:, t, l] u + C[:, t, l])`` on ``[lo, hi]``.
+
+    Vectorised over the run axis. Each round keeps a bracket ``[a, b]`` with ``f'(a+) < 0`` and
+    ``f'(b−) > 0`` and evaluates ``grid`` points at once: the intersection ``u_c`` of the two
+    supporting lines at ``a`` and ``b`` (both lower bounds of ``f``) plus ``grid − 1`` equally
+    spaced points (multi-section). ``u_c`` is certified optimal when ``f(u_c)`` equals the lower
+    bound at ``u_c`` (to rounding), any point with ``f'(u−) ≤ 0 ≤ f'(u+)`` is optimal, otherwise the
+    bracket shrinks to the neighbouring points. Since ``f`` is piecewise linear, the certificate
+    fires as soon as the bracket spans at most one kink, so the result is a breakpoint or an end of
+    the interval, exact to rounding (not a bisection bracket).
+
+    Parameters
+    ----------
+    S, C : array (R, T, L)
+        Slopes and intercepts of the lines of each term.
+    lo, hi : array (R,)
+        Interval, ``lo ≤ hi`` (finite).
+    grid : int
+        Points evaluated per round (≥ 1).
+
+    Returns
+    -------
+    u, f : ndarray (R,)
+        Minimiser and minimum.
+    converged : ndarray (R,) bool
+        False only if ``max_rounds`` ran out (reported as inaccurate by the solver).
+    """
+    r = S.shape[0]
+    u_out = np.empty(r)
+    f_out = np.empty(r)
+    conv = np.zeros(r, dtype=bool)
+    f2, dp2, dm2, _ = _eval_points(S, C, np.stack([lo, hi], axis=1))
+    left_opt = dp2[:, 0] >= 0
+    right_opt = ~left_opt & (dm2[:, 1] <= 0)
+    degenerate = ~left_opt & ~right_opt & (hi <= lo)
+    for mask, col in ((left_opt | degenerate, 0), (right_opt, 1)):
+        u_out[mask] = (lo if col == 0 else hi)[mask]
+        f_out[mask] = f2[mask, col]
+        conv[mask] = True
+    idx = np.flatnonzero(~conv)
+    if idx.size == 0:
+        return u_out, f_out, conv
+    S, C = S[idx], C[idx]
+    a, b = lo[idx].copy(), hi[idx].copy()
+    fa, fb = f2[idx, 0], f2[idx, 1]
+    da, db = dp2[idx, 0], dm2[idx, 1]
+    frac = np.arange(1, grid) / grid
+    for _ in range(max_rounds):
+        uc = np.clip((fb - fa + da * a - db * b) / (da - db), a, b)
+        pts = np.concatenate([uc[:, None], a[:, None] + (b - a)[:, None] * frac], axis=1)
+        f, dp, dm, mag = _eval_points(S, C, pts)
+        lower = np.maximum(fa + da * (uc - a), fb + db * (uc - b))
+        cert = f[:, 0] - lower <= 16.0 * _EPS * (mag[:, 0] + np.abs(lower))
+        kink = (dp >= 0) & (dm <= 0)
+        width_done = (b - a) <= 4.0 * _EPS * np.maximum(np.abs(a), np.abs(b))
+        any_kink = kink.any(axis=1)
+        done = cert | any_kink | width_done
+        if np.any(done):
+            pick = np.where(cert, 0, np.argmax(kink, axis=1))
+            uu = np.take_along_axis(pts, pick[:, None], 1)[:, 0]
+            ff = np.take_along_axis(f, pick[:, None], 1)[:, 0]
+            # Bracket collapsed without a certificate: the best of the points seen.
+            only_w = width_done & ~cert & ~any_kink
+            best_a = fa <= fb
+            uu = np.where(only_w, np.where(best_a, a, b), uu)
+            ff = np.where(only_w, np.minimum(fa, fb), ff)
+            tgt = idx[done]
+            u_out[tgt], f_out[tgt], conv[tgt] = uu[done], ff[done], True
+            keep = ~done
+            idx, S, C = idx[keep], S[keep], C[keep]
+            a, b, fa, fb, da, db = a[keep], b[keep], fa[keep], fb[keep], da[keep], db[keep]
+            pts, f, dp, dm = pts[keep], f[keep], dp[keep], dm[keep]
+            if idx.size == 0:
+                break
+        # New bracket: rightmost point with f'(+) < 0, leftmost with f'(−) > 0 (convexity keeps
+        # the former left of the latter).
+        left = dp < 0
+        la = np.where(left, pts, -np.inf).max(axis=1)
+        rb = np.where(~left, pts, np.inf).min(axis=1)
+        upd_a, upd_b = la > a, rb < b
+        ia = np.argmax(np.where(left, pts, -np.inf), axis=1)
+        ib = np.argmin(np.where(~left, pts, np.inf), axis=1)
+        rows = np.arange(idx.size)
+        a = np.where(upd_a, la, a)
+        fa = np.where(upd_a, f[rows, ia], fa)
+        da = np.where(upd_a, dp[rows, ia], da)
+        b = np.where(upd_b, rb, b)
+        fb = np.where(upd_b, f[rows, ib], fb)
+        db = np.where(upd_b, dm[rows, ib], db)
+    if idx.size:
+        best_a = fa <= fb
+        u_out[idx] = np.where(best_a, a, b)
+        f_out[idx] = np.minimum(fa, fb)
+    return u_out, f_out, conv
+
+
+# --- solvers --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Problem2Solution:
+    """Result of one Problem 2 step for ``R`` runs (arrays over runs).
+
+    Attributes
+    ----------
+    u : ndarray (R,)
+        Control to apply (after any fallback), input units.
+    lam, lam_w : ndarray (R,)
+        λ* of (22) and λ_W = max_e λ^e of (23) at ``u``.
+    cost : ndarray (R,)
+        Objective (24): the solver's optimum, or the cost at the fallback input without (18).
+    status : ndarray (R,) int8
+        :class:`Status` of the original problem (with the ramp).
+    fallback : ndarray (R,) int8
+        :class:`Fallback` applied.
+    solve_time_s : ndarray (R,)
+        Wall time per run: own time for per-run solvers, the batched call's time / R otherwise.
+    """
+
+    u: np.ndarray
+    lam: np.ndarray
+    lam_w: np.ndarray
+    cost: np.ndarray
+    status: np.ndarray
+    fallback: np.ndarray
+    solve_time_s: np.ndarray
+
+
+class Problem2Solver(Protocol):
+    """Anything that solves a batch of Problem 2 instances."""
+
+    name: str
+
+    def solve(self, data: Problem2Data) -> Problem2Solution: ...
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ExactSolver:
+    """Exact scalar solver: minimise the sum of the four PWL terms over the feasible interval.
+
+    Attributes
+    ----------
+    grid : int
+        Points per multi-section round of :func:`minimize_pwl_sum`.
+    """
+
+    name: str = "exact"
+    grid: int = 8
+
+    def __post_init__(self) -> None:
+        check_int("ExactSolver.grid", self.grid, minimum=1)
+
+    def solve(self, data: Problem2Data) -> Problem2Solution:
+        t0 = time.perf_counter()
+        r = data.n_runs
+        S, C = pwl_terms(data)
+        lo_r, hi_r = feasible_interval(data, with_ramp=True)
+        ok_ramp = lo_r <= hi_r
+        if np.all(ok_ramp):
+            lo, hi = lo_r, hi_r
+            fb = np.zeros(r, dtype=np.int8)
+            ok_any = ok_ramp
+        else:
+            lo_n, hi_n = feasible_interval(data, with_ramp=False)
+            ok_n = lo_n <= hi_n
+            lo = np.where(ok_ramp, lo_r, lo_n)
+            hi = np.where(ok_ramp, hi_r, hi_n)
+            fb = np.where(
+                ok_ramp, Fallback.NONE, np.where(ok_n, Fallback.NO_RAMP, Fallback.HOLD_SS)
+            )
+            fb = fb.astype(np.int8)
+            ok_any = ok_ramp | ok_n
+        u = np.empty(r)
+        cost = np.empty(r)
+        conv = np.ones(r, dtype=bool)
+        sel = np.flatnonzero(ok_any)
+        if sel.size:
+            if sel.size == r:
+                u, cost, conv = minimize_pwl_sum(S, C, lo, hi, grid=self.grid)
+            else:
+                u[sel], cost[sel], conv[sel] = minimize_pwl_sum(
+                    S[sel], C[sel], lo[sel], hi[sel], grid=self.grid
+                )
+        hold = ~ok_any
+        if np.any(hold):
+            u[hold] = hold_input(data)[hold]
+        terms = (S * u[:, None, None] + C).max(axis=2)
+        if np.any(hold):
+            cost[hold] = terms[hold].sum(axis=1)
+        lam = terms[:, 3] / data.lam_bar_weight if data.lam_bar_weight > 0 else _lam(data, u)
+        lam_w = terms[:, 2] / data.lam_weight if data.lam_weight > 0 else _lam_w(data, u)
+        # λ is the LP variable: where (18) binds, (22) holds to rounding (u sits on the edge of the
+        # interval computed from the same rows), so report λ = ramp rather than ramp + 1 ulp·|P z|.
+        over = lam - data.ramp
+        pz_mag = np.abs(data.z0 @ data.P.T).max(axis=1) + np.abs(data.b @ data.P.T).max(axis=1) * (
+            np.abs(u)
+        )
+        tiny = (fb == Fallback.NONE) & (over > 0) & (over <= 16.0 * _EPS * (pz_mag + data.v_now))
+        lam = np.where(tiny, data.ramp, lam)
+        status = np.where(
+            ok_ramp, np.where(conv, Status.OPTIMAL, Status.INACCURATE), Status.INFEASIBLE
+        )
+        dt = (time.perf_counter() - t0) / r
+        return Problem2Solution(
+            u=u,
+            lam=lam,
+            lam_w=lam_w,
+            cost=cost,
+            status=status.astype(np.int8),
+            fallback=fb,
+            solve_time_s=np.full(r, dt),
+        )
+
+
+def _map_cvxpy_status(status: str) -> Status:
+    import cvxpy as cp
+
+    table = {
+        cp.OPTIMAL: Status.OPTIMAL,
+        cp.OPTIMAL_INACCURATE: Status.INACCURATE,
+        cp.INFEASIBLE: Status.INFEASIBLE,
+        cp.INFEASIBLE_INACCURATE: Status.INACCURATE,
+        cp.UNBOUNDED: Status.UNBOUNDED,
+        cp.UNBOUNDED_INACCURATE: Status.INACCURATE,
+    }
+    return table.get(status, Status.SOLVER_ERROR)
+
+
+@dataclass(slots=True)
+class _CvxpyLp:
+    problem: object
+    params: dict
+    vars: dict
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CvxpySolver:
+    """Reference solver: the LP of Problem 2 in cvxpy, built once per shape (DPP), Clarabel.
+
+    Problems are cached per (n, p, nx, E, finite state-bound pattern, ramp on/off); per step only
+    Parameter values change. Runs are solved one after another.
+
+    Attributes
+    ----------
+    form : {"support", "vertices"}
+        One λ_W with the support function (default), or the literal λ^1..λ^E of (23) (needs
+        ``data.w_vertices``).
+    solver : str
+        cvxpy solver name (default ``"CLARABEL"``).
+    solver_options : dict or None
+        Passed to ``Problem.solve``. ``None`` means, for Clarabel, feasibility and gap tolerances
+        of 1e-10 instead of the default 1e-8: with ``P`` scaled to 1e4 (METHOD §6 "Decision scale")
+        the default tolerances leave relative cost errors of ~2e-6, too loose for a reference.
+    """
+
+    name: str = "cvxpy"
+    form: str = "support"
+    solver: str = "CLARABEL"
+    solver_options: dict | None = None
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        check_choice("CvxpySolver.form", self.form, ("support", "vertices"))
+
+    def build(self, n, p, nx, n_vert, lo_mask, hi_mask, with_ramp) -> _CvxpyLp:
+        """Build (or fetch) the DPP problem for one shape; see the class docstring."""
+        key = (n, p, nx, n_vert, tuple(lo_mask), tuple(hi_mask), with_ramp, self.form)
+        if key in self._cache:
+            return self._cache[key]
+        import cvxpy as cp
+
+        u = cp.Variable(name="u")
+        lam = cp.Variable(nonneg=True, name="lam")
+        eps = cp.Variable(4, name="eps")
+        prm = {
+            "pxz": cp.Parameter(nx),
+            "pxb": cp.Parameter(nx),
+            "qx": cp.Parameter(),
+            "r": cp.Parameter(nonneg=True),
+            "ru_ss": cp.Parameter(),
+            "lw": cp.Parameter(nonneg=True),
+            "lb": cp.Parameter(nonneg=True),
+            "pz": cp.Parameter(p),
+            "pb": cp.Parameter(p),
+            "c0": cp.Parameter(),
+            "u_min": cp.Parameter(),
+            "u_max": cp.Parameter(),
+            "u_prev": cp.Parameter(),
+            "du": cp.Parameter(nonneg=True),
+        }
+        cons = [
+            prm["pxz"] + prm["pxb"] * u + prm["qx"] <= eps[0],  # (25a)
+            -prm["pxz"] - prm["pxb"] * u + prm["qx"] <= eps[0],
+            prm["r"] * u - prm["ru_ss"] <= eps[1],  # (25b)
+            -(prm["r"] * u - prm["ru_ss"]) <= eps[1],
+            prm["lb"] * lam <= eps[3],  # (25d)
+            prm["pz"] + prm["pb"] * u + prm["c0"] <= lam,  # (22)
+            -prm["pz"] - prm["pb"] * u + prm["c0"] <= lam,
+            prm["u_min"] <= u,  # (20)
+            u <= prm["u_max"],
+            u - prm["u_prev"] <= prm["du"],
+            prm["u_prev"] - u <= prm["du"],
+        ]
+        var = {"u": u, "lam": lam, "eps": eps}
+        if self.form == "support":
+            lam_w = cp.Variable(nonneg=True, name="lam_w")
+            prm["hp"], prm["hm"] = cp.Parameter(p), cp.Parameter(p)
+            cons += [
+                prm["lw"] * lam_w <= eps[2],  # (25c) with max_e λ^e = λ_W
+                -prm["lw"] * lam_w <= eps[2],
+                prm["pz"] + prm["hp"] + prm["pb"] * u + prm["c0"] <= lam_w,  # (23), support form
+                -prm["pz"] + prm["hm"] - prm["pb"] * u + prm["c0"] <= lam_w,
+            ]
+            var["lam_w"] = lam_w
+        else:
+            lam_e = cp.Variable(n_vert, nonneg=True, name="lam_e")
+            prm["pw"] = cp.Parameter((p, n_vert))  # P w_e, column e
+            ones = np.ones((1, n_vert))
+            base = prm["pz"] + prm["pb"] * u + prm["c0"]
+            cons += [
+                prm["lw"] * lam_e <= eps[2],  # (25c): ±Λ λ^e ≤ ε3
+                -prm["lw"] * lam_e <= eps[2],
+                cp.reshape(base, (p, 1), order="F") @ ones + prm["pw"]
+                <= np.ones((p, 1)) @ cp.reshape(lam_e, (1, n_vert), order="F"),  # (23)
+                -cp.reshape(base - 2 * prm["c0"], (p, 1), order="F") @ ones - prm["pw"]
+                <= np.ones((p, 1)) @ cp.reshape(lam_e, (1, n_vert), order="F"),
+            ]
+            var["lam_e"] = lam_e
+        n_lo, n_hi = int(np.sum(lo_mask)), int(np.sum(hi_mask))
+        if n_hi:
+            prm["xp_hi"], prm["b_hi"], prm["x_max"] = (cp.Parameter(n_hi) for _ in range(3))
+            cons.append(prm["xp_hi"] + prm["b_hi"] * u <= prm["x_max"])
+        if n_lo:
+            prm["xp_lo"], prm["b_lo"], prm["x_min"] = (cp.Parameter(n_lo) for _ in range(3))
+            cons.append(prm["xp_lo"] + prm["b_lo"] * u >= prm["x_min"])
+        if with_ramp:
+            prm["ramp"] = cp.Parameter()
+            cons.append(lam <= prm["ramp"])  # (18)
+        prob = cp.Problem(cp.Minimize(cp.sum(eps)), cons)
+        if not prob.is_dpp():  # a construction bug, not a user error
+            raise AssertionError("Problem 2 reference LP is not DPP")
+        lp = _CvxpyLp(problem=prob, params=prm, vars=var)
+        self._cache[key] = lp
+        return lp
+
+    def _options(self) -> dict:
+        if self.solver_options is not None:
+            return dict(self.solver_options)
+        if self.solver == "CLARABEL":
+            return {"tol_feas": 1e-10, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10}
+        return {}
+
+    def _solve_one(self, data: Problem2Data, i: int, with_ramp: bool):
+        import cvxpy as cp
+
+        lo_mask = np.isfinite(data.x_min[i])
+        hi_mask = np.isfinite(data.x_max[i])
+        n_vert = 0 if self.form == "support" else data.w_vertices.shape[1]
+        lp = self.build(
+            data.z0.shape[1],
+            data.P.shape[0],
+            data.px.shape[0],
+            n_vert,
+            lo_mask,
+            hi_mask,
+            with_ramp,
+        )
+        pr = lp.params
+        pr["pxz"].value = data.px @ data.z0[i]
+        pr["pxb"].value = data.px @ data.b[i]
+        pr["qx"].value = data.qx_norm[i]
+        pr["r"].value = data.r_weight
+        pr["ru_ss"].value = data.r_weight * data.u_ss[i]
+        pr["lw"].value = data.lam_weight
+        pr["lb"].value = data.lam_bar_weight
+        pr["pz"].value = data.P @ data.z0[i]
+        pr["pb"].value = data.P @ data.b[i]
+        pr["c0"].value = data.alpha3[i] - data.v_now[i]
+        pr["u_min"].value = data.u_min[i]
+        pr["u_max"].value = data.u_max[i]
+        pr["u_prev"].value = data.u_prev[i]
+        pr["du"].value = data.du_max[i]
+        if self.form == "support":
+            pr["hp"].value = data.h_plus[i]
+            pr["hm"].value = data.h_minus[i]
+        else:
+            pr["pw"].value = data.P @ data.w_vertices[i].T
+        if hi_mask.any():
+            pr["xp_hi"].value = data.x_pred0[i][hi_mask]
+            pr["b_hi"].value = data.b[i][hi_mask]
+            pr["x_max"].value = data.x_max[i][hi_mask]
+        if lo_mask.any():
+            pr["xp_lo"].value = data.x_pred0[i][lo_mask]
+            pr["b_lo"].value = data.b[i][lo_mask]
+            pr["x_min"].value = data.x_min[i][lo_mask]
+        if with_ramp:
+            pr["ramp"].value = data.ramp[i]
+        try:
+            with warnings.catch_warnings():
+                # cvxpy warns on inaccurate solutions; the status map records them instead.
+                warnings.simplefilter("ignore", UserWarning)
+                lp.problem.solve(solver=self.solver, **self._options())
+            st = _map_cvxpy_status(lp.problem.status)
+        except cp.SolverError:
+            st = Status.SOLVER_ERROR
+        if st != Status.OPTIMAL:
+            return st, math.nan, math.nan
+        return st, float(lp.vars["u"].value), float(lp.problem.value)
+
+    def solve(self, data: Problem2Data) -> Problem2Solution:
+        r = data.n_runs
+        u = np.empty(r)
+        cost = np.empty(r)
+        status = np.empty(r, dtype=np.int8)
+        fb = np.zeros(r, dtype=np.int8)
+        times = np.empty(r)
+        if self.form == "vertices" and data.w_vertices is None:
+            raise ConfigError("CvxpySolver(form='vertices') needs Problem2Data.w_vertices")
+        for i in range(r):
+            t0 = time.perf_counter()
+            with_ramp = bool(np.isfinite(data.ramp[i]))
+            st, ui, ci = self._solve_one(data, i, with_ramp)
+            status[i] = st
+            if st != Status.OPTIMAL:
+                st2, ui, ci = (
+                    self._solve_one(data, i, False) if with_ramp else (st, math.nan, math.nan)
+                )
+                fb[i] = Fallback.NO_RAMP if st2 == Status.OPTIMAL else Fallback.HOLD_SS
+            u[i], cost[i] = ui, ci
+            times[i] = time.perf_counter() - t0
+        hold = fb == Fallback.HOLD_SS
+        if np.any(hold):
+            u[hold] = hold_input(data)[hold]
+        c_eval, lam, lam_w = evaluate(data, u)
+        cost = np.where(hold, c_eval, cost)
+        return Problem2Solution(
+            u=u, lam=lam, lam_w=lam_w, cost=cost, status=status, fallback=fb, solve_time_s=times
+        )
+
+
+SOLVERS = ("exact", "cvxpy")
+
+
+def get_solver(name: str, **options) -> Problem2Solver:
+    """The Problem 2 solver called ``name`` (``"exact"`` or ``"cvxpy"``), with its options."""
+    check_choice("solver", name, SOLVERS)
+    if name == "exact":
+        return ExactSolver(**options)
+    return CvxpySolver(**options)
