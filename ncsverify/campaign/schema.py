@@ -226,8 +226,10 @@ def _check_support(where: str, dist: Distribution, check: Check) -> None:
             check(where, -1e300)
             check(where, 1e300)
         except ConfigError as exc:
+            rule = str(exc)[len(where) + 1 :].split(", got")[0]
             raise ConfigError(
-                f"{where}: dist = {dist.kind!r} is unbounded but {exc}; use 'truncnormal'"
+                f"{where}: dist = {dist.kind!r} is unbounded, but the value {rule}; "
+                f"use 'truncnormal'"
             ) from exc
         return
     for name, value in bounds:

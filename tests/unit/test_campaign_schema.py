@@ -1,0 +1,190 @@
+"""Campaign schema: shipped files validate, bad files give key-path errors, the spec is frozen."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from ncsverify.campaign import load_campaign, parse_campaign, schema
+from ncsverify.campaign.strategies import BAD_CAMPAIGN_MUTATIONS, minimal_campaign, to_toml
+from ncsverify.errors import ConfigError
+
+CAMPAIGNS = sorted((Path(__file__).parents[2] / "campaigns").glob("*.toml"))
+
+
+def test_campaign_folder_has_the_shipped_files():
+    names = {p.stem for p in CAMPAIGNS}
+    assert {"smoke", "paper-acceleration", "paper-tip-in-out", "nightly", "tau-sweep"} <= names
+
+
+@pytest.mark.parametrize("path", CAMPAIGNS, ids=lambda p: p.stem)
+def test_shipped_campaign_validates(path):
+    spec = load_campaign(path)
+    assert spec.name == path.stem
+    assert spec.runs >= 1
+    assert spec.text == path.read_text(encoding="utf-8")
+
+
+def test_paper_campaigns_follow_the_paper_setup():
+    for stem, ref in (("paper-acceleration", "acceleration"), ("paper-tip-in-out", "tip-in-out")):
+        spec = load_campaign(Path(CAMPAIGNS[0]).parent / f"{stem}.toml")
+        assert spec.runs == 1000
+        assert spec.simulation.Ts_s == 0.005
+        for ch in ("sensor_to_controller", "controller_to_actuator"):
+            delay = spec.network.channel(ch)
+            assert delay.kind == "uniform"
+            # τmax = 3.4 Ts (Section 5)
+            assert delay.table.get("tau_max_s") == pytest.approx(3.4 * spec.simulation.Ts_s)
+            assert spec.network.design_bound(ch) == pytest.approx(3.4 * 0.005)
+        assert dict(spec.reference.params)["name"] == ref
+
+
+def test_tau_sweep_goes_beyond_the_design_bound():
+    spec = load_campaign(Path(CAMPAIGNS[0]).parent / "tau-sweep.toml")
+    design = spec.network.design_tau_max_s
+    tau = spec.network.sensor_to_controller.table.get("tau_max_s")
+    assert min(tau.values) <= 1 * 0.005 + 1e-12 and max(tau.values) >= 6 * 0.005 - 1e-12
+    assert min(tau.values) < design < max(tau.values)
+    assert not spec.invariant("I9").gate and not spec.invariant("I3").gate
+
+
+@pytest.mark.parametrize(
+    ("label", "mutate", "key"), BAD_CAMPAIGN_MUTATIONS, ids=[m[0] for m in BAD_CAMPAIGN_MUTATIONS]
+)
+def test_bad_campaign_names_the_key(label, mutate, key):
+    with pytest.raises(ConfigError) as info:
+        parse_campaign(mutate(minimal_campaign()))
+    assert key in str(info.value), (label, str(info.value))
+
+
+def test_unknown_key_gets_did_you_mean():
+    m = minimal_campaign()
+    m["network"]["sensor_to_controler"] = m["network"].pop("sensor_to_controller")
+    with pytest.raises(
+        ConfigError, match=r"network\.sensor_to_controler.*did you mean 'sensor_to_controller'"
+    ):
+        parse_campaign(m)
+
+
+def test_error_message_names_path_and_value():
+    m = minimal_campaign()
+    m["network"]["sensor_to_controller"]["tau_max_s"] = -0.001
+    with pytest.raises(ConfigError) as info:
+        parse_campaign(m)
+    assert str(info.value) == "network.sensor_to_controller.tau_max_s must be > 0, got -0.001"
+
+
+def test_toml_syntax_error_names_the_line(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('name = "x"\nseed = 1\nruns = = 3\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"line 3"):
+        load_campaign(path)
+
+
+def test_toml_nan_is_rejected(tmp_path):
+    m = minimal_campaign()
+    m["network"]["controller_to_actuator"]["tau_max_s"] = math.nan
+    path = tmp_path / "nan.toml"
+    path.write_text(to_toml(m), encoding="utf-8")
+    assert math.isnan(
+        tomllib.loads(path.read_text())["network"]["controller_to_actuator"]["tau_max_s"]
+    )
+    with pytest.raises(
+        ConfigError, match=r"network\.controller_to_actuator\.tau_max_s must be finite"
+    ):
+        load_campaign(path)
+
+
+def test_missing_file_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read campaign file"):
+        load_campaign(tmp_path / "absent.toml")
+
+
+def test_spec_is_frozen_and_deeply_immutable():
+    spec = parse_campaign(minimal_campaign())
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.runs = 5  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.network.sensor_to_controller.table.items = ()  # type: ignore[misc]
+    assert isinstance(spec.plant.parameters, tuple)
+    assert isinstance(spec.network.sensor_to_controller.table.items, tuple)
+
+
+def test_parsing_does_not_touch_the_mapping():
+    m = minimal_campaign()
+    before = repr(m)
+    parse_campaign(m)
+    assert repr(m) == before
+
+
+def test_hash_is_stable_and_sensitive():
+    a = parse_campaign(minimal_campaign())
+    b = parse_campaign(minimal_campaign(), source="elsewhere.toml", text="# comment\n")
+    assert a.campaign_hash() == b.campaign_hash()
+    assert len(a.campaign_hash()) == 64
+    m = minimal_campaign()
+    m["network"]["sensor_to_controller"]["tau_max_s"] = 0.016
+    assert parse_campaign(m).campaign_hash() != a.campaign_hash()
+    m = minimal_campaign()
+    m["seed"] = 8
+    assert parse_campaign(m).campaign_hash() != a.campaign_hash()
+    # defaults filled in: spelling a default out does not change the hash
+    m = minimal_campaign()
+    m["statistics"] = {"confidence": 0.95}
+    m["invariants"] = {"I7": {"budget_s": 0.002}}
+    assert parse_campaign(m).campaign_hash() == a.campaign_hash()
+
+
+def test_hash_is_sha256_of_canonical_json():
+    import hashlib
+    import json
+
+    spec = parse_campaign(minimal_campaign())
+    text = json.dumps(spec.to_config(), sort_keys=True, separators=(",", ":"))
+    assert spec.campaign_hash() == hashlib.sha256(text.encode()).hexdigest()
+
+
+def test_module_docstring_example_is_a_valid_campaign():
+    doc = schema.__doc__.split("Compact example::")[1]
+    text = "\n".join(line[4:] for line in doc.splitlines())
+    spec = parse_campaign(tomllib.loads(text))
+    paths = [p for p, _ in spec.dimensions()]
+    assert "network.controller_to_actuator" in paths and "reference" in paths
+
+
+def test_defaults():
+    spec = parse_campaign(minimal_campaign())
+    assert spec.statistics.confidence == 0.95 and spec.statistics.sided == "one-sided"
+    assert spec.invariant("I7").budget_s == 0.002
+    assert not spec.invariant("I8").gate  # METHOD.md §8: I8 is a finding, not a gate
+    assert all(spec.invariant(f"I{i}").gate for i in (1, 2, 3, 4, 5, 6, 7, 9))
+
+
+def test_design_tau_required_when_sampled():
+    m = minimal_campaign()
+    del m["network"]["design_tau_max_s"]
+    assert parse_campaign(m).network.design_bound("sensor_to_controller") == 0.017
+    m["network"]["sensor_to_controller"]["tau_max_s"] = {
+        "dist": "uniform",
+        "low": 0.01,
+        "high": 0.02,
+    }
+    with pytest.raises(ConfigError, match=r"network\.design_tau_max_s is required"):
+        parse_campaign(m)
+
+
+def test_grid_requires_levels_for_continuous_dimensions():
+    m = minimal_campaign()
+    m["design"] = {"kind": "grid"}
+    del m["runs"]
+    with pytest.raises(ConfigError, match=r"design\.levels\.plant\.parameters\.k_s is required"):
+        parse_campaign(m)
+    m["design"]["levels"] = {"plant.parameters.k_z": 3}
+    with pytest.raises(ConfigError, match=r"did you mean 'plant\.parameters\.k_s'"):
+        parse_campaign(m)
+    m["design"]["levels"] = {"plant.parameters.k_s": 3}
+    assert parse_campaign(m).runs == 3
