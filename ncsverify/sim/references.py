@@ -1,0 +1,149 @@
+"""Reference profiles as data: steps, ramps and piecewise-constant sequences.
+
+A profile is a piecewise-linear function of time given by breakpoints; a step is two equal-time
+breakpoints. The MPC's ramp (18) is re-initialised whenever the sampled reference changes
+(METHOD.md §6), so a ramp re-initialises it at every sample of the ramp.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ncsverify._validation import check_array, check_choice, check_known_keys, check_positive
+from ncsverify.errors import ConfigError
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReferenceProfile:
+    """Piecewise-linear reference ``r(t)``, held constant after the last breakpoint.
+
+    Parameters
+    ----------
+    name : str
+        Label used in reports.
+    times_s : (B,) float
+        Non-decreasing breakpoint times in seconds, the first at 0. Two equal consecutive times
+        make a step.
+    values : (B,) float
+        Reference at each breakpoint, in the plant's reference unit (km/h for the drivetrain).
+    duration_s : float
+        Length of a run using this profile, in seconds.
+    """
+
+    name: str
+    times_s: tuple[float, ...]
+    values: tuple[float, ...]
+    duration_s: float
+    initial: float | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        times = check_array(f"reference {self.name!r}.times_s", self.times_s, shape=(None,))
+        values = check_array(f"reference {self.name!r}.values", self.values, shape=(None,))
+        if times.size == 0:
+            raise ConfigError(f"reference {self.name!r}.times_s must not be empty")
+        if times.size != values.size:
+            raise ConfigError(
+                f"reference {self.name!r}: times_s has {times.size} entries but values has "
+                f"{values.size}"
+            )
+        if times[0] != 0.0 or np.any(np.diff(times) < 0):
+            raise ConfigError(
+                f"reference {self.name!r}.times_s must start at 0 and never decrease, "
+                f"got {list(self.times_s)}"
+            )
+        check_positive(f"reference {self.name!r}.duration_s", self.duration_s)
+
+    @property
+    def start_value(self) -> float:
+        """Value the run starts from: ``initial`` if given, else ``r(0)`` (before any step at 0)."""
+        return float(self.values[0] if self.initial is None else self.initial)
+
+    def sample(self, Ts: float, n_steps: int) -> np.ndarray:
+        """The reference at ``t_k = k Ts`` for ``k = 0 .. n_steps - 1``; shape (n_steps,).
+
+        At a step (equal breakpoint times) the value after the step is used from that instant.
+        """
+        t = np.arange(n_steps) * Ts
+        times = np.asarray(self.times_s, dtype=float)
+        values = np.asarray(self.values, dtype=float)
+        # np.interp takes the right-most value at repeated abscissae, i.e. the value after a step.
+        return np.interp(t, times, values)
+
+
+def step(
+    name: str, *, start: float, end: float, at_s: float, duration_s: float
+) -> ReferenceProfile:
+    """A step from ``start`` to ``end`` at ``at_s`` seconds."""
+    return ReferenceProfile(
+        name=name, times_s=(0.0, at_s, at_s), values=(start, start, end), duration_s=duration_s,
+        initial=start,
+    )
+
+
+def piecewise_constant(
+    name: str, *, values: list[float], switch_times_s: list[float], duration_s: float
+) -> ReferenceProfile:
+    """``values[0]`` until ``switch_times_s[0]``, then ``values[1]`` ... (steps between)."""
+    if len(values) != len(switch_times_s) + 1:
+        raise ConfigError(
+            f"reference {name!r}: {len(values)} values need {len(values) - 1} switch times, "
+            f"got {len(switch_times_s)}"
+        )
+    times, vals = [0.0], [values[0]]
+    for t, before, after in zip(switch_times_s, values[:-1], values[1:], strict=True):
+        times += [t, t]
+        vals += [before, after]
+    return ReferenceProfile(
+        name=name, times_s=tuple(times), values=tuple(vals), duration_s=duration_s,
+        initial=values[0],
+    )
+
+
+def ramp(
+    name: str, *, start: float, end: float, from_s: float, to_s: float, duration_s: float
+) -> ReferenceProfile:
+    """Linear ramp from ``start`` at ``from_s`` to ``end`` at ``to_s``."""
+    return ReferenceProfile(
+        name=name, times_s=(0.0, from_s, to_s), values=(start, start, end), duration_s=duration_s,
+        initial=start,
+    )
+
+
+# The paper's scenarios (Section 5): 0 -> 30 km/h from rest, and tip-in/tip-out 30 -> 10 -> 30 km/h.
+# The paper gives no timings; these leave each segment long enough to settle (METHOD.md §8, I6).
+NAMED_PROFILES: dict[str, ReferenceProfile] = {
+    "acceleration": step("acceleration", start=0.0, end=30.0, at_s=0.0, duration_s=10.0),
+    "tip-in-out": piecewise_constant(
+        "tip-in-out", values=[30.0, 10.0, 30.0], switch_times_s=[1.0, 6.0], duration_s=12.0
+    ),
+}
+
+
+def named_profile(name: str) -> ReferenceProfile:
+    """One of :data:`NAMED_PROFILES`; an unknown name gets a did-you-mean hint."""
+    check_choice("reference", name, NAMED_PROFILES)
+    return NAMED_PROFILES[name]
+
+
+def profile_from_config(config: dict[str, Any], *, where: str = "reference") -> ReferenceProfile:
+    """Build a profile from a tagged table: ``{kind = "step"|"ramp"|"piecewise"|"named", ...}``."""
+    kinds = {
+        "named": ("kind", "name"),
+        "step": ("kind", "name", "start", "end", "at_s", "duration_s"),
+        "ramp": ("kind", "name", "start", "end", "from_s", "to_s", "duration_s"),
+        "piecewise": ("kind", "name", "values", "switch_times_s", "duration_s"),
+    }
+    kind = check_choice(f"{where}.kind", config.get("kind"), kinds)
+    check_known_keys(where, config, kinds[kind])
+    args = {k: v for k, v in config.items() if k != "kind"}
+    if kind == "named":
+        return named_profile(args["name"])
+    args.setdefault("name", kind)
+    builder = {"step": step, "ramp": ramp, "piecewise": piecewise_constant}[kind]
+    try:
+        return builder(**args)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
