@@ -1,0 +1,269 @@
+"""Offline CLF synthesis: local LQR feedback and an ∞-norm Lyapunov matrix (METHOD.md §6.1).
+
+``V(x) = ||P x||_∞`` (21) with ``P`` (p × n, full column rank) such that
+``||P A_cl x||_∞ ≤ ρ_V ||P x||_∞`` for ``A_cl = A_d + B_d K``.
+
+Construction (Polański, IEEE TAC 1995; Christophersen & Morari): bring ``A_cl`` to real block form
+``T⁻¹ A_cl T = blockdiag(λ_i, r_j·Rot(θ_j))``. A real eigenvalue gives one row (contraction
+``|λ_i|``). A complex pair rotates its 2-D coordinates, so it gets ``N`` rows
+``[cos(kπ/N), sin(kπ/N)]``, a regular 2N-gon, whose norm is within ``cos(π/2N)`` of the Euclidean
+one: the block contracts by at most ``r_j / cos(π/2N)``. ``N`` is raised until the LP certificate
+below is below the target.
+
+Certificate (exact, not sampled): ``ρ_V = min ||H||_∞ s.t. H P = P A_cl``. Row by row this is
+``min ||h||_1 s.t. h P = P_i A_cl``, the LP dual of ``max P_i A_cl x s.t. ||P x||_∞ ≤ 1``, so
+``ρ_V`` *equals* the contraction factor ``max_{V(x) ≤ 1} V(A_cl x)`` (P full column rank makes the
+primal bounded). Solved with HiGHS.
+
+**Scale (decision, METHOD.md §6 "Decision scale").** ``P`` is normalised so ``max |P_ij| = 1e4``
+by default (configurable, ``max_entry``): the CLF terms (22)–(23) must dominate the small cost
+weights ``Px = 1e-4 I``, ``Qx = 2e-3 I``; with ``max |P_ij| = 1`` the prototype held ``u_ss``.
+ρ_V does not depend on the scale. The default ``α3 = q·||P (x − x_ss)||_∞`` uses ``q = 0.02``
+(set in :class:`ncsverify.control.mpc.OneStepMpc`).
+
+Bounds (14) for (21): ``α1(s) = σ_min(P)/√p · s`` and ``α2(s) = ||P||_∞ s`` (induced ∞-norm,
+max row sum): ``V(x) ≥ ||P x||_2/√p ≥ σ_min ||x||_2/√p`` and
+``V(x) ≤ ||P||_∞ ||x||_∞ ≤ ||P||_∞ ||x||_2``, so (14) holds with the Euclidean norm for both
+(and ``α2`` also with the ∞-norm).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+from scipy.optimize import linprog
+
+from ncsverify._validation import check_int, check_positive
+from ncsverify.errors import ConfigError
+
+__all__ = [
+    "ClfDesign",
+    "certify_pieces",
+    "contraction_factor",
+    "lqr_gain",
+    "polygonal_lyapunov",
+    "synthesize_clf",
+]
+
+
+def lqr_gain(Ad, Bd, Q=None, R=1.0) -> np.ndarray:
+    """Discrete LQR gain ``K`` (``u = K x``, so ``A_cl = A_d + B_d K``).
+
+    Parameters
+    ----------
+    Ad : array (n, n); Bd : array (n,)
+    Q : array (n, n), default identity; R : float > 0
+
+    Returns
+    -------
+    ndarray (n,)
+    """
+    Ad = np.asarray(Ad, dtype=float)
+    b = np.asarray(Bd, dtype=float).reshape(-1, 1)
+    n = Ad.shape[0]
+    Q = np.eye(n) if Q is None else np.asarray(Q, dtype=float)
+    r = np.array([[check_positive("R", R)]])
+    X = solve_discrete_are(Ad, b, Q, r)
+    return -np.linalg.solve(r + b.T @ X @ b, b.T @ X @ Ad)[0]
+
+
+def contraction_factor(P, A) -> tuple[float, np.ndarray]:
+    """Exact ``ρ_V = max_{||P x||_∞ ≤ 1} ||P A x||_∞`` by the LP ``min ||H||_∞ s.t. H P = P A``.
+
+    Returns
+    -------
+    rho : float
+        ``+inf`` if some row has no solution (``P`` not full column rank).
+    row_norms : ndarray (p,)
+        ``||h_i||_1`` per row (the contraction of each face).
+    """
+    P = np.asarray(P, dtype=float)
+    A = np.asarray(A, dtype=float)
+    p = P.shape[0]
+    target = P @ A
+    a_eq = np.hstack([P.T, -P.T])  # h = h⁺ − h⁻, (h⁺ − h⁻) P = c
+    cost = np.ones(2 * p)
+    norms = np.empty(p)
+    for i in range(p):
+        res = linprog(cost, A_eq=a_eq, b_eq=target[i], bounds=(0, None), method="highs")
+        norms[i] = res.fun if res.status == 0 else math.inf
+    return float(norms.max()), norms
+
+
+def _real_block_form(A):
+    """Real basis ``T`` and blocks: list of (kind, columns, modulus) with kind 'real'/'complex'."""
+    w, v = np.linalg.eig(A)
+    cols, blocks, used = [], [], np.zeros(len(w), dtype=bool)
+    for i in np.argsort(-np.abs(w)):
+        if used[i]:
+            continue
+        used[i] = True
+        if abs(w[i].imag) <= 1e-12 * max(1.0, abs(w[i])):
+            blocks.append(("real", [len(cols)], abs(w[i].real)))
+            cols.append(v[:, i].real)
+        else:
+            j = next(j for j in range(len(w)) if not used[j] and np.isclose(w[j], np.conj(w[i])))
+            used[j] = True
+            blocks.append(("complex", [len(cols), len(cols) + 1], abs(w[i])))
+            cols += [v[:, i].real, v[:, i].imag]
+    T = np.column_stack(cols)
+    cond = np.linalg.cond(T)
+    if not np.isfinite(cond) or cond > 1e12:
+        raise ConfigError(
+            f"A_cl is (nearly) defective, eigenvector condition number {cond:.3g}: choose other "
+            "LQR weights Q, R so the closed loop has distinct eigenvalues"
+        )
+    return T, blocks
+
+
+def polygonal_lyapunov(A_cl, sides: Sequence[int] | int):
+    """``P`` of the real block form with ``N`` polygon rows per complex pair (``sides``).
+
+    Parameters
+    ----------
+    A_cl : array (n, n)
+    sides : int or one int per complex pair (ordered by decreasing modulus)
+
+    Returns
+    -------
+    P : ndarray (p, n)
+    """
+    T, blocks = _real_block_form(np.asarray(A_cl, dtype=float))
+    t_inv = np.linalg.inv(T)
+    n_complex = sum(1 for b in blocks if b[0] == "complex")
+    sides = [sides] * n_complex if isinstance(sides, int) else list(sides)
+    rows, c = [], 0
+    for kind, idx, _ in blocks:
+        if kind == "real":
+            rows.append(t_inv[idx[0]])
+        else:
+            n_sides = sides[c]
+            c += 1
+            ang = np.arange(n_sides) * math.pi / n_sides
+            poly = np.column_stack([np.cos(ang), np.sin(ang)])
+            rows.extend(poly @ t_inv[idx])
+    return np.array(rows)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ClfDesign:
+    """Result of :func:`synthesize_clf`.
+
+    Attributes
+    ----------
+    K : ndarray (n,)
+        Local feedback, ``u = K x``.
+    P : ndarray (p, n)
+        CLF matrix, scaled to ``max |P_ij| = max_entry``.
+    rho_v : float
+        Certified contraction factor of ``V`` under ``A_cl`` (LP, exact).
+    a_cl : ndarray (n, n)
+        ``A_d + B_d K``.
+    sides : tuple of int
+        Polygon rows per complex pair.
+    spectral_radius : float
+        ``max |eig(A_cl)|`` (lower bound for any ``ρ_V``).
+    """
+
+    K: np.ndarray
+    P: np.ndarray
+    rho_v: float
+    a_cl: np.ndarray
+    sides: tuple[int, ...]
+    spectral_radius: float
+
+    def __post_init__(self) -> None:
+        if np.linalg.matrix_rank(self.P) < self.P.shape[1]:
+            raise ConfigError(f"ClfDesign.P must have full column rank, got shape {self.P.shape}")
+
+    def alpha1(self, s):
+        """``α1(s) = σ_min(P)/√p · s`` of (14), for the Euclidean norm of ``x``."""
+        sv = np.linalg.svd(self.P, compute_uv=False)
+        return sv.min() / math.sqrt(self.P.shape[0]) * np.asarray(s, dtype=float)
+
+    def alpha2(self, s):
+        """``α2(s) = ||P||_∞ s`` of (14) (max row sum), for the Euclidean or ∞-norm of ``x``."""
+        return np.abs(self.P).sum(axis=1).max() * np.asarray(s, dtype=float)
+
+
+def synthesize_clf(
+    Ad,
+    Bd,
+    *,
+    Q=None,
+    R: float = 1.0,
+    rho_target: float | None = None,
+    max_entry: float = 1e4,
+    max_sides: int = 4096,
+) -> ClfDesign:
+    """LQR gain and a certified ∞-norm Lyapunov matrix for ``A_d + B_d K`` (METHOD.md §6.1).
+
+    Parameters
+    ----------
+    Ad : array (n, n); Bd : array (n,)
+        The discrete model the local controller is designed on (e.g. the operating mode).
+    Q, R
+        LQR weights (default ``Q = I``, ``R = 1``).
+    rho_target : float, optional
+        Required ``ρ_V``; default ``(1 + spectral radius)/2``. Must exceed the spectral radius.
+    max_entry : float
+        Scale of ``P`` (``max |P_ij|``), see the module docstring.
+    max_sides : int
+        Cap on the polygon rows per complex pair.
+    """
+    Ad = np.asarray(Ad, dtype=float)
+    Bd = np.asarray(Bd, dtype=float)
+    check_positive("max_entry", max_entry)
+    check_int("max_sides", max_sides, minimum=2)
+    K = lqr_gain(Ad, Bd, Q, R)
+    a_cl = Ad + np.outer(Bd, K)
+    radius = float(np.abs(np.linalg.eigvals(a_cl)).max())
+    target = (1.0 + radius) / 2.0 if rho_target is None else float(rho_target)
+    if target <= radius:
+        raise ConfigError(
+            f"rho_target must exceed the spectral radius {radius:.6g} of A_cl, got {rho_target}"
+        )
+    _, blocks = _real_block_form(a_cl)
+    mods = [m for kind, _, m in blocks if kind == "complex"]
+    # First guess from the polygon bound r / cos(π/2N) ≤ target, then refine until certified.
+    sides = [
+        max(2, math.ceil(math.pi / (2 * math.acos(min(1.0, m / target))))) if m > 0 else 2
+        for m in mods
+    ]
+    while True:
+        P = polygonal_lyapunov(a_cl, sides)
+        rho, _ = contraction_factor(P, a_cl)
+        if rho <= target:
+            break
+        if max(sides, default=0) * 2 > max_sides or not mods:
+            raise ConfigError(
+                f"could not certify rho_V <= {target:.6g} (got {rho:.6g}) with at most "
+                f"{max_sides} polygon rows per complex pair; raise max_sides or rho_target"
+            )
+        sides = [s * 2 for s in sides]
+    P = P * (max_entry / np.abs(P).max())
+    return ClfDesign(K=K, P=P, rho_v=rho, a_cl=a_cl, sides=tuple(sides), spectral_radius=radius)
+
+
+def certify_pieces(P, K, models: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """``ρ_V`` of the same ``P`` for each PWA piece in closed loop with the same ``K``.
+
+    Parameters
+    ----------
+    P : array (p, n); K : array (n,)
+    models : sequence of (Ad (n, n), Bd (n,))
+        Discrete pieces (affine terms do not affect the contraction of the linear part).
+
+    Returns
+    -------
+    ndarray (len(models),)
+        ``ρ_V`` per piece; the piece is certified by this ``P`` iff ``ρ_V < 1``.
+    """
+    K = np.asarray(K, dtype=float)
+    return np.array(
+        [contraction_factor(P, np.asarray(a) + np.outer(np.asarray(b), K))[0] for a, b in models]
+    )
