@@ -10,7 +10,10 @@ import numpy as np
 from hypothesis import strategies as st
 
 __all__ = [
+    "bad_campaign_mutations",
+    "campaign_specs",
     "dc_servo_discrete",
+    "distributions",
     "message_delays",
     "problem2_instances",
     "rate_bounded_inputs",
@@ -153,3 +156,12 @@ def problem2_instances(draw, *, n_runs: int = 1, max_n: int = 4):
         "ramp": ramp,
         "w_vertices": verts,
     }
+
+
+# --- campaigns: distributions, valid campaign mappings, invalid mutations (issue 6) -------------
+# Implemented in ncsverify.campaign.strategies (with minimal_campaign() and to_toml()).
+from ncsverify.campaign.strategies import (  # noqa: E402
+    bad_campaign_mutations,
+    campaign_specs,
+    distributions,
+)
