@@ -1,0 +1,152 @@
+"""The :class:`Plant` interface and its small data objects (constraints, steady states).
+
+A plant is a piecewise-affine (PWA) system in continuous time: a tuple of
+:class:`~ncsverify.plant.affine.AffinePiece` and a total, unique assignment ``piece_of(x)`` of
+every finite state to one piece. The paper's clutch *modes* (27)–(28) are coarser than pieces
+(a mode may hold several affine pieces, e.g. closed+ and closed−); ``mode_of_piece`` maps them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ncsverify._validation import check_array, check_finite, check_int
+from ncsverify.errors import ConfigError
+from ncsverify.plant.affine import AffinePiece
+
+__all__ = ["Constraints", "Plant", "SteadyState"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Constraints:
+    """Input and state constraints (30)–(32).
+
+    Parameters
+    ----------
+    u_min, u_max : float
+        Input bounds (30), in input units (drivetrain: Nm).
+    du_max_per_s : float
+        Input rate bound (input units per second, may be ``inf``); the discrete bound of (5)
+        is ``uΔ = du_max_per_s · Ts`` (:meth:`du_max`).
+    x_min, x_max : (n,) arrays
+        State bounds (31)–(32), ``±inf`` where unbounded.
+    """
+
+    u_min: float
+    u_max: float
+    du_max_per_s: float
+    x_min: np.ndarray
+    x_max: np.ndarray
+
+    def __post_init__(self) -> None:
+        u_min = check_finite("Constraints.u_min", self.u_min)
+        u_max = check_finite("Constraints.u_max", self.u_max)
+        if not u_min < u_max:
+            raise ConfigError(f"Constraints.u_max must exceed u_min={u_min}, got {u_max}")
+        rate = float(self.du_max_per_s)
+        if not rate > 0 or np.isnan(rate):
+            raise ConfigError(f"Constraints.du_max_per_s must be > 0 (inf allowed), got {rate}")
+        x_min = check_array("Constraints.x_min", self.x_min, shape=(None,), finite=False)
+        x_max = check_array("Constraints.x_max", self.x_max, shape=x_min.shape, finite=False)
+        if np.any(np.isnan(x_min)) or np.any(np.isnan(x_max)) or np.any(x_min >= x_max):
+            raise ConfigError(f"Constraints need x_min < x_max elementwise, got {x_min}, {x_max}")
+        object.__setattr__(self, "u_min", u_min)
+        object.__setattr__(self, "u_max", u_max)
+        object.__setattr__(self, "du_max_per_s", rate)
+        for name, value in (("x_min", x_min), ("x_max", x_max)):
+            value = value.copy()
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    def du_max(self, ts_s: float) -> float:
+        """The discrete rate bound ``uΔ`` of (5) for sample period ``ts_s`` seconds."""
+        return self.du_max_per_s * float(ts_s)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SteadyState:
+    """An equilibrium ``A x_ss + B u_ss + f = 0`` of one piece (METHOD §6.3).
+
+    Parameters
+    ----------
+    x_ss : (n,) array
+    u_ss : float
+    piece : int
+        Index into ``plant.pieces``; ``plant.piece_of(x_ss) == piece``.
+    mode : int
+        The paper's mode number of that piece.
+    reference : float
+        The reference it was computed for (drivetrain: vehicle speed in km/h; linear plants:
+        output/position).
+    drifting_states : tuple of int
+        State indices whose derivative is *not* zero at ``x_ss`` by construction. Empty except
+        for the drivetrain at rest: in the open mode the clutch angle x1 keeps growing at the
+        idle speed until the reset (29) discards it (METHOD §6.5), so x1 has no equilibrium.
+    """
+
+    x_ss: np.ndarray
+    u_ss: float
+    piece: int
+    mode: int
+    reference: float
+    drifting_states: tuple[int, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        x = check_array("SteadyState.x_ss", self.x_ss, shape=(None,))
+        x = x.copy()
+        x.setflags(write=False)
+        object.__setattr__(self, "x_ss", x)
+        object.__setattr__(self, "u_ss", check_finite("SteadyState.u_ss", self.u_ss))
+        object.__setattr__(self, "piece", check_int("SteadyState.piece", self.piece, minimum=0))
+        object.__setattr__(self, "mode", check_int("SteadyState.mode", self.mode, minimum=1))
+        object.__setattr__(self, "reference", check_finite("SteadyState.reference", self.reference))
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """A PWA plant in continuous time with one input.
+
+    Attributes
+    ----------
+    n_x, n_u : int
+        State and input dimensions (``n_u == 1`` for every shipped plant).
+    state_names : tuple of str
+        Length ``n_x``.
+    input_name : str
+    pieces : tuple of AffinePiece
+        Every affine piece.
+    mode_of_piece : (n_pieces,) int array
+        The paper's mode number of each piece.
+    constraints : Constraints
+    """
+
+    n_x: int
+    n_u: int
+    state_names: tuple[str, ...]
+    input_name: str
+    pieces: tuple[AffinePiece, ...]
+    mode_of_piece: np.ndarray
+    constraints: Constraints
+
+    def piece_of(self, x: np.ndarray) -> np.ndarray:
+        """(R, n_x) -> (R,) int index into ``pieces``; total and unique for finite ``x``."""
+        ...
+
+    def mode_of(self, x: np.ndarray) -> np.ndarray:
+        """(R, n_x) -> (R,) int paper mode number."""
+        ...
+
+    def reset(self, x: np.ndarray, piece_from: np.ndarray, piece_to: np.ndarray) -> np.ndarray:
+        """Apply the reset map on the switch ``piece_from -> piece_to`` (R,) to ``x`` (R, n_x)."""
+        ...
+
+    def output(self, x: np.ndarray) -> np.ndarray:
+        """(R, n_x) -> (R,) the tracked quantity."""
+        ...
+
+    def steady_state(self, reference: float) -> SteadyState:
+        """The equilibrium consistent with ``reference`` (METHOD §6.3)."""
+        ...

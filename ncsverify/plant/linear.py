@@ -1,0 +1,154 @@
+"""Linear (single-piece) plants implementing :class:`~ncsverify.plant.base.Plant`.
+
+Two factories serve as small reference cases: the TrueTime DC servo ``G(s) = 1000/(s(s+1))`` and
+the double integrator ``G(s) = 1/s²``. Both use the states (position, velocity); the output is the
+position, so ``steady_state(r)`` is ``x_ss = (r, 0)``, ``u_ss = 0`` (both plants have a pole at the
+origin, hence zero input holds any position).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ncsverify._validation import check_array, check_finite
+from ncsverify.errors import ConfigError
+from ncsverify.plant.affine import AffinePiece
+from ncsverify.plant.base import Constraints, SteadyState
+
+__all__ = ["LinearPlant", "dc_servo", "double_integrator"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LinearPlant:
+    """A plant with one affine piece ``ẋ = A x + B u + f`` and output ``y = C x``.
+
+    Parameters
+    ----------
+    piece : AffinePiece
+        The single piece; ``B`` must have one column.
+    C : (n,) array
+        Output row (``output(x) = x @ C``).
+    state_names : tuple of str
+    input_name : str
+    constraints : Constraints
+    """
+
+    piece: AffinePiece
+    C: np.ndarray
+    state_names: tuple[str, ...]
+    input_name: str
+    constraints: Constraints
+    n_x: int = field(init=False)
+    n_u: int = field(init=False)
+    pieces: tuple[AffinePiece, ...] = field(init=False)
+    mode_of_piece: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        n = self.piece.n_x
+        if self.piece.n_u != 1:
+            raise ConfigError(f"LinearPlant.piece must have one input, got n_u={self.piece.n_u}")
+        C = check_array("LinearPlant.C", self.C, shape=(n,)).copy()
+        C.setflags(write=False)
+        if len(self.state_names) != n:
+            raise ConfigError(f"LinearPlant.state_names must have {n} names, got {self.state_names}")
+        if self.constraints.x_min.shape != (n,):
+            raise ConfigError(f"LinearPlant.constraints must bound {n} states")
+        modes = np.ones(1, dtype=int)
+        modes.setflags(write=False)
+        object.__setattr__(self, "C", C)
+        object.__setattr__(self, "state_names", tuple(self.state_names))
+        object.__setattr__(self, "n_x", n)
+        object.__setattr__(self, "n_u", 1)
+        object.__setattr__(self, "pieces", (self.piece,))
+        object.__setattr__(self, "mode_of_piece", modes)
+
+    def piece_of(self, x: np.ndarray) -> np.ndarray:
+        """(R, n) -> (R,) zeros: one piece covers the whole state space."""
+        return np.zeros(np.asarray(x).shape[0], dtype=int)
+
+    def mode_of(self, x: np.ndarray) -> np.ndarray:
+        """(R, n) -> (R,) ones (mode 1)."""
+        return np.ones(np.asarray(x).shape[0], dtype=int)
+
+    def reset(self, x: np.ndarray, piece_from: np.ndarray, piece_to: np.ndarray) -> np.ndarray:
+        """Identity: a linear plant has no reset map."""
+        return np.array(x, dtype=float, copy=True)
+
+    def output(self, x: np.ndarray) -> np.ndarray:
+        """(R, n) -> (R,) ``x @ C``."""
+        return np.asarray(x, dtype=float) @ self.C
+
+    def steady_state(self, reference: float) -> SteadyState:
+        """Equilibrium with ``C x_ss = reference``: solve ``[A B; C 0] [x; u] = [-f; r]``.
+
+        Raises ConfigError when that square system is singular (no unique equilibrium).
+        """
+        r = check_finite("reference", reference)
+        A, B, f = self.piece.A, self.piece.B, self.piece.f
+        n = self.n_x
+        M = np.zeros((n + 1, n + 1))
+        M[:n, :n] = A
+        M[:n, n] = B[:, 0]
+        M[n, :n] = self.C
+        rhs = np.concatenate([-f, [r]])
+        if np.linalg.matrix_rank(M) < n + 1:
+            raise ConfigError(
+                f"reference={r}: the equilibrium of this plant is not unique ([A B; C 0] singular)"
+            )
+        sol = np.linalg.solve(M, rhs)
+        return SteadyState(x_ss=sol[:n], u_ss=float(sol[n]), piece=0, mode=1, reference=r)
+
+
+def _servo_constraints(u_min: float, u_max: float, du_max_per_s: float) -> Constraints:
+    return Constraints(
+        u_min=u_min,
+        u_max=u_max,
+        du_max_per_s=du_max_per_s,
+        x_min=np.full(2, -np.inf),
+        x_max=np.full(2, np.inf),
+    )
+
+
+def dc_servo(
+    *, gain: float = 1000.0, u_min: float = -1.0, u_max: float = 1.0, du_max_per_s: float = np.inf
+) -> LinearPlant:
+    """TrueTime's DC servo ``gain/(s(s+1))``: ``ẋ1 = x2``, ``ẋ2 = −x2 + gain·u``.
+
+    States (position, velocity); output the position. Input bounds default to ±1 (a normalised
+    voltage, our choice: the servo example is unconstrained), no rate bound.
+    """
+    k = check_finite("gain", gain)
+    piece = AffinePiece(
+        A=np.array([[0.0, 1.0], [0.0, -1.0]]),
+        B=np.array([[0.0], [k]]),
+        f=np.zeros(2),
+        name="dc servo",
+    )
+    return LinearPlant(
+        piece=piece,
+        C=np.array([1.0, 0.0]),
+        state_names=("position", "velocity"),
+        input_name="voltage",
+        constraints=_servo_constraints(u_min, u_max, du_max_per_s),
+    )
+
+
+def double_integrator(
+    *, u_min: float = -1.0, u_max: float = 1.0, du_max_per_s: float = np.inf
+) -> LinearPlant:
+    """Double integrator ``ẋ1 = x2``, ``ẋ2 = u``; states (position, velocity), output position."""
+    piece = AffinePiece(
+        A=np.array([[0.0, 1.0], [0.0, 0.0]]),
+        B=np.array([[0.0], [1.0]]),
+        f=np.zeros(2),
+        name="double integrator",
+    )
+    return LinearPlant(
+        piece=piece,
+        C=np.array([1.0, 0.0]),
+        state_names=("position", "velocity"),
+        input_name="force",
+        constraints=_servo_constraints(u_min, u_max, du_max_per_s),
+    )

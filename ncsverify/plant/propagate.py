@@ -1,0 +1,247 @@
+"""Exact continuous-time propagation of a PWA plant between events (METHOD §3).
+
+:class:`Propagator` advances a batch of R runs over per-run durations with the input held
+constant. Inside one affine piece the ZOH map ``expm([[A, B, f], [0, 0, 0], [0, 0, 0]]·h)`` is
+the *exact* solution, so the only approximation is *where* a piece switch happens:
+
+* ``locate_events=False`` (campaign default): the interval is cut into sub-steps of length
+  ``substep_s`` (plus one exact remainder), with per-piece propagators precomputed once; the
+  piece is checked at the end of every sub-step, where the reset maps are applied. A switch is
+  thus detected up to one sub-step late. Where the vector field is continuous across the
+  boundary (κ between closing/closed/locked, stuck/breakaway) the local error is
+  O(h² ‖ΔA‖ ‖ẋ‖); where it jumps (open → closing: Tc jumps by c_c times the slip speed; the
+  wheel stopping) it is O(h ‖Δẋ‖), so the global error is first order in ``substep_s``.
+  Cost: one batched matrix–vector product per sub-step plus ``piece_of``.
+* ``locate_events=True`` (reference accuracy): when a sub-step ends in another piece, the
+  first exit time inside it is bisected to ``event_tol_s`` with batched exact exponentials of
+  the old piece, the state is advanced to just past the crossing, reset, and continued in the
+  new piece. The error is then O(event_tol_s ‖Δẋ‖) per event at the cost of ~log2(h/tol)
+  batched ``expm`` calls per crossing. A run that switches back into the piece it started the
+  sub-step in (chattering on a boundary: a sliding mode) or that reaches
+  ``max_events_per_substep`` switches finishes that sub-step in the plain mode.
+
+Both modes are batched over the run axis: the loop runs over sub-steps, never over runs.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+import scipy.linalg
+
+from ncsverify._validation import check_int, check_positive
+from ncsverify.errors import ConfigError
+from ncsverify.plant.affine import augmented_matrix
+from ncsverify.plant.base import Plant
+
+__all__ = ["Propagator"]
+
+_MAX_RESET_CHAIN = 4  # a reset may move the state into a third piece (e.g. stop then stuck)
+
+
+class Propagator:
+    """Exact sub-stepped propagation of ``plant`` with piecewise-constant input.
+
+    Parameters
+    ----------
+    plant : Plant
+        Any PWA plant with ``n_u == 1``.
+    substep_s : float
+        Longest sub-step in seconds; the piece is checked (and resets applied) after each.
+    locate_events : bool
+        Bisect the switching time inside a sub-step (reference accuracy, slower).
+    event_tol_s : float
+        Bisection tolerance on the switching time, seconds.
+    max_events_per_substep : int
+        Zeno guard for ``locate_events``.
+    cache_size : int
+        Number of distinct sub-step lengths whose per-piece propagators are cached.
+    """
+
+    def __init__(
+        self,
+        plant: Plant,
+        *,
+        substep_s: float = 1e-4,
+        locate_events: bool = False,
+        event_tol_s: float = 1e-11,
+        max_events_per_substep: int = 8,
+        cache_size: int = 64,
+    ) -> None:
+        if plant.n_u != 1:
+            raise ConfigError(f"Propagator needs a plant with n_u == 1, got {plant.n_u}")
+        self.plant = plant
+        self.substep_s = check_positive("substep_s", substep_s)
+        self.locate_events = bool(locate_events)
+        self.event_tol_s = check_positive("event_tol_s", event_tol_s)
+        self.max_events_per_substep = check_int(
+            "max_events_per_substep", max_events_per_substep, minimum=1
+        )
+        self.cache_size = check_int("cache_size", cache_size, minimum=1)
+        self._n = plant.n_x
+        # (P, n+2, n+2) augmented generators of METHOD §3.
+        self._M = np.stack([augmented_matrix(p.A, p.B, p.f) for p in plant.pieces])
+        self._cache: OrderedDict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        self._maps(self.substep_s)
+
+    # ---------------------------------------------------------------------------------------
+    def _maps(self, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Ad (P,n,n), Bd (P,n), fd (P,n)) for sub-step ``h``, cached per distinct ``h``."""
+        key = float(h)
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        n = self._n
+        E = scipy.linalg.expm(self._M * key)
+        maps = (E[:, :n, :n].copy(), E[:, :n, n].copy(), E[:, :n, n + 1].copy())
+        self._cache[key] = maps
+        if len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return maps
+
+    def _flow(self, x: np.ndarray, u: np.ndarray, piece: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Exact flow of each run's piece for its own duration ``tau`` (k,), batched."""
+        if x.shape[0] == 0:
+            return x.copy()
+        first = tau[0]
+        if np.all(tau == first):
+            Ad, Bd, fd = self._maps(first)
+            return np.einsum("kij,kj->ki", Ad[piece], x) + Bd[piece] * u[:, None] + fd[piece]
+        n = self._n
+        E = scipy.linalg.expm(self._M[piece] * tau[:, None, None])
+        return np.einsum("kij,kj->ki", E[:, :n, :n], x) + E[:, :n, n] * u[:, None] + E[:, :n, n + 1]
+
+    def _settle(
+        self, x: np.ndarray, piece_old: np.ndarray, piece_new: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Apply resets where the piece changed and re-evaluate until the piece is stable."""
+        for _ in range(_MAX_RESET_CHAIN):
+            changed = piece_new != piece_old
+            if not changed.any():
+                break
+            x[changed] = self.plant.reset(x[changed], piece_old[changed], piece_new[changed])
+            recheck = self.plant.piece_of(x[changed])
+            piece_old = piece_new.copy()
+            piece_new = piece_new.copy()
+            piece_new[changed] = recheck
+        return x, piece_new
+
+    def _substep(
+        self, x: np.ndarray, u: np.ndarray, piece: np.ndarray, tau: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if not self.locate_events:
+            x_new = self._flow(x, u, piece, tau)
+            return self._settle(x_new, piece, self.plant.piece_of(x_new))
+        x = x.copy()
+        piece = piece.copy()
+        start = piece.copy()
+        rem = tau.astype(float).copy()
+        todo = np.flatnonzero(rem > 0)
+        for _ in range(self.max_events_per_substep):
+            if todo.size == 0:
+                return x, piece
+            xs, us, ps, rs = x[todo], u[todo], piece[todo], rem[todo]
+            x_try = self._flow(xs, us, ps, rs)
+            p_try = self.plant.piece_of(x_try)
+            stay = p_try == ps
+            x[todo[stay]] = x_try[stay]
+            piece[todo[stay]] = ps[stay]
+            rem[todo[stay]] = 0.0
+            cross = ~stay
+            if not cross.any():
+                return x, piece
+            idx = todo[cross]
+            xc, uc, pc = xs[cross], us[cross], ps[cross]
+            lo = np.zeros(idx.size)
+            hi = rs[cross].copy()
+            # Bisection on the first exit time: lo stays inside the old piece, hi outside.
+            while np.max(hi - lo) > self.event_tol_s:
+                mid = 0.5 * (lo + hi)
+                inside = self.plant.piece_of(self._flow(xc, uc, pc, mid)) == pc
+                lo = np.where(inside, mid, lo)
+                hi = np.where(inside, hi, mid)
+            x_hit = self._flow(xc, uc, pc, hi)
+            x_hit, p_hit = self._settle(x_hit, pc, self.plant.piece_of(x_hit))
+            x[idx] = x_hit
+            piece[idx] = p_hit
+            rem[idx] = rs[cross] - hi
+            # Chattering guard: a run back in the piece it started the sub-step in (a sliding
+            # mode on a boundary, e.g. the engine held at ωe_closing during a launch) finishes
+            # the sub-step in the plain mode instead of bisecting every switch.
+            chatter = p_hit == start[idx]
+            todo = idx[(rem[idx] > 0) & ~chatter]
+            late = idx[(rem[idx] > 0) & chatter]
+            if late.size:
+                x_new = self._flow(x[late], u[late], piece[late], rem[late])
+                x_new, p_new = self._settle(x_new, piece[late], self.plant.piece_of(x_new))
+                x[late] = x_new
+                piece[late] = p_new
+        if todo.size:  # Zeno guard: finish this sub-step without locating further switches.
+            x_new = self._flow(x[todo], u[todo], piece[todo], rem[todo])
+            x_new, p_new = self._settle(x_new, piece[todo], self.plant.piece_of(x_new))
+            x[todo] = x_new
+            piece[todo] = p_new
+        return x, piece
+
+    # ---------------------------------------------------------------------------------------
+    def advance(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        dt_s: float | np.ndarray,
+        piece: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Advance R runs by ``dt_s`` with ``u`` held constant.
+
+        Parameters
+        ----------
+        x : (R, n) array
+            States at the start.
+        u : (R,) array
+            Input, constant over the interval.
+        dt_s : float or (R,) array
+            Duration per run in seconds, >= 0 (0 leaves that run unchanged).
+        piece : (R,) int array, optional
+            Current piece of each run (default ``plant.piece_of(x)``); the first sub-step uses
+            it, later ones the piece found at each sub-step end.
+
+        Returns
+        -------
+        x_new : (R, n) array
+        piece_new : (R,) int array
+            ``plant.piece_of(x_new)`` after any resets.
+        """
+        x = np.array(x, dtype=float, copy=True)
+        if x.ndim != 2 or x.shape[1] != self._n:
+            raise ConfigError(f"x must have shape (R, {self._n}), got {x.shape}")
+        R = x.shape[0]
+        u = np.broadcast_to(np.asarray(u, dtype=float), (R,)).copy()
+        dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (R,)).copy()
+        if not (np.all(np.isfinite(dt)) and np.all(dt >= 0)):
+            raise ConfigError(f"dt_s must be finite and >= 0, got {dt_s!r}")
+        if piece is None:
+            piece = self.plant.piece_of(x)
+        piece = np.broadcast_to(np.asarray(piece, dtype=int), (R,)).copy()
+        if np.any((piece < 0) | (piece >= len(self.plant.pieces))):
+            raise ConfigError(f"piece must index plant.pieces (0..{len(self.plant.pieces) - 1})")
+        h = self.substep_s
+        # Whole sub-steps (a relative 1e-9 slack absorbs dt/h rounding: 5e-3/1e-4 -> 50) and
+        # one exact remainder; a remainder below 1e-12 h is below the state's rounding.
+        n_full = np.floor(dt / h + 1e-9).astype(int)
+        rest = np.maximum(dt - n_full * h, 0.0)
+        rest[rest < 1e-12 * h] = 0.0
+        full_tau = np.full(R, h)
+        for k in range(int(n_full.max(initial=0))):
+            active = n_full > k
+            if active.all():
+                x, piece = self._substep(x, u, piece, full_tau)
+            else:
+                x[active], piece[active] = self._substep(
+                    x[active], u[active], piece[active], full_tau[active]
+                )
+        tail = rest > 0
+        if tail.any():
+            x[tail], piece[tail] = self._substep(x[tail], u[tail], piece[tail], rest[tail])
+        return x, piece
