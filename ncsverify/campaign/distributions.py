@@ -359,3 +359,16 @@ def parse_distribution(
 def is_sampled(dist: Distribution) -> bool:
     """Whether ``dist`` is a design dimension (everything but a constant)."""
     return not isinstance(dist, Constant)
+
+
+# Concrete classes for fast isinstance checks (a runtime_checkable Protocol check is ~50x slower,
+# and expansion does it for every leaf of every run).
+DIST_TYPES: tuple[type, ...] = (
+    Constant,
+    Uniform,
+    UniformRelative,
+    Normal,
+    TruncNormal,
+    LogUniform,
+    Choice,
+)

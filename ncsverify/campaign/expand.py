@@ -21,7 +21,7 @@ import numpy as np
 
 from ncsverify._validation import check_int
 from ncsverify.campaign.design import RUNS_SPAWN_KEY, DesignTable, sample_design
-from ncsverify.campaign.distributions import Constant, Distribution, UniformRelative
+from ncsverify.campaign.distributions import DIST_TYPES, Constant, UniformRelative
 from ncsverify.campaign.schema import (
     CHANNELS,
     CONTROLLER_SETTINGS,
@@ -145,7 +145,7 @@ def _build(spec: CampaignSpec, table: DesignTable, index: int, digest: str) -> R
     def value_of(path: str, leaf: Leaf) -> Any:
         if isinstance(leaf, Constant):
             return leaf.value
-        if isinstance(leaf, Distribution):
+        if isinstance(leaf, DIST_TYPES):
             return sampled[path]
         return leaf
 

@@ -67,6 +67,7 @@ from ncsverify._validation import (
     check_positive,
 )
 from ncsverify.campaign.distributions import (
+    DIST_TYPES,
     Choice,
     Constant,
     Distribution,
@@ -251,7 +252,7 @@ def leaf_extent(leaf: Leaf) -> tuple[float, float]:
 
 def leaf_median(leaf: Leaf) -> Any:
     """A representative value of a leaf (the median for a distribution), for structure checks."""
-    if isinstance(leaf, Distribution):
+    if isinstance(leaf, DIST_TYPES):
         import numpy as np
 
         value = leaf.ppf(np.array([0.5]))[0]
@@ -260,7 +261,7 @@ def leaf_median(leaf: Leaf) -> Any:
 
 
 def _leaf_config(leaf: Leaf) -> Any:
-    if isinstance(leaf, Distribution):
+    if isinstance(leaf, DIST_TYPES):
         return leaf.to_config()
     if isinstance(leaf, tuple):
         return [_leaf_config(x) for x in leaf]
@@ -347,7 +348,7 @@ class FrozenTable:
         for key, value in self.items:
             if isinstance(value, FrozenTable):
                 yield from value.leaves(f"{prefix}.{key}")
-            elif isinstance(value, Distribution) or (
+            elif isinstance(value, DIST_TYPES) or (
                 isinstance(value, int | float) and not isinstance(value, bool)
             ):
                 yield f"{prefix}.{key}", value
@@ -361,7 +362,7 @@ class FrozenTable:
                 out[key] = value.realise(path, value_of)
             elif isinstance(value, tuple):
                 out[key] = list(value)
-            elif isinstance(value, Distribution) or (
+            elif isinstance(value, DIST_TYPES) or (
                 isinstance(value, int | float) and not isinstance(value, bool)
             ):
                 out[key] = value_of(path, value)
@@ -427,7 +428,7 @@ class DelaySpec:
             yield from option.leaves(f"{self.prefix}.options[{i}]")
 
     def is_sampled(self) -> bool:
-        return any(isinstance(leaf, Distribution) for _, leaf in self.leaves())
+        return any(isinstance(leaf, DIST_TYPES) for _, leaf in self.leaves())
 
     def realise(self, value_of: Callable[[str, Leaf], Any]) -> dict[str, Any]:
         """The run's concrete table (for a choice: the chosen option's)."""
@@ -746,7 +747,7 @@ class CampaignSpec:
         return tuple(
             (path, leaf)
             for path, leaf in self.leaves()
-            if isinstance(leaf, Distribution) and not isinstance(leaf, Constant)
+            if isinstance(leaf, DIST_TYPES) and not isinstance(leaf, Constant)
         )
 
     def to_config(self) -> dict[str, Any]:
@@ -975,7 +976,7 @@ def _parse_delay_table(where: str, value: Any) -> FrozenTable:
 
 
 def _corner(leaf: Leaf, u: float) -> Any:
-    if isinstance(leaf, Distribution):
+    if isinstance(leaf, DIST_TYPES):
         import numpy as np
 
         value = leaf.ppf(np.array([u]))[0]
