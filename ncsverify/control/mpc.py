@@ -1,0 +1,291 @@
+"""The one-step-ahead robust MPC of the paper (Algorithm 1, Problem 2, ramp (18)), batched.
+
+The caller (the closed-loop simulator) owns timing, the mode of ``x̂`` and the disturbance set; per
+step it hands over the prediction model of the current mode, the steady state of the reference and
+the support of ``W`` (12). The open-mode decision of METHOD.md §6.5 is the caller's too
+(:func:`freeze_state_in_prediction` helps).
+
+**Ramp (18), decisions.** ``k`` counts steps since the last re-initialisation (``k = 1`` on the
+first step after it). The ramp is re-initialised at the first step and at every step whose
+``reference_changed`` is true, with ``λ*_0 := 0``: the bound restarts at ``ρ^{1/M} Δ``
+independently of the relaxation used for the old reference (``Δ`` is sized for the jump of ``V``
+that a new steady state causes), so a segment's ramp depends only on that segment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from ncsverify._validation import check_in_range, check_int, check_nonnegative
+from ncsverify.control.problem2 import (
+    Problem2Solver,
+    build_problem2,
+    get_solver,
+    ramp_bound,
+)
+from ncsverify.errors import ConfigError
+
+__all__ = [
+    "Controller",
+    "ControllerState",
+    "DecisionRecord",
+    "OneStepMpc",
+    "freeze_state_in_prediction",
+]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ControllerState:
+    """Controller memory between steps, arrays over runs ``R``.
+
+    Attributes
+    ----------
+    u_prev : ndarray (R,)
+        Last computed control ``u_{k−1}`` (rate bound (5)).
+    lam_prev : ndarray (R,)
+        ``λ*_{k−1}`` for the ramp (18) (NaN for controllers without one).
+    k : ndarray (R,) int
+        Step index since the last re-initialisation to use at the next step (≥ 1).
+    """
+
+    u_prev: np.ndarray
+    lam_prev: np.ndarray
+    k: np.ndarray
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DecisionRecord:
+    """What the controller decided at one step, arrays over runs ``R``.
+
+    Attributes
+    ----------
+    u : ndarray (R,)
+        Control sent, input units.
+    lam : ndarray (R,)
+        λ*_k of (22) (NaN for the baseline).
+    ramp : ndarray (R,)
+        Bound (18) in force at this step (NaN for the baseline).
+    lam_w : ndarray (R,)
+        ``max_e λ^e`` of (23) (support form, see problem2).
+    cost : ndarray (R,)
+        Objective (24) at ``u``.
+    status, fallback : ndarray (R,) int8
+        :class:`~ncsverify.control.problem2.Status` and ``Fallback`` codes.
+    solve_time_s : ndarray (R,)
+        Solver wall time per run.
+    k : ndarray (R,) int
+        Steps since the last re-initialisation (1 = re-initialised at this step).
+    """
+
+    u: np.ndarray
+    lam: np.ndarray
+    ramp: np.ndarray
+    lam_w: np.ndarray
+    cost: np.ndarray
+    status: np.ndarray
+    fallback: np.ndarray
+    solve_time_s: np.ndarray
+    k: np.ndarray
+
+
+class Controller(Protocol):
+    """What the simulator calls: an initial state, then one batched step per sample."""
+
+    def initial_state(self, n_runs: int, u0) -> ControllerState: ...
+
+    def step(self, state: ControllerState, **inputs) -> tuple[ControllerState, DecisionRecord]: ...
+
+
+def _mat(name, value, n):
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = arr * np.eye(n)
+    if arr.ndim != 2 or arr.shape[1] != n:
+        raise ConfigError(
+            f"OneStepMpc.{name} must be a scalar or have shape (·, {n}), got {arr.shape}"
+        )
+    return arr
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OneStepMpc:
+    """Robust one-step MPC with the flexible CLF ``V = ||P x||_∞`` (Problem 2, METHOD.md §6).
+
+    Attributes
+    ----------
+    P : ndarray (p, n)
+        CLF matrix (:func:`ncsverify.control.clf.synthesize_clf`).
+    px, qx : float or ndarray (·, n)
+        Cost weights of (25a); a scalar means that times identity. Paper: 1e-4, 2e-3.
+    r_weight : float
+        ``R`` of (25b). Paper: 0.25.
+    lam_weight : float
+        ``Λ = lam_weight·I`` of (25c). Paper: 0.01.
+    lam_bar_weight : float
+        ``Λ̄`` of (25d). Paper: 1.
+    rho, delta, m_horizon
+        ``ρ``, ``Δ``, ``M`` of (18). Paper: 0.99, 15000, 5.
+    q : float
+        ``α3 = q·||P (x̂ − x_ss)||_∞`` (METHOD §6 "Decision α3"), default 0.02.
+    solver : str
+        ``"exact"`` (default) or ``"cvxpy"``.
+    """
+
+    P: np.ndarray
+    px: np.ndarray | float = 1e-4
+    qx: np.ndarray | float = 2e-3
+    r_weight: float = 0.25
+    lam_weight: float = 0.01
+    lam_bar_weight: float = 1.0
+    rho: float = 0.99
+    delta: float = 15000.0
+    m_horizon: int = 5
+    q: float = 0.02
+    solver: str = "exact"
+    _solver: Problem2Solver = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        P = np.asarray(self.P, dtype=float)
+        if P.ndim != 2 or np.linalg.matrix_rank(P) < P.shape[1]:
+            raise ConfigError(f"OneStepMpc.P must be (p, n) with full column rank, got {P.shape}")
+        n = P.shape[1]
+        object.__setattr__(self, "P", P)
+        object.__setattr__(self, "px", _mat("px", self.px, n))
+        object.__setattr__(self, "qx", _mat("qx", self.qx, n))
+        for name in ("r_weight", "lam_weight", "lam_bar_weight", "delta"):
+            check_nonnegative(f"OneStepMpc.{name}", getattr(self, name))
+        check_in_range("OneStepMpc.rho", self.rho, 0.0, 1.0)
+        if self.rho >= 1.0:
+            raise ConfigError(f"OneStepMpc.rho must be < 1 (Lemma 1), got {self.rho}")
+        check_int("OneStepMpc.m_horizon", self.m_horizon, minimum=1)
+        check_in_range("OneStepMpc.q", self.q, 0.0, 1.0)
+        object.__setattr__(self, "_solver", get_solver(self.solver))
+
+    @property
+    def n_x(self) -> int:
+        return self.P.shape[1]
+
+    def initial_state(self, n_runs: int, u0) -> ControllerState:
+        """State before the first step: ramp re-initialised (``k = 1``, ``λ*_0 = 0``)."""
+        r = check_int("n_runs", n_runs, minimum=1)
+        return ControllerState(
+            u_prev=np.broadcast_to(np.asarray(u0, dtype=float), (r,)).copy(),
+            lam_prev=np.zeros(r),
+            k=np.ones(r, dtype=np.int64),
+        )
+
+    def step(
+        self,
+        state: ControllerState,
+        *,
+        x_hat,
+        Ad,
+        Bd,
+        fd,
+        x_ss,
+        u_ss,
+        u_bounds,
+        x_min=-np.inf,
+        x_max=np.inf,
+        reference_changed=False,
+        w_support=None,
+        w_vertices=None,
+    ) -> tuple[ControllerState, DecisionRecord]:
+        """Solve Problem 2 for every run and advance the ramp.
+
+        Parameters
+        ----------
+        state : ControllerState
+        x_hat : array (R, n)
+            State used at this step (newest measurement, open-mode reset applied by the caller).
+        Ad : (R, n, n); Bd : (R, n); fd : (R, n)
+            Prediction model of the mode of ``x_hat``.
+        x_ss : (R, n); u_ss : (R,)
+            Steady state of the reference.
+        u_bounds : tuple (u_min, u_max, du_max)
+            Box (3) and rate bound per sample ``uΔ`` (5); floats or (R,) arrays.
+        x_min, x_max : float, (n,) or (R, n)
+            State bounds (20), ``±inf`` allowed.
+        reference_changed : bool or (R,) bool
+            Re-initialise the ramp at this step.
+        w_support : (R, 2p), optional
+            ``h_W(±P_j)`` (:func:`ncsverify.disturbance.w_support_pm`); or ``w_vertices``
+            (R, E, n). Neither: ``W = {0}``.
+        """
+        x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+        r = x_hat.shape[0]
+        if state.u_prev.shape != (r,):
+            raise ConfigError(f"state holds {state.u_prev.shape[0]} runs, x_hat has {r}")
+        changed = np.broadcast_to(np.asarray(reference_changed, dtype=bool), (r,))
+        k = np.where(changed, 1, state.k)
+        lam_prev = np.where(changed, 0.0, state.lam_prev)
+        ramp = ramp_bound(lam_prev, k, rho=self.rho, m=self.m_horizon, delta=self.delta)
+        x_ss = np.broadcast_to(np.asarray(x_ss, dtype=float), (r, self.n_x))
+        v_now = np.abs((x_hat - x_ss) @ self.P.T).max(axis=1)
+        u_min, u_max, du_max = u_bounds
+        data = build_problem2(
+            x_hat=x_hat,
+            Ad=Ad,
+            Bd=Bd,
+            fd=fd,
+            x_ss=x_ss,
+            u_ss=u_ss,
+            P=self.P,
+            px=self.px,
+            qx=self.qx,
+            r_weight=self.r_weight,
+            lam_weight=self.lam_weight,
+            lam_bar_weight=self.lam_bar_weight,
+            alpha3=self.q * v_now,
+            u_min=u_min,
+            u_max=u_max,
+            du_max=du_max,
+            u_prev=state.u_prev,
+            x_min=x_min,
+            x_max=x_max,
+            ramp=ramp,
+            w_support=w_support,
+            w_vertices=w_vertices,
+        )
+        sol = self._solver.solve(data)
+        record = DecisionRecord(
+            u=sol.u,
+            lam=sol.lam,
+            ramp=ramp,
+            lam_w=sol.lam_w,
+            cost=sol.cost,
+            status=sol.status,
+            fallback=sol.fallback,
+            solve_time_s=sol.solve_time_s,
+            k=k,
+        )
+        new_state = ControllerState(u_prev=sol.u, lam_prev=sol.lam, k=k + 1)
+        return new_state, record
+
+
+def freeze_state_in_prediction(x_hat, Ad, Bd, fd, *, index: int = 0, mask=None):
+    """Prediction model with state ``index`` reset to 0 and frozen (METHOD.md §6.5, open mode).
+
+    For runs in ``mask`` (default all): ``x̂[index] := 0``, row ``index`` of ``A_d`` becomes the
+    unit row, and ``B_d[index] = f_d[index] = 0``, so the prediction keeps that state at 0 (the
+    clutch torsion x1 treated as already reset (29) while the clutch is open).
+
+    Returns
+    -------
+    x_hat, Ad, Bd, fd : copies with shapes (R, n), (R, n, n), (R, n), (R, n)
+    """
+    x = np.atleast_2d(np.array(x_hat, dtype=float))
+    r, n = x.shape
+    A = np.broadcast_to(np.asarray(Ad, dtype=float), (r, n, n)).copy()
+    B = np.broadcast_to(np.asarray(Bd, dtype=float), (r, n)).copy()
+    f = np.broadcast_to(np.asarray(fd, dtype=float), (r, n)).copy()
+    m = np.ones(r, dtype=bool) if mask is None else np.broadcast_to(np.asarray(mask, bool), (r,))
+    x[m, index] = 0.0
+    A[m, index, :] = 0.0
+    A[m, index, index] = 1.0
+    B[m, index] = 0.0
+    f[m, index] = 0.0
+    return x, A, B, f
