@@ -212,9 +212,8 @@ def simulate_bus(
     model = TickModel.build(full, bitrate)
     horizon = to_ticks(duration, round_up=True)
 
-    base = as_message_set(message_set)
-    base_model = TickModel.build(base, bitrate)
-    base_offsets = _offsets_ticks(offsets, base, base_model, rng)
+    base_model = TickModel.build(message_set, bitrate)
+    base_offsets = _offsets_ticks(offsets, message_set, base_model, rng)
     offset_of = dict(zip(base_model.names, base_offsets, strict=True))
     if interferer is not None and interferer.name in offset_of:
         raise ConfigError(f"interferer.name {interferer.name!r} is also a message name")
@@ -327,8 +326,9 @@ class BusDelayProcess:
 
     Each run draws an independent bus simulation (random offsets, jitters and interferer frames
     from the given generator) long enough for ``n_messages`` instances of ``message``, and returns
-    that message's response times. The declared support is ``[C_m, R_m]``: the frame time and the
-    Davis et al. (2007) WCRT of the message on the set plus the interferer.
+    that message's response times. The declared support is ``[C_m − τ_bit, R_m]``: the frame time
+    less the one-bit arbitration window, and the Davis et al. (2007) WCRT of the message on the set
+    plus the interferer.
 
     Simulations of different runs are independent; so are the sensor→controller and
     controller→actuator processes of :func:`bus_channel_delays` (their correlation through the
@@ -366,9 +366,11 @@ class BusDelayProcess:
                 f"message {self.message!r} has an unbounded worst-case response time on this bus "
                 f"(utilisation {analysis.utilisation:.3f}); no finite tau_max_s"
             )
-        object.__setattr__(
-            self, "tau_min_s", to_ticks(msg.frame_bits / bitrate, round_up=True) / TICKS_PER_S
-        )
+        # Shortest response: a frame queued up to one bit after another node's start-of-frame
+        # bit joins that arbitration and finishes C after the shared SOF, i.e. C − τ_bit after
+        # its own release (the one-bit window of the module docstring).
+        model = TickModel.build(as_message_set([msg]), bitrate)
+        object.__setattr__(self, "tau_min_s", max(0, model.c[0] - model.tau_bit) / TICKS_PER_S)
         object.__setattr__(self, "tau_max_s", wcrt)
 
     def sample(self, rng: np.random.Generator, n_runs: int, n_messages: int) -> np.ndarray:

@@ -65,6 +65,13 @@ def test_frame_queued_during_start_of_frame_bit_joins_arbitration():
         )
         hi_start = int(trace.start_ticks[trace._slice("hi")][0])
         assert (hi_start == 0) is hi_first
+        if hi_first:  # it shares lo's SOF bit: its response is C − 1 µs, above C − τ_bit
+            response = int(trace.response_ticks("hi")[0])
+            assert response == C8 - delay_ns
+            proc = BusDelayProcess(
+                message_set=MessageSet(messages=tuple(msgs), bitrate_bps=RATE), message="hi"
+            )
+            assert proc.tau_min_s * TICKS_PER_S <= response
 
 
 def test_fifo_node_queue_causes_priority_inversion_beyond_the_bound():
@@ -133,7 +140,7 @@ def test_bus_delay_process_support_and_determinism():
     assert isinstance(proc, DelayProcess)
     analysis = response_time_analysis(with_interferer(bus, proc.interferer))
     assert proc.tau_max_s == analysis.wcrt_s("wheel_speed")
-    assert proc.tau_min_s == pytest.approx(270e-6)
+    assert proc.tau_min_s == pytest.approx(270e-6 - 2e-6)  # C − τ_bit
     x = proc.sample(np.random.default_rng(3), 5, 300)
     assert x.shape == (5, 300)
     assert np.all((x >= proc.tau_min_s) & (x <= proc.tau_max_s))
