@@ -52,7 +52,9 @@ class LinearPlant:
         C = check_array("LinearPlant.C", self.C, shape=(n,)).copy()
         C.setflags(write=False)
         if len(self.state_names) != n:
-            raise ConfigError(f"LinearPlant.state_names must have {n} names, got {self.state_names}")
+            raise ConfigError(
+                f"LinearPlant.state_names must have {n} names, got {self.state_names}"
+            )
         if self.constraints.x_min.shape != (n,):
             raise ConfigError(f"LinearPlant.constraints must bound {n} states")
         modes = np.ones(1, dtype=int)

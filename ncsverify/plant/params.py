@@ -183,8 +183,13 @@ class DrivetrainParams:
         quadratic drag at ωw = 0 and at v = v_a.
         """
         v_a = self.aero_secant_speed_kmh / 3.6
-        return 0.5 * self.air_density_kg_m3 * self.drag_cd * self.frontal_area_m2 * v_a * (
-            self.r_w_m**2
+        return (
+            0.5
+            * self.air_density_kg_m3
+            * self.drag_cd
+            * self.frontal_area_m2
+            * v_a
+            * (self.r_w_m**2)
         )
 
     def engine_speed_at_kmh(self, speed_kmh: float) -> float:
