@@ -12,7 +12,9 @@ from hypothesis import strategies as st
 __all__ = [
     "bad_campaign_mutations",
     "campaign_specs",
+    "can_message_sets",
     "dc_servo_discrete",
+    "delay_sequences",
     "distributions",
     "message_delays",
     "problem2_instances",
@@ -156,6 +158,102 @@ def problem2_instances(draw, *, n_runs: int = 1, max_n: int = 4):
         "ramp": ramp,
         "w_vertices": verts,
     }
+
+
+# --- network: delay sequences and CAN message sets (METHOD.md §4, §7) ---------------------------
+
+
+def delay_sequences(
+    n_messages: int, tau_max_s: float, *, tau_min_s: float = 0.0, allow_loss: bool = True
+) -> st.SearchStrategy[np.ndarray]:
+    """Per-message delays in seconds, shape (n_messages,), inside ``[tau_min_s, tau_max_s]``.
+
+    The support's ends are drawn often (the worst cases); ``np.inf`` (a lost message, the
+    DelayProcess convention) appears when ``allow_loss``.
+    """
+    element = st.one_of(
+        st.sampled_from([tau_min_s, tau_max_s]),
+        st.floats(min_value=tau_min_s, max_value=tau_max_s, allow_nan=False),
+    )
+    if allow_loss:
+        element = st.one_of(element, st.just(np.inf))
+    return st.lists(element, min_size=n_messages, max_size=n_messages).map(
+        lambda xs: np.array(xs, dtype=float)
+    )
+
+
+@st.composite
+def can_message_sets(
+    draw,
+    *,
+    min_size: int = 1,
+    max_size: int = 6,
+    bitrates_bps: tuple[float, ...] = (125_000.0, 250_000.0, 500_000.0, 1_000_000.0),
+    max_utilisation: float = 0.95,
+    jitter: bool = True,
+    extended: bool = True,
+    n_nodes: int = 3,
+):
+    """A :class:`~ncsverify.network.MessageSet` with its bit rate and utilisation below the cap.
+
+    A target utilisation U is drawn in ``[0.05, max_utilisation]`` (its upper end often) and split
+    over the messages by random integer weights; each period is its frame time over its share of
+    U, rounded *up* to a grid step, so the utilisation is at most U (< 1: every WCRT is finite).
+    The grid step is 100 µs or one 8-byte frame time (135 bits), so releases often coincide with
+    frame ends, and heavy loads give multi-instance busy periods: both edge cases of the analysis.
+    Identifiers are unique in arbitration (11- and, if ``extended``, 29-bit); jitters are whole
+    µs up to half a period; senders are drawn from ``n_nodes`` nodes.
+    """
+    from ncsverify.network.can_frames import frame_bits
+    from ncsverify.network.can_rta import Message, MessageSet
+
+    size = draw(st.integers(min_value=min_size, max_value=max_size))
+    bitrate = draw(st.sampled_from(bitrates_bps))
+    step = draw(st.sampled_from([1e-4, 135 / bitrate]))
+    target = draw(
+        st.one_of(
+            st.just(max_utilisation),
+            st.floats(min_value=min(0.05, max_utilisation), max_value=max_utilisation),
+        )
+    )
+
+    def arbitration_key(pair: tuple[bool, int]) -> tuple[int, int, int]:
+        ext, ident = pair
+        return (ident >> 18, 1, ident & 0x3FFFF) if ext else (ident, 0, 0)
+
+    ids = draw(
+        st.lists(
+            st.one_of(
+                st.tuples(st.just(False), st.integers(min_value=0, max_value=0x7FF)),
+                st.tuples(st.just(True), st.integers(min_value=0, max_value=0x1FFFFFFF))
+                if extended
+                else st.nothing(),
+            ),
+            min_size=size,
+            max_size=size,
+            unique_by=arbitration_key,
+        )
+    )
+    n_bytes = [draw(st.integers(min_value=0, max_value=8)) for _ in ids]
+    weights = [draw(st.integers(min_value=1, max_value=10)) for _ in ids]
+    messages = []
+    for k, ((ext, ident), nb, weight) in enumerate(zip(ids, n_bytes, weights, strict=True)):
+        c_s = frame_bits(nb, extended=ext) / bitrate
+        share = target * weight / sum(weights)
+        period = int(np.ceil(c_s / share / step * (1 + 1e-12))) * step
+        jit_us = draw(st.integers(min_value=0, max_value=int(period * 5e5))) if jitter else 0
+        messages.append(
+            Message(
+                name=f"m{k}",
+                can_id=ident,
+                extended=ext,
+                period_s=period,
+                n_bytes=nb,
+                jitter_s=jit_us * 1e-6,
+                node=f"node{draw(st.integers(min_value=0, max_value=n_nodes - 1))}",
+            )
+        )
+    return MessageSet(messages=tuple(messages), bitrate_bps=bitrate)
 
 
 # --- campaigns: distributions, valid campaign mappings, invalid mutations (issue 6) -------------
