@@ -15,7 +15,7 @@ from ncsverify.errors import NcsVerifyError
 
 
 def _add_plant(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("plant", help="print the drivetrain modes, shuffle frequencies, steady states")
+    p = sub.add_parser("plant", help="print drivetrain modes, shuffle frequencies, steady states")
     p.add_argument("--gear", type=int, default=1, help="gear number (default 1)")
 
     def run(args: argparse.Namespace) -> int:
