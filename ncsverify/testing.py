@@ -16,6 +16,9 @@ __all__ = [
     "dc_servo_discrete",
     "delay_sequences",
     "distributions",
+    "drivetrain_params",
+    "drivetrain_states",
+    "finite_states",
     "message_delays",
     "problem2_instances",
     "rate_bounded_inputs",
@@ -262,4 +265,12 @@ from ncsverify.campaign.strategies import (  # noqa: E402
     bad_campaign_mutations,
     campaign_specs,
     distributions,
+)
+
+# --- plants: drivetrain parameter overrides and states (METHOD.md §2, issue 2) ----------------
+# Implemented in ncsverify.plant.strategies.
+from ncsverify.plant.strategies import (  # noqa: E402
+    drivetrain_params,
+    drivetrain_states,
+    finite_states,
 )

@@ -65,6 +65,9 @@ _N_WHEEL = len(WHEEL_PIECES)
 _OPEN, _CLOSING, _CLOSED_P, _CLOSED_N, _LOCKED_P, _LOCKED_N = range(6)
 _STUCK, _BREAKAWAY, _MOVING = range(3)
 
+# piece_of: code 3·(drive thresholds passed) + (coast thresholds passed) -> clutch piece.
+_CLUTCH_OF_CODE = np.array([_CLOSING, _CLOSED_N, _LOCKED_N, _CLOSED_P, -1, -1, _LOCKED_P])
+
 # State indices (26).
 X1, X2, WE, WT, WW = range(5)
 
@@ -248,17 +251,12 @@ class Drivetrain:
         x = np.asarray(x, dtype=float)
         p = self.params
         x1 = x[:, X1]
-        clutch = np.select(
-            [
-                ~(x[:, WE] > p.closing_speed_rad_s),
-                x1 > p.theta2_drive_rad,
-                x1 > p.theta1_drive_rad,
-                x1 < -p.theta2_coast_rad,
-                x1 < -p.theta1_coast_rad,
-            ],
-            [_OPEN, _LOCKED_P, _CLOSED_P, _LOCKED_N, _CLOSED_N],
-            default=_CLOSING,
-        )
+        # Arithmetic instead of np.select (this runs once per sub-step): pos/neg count the
+        # drive/coast thresholds passed (they exclude each other since θ > 0), code -> piece.
+        pos = (x1 > p.theta1_drive_rad).astype(int) + (x1 > p.theta2_drive_rad)
+        neg = (x1 < -p.theta1_coast_rad).astype(int) + (x1 < -p.theta2_coast_rad)
+        engaged = x[:, WE] > p.closing_speed_rad_s
+        clutch = np.where(engaged, _CLUTCH_OF_CODE[3 * pos + neg], _OPEN)
         wheel = np.where(
             x[:, WW] > 0.0,
             _MOVING,
