@@ -1,0 +1,216 @@
+"""The controller node of Fig. 1: its offline design and its per-sample inputs.
+
+The controller knows only a *nominal* plant model (campaigns perturb the simulated plant, never the
+model the controller was designed on). Offline it discretizes every piece of that model at ``Ts``
+(METHOD.md §3), designs the local feedback and the CLF matrix ``P`` on the piece of the design
+reference's steady state (METHOD.md §6.1), and fixes ``Wu`` from the design delay bounds (4)/(6).
+Online, per sample, :meth:`ControllerDesign.prediction_inputs` turns the newest measurement into
+the arrays Problem 2 needs: the model of the measured piece (with the open-mode reading of
+METHOD.md §6.5), the steady state of the reference, and the support of ``W`` (12) in the ±P rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from ncsverify._validation import check_choice, check_known_keys, check_nonnegative, check_positive
+from ncsverify.control.baseline import SaturatedLqr
+from ncsverify.control.clf import ClfDesign, certify_pieces, synthesize_clf
+from ncsverify.control.mpc import OneStepMpc, freeze_state_in_prediction
+from ncsverify.disturbance import delay_steps, feedback_box, forward_set, w_support_pm
+from ncsverify.plant.affine import augmented_matrix
+from ncsverify.plant.base import Plant, SteadyState
+
+__all__ = ["CONTROLLER_KINDS", "ControllerDesign", "design_controller"]
+
+CONTROLLER_KINDS = ("mpc", "baseline")
+
+# Settings a campaign may override, with the paper's values (METHOD.md §6) as defaults.
+MPC_DEFAULTS: dict[str, Any] = {
+    "Px": 1e-4,
+    "Qx": 2e-3,
+    "R": 0.25,
+    "Lambda": 0.01,
+    "Lambda_bar": 1.0,
+    "rho": 0.99,
+    "Delta": 15000.0,
+    "M": 5,
+    "q": 0.02,
+    "P_scale": 1e4,  # METHOD.md §6 "Decision scale": max |P_ij| = 1e4
+    "open_mode_reset": True,  # METHOD.md §6.5
+}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ControllerDesign:
+    """Everything the controller node fixes offline.
+
+    Attributes
+    ----------
+    model : Plant
+        Nominal plant the controller predicts with.
+    Ts_s : float
+        Sampling period, seconds.
+    Ad, Bd, fd : (P, n, n), (P, n), (P, n)
+        ZOH model of every piece of ``model`` at ``Ts_s``.
+    clf : ClfDesign
+        Local feedback ``K``, CLF matrix ``P`` and its certificate.
+    rho_v_pieces : (P,) float
+        Contraction factor of ``V`` certified for each piece with the same ``K`` (< 1: certified).
+    controller : OneStepMpc | SaturatedLqr
+    a_max, b_max : int
+        Design delay bounds in samples, ``⌈τmax/Ts⌉`` per channel.
+    wu : float
+        Half-width of ``Wu`` (4)/(6), input units.
+    open_mode_reset : bool
+        METHOD.md §6.5: predict from ``x1 := 0`` (frozen) while the measured mode is open.
+    """
+
+    model: Plant
+    Ts_s: float
+    Ad: np.ndarray
+    Bd: np.ndarray
+    fd: np.ndarray
+    clf: ClfDesign
+    rho_v_pieces: np.ndarray
+    controller: OneStepMpc | SaturatedLqr
+    a_max: int
+    b_max: int
+    wu: float
+    open_mode_reset: bool
+    kind: str
+    _steady: dict[float, SteadyState] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def du_max(self) -> float:
+        """Rate bound per sample ``uΔ`` of (5), input units."""
+        return self.model.constraints.du_max(self.Ts_s)
+
+    def steady_state(self, reference: float) -> SteadyState:
+        """Nominal steady state of ``reference`` (METHOD.md §6.3), cached."""
+        key = float(reference)
+        if key not in self._steady:
+            self._steady[key] = self.model.steady_state(key)
+        return self._steady[key]
+
+    def steady_table(self, references: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Steady states for a table of references (R, K): ``x_ss`` (R, K, n), ``u_ss`` (R, K)."""
+        values, inverse = np.unique(references, return_inverse=True)
+        states = [self.steady_state(v) for v in values]
+        x_tab = np.stack([s.x_ss for s in states])
+        u_tab = np.array([s.u_ss for s in states])
+        inverse = inverse.reshape(references.shape)
+        return x_tab[inverse], u_tab[inverse]
+
+    def prediction_inputs(
+        self,
+        *,
+        x_hat: np.ndarray,
+        x_known: np.ndarray,
+        u_known: np.ndarray,
+        k_local: int,
+        x_ss: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        """Problem 2's per-sample model and disturbance arrays for the measured state.
+
+        Parameters
+        ----------
+        x_hat : (R, n)
+            Newest measurement received.
+        x_known, u_known : (R, N, n), (R, N)
+            Window of the measurement and control history the controller holds (NaN where not
+            received), ending just before the current step ``k_local`` of the window.
+        x_ss : (R, n)
+            Steady state of the current reference.
+
+        Returns
+        -------
+        dict with ``x_hat, Ad, Bd, fd`` (the prediction model, open-mode reading applied),
+        ``piece`` (R,), ``frozen`` (R,) bool, ``wx_lo, wx_hi`` (R, n), ``w_support`` (R, 2p).
+        """
+        piece = self.model.piece_of(x_hat)
+        Ad, Bd, fd = self.Ad[piece], self.Bd[piece], self.fd[piece]
+        frozen = np.zeros(len(piece), dtype=bool)
+        if self.open_mode_reset:
+            frozen = self.model.mode_of_piece[piece] == 1
+            if frozen.any():
+                x_hat, Ad, Bd, fd = freeze_state_in_prediction(x_hat, Ad, Bd, fd, mask=frozen)
+        lo, hi = feedback_box(
+            Ad, Bd, fd, x_known, u_known, k_local, self.a_max, self.b_max, self.wu
+        )
+        support = w_support_pm(self.clf.P, Bd, self.wu, lo, hi)
+        return {
+            "x_hat": x_hat, "Ad": Ad, "Bd": Bd, "fd": fd, "piece": piece, "frozen": frozen,
+            "wx_lo": lo, "wx_hi": hi, "w_support": support,
+        }  # fmt: skip
+
+
+def _discretize_pieces(plant: Plant, Ts_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n = plant.n_x
+    M = np.stack([augmented_matrix(p.A, p.B, p.f) for p in plant.pieces])
+    E = scipy.linalg.expm(M * Ts_s)  # METHOD.md §3, exact ZOH of each affine piece
+    return E[:, :n, :n].copy(), E[:, :n, n].copy(), E[:, :n, n + 1].copy()
+
+
+def design_controller(
+    model: Plant,
+    *,
+    Ts_s: float,
+    design_reference: float,
+    tau_max_sc_s: float,
+    tau_max_ca_s: float,
+    kind: str = "mpc",
+    solver: str = "exact",
+    settings: dict[str, Any] | None = None,
+) -> ControllerDesign:
+    """Design the controller node offline (METHOD.md §5, §6.1).
+
+    Parameters
+    ----------
+    model : Plant
+        Nominal plant.
+    Ts_s : float
+        Sampling period, seconds.
+    design_reference : float
+        Reference whose steady-state piece the local feedback and ``P`` are designed on
+        (drivetrain: a vehicle speed in km/h, e.g. the scenario's target).
+    tau_max_sc_s, tau_max_ca_s : float
+        Design delay bounds of the sensor→controller and controller→actuator channels, seconds;
+        they fix ``b``, ``a`` and hence ``Wu`` and ``Wx`` (4), (6), (11).
+    kind : {"mpc", "baseline"}
+    solver : {"exact", "cvxpy"}
+    settings : dict, optional
+        Overrides of :data:`MPC_DEFAULTS` (unknown keys are errors with a did-you-mean).
+    """
+    check_positive("Ts_s", Ts_s)
+    check_nonnegative("tau_max_sc_s", tau_max_sc_s)
+    check_nonnegative("tau_max_ca_s", tau_max_ca_s)
+    check_choice("controller.kind", kind, CONTROLLER_KINDS)
+    options = dict(settings or {})
+    check_known_keys("controller.settings", options, MPC_DEFAULTS)
+    cfg = {**MPC_DEFAULTS, **options}
+    Ad, Bd, fd = _discretize_pieces(model, Ts_s)
+    design_piece = model.steady_state(design_reference).piece
+    clf = synthesize_clf(Ad[design_piece], Bd[design_piece], max_entry=float(cfg["P_scale"]))
+    rho_pieces = certify_pieces(clf.P, clf.K, [(Ad[p], Bd[p]) for p in range(len(Ad))])
+    a_max = delay_steps(tau_max_ca_s, Ts_s)
+    b_max = delay_steps(tau_max_sc_s, Ts_s)
+    c = model.constraints
+    wu = float(forward_set(c.u_min, c.u_max, c.du_max(Ts_s), a_max))
+    if kind == "mpc":
+        controller: OneStepMpc | SaturatedLqr = OneStepMpc(
+            P=clf.P, px=cfg["Px"], qx=cfg["Qx"], r_weight=cfg["R"], lam_weight=cfg["Lambda"],
+            lam_bar_weight=cfg["Lambda_bar"], rho=cfg["rho"], delta=cfg["Delta"],
+            m_horizon=int(cfg["M"]), q=cfg["q"], solver=solver,
+        )  # fmt: skip
+    else:
+        controller = SaturatedLqr(K=clf.K)
+    return ControllerDesign(
+        model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf, rho_v_pieces=rho_pieces,
+        controller=controller, a_max=a_max, b_max=b_max, wu=wu,
+        open_mode_reset=bool(cfg["open_mode_reset"]), kind=kind,
+    )  # fmt: skip

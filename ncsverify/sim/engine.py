@@ -1,0 +1,188 @@
+"""The batched closed-loop NCS engine: the loop of Fig. 1 for R runs in lockstep.
+
+Per sampling instant ``t_k = k Ts`` (METHOD.md §4):
+
+1. the sensor samples ``x(t_k)`` and sends it with index ``k`` (delay ``τsc_k``);
+2. the time-driven controller takes the newest measurement received, ``x̂_k = x_{m_k}``, builds
+   Problem 2 from its nominal model and its received history, and sends ``u_k`` (delay ``τca_k``);
+3. the actuator applies the newest control received: held over the whole interval (``sampled``,
+   the paper's discrete model) or switched the instant a newer one arrives (``on-arrival``);
+4. the plant runs in continuous time with exact per-piece propagation (METHOD.md §3).
+
+All message bookkeeping is precomputed from the delays (:mod:`ncsverify.sim.timing`); the loop
+runs over samples, never over runs. Everything an invariant needs is recorded as arrays with a
+leading run axis (:class:`~ncsverify.sim.trace.BatchTrace`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ncsverify._validation import check_array, check_choice, check_positive
+from ncsverify.disturbance import feedback_box
+from ncsverify.errors import ConfigError
+from ncsverify.plant.propagate import Propagator
+from ncsverify.sim.controller_node import ControllerDesign
+from ncsverify.sim.timing import arrival_sample, intra_sample_switches, newest_index
+from ncsverify.sim.trace import BatchTrace
+
+__all__ = ["FIDELITIES", "LoopSettings", "simulate"]
+
+FIDELITIES = ("sampled", "on-arrival")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LoopSettings:
+    """Settings shared by every run of a batch.
+
+    Attributes
+    ----------
+    fidelity : {"sampled", "on-arrival"}
+        Actuator model (METHOD.md §4).
+    substep_s : float
+        Longest plant sub-step between mode checks, seconds (see :class:`Propagator`).
+    """
+
+    fidelity: str = "sampled"
+    substep_s: float = 5e-4
+
+    def __post_init__(self) -> None:
+        check_choice("simulation.fidelity", self.fidelity, FIDELITIES)
+        check_positive("simulation.substep_s", self.substep_s)
+
+
+def simulate(
+    design: ControllerDesign,
+    propagator: Propagator,
+    *,
+    x0: np.ndarray,
+    u0: np.ndarray,
+    reference: np.ndarray,
+    tau_sc_s: np.ndarray,
+    tau_ca_s: np.ndarray,
+    settings: LoopSettings,
+) -> BatchTrace:
+    """Simulate R closed loops for ``K = reference.shape[1]`` samples.
+
+    Parameters
+    ----------
+    design : ControllerDesign
+        The controller node (nominal model, ``P``, ``Wu``, controller).
+    propagator : Propagator
+        Exact propagation of the simulated plant (may differ from ``design.model``).
+    x0 : (R, n)
+        State at ``t = 0``; the loop is taken at rest before (pre-start messages, index −1).
+    u0 : (R,)
+        Input applied until the first control arrives, and ``u_{−1}`` for the rate bound.
+    reference : (R, K)
+        Reference at each sampling instant (drivetrain: km/h).
+    tau_sc_s, tau_ca_s : (R, K)
+        Delay of each sensor / control message in seconds; ``inf`` = lost.
+    settings : LoopSettings
+
+    Returns
+    -------
+    BatchTrace
+    """
+    Ts = design.Ts_s
+    ref = check_array("reference", reference, shape=(None, None))
+    R, K = ref.shape
+    n = design.model.n_x
+    x = check_array("x0", x0, shape=(R, n)).copy()
+    u_init = check_array("u0", u0, shape=(R,))
+    for name, tau in (("tau_sc_s", tau_sc_s), ("tau_ca_s", tau_ca_s)):
+        if np.shape(tau) != (R, K):
+            raise ConfigError(f"{name} must have shape {(R, K)}, got {np.shape(tau)}")
+    rows = np.arange(R)
+
+    # Timing, precomputed (METHOD.md §4). Histories are shifted by one: slot 0 is index −1.
+    sc_arrival = arrival_sample(tau_sc_s, Ts)
+    meas = newest_index(sc_arrival, K)  # m_k
+    ctrl = newest_index(arrival_sample(tau_ca_s, Ts), K)  # j_k (sampled actuator)
+    if settings.fidelity == "on-arrival":
+        seg_offset, seg_index = intra_sample_switches(tau_ca_s, Ts, K)
+        seg_end = np.concatenate([seg_offset[:, :, 1:], np.full((R, K, 1), Ts)], axis=2)
+        seg_len = np.maximum(seg_end - seg_offset, 0.0)
+    else:
+        seg_index = ctrl[:, :, None]
+        seg_len = np.full((R, K, 1), Ts)
+
+    X = np.empty((R, K + 2, n))  # X[:, j + 1] = x(t_j); X[:, 0] = pre-start state
+    X[:, 0] = x
+    X[:, 1] = x
+    U = np.empty((R, K + 1))  # U[:, j + 1] = u_j; U[:, 0] = u_{-1} = u0
+    U[:, 0] = u_init
+    x_ss, u_ss = design.steady_table(ref)
+    changed = np.zeros((R, K), dtype=bool)
+    changed[:, 1:] = ref[:, 1:] != ref[:, :-1]
+
+    trace = BatchTrace.allocate(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
+    c = design.model.constraints
+    u_bounds = (c.u_min, c.u_max, design.du_max)
+    window = design.a_max + design.b_max + 1
+    state = design.controller.initial_state(R, u_init)
+    piece = propagator.plant.piece_of(x)
+    for k in range(K):
+        # --- controller at t_k -------------------------------------------------------------
+        m = meas[:, k]
+        lo = max(0, k - window)
+        known = sc_arrival[:, lo:k] <= k
+        known &= sc_arrival[:, lo:k] >= 0
+        x_win = X[:, lo + 1 : k + 1]
+        u_win = U[:, lo + 1 : k + 1]
+        inputs = design.prediction_inputs(
+            x_hat=X[rows, m + 1],
+            x_known=np.where(known[:, :, None], x_win, np.nan),
+            u_known=u_win,
+            k_local=k - lo,
+            x_ss=x_ss[:, k],
+        )
+        state, decision = design.controller.step(
+            state,
+            x_hat=inputs["x_hat"], Ad=inputs["Ad"], Bd=inputs["Bd"], fd=inputs["fd"],
+            x_ss=x_ss[:, k], u_ss=u_ss[:, k], u_bounds=u_bounds, x_min=c.x_min, x_max=c.x_max,
+            reference_changed=changed[:, k], w_support=inputs["w_support"],
+        )  # fmt: skip
+        U[:, k + 1] = decision.u
+        # The feedback box the controller should have used, from the true history (I4).
+        true_lo, true_hi = feedback_box(
+            inputs["Ad"], inputs["Bd"], inputs["fd"], x_win, u_win, k - lo,
+            design.a_max, design.b_max, design.wu,
+        )  # fmt: skip
+
+        # --- actuator and plant over [t_k, t_{k+1}) ---------------------------------------
+        ud_lo = np.full(R, np.inf)
+        ud_hi = np.full(R, -np.inf)
+        for s in range(seg_index.shape[2]):
+            length = seg_len[:, k, s]
+            u_applied = U[rows, seg_index[:, k, s] + 1]
+            if s == 0 or np.any(length > 0):
+                x, piece = propagator.advance(x, u_applied, length, piece)
+            # (2) u^d = applied − computed; every value applied inside the step counts.
+            active = (length > 0) | (s == 0)
+            ud = u_applied - decision.u
+            ud_lo = np.where(active, np.minimum(ud_lo, ud), ud_lo)
+            ud_hi = np.where(active, np.maximum(ud_hi, ud), ud_hi)
+        X[:, k + 2] = x
+
+        # --- realised disturbances (2), (7) and the one-step prediction error (12) ---------
+        j = ctrl[:, k]
+        m_of_j = np.where(j >= 0, meas[rows, np.maximum(j, 0)], -1)
+        xd = X[rows, m_of_j + 1] - X[rows, j + 1]
+        prediction = (
+            np.einsum("rij,rj->ri", inputs["Ad"], inputs["x_hat"])
+            + inputs["Bd"] * decision.u[:, None]
+            + inputs["fd"]
+        )
+        trace.record(
+            k,
+            x_hat=X[rows, m + 1], meas_index=m, ctrl_index=j, meas_of_ctrl=m_of_j,
+            u=decision.u, u_applied=U[rows, ctrl[:, k] + 1], ud_lo=ud_lo, ud_hi=ud_hi, xd=xd,
+            wx_lo=true_lo, wx_hi=true_hi, wxc_lo=inputs["wx_lo"], wxc_hi=inputs["wx_hi"],
+            pred_error=x - prediction, frozen=inputs["frozen"], piece_hat=inputs["piece"],
+            piece=piece, decision=decision, x_ss=x_ss[:, k], u_ss=u_ss[:, k],
+        )  # fmt: skip
+    trace.finish(X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, wu=design.wu)
+    return trace

@@ -1,0 +1,141 @@
+"""Traces of a batch of closed-loop runs: every array an invariant or a report needs.
+
+Shapes: ``R`` runs, ``K`` samples, ``n`` states. Per-step arrays are indexed by the sample ``k``
+(the interval ``[t_k, t_{k+1})``); states ``X`` by the instant ``t_0 .. t_K``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from ncsverify.control.mpc import DecisionRecord
+
+__all__ = ["BatchTrace"]
+
+_STEP_SCALARS = {
+    # name: dtype; one value per run and sample
+    "u": float, "u_applied": float, "ud_lo": float, "ud_hi": float, "u_ss": float,
+    "lam": float, "ramp": float, "lam_w": float, "cost": float, "solve_time_s": float,
+    "status": np.int8, "fallback": np.int8, "ramp_k": np.int64,
+    "meas_index": np.int64, "ctrl_index": np.int64, "meas_of_ctrl": np.int64,
+    "piece_hat": np.int64, "piece": np.int64, "frozen": bool,
+}  # fmt: skip
+_STEP_VECTORS = ("x_hat", "xd", "wx_lo", "wx_hi", "wxc_lo", "wxc_hi", "pred_error", "x_ss")
+_DECISION_FIELDS = {
+    "lam": "lam", "ramp": "ramp", "lam_w": "lam_w", "cost": "cost", "solve_time_s": "solve_time_s",
+    "status": "status", "fallback": "fallback", "ramp_k": "k",
+}  # fmt: skip
+
+
+@dataclass(slots=True, kw_only=True)
+class BatchTrace:
+    """Recorded loop of R runs (filled by :func:`ncsverify.sim.engine.simulate`).
+
+    Per step (R, K): ``u`` computed control u_k; ``u_applied`` input held at t_k; ``ud_lo``,
+    ``ud_hi`` the range of ``u^d`` (2) over every value applied in the interval; ``lam`` λ*_k,
+    ``ramp`` the bound (18), ``lam_w`` max_e λ^e, ``cost``, ``status``, ``fallback``,
+    ``solve_time_s``, ``ramp_k`` (steps since re-initialisation); ``meas_index`` m_k,
+    ``ctrl_index`` j_k, ``meas_of_ctrl`` m_{j_k} (−1 = pre-start); ``piece_hat`` the piece of
+    x̂_k in the controller's model, ``piece`` the simulated plant's piece at t_{k+1};
+    ``frozen`` whether the open-mode prediction (METHOD.md §6.5) was used.
+    Per step (R, K, n): ``x_hat``; ``xd`` the realised x^d (7); ``wx_lo``/``wx_hi`` the box (11)
+    from the true history, ``wxc_lo``/``wxc_hi`` the controller's own; ``pred_error`` the
+    realised error of the one-step prediction x_{k+1} − (A_d x̂_k + B_d u_k + f_d) (I8);
+    ``x_ss``. ``X`` (R, K+1, n): states at t_0..t_K. ``reference`` (R, K). ``tau_sc_s``,
+    ``tau_ca_s`` (R, K) realised delays (inf = lost). ``wu`` the half-width of Wu.
+    """
+
+    Ts_s: float
+    fidelity: str
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    wu: float = float("nan")
+
+    @classmethod
+    def allocate(cls, *, R: int, K: int, n: int, Ts_s: float, fidelity: str) -> BatchTrace:
+        arrays = {name: np.empty((R, K), dtype=dtype) for name, dtype in _STEP_SCALARS.items()}
+        arrays.update({name: np.empty((R, K, n)) for name in _STEP_VECTORS})
+        return cls(Ts_s=Ts_s, fidelity=fidelity, arrays=arrays)
+
+    def record(self, k: int, *, decision: DecisionRecord, **values: np.ndarray) -> None:
+        """Store step ``k``: the controller's decision record and the loop's quantities."""
+        for name, attr in _DECISION_FIELDS.items():
+            self.arrays[name][:, k] = getattr(decision, attr)
+        for name, value in values.items():
+            self.arrays[name][:, k] = value
+
+    def finish(self, *, X, reference, tau_sc_s, tau_ca_s, wu: float) -> None:
+        self.arrays["X"] = np.asarray(X)
+        self.arrays["reference"] = np.asarray(reference, dtype=float)
+        self.arrays["tau_sc_s"] = np.asarray(tau_sc_s, dtype=float)
+        self.arrays["tau_ca_s"] = np.asarray(tau_ca_s, dtype=float)
+        self.wu = float(wu)
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        try:
+            return object.__getattribute__(self, "arrays")[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    @property
+    def n_runs(self) -> int:
+        return self.arrays["u"].shape[0]
+
+    @property
+    def n_steps(self) -> int:
+        return self.arrays["u"].shape[1]
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """Sampling instants t_0..t_{K-1}, seconds, (K,)."""
+        return np.arange(self.n_steps) * self.Ts_s
+
+    @property
+    def a(self) -> np.ndarray:
+        """Realised forward delay in samples a_k = k − j_k (R, K)."""
+        return np.arange(self.n_steps)[None, :] - self.arrays["ctrl_index"]
+
+    @property
+    def b(self) -> np.ndarray:
+        """Realised feedback delay of the applied control, j_k − m_{j_k} (R, K)."""
+        return self.arrays["ctrl_index"] - self.arrays["meas_of_ctrl"]
+
+    def select(self, runs: np.ndarray | list[int]) -> BatchTrace:
+        """The trace of a subset of runs (copies)."""
+        idx = np.asarray(runs, dtype=int)
+        return BatchTrace(
+            Ts_s=self.Ts_s, fidelity=self.fidelity, wu=self.wu,
+            arrays={name: np.array(value[idx]) for name, value in self.arrays.items()},
+        )  # fmt: skip
+
+    def run_frame(self, run: int, *, output=None, axle_wrap=None, mode_of_piece=None) -> pd.DataFrame:
+        """One run's trace as a table, one row per sample (for storage and plots).
+
+        ``output``, ``axle_wrap`` map states (K, n) to (K,) (the plant's functions), and
+        ``mode_of_piece`` maps pieces to the paper's modes; all optional.
+        """
+        a = self.arrays
+        X = a["X"][run]
+        data: dict[str, np.ndarray] = {"t_s": self.t_s, "reference": a["reference"][run]}
+        for name in _STEP_SCALARS:
+            data[name] = a[name][run]
+        n = X.shape[1]
+        for i in range(n):
+            data[f"x{i + 1}"] = X[:-1, i]
+            for name in ("xd", "wx_lo", "wx_hi", "pred_error"):
+                data[f"{name}{i + 1}"] = a[name][run, :, i]
+        data["a"] = self.a[run]
+        data["b"] = self.b[run]
+        data["tau_sc_s"] = a["tau_sc_s"][run]
+        data["tau_ca_s"] = a["tau_ca_s"][run]
+        if output is not None:
+            data["output"] = output(X[:-1])
+        if axle_wrap is not None:
+            data["axle_wrap"] = axle_wrap(X[:-1])
+        if mode_of_piece is not None:
+            data["mode"] = np.asarray(mode_of_piece)[a["piece"][run]]
+        return pd.DataFrame(data)
+
+
