@@ -110,7 +110,9 @@ class BatchTrace:
             arrays={name: np.array(value[idx]) for name, value in self.arrays.items()},
         )  # fmt: skip
 
-    def run_frame(self, run: int, *, output=None, axle_wrap=None, mode_of_piece=None) -> pd.DataFrame:
+    def run_frame(
+        self, run: int, *, output=None, axle_wrap=None, mode_of_piece=None
+    ) -> pd.DataFrame:
         """One run's trace as a table, one row per sample (for storage and plots).
 
         ``output``, ``axle_wrap`` map states (K, n) to (K,) (the plant's functions), and
