@@ -257,11 +257,11 @@ class Drivetrain:
         neg = (x1 < -p.theta1_coast_rad).astype(int) + (x1 < -p.theta2_coast_rad)
         engaged = x[:, WE] > p.closing_speed_rad_s
         clutch = np.where(engaged, _CLUTCH_OF_CODE[3 * pos + neg], _OPEN)
-        wheel = np.where(
-            x[:, WW] > 0.0,
-            _MOVING,
-            np.where(self.shaft_torque(x) > p.rolling_torque_nm, _BREAKAWAY, _STUCK),
-        )
+        with np.errstate(over="ignore", invalid="ignore"):
+            # Huge finite states may overflow Ts to ±inf (or nan): the comparison still
+            # assigns exactly one region (nan -> stuck), keeping piece_of total.
+            breakaway = self.shaft_torque(x) > p.rolling_torque_nm
+        wheel = np.where(x[:, WW] > 0.0, _MOVING, np.where(breakaway, _BREAKAWAY, _STUCK))
         return clutch * _N_WHEEL + wheel
 
     def mode_of(self, x: np.ndarray) -> np.ndarray:
