@@ -316,61 +316,73 @@ def pwl_terms(data: Problem2Data) -> tuple[np.ndarray, np.ndarray]:
 
     ε1 from (25a), ε2 from (25b), ε3 = Λ·λ_W(u) from (23)+(25c), ε4 = Λ̄·λ(u) from (22)+(25d),
     with λ_W(u) = max(0, …) and λ(u) = max(0, …) the smallest feasible relaxations. Shorter terms
-    are padded by repeating one of their lines (a duplicate changes neither max nor slope).
+    are padded by repeating their first line (a duplicate changes neither max nor slope). Written
+    with few numpy calls because it runs every step (per-call overhead dominates at R = 1).
 
     Returns
     -------
     S, C : ndarray (R, 4, L)
         Slopes (cost units per input unit) and intercepts (cost units).
     """
-    r = data.n_runs
-    pxz = data.z0 @ data.px.T  # (R, nx)
-    pxb = data.b @ data.px.T
-    pz = data.z0 @ data.P.T  # (R, p)
-    pb = data.b @ data.P.T
-    c0 = (data.alpha3 - data.v_now)[:, None]
-    nx, p = pxz.shape[1], pz.shape[1]
-    width = max(2 * nx, 2 * p + 1, 2)
-    S = np.empty((r, 4, width))
-    C = np.empty((r, 4, width))
-
-    def put(t, slopes, inter):
-        k = slopes.shape[1]
-        S[:, t, :k], C[:, t, :k] = slopes, inter
-        S[:, t, k:], C[:, t, k:] = slopes[:, :1], inter[:, :1]
-
-    put(0, np.concatenate([pxb, -pxb], 1), np.concatenate([pxz, -pxz], 1) + data.qx_norm[:, None])
-    rw = data.r_weight
-    put(1, np.full((r, 2), rw) * [1.0, -1.0], (data.u_ss * rw)[:, None] * [-1.0, 1.0])
-    zero = np.zeros((r, 1))
-    lw, lb = data.lam_weight, data.lam_bar_weight
-    put(
-        2,
-        lw * np.concatenate([zero, pb, -pb], 1),
-        lw * np.concatenate([zero, pz + data.h_plus + c0, -pz + data.h_minus + c0], 1),
-    )
-    put(
-        3,
-        lb * np.concatenate([zero, pb, -pb], 1),
-        lb * np.concatenate([zero, pz + c0, -pz + c0], 1),
-    )
+    P, px = data.P, data.px
+    p, nx = P.shape[0], px.shape[0]
+    zb = np.stack((data.z0, data.b), axis=1) @ np.concatenate((P, px)).T  # (R, 2, p + nx)
+    r = zb.shape[0]
+    w = max(2 * nx, 2 * p + 1)
+    S = np.empty((r, 4, w))
+    C = np.empty((r, 4, w))
+    pz, pb, pxz, pxb = zb[:, 0, :p], zb[:, 1, :p], zb[:, 0, p:], zb[:, 1, p:]
+    q = data.qx_norm[:, None]
+    S[:, 0, :nx], S[:, 0, nx : 2 * nx] = pxb, -pxb  # (25a)
+    C[:, 0, :nx], C[:, 0, nx : 2 * nx] = pxz + q, q - pxz
+    S[:, 0, 2 * nx :], C[:, 0, 2 * nx :] = S[:, 0, :1], C[:, 0, :1]
+    rw = data.r_weight  # (25b)
+    S[:, 1, 0], S[:, 1, 1:] = rw, -rw
+    C[:, 1, 0], C[:, 1, 1:] = -rw * data.u_ss, rw * data.u_ss[:, None]
+    c0 = (data.alpha3 - data.v_now)[:, None]  # (22): 0 line, ±P z(u) − V + α3
+    S[:, 3, 0], C[:, 3, 0] = 0.0, 0.0
+    S[:, 3, 1 : p + 1], S[:, 3, p + 1 : 2 * p + 1] = pb, -pb
+    C[:, 3, 1 : p + 1], C[:, 3, p + 1 : 2 * p + 1] = pz + c0, c0 - pz
+    S[:, 3, 2 * p + 1 :], C[:, 3, 2 * p + 1 :] = 0.0, 0.0
+    S[:, 2] = S[:, 3]  # (23), support form: same slopes, intercepts + h_W(±P_j)
+    C[:, 2, 0] = 0.0
+    C[:, 2, 1 : p + 1] = C[:, 3, 1 : p + 1] + data.h_plus
+    C[:, 2, p + 1 : 2 * p + 1] = C[:, 3, p + 1 : 2 * p + 1] + data.h_minus
+    C[:, 2, 2 * p + 1 :] = 0.0
+    S[:, 2:] *= np.array([data.lam_weight, data.lam_bar_weight])[:, None]
+    C[:, 2:] *= np.array([data.lam_weight, data.lam_bar_weight])[:, None]
     return S, C
 
 
-def _rows_interval(c, d, s):
-    """Interval of ``u`` with ``c + d u ≤ s`` for every row (last axis); empty when lo > hi."""
+def _intervals(data: Problem2Data, S):
+    """Box ∩ rate ∩ state interval, and its intersection with the ramp rows, in one pass.
+
+    The ramp rows reuse the slopes/intercepts of term 4 of :func:`pwl_terms` when ``Λ̄ > 0``
+    would rescale them, so they are recomputed from ``P`` here (cheap: one matmul)."""
+    del S
+    p = data.P.shape[0]
+    n = data.z0.shape[1]
+    zb = np.stack((data.z0, data.b), axis=1) @ data.P.T  # (R, 2, p)
+    pz, pb = zb[:, 0], zb[:, 1]
+    slack = (data.ramp + data.v_now - data.alpha3)[:, None]
+    c = np.concatenate((data.x_pred0, -data.x_pred0, pz, -pz), axis=1)
+    d = np.concatenate((data.b, -data.b, pb, -pb), axis=1)
+    s = np.concatenate((data.x_max, -data.x_min, np.broadcast_to(slack, (len(slack), 2 * p))), 1)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (s - c) / d
     upper = np.where(d > 0, t, np.inf)
     lower = np.where(d < 0, t, -np.inf)
-    bad = (d == 0) & (c > s)  # a row that u cannot fix
-    # NaN rows (inf − inf) only arise from unbounded sides: treat as no constraint.
-    upper = np.where(np.isnan(upper), np.inf, upper)
-    lower = np.where(np.isnan(lower), -np.inf, lower)
-    lo = lower.max(axis=-1)
-    hi = upper.min(axis=-1)
-    hi = np.where(bad.any(axis=-1), -np.inf, hi)
-    return lo, hi
+    bad = (d == 0) & (c > s)
+    # NaN only from ±inf bounds (inf − inf): no constraint.
+    upper[np.isnan(upper)] = np.inf
+    lower[np.isnan(lower)] = -np.inf
+    lo = np.maximum(np.maximum(data.u_min, data.u_prev - data.du_max), lower[:, : 2 * n].max(1))
+    hi = np.minimum(np.minimum(data.u_max, data.u_prev + data.du_max), upper[:, : 2 * n].min(1))
+    hi = np.where(bad[:, : 2 * n].any(axis=1), -np.inf, hi)
+    lo_r = np.maximum(lo, lower[:, 2 * n :].max(1))
+    hi_r = np.minimum(hi, upper[:, 2 * n :].min(1))
+    hi_r = np.where(bad[:, 2 * n :].any(axis=1) | (data.ramp < 0), -np.inf, hi_r)
+    return lo, hi, lo_r, hi_r
 
 
 def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
@@ -384,26 +396,8 @@ def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
     lo, hi : ndarray (R,)
         Empty (infeasible) where ``lo > hi``.
     """
-    lo = np.maximum(data.u_min, data.u_prev - data.du_max)
-    hi = np.minimum(data.u_max, data.u_prev + data.du_max)
-    slo, shi = _rows_interval(
-        np.concatenate([data.x_pred0, -data.x_pred0], 1),
-        np.concatenate([data.b, -data.b], 1),
-        np.concatenate([data.x_max, -data.x_min], 1),
-    )
-    lo, hi = np.maximum(lo, slo), np.minimum(hi, shi)
-    if with_ramp:
-        pz = data.z0 @ data.P.T
-        pb = data.b @ data.P.T
-        slack = (data.ramp + data.v_now - data.alpha3)[:, None] * np.ones_like(pz)
-        rlo, rhi = _rows_interval(
-            np.concatenate([pz, -pz], 1),
-            np.concatenate([pb, -pb], 1),
-            np.concatenate([slack] * 2, 1),
-        )
-        lo, hi = np.maximum(lo, rlo), np.minimum(hi, rhi)
-        hi = np.where(data.ramp < 0, -np.inf, hi)
-    return lo, hi
+    lo, hi, lo_r, hi_r = _intervals(data, None)
+    return (lo_r, hi_r) if with_ramp else (lo, hi)
 
 
 def evaluate(data: Problem2Data, u):
@@ -445,41 +439,46 @@ def hold_input(data: Problem2Data):
 # --- exact minimisation of a sum of convex PWL functions of a scalar ------------------------------
 
 
-def _eval_points(S, C, U):
-    """f, right and left derivatives and a rounding scale at points ``U`` (R, G)."""
-    vals = S[:, None] * U[:, :, None, None] + C[:, None]  # (R, G, T, L)
-    mx = vals.max(axis=3)  # (R, G, T)
-    # Rounding scale of a line value: |S u| + |C|, bounded per term by the largest of each.
-    mag = np.abs(S).max(axis=2)[:, None, :] * np.abs(U)[:, :, None] + np.abs(C).max(axis=2)[:, None]
-    # Lines within a few ulps of the max count as active: at a computed kink the two lines differ
-    # only by rounding, and both slopes must be seen for the optimality test.
-    active = vals >= (mx - 8.0 * _EPS * mag)[..., None]
-    s_b = np.broadcast_to(S[:, None], vals.shape)
-    dplus = np.where(active, s_b, -np.inf).max(axis=3).sum(axis=2)
-    dminus = np.where(active, s_b, np.inf).min(axis=3).sum(axis=2)
-    return mx.sum(axis=2), dplus, dminus, mag.sum(axis=2)
+def _flat(S, C, starts):
+    S = np.asarray(S, dtype=float)
+    C = np.asarray(C, dtype=float)
+    if S.ndim == 3:
+        r, t, ln = S.shape
+        return S.reshape(r, t * ln), C.reshape(r, t * ln), np.arange(t) * ln
+    if starts is None:
+        raise ConfigError("minimize_pwl_sum: flat (R, L) lines need the term offsets 'starts'")
+    return S, C, np.asarray(starts)
 
 
-def minimize_pwl_sum(S, C, lo, hi, *, grid: int = 8, max_rounds: int = 100):
-    """Exact minimiser of ``f(u) = Σ_t max_l (S[:, t, l] u + C[:, t, l])`` on ``[lo, hi]``.
+def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 32, max_rounds: int = 60):
+    """Exact minimiser of ``f(u) = Σ_t max_{l ∈ term t} (S[:, l] u + C[:, l])`` on ``[lo, hi]``.
 
-    Vectorised over the run axis. Each round keeps a bracket ``[a, b]`` with ``f'(a+) < 0`` and
-    ``f'(b−) > 0`` and evaluates ``grid`` points at once: the intersection ``u_c`` of the two
-    supporting lines at ``a`` and ``b`` (both lower bounds of ``f``) plus ``grid − 1`` equally
-    spaced points (multi-section). ``u_c`` is certified optimal when ``f(u_c)`` equals the lower
-    bound at ``u_c`` (to rounding), any point with ``f'(u−) ≤ 0 ≤ f'(u+)`` is optimal, otherwise the
-    bracket shrinks to the neighbouring points. Since ``f`` is piecewise linear, the certificate
-    fires as soon as the bracket spans at most one kink, so the result is a breakpoint or an end of
-    the interval, exact to rounding (not a bisection bracket).
+    Vectorised over the run axis; all runs share the same few numpy calls per round (no per-run
+    Python loop). Each round evaluates, on ``grid + 1`` equally spaced points of the bracket, ``f``
+    and its one-sided derivatives ``f'(u±)`` (sums over terms of the largest / smallest slope
+    among each term's active lines). Then:
+
+    * a point with ``f'(u−) ≤ 0 ≤ f'(u+)`` is a minimiser (subgradient condition);
+    * otherwise the minimiser lies between the last point with ``f'(u+) < 0`` (``a``) and the
+      first with ``f'(u+) ≥ 0`` (``b``); the supporting lines ``m_a`` (slope ``f'(a+)``) and
+      ``m_b`` (slope ``f'(b−)``) are global lower bounds of ``f``, so at their intersection
+      ``u_c``, ``f(u_c) = m_a(u_c)`` (to rounding) certifies ``u_c`` as a minimiser; failing that,
+      the bracket holds two or more kinks and the next round multi-sections it.
+
+    Because ``f`` is piecewise linear, the certificate fires as soon as the bracket holds at most
+    one kink, so the answer is a breakpoint or an end of the interval exact to rounding (about
+    ``eps·Σ_t max_l(|S u| + |C|)``), not a bisection bracket.
 
     Parameters
     ----------
-    S, C : array (R, T, L)
+    S, C : array (R, T, L), or (R, L_total) with ``starts``
         Slopes and intercepts of the lines of each term.
     lo, hi : array (R,)
         Interval, ``lo ≤ hi`` (finite).
+    starts : int array (T,), optional
+        Offsets of the terms' lines in a flat layout (increasing, first 0).
     grid : int
-        Points evaluated per round (≥ 1).
+        Cells per round (≥ 2).
 
     Returns
     -------
@@ -488,72 +487,60 @@ def minimize_pwl_sum(S, C, lo, hi, *, grid: int = 8, max_rounds: int = 100):
     converged : ndarray (R,) bool
         False only if ``max_rounds`` ran out (reported as inaccurate by the solver).
     """
+    S, C, starts = _flat(S, C, starts)
     r = S.shape[0]
+    grid = max(2, int(grid))
+    seg = np.diff(np.append(starts, S.shape[1]))
+    # Rounding scale per run: Σ_t (max|S| |u| + max|C|) with |u| ≤ max(|lo|, |hi|).
+    s_mag = np.maximum.reduceat(np.abs(S), starts, axis=1).sum(axis=1)
+    c_mag = np.maximum.reduceat(np.abs(C), starts, axis=1).sum(axis=1)
+    tol = 16.0 * _EPS * (s_mag * np.maximum(np.abs(lo), np.abs(hi)) + c_mag)
+    frac = np.linspace(0.0, 1.0, grid + 1)
     u_out = np.empty(r)
     f_out = np.empty(r)
     conv = np.zeros(r, dtype=bool)
-    f2, dp2, dm2, _ = _eval_points(S, C, np.stack([lo, hi], axis=1))
-    left_opt = dp2[:, 0] >= 0
-    right_opt = ~left_opt & (dm2[:, 1] <= 0)
-    degenerate = ~left_opt & ~right_opt & (hi <= lo)
-    for mask, col in ((left_opt | degenerate, 0), (right_opt, 1)):
-        u_out[mask] = (lo if col == 0 else hi)[mask]
-        f_out[mask] = f2[mask, col]
-        conv[mask] = True
-    idx = np.flatnonzero(~conv)
-    if idx.size == 0:
-        return u_out, f_out, conv
-    S, C = S[idx], C[idx]
-    a, b = lo[idx].copy(), hi[idx].copy()
-    fa, fb = f2[idx, 0], f2[idx, 1]
-    da, db = dp2[idx, 0], dm2[idx, 1]
-    frac = np.arange(1, grid) / grid
+    idx = np.arange(r)
+    a, b = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
     for _ in range(max_rounds):
-        uc = np.clip((fb - fa + da * a - db * b) / (da - db), a, b)
-        pts = np.concatenate([uc[:, None], a[:, None] + (b - a)[:, None] * frac], axis=1)
-        f, dp, dm, mag = _eval_points(S, C, pts)
-        lower = np.maximum(fa + da * (uc - a), fb + db * (uc - b))
-        cert = f[:, 0] - lower <= 16.0 * _EPS * (mag[:, 0] + np.abs(lower))
-        kink = (dp >= 0) & (dm <= 0)
-        width_done = (b - a) <= 4.0 * _EPS * np.maximum(np.abs(a), np.abs(b))
-        any_kink = kink.any(axis=1)
-        done = cert | any_kink | width_done
-        if np.any(done):
-            pick = np.where(cert, 0, np.argmax(kink, axis=1))
-            uu = np.take_along_axis(pts, pick[:, None], 1)[:, 0]
-            ff = np.take_along_axis(f, pick[:, None], 1)[:, 0]
-            # Bracket collapsed without a certificate: the best of the points seen.
-            only_w = width_done & ~cert & ~any_kink
-            best_a = fa <= fb
-            uu = np.where(only_w, np.where(best_a, a, b), uu)
-            ff = np.where(only_w, np.minimum(fa, fb), ff)
-            tgt = idx[done]
-            u_out[tgt], f_out[tgt], conv[tgt] = uu[done], ff[done], True
-            keep = ~done
-            idx, S, C = idx[keep], S[keep], C[keep]
-            a, b, fa, fb, da, db = a[keep], b[keep], fa[keep], fb[keep], da[keep], db[keep]
-            pts, f, dp, dm = pts[keep], f[keep], dp[keep], dm[keep]
-            if idx.size == 0:
-                break
-        # New bracket: rightmost point with f'(+) < 0, leftmost with f'(−) > 0 (convexity keeps
-        # the former left of the latter).
-        left = dp < 0
-        la = np.where(left, pts, -np.inf).max(axis=1)
-        rb = np.where(~left, pts, np.inf).min(axis=1)
-        upd_a, upd_b = la > a, rb < b
-        ia = np.argmax(np.where(left, pts, -np.inf), axis=1)
-        ib = np.argmin(np.where(~left, pts, np.inf), axis=1)
-        rows = np.arange(idx.size)
-        a = np.where(upd_a, la, a)
-        fa = np.where(upd_a, f[rows, ia], fa)
-        da = np.where(upd_a, dp[rows, ia], da)
-        b = np.where(upd_b, rb, b)
-        fb = np.where(upd_b, f[rows, ib], fb)
-        db = np.where(upd_b, dm[rows, ib], db)
-    if idx.size:
-        best_a = fa <= fb
-        u_out[idx] = np.where(best_a, a, b)
-        f_out[idx] = np.minimum(fa, fb)
+        m = idx.size
+        rows = np.arange(m)
+        pts = a[:, None] + (b - a)[:, None] * frac
+        pts[:, -1] = b
+        vals = S[:, None, :] * pts[:, :, None] + C[:, None, :]  # (m, G+1, L)
+        mx = np.maximum.reduceat(vals, starts, axis=2)  # (m, G+1, T)
+        f = mx.sum(axis=2)
+        act = vals == np.repeat(mx, seg, axis=2)
+        s_b = np.broadcast_to(S[:, None, :], vals.shape)
+        dp = np.maximum.reduceat(np.where(act, s_b, -np.inf), starts, axis=2).sum(axis=2)
+        dm = -np.maximum.reduceat(np.where(act, -s_b, -np.inf), starts, axis=2).sum(axis=2)
+        nonneg = dp >= 0
+        # First point with f'(+) ≥ 0 (the last point if none: f decreasing up to b).
+        ir = np.where(nonneg.any(axis=1), nonneg.argmax(axis=1), grid)
+        il = np.maximum(ir - 1, 0)
+        kink = (dm[rows, ir] <= 0) | (ir == 0) | ~nonneg[rows, ir]
+        ua, ub = pts[rows, il], pts[rows, ir]
+        fa, fb = f[rows, il], f[rows, ir]
+        sa, sb = dp[rows, il], dm[rows, ir]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uc = (fb - fa + sa * ua - sb * ub) / (sa - sb)
+        uc = np.where(kink, ub, np.clip(np.where(np.isfinite(uc), uc, ua), ua, ub))
+        f_c = (S * uc[:, None] + C)
+        f_c = np.maximum.reduceat(f_c, starts, axis=1).sum(axis=1)
+        lower = np.maximum(fa + sa * (uc - ua), fb + sb * (uc - ub))
+        done = (
+            kink
+            | (f_c - lower <= tol[idx] + 16.0 * _EPS * np.abs(lower))
+            | (ub - ua <= 4.0 * _EPS * (np.abs(ua) + np.abs(ub)))
+        )
+        f_best = np.where(kink, fb, np.minimum(f_c, np.minimum(fa, fb)))
+        u_best = np.where(kink | (f_c <= np.minimum(fa, fb)), uc, np.where(fa <= fb, ua, ub))
+        u_out[idx], f_out[idx] = u_best, f_best
+        if done.all():
+            conv[idx] = True
+            break
+        conv[idx[done]] = True
+        keep = ~done
+        idx, S, C, a, b = idx[keep], S[keep], C[keep], ua[keep], ub[keep]
     return u_out, f_out, conv
 
 
@@ -608,7 +595,7 @@ class ExactSolver:
     """
 
     name: str = "exact"
-    grid: int = 8
+    grid: int = 32
 
     def __post_init__(self) -> None:
         check_int("ExactSolver.grid", self.grid, minimum=1)
@@ -617,21 +604,18 @@ class ExactSolver:
         t0 = time.perf_counter()
         r = data.n_runs
         S, C = pwl_terms(data)
-        lo_r, hi_r = feasible_interval(data, with_ramp=True)
+        lo_n, hi_n, lo_r, hi_r = _intervals(data, S)
         ok_ramp = lo_r <= hi_r
-        if np.all(ok_ramp):
-            lo, hi = lo_r, hi_r
+        if ok_ramp.all():
+            lo, hi, ok_any = lo_r, hi_r, ok_ramp
             fb = np.zeros(r, dtype=np.int8)
-            ok_any = ok_ramp
         else:
-            lo_n, hi_n = feasible_interval(data, with_ramp=False)
             ok_n = lo_n <= hi_n
             lo = np.where(ok_ramp, lo_r, lo_n)
             hi = np.where(ok_ramp, hi_r, hi_n)
             fb = np.where(
                 ok_ramp, Fallback.NONE, np.where(ok_n, Fallback.NO_RAMP, Fallback.HOLD_SS)
-            )
-            fb = fb.astype(np.int8)
+            ).astype(np.int8)
             ok_any = ok_ramp | ok_n
         u = np.empty(r)
         cost = np.empty(r)
@@ -645,21 +629,23 @@ class ExactSolver:
                     S[sel], C[sel], lo[sel], hi[sel], grid=self.grid
                 )
         hold = ~ok_any
-        if np.any(hold):
+        any_hold = not ok_any.all()
+        if any_hold:
             u[hold] = hold_input(data)[hold]
         terms = (S * u[:, None, None] + C).max(axis=2)
-        if np.any(hold):
+        if any_hold:
             cost[hold] = terms[hold].sum(axis=1)
-        lam = terms[:, 3] / data.lam_bar_weight if data.lam_bar_weight > 0 else _lam(data, u)
-        lam_w = terms[:, 2] / data.lam_weight if data.lam_weight > 0 else _lam_w(data, u)
+        lb, lw = data.lam_bar_weight, data.lam_weight
+        lam = terms[:, 3] / lb if lb > 0 else _lam(data, u)
+        lam_w = terms[:, 2] / lw if lw > 0 else _lam_w(data, u)
         # λ is the LP variable: where (18) binds, (22) holds to rounding (u sits on the edge of the
-        # interval computed from the same rows), so report λ = ramp rather than ramp + 1 ulp·|P z|.
+        # interval computed from the same rows), so report λ = ramp, not ramp + a few ulp·|P z|.
         over = lam - data.ramp
-        pz_mag = np.abs(data.z0 @ data.P.T).max(axis=1) + np.abs(data.b @ data.P.T).max(axis=1) * (
-            np.abs(u)
-        )
-        tiny = (fb == Fallback.NONE) & (over > 0) & (over <= 16.0 * _EPS * (pz_mag + data.v_now))
-        lam = np.where(tiny, data.ramp, lam)
+        if np.any(over > 0):
+            pzb = np.stack((data.z0, data.b), axis=1) @ data.P.T
+            mag = np.abs(pzb[:, 0]).max(1) + np.abs(pzb[:, 1]).max(1) * np.abs(u) + data.v_now
+            tiny = (fb == Fallback.NONE) & (over > 0) & (over <= 16.0 * _EPS * mag)
+            lam = np.where(tiny, data.ramp, lam)
         status = np.where(
             ok_ramp, np.where(conv, Status.OPTIMAL, Status.INACCURATE), Status.INFEASIBLE
         )

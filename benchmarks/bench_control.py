@@ -1,0 +1,184 @@
+"""Per-step solve time of the Problem 2 solvers on the drivetrain (METHOD.md §6.2).
+
+Plain script: ``python benchmarks/bench_control.py``. ``run()`` returns a list of
+``{"name", "value", "unit"}`` records; ``main()`` prints them.
+
+Workload: the 1st-gear drivetrain, CLF designed on the mode of the 30 km/h steady state
+(paper weights, P scaled to 1e4, q = 0.02), delays a = 4, b = 4 (τmax = 3.4 Ts) giving W from
+ncsverify.disturbance. A closed-loop trajectory from the 10 km/h to the 30 km/h steady state on
+that mode's discrete model (exact solver, sampled timing with a constant 1-sample delay each way)
+provides realistic per-step Problem 2 data; both solvers are timed on the same data.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ncsverify.control.clf import synthesize_clf
+from ncsverify.control.mpc import OneStepMpc
+from ncsverify.control.problem2 import build_problem2, get_solver, ramp_bound
+from ncsverify.disturbance import feedback_box, forward_set, w_support_pm
+
+TS_S = 0.005
+A_MAX = B_MAX = 4
+
+
+def _setup():
+    from ncsverify.plant import discretize_zoh, drivetrain
+
+    dt = drivetrain(gear=1)
+    ss30 = dt.steady_state(30.0)
+    ss10 = dt.steady_state(10.0)
+    piece = dt.pieces[ss30.piece]
+    model = discretize_zoh(piece.A, piece.B, piece.f, TS_S)
+    ad, bd, fd = model.Ad, np.ravel(model.Bd), np.ravel(model.fd)
+    design = synthesize_clf(ad, bd)
+    c = dt.constraints
+    return dt, ss10, ss30, ad, bd, fd, design, c
+
+
+def _trajectory(n_steps=400):
+    """Problem 2 inputs per step along a closed-loop 10 -> 30 km/h run."""
+    _, ss10, ss30, ad, bd, fd, design, c = _setup()
+    mpc = OneStepMpc(P=design.P)
+    du = c.du_max_per_s * TS_S
+    w = forward_set(c.u_min, c.u_max, du, A_MAX)
+    x = ss10.x_ss.copy()
+    xs, us, steps = [x.copy()], [], []
+    state = mpc.initial_state(1, ss10.u_ss)
+    for k in range(n_steps):
+        x_hat = xs[max(0, k - 1)]
+        lo, hi = feedback_box(ad, bd, fd, np.array(xs), np.array([*us, 0.0]), k, A_MAX, B_MAX, w)
+        inputs = dict(
+            x_hat=x_hat[None],
+            Ad=ad,
+            Bd=bd,
+            fd=fd,
+            x_ss=ss30.x_ss[None],
+            u_ss=[ss30.u_ss],
+            u_bounds=(c.u_min, c.u_max, du),
+            x_min=c.x_min,
+            x_max=c.x_max,
+            reference_changed=[k == 0],
+            w_support=w_support_pm(design.P, bd, w, lo, hi)[None],
+        )
+        ramp = ramp_bound(
+            state.lam_prev,
+            np.where(k == 0, 1, state.k),
+            rho=mpc.rho,
+            m=mpc.m_horizon,
+            delta=mpc.delta,
+        )
+        steps.append((inputs, state.u_prev.copy(), ramp))
+        state, rec = mpc.step(state, **inputs)
+        us.append(rec.u[0])
+        u_applied = us[max(0, k - 1)]
+        x = ad @ x + bd * u_applied + fd
+        xs.append(x.copy())
+    speed_kmh = float(xs[-1][4] * 0.2945 * 3.6)
+    return mpc, steps, speed_kmh
+
+
+def _data(mpc, inputs, u_prev, ramp):
+    x_hat = inputs["x_hat"]
+    v_now = np.abs((x_hat - inputs["x_ss"]) @ mpc.P.T).max(axis=1)
+    u_min, u_max, du = inputs["u_bounds"]
+    return build_problem2(
+        x_hat=x_hat,
+        Ad=inputs["Ad"],
+        Bd=inputs["Bd"],
+        fd=inputs["fd"],
+        x_ss=inputs["x_ss"],
+        u_ss=inputs["u_ss"],
+        P=mpc.P,
+        px=mpc.px,
+        qx=mpc.qx,
+        r_weight=mpc.r_weight,
+        lam_weight=mpc.lam_weight,
+        lam_bar_weight=mpc.lam_bar_weight,
+        alpha3=mpc.q * v_now,
+        u_min=u_min,
+        u_max=u_max,
+        du_max=du,
+        u_prev=u_prev,
+        x_min=inputs["x_min"],
+        x_max=inputs["x_max"],
+        ramp=ramp,
+        w_support=inputs["w_support"],
+    )
+
+
+def _time(fn, reps=1):
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        out = fn()
+    return (time.perf_counter() - t0) / reps, out
+
+
+def run() -> list[dict]:
+    mpc, steps, speed_kmh = _trajectory()
+    datas = [_data(mpc, *s) for s in steps]
+    exact, cvx = get_solver("exact"), get_solver("cvxpy")
+    cvx.solve(datas[0])  # build the DPP problem once, outside the timing
+    for d in datas[:20]:
+        exact.solve(d)
+    t_exact, t_cvx, t_build, max_gap = [], [], [], 0.0
+    for s, d in zip(steps, datas, strict=True):
+        tb, _ = _time(lambda s=s: _data(mpc, *s))
+        te, se = _time(lambda d=d: exact.solve(d), reps=5)
+        tc, sc = _time(lambda d=d: cvx.solve(d))
+        t_build.append(tb)
+        t_exact.append(te)
+        t_cvx.append(tc)
+        if se.status[0] == 0 and sc.status[0] == 0:
+            max_gap = max(max_gap, abs(se.cost[0] - sc.cost[0]) / max(1.0, abs(sc.cost[0])))
+    # Batched: 1000 runs, states from the trajectory with small perturbations.
+    rng = np.random.default_rng(0)
+    r = 1000
+    pick = rng.integers(0, len(steps), r)
+    x_hat = np.vstack([steps[i][0]["x_hat"] for i in pick]) * (1 + 1e-3 * rng.normal(size=(r, 5)))
+    big = dict(steps[0][0])
+    big.update(
+        x_hat=x_hat,
+        x_ss=np.repeat(big["x_ss"], r, 0),
+        u_ss=np.repeat(big["u_ss"], r),
+        w_support=np.vstack([steps[i][0]["w_support"] for i in pick]),
+    )
+    u_prev = np.concatenate([steps[i][1] for i in pick])
+    ramp = np.concatenate([np.atleast_1d(steps[i][2]) for i in pick])
+    d_big = _data(mpc, big, u_prev, ramp)
+    exact.solve(d_big)
+    t_big, _ = _time(lambda: exact.solve(d_big), reps=5)
+    med_e, med_c = float(np.median(t_exact)), float(np.median(t_cvx))
+    return [
+        {"name": "exact_step_R1_median", "value": med_e * 1e6, "unit": "us"},
+        {
+            "name": "exact_step_R1_p99",
+            "value": float(np.percentile(t_exact, 99)) * 1e6,
+            "unit": "us",
+        },
+        {"name": "cvxpy_step_R1_median", "value": med_c * 1e6, "unit": "us"},
+        {"name": "cvxpy_step_R1_p99", "value": float(np.percentile(t_cvx, 99)) * 1e6, "unit": "us"},
+        {"name": "speedup_cvxpy_over_exact_median", "value": med_c / med_e, "unit": "x"},
+        {
+            "name": "build_problem2_R1_median",
+            "value": float(np.median(t_build)) * 1e6,
+            "unit": "us",
+        },
+        {"name": "exact_per_run_step_R1000", "value": t_big / r * 1e6, "unit": "us"},
+        {"name": "speedup_cvxpy_R1_over_exact_R1000", "value": med_c / (t_big / r), "unit": "x"},
+        {"name": "max_rel_cost_gap_exact_vs_cvxpy", "value": max_gap, "unit": "1"},
+        {"name": "clf_rows_p", "value": float(mpc.P.shape[0]), "unit": "rows"},
+        {"name": "trajectory_final_speed", "value": speed_kmh, "unit": "km/h"},
+    ]
+
+
+def main() -> None:
+    for rec in run():
+        print(f"{rec['name']:<36} {rec['value']:>14.4g} {rec['unit']}")
+
+
+if __name__ == "__main__":
+    main()
