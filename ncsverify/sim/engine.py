@@ -182,7 +182,9 @@ def simulate(
             u=decision.u, u_applied=U[rows, ctrl[:, k] + 1], ud_lo=ud_lo, ud_hi=ud_hi, xd=xd,
             wx_lo=true_lo, wx_hi=true_hi, wxc_lo=inputs["wx_lo"], wxc_hi=inputs["wx_hi"],
             pred_error=x - prediction, frozen=inputs["frozen"], piece_hat=inputs["piece"],
+            Bd_hat=inputs["Bd"],
             piece=piece, decision=decision, x_ss=x_ss[:, k], u_ss=u_ss[:, k],
         )  # fmt: skip
-    trace.finish(X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, wu=design.wu)
+    trace.finish(X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, u0=u_init,
+                 wu=design.wu)
     return trace

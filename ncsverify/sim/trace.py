@@ -23,7 +23,9 @@ _STEP_SCALARS = {
     "meas_index": np.int64, "ctrl_index": np.int64, "meas_of_ctrl": np.int64,
     "piece_hat": np.int64, "piece": np.int64, "frozen": bool,
 }  # fmt: skip
-_STEP_VECTORS = ("x_hat", "xd", "wx_lo", "wx_hi", "wxc_lo", "wxc_hi", "pred_error", "x_ss")
+_STEP_VECTORS = (
+    "x_hat", "xd", "wx_lo", "wx_hi", "wxc_lo", "wxc_hi", "pred_error", "x_ss", "Bd_hat",
+)  # fmt: skip
 _DECISION_FIELDS = {
     "lam": "lam", "ramp": "ramp", "lam_w": "lam_w", "cost": "cost", "solve_time_s": "solve_time_s",
     "status": "status", "fallback": "fallback", "ramp_k": "k",
@@ -44,8 +46,10 @@ class BatchTrace:
     Per step (R, K, n): ``x_hat``; ``xd`` the realised x^d (7); ``wx_lo``/``wx_hi`` the box (11)
     from the true history, ``wxc_lo``/``wxc_hi`` the controller's own; ``pred_error`` the
     realised error of the one-step prediction x_{k+1} − (A_d x̂_k + B_d u_k + f_d) (I8);
-    ``x_ss``. ``X`` (R, K+1, n): states at t_0..t_K. ``reference`` (R, K). ``tau_sc_s``,
-    ``tau_ca_s`` (R, K) realised delays (inf = lost). ``wu`` the half-width of Wu.
+    ``x_ss``; ``Bd_hat`` the input vector of the controller's prediction model.
+    ``X`` (R, K+1, n): states at t_0..t_K. ``reference`` (R, K). ``tau_sc_s``,
+    ``tau_ca_s`` (R, K) realised delays (inf = lost). ``u0`` (R,) the pre-start input u_{-1}.
+    ``wu`` the half-width of Wu.
     """
 
     Ts_s: float
@@ -66,8 +70,9 @@ class BatchTrace:
         for name, value in values.items():
             self.arrays[name][:, k] = value
 
-    def finish(self, *, X, reference, tau_sc_s, tau_ca_s, wu: float) -> None:
+    def finish(self, *, X, reference, tau_sc_s, tau_ca_s, u0, wu: float) -> None:
         self.arrays["X"] = np.asarray(X)
+        self.arrays["u0"] = np.asarray(u0, dtype=float)
         self.arrays["reference"] = np.asarray(reference, dtype=float)
         self.arrays["tau_sc_s"] = np.asarray(tau_sc_s, dtype=float)
         self.arrays["tau_ca_s"] = np.asarray(tau_ca_s, dtype=float)

@@ -1,0 +1,261 @@
+"""Invariants I1–I9 of METHOD.md §8: a batch trace in, signed margins per run out.
+
+Every invariant gives, per step, a signed margin (> 0 holds, < 0 violated) and, per run, the worst
+margin over time with its time. A run's invariant holds when its worst margin is ≥ −tolerance.
+Units of the margins:
+
+====  ==========================================================================  ============
+I1    input within (30) and rate (5): min(u − u_min, u_max − u, uΔ − |Δu|)          input (Nm)
+I2    bounded states within (31)–(32): min over the finite bounds of x               state units
+I3    realised u^d (2) in Wu (4)/(6): w − |u^d| over every applied value             input (Nm)
+I4    realised x^d (7) in the box Wx_k (11) from the true history                    box widths
+I5    0 ≤ λ*_k ≤ ramp (18): min(λ*, ramp − λ*)                                        λ units
+I6    λ*_k below ``lambda_tolerance`` and |output − reference| below
+      ``tracking_tolerance`` in the last ``window_s`` of every reference segment:
+      min((tol − value)/tol) of the two                                              relative
+I7    LP solved to optimality within ``budget_s``: budget − solve time
+      (a step not solved to optimality counts as −budget)                           seconds
+I8    realised one-step prediction error in W = B_d Wu ⊕ Wx_k (12), the
+      controller's own set                                                           box widths
+I9    every delivered message's delay within the design τmax: τmax − τ              seconds
+====  ==========================================================================  ============
+
+"Box widths": the signed distance to the nearest face of the box, divided by the box's width in
+that coordinate, so state coordinates with different units compare. I8 may fail where I3 and I4
+hold: the controller predicts from the stale x̂_k, so its true error is A_d (x_k − x̂_k) + B_d u^d_k,
+not B_d u^d_k + x^d_k (METHOD.md §8). This module imports no solver.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ncsverify.control.problem2 import Status
+from ncsverify.sim.trace import BatchTrace
+
+__all__ = ["DEFAULTS", "INVARIANTS", "InvariantContext", "InvariantResult", "check_invariants"]
+
+INVARIANTS = tuple(f"I{i}" for i in range(1, 10))
+
+#: Default options per invariant (a campaign's ``[invariants]`` table overrides them).
+DEFAULTS: dict[str, dict[str, float]] = {
+    "I1": {"tolerance": 1e-9},
+    "I2": {"tolerance": 1e-9},
+    "I3": {"tolerance": 1e-9},
+    "I4": {"tolerance": 1e-9},
+    "I5": {"tolerance": 1e-6},
+    # λ* in units of V (P scaled to max |P_ij| = 1e4): 1 is a 1e-4 rad torsion error.
+    "I6": {"tolerance": 0.0, "window_s": 1.0, "lambda_tolerance": 1.0, "tracking_tolerance": 1.0},
+    "I7": {"tolerance": 0.0, "budget_s": 2e-3},  # the paper: < 2 ms per step
+    "I8": {"tolerance": 1e-9},
+    "I9": {"tolerance": 0.0},
+}
+
+_TINY = 1e-12
+_WIDTH_FLOOR = 1e-9  # state units; a zero-width box would make any tiny excess look infinite
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class InvariantContext:
+    """What the invariants compare the trace against (the controller's design data).
+
+    Attributes
+    ----------
+    u_min, u_max, du_max : float
+        Input box (30) and rate bound per sample uΔ (5).
+    x_min, x_max : (n,) arrays
+        State bounds (31)–(32), ±inf where unbounded.
+    tau_max_sc_s, tau_max_ca_s : float
+        Design delay bounds per channel, seconds (I9).
+    output : (R, K+1) array
+        The tracked quantity at t_0..t_K (drivetrain: vehicle speed, km/h) for I6.
+    """
+
+    u_min: float
+    u_max: float
+    du_max: float
+    x_min: np.ndarray
+    x_max: np.ndarray
+    tau_max_sc_s: float
+    tau_max_ca_s: float
+    output: np.ndarray
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class InvariantResult:
+    """One invariant over a batch: per-step margins and the per-run verdict.
+
+    Attributes
+    ----------
+    step_margin : (R, K)
+        Margin per step (NaN where the invariant does not apply, e.g. I6 outside its windows).
+    margin, t_worst_s : (R,)
+        Worst margin over time and its time in seconds (``+inf``/NaN if it never applies).
+    passed : (R,) bool
+        ``margin >= -tolerance``.
+    """
+
+    step_margin: np.ndarray
+    margin: np.ndarray
+    t_worst_s: np.ndarray
+    passed: np.ndarray
+
+
+def _result(step: np.ndarray, Ts: float, tolerance: float) -> InvariantResult:
+    filled = np.where(np.isnan(step), np.inf, step)
+    worst = filled.argmin(axis=1)
+    margin = filled[np.arange(step.shape[0]), worst]
+    t_worst = np.where(np.isfinite(margin), worst * Ts, np.nan)
+    return InvariantResult(
+        step_margin=step, margin=margin, t_worst_s=t_worst, passed=margin >= -tolerance
+    )
+
+
+def _frozen_coordinates(tr: BatchTrace) -> np.ndarray:
+    """(R, K, n) mask of coordinates the open-mode prediction does not model (METHOD.md §6.5)."""
+    return tr.frozen[..., None] & (np.arange(tr.xd.shape[2]) == 0)
+
+
+def _box_margin(value, lo, hi, skip) -> np.ndarray:
+    """Signed distance to the nearest face of ``[lo, hi]`` in box widths: (..., n) -> (...).
+
+    Coordinates in ``skip`` are ignored; a box of zero width counts as ``_WIDTH_FLOOR`` wide.
+    """
+    width = np.maximum(hi - lo, _WIDTH_FLOOR)
+    per = np.where(skip, np.inf, np.minimum(value - lo, hi - value) / width)
+    return per.min(axis=-1)
+
+
+def _i1(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
+    u = tr.u
+    # The rate bound (5) of the first step is measured from the pre-start input u_{-1} = u0.
+    u_prev = np.concatenate([tr.u0[:, None], u[:, :-1]], axis=1)
+    rate = ctx.du_max - np.abs(u - u_prev)
+    return np.minimum(np.minimum(u - ctx.u_min, ctx.u_max - u), rate)
+
+
+def _i2(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
+    X = tr.X[:, 1:]  # states at t_1..t_K, reached over each interval
+    lower = np.where(np.isfinite(ctx.x_min), X - ctx.x_min, np.inf)
+    upper = np.where(np.isfinite(ctx.x_max), ctx.x_max - X, np.inf)
+    return np.minimum(lower, upper).min(axis=2)
+
+
+def _i3(tr: BatchTrace) -> np.ndarray:
+    return tr.wu - np.maximum(np.abs(tr.ud_lo), np.abs(tr.ud_hi))
+
+
+def _i4(tr: BatchTrace) -> np.ndarray:
+    return _box_margin(tr.xd, tr.wx_lo, tr.wx_hi, _frozen_coordinates(tr))
+
+
+def _i5(tr: BatchTrace) -> np.ndarray:
+    lam, ramp = tr.lam, tr.ramp
+    return np.where(np.isnan(lam), np.nan, np.minimum(lam, ramp - lam))
+
+
+def _i6(tr: BatchTrace, ctx: InvariantContext, opts: Mapping[str, float]) -> np.ndarray:
+    R, K = tr.u.shape
+    window = max(1, round(opts["window_s"] / tr.Ts_s))
+    ref = tr.reference
+    # Segment ends: the last sample before each reference change, and the run's end.
+    end = np.zeros((R, K), dtype=bool)
+    end[:, :-1] = ref[:, 1:] != ref[:, :-1]
+    end[:, -1] = True
+    # Samples within `window` before a segment end (inclusive), by a reverse running count.
+    idx = np.arange(K)
+    next_end = np.where(end, idx, K)
+    next_end = np.minimum.accumulate(next_end[:, ::-1], axis=1)[:, ::-1]
+    in_window = (next_end - idx) < window
+    track = np.abs(ctx.output[:, 1:] - ref)
+    track_margin = (opts["tracking_tolerance"] - track) / max(opts["tracking_tolerance"], _TINY)
+    lam = tr.lam
+    lam_margin = np.where(
+        np.isnan(lam), np.inf,
+        (opts["lambda_tolerance"] - lam) / max(opts["lambda_tolerance"], _TINY),
+    )  # fmt: skip
+    return np.where(in_window, np.minimum(track_margin, lam_margin), np.nan)
+
+
+def _i7(tr: BatchTrace, opts: Mapping[str, float]) -> np.ndarray:
+    budget = opts["budget_s"]
+    timing = budget - tr.solve_time_s
+    return np.where(tr.status == Status.OPTIMAL, timing, -budget)
+
+
+def _i8(tr: BatchTrace) -> np.ndarray:
+    """Max over s ∈ [−w, w] of the box margin of e − B_d s (a concave PWL maximin, bisection)."""
+    e, lo, hi = tr.pred_error, tr.wxc_lo, tr.wxc_hi
+    Bd = tr.Bd_hat
+    w = tr.wu
+    frozen = _frozen_coordinates(tr)
+    width = np.maximum(hi - lo + 2 * w * np.abs(Bd), _WIDTH_FLOOR)
+
+    def margin(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        z = e - Bd * s[..., None]
+        lower, upper = (z - lo) / width, (hi - z) / width
+        per = np.where(frozen, np.inf, np.minimum(lower, upper))
+        # Supergradient in s of the active piece: d(lower)/ds = -Bd/width, d(upper)/ds = +Bd/width.
+        slope = np.where(lower <= upper, -Bd / width, Bd / width)
+        active = per.argmin(axis=-1)
+        value = np.take_along_axis(per, active[..., None], axis=-1)[..., 0]
+        grad = np.take_along_axis(slope, active[..., None], axis=-1)[..., 0]
+        return value, grad
+
+    a = np.full(e.shape[:2], -w)
+    b = np.full(e.shape[:2], w)
+    for _ in range(60):  # 2^-60 of 2w: far below any margin we report
+        mid = 0.5 * (a + b)
+        _, grad = margin(mid)
+        a = np.where(grad > 0, mid, a)
+        b = np.where(grad > 0, b, mid)
+    best = np.maximum(np.maximum(margin(a)[0], margin(b)[0]), margin(0.5 * (a + b))[0])
+    return np.where(np.isinf(best), np.nan, best)
+
+
+def _i9(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
+    # Lost messages (inf) are not delays; their effect shows in I3/I4.
+    sc = np.where(np.isfinite(tr.tau_sc_s), ctx.tau_max_sc_s - tr.tau_sc_s, np.inf)
+    ca = np.where(np.isfinite(tr.tau_ca_s), ctx.tau_max_ca_s - tr.tau_ca_s, np.inf)
+    return np.where(np.isinf(np.minimum(sc, ca)), np.nan, np.minimum(sc, ca))
+
+
+def check_invariants(
+    trace: BatchTrace,
+    context: InvariantContext,
+    *,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+    enabled: tuple[str, ...] = INVARIANTS,
+) -> dict[str, InvariantResult]:
+    """Evaluate the enabled invariants on a batch trace.
+
+    Parameters
+    ----------
+    trace : BatchTrace
+    context : InvariantContext
+    options : mapping name -> options
+        Overrides of :data:`DEFAULTS` (``None`` values keep the default).
+    enabled : tuple of str
+        Which invariants to evaluate.
+    """
+    opts = {name: dict(values) for name, values in DEFAULTS.items()}
+    for name, values in (options or {}).items():
+        opts[name].update({k: v for k, v in values.items() if v is not None and k in opts[name]})
+    compute = {
+        "I1": lambda: _i1(trace, context),
+        "I2": lambda: _i2(trace, context),
+        "I3": lambda: _i3(trace),
+        "I4": lambda: _i4(trace),
+        "I5": lambda: _i5(trace),
+        "I6": lambda: _i6(trace, context, opts["I6"]),
+        "I7": lambda: _i7(trace, opts["I7"]),
+        "I8": lambda: _i8(trace),
+        "I9": lambda: _i9(trace, context),
+    }
+    return {
+        name: _result(compute[name](), trace.Ts_s, opts[name]["tolerance"]) for name in enabled
+    }
