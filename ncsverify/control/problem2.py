@@ -450,7 +450,7 @@ def _flat(S, C, starts):
     return S, C, np.asarray(starts)
 
 
-def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 32, max_rounds: int = 60):
+def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: int = 200):
     """Exact minimiser of ``f(u) = Σ_t max_{l ∈ term t} (S[:, l] u + C[:, l])`` on ``[lo, hi]``.
 
     Vectorised over the run axis; all runs share the same few numpy calls per round (no per-run
@@ -591,11 +591,13 @@ class ExactSolver:
     Attributes
     ----------
     grid : int
-        Points per multi-section round of :func:`minimize_pwl_sum`.
+        Cells per multi-section round of :func:`minimize_pwl_sum`. Default 4: on the drivetrain
+        one round settles every step, and small grids keep the batched arrays small (R = 1000:
+        12 µs per run-step with 4 against 32 µs with 16).
     """
 
     name: str = "exact"
-    grid: int = 32
+    grid: int = 4
 
     def __post_init__(self) -> None:
         check_int("ExactSolver.grid", self.grid, minimum=1)
