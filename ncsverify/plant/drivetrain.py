@@ -237,9 +237,11 @@ class Drivetrain:
 
     def shaft_torque(self, x: np.ndarray) -> np.ndarray:
         """Ts = k_s x2 + c_s (ωt/g_f − ωw) in Nm, (R, 5) -> (R,)."""
-        x = np.asarray(x, dtype=float)
-        p = self.params
-        return p.k_s * x[:, X2] + p.c_s * (x[:, WT] / p.g_f - x[:, WW])
+        return _shaft_torque(np.asarray(x, dtype=float), self.params)
+
+    def region_parameters(self) -> dict[str, float]:
+        """The parameters the piece boundaries depend on (for stacking runs, see PlantBatch)."""
+        return {name: float(getattr(self.params, name)) for name in REGION_PARAMETERS}
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, 5) -> (R,) piece index; regions (28) and the wheel split, total and unique.
@@ -248,21 +250,7 @@ class Drivetrain:
         locked+ x1 > θ2d (mirrored on the coast side); moving ωw > 0; stuck ωw ≤ 0 and
         Ts ≤ c0 m g r_w; breakaway otherwise.
         """
-        x = np.asarray(x, dtype=float)
-        p = self.params
-        x1 = x[:, X1]
-        # Arithmetic instead of np.select (this runs once per sub-step): pos/neg count the
-        # drive/coast thresholds passed (they exclude each other since θ > 0), code -> piece.
-        pos = (x1 > p.theta1_drive_rad).astype(int) + (x1 > p.theta2_drive_rad)
-        neg = (x1 < -p.theta1_coast_rad).astype(int) + (x1 < -p.theta2_coast_rad)
-        engaged = x[:, WE] > p.closing_speed_rad_s
-        clutch = np.where(engaged, _CLUTCH_OF_CODE[3 * pos + neg], _OPEN)
-        with np.errstate(over="ignore", invalid="ignore"):
-            # Huge finite states may overflow Ts to ±inf (or nan): the comparison still
-            # assigns exactly one region (nan -> stuck), keeping piece_of total.
-            breakaway = self.shaft_torque(x) > p.rolling_torque_nm
-        wheel = np.where(x[:, WW] > 0.0, _MOVING, np.where(breakaway, _BREAKAWAY, _STUCK))
-        return clutch * _N_WHEEL + wheel
+        return piece_of_regions(np.asarray(x, dtype=float), self.params)
 
     def mode_of(self, x: np.ndarray) -> np.ndarray:
         """(R, 5) -> (R,) the paper's mode 1..4 (open, closing, closed, locked)."""
@@ -357,6 +345,35 @@ class Drivetrain:
         piece = int(self.piece_of(x[None, :])[0])
         return SteadyState(x_ss=x, u_ss=u, piece=piece, mode=int(self.mode_of_piece[piece]),
                            reference=v_kmh)  # fmt: skip
+
+
+#: Parameters the region boundaries (28) and the wheel split depend on.
+REGION_PARAMETERS = (
+    "theta1_drive_rad", "theta2_drive_rad", "theta1_coast_rad", "theta2_coast_rad",
+    "closing_speed_rad_s", "rolling_torque_nm", "k_s", "c_s", "g_f",
+)  # fmt: skip
+
+
+def _shaft_torque(x: np.ndarray, p) -> np.ndarray:
+    return p.k_s * x[:, X2] + p.c_s * (x[:, WT] / p.g_f - x[:, WW])
+
+
+def piece_of_regions(x: np.ndarray, p) -> np.ndarray:
+    """Piece index of each state from region parameters ``p`` (attributes of
+    :data:`REGION_PARAMETERS`, each a float or an (R,) array of per-run values)."""
+    x1 = x[:, X1]
+    # Arithmetic instead of np.select (this runs once per sub-step): pos/neg count the
+    # drive/coast thresholds passed (they exclude each other since θ > 0), code -> piece.
+    pos = (x1 > p.theta1_drive_rad).astype(int) + (x1 > p.theta2_drive_rad)
+    neg = (x1 < -p.theta1_coast_rad).astype(int) + (x1 < -p.theta2_coast_rad)
+    engaged = x[:, WE] > p.closing_speed_rad_s
+    clutch = np.where(engaged, _CLUTCH_OF_CODE[3 * pos + neg], _OPEN)
+    with np.errstate(over="ignore", invalid="ignore"):
+        # Huge finite states may overflow Ts to ±inf (or nan): the comparison still
+        # assigns exactly one region (nan -> stuck), keeping piece_of total.
+        breakaway = _shaft_torque(x, p) > p.rolling_torque_nm
+    wheel = np.where(x[:, WW] > 0.0, _MOVING, np.where(breakaway, _BREAKAWAY, _STUCK))
+    return clutch * _N_WHEEL + wheel
 
 
 def drivetrain(*, gear: int = 1, overrides: Mapping[str, float] | None = None) -> Drivetrain:

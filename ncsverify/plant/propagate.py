@@ -45,8 +45,9 @@ class Propagator:
 
     Parameters
     ----------
-    plant : Plant
-        Any PWA plant with ``n_u == 1``.
+    plant : Plant or PlantBatch
+        Any PWA plant with ``n_u == 1``, or a :class:`~ncsverify.plant.batch.PlantBatch` of R
+        plants with per-run parameters (then ``advance`` takes exactly those R runs).
     substep_s : float
         Longest sub-step in seconds; the piece is checked (and resets applied) after each.
     locate_events : bool
@@ -72,6 +73,9 @@ class Propagator:
         if plant.n_u != 1:
             raise ConfigError(f"Propagator needs a plant with n_u == 1, got {plant.n_u}")
         self.plant = plant
+        # A PlantBatch carries per-run pieces (R, P, ...); every internal call then also passes
+        # the run indices (rows) so matrices and region boundaries are each run's own.
+        self._batched = hasattr(plant, "generators")
         self.substep_s = check_positive("substep_s", substep_s)
         self.locate_events = bool(locate_events)
         self.event_tol_s = check_positive("event_tol_s", event_tol_s)
@@ -81,13 +85,17 @@ class Propagator:
         self.cache_size = check_int("cache_size", cache_size, minimum=1)
         self._n = plant.n_x
         # (P, n+2, n+2) augmented generators of METHOD §3.
-        self._M = np.stack([augmented_matrix(p.A, p.B, p.f) for p in plant.pieces])
+        self._M = (
+            plant.generators
+            if self._batched
+            else np.stack([augmented_matrix(p.A, p.B, p.f) for p in plant.pieces])
+        )
         self._cache: OrderedDict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._maps(self.substep_s)
 
     # ---------------------------------------------------------------------------------------
     def _maps(self, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(Ad (P,n,n), Bd (P,n), fd (P,n)) for sub-step ``h``, cached per distinct ``h``."""
+        """(Ad, Bd, fd) of every piece ((P, ...) or (R, P, ...)) for sub-step ``h``, cached."""
         key = float(h)
         hit = self._cache.get(key)
         if hit is not None:
@@ -95,26 +103,34 @@ class Propagator:
             return hit
         n = self._n
         E = scipy.linalg.expm(self._M * key)
-        maps = (E[:, :n, :n].copy(), E[:, :n, n].copy(), E[:, :n, n + 1].copy())
+        maps = (E[..., :n, :n].copy(), E[..., :n, n].copy(), E[..., :n, n + 1].copy())
         self._cache[key] = maps
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
         return maps
 
-    def _flow(self, x: np.ndarray, u: np.ndarray, piece: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    def _select(self, table: np.ndarray, piece: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return table[rows, piece] if self._batched else table[piece]
+
+    def _piece_of(self, x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return self.plant.piece_of(x, rows) if self._batched else self.plant.piece_of(x)
+
+    def _flow(
+        self, x: np.ndarray, u: np.ndarray, piece: np.ndarray, tau: np.ndarray, rows: np.ndarray
+    ) -> np.ndarray:
         """Exact flow of each run's piece for its own duration ``tau`` (k,), batched."""
         if x.shape[0] == 0:
             return x.copy()
         first = tau[0]
         if np.all(tau == first):
-            Ad, Bd, fd = self._maps(first)
-            return np.einsum("kij,kj->ki", Ad[piece], x) + Bd[piece] * u[:, None] + fd[piece]
+            Ad, Bd, fd = (self._select(m, piece, rows) for m in self._maps(first))
+            return np.einsum("kij,kj->ki", Ad, x) + Bd * u[:, None] + fd
         n = self._n
-        E = scipy.linalg.expm(self._M[piece] * tau[:, None, None])
+        E = scipy.linalg.expm(self._select(self._M, piece, rows) * tau[:, None, None])
         return np.einsum("kij,kj->ki", E[:, :n, :n], x) + E[:, :n, n] * u[:, None] + E[:, :n, n + 1]
 
     def _settle(
-        self, x: np.ndarray, piece_old: np.ndarray, piece_new: np.ndarray
+        self, x: np.ndarray, piece_old: np.ndarray, piece_new: np.ndarray, rows: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Apply resets where the piece changed and re-evaluate until the piece is stable."""
         for _ in range(_MAX_RESET_CHAIN):
@@ -122,18 +138,18 @@ class Propagator:
             if not changed.any():
                 break
             x[changed] = self.plant.reset(x[changed], piece_old[changed], piece_new[changed])
-            recheck = self.plant.piece_of(x[changed])
+            recheck = self._piece_of(x[changed], rows[changed])
             piece_old = piece_new.copy()
             piece_new = piece_new.copy()
             piece_new[changed] = recheck
         return x, piece_new
 
     def _substep(
-        self, x: np.ndarray, u: np.ndarray, piece: np.ndarray, tau: np.ndarray
+        self, x: np.ndarray, u: np.ndarray, piece: np.ndarray, tau: np.ndarray, rows: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         if not self.locate_events:
-            x_new = self._flow(x, u, piece, tau)
-            return self._settle(x_new, piece, self.plant.piece_of(x_new))
+            x_new = self._flow(x, u, piece, tau, rows)
+            return self._settle(x_new, piece, self._piece_of(x_new, rows), rows)
         x = x.copy()
         piece = piece.copy()
         start = piece.copy()
@@ -142,9 +158,9 @@ class Propagator:
         for _ in range(self.max_events_per_substep):
             if todo.size == 0:
                 return x, piece
-            xs, us, ps, rs = x[todo], u[todo], piece[todo], rem[todo]
-            x_try = self._flow(xs, us, ps, rs)
-            p_try = self.plant.piece_of(x_try)
+            xs, us, ps, rs, ws = x[todo], u[todo], piece[todo], rem[todo], rows[todo]
+            x_try = self._flow(xs, us, ps, rs, ws)
+            p_try = self._piece_of(x_try, ws)
             stay = p_try == ps
             x[todo[stay]] = x_try[stay]
             piece[todo[stay]] = ps[stay]
@@ -153,17 +169,17 @@ class Propagator:
             if not cross.any():
                 return x, piece
             idx = todo[cross]
-            xc, uc, pc = xs[cross], us[cross], ps[cross]
+            xc, uc, pc, wc = xs[cross], us[cross], ps[cross], ws[cross]
             lo = np.zeros(idx.size)
             hi = rs[cross].copy()
             # Bisection on the first exit time: lo stays inside the old piece, hi outside.
             while np.max(hi - lo) > self.event_tol_s:
                 mid = 0.5 * (lo + hi)
-                inside = self.plant.piece_of(self._flow(xc, uc, pc, mid)) == pc
+                inside = self._piece_of(self._flow(xc, uc, pc, mid, wc), wc) == pc
                 lo = np.where(inside, mid, lo)
                 hi = np.where(inside, hi, mid)
-            x_hit = self._flow(xc, uc, pc, hi)
-            x_hit, p_hit = self._settle(x_hit, pc, self.plant.piece_of(x_hit))
+            x_hit = self._flow(xc, uc, pc, hi, wc)
+            x_hit, p_hit = self._settle(x_hit, pc, self._piece_of(x_hit, wc), wc)
             x[idx] = x_hit
             piece[idx] = p_hit
             rem[idx] = rs[cross] - hi
@@ -174,13 +190,15 @@ class Propagator:
             todo = idx[(rem[idx] > 0) & ~chatter]
             late = idx[(rem[idx] > 0) & chatter]
             if late.size:
-                x_new = self._flow(x[late], u[late], piece[late], rem[late])
-                x_new, p_new = self._settle(x_new, piece[late], self.plant.piece_of(x_new))
+                wl = rows[late]
+                x_new = self._flow(x[late], u[late], piece[late], rem[late], wl)
+                x_new, p_new = self._settle(x_new, piece[late], self._piece_of(x_new, wl), wl)
                 x[late] = x_new
                 piece[late] = p_new
         if todo.size:  # Zeno guard: finish this sub-step without locating further switches.
-            x_new = self._flow(x[todo], u[todo], piece[todo], rem[todo])
-            x_new, p_new = self._settle(x_new, piece[todo], self.plant.piece_of(x_new))
+            wt = rows[todo]
+            x_new = self._flow(x[todo], u[todo], piece[todo], rem[todo], wt)
+            x_new, p_new = self._settle(x_new, piece[todo], self._piece_of(x_new, wt), wt)
             x[todo] = x_new
             piece[todo] = p_new
         return x, piece
@@ -217,12 +235,15 @@ class Propagator:
         if x.ndim != 2 or x.shape[1] != self._n:
             raise ConfigError(f"x must have shape (R, {self._n}), got {x.shape}")
         R = x.shape[0]
+        if self._batched and R != self.plant.n_runs:
+            raise ConfigError(f"x must hold the batch's {self.plant.n_runs} runs, got {R}")
+        rows = np.arange(R)
         u = np.broadcast_to(np.asarray(u, dtype=float), (R,)).copy()
         dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (R,)).copy()
         if not (np.all(np.isfinite(dt)) and np.all(dt >= 0)):
             raise ConfigError(f"dt_s must be finite and >= 0, got {dt_s!r}")
         if piece is None:
-            piece = self.plant.piece_of(x)
+            piece = self._piece_of(x, rows)
         piece = np.broadcast_to(np.asarray(piece, dtype=int), (R,)).copy()
         if np.any((piece < 0) | (piece >= len(self.plant.pieces))):
             raise ConfigError(f"piece must index plant.pieces (0..{len(self.plant.pieces) - 1})")
@@ -236,12 +257,14 @@ class Propagator:
         for k in range(int(n_full.max(initial=0))):
             active = n_full > k
             if active.all():
-                x, piece = self._substep(x, u, piece, full_tau)
+                x, piece = self._substep(x, u, piece, full_tau, rows)
             else:
                 x[active], piece[active] = self._substep(
-                    x[active], u[active], piece[active], full_tau[active]
+                    x[active], u[active], piece[active], full_tau[active], rows[active]
                 )
         tail = rest > 0
         if tail.any():
-            x[tail], piece[tail] = self._substep(x[tail], u[tail], piece[tail], rest[tail])
+            x[tail], piece[tail] = self._substep(
+                x[tail], u[tail], piece[tail], rest[tail], rows[tail]
+            )
         return x, piece
