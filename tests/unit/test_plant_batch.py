@@ -16,18 +16,20 @@ def _launch_states(plants):
     return x
 
 
-@pytest.mark.parametrize("locate_events", [False, True])
-def test_batch_rows_equal_each_plant_alone(locate_events):
+def test_batch_rows_equal_each_plant_alone():
+    # The campaign path (plain sub-steps) does the same arithmetic per row as a plant alone.
+    # (The event-locating mode bisects until the whole batch's bracket is small, so a row can
+    # be located more finely in a batch than alone; it is the reference path, not batched.)
     plants = [
         drivetrain(gear=1, overrides={"k_s": ks, "closing_speed_rpm": rpm, "theta1_drive_rad": t1})
         for ks, rpm, t1 in [(7200.0, 900.0, 0.113), (6000.0, 950.0, 0.05), (8500.0, 880.0, 0.09)]
     ]
-    batch = Propagator(PlantBatch(plants), substep_s=5e-4, locate_events=locate_events)
+    batch = Propagator(PlantBatch(plants), substep_s=5e-4)
     x = _launch_states(plants)
     u = np.array([120.0, 90.0, 150.0])
     piece = batch.plant.piece_of(x)
     pieces_seen = [set() for _ in plants]
-    singles = [Propagator(p, substep_s=5e-4, locate_events=locate_events) for p in plants]
+    singles = [Propagator(p, substep_s=5e-4) for p in plants]
     xs = [x[i : i + 1].copy() for i in range(len(plants))]
     ps = [p.piece_of(xs[i]) for i, p in enumerate(plants)]
     for step in range(120):
@@ -36,10 +38,7 @@ def test_batch_rows_equal_each_plant_alone(locate_events):
         for i, single in enumerate(singles):
             dti = dt[i] if np.ndim(dt) else dt
             xs[i], ps[i] = single.advance(xs[i], u[i : i + 1], dti, ps[i])
-            # Plain mode does the same arithmetic per row; event mode bisects until the whole
-            # batch's bracket is below event_tol_s, so a row may be located more finely.
-            tol = 1e-6 if locate_events else 1e-12
-            np.testing.assert_allclose(x[i], xs[i][0], rtol=tol, atol=tol)
+            np.testing.assert_allclose(x[i], xs[i][0], rtol=1e-12, atol=1e-12)
             assert piece[i] == ps[i][0]
             pieces_seen[i].add(int(piece[i]))
     # The trajectories really differ and cross several pieces each.
