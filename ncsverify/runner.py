@@ -1,0 +1,466 @@
+"""Running campaigns: expanded runs -> batched simulations -> checked rows, in parallel.
+
+Data flows one way (ARCHITECTURE.md): a validated :class:`CampaignSpec` is expanded into plain-data
+:class:`RunSpec` objects; compatible runs (same timing, horizon, fidelity and controller design) are
+simulated in lockstep chunks; every run's trace is checked against I1–I9 and reduced to one results
+row; rows are written chunk by chunk, atomically, as the chunks finish. Traces are kept only for the
+runs a reviewer needs (the worst per invariant and a random sample), re-simulated at the end from
+their seeds, which is exact because a run depends only on its own seed stream.
+
+Parallelism: joblib (loky) over chunks on one machine, or a dask.distributed scheduler. The
+result table does not depend on the backend, the worker count or the chunking (a test proves
+it); only measured times (wall time, solve times and hence I7) vary between executions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ncsverify.campaign import CampaignSpec, RunSpec, expand
+from ncsverify.campaign.expand import absolute_overrides
+from ncsverify.ci_report import campaign_summary, write_junit, write_summary_json
+from ncsverify.errors import ConfigError, EnvironmentProblem
+from ncsverify.invariants import InvariantContext, check_invariants
+from ncsverify.network import delay_process_from_config
+from ncsverify.plant import Propagator, dc_servo, double_integrator, load_drivetrain_params
+from ncsverify.plant.base import Plant
+from ncsverify.plant.batch import PlantBatch
+from ncsverify.plant.drivetrain import Drivetrain
+from ncsverify.results import (
+    InvariantRecord,
+    finished_runs,
+    make_row,
+    read_manifest,
+    read_results,
+    results_frame,
+    write_chunk,
+    write_manifest,
+)
+from ncsverify.sim.controller_node import ControllerDesign, design_controller
+from ncsverify.sim.engine import LoopSettings, simulate
+from ncsverify.sim.references import ReferenceProfile, profile_from_config
+from ncsverify.sim.trace import BatchTrace
+
+__all__ = [
+    "BACKENDS",
+    "CampaignOutcome",
+    "build_plant",
+    "run_campaign",
+    "simulate_runs",
+]
+
+BACKENDS = ("loky", "dask")
+DEFAULT_CHUNK_RUNS = 32
+DEFAULT_SUBSTEP_S = 5e-4
+
+_LINEAR_PLANTS: dict[str, Callable[[], Plant]] = {
+    "dc-servo": dc_servo,
+    "double-integrator": double_integrator,
+}
+
+
+# ------------------------------------------------------------------------------------------
+# Building one run's objects from its plain data.
+def build_plant(plant: Mapping[str, Any], *, nominal: bool = False) -> Plant:
+    """The simulated plant of a run (``nominal=True``: without the run's perturbations)."""
+    kind = plant["kind"]
+    if kind == "drivetrain":
+        params = load_drivetrain_params(gear=int(plant["gear"]))
+        overrides = {} if nominal else absolute_overrides(plant, params)
+        gear = int(plant["gear"])
+        return Drivetrain(params=load_drivetrain_params(gear=gear, overrides=overrides))
+    if kind in _LINEAR_PLANTS:
+        if not nominal and (plant.get("overrides") or plant.get("relative")):
+            raise ConfigError(f"plant.parameters are not supported for plant.kind={kind!r}")
+        return _LINEAR_PLANTS[kind]()
+    raise ConfigError(f"plant.kind must be one of {['drivetrain', *_LINEAR_PLANTS]}, got {kind!r}")
+
+
+def _profile(run: RunSpec) -> ReferenceProfile:
+    return profile_from_config(dict(run.reference))
+
+
+def _n_steps(run: RunSpec) -> int:
+    duration = run.simulation.get("duration_s") or _profile(run).duration_s
+    return round(float(duration) / float(run.simulation["Ts_s"]))
+
+
+def _design_key(run: RunSpec) -> str:
+    """Runs with the same key share one controller design (nominal model, P, Wu)."""
+    design_tau = run.network["design_tau_max_s"]
+    return json.dumps(
+        {
+            "plant": {"kind": run.plant["kind"], "gear": run.plant.get("gear")},
+            "controller": run.controller,
+            "tau": [design_tau["sensor_to_controller"], design_tau["controller_to_actuator"]],
+            "Ts_s": run.simulation["Ts_s"],
+            "design_reference": max(_profile(run).values),
+        },
+        sort_keys=True,
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def _design(key: str) -> ControllerDesign:
+    spec = json.loads(key)
+    tau_sc, tau_ca = spec["tau"]
+    return design_controller(
+        build_plant({"kind": spec["plant"]["kind"], "gear": spec["plant"]["gear"]}, nominal=True),
+        Ts_s=spec["Ts_s"],
+        design_reference=spec["design_reference"],
+        tau_max_sc_s=tau_sc,
+        tau_max_ca_s=tau_ca,
+        kind=spec["controller"]["kind"],
+        solver=spec["controller"]["solver"],
+        settings=spec["controller"].get("settings") or None,
+    )
+
+
+def _batch_key(run: RunSpec) -> tuple:
+    """Runs with the same key can be simulated in lockstep."""
+    sim = run.simulation
+    return (
+        _design_key(run), sim["fidelity"], float(sim["Ts_s"]),
+        float(sim.get("substep_s") or DEFAULT_SUBSTEP_S), _n_steps(run),
+    )  # fmt: skip
+
+
+def _delays(run: RunSpec, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both channels' delays of one run from its own seed stream (order fixed: sc then ca)."""
+    rng = run.rng()
+    base = run.network.get("base_dir")
+    out = []
+    for channel in ("sensor_to_controller", "controller_to_actuator"):
+        process = delay_process_from_config(
+            run.network[channel], where=f"network.{channel}", base_dir=base
+        )
+        out.append(process.sample(rng, 1, n_steps)[0])
+    return out[0], out[1]
+
+
+# ------------------------------------------------------------------------------------------
+# Simulating and checking a group of runs.
+def _simulate_group(runs: Sequence[RunSpec]) -> tuple[BatchTrace, ControllerDesign, list[Plant]]:
+    first = runs[0]
+    design = _design(_design_key(first))
+    K = _n_steps(first)
+    sim = first.simulation
+    plants = [build_plant(run.plant) for run in runs]
+    target = plants[0] if all(r.plant == first.plant for r in runs) else PlantBatch(plants)
+    propagator = Propagator(target, substep_s=float(sim.get("substep_s") or DEFAULT_SUBSTEP_S))
+    profiles = [_profile(run) for run in runs]
+    reference = np.stack([p.sample(design.Ts_s, K) for p in profiles])
+    starts = [plant.steady_state(p.start_value) for plant, p in zip(plants, profiles, strict=True)]
+    delays = [_delays(run, K) for run in runs]
+    trace = simulate(
+        design,
+        propagator,
+        x0=np.stack([s.x_ss for s in starts]),
+        u0=np.array([s.u_ss for s in starts]),
+        reference=reference,
+        tau_sc_s=np.stack([d[0] for d in delays]),
+        tau_ca_s=np.stack([d[1] for d in delays]),
+        settings=LoopSettings(fidelity=sim["fidelity"], substep_s=propagator.substep_s),
+    )
+    return trace, design, plants
+
+
+def _context(trace: BatchTrace, design: ControllerDesign, plants, runs) -> InvariantContext:
+    c = design.model.constraints
+    tau = runs[0].network["design_tau_max_s"]
+    output = np.stack([plant.output(trace.X[r]) for r, plant in enumerate(plants)])
+    return InvariantContext(
+        u_min=c.u_min, u_max=c.u_max, du_max=design.du_max, x_min=c.x_min, x_max=c.x_max,
+        tau_max_sc_s=float(tau["sensor_to_controller"]),
+        tau_max_ca_s=float(tau["controller_to_actuator"]), output=output,
+    )  # fmt: skip
+
+
+def _check(trace, design, plants, runs, invariants: Mapping[str, Mapping[str, Any]]):
+    enabled = tuple(name for name, opts in invariants.items() if opts.get("enabled", True))
+    results = check_invariants(
+        trace, _context(trace, design, plants, runs), options=invariants, enabled=enabled
+    )
+    return results, enabled
+
+
+def simulate_runs(
+    runs: Sequence[RunSpec], invariants: Mapping[str, Mapping[str, Any]]
+) -> list[dict[str, Any]]:
+    """Simulate and check runs; one results row each, in the order given.
+
+    Compatible runs are simulated together. A group that raises is retried run by run so a
+    failing run is recorded as an ``error`` row with its traceback and the others still count.
+    """
+    rows: dict[int, dict[str, Any]] = {}
+    groups: dict[tuple, list[RunSpec]] = {}
+    for run in runs:
+        try:
+            groups.setdefault(_batch_key(run), []).append(run)
+        except Exception:
+            rows[run.index] = make_row(run, {}, error=traceback.format_exc())
+    for group in groups.values():
+        for attempt in ([group] if len(group) == 1 else [group, *[[r] for r in group]]):
+            t0 = time.perf_counter()
+            try:
+                trace, design, plants = _simulate_group(attempt)
+                results, enabled = _check(trace, design, plants, attempt, invariants)
+            except Exception:
+                if len(attempt) == 1:
+                    rows[attempt[0].index] = make_row(attempt[0], {}, error=traceback.format_exc())
+                continue
+            wall = (time.perf_counter() - t0) / len(attempt)
+            for r, run in enumerate(attempt):
+                records = {
+                    name: InvariantRecord(
+                        margin=float(results[name].margin[r]),
+                        t_worst_s=float(results[name].t_worst_s[r]),
+                        passed=bool(results[name].passed[r]),
+                    )
+                    for name in enabled
+                }
+                rows[run.index] = make_row(run, records, wall_time_s=wall)
+            if len(attempt) == len(group):
+                break  # the whole group worked: no per-run retries
+    return [rows[run.index] for run in runs]
+
+
+def trace_runs(runs: Sequence[RunSpec]) -> list[tuple[RunSpec, pd.DataFrame]]:
+    """Full per-step traces of ``runs`` (re-simulated from their seeds), one frame each."""
+    out = []
+    groups: dict[tuple, list[RunSpec]] = {}
+    for run in runs:
+        groups.setdefault(_batch_key(run), []).append(run)
+    for group in groups.values():
+        trace, _, plants = _simulate_group(group)
+        for r, (run, plant) in enumerate(zip(group, plants, strict=True)):
+            frame = trace.run_frame(
+                r, output=plant.output, axle_wrap=getattr(plant, "axle_wrap", None),
+                mode_of_piece=plant.mode_of_piece,
+            )  # fmt: skip
+            out.append((run, frame))
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Campaign execution.
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class CampaignOutcome:
+    """What :func:`run_campaign` produced: the results folder, table and CI summary."""
+
+    results_dir: Path
+    table: pd.DataFrame
+    summary: dict[str, Any]
+
+    @property
+    def exit_code(self) -> int:
+        return int(self.summary["exit_code"])
+
+
+def invariant_options(spec: CampaignSpec) -> dict[str, dict[str, Any]]:
+    return {inv.name: inv.to_config() for inv in spec.invariants}
+
+
+def _chunks(runs: Sequence[RunSpec], size: int) -> list[list[RunSpec]]:
+    """Chunks of compatible runs, in run order within each compatibility group."""
+    groups: dict[tuple, list[RunSpec]] = {}
+    for run in runs:
+        try:
+            key = _batch_key(run)
+        except Exception:
+            key = ("invalid", run.index)
+        groups.setdefault(key, []).append(run)
+    return [group[i : i + size] for group in groups.values() for i in range(0, len(group), size)]
+
+
+def _work(run_dicts: list[dict[str, Any]], invariants: dict[str, dict[str, Any]]) -> list[dict]:
+    """Worker entry point (top level, so loky and dask can pickle it)."""
+    return simulate_runs([RunSpec.from_dict(d) for d in run_dicts], invariants)
+
+
+def _execute(
+    chunks: list[list[RunSpec]], invariants, *, n_jobs: int, backend: str, scheduler: str | None
+) -> Iterator[list[dict]]:
+    payloads = [[run.to_dict() for run in chunk] for chunk in chunks]
+    if backend == "dask":
+        try:
+            from distributed import Client, as_completed
+        except ImportError as exc:  # pragma: no cover - depends on the installed extras
+            raise EnvironmentProblem(
+                "--backend dask needs the 'dask' extra: pip install 'ncsverify[dask]'"
+            ) from exc
+        if not scheduler:
+            raise ConfigError("--backend dask needs --scheduler ADDRESS (e.g. tcp://host:8786)")
+        with Client(scheduler) as client:
+            futures = [client.submit(_work, p, invariants, pure=False) for p in payloads]
+            for future in as_completed(futures):
+                yield future.result()
+        return
+    if n_jobs == 1 or len(payloads) <= 1:
+        for payload in payloads:
+            yield _work(payload, invariants)
+        return
+    from joblib import Parallel, delayed
+
+    parallel = Parallel(n_jobs=n_jobs, backend="loky", return_as="generator_unordered")
+    yield from parallel(delayed(_work)(p, invariants) for p in payloads)
+
+
+class _Progress:
+    """A one-line progress bar with ETA on a terminal; silent otherwise (CI, pipes)."""
+
+    def __init__(self, total: int, enabled: bool | None) -> None:
+        self.total, self.done, self.t0 = total, 0, time.perf_counter()
+        if enabled is None:
+            enabled = sys.stderr.isatty() and not os.environ.get("CI")
+        self.enabled = enabled
+
+    def update(self, n: int) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        elapsed = time.perf_counter() - self.t0
+        eta = elapsed / self.done * (self.total - self.done) if self.done else float("nan")
+        width = 30
+        filled = int(width * self.done / max(self.total, 1))
+        sys.stderr.write(
+            f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} runs"
+            f"  {elapsed:6.1f} s  ETA {eta:6.1f} s"
+        )
+        sys.stderr.flush()
+        if self.done >= self.total:
+            sys.stderr.write("\n")
+
+
+def run_campaign(
+    spec: CampaignSpec,
+    *,
+    out_dir: str | Path,
+    runs: int | None = None,
+    n_jobs: int = 1,
+    backend: str = "loky",
+    scheduler: str | None = None,
+    resume: bool = False,
+    chunk_runs: int = DEFAULT_CHUNK_RUNS,
+    junit: str | Path | None = None,
+    progress: bool | None = None,
+    command_line: Sequence[str] = (),
+) -> CampaignOutcome:
+    """Run a campaign into ``out_dir`` and return its table and CI summary.
+
+    Chunks are written as they finish (``out_dir/chunks``); with ``resume`` the runs already
+    written are skipped and the final table equals an uninterrupted run's. Without ``resume`` an
+    existing results folder is refused rather than overwritten (no data is ever lost).
+    """
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
+    if n_jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {n_jobs}")
+    if runs is not None:
+        if runs < 1:
+            raise ConfigError(f"--runs must be >= 1, got {runs}")
+        spec = dataclasses.replace(spec, runs=int(runs))
+    out = Path(out_dir)
+    done = finished_runs(out) if out.exists() else frozenset()
+    if done and not resume:
+        raise ConfigError(
+            f"--out {out} already holds results of {len(done)} runs; use --resume to complete "
+            "them or choose another folder"
+        )
+    t_start = time.perf_counter()
+    all_runs = expand(spec)
+    pending = [run for run in all_runs if run.index not in done]
+    invariants = invariant_options(spec)
+    sampled = [path for path, _ in spec.dimensions()]
+    existing = sorted(out.glob("chunks/*.parquet")) if out.exists() else []
+    next_id = len(existing)
+    bar = _Progress(len(pending), progress)
+    for rows in _execute(
+        _chunks(pending, chunk_runs), invariants, n_jobs=n_jobs, backend=backend,
+        scheduler=scheduler,
+    ):  # fmt: skip
+        write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
+        next_id += 1
+        bar.update(len(rows))
+    t_sim = time.perf_counter() - t_start
+    table = read_results(out)
+    kept = _keep_traces(spec, table, out)
+    summary = campaign_summary(table, spec, results_dir=out)
+    write_summary_json(out / "summary.json", summary)
+    if junit is not None:
+        write_junit(junit, summary)
+    write_manifest(
+        out,
+        campaign_hash=spec.campaign_hash(),
+        seed=spec.seed,
+        campaign_text=spec.text,
+        command_line=list(command_line),
+        timings={"simulate_s": t_sim, "total_s": time.perf_counter() - t_start},
+        extra={
+            "runs": spec.runs, "n_jobs": n_jobs, "backend": backend, "chunk_runs": chunk_runs,
+            "resumed_runs": len(done), "kept_traces": kept, "invariants": invariants,
+        },
+    )  # fmt: skip
+    return CampaignOutcome(results_dir=out, table=table, summary=summary)
+
+
+def _keep_traces(spec: CampaignSpec, table: pd.DataFrame, out: Path) -> list[int]:
+    """Write full traces of the K worst runs per invariant and N random runs."""
+    ok = table[table["outcome"] != "error"]
+    chosen: list[int] = []
+    for inv in spec.invariants:
+        column = f"{inv.name}_margin"
+        if inv.enabled and column in ok and spec.keep.worst_per_invariant:
+            worst = ok.nsmallest(spec.keep.worst_per_invariant, column, keep="first")
+            chosen.extend(int(i) for i in worst["run_index"])
+    if spec.keep.random_sample and len(ok):
+        rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(2,)))
+        n = min(spec.keep.random_sample, len(ok))
+        chosen.extend(int(i) for i in rng.choice(ok["run_index"].to_numpy(), n, replace=False))
+    chosen = sorted(set(chosen))
+    if not chosen:
+        return []
+    specs = ok.set_index("run_index")["run_spec_json"]
+    runs = [RunSpec.from_dict(json.loads(specs.loc[i])) for i in chosen]
+    folder = out / "traces"
+    folder.mkdir(parents=True, exist_ok=True)
+    for run, frame in trace_runs(runs):
+        target = folder / f"run_{run.index:06d}.parquet"
+        tmp = target.with_suffix(".tmp")
+        frame.to_parquet(tmp, index=False)
+        os.replace(tmp, target)
+    return chosen
+
+
+def replay(results_dir: str | Path, run_index: int) -> tuple[RunSpec, dict[str, Any], pd.DataFrame]:
+    """Re-simulate one run of a results folder from its seed.
+
+    Returns the run, its recomputed results row and its full trace. The row equals the stored
+    one except measured times (wall time, solve times and I7).
+    """
+    table = read_results(results_dir)
+    match = table[table["run_index"] == run_index]
+    if match.empty:
+        raise ConfigError(
+            f"--run {run_index} is not in {results_dir} (runs {int(table['run_index'].min())}.."
+            f"{int(table['run_index'].max())})"
+        )
+    run = RunSpec.from_dict(json.loads(match.iloc[0]["run_spec_json"]))
+    if not (Path(results_dir) / "manifest.json").exists():
+        raise ConfigError(f"{results_dir} has no manifest.json: not a complete results folder")
+    invariants = read_manifest(results_dir)["invariants"]
+    row = simulate_runs([run], invariants)[0]
+    (_, frame), = trace_runs([run])
+    return run, row, frame
