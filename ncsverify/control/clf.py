@@ -42,6 +42,7 @@ from ncsverify.errors import ConfigError
 
 __all__ = [
     "ClfDesign",
+    "bryson_weights",
     "certify_pieces",
     "contraction_factor",
     "lqr_gain",
@@ -69,6 +70,34 @@ def lqr_gain(Ad, Bd, Q=None, R=1.0) -> np.ndarray:
     r = np.array([[check_positive("R", R)]])
     X = solve_discrete_are(Ad, b, Q, r)
     return -np.linalg.solve(r + b.T @ X @ b, b.T @ X @ Ad)[0]
+
+
+def bryson_weights(x_scale, u_scale) -> tuple[np.ndarray, float]:
+    """LQR weights from physical scales (Bryson's rule): ``Q = diag(x_scale⁻²)``, ``R = u_scale⁻²``.
+
+    Each scale is the largest deviation of that state (input) one is willing to accept, in its
+    own unit, so ``x' Q x + R u²`` counts every deviation in "fractions of acceptable" and the
+    LQR no longer depends on the units the model happens to be written in (with ``Q = I`` a
+    0.1 rad torsion and a 0.1 rad/s speed error weigh the same).
+
+    Parameters
+    ----------
+    x_scale : array (n,)
+        Acceptable deviation per state, > 0, state units.
+    u_scale : float
+        Acceptable input deviation, > 0, input units.
+
+    Returns
+    -------
+    Q : ndarray (n, n); R : float
+    """
+    x = np.asarray(x_scale, dtype=float)
+    if x.ndim != 1 or x.size == 0 or not np.all(np.isfinite(x)) or np.any(x <= 0):
+        raise ConfigError(
+            f"x_scale must be a non-empty vector of finite values > 0, got {x_scale!r}"
+        )
+    u = check_positive("u_scale", u_scale)
+    return np.diag(1.0 / x**2), 1.0 / u**2
 
 
 def contraction_factor(P, A) -> tuple[float, np.ndarray]:

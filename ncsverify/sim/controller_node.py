@@ -7,6 +7,25 @@ reference's steady state (METHOD.md §6.1), and fixes ``Wu`` from the design del
 Online, per sample, :meth:`ControllerDesign.prediction_inputs` turns the newest measurement into
 the arrays Problem 2 needs: the model of the measured piece (with the open-mode reading of
 METHOD.md §6.5), the steady state of the reference, and the support of ``W`` (12) in the ±P rows.
+
+**Decision, local feedback weights (METHOD.md §6.1, §6 "Decision scale").** ``K`` is the LQR of
+the design piece with Bryson's-rule weights (:func:`ncsverify.control.clf.bryson_weights`) from
+physical scales (:func:`bryson_scales`), not ``Q = I, R = 1``. Reason: one-step Problem 2 trades
+``Λ̄·λ`` against ``R|u − u_ss|`` (``R = 0.25``), so the input moves only when the row of ``P`` that
+attains ``V`` has ``|P_j B_d| > R/Λ̄`` per Nm. ``P``'s rows are the real block form of
+``A_d + B_d K``, so ``K`` decides which modal coordinates ``V`` is made of. With ``Q = I`` (a
+0.1 rad torsion weighs like a 0.1 rad/s speed error) the loop hardly moves the speed mode
+(closed-loop moduli 0.995/0.990), the row that attains ``V`` at launch gains ≤ 0.63 per Nm and the
+MPC held ``u_ss``: 20 km/h after 10 s. Bryson scales (drivetrain: clutch stage-2 travel
+θ2 − θ1, the shaft torsion at Te_max in this gear, a speed tolerance of
+``lqr_output_tolerance`` = 1 km/h mapped to each shaft by the gear ratios, and Te_max for ``u``)
+make the speed error the dominant, input-controlled coordinate of ``V``: measured on the 1st-gear
+drivetrain with τmax = 17 ms, 0 → 29 km/h in 2.2 s, λ* → 0, no infeasible step.
+The scale of ``P`` stays ``max |P_ij| = 1e4`` (METHOD.md §6): the launch works for
+``P_scale`` in [5e3, 1e5] and fails at 2e3; ``q = 0.02`` works (0.05 too; 0.005 is too slow and
+0.1 leaves λ* > 0). Neither normalising ``P``'s rows in Bryson-scaled coordinates (it made the
+launch fail or overshoot) nor treating the open-mode x1 error as neutral (x1 := x1_ss instead of
+0, METHOD.md §6.5: identical trajectories) helped, so neither is used.
 """
 
 from __future__ import annotations
@@ -17,15 +36,28 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ncsverify._validation import check_choice, check_known_keys, check_nonnegative, check_positive
+from ncsverify._validation import (
+    check_array,
+    check_choice,
+    check_known_keys,
+    check_nonnegative,
+    check_positive,
+)
 from ncsverify.control.baseline import SaturatedLqr
-from ncsverify.control.clf import ClfDesign, certify_pieces, synthesize_clf
+from ncsverify.control.clf import ClfDesign, bryson_weights, certify_pieces, synthesize_clf
 from ncsverify.control.mpc import OneStepMpc, freeze_state_in_prediction
 from ncsverify.disturbance import delay_steps, feedback_box, forward_set, w_support_pm
 from ncsverify.plant.affine import augmented_matrix
 from ncsverify.plant.base import Plant, SteadyState
+from ncsverify.plant.drivetrain import Drivetrain
 
-__all__ = ["CONTROLLER_KINDS", "ControllerDesign", "design_controller"]
+__all__ = [
+    "CONTROLLER_KINDS",
+    "MPC_DEFAULTS",
+    "ControllerDesign",
+    "bryson_scales",
+    "design_controller",
+]
 
 CONTROLLER_KINDS = ("mpc", "baseline")
 
@@ -42,6 +74,11 @@ MPC_DEFAULTS: dict[str, Any] = {
     "q": 0.02,
     "P_scale": 1e4,  # METHOD.md §6 "Decision scale": max |P_ij| = 1e4
     "open_mode_reset": True,  # METHOD.md §6.5
+    # Local LQR weights by Bryson's rule (module docstring, Decision): the tolerance of the
+    # tracked output (drivetrain: km/h) and optional explicit scales (n states, input).
+    "lqr_output_tolerance": 1.0,
+    "lqr_x_scale": None,
+    "lqr_u_scale": None,
 }
 
 
@@ -149,6 +186,57 @@ class ControllerDesign:
         }  # fmt: skip
 
 
+def bryson_scales(model: Plant, *, output_tolerance: float) -> tuple[np.ndarray, float] | None:
+    """Physical scales of the states and the input for Bryson's-rule LQR weights.
+
+    Drivetrain (METHOD.md §2): x1 the clutch's stage-2 travel ``θ2 − θ1`` (drive side, the range
+    the closed mode spans before the stop); x2 the shaft torsion that carries the peak engine
+    torque in this gear, ``Te_max g_t g_f / k_s``; ωw the speed tolerance
+    ``output_tolerance/(3.6 r_w)`` and ωt, ωe the same tolerance through ``g_f`` and ``g_t g_f``
+    (rigid driveline); the input ``Te_max − Te_min``. Other plants have no physical scales known
+    here: ``None`` (``Q = I``, ``R = 1``; pass ``lqr_x_scale``/``lqr_u_scale`` instead).
+
+    Parameters
+    ----------
+    model : Plant
+    output_tolerance : float
+        Acceptable error of the tracked output, its units (drivetrain: km/h).
+
+    Returns
+    -------
+    (x_scale (n,), u_scale) or None
+    """
+    check_positive("controller.settings.lqr_output_tolerance", output_tolerance)
+    if not isinstance(model, Drivetrain):
+        return None
+    p = model.params
+    ww = output_tolerance / 3.6 / p.r_w_m
+    x_scale = np.array([
+        p.theta2_drive_rad - p.theta1_drive_rad,
+        p.te_max_nm * p.g_t * p.g_f / p.k_s,
+        ww * p.g_t * p.g_f,
+        ww * p.g_f,
+        ww,
+    ])  # fmt: skip
+    return x_scale, float(p.te_max_nm - p.te_min_nm)
+
+
+def _lqr_weights(model: Plant, cfg: dict[str, Any]) -> tuple[np.ndarray | None, float]:
+    """(Q, R) for the local LQR from the settings (explicit scales win over the plant's)."""
+    scales = bryson_scales(model, output_tolerance=float(cfg["lqr_output_tolerance"]))
+    x_scale, u_scale = scales if scales is not None else (None, None)
+    if cfg["lqr_x_scale"] is not None:
+        x_scale = check_array(
+            "controller.settings.lqr_x_scale", cfg["lqr_x_scale"], shape=(model.n_x,)
+        )
+    if cfg["lqr_u_scale"] is not None:
+        u_scale = check_positive("controller.settings.lqr_u_scale", cfg["lqr_u_scale"])
+    if x_scale is None and u_scale is None:
+        return None, 1.0
+    x_scale = np.ones(model.n_x) if x_scale is None else x_scale
+    return bryson_weights(x_scale, 1.0 if u_scale is None else u_scale)
+
+
 def _discretize_pieces(plant: Plant, Ts_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n = plant.n_x
     M = np.stack([augmented_matrix(p.A, p.B, p.f) for p in plant.pieces])
@@ -195,7 +283,10 @@ def design_controller(
     cfg = {**MPC_DEFAULTS, **options}
     Ad, Bd, fd = _discretize_pieces(model, Ts_s)
     design_piece = model.steady_state(design_reference).piece
-    clf = synthesize_clf(Ad[design_piece], Bd[design_piece], max_entry=float(cfg["P_scale"]))
+    lqr_q, lqr_r = _lqr_weights(model, cfg)
+    clf = synthesize_clf(
+        Ad[design_piece], Bd[design_piece], Q=lqr_q, R=lqr_r, max_entry=float(cfg["P_scale"])
+    )
     rho_pieces = certify_pieces(clf.P, clf.K, [(Ad[p], Bd[p]) for p in range(len(Ad))])
     a_max = delay_steps(tau_max_ca_s, Ts_s)
     b_max = delay_steps(tau_max_sc_s, Ts_s)
