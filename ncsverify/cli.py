@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from ncsverify.errors import NcsVerifyError
 
@@ -69,12 +70,172 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run a campaign; exit 0 if every gate holds, 1 if not")
+    p.add_argument("file", help="campaign TOML file")
+    p.add_argument("--runs", type=int, help="override the file's number of runs")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--out", help="results folder (default reports/<campaign name>)")
+    p.add_argument("--junit", help="also write JUnit XML here")
+    p.add_argument("--resume", action="store_true", help="complete an interrupted campaign")
+    p.add_argument("--backend", default="loky", help="loky (default) or dask")
+    p.add_argument("--scheduler", help="dask scheduler address, with --backend dask")
+    p.add_argument("--chunk-runs", type=int, default=32, help="runs simulated together")
+    p.add_argument("--no-report", action="store_true", help="do not write the HTML report")
+
+    def run(args: argparse.Namespace) -> int:
+        from ncsverify.campaign import load_campaign
+        from ncsverify.runner import run_campaign
+
+        spec = load_campaign(args.file)
+        out = Path(args.out) if args.out else Path("reports") / spec.name
+        outcome = run_campaign(
+            spec, out_dir=out, runs=args.runs, n_jobs=args.jobs, backend=args.backend,
+            scheduler=args.scheduler, resume=args.resume, chunk_runs=args.chunk_runs,
+            junit=args.junit, command_line=["python", "-m", "ncsverify", *sys.argv[1:]],
+        )  # fmt: skip
+        print(_verdict_text(outcome.summary, out))
+        if not args.no_report:
+            report = _write_report(out)
+            if report is not None:
+                print(f"report: {report}")
+        return outcome.exit_code
+
+    p.set_defaults(func=run)
+
+
+def _verdict_text(summary: dict, out: Path) -> str:
+    lines = [f"results: {out}", f"verdict: {summary['verdict']}"]
+    for name, inv in summary["invariants"].items():
+        if not inv["enabled"]:
+            continue
+        worst = inv["worst_runs"][0]["margin"] if inv["worst_runs"] else float("nan")
+        gate = {True: "gate holds", False: "GATE FAILS", None: "not gated"}[inv["gate_pass"]]
+        lines.append(
+            f"  {name}: {inv['violations']}/{inv['checked']} runs violated, worst margin "
+            f"{worst:.4g}, p < {inv['upper']:.3g} ({inv['confidence']:.0%}), {gate}"
+        )
+    return "\n".join(lines)
+
+
+def _write_report(results_dir: Path) -> Path | None:
+    try:
+        from ncsverify.report import render_report
+    except ImportError:
+        return None
+    return render_report(results_dir, results_dir / "index.html")
+
+
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="re-simulate one run of a results folder from its seed")
+    p.add_argument("results", help="results folder written by `run`")
+    p.add_argument("--run", type=int, required=True, help="run index")
+    p.add_argument("--out", help="where to write the trace (default RESULTS/replay)")
+    p.add_argument("--plot", help="write the Fig. 7/9 panels to this PNG file")
+
+    def run(args: argparse.Namespace) -> int:
+        from ncsverify.results import read_results
+        from ncsverify.runner import replay
+
+        _, row, frame = replay(args.results, args.run)
+        out = Path(args.out) if args.out else Path(args.results) / "replay"
+        out.mkdir(parents=True, exist_ok=True)
+        trace_path = out / f"run_{args.run:06d}.parquet"
+        frame.to_parquet(trace_path, index=False)
+        stored = read_results(args.results).set_index("run_index").loc[args.run]
+        same = True
+        for name in (f"I{i}" for i in range(1, 10)):
+            new, old = row.get(f"{name}_margin"), stored.get(f"{name}_margin")
+            if new is None or old is None:
+                continue
+            # I7 is a measured solve time; every other margin must be reproduced exactly.
+            match = name == "I7" or (new == old or (new != new and old != old))
+            same &= bool(match)
+            print(f"{name}: stored {old:.6g}  replayed {new:.6g}{'' if match else '  DIFFERS'}")
+        print(f"outcome: stored {stored['outcome']}, replayed {row['outcome']}")
+        print(f"trace: {trace_path}")
+        if args.plot:
+            _plot(frame, args.plot, title=f"run {args.run} of {args.results}")
+            print(f"plot: {args.plot}")
+        return 0 if same else 1
+
+    p.set_defaults(func=run)
+
+
+def _plot(frame, path: str, *, title: str) -> None:
+    from ncsverify.report.figures import plot_run_panels
+
+    figure = plot_run_panels(frame, title=title)
+    figure.savefig(path, dpi=110)
+
+
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="run one closed loop of a named scenario")
+    p.add_argument("--scenario", default="acceleration", help="acceleration or tip-in-out")
+    p.add_argument("--delay", default="uniform", help="uniform, constant or exponential")
+    p.add_argument("--tau-max-ms", type=float, default=17.0, help="delay bound τmax (ms)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--fidelity", default="sampled", help="sampled or on-arrival")
+    p.add_argument("--controller", default="mpc", help="mpc or baseline")
+    p.add_argument("--plot", help="write the Fig. 7/9 panels to this PNG file")
+    p.add_argument("--csv", help="write the full trace to this CSV file")
+
+    def run(args: argparse.Namespace) -> int:
+        from ncsverify._validation import check_choice
+        from ncsverify.campaign import expand, parse_campaign
+        from ncsverify.runner import invariant_options, simulate_runs, trace_runs
+
+        tau = args.tau_max_ms / 1e3
+        delays = {
+            "uniform": {"kind": "uniform", "tau_max_s": tau},
+            "constant": {"kind": "constant", "delay_s": tau},
+            "exponential": {"kind": "truncated_exponential", "scale_s": tau / 3, "tau_max_s": tau},
+        }
+        check_choice("--delay", args.delay, delays)
+        spec = parse_campaign(
+            {
+                "name": f"simulate-{args.scenario}", "seed": args.seed, "runs": 1,
+                "design": {"kind": "monte-carlo"}, "plant": {"kind": "drivetrain", "gear": 1},
+                "network": {
+                    "design_tau_max_s": tau, "sensor_to_controller": delays[args.delay],
+                    "controller_to_actuator": delays[args.delay],
+                },
+                "reference": {"kind": "named", "name": args.scenario},
+                "controller": {"kind": args.controller, "solver": "exact"},
+                "simulation": {"fidelity": args.fidelity, "Ts_s": 0.005},
+            },
+            source="command line",
+        )  # fmt: skip
+        (run_spec,) = expand(spec)
+        (row,) = simulate_runs([run_spec], invariant_options(spec))
+        ((_, frame),) = trace_runs([run_spec])
+        speed = frame["output"].to_numpy()
+        print(f"{args.scenario}: final speed {speed[-1]:.2f} km/h, peak |axle wrap| "
+              f"{frame['axle_wrap'].abs().max():.3f} rad/s, final λ* {frame['lam'].iloc[-1]:.4g}, "
+              f"fallback steps {int((frame['fallback'] != 0).sum())}")  # fmt: skip
+        for name in (f"I{i}" for i in range(1, 10)):
+            print(f"  {name}: margin {row[f'{name}_margin']:.4g}  "
+                  f"{'holds' if row[f'{name}_pass'] else 'VIOLATED'}")  # fmt: skip
+        if args.csv:
+            frame.to_csv(args.csv, index=False)
+        if args.plot:
+            _plot(frame, args.plot, title=f"{args.scenario}, {args.delay} delays up to "
+                  f"{args.tau_max_ms:g} ms, {args.fidelity}, seed {args.seed}")  # fmt: skip
+            print(f"plot: {args.plot}")
+        return 0
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ncsverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_plant(sub)
     _add_can_bound(sub)
     _add_validate(sub)
+    _add_run(sub)
+    _add_replay(sub)
+    _add_simulate(sub)
     return parser
 
 
