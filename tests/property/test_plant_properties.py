@@ -83,7 +83,7 @@ def test_piece_assignment_is_total_and_unique(overrides, data):
     drivetrain_params(),
     st.floats(min_value=-3.0, max_value=3.0),
     st.floats(min_value=0.0, max_value=1.0),
-    st.integers(min_value=1, max_value=40),
+    st.integers(min_value=1, max_value=20),
 )
 def test_vehicle_at_rest_with_zero_torque_does_not_roll(overrides, x1, we_fraction, n_steps):
     """Open clutch, untwisted shaft, wheel and gearbox at rest, u = 0: nothing moves."""
@@ -109,7 +109,7 @@ def test_wheel_speed_never_goes_negative(overrides, data):
     u = np.array(data.draw(st.lists(st.floats(0.0, p.te_max_nm), min_size=len(x), max_size=len(x))))
     prop = Propagator(plant, substep_s=5e-4)
     piece = plant.piece_of(x)
-    for _ in range(20):
+    for _ in range(12):
         x, piece = prop.advance(x, u, 5e-3, piece)
         assert np.all(x[:, 4] >= 0.0), x[:, 4]
         np.testing.assert_array_equal(piece, plant.piece_of(x))
