@@ -19,6 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ncsverify._linalg import rows_times
 from ncsverify._validation import check_in_range, check_int, check_nonnegative
 from ncsverify.control.problem2 import (
     Problem2Solver,
@@ -224,7 +225,7 @@ class OneStepMpc:
         lam_prev = np.where(changed, 0.0, state.lam_prev)
         ramp = ramp_bound(lam_prev, k, rho=self.rho, m=self.m_horizon, delta=self.delta)
         x_ss = np.broadcast_to(np.asarray(x_ss, dtype=float), (r, self.n_x))
-        v_now = np.abs((x_hat - x_ss) @ self.P.T).max(axis=1)
+        v_now = np.abs(rows_times(x_hat - x_ss, self.P)).max(axis=1)
         u_min, u_max, du_max = u_bounds
         data = build_problem2(
             x_hat=x_hat,

@@ -41,6 +41,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ncsverify._linalg import rows_times
 from ncsverify._validation import check_choice, check_int, check_nonnegative
 from ncsverify.errors import ConfigError
 
@@ -288,8 +289,8 @@ def build_problem2(
         z0=x_pred0 - x_ss,
         b=Bd,
         x_pred0=x_pred0,
-        qx_norm=np.abs(dev @ np.asarray(qx, dtype=float).T).max(axis=1),
-        v_now=np.abs(dev @ P.T).max(axis=1),
+        qx_norm=np.abs(rows_times(dev, np.asarray(qx, dtype=float))).max(axis=1),
+        v_now=np.abs(rows_times(dev, P)).max(axis=1),
         alpha3=_runs("alpha3", alpha3, r),
         h_plus=w_support[:, :p],
         h_minus=w_support[:, p:],
@@ -417,12 +418,12 @@ def evaluate(data: Problem2Data, u):
 
 
 def _lam(data, u):
-    pz = data.z0 @ data.P.T + (data.b @ data.P.T) * u[:, None]
+    pz = rows_times(data.z0, data.P) + rows_times(data.b, data.P) * u[:, None]
     return np.maximum(0.0, np.abs(pz).max(axis=1) - data.v_now + data.alpha3)
 
 
 def _lam_w(data, u):
-    pz = data.z0 @ data.P.T + (data.b @ data.P.T) * u[:, None]
+    pz = rows_times(data.z0, data.P) + rows_times(data.b, data.P) * u[:, None]
     g = np.maximum((pz + data.h_plus).max(axis=1), (-pz + data.h_minus).max(axis=1))
     return np.maximum(0.0, g - data.v_now + data.alpha3)
 

@@ -1,0 +1,14 @@
+"""Batch-size-independent linear algebra for per-run rows.
+
+``X @ M.T`` on a 2-D ``X`` of R rows goes to BLAS, whose blocking (and so the order of its
+floating-point sums) depends on R: the same run could then give different last bits in a batch of
+100 and alone, breaking bit-identical replay. ``einsum`` without ``optimize`` sums each output in
+a fixed order, whatever R.
+"""
+
+import numpy as np
+
+
+def rows_times(x: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``x @ m.T`` row by row: (R, n), (q, n) -> (R, q), identical bits for any R."""
+    return np.einsum("rn,qn->rq", x, m)
