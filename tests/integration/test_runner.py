@@ -1,0 +1,144 @@
+"""The campaign runner: backend/worker independence, resume after a kill, error rows, replay."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from ncsverify.campaign import load_campaign
+from ncsverify.results import chunk_files, read_results
+from ncsverify.runner import replay, run_campaign
+
+ROOT = Path(__file__).resolve().parents[2]
+# Measured times differ between executions; everything else must be identical.
+TIMING_COLUMNS = ["wall_time_s", "I7_margin", "I7_t_worst_s"]
+
+
+def _campaign(tmp_path: Path, *, runs: int, extra: str = "", name: str = "runner-test") -> Path:
+    """The smoke campaign with more runs and a solve-time budget no machine can miss (so the
+    outcome never depends on timing)."""
+    text = (ROOT / "campaigns" / "smoke.toml").read_text()
+    text = text.replace('name = "smoke"', f'name = "{name}"').replace("runs = 4", f"runs = {runs}")
+    text = text.replace("duration_s = 1.5", "duration_s = 0.6").replace("at_s = 0.2", "at_s = 0.1")
+    text += "\n[invariants]\nI7 = { budget_s = 100.0 }\n" + extra
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def _comparable(df: pd.DataFrame) -> pd.DataFrame:
+    return df.drop(columns=TIMING_COLUMNS).reset_index(drop=True)
+
+
+def test_same_table_for_one_two_workers_and_dask(tmp_path):
+    spec = load_campaign(_campaign(tmp_path, runs=6))
+    one = run_campaign(spec, out_dir=tmp_path / "one", n_jobs=1, chunk_runs=2).table
+    two = run_campaign(spec, out_dir=tmp_path / "two", n_jobs=2, chunk_runs=3).table
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True) as cluster:
+        dask = run_campaign(
+            spec, out_dir=tmp_path / "dask", backend="dask", scheduler=cluster.scheduler_address,
+            chunk_runs=4,
+        ).table  # fmt: skip
+    assert len(one) == 6 and list(one["run_index"]) == list(range(6))
+    assert (one["outcome"] != "error").all(), one["error"].dropna().tolist()
+    pd.testing.assert_frame_equal(_comparable(one), _comparable(two))
+    pd.testing.assert_frame_equal(_comparable(one), _comparable(dask))
+
+
+def test_kill_then_resume_equals_uninterrupted(tmp_path):
+    path = _campaign(tmp_path, runs=10)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "ncsverify", "run", str(path), "--out", str(out),
+           "--chunk-runs", "1", "--no-report"]  # fmt: skip
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    with subprocess.Popen(cmd, cwd=ROOT, **quiet) as proc:
+        deadline = time.monotonic() + 120
+        while len(chunk_files(out)) < 3 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert proc.poll() is None, "the campaign finished before it could be interrupted"
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+    survived = {p.name: pd.read_parquet(p) for p in chunk_files(out)}
+    assert 3 <= len(survived) < 10
+
+    resumed = subprocess.run([*cmd, "--resume"], cwd=ROOT, capture_output=True, text=True)
+    assert resumed.returncode in (0, 1), resumed.stderr
+    for name, frame in survived.items():  # no finished chunk was lost or rewritten
+        pd.testing.assert_frame_equal(pd.read_parquet(out / "chunks" / name), frame)
+    straight = run_campaign(load_campaign(path), out_dir=tmp_path / "straight").table
+    pd.testing.assert_frame_equal(_comparable(read_results(out)), _comparable(straight))
+
+
+def test_existing_results_are_never_overwritten(tmp_path):
+    spec = load_campaign(_campaign(tmp_path, runs=1))
+    run_campaign(spec, out_dir=tmp_path / "out")
+    with pytest.raises(Exception, match="--resume"):
+        run_campaign(spec, out_dir=tmp_path / "out")
+
+
+def test_a_run_that_raises_is_an_error_row_and_the_campaign_goes_on(tmp_path):
+    # A step to 3 km/h validates (it is a well-formed profile) but has no steady state in 1st
+    # gear (the engine would turn below the clutch's closing speed): those runs raise inside the
+    # simulation; the others must still be simulated and checked.
+    path = _campaign(tmp_path, runs=6)
+    text = path.read_text()
+    start = text.index("[reference]")
+    end = text.index("[controller]")
+    text = text[:start] + """[reference]
+kind = "choice"
+options = [
+  { kind = "step", name = "ok", start = 10.0, end = 15.0, at_s = 0.1, duration_s = 0.6 },
+  { kind = "step", name = "no-equilibrium", start = 10.0, end = 3.0, at_s = 0.1, duration_s = 0.6 },
+]
+
+""" + text[end:]
+    path.write_text(text)
+    table = run_campaign(load_campaign(path), out_dir=tmp_path / "out").table
+    errors = table[table["outcome"] == "error"]
+    assert len(table) == 6
+    assert 0 < len(errors) < 6, table[["run_index", "reference", "outcome"]]
+    assert errors["error"].str.contains("Traceback").all()
+    assert errors["error"].str.contains("no moving equilibrium").all()
+    assert (table.loc[table["outcome"] != "error", "error"].isna()).all()
+
+
+def test_replay_reproduces_the_stored_row(tmp_path):
+    spec = load_campaign(_campaign(tmp_path, runs=3))
+    table = run_campaign(spec, out_dir=tmp_path / "out").table
+    for index in (0, 2):
+        _, row, frame = replay(tmp_path / "out", index)
+        stored = table.set_index("run_index").loc[index]
+        for name in (f"I{i}" for i in range(1, 10)):
+            if name != "I7":
+                assert row[f"{name}_margin"] == stored[f"{name}_margin"], name
+        assert row["outcome"] == stored["outcome"]
+        assert len(frame) == round(0.6 / 0.005)
+
+
+def test_run_cli_exit_codes(tmp_path):
+    good = _campaign(tmp_path, runs=1)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(good.read_text().replace("runs = 1", "runs = 1\nrunz = 3"))
+    env = {**os.environ, "CI": "true"}
+    res = subprocess.run(
+        [sys.executable, "-m", "ncsverify", "run", str(bad), "--out", str(tmp_path / "b")],
+        cwd=ROOT, capture_output=True, text=True, env=env,
+    )  # fmt: skip
+    assert res.returncode == 2 and "runz" in res.stderr
+    junit = tmp_path / "junit.xml"
+    res = subprocess.run(
+        [sys.executable, "-m", "ncsverify", "run", str(good), "--out", str(tmp_path / "g"),
+         "--junit", str(junit), "--no-report"],
+        cwd=ROOT, capture_output=True, text=True, env=env,
+    )  # fmt: skip
+    summary = pd.read_json(tmp_path / "g" / "summary.json", typ="series")
+    assert res.returncode == summary["exit_code"] and res.returncode in (0, 1), res.stderr
+    assert junit.exists() and "verdict" in res.stdout
