@@ -1,0 +1,607 @@
+"""Figures of the campaign report (issue 7), drawn with matplotlib's Agg canvas, never pyplot.
+
+Every figure here is aggregate (histograms, binned statistics, envelopes over runs), so its size
+does not grow with the number of runs: a 10,000-run campaign's report stays a few hundred kB.
+Figures are embedded as SVG (vector: crisp on screen and in print; text kept as text, not glyph
+paths, so files stay small). :func:`plot_run_panels` is public: the paper's Fig. 7/9 panels of one
+run, reused by ``simulate --plot`` and ``replay``.
+"""
+
+from __future__ import annotations
+
+import base64
+import functools
+import io
+import itertools
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from matplotlib import rc_context
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter
+
+from ncsverify.errors import ConfigError
+
+__all__ = [
+    "MODE_NAMES",
+    "EmbeddedFigure",
+    "decimate",
+    "embed",
+    "new_figure",
+    "plot_delay_histograms",
+    "plot_lambda_ramp",
+    "plot_margin_comparison",
+    "plot_margin_histograms",
+    "plot_margins_vs_parameter",
+    "plot_run_panels",
+    "plot_solve_times",
+]
+
+#: Clutch modes of (27)–(28), METHOD.md §2.
+MODE_NAMES = {1: "open", 2: "closing", 3: "closed", 4: "locked"}
+
+_RC = {
+    "svg.fonttype": "none",  # text as <text>, not paths: far smaller files
+    "svg.hashsalt": "ncsverify",  # deterministic element ids
+    "font.size": 8.5,
+    "axes.titlesize": 9,
+    "axes.labelsize": 8.5,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "legend.fontsize": 7.5,
+    "legend.framealpha": 0.8,
+}
+_PASS, _FAIL, _REF, _BOUND = "#3b75af", "#c0392b", "#555555", "#e67e22"
+
+
+def _styled(fn):
+    """Run a plotting function under the report's rcParams (font sizes apply at creation)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with rc_context(_RC):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EmbeddedFigure:
+    """A figure ready for the page: title, alt text, caption and a ``data:`` URI (SVG)."""
+
+    key: str
+    title: str
+    alt: str
+    caption: str
+    uri: str
+
+    def __post_init__(self) -> None:
+        if not self.uri.startswith("data:image/svg+xml;base64,"):
+            raise ConfigError(f"EmbeddedFigure.uri must be an SVG data URI, got {self.uri[:40]!r}")
+        if not self.alt.strip():
+            raise ConfigError(f"EmbeddedFigure {self.key!r} needs alt text")
+
+
+def new_figure(width_in: float, height_in: float) -> Figure:
+    """A figure on an Agg canvas (no pyplot, no global state).
+
+    No layout engine: constrained layout doubles the drawing time, so each figure sets its
+    margins with ``subplots_adjust``.
+    """
+    fig = Figure(figsize=(width_in, height_in))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _adjust(fig: Figure, *, rows: int, top_in: float = 0.55, bottom_in: float = 0.5,
+            hspace: float = 0.75, wspace: float = 0.35, left: float = 0.09) -> None:  # fmt: skip
+    """Margins in inches at top/bottom (title, x labels) whatever the figure's height."""
+    h = fig.get_figheight()
+    fig.subplots_adjust(
+        left=left, right=0.98, top=1.0 - top_in / h, bottom=bottom_in / h,
+        hspace=hspace, wspace=wspace,
+    )  # fmt: skip
+
+
+def svg_bytes(fig: Figure) -> bytes:
+    """The figure as SVG bytes without date/creator metadata (deterministic output)."""
+    buf = io.BytesIO()
+    with rc_context(_RC):
+        fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
+    return buf.getvalue()
+
+
+def embed(fig: Figure, *, key: str, title: str, alt: str, caption: str = "") -> EmbeddedFigure:
+    """Render ``fig`` to an SVG ``data:`` URI (shown with ``<img>``, so it cannot run script)."""
+    data = base64.b64encode(svg_bytes(fig)).decode("ascii")
+    return EmbeddedFigure(
+        key=key, title=title, alt=alt, caption=caption, uri=f"data:image/svg+xml;base64,{data}"
+    )
+
+
+def decimate(t: np.ndarray, y: np.ndarray, *, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the first/last sample and each bin's min and max (an envelope that shows extremes).
+
+    Parameters
+    ----------
+    t, y : (K,) arrays
+    max_points : int
+        Upper bound on the number of points kept (about two per bin).
+    """
+    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
+    n = len(y)
+    if n <= max_points or max_points < 4:
+        return t, y
+    bins = max_points // 2 - 1
+    edges = np.linspace(0, n, bins + 1).astype(int)
+    keep = [0, n - 1]
+    filled_lo = np.where(np.isnan(y), np.inf, y)
+    filled_hi = np.where(np.isnan(y), -np.inf, y)
+    for lo, hi in itertools.pairwise(edges):
+        if hi > lo:
+            keep.append(lo + int(np.argmin(filled_lo[lo:hi])))
+            keep.append(lo + int(np.argmax(filled_hi[lo:hi])))
+    idx = np.unique(keep)
+    return t[idx], y[idx]
+
+
+def _col(frame: pd.DataFrame, name: str) -> np.ndarray | None:
+    return frame[name].to_numpy(dtype=float) if name in frame.columns else None
+
+
+@_styled
+def plot_run_panels(frame: pd.DataFrame, *, title: str, max_points: int = 2000) -> Figure:
+    """The paper's Fig. 7/9 panels for one run, sharing the time axis.
+
+    Panels: (a) vehicle speed against the reference (km/h), (b) engine torque computed by the
+    controller and applied at the plant (Nm), (c) axle wrap ωe/(g_t g_f) − ωw (rad/s), (d) λ*_k of
+    Problem 2 with its ramp bound (18) (symmetric-log scale: λ* is often 0), (e) the clutch mode
+    (27)–(28). Panels whose columns are absent (e.g. a linear plant has no mode) are left out.
+
+    Parameters
+    ----------
+    frame : DataFrame
+        One run's trace, ``ncsverify.sim.trace.BatchTrace.run_frame`` columns (``t_s`` required).
+    title : str
+        Figure title (shown as text; matplotlib escapes it in SVG).
+    max_points : int
+        Longer series are drawn as a min/max envelope of about this many points (:func:`decimate`),
+        which keeps the extremes and the file small.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        On an Agg canvas; save with ``fig.savefig(path)``.
+    """
+    if "t_s" not in frame.columns:
+        raise ConfigError("plot_run_panels needs a 't_s' column (a BatchTrace.run_frame table)")
+    t = frame["t_s"].to_numpy(dtype=float)
+    panels = []
+    if "reference" in frame.columns or "output" in frame.columns:
+        panels.append("speed")
+    if "u" in frame.columns or "u_applied" in frame.columns:
+        panels.append("torque")
+    if "axle_wrap" in frame.columns:
+        panels.append("wrap")
+    if "lam" in frame.columns:
+        panels.append("lambda")
+    if "mode" in frame.columns:
+        panels.append("mode")
+    if not panels:
+        raise ConfigError("plot_run_panels: the frame has none of the plotted columns")
+    heights = [0.6 if p == "mode" else 1.0 for p in panels]
+    fig = new_figure(7.5, 1.45 * sum(heights) + 0.6)
+    axes = fig.subplots(len(panels), 1, sharex=True, gridspec_kw={"height_ratios": heights})
+    axes = np.atleast_1d(axes)
+
+    def line(ax, name, **kw):
+        y = _col(frame, name)
+        if y is not None:
+            ax.plot(*decimate(t, y, max_points=max_points), **kw)
+
+    for ax, panel in zip(axes, panels, strict=True):
+        if panel == "speed":
+            line(ax, "reference", color=_REF, ls="--", lw=1.0, label="reference")
+            line(ax, "output", color=_PASS, lw=1.2, label="vehicle speed")
+            ax.set_ylabel("speed (km/h)")
+            ax.set_title("(a) vehicle speed and reference")
+        elif panel == "torque":
+            line(ax, "u", color=_BOUND, lw=1.0, drawstyle="steps-post", label="computed u_k")
+            line(ax, "u_applied", color=_PASS, lw=1.0, drawstyle="steps-post", label="applied")
+            ax.set_ylabel("engine torque (Nm)")
+            ax.set_title("(b) engine torque: computed and applied")
+        elif panel == "wrap":
+            line(ax, "axle_wrap", color=_PASS, lw=1.0)
+            ax.set_ylabel("axle wrap (rad/s)")
+            ax.set_title("(c) axle wrap ωe/(g_t g_f) − ωw")
+        elif panel == "lambda":
+            line(ax, "ramp", color=_FAIL, ls="--", lw=1.0, label="ramp bound (18)")
+            line(ax, "lam", color=_PASS, lw=1.0, drawstyle="steps-post", label="λ*_k")
+            ax.set_yscale("symlog", linthresh=1.0)
+            ax.set_ylabel("λ (V units)")
+            ax.set_title("(d) relaxation λ*_k of Problem 2 and its ramp (18)")
+        elif panel == "mode":
+            line(ax, "mode", color=_PASS, lw=1.2, drawstyle="steps-post")
+            ax.set_yticks(list(MODE_NAMES), [f"{k} {v}" for k, v in MODE_NAMES.items()])
+            ax.set_ylim(0.5, 4.5)
+            ax.set_ylabel("clutch mode")
+            ax.set_title("(e) clutch mode (27)–(28)")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best")
+    axes[-1].set_xlabel("time (s)")
+    _adjust(fig, rows=len(panels), hspace=0.55, left=0.13)
+    fig.suptitle(title)
+    return fig
+
+
+# ------------------------------------------------------------------------------------------
+# Aggregate figures.
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MarginSeries:
+    """One invariant's per-run margins for a histogram.
+
+    Attributes
+    ----------
+    name : str
+        ``"I1"`` .. ``"I9"``.
+    label : str
+        Short description (subplot title).
+    unit : str
+        The margin's unit as displayed (axis label).
+    scale : float
+        Multiplier from the stored unit to the displayed one (e.g. 1e3 for s -> ms).
+    margin : (R,) float array
+        Per-run worst margins (NaN: not checked; +inf: never applied).
+    passed : (R,) object array of bool/NA
+    """
+
+    name: str
+    label: str
+    unit: str
+    scale: float
+    margin: np.ndarray
+    passed: np.ndarray
+
+
+def _bins(values: np.ndarray, n: int = 30) -> np.ndarray:
+    lo, hi = float(np.min(values)), float(np.max(values))
+    if hi - lo <= 1e-12 * max(1.0, abs(lo), abs(hi)):
+        # All (numerically) equal: a visible window around the value, not a 1e-9-wide one.
+        pad = 0.05 * abs(lo) if abs(lo) > 1e-6 else 0.5
+        lo, hi = lo - pad, hi + pad
+    return np.linspace(lo, hi, n + 1)
+
+
+@_styled
+def plot_margin_histograms(series: Sequence[MarginSeries], *, title: str) -> Figure:
+    """Histograms of each invariant's per-run worst margin; violating runs in red, 0 marked."""
+    n = len(series)
+    cols = 3
+    rows = max(1, -(-n // cols))
+    fig = new_figure(7.5, 2.0 * rows + 0.4)
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax, s in zip(axes, series, strict=False):
+        m = np.asarray(s.margin, dtype=float) * s.scale
+        finite = np.isfinite(m)
+        passed = np.array([bool(p) if p is not None and p is not pd.NA else True
+                           for p in s.passed])  # fmt: skip
+        ax.set_title(f"{s.name}: {s.label}")
+        ax.set_xlabel(f"worst margin per run ({s.unit})")
+        ax.set_ylabel("runs")
+        if not finite.any():
+            ax.text(0.5, 0.5, "no finite margins", ha="center", va="center",
+                    transform=ax.transAxes)  # fmt: skip
+            continue
+        edges = _bins(m[finite])
+        # Stacked as two filled outlines (one SVG path each, not one per bar): all runs in red,
+        # the holding runs drawn over them in blue, so the red part is the violating runs.
+        total, _ = np.histogram(m[finite], bins=edges)
+        good, _ = np.histogram(m[finite & passed], bins=edges)
+        if (~passed[finite]).any():
+            ax.stairs(total, edges, fill=True, color=_FAIL, label="violated")
+        ax.stairs(good, edges, fill=True, color=_PASS, label="holds")
+        if edges[0] <= 0.0 <= edges[-1]:
+            ax.axvline(0.0, color="black", lw=0.8)
+        if (~passed[finite]).any():
+            ax.legend(loc="best")
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    _adjust(fig, rows=rows, hspace=0.8)
+    fig.suptitle(title)
+    return fig
+
+
+@_styled
+def plot_margin_comparison(
+    old: Sequence[MarginSeries], new: Sequence[MarginSeries], *, title: str
+) -> Figure:
+    """Per invariant, the distribution of worst margins of two result sets (step histograms)."""
+    n = len(new)
+    cols = 3
+    rows = max(1, -(-n // cols))
+    fig = new_figure(7.5, 2.0 * rows + 0.4)
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    old_by = {s.name: s for s in old}
+    for ax, s in zip(axes, new, strict=False):
+        m_new = np.asarray(s.margin, dtype=float) * s.scale
+        o = old_by.get(s.name)
+        m_old = np.asarray(o.margin, dtype=float) * o.scale if o is not None else np.array([])
+        both = np.concatenate([m_new[np.isfinite(m_new)], m_old[np.isfinite(m_old)]])
+        ax.set_title(f"{s.name}: {s.label}")
+        ax.set_xlabel(f"worst margin per run ({s.unit})")
+        ax.set_ylabel("fraction of runs")
+        if both.size == 0:
+            ax.text(0.5, 0.5, "no finite margins", ha="center", va="center",
+                    transform=ax.transAxes)  # fmt: skip
+            continue
+        edges = _bins(both)
+        for values, color, label in ((m_old, _REF, "old"), (m_new, _PASS, "new")):
+            v = values[np.isfinite(values)]
+            if v.size:
+                counts, _ = np.histogram(v, bins=edges)
+                ax.stairs(counts / v.size, edges, color=color, label=label, lw=1.2)
+        if edges[0] <= 0.0 <= edges[-1]:
+            ax.axvline(0.0, color="black", lw=0.8)
+        ax.legend(loc="best")
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    _adjust(fig, rows=rows, hspace=0.8)
+    fig.suptitle(title)
+    return fig
+
+
+@_styled
+def plot_delay_histograms(
+    delays_s: Mapping[str, np.ndarray],
+    *,
+    design_tau_max_s: Mapping[str, float],
+    declared_tau_max_s: Mapping[str, Sequence[float]],
+    title: str,
+) -> Figure:
+    """Realised delays per channel (ms) against the declared support and the design τmax.
+
+    Parameters
+    ----------
+    delays_s : channel -> (M,) array
+        Delivered delays in seconds (lost messages, ``inf``, must already be removed).
+    design_tau_max_s : channel -> float
+        The τmax the controller was designed for (sets a and b of (6), (11)).
+    declared_tau_max_s : channel -> sequence of float
+        The delay processes' declared τmax values (one per distinct process).
+    """
+    channels = list(delays_s)
+    fig = new_figure(7.5, 2.3)
+    axes = np.atleast_1d(fig.subplots(1, len(channels)))
+    for ax, ch in zip(axes, channels, strict=True):
+        d = np.asarray(delays_s[ch], dtype=float) * 1e3
+        design = design_tau_max_s[ch] * 1e3
+        declared = sorted({float(v) * 1e3 for v in declared_tau_max_s.get(ch, ())})
+        top = max([design, *declared, float(d.max()) if d.size else 0.0])
+        edges = np.linspace(0.0, top * 1.05 if top > 0 else 1.0, 41)
+        if d.size:
+            counts, _ = np.histogram(d, bins=edges)
+            ax.stairs(counts, edges, fill=True, color=_PASS, label=f"{d.size} delivered messages")
+        ax.axvline(design, color=_FAIL, lw=1.4, label=f"design τmax {design:.3g} ms")
+        for i, v in enumerate(declared):
+            ax.axvline(v, color=_BOUND, ls="--", lw=1.0,
+                       label="declared τmax" if i == 0 else None)  # fmt: skip
+        ax.set_xlabel("realised delay (ms)")
+        ax.set_ylabel("messages")
+        ax.set_title(ch.replace("_", " "))
+        ax.legend(loc="best")
+    _adjust(fig, rows=1, wspace=0.28)
+    fig.suptitle(title)
+    return fig
+
+
+def _time_envelope(
+    frames: Sequence[pd.DataFrame], column: str, *, n_bins: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per time bin over all frames: (bin centre s, median, max) of ``column``."""
+    t = np.concatenate([f["t_s"].to_numpy(dtype=float) for f in frames])
+    v = np.concatenate([f[column].to_numpy(dtype=float) for f in frames])
+    ok = np.isfinite(v)
+    t, v = t[ok], v[ok]
+    if t.size == 0:
+        return np.array([]), np.array([]), np.array([])
+    edges = np.linspace(t.min(), t.max() + 1e-12, n_bins + 1)
+    which = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, n_bins - 1)
+    df = pd.DataFrame({"bin": which, "v": v}).groupby("bin")["v"]
+    med, mx = df.median(), df.max()
+    centre = 0.5 * (edges[:-1] + edges[1:])
+    return centre[med.index.to_numpy()], med.to_numpy(), mx.to_numpy()
+
+
+@_styled
+def plot_lambda_ramp(frames: Sequence[pd.DataFrame], *, title: str, n_bins: int = 300) -> Figure:
+    """λ*_k against the ramp (18) across runs: envelopes over time of λ*, the ramp and λ*/ramp.
+
+    Top: the largest and median λ* over the runs and the smallest ramp (symmetric-log scale).
+    Bottom: the largest and median ratio λ*/ramp; I5 requires it ≤ 1.
+    """
+    fig = new_figure(7.5, 3.8)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    ratio_frames = []
+    for f in frames:
+        ramp = f["ramp"].to_numpy(dtype=float)
+        lam = f["lam"].to_numpy(dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(ramp > 0, lam / ramp, np.nan)
+        ratio_frames.append(pd.DataFrame({"t_s": f["t_s"].to_numpy(dtype=float), "ratio": r}))
+    tc, lam_med, lam_max = _time_envelope(frames, "lam", n_bins=n_bins)
+    tr_, _, ramp_neg_max = _time_envelope(
+        [pd.DataFrame({"t_s": f["t_s"], "neg": -f["ramp"].to_numpy(dtype=float)}) for f in frames],
+        "neg", n_bins=n_bins,
+    )  # fmt: skip
+    ax1.plot(tr_, -ramp_neg_max, color=_FAIL, ls="--", lw=1.0, label="smallest ramp (18)")
+    ax1.plot(tc, lam_max, color=_BOUND, lw=1.0, label="largest λ*")
+    ax1.plot(tc, lam_med, color=_PASS, lw=1.0, label="median λ*")
+    ax1.set_yscale("symlog", linthresh=1.0)
+    ax1.set_ylabel("λ (V units)")
+    ax1.set_title(f"λ*_k and ramp over {len(frames)} kept runs")
+    ax1.legend(loc="best")
+    tq, q_med, q_max = _time_envelope(ratio_frames, "ratio", n_bins=n_bins)
+    ax2.plot(tq, q_max, color=_BOUND, lw=1.0, label="largest λ*/ramp")
+    ax2.plot(tq, q_med, color=_PASS, lw=1.0, label="median λ*/ramp")
+    ax2.axhline(1.0, color=_FAIL, ls="--", lw=1.0, label="I5 bound (ratio 1)")
+    ax2.set_yscale("symlog", linthresh=1e-3)
+    ax2.set_ylabel("λ*/ramp (1)")
+    ax2.set_xlabel("time (s)")
+    ax2.legend(loc="best")
+    _adjust(fig, rows=2, hspace=0.35, left=0.1)
+    fig.suptitle(title)
+    return fig
+
+
+@_styled
+def plot_solve_times(
+    per_step_s: np.ndarray, per_run_worst_s: np.ndarray, *, budget_s: float, title: str
+) -> Figure:
+    """Solve-time distributions (ms, log scale) against the budget (I7).
+
+    Left: every step of the kept runs. Right: the slowest step of every run (from I7 margins).
+    """
+    fig = new_figure(7.5, 2.4)
+    axes = fig.subplots(1, 2)
+    for ax, values, what in (
+        (axes[0], per_step_s, "per step (kept runs)"),
+        (axes[1], per_run_worst_s, "slowest step per run (all runs)"),
+    ):
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v) & (v > 0)] * 1e3
+        ax.set_title(what)
+        ax.set_xlabel("LP solve time (ms)")
+        ax.set_ylabel("count")
+        if v.size:
+            lo = min(v.min(), budget_s * 1e3) * 0.8
+            hi = max(v.max(), budget_s * 1e3) * 1.25
+            edges = np.geomspace(lo, hi, 40)
+            counts, _ = np.histogram(v, bins=edges)
+            ax.stairs(counts, edges, fill=True, color=_PASS, label=f"{v.size} values")
+            ax.set_xscale("log")
+            plain = FuncFormatter(lambda v, _: f"{v:g}")
+            ax.xaxis.set_major_formatter(plain)
+            ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
+        else:
+            ax.text(0.5, 0.5, "no solve times", ha="center", va="center", transform=ax.transAxes)
+        ax.axvline(budget_s * 1e3, color=_FAIL, lw=1.4, label=f"budget {budget_s * 1e3:.3g} ms")
+        ax.legend(loc="best")
+    _adjust(fig, rows=1, wspace=0.28)
+    fig.suptitle(title)
+    return fig
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BinnedMargins:
+    """Per-bin statistics of one invariant's margins against one parameter.
+
+    Attributes
+    ----------
+    x : (B,) float
+        Bin position (median parameter value in the bin, or category index).
+    minimum, median : (B,) float
+        Smallest and median worst margin of the bin's runs (displayed units).
+    violations, runs : (B,) int
+    """
+
+    x: np.ndarray
+    minimum: np.ndarray
+    median: np.ndarray
+    violations: np.ndarray
+    runs: np.ndarray
+
+
+def bin_margins(
+    values: np.ndarray, margin: np.ndarray, passed: np.ndarray, *, categories: Sequence[str] | None,
+    n_bins: int = 12,
+) -> BinnedMargins:  # fmt: skip
+    """Group runs by parameter value (quantile bins, or ``categories``) and summarise margins.
+
+    ``passed`` is 1 (held), 0 (violated) or NaN (not checked); unchecked runs are left out.
+    """
+    margin = np.asarray(margin, dtype=float)
+    passed = np.asarray(passed, dtype=float)
+    checked = ~np.isnan(passed)
+    if categories is not None:
+        codes = np.array([categories.index(v) if v in categories else -1 for v in values])
+        keys = np.arange(len(categories))
+        xs = keys.astype(float)
+    else:
+        v = np.asarray(values, dtype=float)
+        finite = np.isfinite(v)
+        edges = np.unique(np.quantile(v[finite], np.linspace(0, 1, n_bins + 1))) if finite.any() \
+            else np.array([0.0, 1.0])  # fmt: skip
+        if len(edges) == 1:
+            edges = np.array([edges[0], edges[0]])
+        codes = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, max(len(edges) - 2, 0))
+        codes = np.where(finite, codes, -1)
+        keys = np.arange(max(len(edges) - 1, 1))
+        xs = np.array([np.median(v[codes == k]) if (codes == k).any() else np.nan for k in keys])
+    out = {"x": [], "minimum": [], "median": [], "violations": [], "runs": []}
+    for k, x in zip(keys, xs, strict=True):
+        sel = (codes == k) & checked
+        if not sel.any():
+            continue
+        m = margin[sel]
+        fm = m[np.isfinite(m)]
+        out["x"].append(x)
+        out["minimum"].append(float(fm.min()) if fm.size else np.nan)
+        out["median"].append(float(np.median(fm)) if fm.size else np.nan)
+        out["violations"].append(int((passed[sel] == 0).sum()))
+        out["runs"].append(int(sel.sum()))
+    return BinnedMargins(**{k: np.asarray(v) for k, v in out.items()})
+
+
+@_styled
+def plot_margins_vs_parameter(
+    parameter: str,
+    unit: str,
+    values: np.ndarray,
+    series: Sequence[MarginSeries],
+    *,
+    categories: Sequence[str] | None = None,
+) -> Figure:
+    """Worst margins against one sampled parameter, one subplot per invariant (binned).
+
+    Each subplot: per bin of the parameter, the smallest (line) and median (dashed) worst margin;
+    bins holding a violating run are marked in red. Numeric parameters use quantile bins
+    (equal run counts); a choice parameter uses its values.
+    """
+    n = len(series)
+    cols = 3
+    rows = max(1, -(-n // cols))
+    fig = new_figure(7.5, 1.75 * rows + 0.5)
+    axes = np.atleast_1d(fig.subplots(rows, cols, sharex=True)).ravel()
+    for ax, s in zip(axes, series, strict=False):
+        passed = np.array([np.nan if p is None or p is pd.NA else float(bool(p))
+                           for p in s.passed])  # fmt: skip
+        b = bin_margins(values, np.asarray(s.margin, dtype=float) * s.scale, passed,
+                        categories=categories)  # fmt: skip
+        ax.set_title(f"{s.name}: {s.label}")
+        ax.set_ylabel(f"margin ({s.unit})")
+        if b.x.size:
+            # Categories are unordered: markers only; numeric bins are joined by lines.
+            ls_min, ls_med = ("none", "none") if categories is not None else ("-", "--")
+            ax.plot(b.x, b.minimum, color=_PASS, marker="o", ms=3, lw=1.0, ls=ls_min,
+                    label="smallest")  # fmt: skip
+            ax.plot(b.x, b.median, color=_REF, marker="_", ms=8, lw=0.9, ls=ls_med,
+                    label="median")  # fmt: skip
+            bad = b.violations > 0
+            if bad.any():
+                ax.plot(b.x[bad], b.minimum[bad], ls="none", marker="o", ms=5, color=_FAIL,
+                        label="bin with violations")  # fmt: skip
+            ax.axhline(0.0, color="black", lw=0.7)
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    for ax in axes[max(0, n - cols) : n]:
+        ax.set_xlabel(f"{parameter} ({unit})")
+        if categories is not None:
+            ax.set_xticks(range(len(categories)), [c[:14] for c in categories], rotation=30)
+    if n:
+        axes[0].legend(loc="best")
+    _adjust(fig, rows=rows, hspace=0.8, bottom_in=0.75 if categories else 0.5)
+    fig.suptitle(f"Worst margins against {parameter}")
+    return fig
