@@ -227,6 +227,45 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "report",
+        help="write the self-contained HTML report of a results folder (or compare two)",
+    )
+    p.add_argument("results", nargs="?", help="results folder (from `run --out`)")
+    p.add_argument(
+        "--compare", nargs=2, metavar=("OLD", "NEW"), default=None,
+        help="write the comparison page of result set NEW against OLD instead",
+    )  # fmt: skip
+    p.add_argument(
+        "-o", "--output", default=None, metavar="FILE",
+        help="HTML file to write (default reports/<results folder name>/index.html, or "
+        "reports/<NEW folder name>/compare.html with --compare)",
+    )  # fmt: skip
+
+    def run(args: argparse.Namespace) -> int:
+        from pathlib import Path
+
+        from ncsverify.errors import ConfigError
+        from ncsverify.report import render_comparison, render_report
+
+        if args.compare is not None:
+            if args.results is not None:
+                raise ConfigError("give either RESULTS or --compare OLD NEW, not both")
+            old, new = args.compare
+            out = args.output or Path("reports") / Path(new).resolve().name / "compare.html"
+            path = render_comparison(old, new, out)
+        else:
+            if args.results is None:
+                raise ConfigError("report needs a RESULTS folder (or --compare OLD NEW)")
+            out = args.output or Path("reports") / Path(args.results).resolve().name / "index.html"
+            path = render_report(args.results, out)
+        print(f"report written to {path}")
+        return 0
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ncsverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -236,6 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_replay(sub)
     _add_simulate(sub)
+    _add_report(sub)
     return parser
 
 
