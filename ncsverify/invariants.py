@@ -56,7 +56,7 @@ DEFAULTS: dict[str, dict[str, float]] = {
 }
 
 _TINY = 1e-12
-_WIDTH_FLOOR = 1e-9  # state units; a zero-width box would make any tiny excess look infinite
+_WIDTH_FLOOR = 1e-9  # relative to the state's magnitude, for a coordinate whose box never opens
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -120,13 +120,19 @@ def _frozen_coordinates(tr: BatchTrace) -> np.ndarray:
     return tr.frozen[..., None] & (np.arange(tr.xd.shape[2]) == 0)
 
 
-def _box_margin(value, lo, hi, skip) -> np.ndarray:
-    """Signed distance to the nearest face of ``[lo, hi]`` in box widths: (..., n) -> (...).
+def _box_margin(value, lo, hi, skip, width=None) -> np.ndarray:
+    """Signed distance to the nearest face of ``[lo, hi]``: (R, K, n) -> (R, K).
 
-    Coordinates in ``skip`` are ignored; a box of zero width counts as ``_WIDTH_FLOOR`` wide.
+    Each coordinate's distance is divided by that coordinate's largest box width over the run
+    (``width``, default ``hi − lo``), so coordinates in different units compare and a box that
+    is momentarily degenerate does not turn rounding noise into a huge margin. Coordinates in
+    ``skip`` are ignored.
     """
-    width = np.maximum(hi - lo, _WIDTH_FLOOR)
-    per = np.where(skip, np.inf, np.minimum(value - lo, hi - value) / width)
+    width = hi - lo if width is None else width
+    scale = np.max(np.where(skip, 0.0, width), axis=1, keepdims=True)
+    magnitude = np.max(np.abs(np.where(skip, 0.0, value)), axis=1, keepdims=True)
+    scale = np.maximum(scale, _WIDTH_FLOOR * (1.0 + magnitude))
+    per = np.where(skip, np.inf, np.minimum(value - lo, hi - value) / scale)
     return per.min(axis=-1)
 
 
@@ -193,27 +199,23 @@ def _i8(tr: BatchTrace) -> np.ndarray:
     Bd = tr.Bd_hat
     w = tr.wu
     frozen = _frozen_coordinates(tr)
-    width = np.maximum(hi - lo + 2 * w * np.abs(Bd), _WIDTH_FLOOR)
+    # W = B_d Wu ⊕ box: its extent per coordinate, for the scale of _box_margin.
+    width = hi - lo + 2 * w * np.abs(Bd)
 
-    def margin(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        z = e - Bd * s[..., None]
-        lower, upper = (z - lo) / width, (hi - z) / width
-        per = np.where(frozen, np.inf, np.minimum(lower, upper))
-        # Supergradient in s of the active piece: d(lower)/ds = -Bd/width, d(upper)/ds = +Bd/width.
-        slope = np.where(lower <= upper, -Bd / width, Bd / width)
-        active = per.argmin(axis=-1)
-        value = np.take_along_axis(per, active[..., None], axis=-1)[..., 0]
-        grad = np.take_along_axis(slope, active[..., None], axis=-1)[..., 0]
-        return value, grad
+    def margin(s: np.ndarray) -> np.ndarray:
+        return _box_margin(e - Bd * s[..., None], lo, hi, frozen, width)
 
+    # The margin is concave in s (a min of affine functions): bisect on the sign of its slope,
+    # estimated by a centred difference far below the final bracket.
     a = np.full(e.shape[:2], -w)
     b = np.full(e.shape[:2], w)
-    for _ in range(60):  # 2^-60 of 2w: far below any margin we report
+    step = max(w, 1e-300) * 1e-12
+    for _ in range(45):
         mid = 0.5 * (a + b)
-        _, grad = margin(mid)
-        a = np.where(grad > 0, mid, a)
-        b = np.where(grad > 0, b, mid)
-    best = np.maximum(np.maximum(margin(a)[0], margin(b)[0]), margin(0.5 * (a + b))[0])
+        rising = margin(mid + step) > margin(mid - step)
+        a = np.where(rising, mid, a)
+        b = np.where(rising, b, mid)
+    best = np.maximum(np.maximum(margin(a), margin(b)), margin(0.5 * (a + b)))
     return np.where(np.isinf(best), np.nan, best)
 
 
