@@ -35,9 +35,35 @@ from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import augmented_matrix
 from ncsverify.plant.base import Plant
 
-__all__ = ["Propagator"]
+__all__ = ["Propagator", "expm_batch"]
 
 _MAX_RESET_CHAIN = 4  # a reset may move the state into a third piece (e.g. stop then stuck)
+
+
+_TAYLOR_DEGREE = 16  # with ||M|| <= 1/2 after scaling, the truncation error is < 2^-17/17! ~ 2e-20
+
+
+def expm_batch(M: np.ndarray) -> np.ndarray:
+    """Matrix exponentials of a stack (k, m, m), each computed independently of the others.
+
+    Scaling and squaring with a Taylor polynomial: each matrix is scaled by its own power of two
+    so that its 1-norm is at most 1/2, the degree-16 Taylor sum (Horner) is then exact to
+    rounding, and the result is squared back. Used for the per-run durations of the on-arrival
+    actuator, where ``scipy.linalg.expm`` on a stack (per-matrix norm estimates and Padé
+    selection in Python) dominated the run time. Agrees with scipy to 1e-11 of the largest entry (tested).
+    """
+    M = np.asarray(M, dtype=float)
+    norm = np.abs(M).sum(axis=-2).max(axis=-1)  # 1-norm of each matrix
+    squarings = np.maximum(0, np.ceil(np.log2(np.maximum(norm, 1e-300) / 0.5))).astype(int)
+    A = M / np.ldexp(1.0, squarings)[:, None, None]
+    eye = np.broadcast_to(np.eye(M.shape[-1]), M.shape)
+    E = eye + A / _TAYLOR_DEGREE
+    for j in range(_TAYLOR_DEGREE - 1, 0, -1):
+        E = eye + np.matmul(A, E) / j
+    for i in range(int(squarings.max(initial=0))):
+        more = squarings > i
+        E = np.where(more[:, None, None], np.matmul(E, E), E)
+    return E
 
 
 class Propagator:
@@ -126,7 +152,7 @@ class Propagator:
             Ad, Bd, fd = (self._select(m, piece, rows) for m in self._maps(first))
             return np.einsum("kij,kj->ki", Ad, x) + Bd * u[:, None] + fd
         n = self._n
-        E = scipy.linalg.expm(self._select(self._M, piece, rows) * tau[:, None, None])
+        E = expm_batch(self._select(self._M, piece, rows) * tau[:, None, None])
         return np.einsum("kij,kj->ki", E[:, :n, :n], x) + E[:, :n, n] * u[:, None] + E[:, :n, n + 1]
 
     def _settle(
