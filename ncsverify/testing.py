@@ -19,6 +19,7 @@ __all__ = [
     "drivetrain_params",
     "drivetrain_states",
     "finite_states",
+    "loop_delays",
     "message_delays",
     "problem2_instances",
     "rate_bounded_inputs",
@@ -183,6 +184,43 @@ def delay_sequences(
     return st.lists(element, min_size=n_messages, max_size=n_messages).map(
         lambda xs: np.array(xs, dtype=float)
     )
+
+
+@st.composite
+def loop_delays(
+    draw,
+    *,
+    n_runs: int,
+    n_steps: int,
+    Ts_s: float,
+    max_samples: int = 4,
+    allow_loss: bool = True,
+) -> np.ndarray:
+    """Delays of one loop channel, shape (n_runs, n_steps) seconds, with the timing edge cases.
+
+    Each message's delay is ``0``, an exact multiple ``m Ts`` (arrives exactly at a sampling
+    instant: counts as received there, METHOD.md §4), ``(m + f) Ts`` with ``f`` in
+    ``[1e-6, 1 - 1e-6]`` (arrives strictly inside an interval, clear of the timing module's
+    1e-9-sample tolerance so the intended instant is unambiguous), or ``inf`` (lost) when
+    ``allow_loss``; ``m`` in ``0..max_samples``. Fractions are drawn from a small set half of
+    the time so that arrivals of different messages coincide (ties, out-of-order deliveries).
+    """
+    whole = st.integers(min_value=0, max_value=max_samples)
+    frac = st.one_of(
+        st.sampled_from([0.25, 0.5, 0.75]), st.floats(min_value=1e-6, max_value=1.0 - 1e-6)
+    )
+    element = st.one_of(
+        st.just(0.0),
+        whole.map(lambda m: m * Ts_s),
+        st.tuples(st.integers(min_value=0, max_value=max(max_samples - 1, 0)), frac).map(
+            lambda mf: (mf[0] + mf[1]) * Ts_s
+        ),
+    )
+    if allow_loss:
+        element = st.one_of(element, st.just(np.inf))
+    size = n_runs * n_steps
+    values = draw(st.lists(element, min_size=size, max_size=size))
+    return np.array(values, dtype=float).reshape(n_runs, n_steps)
 
 
 @st.composite

@@ -114,7 +114,13 @@ def intra_sample_switches(
         rows, cols, ks = rows[order], cols[order], ks[order]
         group_start = np.r_[0, np.flatnonzero((np.diff(rows) != 0) | (np.diff(ks) != 0)) + 1]
         rank = np.arange(rows.size) - np.repeat(group_start, np.diff(np.r_[group_start, rows.size]))
-        offsets[rows, ks, 1 + rank] = offset[rows, cols]
+        # Arrivals within the tolerance of the previous one in the same interval are the same
+        # instant (j Ts + tau rounds differently per message): snap them to it, so the older of
+        # two simultaneous messages gets a zero-length segment and is never applied.
+        off = offset[rows, cols]
+        tie = np.r_[False, np.diff(off) <= _EPS_SAMPLES * Ts] & (rank > 0)
+        off = off[np.maximum.accumulate(np.where(tie, 0, np.arange(off.size)))]
+        offsets[rows, ks, 1 + rank] = off
         index[rows, ks, 1 + rank] = cols
         # Newest wins: an older message arriving later is discarded.
         index = np.maximum.accumulate(index, axis=2)
