@@ -3,8 +3,10 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+CAMPAIGN ?= campaigns/paper-acceleration.toml
+JOBS ?= 2
 
-.PHONY: setup report test lint bench clean
+.PHONY: setup browser report test lint bench nightly clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -14,10 +16,19 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-report: $(STAMP)
-	$(BIN)/python -m ncsverify plant --gear 1
+# Headless Chromium for the report's browser test (Debian's package; needs root for apt-get).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null; \
+	  else echo "chromium missing: install Debian's 'chromium' package for the browser test"; fi; }
 
-test: $(STAMP)
+# The main job: the default campaign, its results and its HTML report under reports/.
+# Exit status 1 (a gated invariant failed) is a verdict, not an error: the report shows it.
+report: $(STAMP)
+	$(BIN)/python -m ncsverify run $(CAMPAIGN) --jobs $(JOBS) || [ $$? -eq 1 ]
+
+test: $(STAMP) browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
@@ -26,6 +37,10 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
+
+# Long campaigns belong here (CI nightly), not in the test suite.
+nightly: $(STAMP)
+	$(BIN)/python -m ncsverify run campaigns/nightly.toml --jobs $(JOBS) --junit reports/nightly/junit.xml
 
 clean:
 	rm -rf $(VENV) reports/*/
