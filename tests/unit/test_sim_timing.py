@@ -148,7 +148,7 @@ def test_no_input_is_applied_for_a_vanishing_time(tau):
     """
     K = tau.shape[1]
     offsets, index = intra_sample_switches(tau, TS, K)
-    ends = np.concatenate([offsets[:, :, 1:], np.full(offsets.shape[:2] + (1,), TS)], axis=2)
+    ends = np.concatenate([offsets[:, :, 1:], np.full((*offsets.shape[:2], 1), TS)], axis=2)
     length = ends - offsets
     prev_index = np.concatenate([index[:, :, :1], index[:, :, :-1]], axis=2)
     tiny = (length > 0) & (length <= TOL) & (index != prev_index)
@@ -181,5 +181,5 @@ def test_stale_message_arriving_inside_an_interval_is_discarded():
 def test_all_lost_holds_the_pre_start_message():
     tau = np.full((2, 4), np.inf)
     np.testing.assert_array_equal(newest_index(arrival_sample(tau, TS), 4), -np.ones((2, 4)))
-    offsets, index = intra_sample_switches(tau, TS, 4)
+    _, index = intra_sample_switches(tau, TS, 4)
     assert index.shape[2] == 1 and np.all(index == -1)
