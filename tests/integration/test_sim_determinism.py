@@ -1,0 +1,97 @@
+"""Determinism of the batched loop: a run's trace does not depend on the batch it is simulated in.
+
+Runs come from the smoke campaign (per-run k_s perturbation, both fidelities, paper delays) with
+more runs and a shorter profile. Each fidelity's runs are simulated through the runner's own
+group path (``ncsverify.runner._simulate_group``: seeds -> delays, per-run plants as a
+``PlantBatch`` or a single plant) all together, split in two, and one by one; every recorded array
+must be bit-identical (``np.array_equal``), except the measured solve times.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ncsverify.campaign import expand, parse_campaign
+from ncsverify.plant.batch import PlantBatch
+from ncsverify.runner import _batch_key, _simulate_group
+
+ROOT = Path(__file__).resolve().parents[2]
+N_RUNS = 8
+MEASURED = {"solve_time_s"}  # wall-clock measurements, the only arrays allowed to differ
+
+
+def _runs_by_fidelity():
+    mapping = tomllib.loads((ROOT / "campaigns" / "smoke.toml").read_text())
+    mapping["runs"] = N_RUNS
+    mapping["reference"].update(at_s=0.05, duration_s=0.25)
+    groups: dict[tuple, list] = {}
+    for run in expand(parse_campaign(mapping, source="smoke (determinism test)")):
+        groups.setdefault(_batch_key(run), []).append(run)
+    return {key[1]: runs for key, runs in groups.items()}
+
+
+GROUPS = _runs_by_fidelity()
+
+
+def _assert_same(whole, part, rows: list[int]) -> None:
+    assert whole.arrays.keys() == part.arrays.keys()
+    for name, value in whole.arrays.items():
+        if name in MEASURED:
+            continue
+        assert np.array_equal(value[rows], part.arrays[name], equal_nan=True), (
+            f"{name} differs for runs {rows} simulated apart"
+        )
+    assert whole.wu == part.wu and whole.Ts_s == part.Ts_s and whole.fidelity == part.fidelity
+
+
+def test_the_smoke_runs_cover_both_fidelities_and_per_run_plants():
+    assert set(GROUPS) == {"sampled", "on-arrival"}
+    assert all(len(runs) >= 3 for runs in GROUPS.values())
+
+
+# This caught Propagator._flow taking its cached scipy-expm maps whenever every run of a call
+# shared one duration (always so for a batch of one) and expm_batch otherwise: on-arrival runs
+# (per-run segment remainders) then depended on their batch in the last bits (~4e-14 relative).
+@pytest.mark.parametrize("fidelity", ["sampled", "on-arrival"])
+def test_trace_is_bit_identical_whatever_the_batch(fidelity):
+    runs = GROUPS[fidelity]
+    whole, _, plants = _simulate_group(runs)
+    # Per-run parameters really differ, so the group path used a PlantBatch.
+    k_s = [p.params.k_s for p in plants]
+    assert len(set(k_s)) == len(runs)
+    assert isinstance(PlantBatch(plants), PlantBatch)
+    n = len(runs)
+    # The delays differ between runs (each run has its own seed stream).
+    assert not np.array_equal(whole.tau_ca_s[0], whole.tau_ca_s[1])
+    for split in ([list(range(2)), list(range(2, n))], [[r] for r in range(n)]):
+        for rows in split:
+            part, _, _ = _simulate_group([runs[r] for r in rows])
+            _assert_same(whole, part, rows)
+    # Reordering the batch does not change any run either.
+    order = list(reversed(range(n)))
+    rev, _, _ = _simulate_group([runs[r] for r in order])
+    for pos, r in enumerate(order):
+        _assert_same(whole, rev.select([pos]), [r])
+
+
+def test_on_arrival_batches_agree_to_rounding():
+    """Independently of the bit-level check: batching never changes indices, pieces, statuses."""
+    runs = GROUPS["on-arrival"]
+    whole, _, _ = _simulate_group(runs)
+    for r in (0, len(runs) - 1):
+        alone, _, _ = _simulate_group([runs[r]])
+        scale = np.abs(alone.X).max(axis=1, keepdims=True)
+        assert np.all(np.abs(whole.X[[r]] - alone.X) <= 1e-12 * scale)
+        for name in ("meas_index", "ctrl_index", "piece", "status", "fallback"):
+            assert np.array_equal(whole.arrays[name][[r]], alone.arrays[name]), name
+
+
+def test_same_seed_same_trace_twice():
+    runs = GROUPS["on-arrival"][:2]
+    first, _, _ = _simulate_group(runs)
+    second, _, _ = _simulate_group(runs)
+    _assert_same(first, second, [0, 1])
