@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,9 +31,11 @@ from ncsverify._validation import check_int, check_nonnegative, check_positive
 from ncsverify.errors import ConfigError
 
 __all__ = [
+    "FeedbackGains",
     "delay_steps",
     "feedback_box",
     "feedback_disturbance",
+    "feedback_gains",
     "forward_disturbance",
     "forward_set",
     "support_W",
@@ -136,7 +139,54 @@ def _batch_model(Ad, Bd, fd, r: int, n: int):
     return Ad, Bd, fd
 
 
-def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu):
+@dataclass(frozen=True, slots=True)
+class FeedbackGains:
+    """Matrix powers (11) needs, for lags ``b' = 1..b`` (arrays with a leading run axis R).
+
+    Attributes
+    ----------
+    i_minus_power : (R, b, n, n)
+        ``I − Ad^{b'}``.
+    g : (R, b, n)
+        ``Ad^i Bd`` for ``i = 0..b−1``.
+    f_cum : (R, b, n)
+        ``Σ_{i<b'} Ad^i fd``.
+    rad_cum : (R, b, n)
+        ``Σ_{i<b'} |Ad^i Bd|`` (times ``w`` this is the radius of the Wu part).
+    """
+
+    i_minus_power: np.ndarray
+    g: np.ndarray
+    f_cum: np.ndarray
+    rad_cum: np.ndarray
+
+    def take(self, index: np.ndarray) -> FeedbackGains:
+        """Gains of the models ``index`` (R,) from a table whose leading axis is the model."""
+        return FeedbackGains(*(np.take(a, index, axis=0) for a in (
+            self.i_minus_power, self.g, self.f_cum, self.rad_cum)))  # fmt: skip
+
+
+def feedback_gains(Ad, Bd, fd, b_max: int) -> FeedbackGains:
+    """The powers of :class:`FeedbackGains` for models (R, n, n), (R, n), (R, n) or unbatched."""
+    b = check_int("b_max", b_max, minimum=0)
+    Ad = np.asarray(Ad, dtype=float)
+    r = Ad.shape[0] if Ad.ndim == 3 else 1
+    n = Ad.shape[-1]
+    Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
+    powers = np.empty((r, b + 1, n, n))
+    powers[:, 0] = np.eye(n)
+    for i in range(1, b + 1):
+        powers[:, i] = np.matmul(powers[:, i - 1], Ad)
+    g = np.einsum("rinm,rm->rin", powers[:, :b], Bd)
+    return FeedbackGains(
+        i_minus_power=np.eye(n) - powers[:, 1:],
+        g=g,
+        f_cum=np.cumsum(np.einsum("rinm,rm->rin", powers[:, :b], fd), axis=1),
+        rad_cum=np.cumsum(np.abs(g), axis=1),
+    )
+
+
+def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu, *, gains=None):
     """The box ``Wx_k`` of (11): interval hull of the feedback disturbance over all delays.
 
     For every admissible pair ``(a', b') ∈ {0..a} × {0..b}`` the feedback disturbance is, by
@@ -175,6 +225,9 @@ def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu)
         ``a``, ``b`` in samples.
     wu : float or array (R,)
         Half-width of ``Wu``, input units.
+    gains : FeedbackGains, optional
+        :func:`feedback_gains` of ``(Ad, Bd, fd, b_max)`` precomputed (e.g. per PWA piece and
+        gathered per run), to keep the matrix powers out of a per-step loop.
 
     Returns
     -------
@@ -197,46 +250,35 @@ def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu)
     r, n_hist, n = x.shape
     if n_hist < k:
         raise ConfigError(f"x_hist/u_hist must hold at least k={k} entries, got N={n_hist}")
-    Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
     w = np.broadcast_to(np.asarray(wu, dtype=float), (r,))
     if np.any(w < 0):
         raise ConfigError(f"wu must be >= 0, got {wu!r}")
-
     lo = np.zeros((r, n))
     hi = np.zeros((r, n))
-    if b == 0:
+    # All pairs (a', b') with b' >= 1 at once; b' = 0 gives x^d = 0, already in the box.
+    ap, bp = (v.ravel() for v in np.meshgrid(np.arange(a + 1), np.arange(1, b + 1)))
+    m = k - ap - bp
+    lag = np.arange(b)
+    uidx = k - ap[:, None] - lag[None, :] - 1  # u_{k−a'−i−1}, used for i < b'
+    used = lag[None, :] < bp[:, None]
+    keep = (m >= 0) & np.all((uidx >= 0) | ~used, axis=1)
+    if b == 0 or not keep.any():
         return (lo[0], hi[0]) if unbatched else (lo, hi)
-    # Powers Ad^i, i = 0..b, and the per-lag input/affine gains Ad^i Bd, Ad^i fd.
-    powers = np.empty((b + 1, r, n, n))
-    powers[0] = np.eye(n)
-    for i in range(1, b + 1):
-        powers[i] = powers[i - 1] @ Ad
-    g = np.einsum("irnm,rm->irn", powers[:b], Bd)  # (b, R, n): Ad^i Bd
-    f_lag = np.einsum("irnm,rm->irn", powers[:b], fd)  # (b, R, n): Ad^i fd
-    rad_cum = np.cumsum(np.abs(g), axis=0) * w[None, :, None]  # radius for b' = i+1
-    f_cum = np.cumsum(f_lag, axis=0)
-    eye = np.eye(n)
-    for bp in range(1, b + 1):
-        aps = np.arange(a + 1)
-        m = k - aps - bp
-        aps, m = aps[m >= 0], m[m >= 0]
-        if aps.size == 0:
-            continue
-        xm = x[:, m, :]  # (R, A', n)
-        # u_{k−a'−i−1}, i = 0..b'−1  -> (R, A', b')
-        uidx = k - aps[:, None] - np.arange(bp)[None, :] - 1
-        um = u[:, uidx]
-        center = (
-            np.einsum("rnm,ram->ran", eye - powers[bp], xm)
-            - np.einsum("irn,rai->ran", g[:bp], um)
-            - f_cum[bp - 1][:, None, :]
-        )
-        rad = rad_cum[bp - 1][:, None, :]
-        valid = np.all(np.isfinite(xm), axis=2) & np.all(np.isfinite(um), axis=2)  # (R, A')
-        big = np.where(valid[..., None], center - rad, np.inf)
-        small = np.where(valid[..., None], center + rad, -np.inf)
-        lo = np.minimum(lo, big.min(axis=1))
-        hi = np.maximum(hi, small.max(axis=1))
+    ap, bp, m, uidx, used = ap[keep], bp[keep], m[keep], uidx[keep], used[keep]
+    if gains is None:
+        Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
+        gains = feedback_gains(Ad, Bd, fd, b)
+    xm = x[:, m, :]  # (R, Q, n)
+    um = np.where(used, u[:, np.maximum(uidx, 0)], 0.0)  # (R, Q, b)
+    center = (
+        np.einsum("rqnm,rqm->rqn", gains.i_minus_power[:, bp - 1], xm)
+        - np.einsum("rin,rqi->rqn", gains.g, um)
+        - gains.f_cum[:, bp - 1]
+    )
+    rad = gains.rad_cum[:, bp - 1] * w[:, None, None]
+    valid = np.all(np.isfinite(xm), axis=2) & np.all(np.isfinite(um), axis=2)  # (R, Q)
+    lo = np.minimum(lo, np.where(valid[..., None], center - rad, np.inf).min(axis=1))
+    hi = np.maximum(hi, np.where(valid[..., None], center + rad, -np.inf).max(axis=1))
     return (lo[0], hi[0]) if unbatched else (lo, hi)
 
 

@@ -50,7 +50,8 @@ def expm_batch(M: np.ndarray) -> np.ndarray:
     so that its 1-norm is at most 1/2, the degree-16 Taylor sum (Horner) is then exact to
     rounding, and the result is squared back. Used for the per-run durations of the on-arrival
     actuator, where ``scipy.linalg.expm`` on a stack (per-matrix norm estimates and Padé
-    selection in Python) dominated the run time. Agrees with scipy to 1e-11 of the largest entry (tested).
+    selection in Python) dominated the run time. Agrees with scipy to 1e-11 of the largest
+    entry (tested).
     """
     M = np.asarray(M, dtype=float)
     norm = np.abs(M).sum(axis=-2).max(axis=-1)  # 1-norm of each matrix
@@ -144,16 +145,31 @@ class Propagator:
     def _flow(
         self, x: np.ndarray, u: np.ndarray, piece: np.ndarray, tau: np.ndarray, rows: np.ndarray
     ) -> np.ndarray:
-        """Exact flow of each run's piece for its own duration ``tau`` (k,), batched."""
+        """Exact flow of each run's piece for its own duration ``tau`` (k,), batched.
+
+        Full sub-steps use the precomputed maps; any other duration gets its own exponential
+        (:func:`expm_batch`). The choice depends only on the run's own duration, so a run's
+        result is the same bits whatever else is in the batch.
+        """
         if x.shape[0] == 0:
             return x.copy()
-        first = tau[0]
-        if np.all(tau == first):
-            Ad, Bd, fd = (self._select(m, piece, rows) for m in self._maps(first))
-            return np.einsum("kij,kj->ki", Ad, x) + Bd * u[:, None] + fd
-        n = self._n
-        E = expm_batch(self._select(self._M, piece, rows) * tau[:, None, None])
-        return np.einsum("kij,kj->ki", E[:, :n, :n], x) + E[:, :n, n] * u[:, None] + E[:, :n, n + 1]
+        full = tau == self.substep_s
+        out = np.empty_like(x)
+        if full.any():
+            maps = self._maps(self.substep_s)
+            Ad, Bd, fd = (self._select(m, piece[full], rows[full]) for m in maps)
+            out[full] = np.einsum("kij,kj->ki", Ad, x[full]) + Bd * u[full, None] + fd
+        other = ~full
+        if other.any():
+            n = self._n
+            M = self._select(self._M, piece[other], rows[other])
+            E = expm_batch(M * tau[other, None, None])
+            out[other] = (
+                np.einsum("kij,kj->ki", E[:, :n, :n], x[other])
+                + E[:, :n, n] * u[other, None]
+                + E[:, :n, n + 1]
+            )
+        return out
 
     def _settle(
         self, x: np.ndarray, piece_old: np.ndarray, piece_new: np.ndarray, rows: np.ndarray

@@ -46,7 +46,14 @@ from ncsverify._validation import (
 from ncsverify.control.baseline import SaturatedLqr
 from ncsverify.control.clf import ClfDesign, bryson_weights, certify_pieces, synthesize_clf
 from ncsverify.control.mpc import OneStepMpc, freeze_state_in_prediction
-from ncsverify.disturbance import delay_steps, feedback_box, forward_set, w_support_pm
+from ncsverify.disturbance import (
+    FeedbackGains,
+    delay_steps,
+    feedback_box,
+    feedback_gains,
+    forward_set,
+    w_support_pm,
+)
 from ncsverify.plant.affine import augmented_matrix
 from ncsverify.plant.base import Plant, SteadyState
 from ncsverify.plant.drivetrain import Drivetrain
@@ -121,6 +128,19 @@ class ControllerDesign:
     open_mode_reset: bool
     kind: str
     _steady: dict[float, SteadyState] = field(default_factory=dict, repr=False, compare=False)
+    _models: tuple[np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
+    _gains: FeedbackGains = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        # Every prediction model the controller can use, fixed offline: each piece as is and
+        # with the open-mode reading (x1 frozen, METHOD.md §6.5), with the powers (11) needs.
+        n = self.Ad.shape[1]
+        _, A_f, B_f, f_f = freeze_state_in_prediction(np.zeros((len(self.Ad), n)), self.Ad,
+                                                      self.Bd, self.fd)  # fmt: skip
+        models = (np.concatenate([self.Ad, A_f]), np.concatenate([self.Bd, B_f]),
+                  np.concatenate([self.fd, f_f]))  # fmt: skip
+        object.__setattr__(self, "_models", models)
+        object.__setattr__(self, "_gains", feedback_gains(*models, self.b_max))
 
     @property
     def du_max(self) -> float:
@@ -167,22 +187,25 @@ class ControllerDesign:
         Returns
         -------
         dict with ``x_hat, Ad, Bd, fd`` (the prediction model, open-mode reading applied),
-        ``piece`` (R,), ``frozen`` (R,) bool, ``wx_lo, wx_hi`` (R, n), ``w_support`` (R, 2p).
+        ``piece`` (R,), ``frozen`` (R,) bool, ``wx_lo, wx_hi`` (R, n), ``w_support`` (R, 2p),
+        ``gains`` (the powers of (11) for that model, for the true-history box).
         """
         piece = self.model.piece_of(x_hat)
-        Ad, Bd, fd = self.Ad[piece], self.Bd[piece], self.fd[piece]
         frozen = np.zeros(len(piece), dtype=bool)
         if self.open_mode_reset:
             frozen = self.model.mode_of_piece[piece] == 1
-            if frozen.any():
-                x_hat, Ad, Bd, fd = freeze_state_in_prediction(x_hat, Ad, Bd, fd, mask=frozen)
+            x_hat = np.where(frozen[:, None] & (np.arange(x_hat.shape[1]) == 0), 0.0, x_hat)
+        # Models 0..P-1 are the pieces, P..2P-1 the same with x1 frozen (METHOD.md §6.5).
+        model = piece + len(self.Ad) * frozen
+        Ad, Bd, fd = self._models[0][model], self._models[1][model], self._models[2][model]
+        gains = self._gains.take(model)
         lo, hi = feedback_box(
-            Ad, Bd, fd, x_known, u_known, k_local, self.a_max, self.b_max, self.wu
+            Ad, Bd, fd, x_known, u_known, k_local, self.a_max, self.b_max, self.wu, gains=gains
         )
         support = w_support_pm(self.clf.P, Bd, self.wu, lo, hi)
         return {
             "x_hat": x_hat, "Ad": Ad, "Bd": Bd, "fd": fd, "piece": piece, "frozen": frozen,
-            "wx_lo": lo, "wx_hi": hi, "w_support": support,
+            "wx_lo": lo, "wx_hi": hi, "w_support": support, "gains": gains,
         }  # fmt: skip
 
 

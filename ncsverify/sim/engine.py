@@ -149,7 +149,7 @@ def simulate(
         # The feedback box the controller should have used, from the true history (I4).
         true_lo, true_hi = feedback_box(
             inputs["Ad"], inputs["Bd"], inputs["fd"], x_win, u_win, k - lo,
-            design.a_max, design.b_max, design.wu,
+            design.a_max, design.b_max, design.wu, gains=inputs["gains"],
         )  # fmt: skip
 
         # --- actuator and plant over [t_k, t_{k+1}) ---------------------------------------
