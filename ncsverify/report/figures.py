@@ -13,6 +13,7 @@ import base64
 import functools
 import io
 import itertools
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -106,12 +107,21 @@ def _adjust(fig: Figure, *, rows: int, top_in: float = 0.55, bottom_in: float = 
     )  # fmt: skip
 
 
+_LONG_DECIMAL = re.compile(rb"(\d\.\d{2})\d+")
+_PATH_BREAK = re.compile(rb" ?\n(?=[LMCQz])")
+
+
 def svg_bytes(fig: Figure) -> bytes:
-    """The figure as SVG bytes without date/creator metadata (deterministic output)."""
+    """The figure as SVG bytes without date/creator metadata (deterministic output).
+
+    Coordinates are cut to 2 decimals (1/100 of a point: invisible at any print size) and path
+    commands joined on one line, which shrinks the file by about a third.
+    """
     buf = io.BytesIO()
     with rc_context(_RC):
         fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
-    return buf.getvalue()
+    data = _LONG_DECIMAL.sub(rb"\1", buf.getvalue())
+    return _PATH_BREAK.sub(b" ", data)
 
 
 def embed(fig: Figure, *, key: str, title: str, alt: str, caption: str = "") -> EmbeddedFigure:

@@ -775,7 +775,7 @@ def _drilldown(rs: ResultsSet, frames, replay_dir: str) -> list[dict[str, Any]]:
         fig = None
         if run in frames:
             fig = F.embed(
-                F.plot_run_panels(frames[run], title=f"Run {run}"),
+                F.plot_run_panels(frames[run], title=f"Run {run}", max_points=800),
                 key=f"run-{run}", title=f"Run {run}: trajectories",
                 alt=f"Run {run}: vehicle speed against the reference, engine torque computed "
                 "and applied, axle wrap, lambda-star with its ramp bound, and the clutch mode "

@@ -1,0 +1,215 @@
+"""The report of real campaigns, through the CLI, in a real browser (headless Chromium).
+
+* the smoke campaign's report loads from disk with no console message and no network request
+  (Chromium runs with its proxy pointed at a dead local port, and its net log is searched for
+  any request the page made), and a screenshot is taken;
+* a campaign whose name and description are HTML/script shows them as text;
+* a failing campaign (realised delays beyond the design τmax, so I9 fails by construction)
+  lists its failures first, and replaying the run shown reproduces the failing margin.
+
+Chromium comes from Debian's package ``chromium``. Without it the browser tests are skipped,
+except under CI (environment variable ``CI`` set), where they fail.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import tomllib
+from pathlib import Path
+
+import lxml.html
+import numpy as np
+import pytest
+
+from ncsverify.campaign import load_campaign, parse_campaign
+from ncsverify.ci_report import replay_command
+from ncsverify.cli import main
+from ncsverify.runner import replay, run_campaign
+
+ROOT = Path(__file__).resolve().parents[2]
+EVIL = "<script>alert(1)</script>"
+CHROMIUM_NAMES = ("chromium", "chromium-browser")
+
+FAILING_CAMPAIGN = f"""
+name = {json.dumps(EVIL)}
+description = {json.dumps("delays beyond the design bound <img src=x onerror=alert(2)> & co")}
+seed = 99
+runs = 2
+
+[plant]
+kind = "drivetrain"
+gear = 1
+
+[network]
+design_tau_max_s = 0.017
+sensor_to_controller = {{ kind = "uniform", tau_max_s = 0.03 }}
+controller_to_actuator = {{ kind = "uniform", tau_max_s = 0.03 }}
+
+[reference]
+kind = "step"
+start = 10.0
+end = 15.0
+at_s = 0.2
+duration_s = 0.5
+
+[simulation]
+fidelity = "sampled"
+Ts_s = 0.005
+
+[keep]
+worst_per_invariant = 1
+random_sample = 0
+"""
+
+
+def chromium() -> str:
+    for name in CHROMIUM_NAMES:
+        path = shutil.which(name)
+        if path:
+            return path
+    if os.environ.get("CI"):
+        pytest.fail("chromium is not installed (apt-get install -y chromium); required in CI")
+    pytest.skip("chromium is not installed (apt-get install -y chromium) and CI is not set")
+
+
+def _flags(profile: Path) -> list[str]:
+    return [
+        "--headless=new", "--disable-gpu", "--no-sandbox", "--no-first-run",
+        f"--user-data-dir={profile}", "--enable-logging=stderr", "--log-level=0",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        "--disable-default-apps", "--disable-extensions", "--hide-scrollbars",
+        # Any request the page made would go to a dead proxy and fail to resolve.
+        "--proxy-server=127.0.0.1:9", "--host-resolver-rules=MAP * ~NOTFOUND",
+    ]  # fmt: skip
+
+
+def page_requests(netlog: Path) -> list[str]:
+    """URLs of requests whose top frame is a file:// page (the browser's own are excluded)."""
+    log = json.loads(netlog.read_text(encoding="utf-8"))
+    start_job = log["constants"]["logEventTypes"]["URL_REQUEST_START_JOB"]
+    urls = []
+    for event in log["events"]:
+        params = event.get("params") or {}
+        if event["type"] != start_job or "url" not in params:
+            continue
+        key = str(params.get("network_isolation_key", ""))
+        if "file://" in key or params.get("initiator") not in (None, "not an origin"):
+            urls.append(params["url"])
+    return urls
+
+
+def load_in_browser(html: Path, work: Path) -> dict:
+    """Screenshot, console messages, page requests and DOM of ``html`` opened from disk."""
+    exe = chromium()
+    work.mkdir(parents=True, exist_ok=True)
+    shot, netlog = work / "screenshot.png", work / "netlog.json"
+    url = html.resolve().as_uri()
+    res = subprocess.run(
+        [exe, *_flags(work / "profile"), f"--log-net-log={netlog}", f"--screenshot={shot}",
+         "--window-size=1200,2400", url],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    dom = subprocess.run(
+        [exe, *_flags(work / "profile-dom"), "--dump-dom", url],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    console = [ln for ln in (res.stderr + dom.stderr).splitlines() if ":CONSOLE" in ln]
+    return {
+        "rc": (res.returncode, dom.returncode), "screenshot": shot, "console": console,
+        "requests": [u for u in page_requests(netlog) if not u.startswith(("file:", "data:"))],
+        "dom": dom.stdout,
+    }  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def smoke_report(tmp_path_factory) -> tuple[Path, Path]:
+    base = tmp_path_factory.mktemp("smoke")
+    results = base / "results"
+    run_campaign(load_campaign(ROOT / "campaigns" / "smoke.toml"), out_dir=results)
+    out = base / "reports" / "smoke" / "index.html"
+    assert main(["report", str(results), "-o", str(out)]) == 0
+    return results, out
+
+
+@pytest.fixture(scope="module")
+def failing_report(tmp_path_factory) -> tuple[Path, Path]:
+    base = tmp_path_factory.mktemp("failing")
+    spec = parse_campaign(tomllib.loads(FAILING_CAMPAIGN), text=FAILING_CAMPAIGN)
+    results = base / "results"
+    run_campaign(spec, out_dir=results)
+    out = base / "index.html"
+    assert main(["report", str(results), "-o", str(out)]) == 0
+    return results, out
+
+
+def test_browser_check_detects_console_errors_and_requests(tmp_path):
+    """Negative control: the same check flags a page that logs and fetches."""
+    bad = tmp_path / "bad.html"
+    bad.write_text(
+        '<!DOCTYPE html><html><body><p>x</p><script>console.error("boom")</script>'
+        '<img src="http://example.invalid/x.png"></body></html>',
+        encoding="utf-8",
+    )
+    seen = load_in_browser(bad, tmp_path / "chromium")
+    assert any("boom" in line for line in seen["console"])
+    assert "http://example.invalid/x.png" in seen["requests"]
+
+
+def test_smoke_report_renders_in_chromium(smoke_report, tmp_path):
+    results, html = smoke_report
+    seen = load_in_browser(html, tmp_path / "chromium")
+    assert seen["rc"] == (0, 0)
+    assert seen["console"] == []
+    assert seen["requests"] == []
+    shot = seen["screenshot"]
+    assert shot.is_file() and shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert shot.stat().st_size > 20_000  # a rendered page, not a blank one
+    doc = lxml.html.fromstring(seen["dom"])
+    summary = json.loads((results / "summary.json").read_text())
+    rows = doc.xpath('//table[@id="verdict-table"]//tr[@data-invariant]')
+    assert {tr.get("data-invariant") for tr in rows} == set(summary["invariants"])
+    assert len(doc.xpath("//img[starts-with(@src, 'data:image/svg+xml')]")) >= 5
+    keep = Path(os.environ.get("NCSVERIFY_SCREENSHOT_DIR", tmp_path))
+    if keep != tmp_path:
+        keep.mkdir(parents=True, exist_ok=True)
+        shutil.copy(shot, keep / "smoke-report.png")
+
+
+def test_html_in_campaign_name_is_shown_as_text(failing_report, tmp_path):
+    _, html = failing_report
+    source = html.read_text(encoding="utf-8")
+    assert EVIL not in source and "<img src=x" not in source
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in source
+    seen = load_in_browser(html, tmp_path / "chromium")
+    assert seen["console"] == [] and seen["requests"] == []
+    doc = lxml.html.fromstring(seen["dom"])
+    assert doc.get_element_by_id("campaign-name").text_content() == EVIL
+    assert (
+        "<img src=x onerror=alert(2)>"
+        in doc.get_element_by_id("campaign-description").text_content()
+    )
+    # The only script element is the inert JSON block; no image came from the description.
+    assert [s.get("type") for s in doc.xpath("//script")] == ["application/json"]
+    assert all(img.get("src").startswith("data:image/svg+xml") for img in doc.xpath("//img"))
+
+
+def test_failures_first_and_replay_reproduces_them(failing_report):
+    results, html = failing_report
+    doc = lxml.html.fromstring(html.read_text(encoding="utf-8"))
+    summary = json.loads((results / "summary.json").read_text())
+    assert summary["invariants"]["I9"]["violations"] == 2 and summary["verdict"] == "fail"
+    first = doc.xpath('//table[@id="verdict-table"]//tr[@data-invariant]')[0]
+    assert first.get("data-invariant") in summary["failed_gates"]
+    shown = doc.xpath('//tr[contains(@class, "failing-run")][@data-invariant="I9"]')
+    assert len(shown) == 2
+    run = int(shown[0].get("data-run"))
+    cmd = shown[0].xpath('.//code[@class="replay"]')[0].text_content()
+    assert cmd == replay_command(str(results), run)
+    margin = float(shown[0].get("data-margin"))
+    assert margin < 0
+    _, row, _ = replay(results, run)
+    assert row["I9_pass"] is False
+    assert np.float64(row["I9_margin"]) == margin

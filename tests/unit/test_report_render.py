@@ -1,0 +1,329 @@
+"""The HTML report and the comparison page on synthetic results folders (no simulation).
+
+A synthetic folder is a real campaign expanded into runs (so every row has its true
+``run_spec_json``) with random margins instead of simulated ones, written with the same writers
+the runner uses (results chunks, manifest, summary from ``ci_report.campaign_summary``), plus
+synthetic traces for the kept runs. The numbers on the page are checked against the summary file
+and against counts recomputed from the Parquet table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import lxml.html
+import numpy as np
+import pandas as pd
+import pytest
+
+from ncsverify.campaign import expand, load_campaign, parse_campaign
+from ncsverify.campaign.strategies import minimal_campaign
+from ncsverify.ci_report import campaign_summary, replay_command, write_summary_json
+from ncsverify.report import figures as F
+from ncsverify.report import plot_run_panels, render_comparison, render_report
+from ncsverify.results import (
+    INVARIANT_NAMES,
+    InvariantRecord,
+    make_row,
+    read_results,
+    results_frame,
+    write_chunk,
+    write_manifest,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+# src/href attributes or CSS url(...) pointing at a network address.
+NETWORK_REF = re.compile(
+    r"""\b(?:src|href)\s*=\s*["']?\s*(?:https?:)?//|url\(\s*["']?\s*(?:https?:)?//""",
+    re.IGNORECASE,
+)
+
+
+def synthetic_trace(rng: np.random.Generator, n_steps: int, Ts_s: float = 0.005) -> pd.DataFrame:
+    """A per-step trace with the report's columns; noisy, so its figures do not compress."""
+    t = np.arange(n_steps) * Ts_s
+    ramp = 1e4 * np.exp(-t)
+    lam = np.where(rng.random(n_steps) < 0.3, rng.random(n_steps) * ramp * 0.01, 0.0)
+    tau = rng.uniform(0, 0.017, size=(2, n_steps))
+    tau[0, rng.random(n_steps) < 0.01] = np.inf  # lost messages
+    u = np.clip(60 + np.cumsum(rng.normal(0, 2, n_steps)), 0, 187)
+    return pd.DataFrame(
+        {
+            "t_s": t, "reference": np.where(t > 0.2, 30.0, 0.0),
+            "u": u, "u_applied": np.roll(u, 2), "lam": lam, "ramp": ramp,
+            "solve_time_s": rng.lognormal(np.log(3e-4), 0.5, n_steps),
+            "status": np.zeros(n_steps, dtype=np.int8),
+            "tau_sc_s": tau[0], "tau_ca_s": tau[1],
+            "output": np.cumsum(rng.random(n_steps)) * 30 / n_steps,
+            "axle_wrap": rng.normal(0, 0.3, n_steps),
+            "mode": rng.integers(1, 5, n_steps),
+        }
+    )  # fmt: skip
+
+
+def write_synthetic(out: Path, spec, *, seed: int, n_steps: int = 300, violate=None) -> Path:
+    """Write a results folder for ``spec`` with random margins.
+
+    ``violate`` maps invariant -> boolean array over runs forcing a violation (margin < 0).
+    """
+    rng = np.random.default_rng(seed)
+    runs = expand(spec)
+    n = len(runs)
+    margins = {name: np.abs(rng.normal(1.0, 0.4, n)) + 0.05 for name in INVARIANT_NAMES}
+    margins["I7"] = rng.uniform(2e-4, 1.5e-3, n)  # seconds
+    margins["I9"] = rng.uniform(1e-5, 5e-3, n)  # seconds
+    for name, mask in (violate or {}).items():
+        margins[name] = np.where(mask, -margins[name], margins[name])
+    rows = []
+    for r, run in enumerate(runs):
+        records = {
+            name: InvariantRecord(
+                margin=float(margins[name][r]), t_worst_s=0.01 * (r % 50),
+                passed=bool(margins[name][r] >= 0),
+            )
+            for name in INVARIANT_NAMES
+        }  # fmt: skip
+        rows.append(make_row(run, records, wall_time_s=0.1))
+    sampled = [path for path, _ in spec.dimensions()]
+    write_chunk(out, 0, results_frame(rows, sampled_paths=sampled))
+    table = read_results(out)
+    kept = set()
+    for name in INVARIANT_NAMES:
+        kept.update(table.nsmallest(spec.keep.worst_per_invariant, f"{name}_margin")["run_index"])
+    kept.update(rng.choice(n, min(spec.keep.random_sample, n), replace=False).tolist())
+    kept = sorted(int(k) for k in kept)
+    (out / "traces").mkdir(parents=True, exist_ok=True)
+    for k in kept:
+        synthetic_trace(rng, n_steps).to_parquet(out / "traces" / f"run_{k:06d}.parquet")
+    write_manifest(
+        out, campaign_hash=spec.campaign_hash(), seed=spec.seed, campaign_text=spec.text,
+        command_line=["python", "-m", "ncsverify", "run", "synthetic.toml"],
+        extra={"kept_traces": kept, "invariants": {i.name: i.to_config() for i in spec.invariants}},
+    )  # fmt: skip
+    write_summary_json(out / "summary.json", campaign_summary(table, spec, results_dir=out))
+    return out
+
+
+def _toml_spec(mapping: dict, text: str):
+    return parse_campaign(mapping, text=text)
+
+
+def small_spec(name: str = "synthetic", description: str = "a synthetic campaign", runs: int = 40):
+    import tomllib
+
+    from ncsverify.campaign.strategies import to_toml
+
+    m = minimal_campaign()
+    m.update(name=name, description=description, runs=runs)
+    m["simulation"]["fidelity"] = {"dist": "choice", "values": ["sampled", "on-arrival"]}
+    m["keep"] = {"worst_per_invariant": 2, "random_sample": 3}
+    text = to_toml(m)
+    return parse_campaign(tomllib.loads(text), text=text)
+
+
+def verdict_cells(doc) -> dict[str, dict[str, str]]:
+    out = {}
+    for tr in doc.xpath('//table[@id="verdict-table"]//tr[@data-invariant]'):
+        out[tr.get("data-invariant")] = {
+            td.get("data-field"): td.get("data-value") for td in tr.xpath("td[@data-field]")
+        }
+    return out
+
+
+@pytest.fixture(scope="module")
+def failing_set(tmp_path_factory) -> Path:
+    spec = small_spec()
+    rng = np.random.default_rng(11)
+    n = spec.runs
+    violate = {"I3": rng.random(n) < 0.2, "I8": rng.random(n) < 0.5}
+    return write_synthetic(tmp_path_factory.mktemp("fail") / "res", spec, seed=1, violate=violate)
+
+
+@pytest.fixture(scope="module")
+def failing_report(failing_set, tmp_path_factory) -> tuple[Path, str]:
+    out = render_report(failing_set, tmp_path_factory.mktemp("rep") / "index.html")
+    return out, out.read_text(encoding="utf-8")
+
+
+def test_report_numbers_equal_summary_and_table(failing_set, failing_report):
+    _, html = failing_report
+    doc = lxml.html.fromstring(html)
+    summary = json.loads((failing_set / "summary.json").read_text())
+    table = read_results(failing_set)
+    cells = verdict_cells(doc)
+    embedded = json.loads(doc.get_element_by_id("report-data").text)
+    assert set(cells) == set(summary["invariants"]) == set(embedded["invariants"])
+    for name, s in summary["invariants"].items():
+        c = cells[name]
+        assert int(c["checked"]) == s["checked"]
+        assert int(c["violations"]) == s["violations"]
+        assert float(c["upper"]) == s["upper"]
+        assert float(c["target_p"]) == s["target_p"]
+        assert float(c["worst_margin"]) == s["worst_runs"][0]["margin"]
+        assert c["gate_pass"] == ("" if s["gate_pass"] is None else str(s["gate_pass"]))
+        for key in ("checked", "violations", "upper", "gate_pass"):
+            assert embedded["invariants"][name][key] == s[key]
+        # Independent of the summary: the counts recomputed from the Parquet table.
+        flags = table[f"{name}_pass"].astype("boolean")
+        assert s["checked"] == int(flags.notna().sum())
+        assert s["violations"] == int((flags == False).sum())  # noqa: E712 (nullable boolean)
+        assert float(c["worst_margin"]) == table[f"{name}_margin"].min()
+    # The displayed text is the same number, rounded.
+    for tr in doc.xpath('//table[@id="verdict-table"]//tr[@data-invariant]'):
+        upper_td = tr.xpath('td[@data-field="upper"]')[0]
+        assert float(upper_td.text_content()) == pytest.approx(float(upper_td.get("data-value")),
+                                                               rel=5e-3)  # fmt: skip
+    verdict = doc.get_element_by_id("verdict")
+    assert verdict.get("data-verdict") == summary["verdict"] == "fail"
+    assert embedded["verdict"] == summary["verdict"]
+
+
+def test_failures_come_first_with_replay_commands(failing_set, failing_report):
+    _, html = failing_report
+    doc = lxml.html.fromstring(html)
+    summary = json.loads((failing_set / "summary.json").read_text())
+    failing = [n for n, s in summary["invariants"].items() if s["violations"]]
+    assert failing == ["I3", "I8"]
+    rows = doc.xpath('//table[@id="verdict-table"]//tr[@data-invariant]')
+    order = [tr.get("data-invariant") for tr in rows]
+    # Gate failures (I3), then ungated violations (I8, not gated by default), then the rest.
+    assert order[:2] == ["I3", "I8"]
+    # The failures section precedes every other section.
+    sections = [s.get("id") for s in doc.xpath("//section")]
+    assert sections[:2] == ["verdict-section", "failures"]
+    table = read_results(failing_set)
+    for name in failing:
+        shown = doc.xpath(f'//tr[contains(@class, "failing-run")][@data-invariant="{name}"]')
+        violating = table[table[f"{name}_pass"] == False]  # noqa: E712
+        assert len(shown) == min(len(violating), 20)
+        shown_runs = [int(tr.get("data-run")) for tr in shown]
+        expect = violating.sort_values([f"{name}_margin", "run_index"])["run_index"].tolist()
+        assert shown_runs == expect[: len(shown_runs)]
+        # The summary's violating runs are the first ones shown.
+        assert shown_runs[: len(summary["invariants"][name]["violating_runs"])] == [
+            w["run"] for w in summary["invariants"][name]["violating_runs"]
+        ]
+        for tr, run in zip(shown, shown_runs, strict=True):
+            cmd = tr.xpath('.//code[@class="replay"]')[0].text_content()
+            assert cmd == replay_command(str(failing_set), run)
+            margin = float(tr.get("data-margin"))
+            assert margin == float(table.set_index("run_index").loc[run, f"{name}_margin"]) < 0
+
+
+def test_report_is_self_contained(failing_report):
+    _, html = failing_report
+    assert NETWORK_REF.search(html) is None
+    doc = lxml.html.fromstring(html)
+    scripts = doc.xpath("//script")
+    assert [s.get("type") for s in scripts] == ["application/json"]
+    assert not doc.xpath("//link") and not doc.xpath("//iframe")
+    imgs = doc.xpath("//img")
+    assert imgs
+    for img in imgs:
+        assert img.get("src").startswith("data:image/svg+xml;base64,")
+        assert img.get("alt").strip()
+    assert "@media print" in html
+    # The negative control of the reference check: it does flag a network reference.
+    assert NETWORK_REF.search('<img src="https://example.com/x.png">')
+    assert NETWORK_REF.search("background: url('//cdn.example/x')")
+
+
+def test_campaign_text_is_escaped(tmp_path):
+    evil = "<script>alert(1)</script>"
+    spec = small_spec(name=evil, description=f"desc {evil} & <b>bold</b>", runs=6)
+    folder = write_synthetic(tmp_path / "res", spec, seed=3)
+    html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
+    assert evil not in html
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in html
+    doc = lxml.html.fromstring(html)
+    assert doc.get_element_by_id("campaign-name").text_content() == evil
+    assert evil in doc.get_element_by_id("campaign-description").text_content()
+    assert evil in doc.get_element_by_id("campaign-text").text_content()
+    assert [s.get("type") for s in doc.xpath("//script")] == ["application/json"]
+    assert not doc.xpath("//b")
+
+
+def test_report_of_10000_runs_stays_small(tmp_path):
+    spec = dataclasses.replace(load_campaign(ROOT / "campaigns" / "nightly.toml"), runs=10_000)
+    rng = np.random.default_rng(5)
+    violate = {"I8": rng.random(spec.runs) < 0.1, "I4": rng.random(spec.runs) < 0.001}
+    # 10 s runs (2000 steps): longer than the paper's scenarios, so a generous size test.
+    folder = write_synthetic(tmp_path / "res", spec, seed=5, n_steps=2000, violate=violate)
+    out = render_report(folder, tmp_path / "index.html")
+    size = out.stat().st_size
+    print(f"report of {spec.runs} runs: {size / 1e6:.2f} MB")
+    assert size < 5_000_000
+    html = out.read_text(encoding="utf-8")
+    assert NETWORK_REF.search(html) is None
+    doc = lxml.html.fromstring(html)
+    assert int(verdict_cells(doc)["I8"]["checked"]) == 10_000
+
+
+def test_comparison_lists_new_failures_first(tmp_path):
+    spec = small_spec(runs=30)
+    rng = np.random.default_rng(2)
+    new_i3 = rng.random(spec.runs) < 0.3
+    i8 = rng.random(spec.runs) < 0.4
+    old = write_synthetic(tmp_path / "old", spec, seed=7, violate={"I8": i8, "I5": i8})
+    new = write_synthetic(tmp_path / "new", spec, seed=7, violate={"I8": i8, "I3": new_i3})
+    html = render_comparison(old, new, tmp_path / "cmp.html").read_text(encoding="utf-8")
+    doc = lxml.html.fromstring(html)
+    rows = doc.xpath('//table[@id="change-table"]//tr[@data-invariant]')
+    changes = [(tr.get("data-invariant"), tr.get("data-change")) for tr in rows]
+    assert changes[0] == ("I3", "new failure")
+    assert ("I5", "fixed") in changes and ("I8", "still failing") in changes
+    assert [c for _, c in changes].index("fixed") > [c for _, c in changes].index("still failing")
+    xpath = '//div[@data-invariant="I3"]//tr[@class="newly-failing"]'
+    shown = [int(tr.get("data-run")) for tr in doc.xpath(xpath)]
+    assert sorted(shown) == sorted(np.flatnonzero(new_i3).tolist())
+    data = json.loads(doc.get_element_by_id("report-data").text)
+    assert data["same_campaign"] is True
+    assert data["changes"][0]["invariant"] == "I3"
+    assert NETWORK_REF.search(html) is None
+
+
+def test_plot_run_panels_has_the_paper_panels():
+    frame = synthetic_trace(np.random.default_rng(0), 500)
+    fig = plot_run_panels(frame, title="run 0")
+    axes = fig.get_axes()
+    assert len(axes) == 5
+    labels = [ax.get_ylabel() for ax in axes]
+    assert labels == ["speed (km/h)", "engine torque (Nm)", "axle wrap (rad/s)", "λ (V units)",
+                      "clutch mode"]  # fmt: skip
+    assert axes[-1].get_xlabel() == "time (s)"
+    assert all(ax.get_title() for ax in axes)
+    assert fig.get_suptitle() == "run 0"
+    # Without the optional columns the panels are left out rather than failing.
+    fig2 = plot_run_panels(frame[["t_s", "reference", "u", "u_applied"]], title="linear")
+    assert len(fig2.get_axes()) == 2
+
+
+def test_decimate_keeps_every_bin_extreme():
+    rng = np.random.default_rng(4)
+    t = np.arange(10_000) * 0.005
+    y = rng.normal(size=t.size)
+    td, yd = F.decimate(t, y, max_points=400)
+    assert len(yd) <= 400
+    assert yd.max() == y.max() and yd.min() == y.min()
+    assert td[0] == t[0] and td[-1] == t[-1] and np.all(np.diff(td) > 0)
+    idx = np.searchsorted(t, td)
+    np.testing.assert_array_equal(y[idx], yd)  # only original samples, in order
+
+
+def test_bin_margins_matches_a_groupby():
+    rng = np.random.default_rng(8)
+    v = rng.uniform(-1, 1, 500)
+    m = v + rng.normal(0, 0.3, 500)
+    p = np.where(rng.random(500) < 0.1, np.nan, (m >= 0).astype(float))
+    b = F.bin_margins(v, m, p, categories=None, n_bins=5)
+    edges = np.quantile(v, np.linspace(0, 1, 6))
+    codes = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, 4)
+    df = pd.DataFrame({"c": codes, "m": m, "p": p})[~np.isnan(p)]
+    g = df.groupby("c")
+    np.testing.assert_allclose(b.minimum, g["m"].min().to_numpy())
+    np.testing.assert_allclose(b.median, g["m"].median().to_numpy())
+    np.testing.assert_array_equal(b.violations, g["p"].apply(lambda s: int((s == 0).sum())))
+    np.testing.assert_array_equal(b.runs, g.size().to_numpy())
