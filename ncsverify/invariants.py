@@ -21,9 +21,17 @@ I9    every delivered message's delay within the design τmax: τmax − τ     
 ====  ==========================================================================  ============
 
 "Box widths": the signed distance to the nearest face of the box, divided by the box's width in
-that coordinate, so state coordinates with different units compare. I8 may fail where I3 and I4
-hold: the controller predicts from the stale x̂_k, so its true error is A_d (x_k − x̂_k) + B_d u^d_k,
-not B_d u^d_k + x^d_k (METHOD.md §8). This module imports no solver.
+that coordinate, so state coordinates with different units compare (see :func:`_box_margin` for a
+box that never opens).
+
+**Decision, NaN.** A margin is NaN only where the invariant does not apply (I5 and the λ part of
+I6 for a controller without the ramp (18), I6 outside its windows, I8 where every coordinate is
+frozen, I9 where both messages of a step were lost). A NaN that comes from the *data* (a NaN
+input, state, λ*, bound or set half-width) is a violation of unknown size: margin ``−inf``. A
+verifier must never pass a run because a quantity could not be computed.
+
+I8 may fail where I3 and I4 hold: the controller predicts from the stale x̂_k, so its true error
+is A_d (x_k − x̂_k) + B_d u^d_k, not B_d u^d_k + x^d_k (METHOD.md §8). This module imports no solver.
 """
 
 from __future__ import annotations
@@ -57,6 +65,10 @@ DEFAULTS: dict[str, dict[str, float]] = {
 
 _TINY = 1e-12
 _WIDTH_FLOOR = 1e-9  # relative to the state's magnitude, for a coordinate whose box never opens
+# A coordinate whose box never opens (W = {0} when a = b = 0) is measured in units of its own
+# state magnitude instead: the realised error there is rounding, ~1e-16..1e-14 of the state, and
+# must read far inside the 1e-9 tolerance; a real violation above ~1e-13 of the state still fails.
+_STATE_FLOOR = 1e-4
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -109,10 +121,18 @@ def _result(step: np.ndarray, Ts: float, tolerance: float) -> InvariantResult:
     filled = np.where(np.isnan(step), np.inf, step)
     worst = filled.argmin(axis=1)
     margin = filled[np.arange(step.shape[0]), worst]
-    t_worst = np.where(np.isfinite(margin), worst * Ts, np.nan)
+    # NaN time only when the invariant never applied (+inf); a −inf (NaN data) has a time.
+    t_worst = np.where(margin < np.inf, worst * Ts, np.nan)
     return InvariantResult(
         step_margin=step, margin=margin, t_worst_s=t_worst, passed=margin >= -tolerance
     )
+
+
+def _masked(raw: np.ndarray, applies: np.ndarray | None = None) -> np.ndarray:
+    """Step margins with the NaN decision (module docstring): NaN data -> −inf, then NaN where
+    the invariant does not apply (``applies`` False)."""
+    out = np.where(np.isnan(raw), -np.inf, raw)
+    return out if applies is None else np.where(applies, out, np.nan)
 
 
 def _frozen_coordinates(tr: BatchTrace) -> np.ndarray:
@@ -120,18 +140,28 @@ def _frozen_coordinates(tr: BatchTrace) -> np.ndarray:
     return tr.frozen[..., None] & (np.arange(tr.xd.shape[2]) == 0)
 
 
-def _box_margin(value, lo, hi, skip, width=None) -> np.ndarray:
+def _state_magnitude(tr: BatchTrace) -> np.ndarray:
+    """(R, 1, n): each state coordinate's largest finite magnitude over the run."""
+    return np.abs(np.where(np.isfinite(tr.X), tr.X, 0.0)).max(axis=1, keepdims=True)
+
+
+def _box_margin(value, lo, hi, skip, width=None, state=None) -> np.ndarray:
     """Signed distance to the nearest face of ``[lo, hi]``: (R, K, n) -> (R, K).
 
     Each coordinate's distance is divided by that coordinate's largest box width over the run
     (``width``, default ``hi − lo``), so coordinates in different units compare and a box that
-    is momentarily degenerate does not turn rounding noise into a huge margin. Coordinates in
-    ``skip`` are ignored.
+    is momentarily degenerate does not turn rounding noise into a huge margin. A coordinate whose
+    box never opens is divided by ``_STATE_FLOOR`` times its largest state magnitude ``state``
+    (R, 1, n) instead (at least ``_WIDTH_FLOOR (1 + |value|)``), so rounding of a state of size 100
+    reads as ~1e-12, not ~1e-5. Coordinates in ``skip`` are ignored.
     """
     width = hi - lo if width is None else width
     scale = np.max(np.where(skip, 0.0, width), axis=1, keepdims=True)
     magnitude = np.max(np.abs(np.where(skip, 0.0, value)), axis=1, keepdims=True)
-    scale = np.maximum(scale, _WIDTH_FLOOR * (1.0 + magnitude))
+    floor = _WIDTH_FLOOR * (1.0 + magnitude)
+    if state is not None:
+        floor = np.maximum(floor, _STATE_FLOOR * state)
+    scale = np.maximum(scale, floor)
     per = np.where(skip, np.inf, np.minimum(value - lo, hi - value) / scale)
     return per.min(axis=-1)
 
@@ -141,27 +171,35 @@ def _i1(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
     # The rate bound (5) of the first step is measured from the pre-start input u_{-1} = u0.
     u_prev = np.concatenate([tr.u0[:, None], u[:, :-1]], axis=1)
     rate = ctx.du_max - np.abs(u - u_prev)
-    return np.minimum(np.minimum(u - ctx.u_min, ctx.u_max - u), rate)
+    return _masked(np.minimum(np.minimum(u - ctx.u_min, ctx.u_max - u), rate))
 
 
 def _i2(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
     X = tr.X[:, 1:]  # states at t_1..t_K, reached over each interval
     lower = np.where(np.isfinite(ctx.x_min), X - ctx.x_min, np.inf)
     upper = np.where(np.isfinite(ctx.x_max), ctx.x_max - X, np.inf)
-    return np.minimum(lower, upper).min(axis=2)
+    return _masked(np.minimum(lower, upper).min(axis=2))
 
 
 def _i3(tr: BatchTrace) -> np.ndarray:
-    return tr.wu - np.maximum(np.abs(tr.ud_lo), np.abs(tr.ud_hi))
+    return _masked(tr.wu - np.maximum(np.abs(tr.ud_lo), np.abs(tr.ud_hi)))
 
 
 def _i4(tr: BatchTrace) -> np.ndarray:
-    return _box_margin(tr.xd, tr.wx_lo, tr.wx_hi, _frozen_coordinates(tr))
+    return _masked(
+        _box_margin(tr.xd, tr.wx_lo, tr.wx_hi, _frozen_coordinates(tr), state=_state_magnitude(tr))
+    )
+
+
+def _has_ramp(tr: BatchTrace) -> np.ndarray:
+    """(R, K) bool: the controller has the ramp (18) at this step (the baseline's ramp is NaN)."""
+    return ~np.isnan(tr.ramp)
 
 
 def _i5(tr: BatchTrace) -> np.ndarray:
     lam, ramp = tr.lam, tr.ramp
-    return np.where(np.isnan(lam), np.nan, np.minimum(lam, ramp - lam))
+    # A NaN λ* under a finite ramp is a broken decision (data NaN -> -inf), not "no ramp".
+    return _masked(np.minimum(lam, ramp - lam), _has_ramp(tr))
 
 
 def _i6(tr: BatchTrace, ctx: InvariantContext, opts: Mapping[str, float]) -> np.ndarray:
@@ -181,16 +219,17 @@ def _i6(tr: BatchTrace, ctx: InvariantContext, opts: Mapping[str, float]) -> np.
     track_margin = (opts["tracking_tolerance"] - track) / max(opts["tracking_tolerance"], _TINY)
     lam = tr.lam
     lam_margin = np.where(
-        np.isnan(lam), np.inf,
+        _has_ramp(tr),
         (opts["lambda_tolerance"] - lam) / max(opts["lambda_tolerance"], _TINY),
-    )  # fmt: skip
-    return np.where(in_window, np.minimum(track_margin, lam_margin), np.nan)
+        np.inf,
+    )  # the baseline has no λ*: tracking only
+    return _masked(np.minimum(track_margin, lam_margin), in_window)
 
 
 def _i7(tr: BatchTrace, opts: Mapping[str, float]) -> np.ndarray:
     budget = opts["budget_s"]
     timing = budget - tr.solve_time_s
-    return np.where(tr.status == Status.OPTIMAL, timing, -budget)
+    return _masked(np.where(tr.status == Status.OPTIMAL, timing, -budget))
 
 
 def _i8(tr: BatchTrace) -> np.ndarray:
@@ -202,8 +241,10 @@ def _i8(tr: BatchTrace) -> np.ndarray:
     # W = B_d Wu ⊕ box: its extent per coordinate, for the scale of _box_margin.
     width = hi - lo + 2 * w * np.abs(Bd)
 
+    state = _state_magnitude(tr)
+
     def margin(s: np.ndarray) -> np.ndarray:
-        return _box_margin(e - Bd * s[..., None], lo, hi, frozen, width)
+        return _box_margin(e - Bd * s[..., None], lo, hi, frozen, width, state)
 
     # The margin is concave in s (a min of affine functions): bisect on the sign of its slope,
     # estimated by a centred difference far below the final bracket.
@@ -216,14 +257,15 @@ def _i8(tr: BatchTrace) -> np.ndarray:
         a = np.where(rising, mid, a)
         b = np.where(rising, b, mid)
     best = np.maximum(np.maximum(margin(a), margin(b)), margin(0.5 * (a + b)))
-    return np.where(np.isinf(best), np.nan, best)
+    return _masked(best, ~frozen.all(axis=-1))
 
 
 def _i9(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
     # Lost messages (inf) are not delays; their effect shows in I3/I4.
     sc = np.where(np.isfinite(tr.tau_sc_s), ctx.tau_max_sc_s - tr.tau_sc_s, np.inf)
     ca = np.where(np.isfinite(tr.tau_ca_s), ctx.tau_max_ca_s - tr.tau_ca_s, np.inf)
-    return np.where(np.isinf(np.minimum(sc, ca)), np.nan, np.minimum(sc, ca))
+    delivered = np.isfinite(tr.tau_sc_s) | np.isfinite(tr.tau_ca_s)
+    return _masked(np.minimum(sc, ca), delivered)
 
 
 def check_invariants(
