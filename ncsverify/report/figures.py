@@ -265,7 +265,8 @@ class MarginSeries:
         Multiplier from the stored unit to the displayed one (e.g. 1e3 for s -> ms).
     margin : (R,) float array
         Per-run worst margins (NaN: not checked; +inf: never applied).
-    passed : (R,) object array of bool/NA
+    passed : (R,) float array
+        1.0 held, 0.0 violated, NaN not checked.
     """
 
     name: str
@@ -296,8 +297,7 @@ def plot_margin_histograms(series: Sequence[MarginSeries], *, title: str) -> Fig
     for ax, s in zip(axes, series, strict=False):
         m = np.asarray(s.margin, dtype=float) * s.scale
         finite = np.isfinite(m)
-        passed = np.array([bool(p) if p is not None and p is not pd.NA else True
-                           for p in s.passed])  # fmt: skip
+        passed = np.asarray(s.passed, dtype=float) != 0.0  # unchecked (NaN) drawn as holding
         ax.set_title(f"{s.name}: {s.label}")
         ax.set_xlabel(f"worst margin per run ({s.unit})")
         ax.set_ylabel("runs")
@@ -586,8 +586,7 @@ def plot_margins_vs_parameter(
     fig = new_figure(7.5, 1.75 * rows + 0.5)
     axes = np.atleast_1d(fig.subplots(rows, cols, sharex=True)).ravel()
     for ax, s in zip(axes, series, strict=False):
-        passed = np.array([np.nan if p is None or p is pd.NA else float(bool(p))
-                           for p in s.passed])  # fmt: skip
+        passed = np.asarray(s.passed, dtype=float)
         b = bin_margins(values, np.asarray(s.margin, dtype=float) * s.scale, passed,
                         categories=categories)  # fmt: skip
         ax.set_title(f"{s.name}: {s.label}")

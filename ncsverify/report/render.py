@@ -260,7 +260,7 @@ def _series(df: pd.DataFrame, names: Sequence[str]) -> list[F.MarginSeries]:
             F.MarginSeries(
                 name=name, label=info.label, unit=info.unit, scale=info.scale,
                 margin=_margin(df, name),
-                passed=np.array([None if np.isnan(v) else bool(v) for v in p], dtype=object),
+                passed=p,
             )
         )  # fmt: skip
     return out
@@ -842,8 +842,19 @@ def _data_block(rs: ResultsSet, failures, errors) -> str:
     return _json_for_script(data)
 
 
+def _finite_or_none(value: Any) -> Any:
+    """JSON has no NaN/inf: such numbers become null (as in summary.json)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
 def _json_for_script(data: Any) -> str:
-    text = json.dumps(data, sort_keys=True, allow_nan=False, ensure_ascii=True)
+    text = json.dumps(_finite_or_none(data), sort_keys=True, allow_nan=False, ensure_ascii=True)
     # Inside <script> only "</" could end the element; escape the characters HTML cares about.
     return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 

@@ -64,10 +64,13 @@ def synthetic_trace(rng: np.random.Generator, n_steps: int, Ts_s: float = 0.005)
     )  # fmt: skip
 
 
-def write_synthetic(out: Path, spec, *, seed: int, n_steps: int = 300, violate=None) -> Path:
+def write_synthetic(
+    out: Path, spec, *, seed: int, n_steps: int = 300, violate=None, errored=()
+) -> Path:
     """Write a results folder for ``spec`` with random margins.
 
-    ``violate`` maps invariant -> boolean array over runs forcing a violation (margin < 0).
+    ``violate`` maps invariant -> boolean array over runs forcing a violation (margin < 0);
+    runs in ``errored`` are error rows (a traceback, no invariant checked).
     """
     rng = np.random.default_rng(seed)
     runs = expand(spec)
@@ -86,14 +89,16 @@ def write_synthetic(out: Path, spec, *, seed: int, n_steps: int = 300, violate=N
             )
             for name in INVARIANT_NAMES
         }  # fmt: skip
-        rows.append(make_row(run, records, wall_time_s=0.1))
+        error = "Traceback (most recent call last):\nValueError: boom" if r in errored else None
+        rows.append(make_row(run, records, error=error, wall_time_s=0.1))
     sampled = [path for path, _ in spec.dimensions()]
     write_chunk(out, 0, results_frame(rows, sampled_paths=sampled))
     table = read_results(out)
     kept = set()
+    ok = table[table["outcome"] != "error"]
     for name in INVARIANT_NAMES:
-        kept.update(table.nsmallest(spec.keep.worst_per_invariant, f"{name}_margin")["run_index"])
-    kept.update(rng.choice(n, min(spec.keep.random_sample, n), replace=False).tolist())
+        kept.update(ok.nsmallest(spec.keep.worst_per_invariant, f"{name}_margin")["run_index"])
+    kept.update(rng.choice(ok["run_index"], min(spec.keep.random_sample, len(ok)), replace=False))
     kept = sorted(int(k) for k in kept)
     (out / "traces").mkdir(parents=True, exist_ok=True)
     for k in kept:
@@ -111,7 +116,9 @@ def _toml_spec(mapping: dict, text: str):
     return parse_campaign(mapping, text=text)
 
 
-def small_spec(name: str = "synthetic", description: str = "a synthetic campaign", runs: int = 40):
+def small_spec(
+    name: str = "synthetic", description: str = "a synthetic campaign", runs: int = 40, **extra
+):
     import tomllib
 
     from ncsverify.campaign.strategies import to_toml
@@ -120,6 +127,7 @@ def small_spec(name: str = "synthetic", description: str = "a synthetic campaign
     m.update(name=name, description=description, runs=runs)
     m["simulation"]["fidelity"] = {"dist": "choice", "values": ["sampled", "on-arrival"]}
     m["keep"] = {"worst_per_invariant": 2, "random_sample": 3}
+    m.update(extra)
     text = to_toml(m)
     return parse_campaign(tomllib.loads(text), text=text)
 
@@ -246,12 +254,35 @@ def test_campaign_text_is_escaped(tmp_path):
     assert not doc.xpath("//b")
 
 
+def test_errored_runs_disabled_invariants_and_no_traces(tmp_path):
+    spec = small_spec(
+        runs=8, keep={"worst_per_invariant": 0, "random_sample": 0},
+        invariants={"I2": {"enabled": False}},
+    )  # fmt: skip
+    folder = write_synthetic(tmp_path / "res", spec, seed=4, errored={2, 5})
+    assert not any((folder / "traces").iterdir())
+    html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
+    doc = lxml.html.fromstring(html)
+    errored = [int(tr.get("data-run")) for tr in doc.xpath('//tr[@class="errored-run"]')]
+    assert errored == [2, 5]
+    cmds = [
+        c.text_content() for c in doc.xpath('//tr[@class="errored-run"]//code[@class="replay"]')
+    ]
+    assert cmds == [replay_command(str(folder), 2), replay_command(str(folder), 5)]
+    cells = verdict_cells(doc)
+    assert cells["I2"]["checked"] == "0" and cells["I1"]["checked"] == "6"
+    assert doc.xpath('//tr[@data-invariant="I2"]')[0].get("class") == "disabled"
+    assert "No traces were kept" in html
+    assert doc.get_element_by_id("verdict").get("data-verdict") == "fail"  # errors: no pass
+
+
+@pytest.mark.slow
 def test_report_of_10000_runs_stays_small(tmp_path):
     spec = dataclasses.replace(load_campaign(ROOT / "campaigns" / "nightly.toml"), runs=10_000)
     rng = np.random.default_rng(5)
     violate = {"I8": rng.random(spec.runs) < 0.1, "I4": rng.random(spec.runs) < 0.001}
-    # 10 s runs (2000 steps): longer than the paper's scenarios, so a generous size test.
-    folder = write_synthetic(tmp_path / "res", spec, seed=5, n_steps=2000, violate=violate)
+    # 12 s runs (2400 steps at Ts = 5 ms): the longest of nightly's references (tip-in-out).
+    folder = write_synthetic(tmp_path / "res", spec, seed=5, n_steps=2400, violate=violate)
     out = render_report(folder, tmp_path / "index.html")
     size = out.stat().st_size
     print(f"report of {spec.runs} runs: {size / 1e6:.2f} MB")
@@ -327,3 +358,24 @@ def test_bin_margins_matches_a_groupby():
     np.testing.assert_allclose(b.median, g["m"].median().to_numpy())
     np.testing.assert_array_equal(b.violations, g["p"].apply(lambda s: int((s == 0).sum())))
     np.testing.assert_array_equal(b.runs, g.size().to_numpy())
+
+
+def test_summary_is_recomputed_when_absent(tmp_path):
+    spec = small_spec(runs=6)
+    folder = write_synthetic(tmp_path / "res", spec, seed=6, violate={"I4": np.arange(6) < 2})
+    expected = json.loads((folder / "summary.json").read_text())
+    (folder / "summary.json").unlink()
+    html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
+    cells = verdict_cells(lxml.html.fromstring(html))
+    for name, s in expected["invariants"].items():
+        assert int(cells[name]["violations"]) == s["violations"]
+        assert float(cells[name]["upper"]) == s["upper"]
+
+
+def test_cli_report_errors_exit_2(tmp_path, capsys):
+    from ncsverify.cli import main
+
+    assert main(["report", "-o", str(tmp_path / "x.html")]) == 2
+    assert main(["report", str(tmp_path / "missing"), "-o", str(tmp_path / "x.html")]) == 2
+    err = capsys.readouterr().err
+    assert "needs a RESULTS folder" in err and "does not exist" in err
