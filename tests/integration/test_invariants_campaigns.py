@@ -1,0 +1,345 @@
+"""Every invariant I1–I9 made to hold and made to fail on purpose (issue 6, METHOD.md §8).
+
+Two kinds of cases:
+
+* campaign level: a campaign mapping (``parse_campaign``) expanded and simulated by the runner,
+  the drivetrain in the sampled fidelity, short runs (≤ 0.6 s);
+* loop level: the linear DC servo (with a finite rate bound, which the campaign schema's linear
+  plants lack) simulated by the engine with hand-made delay sequences, where (11) is exact.
+
+Expected signs and values come from the definitions (each test says how), and where a value is
+asserted it is recomputed from the trace independently of ncsverify.invariants.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ncsverify.campaign import expand, parse_campaign
+from ncsverify.control.problem2 import Fallback, Status
+from ncsverify.disturbance import delay_steps
+from ncsverify.invariants import InvariantContext, check_invariants
+from ncsverify.plant import Propagator, dc_servo, load_drivetrain_params
+from ncsverify.runner import _check, _simulate_group, simulate_runs
+from ncsverify.sim.controller_node import design_controller
+from ncsverify.sim.engine import LoopSettings, simulate
+
+TS = 0.005
+STEP = {"kind": "step", "name": "step", "start": 10.0, "end": 15.0, "at_s": 0.1, "duration_s": 0.6}
+BUDGET = {"I7": {"budget_s": 10.0}}  # no machine needs 10 s per LP: timing never decides
+
+
+def _uniform(tau_max_s: float) -> dict:
+    return {"kind": "uniform", "tau_max_s": tau_max_s}
+
+
+def _mapping(*, network=None, reference=None, controller=None, invariants=None, runs=2) -> dict:
+    return {
+        "name": "invariants-test",
+        "seed": 7,
+        "runs": runs,
+        "plant": {"kind": "drivetrain", "gear": 1},
+        "network": network
+        or {
+            "design_tau_max_s": 0.017,
+            "sensor_to_controller": _uniform(0.017),
+            "controller_to_actuator": _uniform(0.017),
+        },
+        "reference": reference or STEP,
+        "controller": controller or {"kind": "mpc", "solver": "exact"},
+        "simulation": {"fidelity": "sampled", "Ts_s": TS},
+        "invariants": {**BUDGET, **(invariants or {})},
+    }
+
+
+_CACHE: dict[str, tuple] = {}
+
+
+def _campaign(key: str, mapping: dict):
+    """Simulate a campaign once (cached per test module): trace, design, results."""
+    if key not in _CACHE:
+        spec = parse_campaign(mapping)
+        runs = expand(spec)
+        options = {inv.name: inv.to_config() for inv in spec.invariants}
+        trace, design, plants = _simulate_group(runs)
+        results, _ = _check(trace, design, plants, runs, options)
+        _CACHE[key] = (trace, design, results, runs, options)
+    return _CACHE[key]
+
+
+def _in_bound():
+    return _campaign("in-bound", _mapping())
+
+
+def _beyond_design():
+    # Design for τmax = Ts (a = b = 1), while every control message takes 3.4 Ts.
+    network = {
+        "design_tau_max_s": 0.005,
+        "sensor_to_controller": _uniform(0.017),
+        "controller_to_actuator": {"kind": "constant", "delay_s": 0.017},
+    }
+    return _campaign("beyond", _mapping(network=network))
+
+
+# ---------------------------------------------------------------------------------- I9 and I3
+def test_i9_holds_when_every_delay_is_within_the_design_bound():
+    trace, _, results, _, _ = _in_bound()
+    np.testing.assert_array_less(trace.tau_sc_s, 0.017 + 1e-15)
+    assert results["I9"].passed.all()
+    want = np.minimum(0.017 - trace.tau_sc_s, 0.017 - trace.tau_ca_s).min(axis=1)
+    np.testing.assert_allclose(results["I9"].margin, want, atol=1e-15)
+
+
+def test_i9_fails_when_delays_exceed_the_design_bound():
+    _, _, results, _, _ = _beyond_design()
+    # Every control message takes 0.017 s against a design bound of 0.005 s.
+    np.testing.assert_allclose(results["I9"].margin, 0.005 - 0.017, atol=1e-15)
+    assert not results["I9"].passed.any()
+
+
+def _forward_margin(trace, a_steps: int, w: float) -> np.ndarray:
+    """w − max_k |u_{k−a} − u_k| for a constant forward delay of a samples (u_{<0} = u0)."""
+    u = trace.u
+    padded = np.concatenate([np.repeat(trace.u0[:, None], a_steps, axis=1), u], axis=1)
+    return w - np.abs(padded[:, : u.shape[1]] - u).max(axis=1)
+
+
+def test_i3_holds_within_the_design_bound():
+    _trace, design, results, _, _ = _in_bound()
+    # (6): with a_k ≤ a and the rate bound (5), |u^d_k| ≤ a_k uΔ ≤ a uΔ = w.
+    assert design.a_max == 4 and design.wu == pytest.approx(min(4 * design.du_max, 187.0))
+    assert results["I1"].passed.all()  # the rate bound the argument needs
+    assert results["I3"].passed.all()
+
+
+def test_i3_fails_when_the_forward_delay_exceeds_the_design():
+    trace, design, results, _, _ = _beyond_design()
+    a_real = math.ceil(0.017 / TS)  # 4 samples late, every message
+    np.testing.assert_array_equal(trace.a[:, a_real:], a_real)
+    c = design.model.constraints
+    w = min(c.u_max - c.u_min, delay_steps(0.005, TS) * c.du_max(TS))
+    assert design.wu == pytest.approx(w)
+    want = _forward_margin(trace, a_real, w)
+    np.testing.assert_allclose(results["I3"].margin, want, atol=1e-9)
+    # The step makes the controller move at its full rate for more than one sample, so some
+    # |u_{k−4} − u_k| exceeds the design's w = 1·uΔ.
+    assert not results["I3"].passed.any()
+
+
+# ---------------------------------------------------------------------------------- I4
+def _servo_loop(tau_sc, tau_ca, *, design_tau_s, u0=None, K=160, budget=10.0):
+    """DC servo (rate bound 200 /s) in the sampled loop; reference step 0 -> 1 at sample 10."""
+    plant = dc_servo(du_max_per_s=200.0)
+    # open_mode_reset=False: the drivetrain's open-mode reading (METHOD §6.5) must not apply to
+    # a linear plant, whose single mode is also numbered 1 (reported: the default freezes x1).
+    design = design_controller(
+        plant, Ts_s=TS, design_reference=1.0, tau_max_sc_s=design_tau_s,
+        tau_max_ca_s=design_tau_s, settings={"open_mode_reset": False},
+    )  # fmt: skip
+    R = tau_sc.shape[0]
+    ref = np.ones((R, K))
+    ref[:, :10] = 0.0
+    u0 = np.zeros(R) if u0 is None else u0
+    trace = simulate(
+        design, Propagator(plant, substep_s=5e-4), x0=np.zeros((R, 2)), u0=u0, reference=ref,
+        tau_sc_s=tau_sc, tau_ca_s=tau_ca, settings=LoopSettings(fidelity="sampled"),
+    )  # fmt: skip
+    c = plant.constraints
+    ctx = InvariantContext(
+        u_min=c.u_min, u_max=c.u_max, du_max=design.du_max, x_min=c.x_min, x_max=c.x_max,
+        tau_max_sc_s=design_tau_s, tau_max_ca_s=design_tau_s,
+        output=np.stack([plant.output(trace.X[r]) for r in range(R)]),
+    )  # fmt: skip
+    results = check_invariants(trace, ctx, options={"I7": {"budget_s": budget}})
+    return trace, design, results
+
+
+def test_i4_holds_exactly_on_a_linear_plant_in_the_sampled_loop():
+    """METHOD §5: for a linear plant and the sampled actuator, (11) bounds x^d exactly."""
+    rng = np.random.default_rng(1)
+    tau = rng.uniform(0.0, 0.009, (2, 2, 160))
+    trace, design, results = _servo_loop(tau[0], tau[1], design_tau_s=0.009)
+    assert design.a_max == design.b_max == 2
+    assert results["I3"].passed.all() and results["I9"].passed.all()
+    assert results["I4"].passed.all()
+    assert (np.abs(trace.xd) > 1e-6).any()  # ... and not trivially: x^d is not always 0
+
+
+def test_i4_fails_when_sensor_messages_are_lost_beyond_the_design():
+    """A burst of lost measurements during the step: b_k far above b, x^d leaves Wx_k."""
+    K = 160
+    tau_sc = np.full((1, K), 0.004)
+    tau_sc[:, 12:40] = np.inf  # 28 measurements lost while the servo moves
+    tau_ca = np.full((1, K), 0.004)
+    trace, design, results = _servo_loop(tau_sc, tau_ca, design_tau_s=0.009)
+    assert trace.b.max() > design.b_max  # the realised feedback delay leaves the design
+    assert results["I9"].passed.all()  # lost messages are not delays
+    assert not results["I4"].passed.any()
+    k = round(results["I4"].t_worst_s[0] / TS)
+    assert trace.b[0, k] > design.b_max  # the worst step is one beyond the design
+
+
+def test_i4_and_i3_fail_with_heavy_packet_loss_in_a_campaign():
+    network = {
+        "design_tau_max_s": 0.017,
+        "sensor_to_controller": {"kind": "bernoulli_loss", "p_loss": 0.7, "inner": _uniform(0.017)},
+        "controller_to_actuator": {
+            "kind": "bernoulli_loss", "p_loss": 0.7, "inner": _uniform(0.017),
+        },
+    }  # fmt: skip
+    trace, design, results, _, _ = _campaign("loss", _mapping(network=network))
+    assert (trace.a.max(axis=1) > design.a_max).all()
+    assert results["I9"].passed.all()  # every delivered delay is within 0.017 s
+    assert not results["I4"].passed.any()
+    assert not results["I3"].passed.all()
+
+
+# ---------------------------------------------------------------------------------- I1, I7
+def test_i1_and_i7_fail_when_the_pre_start_input_is_outside_the_box():
+    """u0 = u_max + 5 uΔ: box ∩ rate is empty at k = 0, Problem 2 is infeasible, the fallback
+    (box wins) applies u_max, so the rate margin is uΔ − 5 uΔ = −4 uΔ and I7 reads −budget."""
+    du = 200.0 * TS
+    tau = np.zeros((1, 60))
+    trace, _design, results = _servo_loop(
+        tau, tau, design_tau_s=0.0, u0=np.array([1.0 + 5 * du]), K=60, budget=0.5
+    )
+    assert trace.status[0, 0] == Status.INFEASIBLE and trace.fallback[0, 0] == Fallback.HOLD_SS
+    assert trace.u[0, 0] == 1.0
+    assert results["I1"].margin[0] == pytest.approx(-4 * du) and results["I1"].t_worst_s[0] == 0
+    assert results["I7"].margin[0] == -0.5 and not results["I7"].passed[0]
+
+
+def test_i1_holds_and_i7_holds_with_a_generous_budget_fails_with_a_tiny_one():
+    trace, _design, results, runs, options = _in_bound()
+    assert results["I1"].passed.all()
+    assert (trace.status == Status.OPTIMAL).all()
+    assert results["I7"].passed.all()  # 10 s per LP
+    np.testing.assert_allclose(results["I7"].margin, 10.0 - trace.solve_time_s.max(axis=1))
+    tiny = simulate_runs(runs, {**options, "I7": {**options["I7"], "budget_s": 1e-9}})
+    # Any measured solve takes longer than a nanosecond.
+    assert all(row["I7_pass"] is False for row in tiny)
+    assert all(row["I7_margin"] < 0 for row in tiny)
+
+
+# ---------------------------------------------------------------------------------- I2
+def test_i2_holds_in_the_nominal_campaign():
+    trace, design, results, _, _ = _in_bound()
+    c = design.model.constraints
+    X = trace.X[:, 1:]
+    lo = np.where(np.isfinite(c.x_min), X - c.x_min, np.inf).min(axis=(1, 2))
+    hi = np.where(np.isfinite(c.x_max), c.x_max - X, np.inf).min(axis=(1, 2))
+    np.testing.assert_allclose(results["I2"].margin, np.minimum(lo, hi))
+    assert results["I2"].passed.all()
+
+
+def test_i2_fails_when_the_run_starts_above_the_engine_speed_limit():
+    """70 km/h in 1st gear needs ωe ≈ 810 rad/s > ωe_max = 6900 rpm: the state starts outside
+    (31) and one sample cannot bring it back."""
+    ref = {"kind": "step", "name": "fast", "start": 70.0, "end": 70.0, "at_s": 0.1,
+           "duration_s": 0.3}  # fmt: skip
+    trace, design, results, _, _ = _campaign("i2", _mapping(reference=ref))
+    p = load_drivetrain_params(gear=1)
+    we_ss = 70.0 / 3.6 / p.r_w_m * p.g_t * p.g_f
+    we_max = design.model.constraints.x_max[2]
+    assert we_ss > we_max
+    assert (trace.X[:, 1, 2] > we_max).all()  # ωe at t_1 is still above its bound
+    assert (results["I2"].margin <= we_max - trace.X[:, 1, 2]).all()
+    assert not results["I2"].passed.any()
+
+
+# ---------------------------------------------------------------------------------- I5
+def test_i5_holds_under_the_ramp():
+    trace, _, results, _, _ = _in_bound()
+    assert (trace.fallback == Fallback.NONE).all()
+    assert results["I5"].passed.all()
+
+
+def test_i5_fails_without_the_ramp_allowance():
+    """Δ = 0 leaves (18) as ramp_k = ρ^{1/M} λ*_{k−1}, 0 at every (re-)initialisation: a step that
+    needs λ* > ramp is infeasible, the no-ramp fallback applies and λ* exceeds the ramp."""
+    ctrl = {"kind": "mpc", "solver": "exact", "settings": {"Delta": 0.0}}
+    trace, _, results, _, _ = _campaign("delta0", _mapping(controller=ctrl))
+    lam_prev = np.concatenate([np.zeros((trace.n_runs, 1)), trace.lam[:, :-1]], axis=1)
+    lam_prev[:, 1:][trace.reference[:, 1:] != trace.reference[:, :-1]] = 0.0
+    np.testing.assert_allclose(trace.ramp, 0.99 ** (1 / 5) * lam_prev, rtol=1e-12, atol=0)
+    bad = trace.fallback == Fallback.NO_RAMP
+    assert bad.any(axis=1).all()
+    np.testing.assert_allclose(
+        results["I5"].margin, np.minimum(trace.lam, trace.ramp - trace.lam).min(axis=1)
+    )
+    assert not results["I5"].passed.any()
+    # ... and the non-optimal steps fail I7 by exactly −budget (a status, not a time).
+    assert (trace.status[bad] == Status.INFEASIBLE).all()
+    np.testing.assert_array_equal(results["I7"].margin, -10.0)
+
+
+# ---------------------------------------------------------------------------------- I6
+def test_i6_holds_when_the_reference_is_held():
+    ref = {"kind": "step", "name": "hold", "start": 10.0, "end": 10.0, "at_s": 0.1,
+           "duration_s": 0.6}  # fmt: skip
+    _trace, _, results, _, _ = _campaign("i6-hold", _mapping(reference=ref,
+                                        invariants={"I6": {"window_s": 0.1}}))  # fmt: skip
+    assert results["I6"].passed.all()
+
+
+def test_i6_fails_when_the_reference_is_out_of_reach_in_the_window():
+    """Double integrator |u| ≤ 1 from rest: |x(t)| ≤ t²/2 = 0.18 by t = 0.6 s, so a unit step
+    leaves a tracking error ≥ 0.82 in the last window: margin ≤ (0.1 − 0.82)/0.1."""
+    mapping = _mapping(
+        reference={"kind": "step", "name": "far", "start": 0.0, "end": 1.0, "at_s": 0.0,
+                   "duration_s": 0.6},
+        invariants={"I6": {"window_s": 0.1, "tracking_tolerance": 0.1}},
+    )  # fmt: skip
+    mapping["plant"] = {"kind": "double-integrator"}
+    rows = simulate_runs(expand(parse_campaign(mapping)), {"I6": mapping["invariants"]["I6"]})
+    for row in rows:
+        assert row["outcome"] != "error", row["error"]
+        assert row["I6_margin"] <= (0.1 - (1.0 - 0.6**2 / 2)) / 0.1 + 1e-9
+        assert row["I6_pass"] is False
+
+
+# ---------------------------------------------------------------------------------- I8
+def test_i8_holds_with_zero_delays_on_a_linear_plant():
+    """a = b = 0 and no delay: x̂_k = x_k, u^d = 0, the prediction is exact up to rounding."""
+    tau = np.zeros((1, 160))
+    trace, design, results = _servo_loop(tau, tau, design_tau_s=0.0)
+    assert design.wu == 0.0
+    assert np.abs(trace.pred_error).max() < 1e-9 * np.abs(trace.X).max()
+    assert results["I8"].passed.all() and results["I4"].passed.all()
+
+
+def test_i8_error_is_the_model_gap_on_a_linear_plant():
+    """METHOD §8: the true one-step error is A_d (x_k − x̂_k) + B_d u^d_k (sampled, linear)."""
+    rng = np.random.default_rng(2)
+    tau = rng.uniform(0.0, 0.009, (2, 1, 160))
+    trace, design, _ = _servo_loop(tau[0], tau[1], design_tau_s=0.009)
+    Ad, Bd = design.Ad[0], design.Bd[0]
+    x = trace.X[0, :-1]
+    ud = trace.u_applied[0] - trace.u[0]
+    want = (x - trace.x_hat[0]) @ Ad.T + ud[:, None] * Bd
+    np.testing.assert_allclose(trace.pred_error[0], want, atol=1e-9 * np.abs(trace.X).max())
+
+
+def test_i8_fails_on_the_drivetrain_where_i3_and_i4_hold():
+    """The gap METHOD §8 reports: with delays inside the design, u^d ∈ Wu and x^d ∈ Wx, yet the
+    error of the prediction from the stale x̂_k leaves W = B_d Wu ⊕ Wx_k."""
+    _, _, results, _, _ = _in_bound()
+    assert results["I3"].passed.all() and results["I4"].passed.all()
+    assert not results["I8"].passed.any()
+
+
+@pytest.mark.xfail(strict=True, reason="reported: controller_node applies the drivetrain's "
+                   "open-mode reset (METHOD §6.5) to every plant whose mode is 1, i.e. every "
+                   "linear plant, freezing its x1 (the servo's position) in the prediction")
+def test_open_mode_reset_never_freezes_a_linear_plant():
+    plant = dc_servo(du_max_per_s=200.0)
+    design = design_controller(plant, Ts_s=TS, design_reference=1.0, tau_max_sc_s=0.0,
+                               tau_max_ca_s=0.0)  # fmt: skip
+    inputs = design.prediction_inputs(
+        x_hat=np.array([[0.3, 0.0]]), x_known=np.zeros((1, 0, 2)), u_known=np.zeros((1, 0)),
+        k_local=0, x_ss=np.array([[1.0, 0.0]]),
+    )  # fmt: skip
+    assert not inputs["frozen"].any()
