@@ -97,12 +97,26 @@ def campaign_summary(df: pd.DataFrame, spec: Any, *, results_dir: str | Path) ->
     }
 
 
+def _json_safe(value: Any) -> Any:
+    """JSON has no NaN or infinity: non-finite numbers become null (an infinite margin is an
+    invariant with no finite bound, e.g. I2 without state bounds, or a violation of unknown size;
+    the results table keeps the exact value)."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def write_summary_json(path: str | Path, summary: dict[str, Any]) -> Path:
-    """Write the summary as indented JSON (no NaN: missing numbers are null)."""
+    """Write the summary as indented JSON (non-finite numbers are null)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
-        json.dumps(summary, indent=2, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8"
+        json.dumps(_json_safe(summary), indent=2, sort_keys=True, allow_nan=False) + "\n",
+        encoding="utf-8",
     )
     return path
 

@@ -192,7 +192,8 @@ class ControllerDesign:
         """
         piece = self.model.piece_of(x_hat)
         frozen = np.zeros(len(piece), dtype=bool)
-        if self.open_mode_reset:
+        if self.open_mode_reset and isinstance(self.model, Drivetrain):
+            # Only the drivetrain's mode 1 is the open clutch whose x1 the reset (29) discards.
             frozen = self.model.mode_of_piece[piece] == 1
             x_hat = np.where(frozen[:, None] & (np.arange(x_hat.shape[1]) == 0), 0.0, x_hat)
         # Models 0..P-1 are the pieces, P..2P-1 the same with x1 frozen (METHOD.md §6.5).

@@ -331,9 +331,6 @@ def test_i8_fails_on_the_drivetrain_where_i3_and_i4_hold():
     assert not results["I8"].passed.any()
 
 
-@pytest.mark.xfail(strict=True, reason="reported: controller_node applies the drivetrain's "
-                   "open-mode reset (METHOD §6.5) to every plant whose mode is 1, i.e. every "
-                   "linear plant, freezing its x1 (the servo's position) in the prediction")
 def test_open_mode_reset_never_freezes_a_linear_plant():
     plant = dc_servo(du_max_per_s=200.0)
     design = design_controller(plant, Ts_s=TS, design_reference=1.0, tau_max_sc_s=0.0,

@@ -320,15 +320,9 @@ def test_zero_delays_both_fidelities_agree_on_the_drivetrain():
 
 
 # METHOD.md §6.5 freezes the clutch torsion x1 in the prediction while the drivetrain's clutch is
-# open (its mode 1). LinearPlant.mode_of_piece is [1] too, so with the default settings the
-# controller node freezes the *position* of the DC servo and the double integrator: x̂ loses its
-# position and the prediction keeps it constant (found here: pred_error = B_d[0] u_k for a loop
-# with zero delays; the cause of "the DC-servo MPC diverges under delays"). To fix in
-# ncsverify/sim/controller_node.py (apply the reading only to plants that have an open clutch
-# mode, e.g. isinstance(model, Drivetrain)), not owned by the engine.
-@pytest.mark.xfail(
-    strict=True, reason="controller_node applies the drivetrain's open-mode freeze to linear plants"
-)
+# open (its mode 1). LinearPlant.mode_of_piece is [1] too: the reading must not freeze the
+# position of the DC servo or the double integrator (it once did; the controller node now applies
+# it to the drivetrain only).
 @pytest.mark.parametrize("plant", list(CASES))
 def test_linear_plants_are_not_frozen_by_default(plant):
     case = CASES[plant]
