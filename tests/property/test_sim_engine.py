@@ -68,10 +68,8 @@ def _linear_design(case: Case, kind: str, **settings):
     )  # fmt: skip
 
 
-# The open-mode reading (x1 frozen, METHOD.md §6.5) is the drivetrain's clutch decision; see
-# test_linear_plants_are_not_frozen_by_default for why it is switched off explicitly here.
 DESIGNS = {
-    (name, kind): _linear_design(case, kind, open_mode_reset=False)
+    (name, kind): _linear_design(case, kind)
     for name, case in CASES.items()
     for kind in ("baseline", "mpc")
 }
