@@ -324,8 +324,28 @@ def design_controller(
         )  # fmt: skip
     else:
         controller = SaturatedLqr(K=clf.K)
-    return ControllerDesign(
+    design = ControllerDesign(
         model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf, rho_v_pieces=rho_pieces,
         controller=controller, a_max=a_max, b_max=b_max, wu=wu,
         open_mode_reset=bool(cfg["open_mode_reset"]), kind=kind,
+    )  # fmt: skip
+    _warm_up(design, design_reference)
+    return design
+
+
+def _warm_up(design: ControllerDesign, reference: float) -> None:
+    """Solve one step offline: first calls pay one-time costs (lazy imports, caches, compiled
+    kernels) that would otherwise land in the first sample's measured solve time (I7)."""
+    ss = design.steady_state(reference)
+    x = ss.x_ss[None, :]
+    inputs = design.prediction_inputs(
+        x_hat=x, x_known=np.full((1, 0, x.shape[1]), np.nan), u_known=np.zeros((1, 0)),
+        k_local=0, x_ss=x,
+    )  # fmt: skip
+    c = design.model.constraints
+    design.controller.step(
+        design.controller.initial_state(1, ss.u_ss),
+        x_hat=inputs["x_hat"], Ad=inputs["Ad"], Bd=inputs["Bd"], fd=inputs["fd"], x_ss=x,
+        u_ss=np.array([ss.u_ss]), u_bounds=(c.u_min, c.u_max, design.du_max), x_min=c.x_min,
+        x_max=c.x_max, reference_changed=np.array([True]), w_support=inputs["w_support"],
     )  # fmt: skip

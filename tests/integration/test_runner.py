@@ -26,7 +26,7 @@ def _campaign(tmp_path: Path, *, runs: int, extra: str = "", name: str = "runner
     outcome never depends on timing)."""
     text = (ROOT / "campaigns" / "smoke.toml").read_text()
     text = text.replace('name = "smoke"', f'name = "{name}"').replace("runs = 4", f"runs = {runs}")
-    text = text.replace("duration_s = 1.5", "duration_s = 0.6").replace("at_s = 0.2", "at_s = 0.1")
+    text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
     text += "\n[invariants]\nI7 = { budget_s = 100.0 }\n" + extra
     path = tmp_path / f"{name}.toml"
     path.write_text(text)
