@@ -80,7 +80,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="complete an interrupted campaign")
     p.add_argument("--backend", default="loky", help="loky (default) or dask")
     p.add_argument("--scheduler", help="dask scheduler address, with --backend dask")
-    p.add_argument("--chunk-runs", type=int, default=32, help="runs simulated together")
+    p.add_argument("--chunk-runs", type=int, default=None,
+                   help="runs simulated together (default: automatic, memory-capped)")
     p.add_argument("--no-report", action="store_true", help="do not write the HTML report")
 
     def run(args: argparse.Namespace) -> int:

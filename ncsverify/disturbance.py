@@ -186,7 +186,39 @@ def feedback_gains(Ad, Bd, fd, b_max: int) -> FeedbackGains:
     )
 
 
-def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu, *, gains=None):
+def _kernels():
+    """The compiled fast paths (:mod:`ncsverify._disturbance_numba`), or None without numba."""
+    global _KERNELS
+    if _KERNELS is False:
+        try:
+            from ncsverify import _disturbance_numba
+        except ImportError:
+            _KERNELS = None
+        else:
+            _KERNELS = _disturbance_numba
+    return _KERNELS
+
+
+_KERNELS = False
+_BACKENDS = ("auto", "numba", "numpy")
+
+
+def _use_numba(backend: str) -> bool:
+    if backend not in _BACKENDS:
+        raise ConfigError(f"backend must be one of {list(_BACKENDS)}, got {backend!r}")
+    if backend == "numpy":
+        return False
+    if _kernels() is None:
+        if backend == "numba":
+            raise ConfigError("backend='numba' needs numba: pip install numba")
+        return False
+    return True
+
+
+def feedback_box(
+    Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu, *, gains=None,
+    backend: str = "auto",
+):  # fmt: skip
     """The box ``Wx_k`` of (11): interval hull of the feedback disturbance over all delays.
 
     For every admissible pair ``(a', b') ∈ {0..a} × {0..b}`` the feedback disturbance is, by
@@ -228,6 +260,10 @@ def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu,
     gains : FeedbackGains, optional
         :func:`feedback_gains` of ``(Ad, Bd, fd, b_max)`` precomputed (e.g. per PWA piece and
         gathered per run), to keep the matrix powers out of a per-step loop.
+    backend : {"auto", "numba", "numpy"}
+        ``"numpy"``: the vectorised reference below; ``"numba"``: the same formulas compiled,
+        run by run (:mod:`ncsverify._disturbance_numba`, equal to rounding, tested); ``"auto"``:
+        numba when installed.
 
     Returns
     -------
@@ -268,6 +304,12 @@ def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu,
     if gains is None:
         Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
         gains = feedback_gains(Ad, Bd, fd, b)
+    if _use_numba(backend) and gains.g.shape[0] == r and gains.g.shape[1] == b:
+        lo, hi = _kernels().feedback_box_batch(
+            x, u, k, a, b, np.ascontiguousarray(w), gains.i_minus_power, gains.g,
+            gains.f_cum, gains.rad_cum,
+        )  # fmt: skip
+        return (lo[0], hi[0]) if unbatched else (lo, hi)
     xm = x[:, m, :]  # (R, Q, n)
     um = np.where(used, u[:, np.maximum(uidx, 0)], 0.0)  # (R, Q, b)
     center = (
@@ -345,7 +387,7 @@ def support_W(directions, Bd, wu, box_lo, box_hi):
     return h[0] if unbatched else h
 
 
-def w_support_pm(P, Bd, wu, box_lo, box_hi):
+def w_support_pm(P, Bd, wu, box_lo, box_hi, *, backend: str = "auto"):
     """Support of ``W`` in the directions ``+P_j`` then ``−P_j``: what (23) needs per CLF row.
 
     Parameters
@@ -359,6 +401,18 @@ def w_support_pm(P, Bd, wu, box_lo, box_hi):
     -------
     ndarray (2p,) or (R, 2p)
         ``[h_W(P_1), …, h_W(P_p), h_W(−P_1), …, h_W(−P_p)]``.
+
+    ``backend`` as in :func:`feedback_box` (the compiled path for batched (R, n) boxes).
     """
     P = np.asarray(P, dtype=float)
+    lo = np.asarray(box_lo, dtype=float)
+    if _use_numba(backend) and lo.ndim == 2 and P.ndim == 2:
+        r, n = lo.shape
+        return _kernels().support_pm_batch(
+            P,
+            np.ascontiguousarray(np.broadcast_to(np.asarray(Bd, dtype=float), (r, n))),
+            np.ascontiguousarray(np.broadcast_to(np.asarray(wu, dtype=float), (r,))),
+            lo,
+            np.ascontiguousarray(np.broadcast_to(np.asarray(box_hi, dtype=float), (r, n))),
+        )
     return support_W(np.concatenate([P, -P], axis=0), Bd, wu, box_lo, box_hi)

@@ -62,7 +62,12 @@ __all__ = [
 ]
 
 BACKENDS = ("loky", "dask")
-DEFAULT_CHUNK_RUNS = 32
+DEFAULT_CHUNK_RUNS = None  # auto: see _auto_chunk_runs
+#: Trace memory one worker may hold for a chunk (bytes). A run's full trace takes ~530 bytes per
+#: sample (drivetrain, n = 5): 1.1 MB for a 10 s run, so 256 runs of 10 s fit in ~270 MB.
+CHUNK_MEMORY_BUDGET_BYTES = 300 * 2**20
+_TRACE_BYTES_PER_STATE_STEP = 96  # 9 (R, K, n) float vectors + X, rounded up
+_TRACE_BYTES_PER_STEP = 160  # the (R, K) scalars of BatchTrace, rounded up
 DEFAULT_SUBSTEP_S = 5e-4
 
 _LINEAR_PLANTS: dict[str, Callable[[], Plant]] = {
@@ -74,7 +79,20 @@ _LINEAR_PLANTS: dict[str, Callable[[], Plant]] = {
 # ------------------------------------------------------------------------------------------
 # Building one run's objects from its plain data.
 def build_plant(plant: Mapping[str, Any], *, nominal: bool = False) -> Plant:
-    """The simulated plant of a run (``nominal=True``: without the run's perturbations)."""
+    """The simulated plant of a run (``nominal=True``: without the run's perturbations).
+
+    Plants are frozen, so equal configurations share one object (building a drivetrain
+    validates its parameters and pieces: ~2 ms, paid once instead of once per run).
+    """
+    return _build_plant_cached(json.dumps(dict(plant), sort_keys=True, default=str), nominal)
+
+
+@functools.lru_cache(maxsize=4096)
+def _build_plant_cached(key: str, nominal: bool) -> Plant:
+    return _build_plant(json.loads(key), nominal=nominal)
+
+
+def _build_plant(plant: Mapping[str, Any], *, nominal: bool = False) -> Plant:
     kind = plant["kind"]
     if kind == "drivetrain":
         params = load_drivetrain_params(gear=int(plant["gear"]))
@@ -273,8 +291,34 @@ def invariant_options(spec: CampaignSpec) -> dict[str, dict[str, Any]]:
     return {inv.name: inv.to_config() for inv in spec.invariants}
 
 
-def _chunks(runs: Sequence[RunSpec], size: int) -> list[list[RunSpec]]:
-    """Chunks of compatible runs, in run order within each compatibility group."""
+def _auto_chunk_runs(group: Sequence[RunSpec], n_jobs: int) -> int:
+    """Runs per chunk when none is given: as few chunks as keep every worker busy, capped by
+    :data:`CHUNK_MEMORY_BUDGET_BYTES` of trace memory per chunk.
+
+    The engine's per-step Python cost is paid once per chunk, so large chunks are cheaper per
+    run. Chunks are of equal size and their number a multiple of ``n_jobs`` (at least two per
+    worker), so no worker is left with one extra chunk at the end.
+    """
+    try:
+        n_steps = _n_steps(group[0])
+        n_x = 5 if group[0].plant.get("kind") == "drivetrain" else 2
+    except Exception:
+        return 1
+    per_run = n_steps * (_TRACE_BYTES_PER_STEP + _TRACE_BYTES_PER_STATE_STEP * n_x)
+    cap = max(1, CHUNK_MEMORY_BUDGET_BYTES // max(per_run, 1))
+    jobs = max(1, n_jobs)
+    n_chunks = max(-(-len(group) // cap), 2 * jobs)
+    n_chunks = -(-n_chunks // jobs) * jobs
+    return int(max(1, -(-len(group) // n_chunks)))
+
+
+def _chunks(
+    runs: Sequence[RunSpec], size: int | None, *, n_jobs: int = 1
+) -> list[list[RunSpec]]:
+    """Chunks of compatible runs, in run order within each compatibility group.
+
+    ``size=None`` picks each group's chunk size with :func:`_auto_chunk_runs`.
+    """
     groups: dict[tuple, list[RunSpec]] = {}
     for run in runs:
         try:
@@ -282,7 +326,11 @@ def _chunks(runs: Sequence[RunSpec], size: int) -> list[list[RunSpec]]:
         except Exception:
             key = ("invalid", run.index)
         groups.setdefault(key, []).append(run)
-    return [group[i : i + size] for group in groups.values() for i in range(0, len(group), size)]
+    out = []
+    for group in groups.values():
+        step = size if size is not None else _auto_chunk_runs(group, n_jobs)
+        out.extend(group[i : i + step] for i in range(0, len(group), step))
+    return out
 
 
 def _work(run_dicts: list[dict[str, Any]], invariants: dict[str, dict[str, Any]]) -> list[dict]:
@@ -353,13 +401,14 @@ def run_campaign(
     backend: str = "loky",
     scheduler: str | None = None,
     resume: bool = False,
-    chunk_runs: int = DEFAULT_CHUNK_RUNS,
+    chunk_runs: int | None = DEFAULT_CHUNK_RUNS,
     junit: str | Path | None = None,
     progress: bool | None = None,
     command_line: Sequence[str] = (),
 ) -> CampaignOutcome:
     """Run a campaign into ``out_dir`` and return its table and CI summary.
 
+    ``chunk_runs=None`` (default) sizes chunks automatically (:func:`_auto_chunk_runs`).
     Chunks are written as they finish (``out_dir/chunks``); with ``resume`` the runs already
     written are skipped and the final table equals an uninterrupted run's. Without ``resume`` an
     existing results folder is refused rather than overwritten (no data is ever lost).
@@ -388,7 +437,7 @@ def run_campaign(
     next_id = len(existing)
     bar = _Progress(len(pending), progress)
     for rows in _execute(
-        _chunks(pending, chunk_runs), invariants, n_jobs=n_jobs, backend=backend,
+        _chunks(pending, chunk_runs, n_jobs=n_jobs), invariants, n_jobs=n_jobs, backend=backend,
         scheduler=scheduler,
     ):  # fmt: skip
         write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))

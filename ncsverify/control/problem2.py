@@ -595,15 +595,54 @@ class ExactSolver:
         Cells per multi-section round of :func:`minimize_pwl_sum`. Default 4: on the drivetrain
         one round settles every step, and small grids keep the batched arrays small (R = 1000:
         12 µs per run-step with 4 against 32 µs with 16).
+    backend : {"auto", "numba", "numpy"}
+        ``"numpy"``: the vectorised reference below. ``"numba"``: the same algorithm compiled,
+        one run at a time (:mod:`ncsverify.control._problem2_numba`; agrees with the reference
+        to 1e-12, tested). ``"auto"`` (default): numba when it is installed.
     """
 
     name: str = "exact"
     grid: int = 4
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         check_int("ExactSolver.grid", self.grid, minimum=1)
+        check_choice("ExactSolver.backend", self.backend, ("auto", "numba", "numpy"))
+        if self.backend != "numpy" and _numba_kernel() is None:
+            if self.backend == "numba":
+                raise ConfigError("ExactSolver(backend='numba') needs numba: pip install numba")
+            object.__setattr__(self, "backend", "numpy")
+        elif self.backend == "auto":
+            object.__setattr__(self, "backend", "numba")
 
     def solve(self, data: Problem2Data) -> Problem2Solution:
+        if self.backend == "numba":
+            return self._solve_numba(data)
+        return self._solve_numpy(data)
+
+    def _solve_numba(self, data: Problem2Data) -> Problem2Solution:
+        t0 = time.perf_counter()
+        # The products with P and Px exactly as pwl_terms and _intervals form them, so the
+        # kernel works on the reference's lines (bit-identical results, tested).
+        z_b = np.stack((data.z0, data.b), axis=1)
+        u, cost, lam, lam_w, status, fb = _numba_kernel()(
+            z_b @ np.concatenate((data.P, data.px)).T, z_b @ data.P.T, data.b, data.x_pred0,
+            data.qx_norm, data.v_now, data.alpha3, data.h_plus, data.h_minus, data.u_ss,
+            data.r_weight, data.lam_weight, data.lam_bar_weight, data.u_min, data.u_max,
+            data.du_max, data.u_prev, data.x_min, data.x_max, data.ramp,
+            _grid_fractions(max(2, self.grid)), 200,
+        )  # fmt: skip
+        if not data.lam_bar_weight > 0:
+            lam = _snap_to_ramp(data, u, _lam(data, u), fb)
+        if not data.lam_weight > 0:
+            lam_w = _lam_w(data, u)
+        dt = (time.perf_counter() - t0) / data.n_runs
+        return Problem2Solution(
+            u=u, lam=lam, lam_w=lam_w, cost=cost, status=status, fallback=fb,
+            solve_time_s=np.full(data.n_runs, dt),
+        )  # fmt: skip
+
+    def _solve_numpy(self, data: Problem2Data) -> Problem2Solution:
         t0 = time.perf_counter()
         r = data.n_runs
         S, C = pwl_terms(data)
@@ -641,14 +680,7 @@ class ExactSolver:
         lb, lw = data.lam_bar_weight, data.lam_weight
         lam = terms[:, 3] / lb if lb > 0 else _lam(data, u)
         lam_w = terms[:, 2] / lw if lw > 0 else _lam_w(data, u)
-        # λ is the LP variable: where (18) binds, (22) holds to rounding (u sits on the edge of the
-        # interval computed from the same rows), so report λ = ramp, not ramp + a few ulp·|P z|.
-        over = lam - data.ramp
-        if np.any(over > 0):
-            pzb = np.stack((data.z0, data.b), axis=1) @ data.P.T
-            mag = np.abs(pzb[:, 0]).max(1) + np.abs(pzb[:, 1]).max(1) * np.abs(u) + data.v_now
-            tiny = (fb == Fallback.NONE) & (over > 0) & (over <= 16.0 * _EPS * mag)
-            lam = np.where(tiny, data.ramp, lam)
+        lam = _snap_to_ramp(data, u, lam, fb)
         status = np.where(
             ok_ramp, np.where(conv, Status.OPTIMAL, Status.INACCURATE), Status.INFEASIBLE
         )
@@ -662,6 +694,45 @@ class ExactSolver:
             fallback=fb,
             solve_time_s=np.full(r, dt),
         )
+
+
+def _snap_to_ramp(data: Problem2Data, u, lam, fb):
+    """λ is the LP variable: where (18) binds, (22) holds to rounding (u sits on the edge of the
+    interval computed from the same rows), so report λ = ramp, not ramp + a few ulp·|P z|."""
+    over = lam - data.ramp
+    if np.any(over > 0):
+        pzb = np.stack((data.z0, data.b), axis=1) @ data.P.T
+        mag = np.abs(pzb[:, 0]).max(1) + np.abs(pzb[:, 1]).max(1) * np.abs(u) + data.v_now
+        tiny = (fb == Fallback.NONE) & (over > 0) & (over <= 16.0 * _EPS * mag)
+        lam = np.where(tiny, data.ramp, lam)
+    return lam
+
+
+_GRID_FRACTIONS: dict[int, np.ndarray] = {}
+
+
+def _grid_fractions(grid: int) -> np.ndarray:
+    """The multi-section points in [0, 1], exactly as :func:`minimize_pwl_sum` makes them."""
+    frac = _GRID_FRACTIONS.get(grid)
+    if frac is None:
+        frac = _GRID_FRACTIONS[grid] = np.linspace(0.0, 1.0, grid + 1)
+    return frac
+
+
+def _numba_kernel():
+    """The compiled batch solver, or None without numba (imported lazily: compile/load cost)."""
+    global _KERNEL
+    if _KERNEL is False:
+        try:
+            from ncsverify.control._problem2_numba import solve_batch
+        except ImportError:
+            _KERNEL = None
+        else:
+            _KERNEL = solve_batch
+    return _KERNEL
+
+
+_KERNEL = False
 
 
 def _map_cvxpy_status(status: str) -> Status:
