@@ -85,6 +85,12 @@ class Propagator:
         Zeno guard for ``locate_events``.
     cache_size : int
         Number of distinct sub-step lengths whose per-piece propagators are cached.
+    backend : {"auto", "numba", "numpy"}
+        Whole sub-steps of the plain mode for a drivetrain (or a batch of them): ``"numpy"`` the
+        batched loop below (the reference), ``"numba"`` the same operations compiled per run
+        (:mod:`ncsverify.plant._drivetrain_numba`, the same bits, tested); ``"auto"``: numba
+        when installed and the plant is a drivetrain. Other plants and ``locate_events`` always
+        use the numpy path.
     """
 
     def __init__(
@@ -96,6 +102,7 @@ class Propagator:
         event_tol_s: float = 1e-11,
         max_events_per_substep: int = 8,
         cache_size: int = 64,
+        backend: str = "auto",
     ) -> None:
         if plant.n_u != 1:
             raise ConfigError(f"Propagator needs a plant with n_u == 1, got {plant.n_u}")
@@ -119,6 +126,33 @@ class Propagator:
         )
         self._cache: OrderedDict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._maps(self.substep_s)
+        if backend not in ("auto", "numba", "numpy"):
+            raise ConfigError(f"backend must be one of ['auto', 'numba', 'numpy'], got {backend!r}")
+        self._fast = None if backend == "numpy" or self.locate_events else self._fast_setup()
+        if backend == "numba" and self._fast is None:
+            raise ConfigError(
+                "Propagator(backend='numba') needs numba, a drivetrain plant and "
+                "locate_events=False"
+            )
+
+    def _fast_setup(self):
+        """Kernel and tables of the compiled sub-stepping, or None where it does not apply."""
+        from ncsverify.plant.drivetrain import REGION_PARAMETERS, Drivetrain
+
+        plants = getattr(self.plant, "plants", None) if self._batched else (self.plant,)
+        if not plants or not all(isinstance(p, Drivetrain) for p in plants):
+            return None
+        try:
+            from ncsverify.plant._drivetrain_numba import substeps
+        except ImportError:
+            return None
+        Ad, Bd, fd = self._maps(self.substep_s)
+        if not self._batched:
+            Ad, Bd, fd = Ad[None], Bd[None], fd[None]
+        regions = np.array(
+            [[float(p.region_parameters()[name]) for name in REGION_PARAMETERS] for p in plants]
+        )
+        return substeps, Ad, Bd, fd, regions
 
     # ---------------------------------------------------------------------------------------
     def _maps(self, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -295,6 +329,12 @@ class Propagator:
         n_full = np.floor(dt / h + 1e-9).astype(int)
         rest = np.maximum(dt - n_full * h, 0.0)
         rest[rest < 1e-12 * h] = 0.0
+        if self._fast is not None and n_full.max(initial=0) > 0:
+            kernel, Ad, Bd, fd, regions = self._fast
+            row = rows if self._batched else np.zeros(R, dtype=np.int64)
+            piece = piece.astype(np.int64)
+            kernel(x, u, piece, n_full, Ad, Bd, fd, row, regions, row)
+            n_full = np.zeros_like(n_full)
         full_tau = np.full(R, h)
         for k in range(int(n_full.max(initial=0))):
             active = n_full > k

@@ -1,0 +1,158 @@
+"""Campaign-level performance (issue 8): wall time, worker scaling, run-count scaling, memory.
+
+Plain script: ``python benchmarks/bench_campaign.py [--quick]``. ``run()`` returns a list of
+``{"name", "value", "unit"}`` records.
+
+Every figure runs the real command, ``python -m ncsverify run CAMPAIGN --no-report`` (all
+invariants on, results written, kept traces re-simulated), in a fresh process, and measures its
+wall time from the outside. Peak memory is the largest sum of resident set sizes over the command
+and all its descendants (the loky workers), sampled from ``/proc`` every 50 ms (no psutil needed).
+Campaign variants (run count, fidelity, simulated duration) are written as temporary copies of
+``campaigns/paper-acceleration.toml`` with only those keys changed.
+
+Figures (full mode):
+
+* ``campaign_1000_sampled_jobs2_wall``: 1,000 runs x 10 s, sampled fidelity, ``--jobs 2``.
+* ``campaign_1000_on_arrival_jobs2_wall`` and its ratio to the sampled one.
+* ``campaign_1000_sampled_jobs1_wall`` and ``speedup_jobs2_over_jobs1``.
+* ``scaling_exponent_runs``: slope of log(wall) against log(runs) over 100, 1,000, 10,000 runs,
+  **2 s simulated each** (the 10 s runs would take ~5x longer for the 10,000 point; the
+  per-run cost does not depend on the duration's length beyond proportionality), ``--jobs 2``.
+* ``campaign_10000_peak_rss``: peak memory of that 10,000-run campaign (summaries for all runs,
+  traces for the kept ones).
+
+Quick mode (``--quick``): 100 runs x 2 s sampled and on-arrival with ``--jobs 2``, and 1 vs 2
+workers on 200 runs x 2 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CAMPAIGN = ROOT / "campaigns" / "paper-acceleration.toml"
+
+
+def campaign_text(*, runs: int, fidelity: str = "sampled", duration_s: float | None = None) -> str:
+    """The paper-acceleration campaign with ``runs``, ``fidelity`` and optionally a duration."""
+    text = CAMPAIGN.read_text()
+    text, n1 = re.subn(r"(?m)^runs = \d+", f"runs = {int(runs)}", text)
+    text, n2 = re.subn(r'(?m)^fidelity = "[^"]*"', f'fidelity = "{fidelity}"', text)
+    if n1 != 1 or n2 != 1:
+        raise RuntimeError(f"{CAMPAIGN} no longer has one 'runs =' and one 'fidelity =' line")
+    if duration_s is not None:
+        text = re.sub(r"(?m)^\[simulation\]\n", f"[simulation]\nduration_s = {duration_s}\n", text)
+    return text
+
+
+def _tree_rss_bytes(pid: int) -> int:
+    """Resident set size of ``pid`` and all its descendants, from /proc (0 if gone)."""
+    total, todo, seen = 0, [pid], set()
+    while todo:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1]) * 1024
+                    break
+            for task in Path(f"/proc/{p}/task").iterdir():
+                children = (task / "children").read_text().split()
+                todo.extend(int(c) for c in children)
+        except (OSError, ValueError):
+            continue
+    return total
+
+
+def run_cli(text: str, *, jobs: int) -> dict:
+    """Run one campaign through the CLI; wall time (s), peak tree RSS (bytes), exit code."""
+    with tempfile.TemporaryDirectory(prefix="ncsv-bench-") as tmp:
+        path = Path(tmp) / "campaign.toml"
+        path.write_text(text)
+        cmd = [sys.executable, "-m", "ncsverify", "run", str(path), "--jobs", str(jobs),
+               "--out", str(Path(tmp) / "out"), "--no-report"]  # fmt: skip
+        env = {**os.environ, "CI": "1"}  # no progress bar
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)  # fmt: skip
+        peak = 0
+        while proc.poll() is None:
+            peak = max(peak, _tree_rss_bytes(proc.pid))
+            time.sleep(0.05)
+        wall = time.perf_counter() - t0
+        _, err = proc.communicate()
+        if proc.returncode not in (0, 1):  # 1 = a gated invariant failed: a verdict
+            raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{err.decode()}")
+        return {"wall_s": wall, "peak_rss_bytes": peak, "exit_code": proc.returncode}
+
+
+def _fit_exponent(xs, ys) -> float:
+    lx = [math.log(x) for x in xs]
+    ly = [math.log(y) for y in ys]
+    mx, my = sum(lx) / len(lx), sum(ly) / len(ly)
+    return sum((a - mx) * (b - my) for a, b in zip(lx, ly, strict=True)) / sum(
+        (a - mx) ** 2 for a in lx
+    )
+
+
+def run(*, quick: bool = False) -> list[dict]:
+    recs: list[dict] = []
+
+    def add(name, value, unit):
+        recs.append({"name": name, "value": float(value), "unit": unit})
+
+    if quick:
+        s = run_cli(campaign_text(runs=100, duration_s=2.0), jobs=2)
+        o = run_cli(campaign_text(runs=100, fidelity="on-arrival", duration_s=2.0), jobs=2)
+        add("quick_campaign_100x2s_sampled_jobs2_wall", s["wall_s"], "s")
+        add("quick_campaign_100x2s_on_arrival_jobs2_wall", o["wall_s"], "s")
+        add("quick_on_arrival_over_sampled", o["wall_s"] / s["wall_s"], "x")
+        one = run_cli(campaign_text(runs=200, duration_s=2.0), jobs=1)
+        two = run_cli(campaign_text(runs=200, duration_s=2.0), jobs=2)
+        add("quick_speedup_jobs2_over_jobs1_200x2s", one["wall_s"] / two["wall_s"], "x")
+        return recs
+
+    s2 = run_cli(campaign_text(runs=1000), jobs=2)
+    add("campaign_1000_sampled_jobs2_wall", s2["wall_s"], "s")
+    add("campaign_1000_sampled_jobs2_peak_rss", s2["peak_rss_bytes"] / 2**20, "MB")
+    o2 = run_cli(campaign_text(runs=1000, fidelity="on-arrival"), jobs=2)
+    add("campaign_1000_on_arrival_jobs2_wall", o2["wall_s"], "s")
+    add("on_arrival_over_sampled", o2["wall_s"] / s2["wall_s"], "x")
+    s1 = run_cli(campaign_text(runs=1000), jobs=1)
+    add("campaign_1000_sampled_jobs1_wall", s1["wall_s"], "s")
+    add("speedup_jobs2_over_jobs1", s1["wall_s"] / s2["wall_s"], "x")
+    sizes = (100, 1000, 10000)
+    walls = []
+    for n in sizes:
+        res = run_cli(campaign_text(runs=n, duration_s=2.0), jobs=2)
+        walls.append(res["wall_s"])
+        add(f"scaling_{n}x2s_jobs2_wall", res["wall_s"], "s")
+        if n == 10000:
+            add("campaign_10000x2s_peak_rss", res["peak_rss_bytes"] / 2**20, "MB")
+    add("scaling_exponent_runs_100_to_10000", _fit_exponent(sizes, walls), "1")
+    # Per-run cost at scale (the fixed start-up of the command excluded by the two largest).
+    add("scaling_marginal_ms_per_run_2s", (walls[2] - walls[1]) / (sizes[2] - sizes[1]) * 1e3,
+        "ms")  # fmt: skip
+    return recs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    for rec in run(quick=args.quick):
+        print(f"{rec['name']:<44} {rec['value']:>14.4g} {rec['unit']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,63 @@
+"""Start-up cost of the compiled (numba) fast paths: cold compile and cached load.
+
+Plain script: ``python benchmarks/bench_startup.py``. ``run()`` returns ``{"name", "value",
+"unit"}`` records. Each figure is the wall time of a fresh ``python -c`` that imports the solver
+and the disturbance module and calls every kernel once on a tiny problem, with
+``NUMBA_CACHE_DIR`` pointing at an empty folder (cold: everything compiles) and then at the same
+folder again (warm: the cache written by the cold run is loaded). The same process with the
+numpy backends only is the reference for what a process pays without numba.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+_SNIPPET = """
+import numpy as np
+from ncsverify.control.problem2 import ExactSolver, build_problem2
+from ncsverify.disturbance import feedback_box, w_support_pm
+backend = {backend!r}
+solver = ExactSolver(backend=backend)
+data = build_problem2(x_hat=np.ones((1, 2)), Ad=np.eye(2), Bd=[0.0, 1.0], fd=[0.0, 0.0],
+    x_ss=np.zeros(2), u_ss=0.0, P=np.eye(2), px=np.eye(2), qx=np.eye(2), r_weight=0.25,
+    lam_weight=0.01, lam_bar_weight=1.0, alpha3=[0.0], u_min=-1.0, u_max=1.0, du_max=0.5,
+    u_prev=0.0, ramp=[10.0])
+solver.solve(data)
+lo, hi = feedback_box(np.eye(2), [0.0, 1.0], [0.0, 0.0], np.ones((1, 4, 2)), np.ones((1, 4)), 3,
+    1, 2, np.array([0.1]), backend=backend)
+w_support_pm(np.eye(2), np.array([[0.0, 1.0]]), np.array([0.1]), lo, hi, backend=backend)
+"""
+
+
+def _time_process(backend: str, cache_dir: str) -> float:
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", _SNIPPET.format(backend=backend)], env=env, check=True)
+    return time.perf_counter() - t0
+
+
+def run() -> list[dict]:
+    with tempfile.TemporaryDirectory(prefix="ncsv-numba-cache-") as cache:
+        numpy_only = min(_time_process("numpy", cache) for _ in range(3))
+        cold = _time_process("numba", cache)
+        warm = min(_time_process("numba", cache) for _ in range(3))
+    return [
+        {"name": "process_numpy_backends", "value": numpy_only, "unit": "s"},
+        {"name": "process_numba_cold", "value": cold, "unit": "s"},
+        {"name": "process_numba_warm_cache", "value": warm, "unit": "s"},
+        {"name": "numba_cold_compile", "value": cold - numpy_only, "unit": "s"},
+        {"name": "numba_cached_load", "value": warm - numpy_only, "unit": "s"},
+    ]
+
+
+def main() -> None:
+    for rec in run():
+        print(f"{rec['name']:<36} {rec['value']:>10.3f} {rec['unit']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+"""Compiled sub-stepping of the drivetrain (numba): the plain mode of :class:`Propagator`.
+
+Per run, for its own number of whole sub-steps: the exact ZOH map of its current piece (one
+5x5 matrix-vector product), the piece of the new state from the region boundaries (28) and the
+wheel split, and the reset maps (29) until the piece is stable: the same operations as
+``Propagator._substep`` (``locate_events=False``) with ``Drivetrain.piece_of`` / ``reset``, in
+the same order, including the order in which ``numpy.einsum`` sums the 5-term dot product (two
+interleaved accumulators, checked against numpy 2.4), so the states are the reference's bits
+(tested). Each run is computed alone: bits independent of the batch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ncsverify.plant.drivetrain import (
+    _BREAKAWAY,
+    _CLUTCH_OF_CODE,
+    _MOVING,
+    _N_WHEEL,
+    _OPEN,
+    _STUCK,
+    REGION_PARAMETERS,
+)
+
+# Column of each region parameter in the (·, 9) region table.
+_T1D, _T2D, _T1C, _T2C, _CLOSE, _ROLL, _KS, _CS, _GF = (
+    REGION_PARAMETERS.index(name)
+    for name in (
+        "theta1_drive_rad", "theta2_drive_rad", "theta1_coast_rad", "theta2_coast_rad",
+        "closing_speed_rad_s", "rolling_torque_nm", "k_s", "c_s", "g_f",
+    )
+)  # fmt: skip
+_MAX_RESET_CHAIN = 4  # as Propagator
+_CODE = _CLUTCH_OF_CODE.astype(np.int64)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _piece(x, reg):
+    """``piece_of_regions`` for one state (5,) and one region row (9,)."""
+    x1 = x[0]
+    pos = (1 if x1 > reg[_T1D] else 0) + (1 if x1 > reg[_T2D] else 0)
+    neg = (1 if x1 < -reg[_T1C] else 0) + (1 if x1 < -reg[_T2C] else 0)
+    clutch = _CODE[3 * pos + neg] if x[2] > reg[_CLOSE] else _OPEN
+    torque = reg[_KS] * x[1] + reg[_CS] * (x[3] / reg[_GF] - x[4])
+    if x[4] > 0.0:
+        wheel = _MOVING
+    elif torque > reg[_ROLL]:
+        wheel = _BREAKAWAY
+    else:
+        wheel = _STUCK
+    return clutch * _N_WHEEL + wheel
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def substeps(x, u, piece, n_sub, Ad, Bd, fd, table_row, regions, region_row):
+    """Advance every run ``n_sub[i]`` whole sub-steps in place.
+
+    Parameters
+    ----------
+    x : (R, 5) float, updated in place; u : (R,); piece : (R,) int64, updated in place
+    n_sub : (R,) int
+    Ad, Bd, fd : (T, P, 5, 5), (T, P, 5), (T, P, 5)
+        Sub-step maps of every piece; run ``i`` uses table ``table_row[i]``.
+    regions : (T2, 9)
+        Region parameters; run ``i`` uses row ``region_row[i]``.
+    """
+    r, n = x.shape
+    y = np.empty(n)
+    for i in range(r):
+        t = table_row[i]
+        reg = regions[region_row[i]]
+        p = piece[i]
+        for _ in range(n_sub[i]):
+            for a in range(n):
+                even = Ad[t, p, a, 0] * x[i, 0]
+                odd = Ad[t, p, a, 1] * x[i, 1]
+                for j in range(2, n, 2):
+                    even += Ad[t, p, a, j] * x[i, j]
+                for j in range(3, n, 2):
+                    odd += Ad[t, p, a, j] * x[i, j]
+                y[a] = even + odd + Bd[t, p, a] * u[i] + fd[t, p, a]
+            for a in range(n):
+                x[i, a] = y[a]
+            old = p
+            new = _piece(x[i], reg)
+            for _chain in range(_MAX_RESET_CHAIN):
+                if new == old:
+                    break
+                # Drivetrain.reset: engaging from open zeroes x1 (29); stopping zeroes ωw.
+                c_from, c_to = old // _N_WHEEL, new // _N_WHEEL
+                w_from, w_to = old % _N_WHEEL, new % _N_WHEEL
+                if c_from == _OPEN and c_to != _OPEN:
+                    x[i, 0] = 0.0
+                if w_to != _MOVING and w_from != w_to:
+                    x[i, 4] = 0.0
+                old = new
+                new = _piece(x[i], reg)
+            p = new
+        piece[i] = p
