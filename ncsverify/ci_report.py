@@ -25,7 +25,7 @@ from typing import Any
 
 import pandas as pd
 
-from ncsverify.results import invariant_columns
+from ncsverify.results import invariant_columns, write_text_atomic
 from ncsverify.stats import InvariantStats, campaign_stats
 
 
@@ -77,13 +77,17 @@ def campaign_summary(df: pd.DataFrame, spec: Any, *, results_dir: str | Path) ->
         invariants[s.name] = entry
     gates_ok = all(s.gate_pass is not False for s in stats)
     n_errors = len(errored)
-    verdict = "pass" if gates_ok and n_errors == 0 and len(df) > 0 else "fail"
+    # Evidence must be complete: exactly the planned runs 0..runs-1, each once.
+    indices = set(df["run_index"].astype(int)) if len(df) else set()
+    complete = indices == set(range(spec.runs))
+    verdict = "pass" if gates_ok and n_errors == 0 and complete else "fail"
     return {
         "campaign": spec.name,
         "campaign_hash": spec.campaign_hash(),
         "seed": spec.seed,
         "runs_planned": spec.runs,
         "runs_done": len(df),
+        "complete": complete,
         "runs_failed": int((outcome == "fail").sum()),
         "runs_errored": n_errors,
         "errored_runs": [int(i) for i in errored["run_index"].head(20)] if n_errors else [],
@@ -112,13 +116,8 @@ def _json_safe(value: Any) -> Any:
 
 def write_summary_json(path: str | Path, summary: dict[str, Any]) -> Path:
     """Write the summary as indented JSON (non-finite numbers are null)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(
-        json.dumps(_json_safe(summary), indent=2, sort_keys=True, allow_nan=False) + "\n",
-        encoding="utf-8",
-    )
-    return path
+    text = json.dumps(_json_safe(summary), indent=2, sort_keys=True, allow_nan=False) + "\n"
+    return write_text_atomic(Path(path), text)
 
 
 def _fmt_p(x: float) -> str:
@@ -228,12 +227,8 @@ def junit_xml(
 
 def write_junit(path: str | Path, summary: dict[str, Any], **kwargs: Any) -> Path:
     """Write :func:`junit_xml` to ``path`` (UTF-8, with an XML declaration)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(
-        '<?xml version="1.0" encoding="UTF-8"?>\n' + junit_xml(summary, **kwargs), encoding="utf-8"
-    )
-    return path
+    text = '<?xml version="1.0" encoding="UTF-8"?>\n' + junit_xml(summary, **kwargs)
+    return write_text_atomic(Path(path), text)
 
 
 __all__ = [

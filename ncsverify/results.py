@@ -180,8 +180,12 @@ def chunk_path(out_dir: str | Path, chunk_id: int) -> Path:
     return _chunks(out_dir) / f"chunk-{chunk_id:06d}.parquet"
 
 
-def _atomic_write_bytes(target: Path, write: Any) -> Path:
-    """Write via ``write(tmp_path)`` to a hidden temp file next to ``target``, then rename."""
+def _atomic_write_bytes(target: Path, write: Any, *, exclusive: bool = False) -> Path:
+    """Write via ``write(tmp_path)`` to a hidden temp file next to ``target``, then rename.
+
+    ``exclusive``: link instead of rename, so an existing ``target`` (e.g. written meanwhile by
+    a concurrent resume) is never replaced: FileExistsError instead.
+    """
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     os.close(fd)
@@ -189,7 +193,11 @@ def _atomic_write_bytes(target: Path, write: Any) -> Path:
         write(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        os.replace(tmp, target)
+        if exclusive:
+            os.link(tmp, target)
+            os.unlink(tmp)
+        else:
+            os.replace(tmp, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -210,9 +218,21 @@ def write_chunk(out_dir: str | Path, chunk_id: int, df: pd.DataFrame) -> Path:
     if df["run_index"].duplicated().any():
         raise ConfigError("a results chunk must not repeat a run_index")
     target = chunk_path(out_dir, chunk_id)
+    if target.exists():
+        raise ConfigError(f"{target} already exists: a finished chunk is never replaced")
     return _atomic_write_bytes(
-        target, lambda tmp: df.to_parquet(tmp, engine="pyarrow", index=False)
+        target, lambda tmp: df.to_parquet(tmp, engine="pyarrow", index=False), exclusive=True
     )
+
+
+def write_text_atomic(target: Path, text: str) -> Path:
+    """Write a UTF-8 text file atomically (readers see the old file or the new, never half)."""
+    return _atomic_write_bytes(target, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+
+
+def chunk_id(path: str | Path) -> int:
+    """The id of a chunk file written by :func:`write_chunk`."""
+    return int(Path(path).stem.split("-")[-1])
 
 
 def chunk_files(out_dir: str | Path) -> list[Path]:
@@ -249,7 +269,9 @@ def finished_runs(out_dir: str | Path) -> frozenset[int]:
 
 
 # ----------------------------------------------------------------------------------- manifest
-_PACKAGES = ("numpy", "scipy", "cvxpy", "clarabel", "pandas", "pyarrow", "joblib", "ncsverify")
+_PACKAGES = (
+    "numpy", "scipy", "cvxpy", "clarabel", "pandas", "pyarrow", "joblib", "numba", "ncsverify",
+)  # fmt: skip
 
 
 def package_versions(names: Sequence[str] = _PACKAGES) -> dict[str, str | None]:

@@ -40,6 +40,8 @@ from ncsverify.plant.batch import PlantBatch
 from ncsverify.plant.drivetrain import Drivetrain
 from ncsverify.results import (
     InvariantRecord,
+    chunk_files,
+    chunk_id,
     finished_runs,
     make_row,
     read_manifest,
@@ -430,11 +432,14 @@ def run_campaign(
         )
     t_start = time.perf_counter()
     all_runs = expand(spec)
+    if done:
+        _check_resumable(out, spec, done)
     pending = [run for run in all_runs if run.index not in done]
     invariants = invariant_options(spec)
     sampled = [path for path, _ in spec.dimensions()]
-    existing = sorted(out.glob("chunks/*.parquet")) if out.exists() else []
-    next_id = len(existing)
+    # New chunks are numbered after the highest existing one (never reusing an id), and
+    # write_chunk refuses to replace a finished chunk.
+    next_id = 1 + max((chunk_id(p) for p in chunk_files(out)), default=-1)
     bar = _Progress(len(pending), progress)
     for rows in _execute(
         _chunks(pending, chunk_runs, n_jobs=n_jobs), invariants, n_jobs=n_jobs, backend=backend,
@@ -463,6 +468,22 @@ def run_campaign(
         },
     )  # fmt: skip
     return CampaignOutcome(results_dir=out, table=table, summary=summary)
+
+
+def _check_resumable(out: Path, spec: CampaignSpec, done: frozenset[int]) -> None:
+    """Refuse to resume a folder holding another campaign's runs (or another --runs count,
+    which changes a space-filling design): mixing them would report one campaign's evidence
+    under another's hash."""
+    digest = spec.campaign_hash()
+    foreign = sorted(i for i in done if i >= spec.runs)
+    table = read_results(out)
+    hashes = {json.loads(text)["campaign_hash"] for text in table["run_spec_json"].dropna()}
+    if foreign or hashes - {digest}:
+        raise ConfigError(
+            f"--resume: {out} holds runs of another campaign (hash {sorted(hashes)[0][:12]}, "
+            f"this one {digest[:12]}, runs outside 0..{spec.runs - 1}: {foreign[:5]}); "
+            "use the same campaign file and --runs, or another --out folder"
+        )
 
 
 def _keep_traces(spec: CampaignSpec, table: pd.DataFrame, out: Path) -> list[int]:
@@ -509,7 +530,13 @@ def replay(results_dir: str | Path, run_index: int) -> tuple[RunSpec, dict[str, 
     run = RunSpec.from_dict(json.loads(match.iloc[0]["run_spec_json"]))
     if not (Path(results_dir) / "manifest.json").exists():
         raise ConfigError(f"{results_dir} has no manifest.json: not a complete results folder")
-    invariants = read_manifest(results_dir)["invariants"]
+    manifest = read_manifest(results_dir)
+    if run.campaign_hash != manifest["campaign_hash"]:
+        raise ConfigError(
+            f"run {run_index} of {results_dir} belongs to campaign {run.campaign_hash[:12]}, "
+            f"the folder's manifest to {manifest['campaign_hash'][:12]}: not a consistent folder"
+        )
+    invariants = manifest["invariants"]
     row = simulate_runs([run], invariants)[0]
     (_, frame), = trace_runs([run])
     return run, row, frame

@@ -142,3 +142,34 @@ def test_run_cli_exit_codes(tmp_path):
     summary = pd.read_json(tmp_path / "g" / "summary.json", typ="series")
     assert res.returncode == summary["exit_code"] and res.returncode in (0, 1), res.stderr
     assert junit.exists() and "verdict" in res.stdout
+
+
+def test_resume_refuses_another_campaigns_folder(tmp_path):
+    path = _campaign(tmp_path, runs=2)
+    run_campaign(load_campaign(path), out_dir=tmp_path / "out")
+    other = tmp_path / "other.toml"
+    text = path.read_text()
+    other.write_text(text.replace("design_tau_max_s = 0.017", "design_tau_max_s = 0.01"))
+    with pytest.raises(Exception, match="another campaign"):
+        run_campaign(load_campaign(other), out_dir=tmp_path / "out", resume=True)
+    # --runs changes a space-filling design: also another campaign.
+    with pytest.raises(Exception, match="another campaign"):
+        run_campaign(load_campaign(path), out_dir=tmp_path / "out", resume=True, runs=3)
+
+
+def test_a_missing_chunk_is_recomputed_never_overwriting_and_gaps_fail_the_verdict(tmp_path):
+    spec = load_campaign(_campaign(tmp_path, runs=3))
+    out = tmp_path / "out"
+    run_campaign(spec, out_dir=out, chunk_runs=1)
+    files = chunk_files(out)
+    assert len(files) == 3
+    kept = {p.name: pd.read_parquet(p) for p in files[1:]}
+    files[0].unlink()
+    from ncsverify.ci_report import campaign_summary
+
+    assert campaign_summary(read_results(out), spec, results_dir=out)["verdict"] == "fail"
+    outcome = run_campaign(spec, out_dir=out, chunk_runs=1, resume=True)
+    for name, frame in kept.items():  # the surviving chunks are untouched
+        pd.testing.assert_frame_equal(pd.read_parquet(out / "chunks" / name), frame)
+    assert sorted(outcome.table["run_index"]) == [0, 1, 2]
+    assert outcome.summary["complete"] is True
