@@ -121,22 +121,27 @@ def simulate(
     trace = BatchTrace.allocate(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
     c = design.model.constraints
     u_bounds = (c.u_min, c.u_max, design.du_max)
-    window = design.a_max + design.b_max + 1
+    # (11) needs x and u back to index k − a − b; the window may reach the pre-start slot 0
+    # (index −1: x0 and u0, which the controller knows), so a control computed from the
+    # pre-start state still has its realised pair inside the box (review F3).
+    reach = design.a_max + design.b_max
     state = design.controller.initial_state(R, u_init)
     piece = propagator.plant.piece_of(x)
     for k in range(K):
         # --- controller at t_k -------------------------------------------------------------
         m = meas[:, k]
-        lo = max(0, k - window)
-        known = sc_arrival[:, lo:k] <= k
-        known &= sc_arrival[:, lo:k] >= 0
-        x_win = X[:, lo + 1 : k + 1]
-        u_win = U[:, lo + 1 : k + 1]
+        lo = max(0, k - reach)  # history slots lo..k hold indices lo−1..k−1
+        arrived = sc_arrival[:, max(lo - 1, 0) : k]
+        known = (arrived >= 0) & (arrived <= k)
+        if lo == 0:
+            known = np.concatenate([np.ones((R, 1), dtype=bool), known], axis=1)
+        x_win = X[:, lo : k + 1]
+        u_win = U[:, lo : k + 1]
         inputs = design.prediction_inputs(
             x_hat=X[rows, m + 1],
             x_known=np.where(known[:, :, None], x_win, np.nan),
             u_known=u_win,
-            k_local=k - lo,
+            k_local=k - lo + 1,
             x_ss=x_ss[:, k],
         )
         state, decision = design.controller.step(
@@ -148,7 +153,7 @@ def simulate(
         U[:, k + 1] = decision.u
         # The feedback box the controller should have used, from the true history (I4).
         true_lo, true_hi = feedback_box(
-            inputs["Ad"], inputs["Bd"], inputs["fd"], x_win, u_win, k - lo,
+            inputs["Ad"], inputs["Bd"], inputs["fd"], x_win, u_win, k - lo + 1,
             design.a_max, design.b_max, design.wu, gains=inputs["gains"],
         )  # fmt: skip
 
