@@ -30,6 +30,16 @@ frozen, I9 where both messages of a step were lost). A NaN that comes from the *
 input, state, λ*, bound or set half-width) is a violation of unknown size: margin ``−inf``. A
 verifier must never pass a run because a quantity could not be computed.
 
+A run where an invariant never applies (I5 for the baseline; I6 when no reference segment is at
+least ``window_s`` long, since a shorter one has no settled part) is *not checked* for it: it
+adds no evidence either way (``InvariantResult.applies``).
+
+Scope notes. I1 checks the computed control u_k; the actuator may jump from u_{k−a} to u_k, and
+that jump is the forward disturbance u^d that I3 bounds. I7's solve time is the batched solver's
+time divided by the runs in the batch (amortised; the per-step latency of one controller is
+measured in ``benchmarks/``). In the ``on-arrival`` fidelity I3 checks every value applied in
+an interval, I4 the control held at t_k.
+
 I8 may fail where I3 and I4 hold: the controller predicts from the stale x̂_k, so its true error
 is A_d (x_k − x̂_k) + B_d u^d_k, not B_d u^d_k + x^d_k (METHOD.md §8). This module imports no solver.
 """
@@ -64,6 +74,8 @@ DEFAULTS: dict[str, dict[str, float]] = {
 }
 
 _TINY = 1e-12
+# I2 judges the state reached at t_{k+1} (the end of interval k): its worst time is stamped there.
+_LAG = {"I2": 1}
 _WIDTH_FLOOR = 1e-9  # relative to the state's magnitude, for a coordinate whose box never opens
 # A coordinate whose box never opens (W = {0} when a = b = 0) is measured in units of its own
 # state magnitude instead: the realised error there is rounding, ~1e-16..1e-14 of the state, and
@@ -109,23 +121,29 @@ class InvariantResult:
         Worst margin over time and its time in seconds (``+inf``/NaN if it never applies).
     passed : (R,) bool
         ``margin >= -tolerance``.
+    applies : (R,) bool
+        Whether the invariant applied at any step of the run (e.g. I5 never applies to a
+        controller without the ramp (18)); a run where it never applied was not checked.
     """
 
     step_margin: np.ndarray
     margin: np.ndarray
     t_worst_s: np.ndarray
     passed: np.ndarray
+    applies: np.ndarray
 
 
-def _result(step: np.ndarray, Ts: float, tolerance: float) -> InvariantResult:
+def _result(step: np.ndarray, Ts: float, tolerance: float, *, lag: int = 0) -> InvariantResult:
+    """Worst step per run; ``lag`` = 1 for margins about the state reached at t_{k+1}."""
     filled = np.where(np.isnan(step), np.inf, step)
     worst = filled.argmin(axis=1)
     margin = filled[np.arange(step.shape[0]), worst]
     # NaN time only when the invariant never applied (+inf); a −inf (NaN data) has a time.
-    t_worst = np.where(margin < np.inf, worst * Ts, np.nan)
+    t_worst = np.where(margin < np.inf, (worst + lag) * Ts, np.nan)
     return InvariantResult(
-        step_margin=step, margin=margin, t_worst_s=t_worst, passed=margin >= -tolerance
-    )
+        step_margin=step, margin=margin, t_worst_s=t_worst, passed=margin >= -tolerance,
+        applies=~np.all(np.isnan(step), axis=1),
+    )  # fmt: skip
 
 
 def _masked(raw: np.ndarray, applies: np.ndarray | None = None) -> np.ndarray:
@@ -214,7 +232,12 @@ def _i6(tr: BatchTrace, ctx: InvariantContext, opts: Mapping[str, float]) -> np.
     idx = np.arange(K)
     next_end = np.where(end, idx, K)
     next_end = np.minimum.accumulate(next_end[:, ::-1], axis=1)[:, ::-1]
-    in_window = (next_end - idx) < window
+    # Segment starts, forward; a segment shorter than the window has no settled part to check.
+    start = np.zeros((R, K), dtype=bool)
+    start[:, 0] = True
+    start[:, 1:] = end[:, :-1]
+    seg_start = np.maximum.accumulate(np.where(start, idx, 0), axis=1)
+    in_window = ((next_end - idx) < window) & ((next_end - seg_start + 1) >= window)
     track = np.abs(ctx.output[:, 1:] - ref)
     track_margin = (opts["tracking_tolerance"] - track) / max(opts["tracking_tolerance"], _TINY)
     lam = tr.lam
@@ -301,5 +324,8 @@ def check_invariants(
         "I9": lambda: _i9(trace, context),
     }
     return {
-        name: _result(compute[name](), trace.Ts_s, opts[name]["tolerance"]) for name in enabled
+        name: _result(
+            compute[name](), trace.Ts_s, opts[name]["tolerance"], lag=_LAG.get(name, 0)
+        )
+        for name in enabled
     }

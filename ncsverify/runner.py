@@ -243,12 +243,16 @@ def simulate_runs(
                 continue
             wall = (time.perf_counter() - t0) / len(attempt)
             for r, run in enumerate(attempt):
+                # An invariant that never applied to a run (e.g. I5 for the baseline, which has
+                # no ramp) was not checked there: no evidence either way.
                 records = {
                     name: InvariantRecord(
                         margin=float(results[name].margin[r]),
                         t_worst_s=float(results[name].t_worst_s[r]),
                         passed=bool(results[name].passed[r]),
                     )
+                    if results[name].applies[r]
+                    else None
                     for name in enabled
                 }
                 rows[run.index] = make_row(run, records, wall_time_s=wall)

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -117,8 +118,9 @@ def test_replay_reproduces_the_stored_row(tmp_path):
         _, row, frame = replay(tmp_path / "out", index)
         stored = table.set_index("run_index").loc[index]
         for name in (f"I{i}" for i in range(1, 10)):
-            if name != "I7":
-                assert row[f"{name}_margin"] == stored[f"{name}_margin"], name
+            if name != "I7":  # NaN: not checked (I6 has no segment as long as its window here)
+                new, old = row[f"{name}_margin"], stored[f"{name}_margin"]
+                assert new == old or (np.isnan(new) and np.isnan(old)), name
         assert row["outcome"] == stored["outcome"]
         assert len(frame) == round(0.6 / 0.005)
 

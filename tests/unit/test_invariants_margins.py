@@ -200,7 +200,11 @@ def _i6_expected(tr, ctx, window_s, lam_tol, track_tol):
             end = k  # the last sample of k's segment
             while end < K - 1 and ref[end + 1] == ref[end]:
                 end += 1
-            if end - k < window:
+            start = k  # its first sample
+            while start > 0 and ref[start - 1] == ref[start]:
+                start -= 1
+            # Only segments at least a window long have a settled part to check.
+            if end - k < window and end - start + 1 >= window:
                 track = (track_tol - abs(ctx.output[r, k + 1] - ref[k])) / track_tol
                 lam = (lam_tol - tr.lam[r, k]) / lam_tol
                 out[r][k] = min(track, lam)
@@ -341,7 +345,8 @@ def test_i9_all_lost_never_applies():
 def test_nan_in_the_data_is_a_violation_not_a_pass(name, array, index):
     """A quantity that could not be computed must fail its invariant (module docstring)."""
     tr, ctx = _trace(np.random.default_rng(4))
-    opts = {"I6": {"window_s": 100.0, "lambda_tolerance": 1e9, "tracking_tolerance": 1e9}}
+    # A window of 2 samples: both reference segments are longer, so their ends are checked.
+    opts = {"I6": {"window_s": 2 * TS, "lambda_tolerance": 1e9, "tracking_tolerance": 1e9}}
     before = check_invariants(tr, ctx, options=opts, enabled=(name,))[name]
     tr.arrays[array][index] = np.nan
     after = check_invariants(tr, ctx, options=opts, enabled=(name,))[name]
