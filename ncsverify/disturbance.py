@@ -79,7 +79,8 @@ def forward_set(u_min, u_max, du_max, a_max: int):
         raise ConfigError(f"u_max must be >= u_min, got u_min={u_min!r}, u_max={u_max!r}")
     if np.any(du < 0):
         raise ConfigError(f"du_max must be >= 0, got {du_max!r}")
-    w = np.minimum(span, a * du)
+    # a = 0 means no forward delay: Wu = {0} even without a rate bound (0·inf is not 0).
+    w = np.minimum(span, a * du) if a > 0 else np.zeros_like(span + du)
     return float(w) if w.ndim == 0 else w
 
 

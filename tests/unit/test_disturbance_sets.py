@@ -111,3 +111,12 @@ def test_support_batched_and_pm_layout():
     for r in range(5):
         np.testing.assert_allclose(h[r, :3], support_W(p_mat, bd[r], w[r], lo[r], hi[r]))
         np.testing.assert_allclose(h[r, 3:], support_W(-p_mat, bd[r], w[r], lo[r], hi[r]))
+
+
+def test_forward_set_without_forward_delay_is_zero_even_without_a_rate_bound():
+    # (6) with a = 0: no control is ever stale, so Wu = {0}; 0 * inf must not make it NaN.
+    from ncsverify.disturbance import forward_set
+
+    assert forward_set(-1.0, 1.0, np.inf, 0) == 0.0
+    assert forward_set(-1.0, 1.0, np.inf, 3) == 2.0  # (4): the box span bounds it
+    np.testing.assert_array_equal(forward_set(np.zeros(2), np.ones(2), np.inf, 0), [0.0, 0.0])
