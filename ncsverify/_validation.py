@@ -68,7 +68,9 @@ def check_choice(name: str, value: Any, choices: Iterable[str]) -> str:
     """One of ``choices``; otherwise an error with a did-you-mean hint."""
     options = list(choices)
     if value not in options:
-        raise ConfigError(f"{name} must be one of {options}, got {_fmt(value)}{_hint(value, options)}")
+        raise ConfigError(
+            f"{name} must be one of {options}, got {_fmt(value)}{_hint(value, options)}"
+        )
     return value
 
 
