@@ -44,13 +44,14 @@ TARGETS: dict[str, tuple[str, float]] = {
     "campaign:on_arrival_over_sampled": ("<=", 3.0),
     "campaign:speedup_jobs2_over_jobs1": (">=", 1.7),
     "campaign:scaling_exponent_runs_100_to_10000": ("<=", 1.1),
+    "campaign:scaling_exponent_runs_fixed_cost_subtracted": ("<=", 1.1),
     "campaign:campaign_10000x2s_peak_rss": ("<=", 2048.0),
     "campaign:quick_on_arrival_over_sampled": ("<=", 3.0),
     "campaign:quick_speedup_jobs2_over_jobs1_200x2s": (">=", 1.7),
     "startup:numba_cold_compile": ("<=", 60.0),
 }
 
-_HIGHER_IS_BETTER_UNITS = ("x", "/s", "run-steps/s", "frames/s", "samples/s")
+_LOWER_IS_BETTER_UNITS = ("s", "ms", "us", "MB")
 
 
 def machine() -> dict:
@@ -91,8 +92,17 @@ def _commit() -> str | None:
         return None
 
 
-def _better(unit: str) -> str:
-    return "higher" if unit in _HIGHER_IS_BETTER_UNITS or unit.endswith("/s") else "lower"
+def _better(rec: dict) -> str:
+    """Which direction is an improvement: a record's own ``better`` key, else by its unit
+    (times and memory lower, speedups ``x`` and rates ``…/s`` higher, others not rated)."""
+    if "better" in rec:
+        return rec["better"]
+    unit = rec["unit"]
+    if unit in _LOWER_IS_BETTER_UNITS:
+        return "lower"
+    if unit == "x" or unit.endswith("/s"):
+        return "higher"
+    return ""
 
 
 def _met(key: str, value: float) -> str:
@@ -152,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             ratio = f"{value / base:8.3g}" if base not in (None, 0) else f"{'-':>8}"
             base_s = f"{base:11.4g}" if base is not None else f"{'-':>11}"
             print(f"{key:<52} {value:11.4g} {rec['unit']:<6} {base_s} {ratio} "
-                  f"{_better(rec['unit']):<6}  {_met(key, value)}")  # fmt: skip
+                  f"{_better(rec):<6}  {_met(key, value)}")  # fmt: skip
             results[key] = {"value": value, "unit": rec["unit"]}
         print(f"{'':<52} ({name}: {time.perf_counter() - t0:.0f} s)")
     payload = {

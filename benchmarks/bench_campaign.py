@@ -15,9 +15,11 @@ Figures (full mode):
 * ``campaign_1000_sampled_jobs2_wall``: 1,000 runs x 10 s, sampled fidelity, ``--jobs 2``.
 * ``campaign_1000_on_arrival_jobs2_wall`` and its ratio to the sampled one.
 * ``campaign_1000_sampled_jobs1_wall`` and ``speedup_jobs2_over_jobs1``.
-* ``scaling_exponent_runs``: slope of log(wall) against log(runs) over 100, 1,000, 10,000 runs,
-  **2 s simulated each** (the 10 s runs would take ~5x longer for the 10,000 point; the
-  per-run cost does not depend on the duration's length beyond proportionality), ``--jobs 2``.
+* ``scaling_exponent_runs_100_to_10000``: slope of log(wall) against log(runs) over 100, 1,000
+  and 10,000 runs, **2 s simulated each** (10 s runs would take ~5x longer for the 10,000
+  point), ``--jobs 2``. The command's fixed cost (a 2-run campaign's wall time: start-up,
+  per-worker design, loky) makes this slope < 1; ``scaling_exponent_runs_fixed_cost_subtracted``
+  fits ``wall - fixed`` instead (1 = linear).
 * ``campaign_10000_peak_rss``: peak memory of that 10,000-run campaign (summaries for all runs,
   traces for the kept ones).
 
@@ -108,15 +110,18 @@ def _fit_exponent(xs, ys) -> float:
 def run(*, quick: bool = False) -> list[dict]:
     recs: list[dict] = []
 
-    def add(name, value, unit):
-        recs.append({"name": name, "value": float(value), "unit": unit})
+    def add(name, value, unit, better=None):
+        rec = {"name": name, "value": float(value), "unit": unit}
+        if better:
+            rec["better"] = better
+        recs.append(rec)
 
     if quick:
         s = run_cli(campaign_text(runs=100, duration_s=2.0), jobs=2)
         o = run_cli(campaign_text(runs=100, fidelity="on-arrival", duration_s=2.0), jobs=2)
         add("quick_campaign_100x2s_sampled_jobs2_wall", s["wall_s"], "s")
         add("quick_campaign_100x2s_on_arrival_jobs2_wall", o["wall_s"], "s")
-        add("quick_on_arrival_over_sampled", o["wall_s"] / s["wall_s"], "x")
+        add("quick_on_arrival_over_sampled", o["wall_s"] / s["wall_s"], "x", "lower")
         one = run_cli(campaign_text(runs=200, duration_s=2.0), jobs=1)
         two = run_cli(campaign_text(runs=200, duration_s=2.0), jobs=2)
         add("quick_speedup_jobs2_over_jobs1_200x2s", one["wall_s"] / two["wall_s"], "x")
@@ -127,10 +132,14 @@ def run(*, quick: bool = False) -> list[dict]:
     add("campaign_1000_sampled_jobs2_peak_rss", s2["peak_rss_bytes"] / 2**20, "MB")
     o2 = run_cli(campaign_text(runs=1000, fidelity="on-arrival"), jobs=2)
     add("campaign_1000_on_arrival_jobs2_wall", o2["wall_s"], "s")
-    add("on_arrival_over_sampled", o2["wall_s"] / s2["wall_s"], "x")
+    add("on_arrival_over_sampled", o2["wall_s"] / s2["wall_s"], "x", "lower")
     s1 = run_cli(campaign_text(runs=1000), jobs=1)
     add("campaign_1000_sampled_jobs1_wall", s1["wall_s"], "s")
     add("speedup_jobs2_over_jobs1", s1["wall_s"] / s2["wall_s"], "x")
+    # The command's fixed cost (start-up, controller design per worker, loky, kept traces of a
+    # tiny campaign): subtracted for the second exponent, which measures how the work grows.
+    fixed = run_cli(campaign_text(runs=2, duration_s=2.0), jobs=2)["wall_s"]
+    add("campaign_2x2s_jobs2_wall_fixed_cost", fixed, "s")
     sizes = (100, 1000, 10000)
     walls = []
     for n in sizes:
@@ -139,7 +148,10 @@ def run(*, quick: bool = False) -> list[dict]:
         add(f"scaling_{n}x2s_jobs2_wall", res["wall_s"], "s")
         if n == 10000:
             add("campaign_10000x2s_peak_rss", res["peak_rss_bytes"] / 2**20, "MB")
-    add("scaling_exponent_runs_100_to_10000", _fit_exponent(sizes, walls), "1")
+    add("scaling_exponent_runs_100_to_10000", _fit_exponent(sizes, walls), "1", "lower")
+    if all(w > fixed for w in walls):
+        add("scaling_exponent_runs_fixed_cost_subtracted",
+            _fit_exponent(sizes, [w - fixed for w in walls]), "1")  # fmt: skip
     # Per-run cost at scale (the fixed start-up of the command excluded by the two largest).
     add("scaling_marginal_ms_per_run_2s", (walls[2] - walls[1]) / (sizes[2] - sizes[1]) * 1e3,
         "ms")  # fmt: skip

@@ -306,8 +306,9 @@ def feedback_box(
         Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
         gains = feedback_gains(Ad, Bd, fd, b)
     if _use_numba(backend) and gains.g.shape[0] == r and gains.g.shape[1] == b:
-        lo, hi = _kernels().feedback_box_batch(
-            x, u, k, a, b, np.ascontiguousarray(w), gains.i_minus_power, gains.g,
+        lo, hi = _kernels().feedback_box_batch(  # contiguous: one layout, one compilation
+            np.ascontiguousarray(x), np.ascontiguousarray(u), k, a, b, np.ascontiguousarray(w),
+            gains.i_minus_power, gains.g,
             gains.f_cum, gains.rad_cum,
         )  # fmt: skip
         return (lo[0], hi[0]) if unbatched else (lo, hi)

@@ -153,9 +153,13 @@ class OneStepMpc:
         if P.ndim != 2 or np.linalg.matrix_rank(P) < P.shape[1]:
             raise ConfigError(f"OneStepMpc.P must be (p, n) with full column rank, got {P.shape}")
         n = P.shape[1]
-        object.__setattr__(self, "P", P)
-        object.__setattr__(self, "px", _mat("px", self.px, n))
-        object.__setattr__(self, "qx", _mat("qx", self.qx, n))
+        # Private read-only copies: the design is frozen, and the solver may keep products of
+        # these matrices between steps (problem2._stacked_transposes).
+        mats = {"P": P, "px": _mat("px", self.px, n), "qx": _mat("qx", self.qx, n)}
+        for name, value in mats.items():
+            frozen = np.array(value, dtype=float)
+            frozen.setflags(write=False)
+            object.__setattr__(self, name, frozen)
         for name in ("r_weight", "lam_weight", "lam_bar_weight", "delta"):
             check_nonnegative(f"OneStepMpc.{name}", getattr(self, name))
         check_in_range("OneStepMpc.rho", self.rho, 0.0, 1.0)

@@ -624,10 +624,16 @@ class ExactSolver:
         t0 = time.perf_counter()
         # The products with P and Px exactly as pwl_terms and _intervals form them, so the
         # kernel works on the reference's lines (bit-identical results, tested).
-        z_b = np.stack((data.z0, data.b), axis=1)
+        r, n = data.z0.shape
+        z_b = np.empty((r, 2, n))
+        z_b[:, 0] = data.z0
+        z_b[:, 1] = data.b
+        both_t, p_t = _stacked_transposes(data.P, data.px)
         u, cost, lam, lam_w, status, fb = _numba_kernel()(
-            z_b @ np.concatenate((data.P, data.px)).T, z_b @ data.P.T, data.b, data.x_pred0,
-            data.qx_norm, data.v_now, data.alpha3, data.h_plus, data.h_minus, data.u_ss,
+            z_b @ both_t, z_b @ p_t, data.b, data.x_pred0,
+            data.qx_norm, data.v_now, data.alpha3,
+            # Column slices are C-contiguous for R = 1 only: one array layout, one compilation.
+            np.ascontiguousarray(data.h_plus), np.ascontiguousarray(data.h_minus), data.u_ss,
             data.r_weight, data.lam_weight, data.lam_bar_weight, data.u_min, data.u_max,
             data.du_max, data.u_prev, data.x_min, data.x_max, data.ramp,
             _grid_fractions(max(2, self.grid)), 200,
@@ -706,6 +712,21 @@ def _snap_to_ramp(data: Problem2Data, u, lam, fb):
         tiny = (fb == Fallback.NONE) & (over > 0) & (over <= 16.0 * _EPS * mag)
         lam = np.where(tiny, data.ramp, lam)
     return lam
+
+
+_TRANSPOSES: list = []
+
+
+def _stacked_transposes(P: np.ndarray, px: np.ndarray):
+    """``[P; Px]ᵀ`` and ``Pᵀ`` (as pwl_terms / _intervals form them). A controller passes the
+    same read-only matrices every step (OneStepMpc freezes them), so for those the last pair is
+    kept; writeable arrays could change in place and are formed anew."""
+    if _TRANSPOSES and _TRANSPOSES[0] is P and _TRANSPOSES[1] is px:
+        return _TRANSPOSES[2], _TRANSPOSES[3]
+    both_t, p_t = np.concatenate((P, px)).T, P.T
+    if not (P.flags.writeable or px.flags.writeable):
+        _TRANSPOSES[:] = [P, px, both_t, p_t]
+    return both_t, p_t
 
 
 _GRID_FRACTIONS: dict[int, np.ndarray] = {}
