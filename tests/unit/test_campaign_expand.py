@@ -79,7 +79,7 @@ def test_streams_independent_of_chunking_and_order():
 def test_runspec_contents(smoke):
     run = expand(smoke)[0]
     assert run.simulation["Ts_s"] == 0.005
-    assert run.simulation["duration_s"] == 1.5
+    assert run.simulation["duration_s"] == smoke.reference.to_config()["duration_s"]
     assert run.simulation["fidelity"] in ("sampled", "on-arrival")
     assert run.simulation["fidelity"] == run.sampled["simulation.fidelity"]
     assert run.network["sensor_to_controller"] == {"kind": "uniform", "tau_max_s": 0.017}

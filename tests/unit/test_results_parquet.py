@@ -107,7 +107,8 @@ def test_crash_mid_write_leaves_no_chunk(tmp_path, smoke, monkeypatch):
     def crash(src, dst):
         raise OSError("power cut")
 
-    monkeypatch.setattr(os, "replace", crash)
+    # Chunks are published by an exclusive link (never replacing a finished chunk).
+    monkeypatch.setattr(os, "link", crash)
     with pytest.raises(OSError, match="power cut"):
         write_chunk(tmp_path, 1, df.iloc[1:].reset_index(drop=True))
     monkeypatch.undo()
