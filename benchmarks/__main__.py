@@ -8,6 +8,7 @@ Usage::
                                          # campaign)
     python -m benchmarks --record        # also write this run as the baselines (baselines.json)
     python -m benchmarks --json out.json # also write the figures as JSON
+    python -m benchmarks --show out.json # print a saved run against the baselines (no run)
 
 Every module ``benchmarks/bench_<name>.py`` has ``run(...) -> list[{"name", "value", "unit"}]``.
 Baselines live in ``benchmarks/baselines.json`` with the machine they were measured on (CPU
@@ -134,7 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="+", choices=MODULES, help="run these modules only")
     parser.add_argument("--record", action="store_true", help="write this run as the baselines")
     parser.add_argument("--json", type=Path, help="also write the figures as JSON here")
+    parser.add_argument("--show", type=Path, help="print a saved --json run, run nothing")
     args = parser.parse_args(argv)
+    if args.show:
+        saved = json.loads(args.show.read_text())
+        args.only = [m for m in MODULES if any(k.startswith(m + ":") for k in saved["figures"])]
     modules = args.only or list(MODULES)
     baselines = json.loads(BASELINES.read_text()) if BASELINES.exists() else {}
     base_figs = baselines.get("figures", {})
@@ -148,10 +153,20 @@ def main(argv: list[str] | None = None) -> int:
     print(header)
     print("-" * len(header))
     results: dict[str, dict] = {}
+    if args.show:
+        when, load_then = saved.get("recorded_at"), saved.get("load_average_at_start")
+        print(f"(saved run {args.show}: commit {saved.get('commit')}, {when}, load {load_then})")
     for name in modules:
         t0 = time.perf_counter()
         try:
-            records = _run_module(name, args.quick)
+            if args.show:
+                records = [
+                    {"name": key.split(":", 1)[1], **fig}
+                    for key, fig in saved["figures"].items()
+                    if key.startswith(name + ":")
+                ]
+            else:
+                records = _run_module(name, args.quick)
         except Exception as exc:  # a broken module must not hide the others' figures
             print(f"{name}: FAILED ({type(exc).__name__}: {exc})")
             continue
@@ -173,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_at_start": load,
         "figures": results,
     }
+    if args.show:
+        return 0
     if args.json:
         args.json.write_text(json.dumps(payload, indent=2) + "\n")
     if args.record:
