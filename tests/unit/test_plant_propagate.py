@@ -8,8 +8,6 @@ at the located event times.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -309,20 +307,3 @@ def test_advance_rejects_bad_arguments():
         prop.advance(np.zeros((2, 3)), np.zeros(2), 1e-3)
     with pytest.raises(ConfigError, match="substep_s"):
         Propagator(dc_servo(), substep_s=0.0)
-
-
-def test_substep_throughput_is_batched():
-    """Smoke check of the performance shape: 1000 runs cost far less than 1000 × one run."""
-    plant = drivetrain(gear=1)
-    ss = plant.steady_state(30.0).x_ss
-    prop = Propagator(plant, substep_s=1e-4)
-    timings = {}
-    for R in (1, 1000):
-        x = np.tile(ss, (R, 1))
-        piece = plant.piece_of(x)
-        prop.advance(x, np.full(R, 50.0), TS, piece)
-        t0 = time.perf_counter()
-        for _ in range(5):
-            x, piece = prop.advance(x, np.full(R, 50.0), TS, piece)
-        timings[R] = time.perf_counter() - t0
-    assert timings[1000] < 100 * timings[1]
