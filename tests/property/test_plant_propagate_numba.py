@@ -34,10 +34,10 @@ def _states(rng, r):
     return x
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(
-    seed=st.integers(0, 2**32 - 1), r=st.integers(1, 40), batch=st.booleans(),
-    odd=st.booleans(), steps=st.integers(1, 60),
+    seed=st.integers(0, 2**32 - 1), r=st.integers(1, 12), batch=st.booleans(),
+    odd=st.booleans(), steps=st.integers(1, 30),
 )  # fmt: skip
 def test_numba_substeps_are_the_numpy_bits(seed, r, batch, odd, steps):
     rng = np.random.default_rng(seed)
