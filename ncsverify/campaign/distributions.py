@@ -87,10 +87,10 @@ class Constant:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class Uniform:
-    """Uniform on [low, high]."""
+class _UniformOn:
+    """Uniform on [low, high] (shared body of the absolute and the relative form)."""
 
-    kind: ClassVar[str] = "uniform"
+    kind: ClassVar[str]
     low: float
     high: float
 
@@ -108,24 +108,17 @@ class Uniform:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class UniformRelative:
+class Uniform(_UniformOn):
+    """Uniform on [low, high]."""
+
+    kind: ClassVar[str] = "uniform"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class UniformRelative(_UniformOn):
     """Relative perturbation δ uniform on [low, high]; realised value ``nominal·(1 + δ)``."""
 
     kind: ClassVar[str] = "uniform-relative"
-    low: float
-    high: float
-
-    def ppf(self, u: np.ndarray) -> np.ndarray:
-        return np.clip(self.low + _open_unit(u) * (self.high - self.low), self.low, self.high)
-
-    def contains(self, x: Any) -> bool:
-        return self.low <= float(x) <= self.high
-
-    def bounds(self) -> list[tuple[str, Any]]:
-        return [("low", self.low), ("high", self.high)]
-
-    def to_config(self) -> dict[str, Any]:
-        return {"dist": self.kind, "low": self.low, "high": self.high}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
