@@ -173,15 +173,19 @@ def _box_margin(value, lo, hi, skip, width=None, state=None) -> np.ndarray:
     (R, 1, n) instead (at least ``_WIDTH_FLOOR (1 + |value|)``), so rounding of a state of size 100
     reads as ~1e-12, not ~1e-5. Coordinates in ``skip`` are ignored.
     """
-    width = hi - lo if width is None else width
+    scale = _coordinate_scale(value, hi - lo if width is None else width, skip, state)
+    per = np.where(skip, np.inf, np.minimum(value - lo, hi - value) / scale)
+    return per.min(axis=-1)
+
+
+def _coordinate_scale(value, width, skip, state=None) -> np.ndarray:
+    """(R, 1, n) divisor of :func:`_box_margin`: the largest width over the run, floored."""
     scale = np.max(np.where(skip, 0.0, width), axis=1, keepdims=True)
     magnitude = np.max(np.abs(np.where(skip, 0.0, value)), axis=1, keepdims=True)
     floor = _WIDTH_FLOOR * (1.0 + magnitude)
     if state is not None:
         floor = np.maximum(floor, _STATE_FLOOR * state)
-    scale = np.maximum(scale, floor)
-    per = np.where(skip, np.inf, np.minimum(value - lo, hi - value) / scale)
-    return per.min(axis=-1)
+    return np.maximum(scale, floor)
 
 
 def _i1(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
@@ -256,30 +260,40 @@ def _i7(tr: BatchTrace, opts: Mapping[str, float]) -> np.ndarray:
 
 
 def _i8(tr: BatchTrace) -> np.ndarray:
-    """Max over s ∈ [−w, w] of the box margin of e − B_d s (a concave PWL maximin, bisection)."""
+    """Max over s ∈ [−w, w] of the box margin of e − B_d s: e ∈ W iff it is ≥ 0.
+
+    Per coordinate the distances to the two faces are lines in s, so the margin is the lower
+    envelope of 2n lines, a concave function; its maximum over the interval lies at an end or
+    where two lines cross. Evaluating the envelope at those candidates is exact (no bisection
+    tolerance), in blocks of steps to bound memory.
+    """
     e, lo, hi = tr.pred_error, tr.wxc_lo, tr.wxc_hi
     Bd = tr.Bd_hat
     w = tr.wu
     frozen = _frozen_coordinates(tr)
     # W = B_d Wu ⊕ box: its extent per coordinate, for the scale of _box_margin.
-    width = hi - lo + 2 * w * np.abs(Bd)
-
-    state = _state_magnitude(tr)
-
-    def margin(s: np.ndarray) -> np.ndarray:
-        return _box_margin(e - Bd * s[..., None], lo, hi, frozen, width, state)
-
-    # The margin is concave in s (a min of affine functions): bisect on the sign of its slope,
-    # estimated by a centred difference far below the final bracket.
-    a = np.full(e.shape[:2], -w)
-    b = np.full(e.shape[:2], w)
-    step = max(w, 1e-300) * 1e-12
-    for _ in range(45):
-        mid = 0.5 * (a + b)
-        rising = margin(mid + step) > margin(mid - step)
-        a = np.where(rising, mid, a)
-        b = np.where(rising, b, mid)
-    best = np.maximum(np.maximum(margin(a), margin(b)), margin(0.5 * (a + b)))
+    scale = _coordinate_scale(e, hi - lo + 2 * w * np.abs(Bd), frozen, _state_magnitude(tr))
+    # Lines a + b s: lower face (e − lo − Bd s)/c and upper face (hi − e + Bd s)/c.
+    with np.errstate(invalid="ignore"):
+        a = np.concatenate([(e - lo) / scale, (hi - e) / scale], axis=-1)
+        b = np.concatenate([-Bd / scale, Bd / scale], axis=-1)
+    skip = np.concatenate([frozen, frozen], axis=-1)
+    a = np.where(skip, np.inf, np.where(np.isnan(a), -np.inf, a))  # NaN data: a violation
+    b = np.where(skip, 0.0, b)
+    R, K, L = a.shape
+    i, j = np.triu_indices(L, 1)
+    best = np.empty((R, K))
+    block = max(1, 2_000_000 // max(1, R * len(i)))
+    for k0 in range(0, K, block):
+        ak, bk = a[:, k0 : k0 + block], b[:, k0 : k0 + block]
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            cross = (ak[..., j] - ak[..., i]) / (bk[..., i] - bk[..., j])
+        cross = np.clip(np.where(np.isfinite(cross), cross, 0.0), -w, w)
+        ends = np.broadcast_to(np.array([-w, w]), (*ak.shape[:2], 2))
+        cand = np.concatenate([ends, cross], axis=-1)  # (R, k, C)
+        with np.errstate(invalid="ignore"):
+            envelope = (ak[..., None, :] + bk[..., None, :] * cand[..., :, None]).min(axis=-1)
+        best[:, k0 : k0 + block] = envelope.max(axis=-1)
     return _masked(best, ~frozen.all(axis=-1))
 
 
