@@ -88,7 +88,8 @@ class Constant:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class _UniformOn:
-    """Uniform on [low, high] (shared body of the absolute and the relative form)."""
+    """An interval [low, high] with the uniform inverse CDF (shared by the uniform,
+    uniform-relative and log-uniform forms; log-uniform overrides ``ppf``)."""
 
     kind: ClassVar[str]
     low: float
@@ -176,25 +177,14 @@ class TruncNormal:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class LogUniform:
+class LogUniform(_UniformOn):
     """Log-uniform on [low, high], 0 < low < high."""
 
     kind: ClassVar[str] = "loguniform"
-    low: float
-    high: float
 
     def ppf(self, u: np.ndarray) -> np.ndarray:
         lo, hi = math.log(self.low), math.log(self.high)
         return np.clip(np.exp(lo + _open_unit(u) * (hi - lo)), self.low, self.high)
-
-    def contains(self, x: Any) -> bool:
-        return self.low <= float(x) <= self.high
-
-    def bounds(self) -> list[tuple[str, Any]]:
-        return [("low", self.low), ("high", self.high)]
-
-    def to_config(self) -> dict[str, Any]:
-        return {"dist": self.kind, "low": self.low, "high": self.high}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
