@@ -216,6 +216,20 @@ def _check(trace, design, plants, runs, invariants: Mapping[str, Mapping[str, An
     return results, enabled
 
 
+def _compatible_groups(runs: Sequence[RunSpec]) -> list[list[RunSpec]]:
+    """Runs that can be simulated in lockstep, grouped in run order. A run whose configuration
+    cannot even be keyed gets a group of its own: simulating it raises, which the callers
+    record (simulate_runs: an error row with the traceback)."""
+    groups: dict[tuple, list[RunSpec]] = {}
+    for run in runs:
+        try:
+            key = _batch_key(run)
+        except Exception:
+            key = ("invalid", run.index)
+        groups.setdefault(key, []).append(run)
+    return list(groups.values())
+
+
 def simulate_runs(
     runs: Sequence[RunSpec], invariants: Mapping[str, Mapping[str, Any]]
 ) -> list[dict[str, Any]]:
@@ -225,13 +239,7 @@ def simulate_runs(
     failing run is recorded as an ``error`` row with its traceback and the others still count.
     """
     rows: dict[int, dict[str, Any]] = {}
-    groups: dict[tuple, list[RunSpec]] = {}
-    for run in runs:
-        try:
-            groups.setdefault(_batch_key(run), []).append(run)
-        except Exception:
-            rows[run.index] = make_row(run, {}, error=traceback.format_exc())
-    for group in groups.values():
+    for group in _compatible_groups(runs):
         for attempt in ([group] if len(group) == 1 else [group, *[[r] for r in group]]):
             t0 = time.perf_counter()
             try:
@@ -264,10 +272,7 @@ def simulate_runs(
 def trace_runs(runs: Sequence[RunSpec]) -> list[tuple[RunSpec, pd.DataFrame]]:
     """Full per-step traces of ``runs`` (re-simulated from their seeds), one frame each."""
     out = []
-    groups: dict[tuple, list[RunSpec]] = {}
-    for run in runs:
-        groups.setdefault(_batch_key(run), []).append(run)
-    for group in groups.values():
+    for group in _compatible_groups(runs):
         trace, _, plants = _simulate_group(group)
         for r, (run, plant) in enumerate(zip(group, plants, strict=True)):
             frame = trace.run_frame(
@@ -325,15 +330,8 @@ def _chunks(
 
     ``size=None`` picks each group's chunk size with :func:`_auto_chunk_runs`.
     """
-    groups: dict[tuple, list[RunSpec]] = {}
-    for run in runs:
-        try:
-            key = _batch_key(run)
-        except Exception:
-            key = ("invalid", run.index)
-        groups.setdefault(key, []).append(run)
     out = []
-    for group in groups.values():
+    for group in _compatible_groups(runs):
         step = size if size is not None else _auto_chunk_runs(group, n_jobs)
         out.extend(group[i : i + step] for i in range(0, len(group), step))
     return out
