@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from ncsverify._validation import (
     check_array,
@@ -54,7 +53,7 @@ from ncsverify.disturbance import (
     forward_set,
     w_support_pm,
 )
-from ncsverify.plant.affine import augmented_matrix
+from ncsverify.plant.affine import discretize_zoh
 from ncsverify.plant.base import Plant, SteadyState
 from ncsverify.plant.drivetrain import Drivetrain
 
@@ -262,10 +261,10 @@ def _lqr_weights(model: Plant, cfg: dict[str, Any]) -> tuple[np.ndarray | None, 
 
 
 def _discretize_pieces(plant: Plant, Ts_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    n = plant.n_x
-    M = np.stack([augmented_matrix(p.A, p.B, p.f) for p in plant.pieces])
-    E = scipy.linalg.expm(M * Ts_s)  # METHOD.md §3, exact ZOH of each affine piece
-    return E[:, :n, :n].copy(), E[:, :n, n].copy(), E[:, :n, n + 1].copy()
+    """(Ad, Bd, fd) of every piece stacked: METHOD.md §3's exact ZOH (scalar input)."""
+    maps = [discretize_zoh(p.A, p.B, p.f, Ts_s) for p in plant.pieces]
+    return (np.stack([d.Ad for d in maps]), np.stack([d.Bd[:, 0] for d in maps]),
+            np.stack([d.fd for d in maps]))  # fmt: skip
 
 
 def design_controller(
