@@ -7,7 +7,9 @@ Workload: the 1st-gear drivetrain, CLF designed on the mode of the 30 km/h stead
 (paper weights, P scaled to 1e4, q = 0.02), delays a = 4, b = 4 (τmax = 3.4 Ts) giving W from
 ncsverify.disturbance. A closed-loop trajectory from the 10 km/h to the 30 km/h steady state on
 that mode's discrete model (exact solver, sampled timing with a constant 1-sample delay each way)
-provides realistic per-step Problem 2 data; both solvers are timed on the same data.
+provides realistic per-step Problem 2 data; both solvers are timed on the same data, each in a
+loop of its own over the steps (as a controller calls it once per sample). The exact solve right
+after a cvxpy solve (caches evicted) is reported too: ``exact_step_R1_cold_median``.
 """
 
 from __future__ import annotations
@@ -117,6 +119,17 @@ def _time(fn, reps=1):
     return (time.perf_counter() - t0) / reps, out
 
 
+def _per_step(fn, items, rounds):
+    """Wall time of ``fn(item)`` per item, every item ``rounds`` times, in a loop of its own."""
+    times = []
+    for _ in range(rounds):
+        for item in items:
+            t0 = time.perf_counter()
+            fn(item)
+            times.append(time.perf_counter() - t0)
+    return np.asarray(times)
+
+
 def run() -> list[dict]:
     mpc, steps, speed_kmh = _trajectory()
     datas = [_data(mpc, *s) for s in steps]
@@ -124,14 +137,21 @@ def run() -> list[dict]:
     cvx.solve(datas[0])  # build the DPP problem once, outside the timing
     for d in datas[:20]:
         exact.solve(d)
-    t_exact, t_cvx, t_build, max_gap = [], [], [], 0.0
-    for s, d in zip(steps, datas, strict=True):
-        tb, _ = _time(lambda s=s: _data(mpc, *s))
-        te, se = _time(lambda d=d: exact.solve(d), reps=5)
-        tc, sc = _time(lambda d=d: cvx.solve(d))
-        t_build.append(tb)
-        t_exact.append(te)
-        t_cvx.append(tc)
+    # Each solver runs the trajectory's steps in its own loop, as a controller calls it once per
+    # sample; the rounds alternate so load drifts hit both. The "cold" figure is the exact solve
+    # right after a cvxpy solve has evicted its code and data from the caches.
+    t_exact, t_cvx, t_build = [], [], []
+    for _ in range(3):
+        t_exact.append(_per_step(exact.solve, datas, 2))
+        t_cvx.append(_per_step(cvx.solve, datas, 1))
+        t_build.append(_per_step(lambda s: _data(mpc, *s), steps, 1))
+    t_exact, t_cvx, t_build = map(np.concatenate, (t_exact, t_cvx, t_build))
+    t_cold, max_gap = [], 0.0
+    for d in datas:
+        sc = cvx.solve(d)
+        t0 = time.perf_counter()
+        se = exact.solve(d)
+        t_cold.append(time.perf_counter() - t0)
         if se.status[0] == 0 and sc.status[0] == 0:
             max_gap = max(max_gap, abs(se.cost[0] - sc.cost[0]) / max(1.0, abs(sc.cost[0])))
     # Batched: 1000 runs, states from the trajectory with small perturbations.
@@ -162,6 +182,16 @@ def run() -> list[dict]:
         {"name": "cvxpy_step_R1_median", "value": med_c * 1e6, "unit": "us"},
         {"name": "cvxpy_step_R1_p99", "value": float(np.percentile(t_cvx, 99)) * 1e6, "unit": "us"},
         {"name": "speedup_cvxpy_over_exact_median", "value": med_c / med_e, "unit": "x"},
+        {
+            "name": "exact_step_R1_cold_median",
+            "value": float(np.median(t_cold)) * 1e6,
+            "unit": "us",
+        },
+        {
+            "name": "speedup_cvxpy_over_exact_cold_median",
+            "value": med_c / np.median(t_cold),
+            "unit": "x",
+        },
         {
             "name": "build_problem2_R1_median",
             "value": float(np.median(t_build)) * 1e6,

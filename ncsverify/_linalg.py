@@ -12,3 +12,13 @@ import numpy as np
 def rows_times(x: np.ndarray, m: np.ndarray) -> np.ndarray:
     """``x @ m.T`` row by row: (R, n), (q, n) -> (R, q), identical bits for any R."""
     return np.einsum("rn,qn->rq", x, m)
+
+
+def rows_dot_in_order(x: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``x @ m.T`` as ``Σ_j x[:, j] m[:, j]`` summed left to right, one multiply and one add per
+    term: (R, n), (q, n) -> (R, q). Slower than :func:`rows_times` but with a summation order
+    a compiled scalar loop reproduces bit for bit (the exact Problem 2 solver's numba path)."""
+    out = x[:, :1] * m[:, 0]
+    for j in range(1, x.shape[1]):
+        out = out + x[:, j : j + 1] * m[:, j]
+    return out

@@ -6,12 +6,13 @@ The same algorithm as the numpy reference in :mod:`ncsverify.control.problem2`
 loops over one run so nothing is allocated per run and no numpy call is paid per step: at R = 1
 the numpy path costs ~40 numpy calls per multi-section round, this one a few microseconds in all.
 
-Why it is not bit-identical to the reference: the reference forms ``P z``, ``P B`` with a stacked
-``matmul`` (BLAS, fused multiply-adds in its kernels), here they are plain sequential dot
-products. Everything else follows the reference operation by operation. Tests
-(``tests/property/test_control_problem2_numba.py``) compare the two on thousands of random
-instances to 1e-12 and against HiGHS. Each run is computed alone, so a run's result is the same
-bits whatever batch it is in (the property the runner's chunking relies on).
+Bit-identical to the reference: both form ``P z``, ``P B``, ``Px z``, ``Px B`` as dot products
+summed in index order (:func:`ncsverify._linalg.rows_dot_in_order`; no BLAS, whose blocking and
+fused multiply-adds no scalar loop reproduces), and everything else follows the reference
+operation by operation, so a campaign's table does not depend on whether numba is installed.
+Tests (``tests/property/test_control_problem2_numba.py``) compare the two on thousands of random
+instances. Each run is computed alone, so a run's result is the same bits whatever batch it is in
+(the property the runner's chunking relies on).
 
 Compiled with ``cache=True``: the first import in a fresh environment compiles (a few seconds,
 measured by ``python -m benchmarks``), later processes load the cached machine code.
@@ -50,12 +51,11 @@ def _terms_at(S, C, cnt, u, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts):
-    """Scalar version of minimize_pwl_sum for one run: (u, f, converged)."""
+def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
+    """Scalar version of minimize_pwl_sum for one run: (u, f, converged). ``f, dp, dm, pts``
+    (grid + 1) and ``abc`` (12) are scratch."""
     grid = frac.shape[0] - 1
-    a4 = np.empty(4)
-    b4 = np.empty(4)
-    c4 = np.empty(4)
+    a4, b4, c4 = abc[:4], abc[4:8], abc[8:12]
     for t in range(4):
         ms = abs(S[t, 0])
         mc = abs(C[t, 0])
@@ -144,64 +144,78 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def solve_batch(
-    zb, zp, bd, x_pred0, qx_norm, v_now, alpha3, h_plus, h_minus, u_ss,
-    rw, lw, lb, u_min, u_max, du_max, u_prev, x_min, x_max, ramp, frac, max_rounds,
-):  # fmt: skip
-    """Exact Problem 2 for every run; arrays as in ``Problem2Data`` (see the module docstring).
+def _row_products(vectors, i, k, m, out):
+    """out[q] = Σ_j vectors[i, k, j] m[q, j], summed in index order with separate multiply and
+    add: the bits of :func:`ncsverify._linalg.rows_dot_in_order`, which the reference uses."""
+    for q in range(m.shape[0]):
+        acc = vectors[i, k, 0] * m[q, 0]
+        for j in range(1, m.shape[1]):
+            acc = acc + vectors[i, k, j] * m[q, j]
+        out[q] = acc
 
-    ``zb`` (R, 2, p + nx) is ``[z0; B_d]`` times ``[P; Px]ᵀ`` and ``zp`` (R, 2, p) the same with
-    ``Pᵀ``, formed by the caller exactly as the numpy reference forms them, so the lines and
-    the interval here are the reference's bits.
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds):
+    """Exact Problem 2 for every run, on the packed tables of ``Problem2Data``.
+
+    ``vectors`` (R, 5, n) has the rows ``z0, b, x_pred0, x_min, x_max``, ``per_run`` (R, 9) the
+    columns ``qx_norm, v_now, alpha3, u_ss, u_min, u_max, du_max, u_prev, ramp`` and
+    ``w_support`` (R, 2p) ``h_plus`` then ``h_minus`` (problem2.VECTORS, problem2.PER_RUN).
 
     Returns
     -------
-    u, cost, lam, lam_w : (R,) float
-    status, fallback : (R,) int8
+    out : (5, R) float
+        Rows ``u, cost, lam, lam_w`` and a spare row the caller fills (the solve time): one
+        array to box instead of five, which at R = 1 is a sizeable part of the call.
+    codes : (2, R) int8
+        Rows ``status, fallback``.
     """
-    r, n = x_pred0.shape
-    p = zp.shape[2]
-    nx = zb.shape[2] - p
+    r, _, n = vectors.shape
+    p = P.shape[0]
+    nx = px.shape[0]
     width = max(2 * nx, 2 * p + 1, 2)
-    S = np.empty((4, width))
-    C = np.empty((4, width))
     cnt = np.empty(4, dtype=np.int64)
     cnt[0] = 2 * nx
     cnt[1] = 2
     cnt[2] = 2 * p + 1
     cnt[3] = 2 * p + 1
     g1 = frac.shape[0]
-    f = np.empty(g1)
-    dp = np.empty(g1)
-    dm = np.empty(g1)
-    pts = np.empty(g1)
-    pz = np.empty(p)
-    pb = np.empty(p)
-    terms = np.empty(4)
-    u_out = np.empty(r)
-    cost_out = np.empty(r)
-    lam_out = np.empty(r)
-    lamw_out = np.empty(r)
-    status = np.empty(r, dtype=np.int8)
-    fallback = np.empty(r, dtype=np.int8)
+    # One scratch allocation cut into views: at R = 1 each allocation is a visible cost.
+    work = np.empty(8 * width + 4 * g1 + 2 * p + 2 * nx + 16)
+    S = work[: 4 * width].reshape((4, width))
+    C = work[4 * width : 8 * width].reshape((4, width))
+    at = 8 * width
+    f, dp, dm, pts = work[at : at + g1], work[at + g1 : at + 2 * g1], \
+        work[at + 2 * g1 : at + 3 * g1], work[at + 3 * g1 : at + 4 * g1]  # fmt: skip
+    at += 4 * g1
+    pz, pb, pxz, pxb = work[at : at + p], work[at + p : at + 2 * p], \
+        work[at + 2 * p : at + 2 * p + nx], work[at + 2 * p + nx : at + 2 * p + 2 * nx]  # fmt: skip
+    at += 2 * p + 2 * nx
+    terms, abc = work[at : at + 4], work[at + 4 :]
+    out = np.empty((5, r))
+    codes = np.empty((2, r), dtype=np.int8)
     for i in range(r):
         # --- pwl_terms: the four ε's as maxima of lines in u -------------------------------
-        for j in range(p):
-            pz[j] = zb[i, 0, j]
-            pb[j] = zb[i, 1, j]
-        q = qx_norm[i]
+        _row_products(vectors, i, 0, P, pz)
+        _row_products(vectors, i, 1, P, pb)
+        _row_products(vectors, i, 0, px, pxz)
+        _row_products(vectors, i, 1, px, pxb)
+        qx_norm, v_now, alpha3 = per_run[i, 0], per_run[i, 1], per_run[i, 2]
+        u_ss, u_min, u_max = per_run[i, 3], per_run[i, 4], per_run[i, 5]
+        du_max, u_prev, ramp = per_run[i, 6], per_run[i, 7], per_run[i, 8]
+        q = qx_norm
         for j in range(nx):
-            sz = zb[i, 0, p + j]
-            sb = zb[i, 1, p + j]
+            sz = pxz[j]
+            sb = pxb[j]
             S[0, j] = sb  # (25a)
             C[0, j] = sz + q
             S[0, nx + j] = -sb
             C[0, nx + j] = q - sz
         S[1, 0] = rw  # (25b)
-        C[1, 0] = -rw * u_ss[i]
+        C[1, 0] = -rw * u_ss
         S[1, 1] = -rw
-        C[1, 1] = rw * u_ss[i]
-        c0 = alpha3[i] - v_now[i]
+        C[1, 1] = rw * u_ss
+        c0 = alpha3 - v_now
         S[3, 0] = 0.0  # (22) + (25d), and (23) + (25c) in the support form
         C[3, 0] = 0.0
         S[2, 0] = 0.0
@@ -213,22 +227,22 @@ def solve_batch(
             C[3, 1 + p + j] = (c0 - pz[j]) * lb
             S[2, 1 + j] = pb[j] * lw
             S[2, 1 + p + j] = -pb[j] * lw
-            C[2, 1 + j] = ((pz[j] + c0) + h_plus[i, j]) * lw
-            C[2, 1 + p + j] = ((c0 - pz[j]) + h_minus[i, j]) * lw
+            C[2, 1 + j] = ((pz[j] + c0) + w_support[i, j]) * lw
+            C[2, 1 + p + j] = ((c0 - pz[j]) + w_support[i, p + j]) * lw
         # --- the feasible interval: box, rate, states (20); with the ramp rows (22)+(18) ---
-        lo = max(u_min[i], u_prev[i] - du_max[i])
-        hi = min(u_max[i], u_prev[i] + du_max[i])
+        lo = max(u_min, u_prev - du_max)
+        hi = min(u_max, u_prev + du_max)
         bad = False
         for pass_ in range(2):
             for m in range(n):
                 if pass_ == 0:
-                    c = x_pred0[i, m]
-                    d = bd[i, m]
-                    s = x_max[i, m]
+                    c = vectors[i, 2, m]
+                    d = vectors[i, 1, m]
+                    s = vectors[i, 4, m]
                 else:
-                    c = -x_pred0[i, m]
-                    d = -bd[i, m]
-                    s = -x_min[i, m]
+                    c = -vectors[i, 2, m]
+                    d = -vectors[i, 1, m]
+                    s = -vectors[i, 3, m]
                 if d > 0:
                     t = (s - c) / d
                     if not np.isnan(t) and t < hi:
@@ -241,14 +255,14 @@ def solve_batch(
                     bad = True
         if bad:
             hi = -_INF
-        slack = ramp[i] + v_now[i] - alpha3[i]
+        slack = ramp + v_now - alpha3
         lo_r = lo
         hi_r = hi
-        bad_r = ramp[i] < 0
+        bad_r = ramp < 0
         for sgn in range(2):
             for j in range(p):
-                c = zp[i, 0, j] if sgn == 0 else -zp[i, 0, j]
-                d = zp[i, 1, j] if sgn == 0 else -zp[i, 1, j]
+                c = pz[j] if sgn == 0 else -pz[j]
+                d = pb[j] if sgn == 0 else -pb[j]
                 if d > 0:
                     t = (slack - c) / d
                     if not np.isnan(t) and t < hi_r:
@@ -267,14 +281,14 @@ def solve_batch(
         conv = True
         if ok_ramp:
             fb = _NONE
-            u, cost, conv = _minimize(S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, pts)
+            u, cost, conv = _minimize(S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, pts, abc)
         elif ok_n:
             fb = _NO_RAMP
-            u, cost, conv = _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts)
+            u, cost, conv = _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc)
         else:
             fb = _HOLD_SS
-            u = min(max(u_ss[i], u_prev[i] - du_max[i]), u_prev[i] + du_max[i])
-            u = min(max(u, u_min[i]), u_max[i])
+            u = min(max(u_ss, u_prev - du_max), u_prev + du_max)
+            u = min(max(u, u_min), u_max)
             cost = 0.0
         _terms_at(S, C, cnt, u, terms)
         if fb == _HOLD_SS:
@@ -283,22 +297,22 @@ def solve_batch(
         lam = terms[3] / lb if lb > 0 else np.nan
         lam_w = terms[2] / lw if lw > 0 else np.nan
         # λ where (18) binds: report the ramp, not ramp + a few ulp (as the reference does).
-        over = lam - ramp[i]
+        over = lam - ramp
         if fb == _NONE and over > 0:
-            mz = abs(zp[i, 0, 0])
-            mb = abs(zp[i, 1, 0])
+            mz = abs(pz[0])
+            mb = abs(pb[0])
             for j in range(1, p):
-                mz = max(mz, abs(zp[i, 0, j]))
-                mb = max(mb, abs(zp[i, 1, j]))
-            if over <= 16.0 * _EPS * (mz + mb * abs(u) + v_now[i]):
-                lam = ramp[i]
-        u_out[i] = u
-        cost_out[i] = cost
-        lam_out[i] = lam
-        lamw_out[i] = lam_w
-        fallback[i] = fb
+                mz = max(mz, abs(pz[j]))
+                mb = max(mb, abs(pb[j]))
+            if over <= 16.0 * _EPS * (mz + mb * abs(u) + v_now):
+                lam = ramp
+        out[0, i] = u
+        out[1, i] = cost
+        out[2, i] = lam
+        out[3, i] = lam_w
+        codes[1, i] = fb
         if ok_ramp:
-            status[i] = _OPTIMAL if conv else _INACCURATE
+            codes[0, i] = _OPTIMAL if conv else _INACCURATE
         else:
-            status[i] = _INFEASIBLE
-    return u_out, cost_out, lam_out, lamw_out, status, fallback
+            codes[0, i] = _INFEASIBLE
+    return out, codes

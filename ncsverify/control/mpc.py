@@ -153,8 +153,7 @@ class OneStepMpc:
         if P.ndim != 2 or np.linalg.matrix_rank(P) < P.shape[1]:
             raise ConfigError(f"OneStepMpc.P must be (p, n) with full column rank, got {P.shape}")
         n = P.shape[1]
-        # Private read-only copies: the design is frozen, and the solver may keep products of
-        # these matrices between steps (problem2._stacked_transposes).
+        # Private read-only copies: the design is frozen.
         mats = {"P": P, "px": _mat("px", self.px, n), "qx": _mat("qx", self.qx, n)}
         for name, value in mats.items():
             frozen = np.array(value, dtype=float)

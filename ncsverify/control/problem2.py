@@ -41,7 +41,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ncsverify._linalg import rows_times
+from ncsverify._linalg import rows_dot_in_order, rows_times
 from ncsverify._validation import check_choice, check_int, check_nonnegative
 from ncsverify.errors import ConfigError
 
@@ -104,9 +104,22 @@ def ramp_bound(lam_prev, k, *, rho: float, m: int, delta: float):
     return root * (np.asarray(lam_prev, dtype=float) + root ** (k - 1.0) * delta)
 
 
+# Column order of Problem2Data.per_run and Problem2Data.vectors (the compiled solver's too).
+PER_RUN = ("qx_norm", "v_now", "alpha3", "u_ss", "u_min", "u_max", "du_max", "u_prev", "ramp")
+VECTORS = ("z0", "b", "x_pred0", "x_min", "x_max")
+
+
+def _column(table: str, index: int, doc: str) -> property:
+    return property(lambda self: getattr(self, table)[:, index], doc=doc)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Problem2Data:
     """One step's Problem 2 for ``R`` runs, frozen. Build it with :func:`build_problem2`.
+
+    The per-run numbers are stored packed, two tables and the support of ``W``, so the compiled
+    solver takes a handful of arrays (at R = 1 each argument costs about as much as the
+    arithmetic); the named views below are how everything else reads them.
 
     Attributes
     ----------
@@ -114,77 +127,73 @@ class Problem2Data:
         CLF matrix of ``V(x) = ||P x||_∞`` (21).
     px : ndarray (nx, n)
         Cost weight ``Px`` of (25a).
-    z0 : ndarray (R, n)
-        ``A_d x̂ + f_d − x_ss``: the predicted deviation at ``u = 0``.
-    b : ndarray (R, n)
-        ``B_d``.
-    x_pred0 : ndarray (R, n)
-        ``A_d x̂ + f_d`` (for the state constraints (20)).
-    qx_norm, v_now, alpha3 : ndarray (R,)
-        ``||Qx (x̂ − x_ss)||_∞``, ``||P (x̂ − x_ss)||_∞`` and ``α3``.
-    h_plus, h_minus : ndarray (R, p)
-        Support of ``W`` in ``+P_j`` and ``−P_j`` (23).
+    vectors : ndarray (R, 5, n)
+        Rows :data:`VECTORS`, read as the views ``z0`` (``A_d x̂ + f_d − x_ss``, the predicted
+        deviation at ``u = 0``), ``b`` (``B_d``), ``x_pred0`` (``A_d x̂ + f_d``, for the state
+        constraints (20)), ``x_min``, ``x_max`` (state bounds of (20), ``±inf`` where unbounded).
+    per_run : ndarray (R, 9)
+        Columns :data:`PER_RUN`, read as the views ``qx_norm`` (``||Qx (x̂ − x_ss)||_∞``),
+        ``v_now`` (``||P (x̂ − x_ss)||_∞``), ``alpha3``, ``u_ss``, ``u_min``, ``u_max``
+        (box (3)), ``du_max`` (rate bound per sample (5)), ``u_prev`` (previous computed control
+        ``u_{k−1}``) and ``ramp`` (bound (18) on λ; ``+inf`` disables it).
+    w_support : ndarray (R, 2p)
+        Support of ``W`` in ``+P_j`` then ``−P_j`` (23), read as ``h_plus`` and ``h_minus``.
     w_vertices : ndarray (R, E, n) or None
         Vertices of ``W`` when known (only the cvxpy vertex form and tests use them).
-    u_ss : ndarray (R,)
     r_weight, lam_weight, lam_bar_weight : float
         ``R``, ``Λ`` (scalar of ``Λ = c·I``) and ``Λ̄``.
-    u_min, u_max, du_max, u_prev : ndarray (R,)
-        Box (3), rate bound per sample (5), previous computed control ``u_{k−1}``.
-    x_min, x_max : ndarray (R, n)
-        State bounds of (20); ``±inf`` where unbounded.
-    ramp : ndarray (R,)
-        Bound (18) on λ; ``+inf`` disables it.
     """
 
     P: np.ndarray
     px: np.ndarray
-    z0: np.ndarray
-    b: np.ndarray
-    x_pred0: np.ndarray
-    qx_norm: np.ndarray
-    v_now: np.ndarray
-    alpha3: np.ndarray
-    h_plus: np.ndarray
-    h_minus: np.ndarray
+    vectors: np.ndarray
+    per_run: np.ndarray
+    w_support: np.ndarray
     w_vertices: np.ndarray | None = None
-    u_ss: np.ndarray
     r_weight: float
     lam_weight: float
     lam_bar_weight: float
-    u_min: np.ndarray
-    u_max: np.ndarray
-    du_max: np.ndarray
-    u_prev: np.ndarray
-    x_min: np.ndarray
-    x_max: np.ndarray
-    ramp: np.ndarray
+
+    z0 = _column("vectors", 0, "(R, n) ``A_d x̂ + f_d − x_ss``")
+    b = _column("vectors", 1, "(R, n) ``B_d``")
+    x_pred0 = _column("vectors", 2, "(R, n) ``A_d x̂ + f_d``")
+    x_min = _column("vectors", 3, "(R, n) lower state bounds of (20)")
+    x_max = _column("vectors", 4, "(R, n) upper state bounds of (20)")
+    qx_norm = _column("per_run", 0, "(R,) ``||Qx (x̂ − x_ss)||_∞``")
+    v_now = _column("per_run", 1, "(R,) ``||P (x̂ − x_ss)||_∞``")
+    alpha3 = _column("per_run", 2, "(R,) ``α3``")
+    u_ss = _column("per_run", 3, "(R,) steady-state input")
+    u_min = _column("per_run", 4, "(R,) lower input bound (3)")
+    u_max = _column("per_run", 5, "(R,) upper input bound (3)")
+    du_max = _column("per_run", 6, "(R,) rate bound per sample (5)")
+    u_prev = _column("per_run", 7, "(R,) previous computed control")
+    ramp = _column("per_run", 8, "(R,) bound (18) on λ")
+
+    @property
+    def h_plus(self) -> np.ndarray:
+        """(R, p) ``h_W(P_j)``."""
+        return self.w_support[:, : self.P.shape[0]]
+
+    @property
+    def h_minus(self) -> np.ndarray:
+        """(R, p) ``h_W(−P_j)``."""
+        return self.w_support[:, self.P.shape[0] :]
 
     def __post_init__(self) -> None:
-        r, n = self.z0.shape
-        p = self.P.shape[0]
+        r = self.per_run.shape[0] if self.per_run.ndim == 2 else -1
+        p, n = self.P.shape if self.P.ndim == 2 else (-1, -1)
         shapes = {
-            "P": (p, n),
-            "b": (r, n),
-            "x_pred0": (r, n),
-            "qx_norm": (r,),
-            "v_now": (r,),
-            "alpha3": (r,),
-            "h_plus": (r, p),
-            "h_minus": (r, p),
-            "u_ss": (r,),
-            "u_min": (r,),
-            "u_max": (r,),
-            "du_max": (r,),
-            "u_prev": (r,),
-            "x_min": (r, n),
-            "x_max": (r, n),
-            "ramp": (r,),
+            "vectors": (r, len(VECTORS), n),
+            "per_run": (r, len(PER_RUN)),
+            "w_support": (r, 2 * p),
         }
         for name, want in shapes.items():
-            got = getattr(self, name).shape
-            if got != want:
-                raise ConfigError(f"Problem2Data.{name} must have shape {want}, got {got}")
+            arr = getattr(self, name)
+            if arr.shape != want or arr.dtype != np.float64 or not arr.flags.c_contiguous:
+                raise ConfigError(
+                    f"Problem2Data.{name} must be a C-contiguous float64 array of shape {want}, "
+                    f"got {arr.dtype} {arr.shape}"
+                )
         if self.px.ndim != 2 or self.px.shape[1] != n:
             raise ConfigError(f"Problem2Data.px must have shape (nx, {n}), got {self.px.shape}")
         if self.w_vertices is not None and (
@@ -203,7 +212,16 @@ class Problem2Data:
 
     @property
     def n_runs(self) -> int:
-        return self.z0.shape[0]
+        return self.per_run.shape[0]
+
+
+def _fill(dst: np.ndarray, name: str, value) -> None:
+    """``dst[...] = value`` broadcast, with the field named when the shapes do not fit."""
+    arr = np.asarray(value, dtype=float)
+    try:
+        dst[...] = np.broadcast_to(arr, dst.shape)
+    except ValueError as exc:
+        raise ConfigError(f"{name} must broadcast to {dst.shape}, got {arr.shape}") from exc
 
 
 def _runs(name, value, r, shape=()):
@@ -269,43 +287,41 @@ def build_problem2(
     x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
     r, n = x_hat.shape
     P = np.asarray(P, dtype=float)
-    Ad = _runs("Ad", Ad, r, (n, n))
-    Bd = _runs("Bd", Bd, r, (n,))
-    fd = _runs("fd", fd, r, (n,))
-    x_ss = _runs("x_ss", x_ss, r, (n,))
-    x_pred0 = np.einsum("rij,rj->ri", Ad, x_hat) + fd
-    dev = x_hat - x_ss
     p = P.shape[0]
+    vectors = np.empty((r, len(VECTORS), n))
+    z0, bd, x_pred0 = vectors[:, 0], vectors[:, 1], vectors[:, 2]
+    _fill(bd, "Bd", Bd)
+    _fill(x_pred0, "fd", fd)
+    x_pred0 += np.einsum("rij,rj->ri", _runs("Ad", Ad, r, (n, n)), x_hat)
+    x_ss = _runs("x_ss", x_ss, r, (n,))
+    np.subtract(x_pred0, x_ss, out=z0)
+    _fill(vectors[:, 3], "x_min", x_min)
+    _fill(vectors[:, 4], "x_max", x_max)
+    dev = x_hat - x_ss
+    per_run = np.empty((r, len(PER_RUN)))
+    per_run[:, 0] = np.abs(rows_times(dev, np.asarray(qx, dtype=float))).max(axis=1)
+    per_run[:, 1] = np.abs(rows_times(dev, P)).max(axis=1)
+    given = dict(alpha3=alpha3, u_ss=u_ss, u_min=u_min, u_max=u_max, du_max=du_max,
+                 u_prev=u_prev, ramp=ramp)  # fmt: skip
+    for i, name in enumerate(PER_RUN[2:], start=2):
+        _fill(per_run[:, i], name, given[name])
     if w_support is None and w_vertices is not None:
         w_vertices = _runs("w_vertices", w_vertices, r, np.shape(w_vertices)[-2:])
         proj = np.einsum("pn,ren->rpe", P, w_vertices)
         w_support = np.concatenate([proj.max(axis=2), (-proj).max(axis=2)], axis=1)
-    if w_support is None:
-        w_support = np.zeros((r, 2 * p))
-    w_support = _runs("w_support", w_support, r, (2 * p,))
+    support = np.zeros((r, 2 * p))
+    if w_support is not None:
+        _fill(support, "w_support", w_support)
     return Problem2Data(
         P=P,
         px=np.asarray(px, dtype=float),
-        z0=x_pred0 - x_ss,
-        b=Bd,
-        x_pred0=x_pred0,
-        qx_norm=np.abs(rows_times(dev, np.asarray(qx, dtype=float))).max(axis=1),
-        v_now=np.abs(rows_times(dev, P)).max(axis=1),
-        alpha3=_runs("alpha3", alpha3, r),
-        h_plus=w_support[:, :p],
-        h_minus=w_support[:, p:],
+        vectors=vectors,
+        per_run=per_run,
+        w_support=support,
         w_vertices=None if w_vertices is None else np.asarray(w_vertices, dtype=float),
-        u_ss=_runs("u_ss", u_ss, r),
         r_weight=float(r_weight),
         lam_weight=float(lam_weight),
         lam_bar_weight=float(lam_bar_weight),
-        u_min=_runs("u_min", u_min, r),
-        u_max=_runs("u_max", u_max, r),
-        du_max=_runs("du_max", du_max, r),
-        u_prev=_runs("u_prev", u_prev, r),
-        x_min=_runs("x_min", x_min, r, (n,)),
-        x_max=_runs("x_max", x_max, r, (n,)),
-        ramp=_runs("ramp", ramp, r),
     )
 
 
@@ -325,14 +341,12 @@ def pwl_terms(data: Problem2Data) -> tuple[np.ndarray, np.ndarray]:
     S, C : ndarray (R, 4, L)
         Slopes (cost units per input unit) and intercepts (cost units).
     """
-    P, px = data.P, data.px
-    p, nx = P.shape[0], px.shape[0]
-    zb = np.stack((data.z0, data.b), axis=1) @ np.concatenate((P, px)).T  # (R, 2, p + nx)
-    r = zb.shape[0]
+    p, nx = data.P.shape[0], data.px.shape[0]
+    pz, pb, pxz, pxb = _lines(data)
+    r = pz.shape[0]
     w = max(2 * nx, 2 * p + 1)
     S = np.empty((r, 4, w))
     C = np.empty((r, 4, w))
-    pz, pb, pxz, pxb = zb[:, 0, :p], zb[:, 1, :p], zb[:, 0, p:], zb[:, 1, p:]
     q = data.qx_norm[:, None]
     S[:, 0, :nx], S[:, 0, nx : 2 * nx] = pxb, -pxb  # (25a)
     C[:, 0, :nx], C[:, 0, nx : 2 * nx] = pxz + q, q - pxz
@@ -358,13 +372,12 @@ def pwl_terms(data: Problem2Data) -> tuple[np.ndarray, np.ndarray]:
 def _intervals(data: Problem2Data, S):
     """Box ∩ rate ∩ state interval, and its intersection with the ramp rows, in one pass.
 
-    The ramp rows reuse the slopes/intercepts of term 4 of :func:`pwl_terms` when ``Λ̄ > 0``
-    would rescale them, so they are recomputed from ``P`` here (cheap: one matmul)."""
+    The ramp rows are term 4 of :func:`pwl_terms` before its weight ``Λ̄`` scales them, so they
+    are formed from ``P z``, ``P B`` here."""
     del S
     p = data.P.shape[0]
     n = data.z0.shape[1]
-    zb = np.stack((data.z0, data.b), axis=1) @ data.P.T  # (R, 2, p)
-    pz, pb = zb[:, 0], zb[:, 1]
+    pz, pb, _, _ = _lines(data)
     slack = (data.ramp + data.v_now - data.alpha3)[:, None]
     c = np.concatenate((data.x_pred0, -data.x_pred0, pz, -pz), axis=1)
     d = np.concatenate((data.b, -data.b, pb, -pb), axis=1)
@@ -417,13 +430,27 @@ def evaluate(data: Problem2Data, u):
     return terms.sum(axis=1), lam, lam_w
 
 
+def _lines(data: Problem2Data):
+    """``P z0``, ``P B_d``, ``Px z0``, ``Px B_d``, each (R, ·), summed in the order the compiled
+    path reproduces (:func:`~ncsverify._linalg.rows_dot_in_order`)."""
+    r, p = data.n_runs, data.P.shape[0]
+    prod = rows_dot_in_order(np.concatenate((data.z0, data.b)), np.concatenate((data.P, data.px)))
+    return prod[:r, :p], prod[r:, :p], prod[:r, p:], prod[r:, p:]
+
+
+def _pz(data, u):
+    """``P z(u) = P (z0 + B_d u)`` as the lines of :func:`pwl_terms` evaluate it."""
+    pz, pb, _, _ = _lines(data)
+    return pz + pb * u[:, None]
+
+
 def _lam(data, u):
-    pz = rows_times(data.z0, data.P) + rows_times(data.b, data.P) * u[:, None]
+    pz = _pz(data, u)
     return np.maximum(0.0, np.abs(pz).max(axis=1) - data.v_now + data.alpha3)
 
 
 def _lam_w(data, u):
-    pz = rows_times(data.z0, data.P) + rows_times(data.b, data.P) * u[:, None]
+    pz = _pz(data, u)
     g = np.maximum((pz + data.h_plus).max(axis=1), (-pz + data.h_minus).max(axis=1))
     return np.maximum(0.0, g - data.v_now + data.alpha3)
 
@@ -525,7 +552,7 @@ def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: in
         with np.errstate(divide="ignore", invalid="ignore"):
             uc = (fb - fa + sa * ua - sb * ub) / (sa - sb)
         uc = np.where(kink, ub, np.clip(np.where(np.isfinite(uc), uc, ua), ua, ub))
-        f_c = (S * uc[:, None] + C)
+        f_c = S * uc[:, None] + C
         f_c = np.maximum.reduceat(f_c, starts, axis=1).sum(axis=1)
         lower = np.maximum(fa + sa * (uc - ua), fb + sb * (uc - ub))
         done = (
@@ -577,6 +604,29 @@ class Problem2Solution:
     solve_time_s: np.ndarray
 
 
+def _solution_from_kernel(out, codes):
+    """``Problem2Solution`` of the compiled solver's rows, without the frozen ``__init__``'s
+    per-field ``object.__setattr__`` (about 1 µs, a fifth of an R = 1 step): the slots are set
+    through their descriptors. ``out`` rows: u, cost, lam, lam_w, solve time; ``codes`` rows:
+    status, fallback."""
+    sol = _new(Problem2Solution)
+    _SET_U(sol, out[0])
+    _SET_COST(sol, out[1])
+    _SET_LAM(sol, out[2])
+    _SET_LAM_W(sol, out[3])
+    _SET_TIME(sol, out[4])
+    _SET_STATUS(sol, codes[0])
+    _SET_FALLBACK(sol, codes[1])
+    return sol
+
+
+_new = object.__new__
+_SET_U, _SET_COST, _SET_LAM, _SET_LAM_W, _SET_TIME, _SET_STATUS, _SET_FALLBACK = (
+    getattr(Problem2Solution, name).__set__
+    for name in ("u", "cost", "lam", "lam_w", "solve_time_s", "status", "fallback")
+)
+
+
 class Problem2Solver(Protocol):
     """Anything that solves a batch of Problem 2 instances."""
 
@@ -621,32 +671,21 @@ class ExactSolver:
         return self._solve_numpy(data)
 
     def _solve_numba(self, data: Problem2Data) -> Problem2Solution:
+        # Lean on purpose: at R = 1 each numpy call here costs as much as the compiled solve.
         t0 = time.perf_counter()
-        # The products with P and Px exactly as pwl_terms and _intervals form them, so the
-        # kernel works on the reference's lines (bit-identical results, tested).
-        r, n = data.z0.shape
-        z_b = np.empty((r, 2, n))
-        z_b[:, 0] = data.z0
-        z_b[:, 1] = data.b
-        both_t, p_t = _stacked_transposes(data.P, data.px)
-        u, cost, lam, lam_w, status, fb = _numba_kernel()(
-            z_b @ both_t, z_b @ p_t, data.b, data.x_pred0,
-            data.qx_norm, data.v_now, data.alpha3,
-            # Column slices are C-contiguous for R = 1 only: one array layout, one compilation.
-            np.ascontiguousarray(data.h_plus), np.ascontiguousarray(data.h_minus), data.u_ss,
-            data.r_weight, data.lam_weight, data.lam_bar_weight, data.u_min, data.u_max,
-            data.du_max, data.u_prev, data.x_min, data.x_max, data.ramp,
+        out, codes = _numba_kernel()(
+            data.vectors, data.per_run, data.w_support, data.P, data.px,
+            data.r_weight, data.lam_weight, data.lam_bar_weight,
             _grid_fractions(max(2, self.grid)), 200,
         )  # fmt: skip
+        # With a zero weight λ is not a term of the cost: the kernel leaves NaN, the reference
+        # functions fill it in (same bits as the numpy path).
         if not data.lam_bar_weight > 0:
-            lam = _snap_to_ramp(data, u, _lam(data, u), fb)
+            out[2] = _snap_to_ramp(data, out[0], _lam(data, out[0]), codes[1])
         if not data.lam_weight > 0:
-            lam_w = _lam_w(data, u)
-        dt = (time.perf_counter() - t0) / data.n_runs
-        return Problem2Solution(
-            u=u, lam=lam, lam_w=lam_w, cost=cost, status=status, fallback=fb,
-            solve_time_s=np.full(data.n_runs, dt),
-        )  # fmt: skip
+            out[3] = _lam_w(data, out[0])
+        out[4] = (time.perf_counter() - t0) / data.n_runs
+        return _solution_from_kernel(out, codes)
 
     def _solve_numpy(self, data: Problem2Data) -> Problem2Solution:
         t0 = time.perf_counter()
@@ -707,26 +746,11 @@ def _snap_to_ramp(data: Problem2Data, u, lam, fb):
     interval computed from the same rows), so report λ = ramp, not ramp + a few ulp·|P z|."""
     over = lam - data.ramp
     if np.any(over > 0):
-        pzb = np.stack((data.z0, data.b), axis=1) @ data.P.T
-        mag = np.abs(pzb[:, 0]).max(1) + np.abs(pzb[:, 1]).max(1) * np.abs(u) + data.v_now
+        pz, pb, _, _ = _lines(data)
+        mag = np.abs(pz).max(1) + np.abs(pb).max(1) * np.abs(u) + data.v_now
         tiny = (fb == Fallback.NONE) & (over > 0) & (over <= 16.0 * _EPS * mag)
         lam = np.where(tiny, data.ramp, lam)
     return lam
-
-
-_TRANSPOSES: list = []
-
-
-def _stacked_transposes(P: np.ndarray, px: np.ndarray):
-    """``[P; Px]ᵀ`` and ``Pᵀ`` (as pwl_terms / _intervals form them). A controller passes the
-    same read-only matrices every step (OneStepMpc freezes them), so for those the last pair is
-    kept; writeable arrays could change in place and are formed anew."""
-    if _TRANSPOSES and _TRANSPOSES[0] is P and _TRANSPOSES[1] is px:
-        return _TRANSPOSES[2], _TRANSPOSES[3]
-    both_t, p_t = np.concatenate((P, px)).T, P.T
-    if not (P.flags.writeable or px.flags.writeable):
-        _TRANSPOSES[:] = [P, px, both_t, p_t]
-    return both_t, p_t
 
 
 _GRID_FRACTIONS: dict[int, np.ndarray] = {}
