@@ -43,9 +43,7 @@ def check_nonnegative(name: str, value: Any) -> float:
     return number
 
 
-def check_in_range(
-    name: str, value: Any, low: float, high: float, *, closed: bool = True
-) -> float:
+def check_in_range(name: str, value: Any, low: float, high: float, *, closed: bool = True) -> float:
     """A finite number in [low, high] (or (low, high) when ``closed`` is False)."""
     number = check_finite(name, value)
     ok = low <= number <= high if closed else low < number < high

@@ -35,7 +35,10 @@ def _add_can_bound(sub: argparse._SubParsersAction) -> None:
     p.add_argument("bus", help="bus file: .toml (ncsverify schema) or .dbc (GenMsgCycleTime)")
     p.add_argument("--bitrate", type=float, default=None, help="bit/s; overrides the file's")
     p.add_argument(
-        "--chain", action="append", default=[], metavar="SENSOR,ACTUATOR",
+        "--chain",
+        action="append",
+        default=[],
+        metavar="SENSOR,ACTUATOR",
         help="extra control chain by message names (repeatable)",
     )
     p.add_argument(
@@ -80,8 +83,12 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="complete an interrupted campaign")
     p.add_argument("--backend", default="loky", help="loky (default) or dask")
     p.add_argument("--scheduler", help="dask scheduler address, with --backend dask")
-    p.add_argument("--chunk-runs", type=int, default=None,
-                   help="runs simulated together (default: automatic, memory-capped)")
+    p.add_argument(
+        "--chunk-runs",
+        type=int,
+        default=None,
+        help="runs simulated together (default: automatic, memory-capped)",
+    )
     p.add_argument("--no-report", action="store_true", help="do not write the HTML report")
 
     def run(args: argparse.Namespace) -> int:

@@ -292,6 +292,19 @@ def feedback_box(
         raise ConfigError(f"wu must be >= 0, got {wu!r}")
     lo = np.zeros((r, n))
     hi = np.zeros((r, n))
+    if b == 0:  # every pair has b' = 0: x^d = 0
+        return (lo[0], hi[0]) if unbatched else (lo, hi)
+    if gains is None:
+        Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
+        gains = feedback_gains(Ad, Bd, fd, b)
+    if _use_numba(backend) and gains.g.shape[0] == r and gains.g.shape[1] == b:
+        # The kernel enumerates the pairs itself (skipping those reaching before index 0).
+        lo, hi = _kernels().feedback_box_batch(  # contiguous: one layout, one compilation
+            np.ascontiguousarray(x), np.ascontiguousarray(u), k, a, b, np.ascontiguousarray(w),
+            gains.i_minus_power, gains.g,
+            gains.f_cum, gains.rad_cum,
+        )  # fmt: skip
+        return (lo[0], hi[0]) if unbatched else (lo, hi)
     # All pairs (a', b') with b' >= 1 at once; b' = 0 gives x^d = 0, already in the box.
     ap, bp = (v.ravel() for v in np.meshgrid(np.arange(a + 1), np.arange(1, b + 1)))
     m = k - ap - bp
@@ -299,19 +312,9 @@ def feedback_box(
     uidx = k - ap[:, None] - lag[None, :] - 1  # u_{k−a'−i−1}, used for i < b'
     used = lag[None, :] < bp[:, None]
     keep = (m >= 0) & np.all((uidx >= 0) | ~used, axis=1)
-    if b == 0 or not keep.any():
+    if not keep.any():
         return (lo[0], hi[0]) if unbatched else (lo, hi)
     ap, bp, m, uidx, used = ap[keep], bp[keep], m[keep], uidx[keep], used[keep]
-    if gains is None:
-        Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
-        gains = feedback_gains(Ad, Bd, fd, b)
-    if _use_numba(backend) and gains.g.shape[0] == r and gains.g.shape[1] == b:
-        lo, hi = _kernels().feedback_box_batch(  # contiguous: one layout, one compilation
-            np.ascontiguousarray(x), np.ascontiguousarray(u), k, a, b, np.ascontiguousarray(w),
-            gains.i_minus_power, gains.g,
-            gains.f_cum, gains.rad_cum,
-        )  # fmt: skip
-        return (lo[0], hi[0]) if unbatched else (lo, hi)
     xm = x[:, m, :]  # (R, Q, n)
     um = np.where(used, u[:, np.maximum(uidx, 0)], 0.0)  # (R, Q, b)
     center = (

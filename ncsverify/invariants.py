@@ -338,8 +338,6 @@ def check_invariants(
         "I9": lambda: _i9(trace, context),
     }
     return {
-        name: _result(
-            compute[name](), trace.Ts_s, opts[name]["tolerance"], lag=_LAG.get(name, 0)
-        )
+        name: _result(compute[name](), trace.Ts_s, opts[name]["tolerance"], lag=_LAG.get(name, 0))
         for name in enabled
     }

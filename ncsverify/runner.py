@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 import json
 import os
 import sys
@@ -240,7 +241,7 @@ def simulate_runs(
     """
     rows: dict[int, dict[str, Any]] = {}
     for group in _compatible_groups(runs):
-        for attempt in ([group] if len(group) == 1 else [group, *[[r] for r in group]]):
+        for attempt in [group] if len(group) == 1 else [group, *[[r] for r in group]]:
             t0 = time.perf_counter()
             try:
                 trace, design, plants = _simulate_group(attempt)
@@ -323,9 +324,7 @@ def _auto_chunk_runs(group: Sequence[RunSpec], n_jobs: int) -> int:
     return int(max(1, -(-len(group) // n_chunks)))
 
 
-def _chunks(
-    runs: Sequence[RunSpec], size: int | None, *, n_jobs: int = 1
-) -> list[list[RunSpec]]:
+def _chunks(runs: Sequence[RunSpec], size: int | None, *, n_jobs: int = 1) -> list[list[RunSpec]]:
     """Chunks of compatible runs, in run order within each compatibility group.
 
     ``size=None`` picks each group's chunk size with :func:`_auto_chunk_runs`.
@@ -342,10 +341,21 @@ def _work(run_dicts: list[dict[str, Any]], invariants: dict[str, dict[str, Any]]
     return simulate_runs([RunSpec.from_dict(d) for d in run_dicts], invariants)
 
 
+def _trace_work(run_dicts: list[dict[str, Any]]) -> list[tuple[int, bytes]]:
+    """Worker entry point for kept traces: ``(run index, Parquet bytes)`` per run, serialised in
+    the worker so the parent only writes files."""
+    out = []
+    for run, frame in trace_runs([RunSpec.from_dict(d) for d in run_dicts]):
+        buffer = io.BytesIO()
+        frame.to_parquet(buffer, index=False)
+        out.append((run.index, buffer.getvalue()))
+    return out
+
+
 def _execute(
-    chunks: list[list[RunSpec]], invariants, *, n_jobs: int, backend: str, scheduler: str | None
-) -> Iterator[list[dict]]:
-    payloads = [[run.to_dict() for run in chunk] for chunk in chunks]
+    fn: Callable[..., Any], tasks: list[tuple], *, n_jobs: int, backend: str, scheduler: str | None
+) -> Iterator[Any]:
+    """``fn(*task)`` for every task, on the chosen backend; results in completion order."""
     if backend == "dask":
         try:
             from distributed import Client, as_completed
@@ -356,18 +366,20 @@ def _execute(
         if not scheduler:
             raise ConfigError("--backend dask needs --scheduler ADDRESS (e.g. tcp://host:8786)")
         with Client(scheduler) as client:
-            futures = [client.submit(_work, p, invariants, pure=False) for p in payloads]
+            futures = [client.submit(fn, *task, pure=False) for task in tasks]
             for future in as_completed(futures):
                 yield future.result()
         return
-    if n_jobs == 1 or len(payloads) <= 1:
-        for payload in payloads:
-            yield _work(payload, invariants)
+    if n_jobs == 1 or len(tasks) <= 1:
+        for task in tasks:
+            yield fn(*task)
         return
     from joblib import Parallel, delayed
 
+    # loky keeps its workers between calls, so the kept traces reuse the warm workers (their
+    # imports, compiled kernels and cached designs) of the campaign's chunks.
     parallel = Parallel(n_jobs=n_jobs, backend="loky", return_as="generator_unordered")
-    yield from parallel(delayed(_work)(p, invariants) for p in payloads)
+    yield from parallel(delayed(fn)(*task) for task in tasks)
 
 
 class _Progress:
@@ -443,16 +455,16 @@ def run_campaign(
     # write_chunk refuses to replace a finished chunk.
     next_id = 1 + max((chunk_id(p) for p in chunk_files(out)), default=-1)
     bar = _Progress(len(pending), progress)
-    for rows in _execute(
-        _chunks(pending, chunk_runs, n_jobs=n_jobs), invariants, n_jobs=n_jobs, backend=backend,
-        scheduler=scheduler,
-    ):  # fmt: skip
+    chunks = _chunks(pending, chunk_runs, n_jobs=n_jobs)
+    tasks = [([run.to_dict() for run in chunk], invariants) for chunk in chunks]
+    pool = dict(n_jobs=n_jobs, backend=backend, scheduler=scheduler)
+    for rows in _execute(_work, tasks, **pool):
         write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
         next_id += 1
         bar.update(len(rows))
     t_sim = time.perf_counter() - t_start
     table = read_results(out)
-    kept = _keep_traces(spec, table, out)
+    kept = _keep_traces(spec, table, out, pool)
     summary = campaign_summary(table, spec, results_dir=out)
     write_summary_json(out / "summary.json", summary)
     if junit is not None:
@@ -488,8 +500,11 @@ def _check_resumable(out: Path, spec: CampaignSpec, done: frozenset[int]) -> Non
         )
 
 
-def _keep_traces(spec: CampaignSpec, table: pd.DataFrame, out: Path) -> list[int]:
-    """Write full traces of the K worst runs per invariant and N random runs."""
+def _keep_traces(
+    spec: CampaignSpec, table: pd.DataFrame, out: Path, pool: Mapping[str, Any]
+) -> list[int]:
+    """Write full traces of the K worst runs per invariant and N random runs, re-simulated on
+    the campaign's workers (``pool``: the keyword arguments of :func:`_execute`)."""
     ok = table[table["outcome"] != "error"]
     chosen: list[int] = []
     for inv in spec.invariants:
@@ -505,14 +520,17 @@ def _keep_traces(spec: CampaignSpec, table: pd.DataFrame, out: Path) -> list[int
     if not chosen:
         return []
     specs = ok.set_index("run_index")["run_spec_json"]
-    runs = [RunSpec.from_dict(json.loads(specs.loc[i])) for i in chosen]
+    dicts = [json.loads(specs.loc[i]) for i in chosen]
+    n_jobs = max(1, int(pool["n_jobs"]))
+    tasks = [(dicts[i::n_jobs],) for i in range(n_jobs) if dicts[i::n_jobs]]
     folder = out / "traces"
     folder.mkdir(parents=True, exist_ok=True)
-    for run, frame in trace_runs(runs):
-        target = folder / f"run_{run.index:06d}.parquet"
-        tmp = target.with_suffix(".tmp")
-        frame.to_parquet(tmp, index=False)
-        os.replace(tmp, target)
+    for traces in _execute(_trace_work, tasks, **pool):
+        for index, data in traces:
+            target = folder / f"run_{index:06d}.parquet"
+            tmp = target.with_suffix(".tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, target)
     return chosen
 
 
@@ -540,5 +558,5 @@ def replay(results_dir: str | Path, run_index: int) -> tuple[RunSpec, dict[str, 
         )
     invariants = manifest["invariants"]
     row = simulate_runs([run], invariants)[0]
-    (_, frame), = trace_runs([run])
+    ((_, frame),) = trace_runs([run])
     return run, row, frame

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
+from scipy.special import betaincinv  # the beta quantile; scipy.stats costs ~0.5 s to import
 
 from ncsverify._validation import check_choice, check_in_range, check_int
 from ncsverify.errors import ConfigError
@@ -53,10 +53,10 @@ def clopper_pearson(
         return 0.0, 1.0
     alpha = 1.0 - confidence
     tail = alpha if sided == "one-sided" else alpha / 2.0
-    high = 1.0 if k == n else float(sps.beta.ppf(1.0 - tail, k + 1, n - k))
+    high = 1.0 if k == n else float(betaincinv(k + 1, n - k, 1.0 - tail))
     if sided == "one-sided":
         return 0.0, high
-    low = 0.0 if k == 0 else float(sps.beta.ppf(tail, k, n - k + 1))
+    low = 0.0 if k == 0 else float(betaincinv(k, n - k + 1, tail))
     return low, high
 
 

@@ -24,7 +24,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import qmc
 
 from ncsverify._validation import _hint
 from ncsverify.campaign.distributions import Choice, Distribution
@@ -132,11 +131,15 @@ def unit_cube(spec: CampaignSpec) -> np.ndarray:
     if design.kind == "monte-carlo":
         return rng.random((n, d))
     if design.kind == "latin-hypercube":
+        from scipy.stats import qmc  # here: scipy.stats costs ~0.5 s to import
+
         return qmc.LatinHypercube(d, scramble=design.scramble, rng=rng).random(n)
     if design.kind == "sobol":
         m = n.bit_length() - 1
         if 1 << m != n:
             raise ConfigError(f"runs must be a power of 2 for design.kind = 'sobol', got {n}")
+        from scipy.stats import qmc
+
         return qmc.Sobol(d, scramble=design.scramble, rng=rng).random_base2(m)
     raise ConfigError(f"design.kind {design.kind!r} is not implemented")  # unreachable: validated
 

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
-from scipy import stats
 
 from ncsverify._validation import _fmt, check_choice, check_finite, check_known_keys
 from ncsverify.errors import ConfigError
@@ -131,6 +130,8 @@ class Normal:
     std: float
 
     def ppf(self, u: np.ndarray) -> np.ndarray:
+        from scipy import stats  # here: scipy.stats costs ~0.5 s to import (workers)
+
         return stats.norm.ppf(_open_unit(u), loc=self.mean, scale=self.std)
 
     def contains(self, x: Any) -> bool:
@@ -155,6 +156,8 @@ class TruncNormal:
 
     def _frozen(self) -> Any:
         a, b = (self.low - self.mean) / self.std, (self.high - self.mean) / self.std
+        from scipy import stats
+
         return stats.truncnorm(a, b, loc=self.mean, scale=self.std)
 
     def ppf(self, u: np.ndarray) -> np.ndarray:

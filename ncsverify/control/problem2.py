@@ -216,12 +216,13 @@ class Problem2Data:
 
 
 def _fill(dst: np.ndarray, name: str, value) -> None:
-    """``dst[...] = value`` broadcast, with the field named when the shapes do not fit."""
-    arr = np.asarray(value, dtype=float)
+    """``dst[...] = value`` broadcast, with the field named when it does not fit."""
     try:
-        dst[...] = np.broadcast_to(arr, dst.shape)
-    except ValueError as exc:
-        raise ConfigError(f"{name} must broadcast to {dst.shape}, got {arr.shape}") from exc
+        dst[...] = value
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(
+            f"{name} must be numbers broadcasting to {dst.shape}, got shape {np.shape(value)}"
+        ) from exc
 
 
 def _runs(name, value, r, shape=()):

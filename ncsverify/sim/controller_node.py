@@ -102,8 +102,6 @@ class ControllerDesign:
         ZOH model of every piece of ``model`` at ``Ts_s``.
     clf : ClfDesign
         Local feedback ``K``, CLF matrix ``P`` and its certificate.
-    rho_v_pieces : (P,) float
-        Contraction factor of ``V`` certified for each piece with the same ``K`` (< 1: certified).
     controller : OneStepMpc | SaturatedLqr
     a_max, b_max : int
         Design delay bounds in samples, ``⌈τmax/Ts⌉`` per channel.
@@ -119,7 +117,6 @@ class ControllerDesign:
     Bd: np.ndarray
     fd: np.ndarray
     clf: ClfDesign
-    rho_v_pieces: np.ndarray
     controller: OneStepMpc | SaturatedLqr
     a_max: int
     b_max: int
@@ -140,6 +137,13 @@ class ControllerDesign:
                   np.concatenate([self.fd, f_f]))  # fmt: skip
         object.__setattr__(self, "_models", models)
         object.__setattr__(self, "_gains", feedback_gains(*models, self.b_max))
+
+    @property
+    def rho_v_pieces(self) -> np.ndarray:
+        """(P,) contraction factor of ``V`` for each piece in closed loop with the same ``K``
+        (< 1: certified by this ``P``). One LP per row of ``P`` and piece (~0.6 s on the
+        drivetrain), so computed when asked for, not by every campaign worker."""
+        return certify_pieces(self.clf.P, self.clf.K, list(zip(self.Ad, self.Bd, strict=True)))
 
     @property
     def du_max(self) -> float:
@@ -310,7 +314,6 @@ def design_controller(
     clf = synthesize_clf(
         Ad[design_piece], Bd[design_piece], Q=lqr_q, R=lqr_r, max_entry=float(cfg["P_scale"])
     )
-    rho_pieces = certify_pieces(clf.P, clf.K, [(Ad[p], Bd[p]) for p in range(len(Ad))])
     a_max = delay_steps(tau_max_ca_s, Ts_s)
     b_max = delay_steps(tau_max_sc_s, Ts_s)
     c = model.constraints
@@ -324,7 +327,7 @@ def design_controller(
     else:
         controller = SaturatedLqr(K=clf.K)
     design = ControllerDesign(
-        model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf, rho_v_pieces=rho_pieces,
+        model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf,
         controller=controller, a_max=a_max, b_max=b_max, wu=wu,
         open_mode_reset=bool(cfg["open_mode_reset"]), kind=kind,
     )  # fmt: skip

@@ -190,6 +190,7 @@ def simulate(
             Bd_hat=inputs["Bd"],
             piece=piece, decision=decision, x_ss=x_ss[:, k], u_ss=u_ss[:, k],
         )  # fmt: skip
-    trace.finish(X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, u0=u_init,
-                 wu=design.wu)
+    trace.finish(
+        X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, u0=u_init, wu=design.wu
+    )
     return trace

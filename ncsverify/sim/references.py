@@ -78,7 +78,10 @@ def step(
 ) -> ReferenceProfile:
     """A step from ``start`` to ``end`` at ``at_s`` seconds."""
     return ReferenceProfile(
-        name=name, times_s=(0.0, at_s, at_s), values=(start, start, end), duration_s=duration_s,
+        name=name,
+        times_s=(0.0, at_s, at_s),
+        values=(start, start, end),
+        duration_s=duration_s,
         initial=start,
     )
 
@@ -97,7 +100,10 @@ def piecewise_constant(
         times += [t, t]
         vals += [before, after]
     return ReferenceProfile(
-        name=name, times_s=tuple(times), values=tuple(vals), duration_s=duration_s,
+        name=name,
+        times_s=tuple(times),
+        values=tuple(vals),
+        duration_s=duration_s,
         initial=values[0],
     )
 
@@ -107,7 +113,10 @@ def ramp(
 ) -> ReferenceProfile:
     """Linear ramp from ``start`` at ``from_s`` to ``end`` at ``to_s``."""
     return ReferenceProfile(
-        name=name, times_s=(0.0, from_s, to_s), values=(start, start, end), duration_s=duration_s,
+        name=name,
+        times_s=(0.0, from_s, to_s),
+        values=(start, start, end),
+        duration_s=duration_s,
         initial=start,
     )
 

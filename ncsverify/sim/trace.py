@@ -144,5 +144,3 @@ class BatchTrace:
         if mode_of_piece is not None:
             data["mode"] = np.asarray(mode_of_piece)[a["piece"][run]]
         return pd.DataFrame(data)
-
-

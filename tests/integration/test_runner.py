@@ -52,6 +52,16 @@ def test_same_table_for_one_two_workers_and_dask(tmp_path):
     assert (one["outcome"] != "error").all(), one["error"].dropna().tolist()
     pd.testing.assert_frame_equal(_comparable(one), _comparable(two))
     pd.testing.assert_frame_equal(_comparable(one), _comparable(dask))
+    # Kept traces are re-simulated on the workers: the same files, whoever wrote them.
+    names = sorted(p.name for p in (tmp_path / "one" / "traces").glob("*.parquet"))
+    assert names and not list((tmp_path / "one" / "traces").glob("*.tmp"))
+    for folder in ("two", "dask"):
+        assert sorted(p.name for p in (tmp_path / folder / "traces").glob("*.parquet")) == names
+        for name in names:
+            pd.testing.assert_frame_equal(
+                pd.read_parquet(tmp_path / "one" / "traces" / name).drop(columns="solve_time_s"),
+                pd.read_parquet(tmp_path / folder / "traces" / name).drop(columns="solve_time_s"),
+            )
 
 
 def test_kill_then_resume_equals_uninterrupted(tmp_path):
@@ -93,14 +103,18 @@ def test_a_run_that_raises_is_an_error_row_and_the_campaign_goes_on(tmp_path):
     text = path.read_text()
     start = text.index("[reference]")
     end = text.index("[controller]")
-    text = text[:start] + """[reference]
+    text = (
+        text[:start]
+        + """[reference]
 kind = "choice"
 options = [
   { kind = "step", name = "ok", start = 10.0, end = 15.0, at_s = 0.1, duration_s = 0.6 },
   { kind = "step", name = "no-equilibrium", start = 10.0, end = 3.0, at_s = 0.1, duration_s = 0.6 },
 ]
 
-""" + text[end:]
+"""
+        + text[end:]
+    )
     path.write_text(text)
     table = run_campaign(load_campaign(path), out_dir=tmp_path / "out").table
     errors = table[table["outcome"] == "error"]

@@ -64,9 +64,11 @@ def _small():
 
 
 def test_bad_inputs_name_the_field():
-    with pytest.raises(ConfigError, match=r"u_prev must broadcast to \(2,\), got \(3,\)"):
+    with pytest.raises(
+        ConfigError, match=r"u_prev must be numbers broadcasting to \(2,\), got shape \(3,\)"
+    ):
         build_problem2(**{**_small(), "u_prev": [0.0, 0.0, 0.0]})
-    with pytest.raises(ConfigError, match="x_max must broadcast"):
+    with pytest.raises(ConfigError, match="x_max must be numbers broadcasting"):
         build_problem2(**{**_small(), "x_max": np.zeros(5)})
     data = build_problem2(**_small())
     with pytest.raises(ConfigError, match=r"Problem2Data.per_run must be .* \(2, 9\)"):
