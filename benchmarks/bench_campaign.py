@@ -14,7 +14,9 @@ Figures (full mode):
 
 * ``campaign_1000_sampled_jobs2_wall``: 1,000 runs x 10 s, sampled fidelity, ``--jobs 2``.
 * ``campaign_1000_on_arrival_jobs2_wall`` and its ratio to the sampled one.
-* ``campaign_1000_sampled_jobs1_wall`` and ``speedup_jobs2_over_jobs1``.
+* ``campaign_1000_sampled_jobs1_wall`` and ``speedup_jobs2_over_jobs1``: 1 and 2 workers run
+  alternately, ``PAIRS`` times each; walls are medians, the speed-up the ratio of the medians
+  (``speedup_jobs2_over_jobs1_worst_pair``: the lowest ratio of one alternating pair).
 * ``scaling_exponent_runs_100_to_10000``: slope of log(wall) against log(runs) over 100, 1,000
   and 10,000 runs, **2 s simulated each** (10 s runs would take ~5x longer for the 10,000
   point), ``--jobs 2``. The command's fixed cost (a 2-run campaign's wall time: start-up,
@@ -33,6 +35,7 @@ import argparse
 import math
 import os
 import re
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -41,6 +44,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMPAIGN = ROOT / "campaigns" / "paper-acceleration.toml"
+PAIRS = 3  # alternating 1-worker / 2-worker runs of the 1,000-run campaign
 
 
 def campaign_text(*, runs: int, fidelity: str = "sampled", duration_s: float | None = None) -> str:
@@ -127,15 +131,24 @@ def run(*, quick: bool = False) -> list[dict]:
         add("quick_speedup_jobs2_over_jobs1_200x2s", one["wall_s"] / two["wall_s"], "x")
         return recs
 
-    s2 = run_cli(campaign_text(runs=1000), jobs=2)
-    add("campaign_1000_sampled_jobs2_wall", s2["wall_s"], "s")
-    add("campaign_1000_sampled_jobs2_peak_rss", s2["peak_rss_bytes"] / 2**20, "MB")
+    # 1 and 2 workers alternate, PAIRS times, so drifting load on the shared machine hits both;
+    # the figures are the medians and the speed-up is the ratio of the medians.
+    ones, twos = [], []
+    for _ in range(PAIRS):
+        ones.append(run_cli(campaign_text(runs=1000), jobs=1))
+        twos.append(run_cli(campaign_text(runs=1000), jobs=2))
+    s1 = statistics.median(r["wall_s"] for r in ones)
+    s2 = statistics.median(r["wall_s"] for r in twos)
+    add("campaign_1000_sampled_jobs2_wall", s2, "s")
+    add("campaign_1000_sampled_jobs2_peak_rss",
+        max(r["peak_rss_bytes"] for r in twos) / 2**20, "MB")  # fmt: skip
+    add("campaign_1000_sampled_jobs1_wall", s1, "s")
+    add("speedup_jobs2_over_jobs1", s1 / s2, "x")
+    pair_ratios = [a["wall_s"] / b["wall_s"] for a, b in zip(ones, twos, strict=True)]
+    add("speedup_jobs2_over_jobs1_worst_pair", min(pair_ratios), "x")
     o2 = run_cli(campaign_text(runs=1000, fidelity="on-arrival"), jobs=2)
     add("campaign_1000_on_arrival_jobs2_wall", o2["wall_s"], "s")
-    add("on_arrival_over_sampled", o2["wall_s"] / s2["wall_s"], "x", "lower")
-    s1 = run_cli(campaign_text(runs=1000), jobs=1)
-    add("campaign_1000_sampled_jobs1_wall", s1["wall_s"], "s")
-    add("speedup_jobs2_over_jobs1", s1["wall_s"] / s2["wall_s"], "x")
+    add("on_arrival_over_sampled", o2["wall_s"] / s2, "x", "lower")
     # The command's fixed cost (start-up, controller design per worker, loky, kept traces of a
     # tiny campaign): subtracted for the second exponent, which measures how the work grows.
     fixed = run_cli(campaign_text(runs=2, duration_s=2.0), jobs=2)["wall_s"]

@@ -23,12 +23,14 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import as_completed
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from ncsverify._pool import local_pool, stop_workers
 from ncsverify.campaign import CampaignSpec, RunSpec, expand
 from ncsverify.campaign.expand import absolute_overrides
 from ncsverify.ci_report import campaign_summary, write_junit, write_summary_json
@@ -358,7 +360,8 @@ def _execute(
     """``fn(*task)`` for every task, on the chosen backend; results in completion order."""
     if backend == "dask":
         try:
-            from distributed import Client, as_completed
+            from distributed import Client
+            from distributed import as_completed as dask_completed
         except ImportError as exc:  # pragma: no cover - depends on the installed extras
             raise EnvironmentProblem(
                 "--backend dask needs the 'dask' extra: pip install 'ncsverify[dask]'"
@@ -367,19 +370,20 @@ def _execute(
             raise ConfigError("--backend dask needs --scheduler ADDRESS (e.g. tcp://host:8786)")
         with Client(scheduler) as client:
             futures = [client.submit(fn, *task, pure=False) for task in tasks]
-            for future in as_completed(futures):
+            for future in dask_completed(futures):
                 yield future.result()
         return
     if n_jobs == 1 or len(tasks) <= 1:
         for task in tasks:
             yield fn(*task)
         return
-    from joblib import Parallel, delayed
-
-    # loky keeps its workers between calls, so the kept traces reuse the warm workers (their
-    # imports, compiled kernels and cached designs) of the campaign's chunks.
-    parallel = Parallel(n_jobs=n_jobs, backend="loky", return_as="generator_unordered")
-    yield from parallel(delayed(fn)(*task) for task in tasks)
+    futures = [local_pool(n_jobs).submit(fn, *task) for task in tasks]
+    try:
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        for future in futures:
+            future.cancel()
 
 
 class _Progress:
@@ -458,13 +462,16 @@ def run_campaign(
     chunks = _chunks(pending, chunk_runs, n_jobs=n_jobs)
     tasks = [([run.to_dict() for run in chunk], invariants) for chunk in chunks]
     pool = dict(n_jobs=n_jobs, backend=backend, scheduler=scheduler)
-    for rows in _execute(_work, tasks, **pool):
-        write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
-        next_id += 1
-        bar.update(len(rows))
-    t_sim = time.perf_counter() - t_start
-    table = read_results(out)
-    kept = _keep_traces(spec, table, out, pool)
+    try:
+        for rows in _execute(_work, tasks, **pool):
+            write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
+            next_id += 1
+            bar.update(len(rows))
+        t_sim = time.perf_counter() - t_start
+        table = read_results(out)
+        kept = _keep_traces(spec, table, out, pool)
+    finally:
+        stop_workers()  # every chunk is on disk by now, or the campaign is being interrupted
     summary = campaign_summary(table, spec, results_dir=out)
     write_summary_json(out / "summary.json", summary)
     if junit is not None:
