@@ -259,6 +259,9 @@ def _i7(tr: BatchTrace, opts: Mapping[str, float]) -> np.ndarray:
     return _masked(np.where(tr.status == Status.OPTIMAL, timing, -budget))
 
 
+_I8_BLOCK_ELEMENTS = 2_000_000
+
+
 def _i8(tr: BatchTrace) -> np.ndarray:
     """Max over s ∈ [−w, w] of the box margin of e − B_d s: e ∈ W iff it is ≥ 0.
 
@@ -273,19 +276,22 @@ def _i8(tr: BatchTrace) -> np.ndarray:
     frozen = _frozen_coordinates(tr)
     # W = B_d Wu ⊕ box: its extent per coordinate, for the scale of _box_margin.
     scale = _coordinate_scale(e, hi - lo + 2 * w * np.abs(Bd), frozen, _state_magnitude(tr))
-    # Lines a + b s: lower face (e − lo − Bd s)/c and upper face (hi − e + Bd s)/c.
-    with np.errstate(invalid="ignore"):
-        a = np.concatenate([(e - lo) / scale, (hi - e) / scale], axis=-1)
-        b = np.concatenate([-Bd / scale, Bd / scale], axis=-1)
-    skip = np.concatenate([frozen, frozen], axis=-1)
-    a = np.where(skip, np.inf, np.where(np.isnan(a), -np.inf, a))  # NaN data: a violation
-    b = np.where(skip, 0.0, b)
-    R, K, L = a.shape
+    R, K, n = e.shape
+    L = 2 * n
     i, j = np.triu_indices(L, 1)
     best = np.empty((R, K))
-    block = max(1, 2_000_000 // max(1, R * len(i)))
+    # Blocks of steps sized so the (R, steps, candidates, lines) envelope stays ~16 MB.
+    block = max(1, _I8_BLOCK_ELEMENTS // max(1, R * (len(i) + 2) * L))
     for k0 in range(0, K, block):
-        ak, bk = a[:, k0 : k0 + block], b[:, k0 : k0 + block]
+        ks = slice(k0, k0 + block)
+        c, fz = scale, frozen[:, ks]  # scale is (R, 1, n): one per run
+        # Lines a + b s: lower face (e − lo − Bd s)/c and upper face (hi − e + Bd s)/c.
+        with np.errstate(invalid="ignore"):
+            ak = np.concatenate([(e[:, ks] - lo[:, ks]) / c, (hi[:, ks] - e[:, ks]) / c], axis=-1)
+            bk = np.concatenate([-Bd[:, ks] / c, Bd[:, ks] / c], axis=-1)
+        skip = np.concatenate([fz, fz], axis=-1)
+        ak = np.where(skip, np.inf, np.where(np.isnan(ak), -np.inf, ak))  # NaN data: a violation
+        bk = np.where(skip, 0.0, bk)
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             cross = (ak[..., j] - ak[..., i]) / (bk[..., i] - bk[..., j])
         cross = np.clip(np.where(np.isfinite(cross), cross, 0.0), -w, w)
@@ -293,7 +299,7 @@ def _i8(tr: BatchTrace) -> np.ndarray:
         cand = np.concatenate([ends, cross], axis=-1)  # (R, k, C)
         with np.errstate(invalid="ignore"):
             envelope = (ak[..., None, :] + bk[..., None, :] * cand[..., :, None]).min(axis=-1)
-        best[:, k0 : k0 + block] = envelope.max(axis=-1)
+        best[:, ks] = envelope.max(axis=-1)
     return _masked(best, ~frozen.all(axis=-1))
 
 

@@ -271,8 +271,12 @@ def _i8_lp(e, lo, hi, bd, w, scale, skip):
     return -sol.fun
 
 
+@pytest.mark.parametrize("block_elements", [None, 1, 500])
 @pytest.mark.parametrize("wu", [0.0, 0.7, 3.0])
-def test_i8_exact_maximin_over_s_against_highs(case, wu):
+def test_i8_exact_maximin_over_s_against_highs(case, wu, block_elements, monkeypatch):
+    # The margin is evaluated in blocks of steps (memory): one step per block, a few, all.
+    if block_elements is not None:
+        monkeypatch.setattr("ncsverify.invariants._I8_BLOCK_ELEMENTS", block_elements)
     tr, ctx = case
     tr.wu = wu
     tr.arrays["frozen"][:, 1::4] = True
