@@ -44,7 +44,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMPAIGN = ROOT / "campaigns" / "paper-acceleration.toml"
-PAIRS = 3  # alternating 1-worker / 2-worker runs of the 1,000-run campaign
+PAIRS = 5  # alternating 1-worker / 2-worker runs of the 1,000-run campaign
 
 
 def campaign_text(*, runs: int, fidelity: str = "sampled", duration_s: float | None = None) -> str:
