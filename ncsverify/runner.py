@@ -62,6 +62,8 @@ __all__ = [
     "BACKENDS",
     "CampaignOutcome",
     "build_plant",
+    "controller_design",
+    "design_key",
     "run_campaign",
     "simulate_runs",
 ]
@@ -120,8 +122,9 @@ def _n_steps(run: RunSpec) -> int:
     return round(float(duration) / float(run.simulation["Ts_s"]))
 
 
-def _design_key(run: RunSpec) -> str:
-    """Runs with the same key share one controller design (nominal model, P, Wu)."""
+def design_key(run: RunSpec) -> str:
+    """Runs with the same key share one controller design (nominal model, P, Wu): JSON of the
+    plant kind and gear, the controller table, the design τmax, Ts and the design reference."""
     design_tau = run.network["design_tau_max_s"]
     return json.dumps(
         {
@@ -133,6 +136,11 @@ def _design_key(run: RunSpec) -> str:
         },
         sort_keys=True,
     )
+
+
+def controller_design(run: RunSpec) -> ControllerDesign:
+    """The controller design ``run`` is simulated with (built once per :func:`design_key`)."""
+    return _design(design_key(run))
 
 
 @functools.lru_cache(maxsize=16)
@@ -155,7 +163,7 @@ def _batch_key(run: RunSpec) -> tuple:
     """Runs with the same key can be simulated in lockstep."""
     sim = run.simulation
     return (
-        _design_key(run), sim["fidelity"], float(sim["Ts_s"]),
+        design_key(run), sim["fidelity"], float(sim["Ts_s"]),
         float(sim.get("substep_s") or DEFAULT_SUBSTEP_S), _n_steps(run),
     )  # fmt: skip
 
@@ -177,7 +185,7 @@ def _delays(run: RunSpec, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
 # Simulating and checking a group of runs.
 def _simulate_group(runs: Sequence[RunSpec]) -> tuple[BatchTrace, ControllerDesign, list[Plant]]:
     first = runs[0]
-    design = _design(_design_key(first))
+    design = _design(design_key(first))
     K = _n_steps(first)
     sim = first.simulation
     plants = [build_plant(run.plant) for run in runs]

@@ -811,6 +811,54 @@ def _provenance(rs: ResultsSet) -> dict[str, Any]:
     }  # fmt: skip
 
 
+#: At most this many distinct controller designs get a CLF certificate table.
+_MAX_CERTIFIED_DESIGNS = 4
+
+
+def _clf_certificates(rs: ResultsSet) -> list[dict[str, Any]]:
+    """Per controller design of the campaign, ``ρ_V`` of its ``P`` on every PWA piece in closed
+    loop with the design's ``K`` (METHOD.md §6.1, one LP per row of ``P``): below 1 the piece
+    is certified. Designs that cannot be rebuilt are left out (their runs are error rows)."""
+    from ncsverify.campaign import RunSpec
+    from ncsverify.runner import controller_design, design_key
+
+    groups: dict[str, list[int]] = {}
+    runs: dict[str, RunSpec] = {}
+    for spec in rs.run_specs:
+        try:
+            run = RunSpec.from_dict(spec)
+            key = design_key(run)
+        except Exception:  # an unkeyable run is an error row already
+            continue
+        groups.setdefault(key, []).append(run.index)
+        runs.setdefault(key, run)
+    out = []
+    for key in sorted(groups, key=lambda k: groups[k][0])[:_MAX_CERTIFIED_DESIGNS]:
+        try:
+            design = controller_design(runs[key])
+        except Exception:  # its runs are error rows already
+            continue
+        info = json.loads(key)
+        rho = design.rho_v_pieces
+        design_piece = design.model.steady_state(info["design_reference"]).piece
+        out.append({
+            "plant": info["plant"]["kind"] + (f", gear {info['plant']['gear']}"
+                                              if info["plant"].get("gear") else ""),
+            "controller": info["controller"].get("kind", "mpc"),
+            "design_reference": info["design_reference"],
+            "n_runs": len(groups[key]),
+            "rows": [
+                {"index": p, "name": piece.name, "rho": float(rho[p]), "certified": rho[p] < 1,
+                 "design": p == design_piece}
+                for p, piece in enumerate(design.model.pieces)
+            ],
+            "n_certified": int((rho < 1).sum()),
+        })  # fmt: skip
+    if len(groups) > _MAX_CERTIFIED_DESIGNS:
+        out.append({"more": len(groups) - _MAX_CERTIFIED_DESIGNS})
+    return out
+
+
 def _data_block(rs: ResultsSet, failures, errors) -> str:
     """The machine-readable verdict (JSON safe inside a <script type=application/json>)."""
     invs = {}
@@ -944,6 +992,7 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         "baseline": _baseline_section(rs, enabled),
         "drilldown": _drilldown(rs, frames, replay_dir),
         "provenance": _provenance(rs),
+        "certificates": _clf_certificates(rs),
         "data_json": _data_block(rs, failures, errors),
         "replay_dir": replay_dir,
         "version": (rs.manifest.get("versions") or {}).get("ncsverify"),

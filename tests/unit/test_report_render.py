@@ -379,3 +379,26 @@ def test_cli_report_errors_exit_2(tmp_path, capsys):
     assert main(["report", str(tmp_path / "missing"), "-o", str(tmp_path / "x.html")]) == 2
     err = capsys.readouterr().err
     assert "needs a RESULTS folder" in err and "does not exist" in err
+
+
+def test_clf_certificate_table_shows_each_pieces_contraction(failing_set, failing_report):
+    """METHOD.md §6.1: the report lists ρ_V of the design's P on every PWA piece."""
+    from ncsverify.campaign import RunSpec
+    from ncsverify.runner import controller_design
+
+    _, html = failing_report
+    doc = lxml.html.fromstring(html)
+    tables = doc.xpath('//table[@class="certificate"]')
+    assert len(tables) == 1  # one design: every run shares plant, controller and τmax
+    run = RunSpec.from_dict(json.loads(read_results(failing_set)["run_spec_json"].iloc[0]))
+    design = controller_design(run)
+    rows = tables[0].xpath(".//tr[@data-piece]")
+    assert len(rows) == len(design.model.pieces)
+    rho = np.array([float(r.get("data-rho")) for r in rows])
+    np.testing.assert_array_equal(rho, design.rho_v_pieces)
+    certified = [r.xpath("td")[3].text_content() == "yes" for r in rows]
+    assert certified == list(rho < 1)
+    # The design piece is certified by construction: synthesize_clf's own ρ_V, below 1.
+    marked = [i for i, r in enumerate(rows) if "(design piece)" in r.text_content()]
+    assert len(marked) == 1 and rho[marked[0]] == pytest.approx(design.clf.rho_v, rel=1e-9)
+    assert rho[marked[0]] < 1
