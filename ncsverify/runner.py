@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ncsverify._malloc import reuse_freed_memory
 from ncsverify._pool import local_pool, stop_workers
 from ncsverify.campaign import CampaignSpec, RunSpec, expand
 from ncsverify.campaign.expand import absolute_overrides
@@ -348,12 +349,14 @@ def _chunks(runs: Sequence[RunSpec], size: int | None, *, n_jobs: int = 1) -> li
 
 def _work(run_dicts: list[dict[str, Any]], invariants: dict[str, dict[str, Any]]) -> list[dict]:
     """Worker entry point (top level, so loky and dask can pickle it)."""
+    reuse_freed_memory()
     return simulate_runs([RunSpec.from_dict(d) for d in run_dicts], invariants)
 
 
 def _trace_work(run_dicts: list[dict[str, Any]]) -> list[tuple[int, bytes]]:
     """Worker entry point for kept traces: ``(run index, Parquet bytes)`` per run, serialised in
     the worker so the parent only writes files."""
+    reuse_freed_memory()
     out = []
     for run, frame in trace_runs([RunSpec.from_dict(d) for d in run_dicts]):
         buffer = io.BytesIO()
@@ -457,6 +460,7 @@ def run_campaign(
             "them or choose another folder"
         )
     t_start = time.perf_counter()
+    reuse_freed_memory()  # chunks may run in this process (--jobs 1)
     all_runs = expand(spec)
     if done:
         _check_resumable(out, spec, done)

@@ -1,0 +1,45 @@
+"""Keep freed heap memory for reuse in the processes that run campaign chunks (glibc only).
+
+A chunk allocates and frees (R, K) and (R, K, n) temporaries of a few MB over and over (the
+invariant checks above all). With glibc's default, dynamically adjusted thresholds many of them
+are mmapped or trimmed back to the kernel when freed, and the next one is faulted in (and zeroed)
+page by page again: measured on a 167-run chunk of the paper campaign, 340k minor page faults and
+1.9 s of system time for 15 s of work, ~12 % slower per run. Raising the mmap and trim thresholds
+keeps that memory in the heap for the next temporary (57k faults, 0.6 s); peak RSS is unchanged,
+because what is kept is what the chunk needs anyway. A process-wide setting, so the runner applies
+it only in its own worker processes and in the process that runs a campaign in-process.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import sys
+
+_M_TRIM_THRESHOLD = -1  # glibc <malloc.h>
+_M_MMAP_THRESHOLD = -3
+#: Allocations below this come from the heap (glibc's cap for the dynamic threshold is 32 MB).
+MMAP_THRESHOLD_BYTES = 256 * 2**20
+#: Free memory at the top of the heap kept instead of returned to the kernel.
+TRIM_THRESHOLD_BYTES = 512 * 2**20
+
+_TUNED: list[bool] = []
+
+
+def reuse_freed_memory() -> bool:
+    """Raise glibc's mmap and trim thresholds once per process; ``False`` where that is not
+    possible (another C library or platform), which only costs speed."""
+    if _TUNED:
+        return _TUNED[0]
+    ok = False
+    if sys.platform.startswith("linux"):
+        try:
+            mallopt = ctypes.CDLL(None).mallopt
+        except (OSError, AttributeError):
+            mallopt = None
+        if mallopt is not None:
+            ok = (
+                mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1
+                and mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1
+            )
+    _TUNED.append(ok)
+    return ok
