@@ -37,7 +37,9 @@ HERE = Path(__file__).resolve().parent
 BASELINES = HERE / "baselines.json"
 MODULES = ("control", "network", "sim", "startup", "campaign")
 
-#: Issue 8 targets: figure -> (comparison, bound).
+#: Issue 8 targets: figure -> (comparison, bound). The quick mode's 1-/2-worker ratio (200 runs of
+#: 2 s, a few seconds each) is printed without one: its fixed start-up cost dominates; the
+#: target is judged on the 1,000-run campaign.
 TARGETS: dict[str, tuple[str, float]] = {
     "control:speedup_cvxpy_over_exact_median": (">=", 300.0),
     "control:exact_step_R1_median": ("<", 50.0),
@@ -48,7 +50,6 @@ TARGETS: dict[str, tuple[str, float]] = {
     "campaign:scaling_exponent_runs_fixed_cost_subtracted": ("<=", 1.1),
     "campaign:campaign_10000x2s_peak_rss": ("<=", 2048.0),
     "campaign:quick_on_arrival_over_sampled": ("<=", 3.0),
-    "campaign:quick_speedup_jobs2_over_jobs1_200x2s": (">=", 1.7),
     "startup:numba_cold_compile": ("<=", 60.0),
 }
 
