@@ -5,11 +5,15 @@ Data flows one way (ARCHITECTURE.md): a validated :class:`CampaignSpec` is expan
 simulated in lockstep chunks; every run's trace is checked against I1–I9 and reduced to one results
 row; rows are written chunk by chunk, atomically, as the chunks finish. Traces are kept only for the
 runs a reviewer needs (the worst per invariant and a random sample), re-simulated at the end from
-their seeds, which is exact because a run depends only on its own seed stream.
+their seeds on the campaign's workers, which is exact because a run depends only on its own seed
+stream.
 
-Parallelism: joblib (loky) over chunks on one machine, or a dask.distributed scheduler. The
-result table does not depend on the backend, the worker count or the chunking (a test proves
-it); only measured times (wall time, solve times and hence I7) vary between executions.
+Parallelism: local worker processes over chunks (:mod:`ncsverify._pool`: forked on Linux, loky
+elsewhere), or a dask.distributed scheduler. The result table does not depend on the backend, the
+worker count or the chunking (a test proves it); only measured times (wall time, solve times and
+hence I7) vary between executions. Processes that run chunks keep freed heap memory for reuse
+(:mod:`ncsverify._malloc`, a process-wide allocator setting, also applied by :func:`run_campaign`
+to its caller's process).
 """
 
 from __future__ import annotations
@@ -348,7 +352,7 @@ def _chunks(runs: Sequence[RunSpec], size: int | None, *, n_jobs: int = 1) -> li
 
 
 def _work(run_dicts: list[dict[str, Any]], invariants: dict[str, dict[str, Any]]) -> list[dict]:
-    """Worker entry point (top level, so loky and dask can pickle it)."""
+    """Worker entry point (top level, so the pools and dask can pickle it)."""
     reuse_freed_memory()
     return simulate_runs([RunSpec.from_dict(d) for d in run_dicts], invariants)
 
