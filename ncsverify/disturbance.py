@@ -290,10 +290,8 @@ def feedback_box(
     w = np.broadcast_to(np.asarray(wu, dtype=float), (r,))
     if np.any(w < 0):
         raise ConfigError(f"wu must be >= 0, got {wu!r}")
-    lo = np.zeros((r, n))
-    hi = np.zeros((r, n))
     if b == 0:  # every pair has b' = 0: x^d = 0
-        return (lo[0], hi[0]) if unbatched else (lo, hi)
+        return (np.zeros(n), np.zeros(n)) if unbatched else (np.zeros((r, n)), np.zeros((r, n)))
     if gains is None:
         Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
         gains = feedback_gains(Ad, Bd, fd, b)
@@ -305,6 +303,8 @@ def feedback_box(
             gains.f_cum, gains.rad_cum,
         )  # fmt: skip
         return (lo[0], hi[0]) if unbatched else (lo, hi)
+    lo = np.zeros((r, n))
+    hi = np.zeros((r, n))
     # All pairs (a', b') with b' >= 1 at once; b' = 0 gives x^d = 0, already in the box.
     ap, bp = (v.ravel() for v in np.meshgrid(np.arange(a + 1), np.arange(1, b + 1)))
     m = k - ap - bp
@@ -392,6 +392,14 @@ def support_W(directions, Bd, wu, box_lo, box_hi):
     return h[0] if unbatched else h
 
 
+def _rows(value, shape) -> np.ndarray:
+    """``value`` as a C-contiguous float array of ``shape`` (broadcast only when needed)."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape:
+        arr = np.broadcast_to(arr, shape)
+    return np.ascontiguousarray(arr)
+
+
 def w_support_pm(P, Bd, wu, box_lo, box_hi, *, backend: str = "auto"):
     """Support of ``W`` in the directions ``+P_j`` then ``−P_j``: what (23) needs per CLF row.
 
@@ -414,10 +422,6 @@ def w_support_pm(P, Bd, wu, box_lo, box_hi, *, backend: str = "auto"):
     if _use_numba(backend) and lo.ndim == 2 and P.ndim == 2:
         r, n = lo.shape
         return _kernels().support_pm_batch(
-            P,
-            np.ascontiguousarray(np.broadcast_to(np.asarray(Bd, dtype=float), (r, n))),
-            np.ascontiguousarray(np.broadcast_to(np.asarray(wu, dtype=float), (r,))),
-            lo,
-            np.ascontiguousarray(np.broadcast_to(np.asarray(box_hi, dtype=float), (r, n))),
+            P, _rows(Bd, (r, n)), _rows(wu, (r,)), lo, _rows(box_hi, (r, n))
         )
     return support_W(np.concatenate([P, -P], axis=0), Bd, wu, box_lo, box_hi)

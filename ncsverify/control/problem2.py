@@ -227,6 +227,8 @@ def _fill(dst: np.ndarray, name: str, value) -> None:
 
 def _runs(name, value, r, shape=()):
     arr = np.asarray(value, dtype=float)
+    if arr.shape == (r, *shape):
+        return arr
     try:
         return np.broadcast_to(arr, (r, *shape)).copy()
     except ValueError as exc:
@@ -319,7 +321,7 @@ def build_problem2(
         vectors=vectors,
         per_run=per_run,
         w_support=support,
-        w_vertices=None if w_vertices is None else np.asarray(w_vertices, dtype=float),
+        w_vertices=None if w_vertices is None else np.array(w_vertices, dtype=float),
         r_weight=float(r_weight),
         lam_weight=float(lam_weight),
         lam_bar_weight=float(lam_bar_weight),
