@@ -144,6 +144,24 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _tighten(c, d, s, lo, hi):
+    """``[lo, hi]`` intersected with ``{u : c + d u ≤ s}`` (one row of ``_intervals``), and
+    whether the row admits no ``u`` at all (``d = 0`` and ``c > s``). A NaN bound (``±inf``
+    on both sides) constrains nothing."""
+    if d > 0:
+        t = (s - c) / d
+        if not np.isnan(t) and t < hi:
+            hi = t
+    elif d < 0:
+        t = (s - c) / d
+        if not np.isnan(t) and t > lo:
+            lo = t
+    elif d == 0 and c > s:
+        return lo, hi, True
+    return lo, hi, False
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _row_products(vectors, i, k, m, out):
     """out[q] = Σ_j vectors[i, k, j] m[q, j], summed in index order with separate multiply and
     add: the bits of :func:`ncsverify._linalg.rows_dot_in_order`, which the reference uses."""
@@ -243,16 +261,8 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
                     c = -vectors[i, 2, m]
                     d = -vectors[i, 1, m]
                     s = -vectors[i, 3, m]
-                if d > 0:
-                    t = (s - c) / d
-                    if not np.isnan(t) and t < hi:
-                        hi = t
-                elif d < 0:
-                    t = (s - c) / d
-                    if not np.isnan(t) and t > lo:
-                        lo = t
-                elif d == 0 and c > s:
-                    bad = True
+                lo, hi, empty = _tighten(c, d, s, lo, hi)
+                bad = bad or empty
         if bad:
             hi = -_INF
         slack = ramp + v_now - alpha3
@@ -263,16 +273,8 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
             for j in range(p):
                 c = pz[j] if sgn == 0 else -pz[j]
                 d = pb[j] if sgn == 0 else -pb[j]
-                if d > 0:
-                    t = (slack - c) / d
-                    if not np.isnan(t) and t < hi_r:
-                        hi_r = t
-                elif d < 0:
-                    t = (slack - c) / d
-                    if not np.isnan(t) and t > lo_r:
-                        lo_r = t
-                elif d == 0 and c > slack:
-                    bad_r = True
+                lo_r, hi_r, empty = _tighten(c, d, slack, lo_r, hi_r)
+                bad_r = bad_r or empty
         if bad_r:
             hi_r = -_INF
         ok_ramp = lo_r <= hi_r
