@@ -19,8 +19,8 @@ import time
 import numpy as np
 
 from ncsverify.control.clf import synthesize_clf
-from ncsverify.control.mpc import OneStepMpc
-from ncsverify.control.problem2 import build_problem2, get_solver, ramp_bound
+from ncsverify.control.mpc import ControllerState, OneStepMpc
+from ncsverify.control.problem2 import get_solver
 from ncsverify.disturbance import feedback_box, forward_set, w_support_pm
 
 TS_S = 0.005
@@ -66,14 +66,7 @@ def _trajectory(n_steps=400):
             reference_changed=[k == 0],
             w_support=w_support_pm(design.P, bd, w, lo, hi)[None],
         )
-        ramp = ramp_bound(
-            state.lam_prev,
-            np.where(k == 0, 1, state.k),
-            rho=mpc.rho,
-            m=mpc.m_horizon,
-            delta=mpc.delta,
-        )
-        steps.append((inputs, state.u_prev.copy(), ramp))
+        steps.append((state, inputs))
         state, rec = mpc.step(state, **inputs)
         us.append(rec.u[0])
         u_applied = us[max(0, k - 1)]
@@ -83,33 +76,9 @@ def _trajectory(n_steps=400):
     return mpc, steps, speed_kmh
 
 
-def _data(mpc, inputs, u_prev, ramp):
-    x_hat = inputs["x_hat"]
-    v_now = np.abs((x_hat - inputs["x_ss"]) @ mpc.P.T).max(axis=1)
-    u_min, u_max, du = inputs["u_bounds"]
-    return build_problem2(
-        x_hat=x_hat,
-        Ad=inputs["Ad"],
-        Bd=inputs["Bd"],
-        fd=inputs["fd"],
-        x_ss=inputs["x_ss"],
-        u_ss=inputs["u_ss"],
-        P=mpc.P,
-        px=mpc.px,
-        qx=mpc.qx,
-        r_weight=mpc.r_weight,
-        lam_weight=mpc.lam_weight,
-        lam_bar_weight=mpc.lam_bar_weight,
-        alpha3=mpc.q * v_now,
-        u_min=u_min,
-        u_max=u_max,
-        du_max=du,
-        u_prev=u_prev,
-        x_min=inputs["x_min"],
-        x_max=inputs["x_max"],
-        ramp=ramp,
-        w_support=inputs["w_support"],
-    )
+def _data(mpc, state, inputs):
+    """The controller's own Problem 2 for one step (``OneStepMpc.problem``)."""
+    return mpc.problem(state, **inputs)[0]
 
 
 def _time(fn, reps=1):
@@ -158,17 +127,21 @@ def run() -> list[dict]:
     rng = np.random.default_rng(0)
     r = 1000
     pick = rng.integers(0, len(steps), r)
-    x_hat = np.vstack([steps[i][0]["x_hat"] for i in pick]) * (1 + 1e-3 * rng.normal(size=(r, 5)))
-    big = dict(steps[0][0])
+    x_hat = np.vstack([steps[i][1]["x_hat"] for i in pick]) * (1 + 1e-3 * rng.normal(size=(r, 5)))
+    big = dict(steps[0][1])
     big.update(
         x_hat=x_hat,
         x_ss=np.repeat(big["x_ss"], r, 0),
         u_ss=np.repeat(big["u_ss"], r),
-        w_support=np.vstack([steps[i][0]["w_support"] for i in pick]),
+        w_support=np.vstack([steps[i][1]["w_support"] for i in pick]),
     )
-    u_prev = np.concatenate([steps[i][1] for i in pick])
-    ramp = np.concatenate([np.atleast_1d(steps[i][2]) for i in pick])
-    d_big = _data(mpc, big, u_prev, ramp)
+    state = ControllerState(
+        u_prev=np.concatenate([steps[i][0].u_prev for i in pick]),
+        lam_prev=np.concatenate([steps[i][0].lam_prev for i in pick]),
+        k=np.concatenate([steps[i][0].k for i in pick]),
+    )
+    big["reference_changed"] = np.concatenate([steps[i][1]["reference_changed"] for i in pick])
+    d_big = _data(mpc, state, big)
     exact.solve(d_big)
     t_big, _ = _time(lambda: exact.solve(d_big), reps=5)
     med_e, med_c = float(np.median(t_exact)), float(np.median(t_cvx))

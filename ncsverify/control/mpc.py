@@ -22,6 +22,7 @@ import numpy as np
 from ncsverify._linalg import rows_times
 from ncsverify._validation import check_in_range, check_int, check_nonnegative
 from ncsverify.control.problem2 import (
+    Problem2Data,
     Problem2Solver,
     build_problem2,
     get_solver,
@@ -181,7 +182,7 @@ class OneStepMpc:
             k=np.ones(r, dtype=np.int64),
         )
 
-    def step(
+    def problem(
         self,
         state: ControllerState,
         *,
@@ -197,8 +198,8 @@ class OneStepMpc:
         reference_changed=False,
         w_support=None,
         w_vertices=None,
-    ) -> tuple[ControllerState, DecisionRecord]:
-        """Solve Problem 2 for every run and advance the ramp.
+    ) -> tuple[Problem2Data, np.ndarray, np.ndarray]:
+        """This step's Problem 2 for every run, with the ramp (18) re-initialised where asked.
 
         Parameters
         ----------
@@ -218,6 +219,12 @@ class OneStepMpc:
         w_support : (R, 2p), optional
             ``h_W(±P_j)`` (:func:`ncsverify.disturbance.w_support_pm`); or ``w_vertices``
             (R, E, n). Neither: ``W = {0}``.
+
+        Returns
+        -------
+        data : Problem2Data
+        ramp : (R,) the bound (18) in ``data``
+        k : (R,) int, steps since the ramp's re-initialisation
         """
         x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
         r = x_hat.shape[0]
@@ -228,7 +235,7 @@ class OneStepMpc:
         lam_prev = np.where(changed, 0.0, state.lam_prev)
         ramp = ramp_bound(lam_prev, k, rho=self.rho, m=self.m_horizon, delta=self.delta)
         x_ss = np.broadcast_to(np.asarray(x_ss, dtype=float), (r, self.n_x))
-        v_now = np.abs(rows_times(x_hat - x_ss, self.P)).max(axis=1)
+        v_now = np.abs(rows_times(x_hat - x_ss, self.P)).max(axis=1)  # α3 is made of it
         u_min, u_max, du_max = u_bounds
         data = build_problem2(
             x_hat=x_hat,
@@ -253,7 +260,13 @@ class OneStepMpc:
             ramp=ramp,
             w_support=w_support,
             w_vertices=w_vertices,
+            v_now=v_now,
         )
+        return data, ramp, k
+
+    def step(self, state: ControllerState, **inputs) -> tuple[ControllerState, DecisionRecord]:
+        """Solve :meth:`problem` for every run and advance the ramp; ``inputs`` as there."""
+        data, ramp, k = self.problem(state, **inputs)
         sol = self._solver.solve(data)
         record = DecisionRecord(
             u=sol.u,

@@ -259,6 +259,7 @@ def build_problem2(
     ramp=np.inf,
     w_support=None,
     w_vertices=None,
+    v_now=None,
 ) -> Problem2Data:
     """Freeze one step's Problem 2 for ``R`` runs.
 
@@ -286,6 +287,9 @@ def build_problem2(
         ``[h_W(P_j)]_j`` then ``[h_W(−P_j)]_j`` (see :func:`ncsverify.disturbance.w_support_pm`).
     w_vertices : array (R, E, n) or None
         Vertices of ``W``; used for ``w_support`` when that is not given. Neither: ``W = {0}``.
+    v_now : array (R,) or None
+        ``||P (x̂ − x_ss)||_∞`` when the caller has it already (α3 is usually made of it);
+        computed here otherwise.
     """
     x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
     r, n = x_hat.shape
@@ -303,7 +307,9 @@ def build_problem2(
     dev = x_hat - x_ss
     per_run = np.empty((r, len(PER_RUN)))
     per_run[:, 0] = np.abs(rows_times(dev, np.asarray(qx, dtype=float))).max(axis=1)
-    per_run[:, 1] = np.abs(rows_times(dev, P)).max(axis=1)
+    if v_now is None:
+        v_now = np.abs(rows_times(dev, P)).max(axis=1)
+    _fill(per_run[:, 1], "v_now", v_now)
     given = dict(alpha3=alpha3, u_ss=u_ss, u_min=u_min, u_max=u_max, du_max=du_max,
                  u_prev=u_prev, ramp=ramp)  # fmt: skip
     for i, name in enumerate(PER_RUN[2:], start=2):
