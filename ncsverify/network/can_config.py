@@ -152,6 +152,29 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
         at = f" line {line}" if line is not None else ""
         return ConfigError(f"{where_file}{at}: {message}")
 
+    def entry(kind: str, i: int, table, keys, required, *, named: bool = False) -> str:
+        """Shape checks of the ``[[kind]]`` table ``i``; returns its label for messages."""
+        label = f"{kind}[{i}]"
+        if not isinstance(table, dict):
+            raise fail(kind, i, None, f"{label} must be a table, got {table!r}")
+        if named and isinstance(table.get("name"), str):
+            label += f" ({table['name']!r})"
+        try:
+            check_known_keys("", table, keys)
+        except ConfigError as exc:
+            bad = next(k for k in table if k not in keys)
+            raise fail(kind, i, bad, f"{label}: {exc}".replace(" .", " ")) from None
+        for key in required:
+            if key not in table:
+                raise fail(kind, i, None, f"{label}.{key} is required")
+        return label
+
+    def entry_error(kind: str, i: int, label: str, table, exc: ConfigError) -> ConfigError:
+        """A value error inside the ``[[kind]]`` table ``i``, located at its key's line."""
+        text_ = str(exc)
+        prefix = "" if text_.startswith(label) else f"{label}."
+        return fail(kind, i, _problem_key(text_, list(table)), f"{prefix}{text_}")
+
     try:
         check_known_keys("", data, _TOP_KEYS)
     except ConfigError as exc:
@@ -176,19 +199,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
         raise fail("messages", None, None, "messages: need at least one [[messages]] table")
     messages = []
     for i, table in enumerate(raw_messages):
-        label = f"messages[{i}]"
-        if not isinstance(table, dict):
-            raise fail("messages", i, None, f"{label} must be a table, got {table!r}")
-        if isinstance(table.get("name"), str):
-            label += f" ({table['name']!r})"
-        try:
-            check_known_keys("", table, _MESSAGE_KEYS)
-        except ConfigError as exc:
-            bad = next(k for k in table if k not in _MESSAGE_KEYS)
-            raise fail("messages", i, bad, f"{label}: {exc}".replace(" .", " ")) from None
-        for key in ("name", "id", "bytes"):
-            if key not in table:
-                raise fail("messages", i, None, f"{label}.{key} is required")
+        label = entry("messages", i, table, _MESSAGE_KEYS, ("name", "id", "bytes"), named=True)
         try:
             period = _time(table, "period", label, required=True)
             jitter = _time(table, "jitter", label, required=False)
@@ -206,28 +217,14 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
                 )
             )
         except ConfigError as exc:
-            text_ = str(exc)
-            key = _problem_key(text_, list(table))
-            if text_.startswith(label):
-                raise fail("messages", i, key, text_) from None
-            raise fail("messages", i, key, f"{label}.{text_}") from None
+            raise entry_error("messages", i, label, table, exc) from None
 
     chains = []
     raw_chains = data.get("chains", [])
     if not isinstance(raw_chains, list):
         raise fail("chains", None, None, "chains must be an array of [[chains]] tables")
     for i, table in enumerate(raw_chains):
-        label = f"chains[{i}]"
-        if not isinstance(table, dict):
-            raise fail("chains", i, None, f"{label} must be a table, got {table!r}")
-        try:
-            check_known_keys("", table, _CHAIN_KEYS)
-        except ConfigError as exc:
-            bad = next(k for k in table if k not in _CHAIN_KEYS)
-            raise fail("chains", i, bad, f"{label}: {exc}".replace(" .", " ")) from None
-        for key in ("name", "sensor", "actuator"):
-            if key not in table:
-                raise fail("chains", i, None, f"{label}.{key} is required")
+        label = entry("chains", i, table, _CHAIN_KEYS, ("name", "sensor", "actuator"))
         try:
             ctrl = _time(table, "controller_time", label, required=False)
             chains.append(
@@ -239,10 +236,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
                 )
             )
         except ConfigError as exc:
-            text_ = str(exc)
-            key = _problem_key(text_, list(table))
-            prefix = "" if text_.startswith(label) else f"{label}."
-            raise fail("chains", i, key, f"{prefix}{text_}") from None
+            raise entry_error("chains", i, label, table, exc) from None
     try:
         return MessageSet(
             messages=tuple(messages),
