@@ -103,13 +103,22 @@ class LinearPlant:
         return SteadyState(x_ss=sol[:n], u_ss=float(sol[n]), piece=0, mode=1, reference=r)
 
 
-def _servo_constraints(u_min: float, u_max: float, du_max_per_s: float) -> Constraints:
-    return Constraints(
-        u_min=u_min,
-        u_max=u_max,
-        du_max_per_s=du_max_per_s,
-        x_min=np.full(2, -np.inf),
-        x_max=np.full(2, np.inf),
+def _position_velocity(
+    A, b, *, name: str, input_name: str, u_min: float, u_max: float, du_max_per_s: float
+) -> LinearPlant:
+    """A second-order plant with states (position, velocity), output the position, the input
+    box and rate bound given and the states unbounded."""
+    piece = AffinePiece(A=np.array(A), B=np.array(b).reshape(2, 1), f=np.zeros(2), name=name)
+    constraints = Constraints(
+        u_min=u_min, u_max=u_max, du_max_per_s=du_max_per_s,
+        x_min=np.full(2, -np.inf), x_max=np.full(2, np.inf),
+    )  # fmt: skip
+    return LinearPlant(
+        piece=piece,
+        C=np.array([1.0, 0.0]),
+        state_names=("position", "velocity"),
+        input_name=input_name,
+        constraints=constraints,
     )
 
 
@@ -122,35 +131,17 @@ def dc_servo(
     voltage, our choice: the servo example is unconstrained), no rate bound.
     """
     k = check_finite("gain", gain)
-    piece = AffinePiece(
-        A=np.array([[0.0, 1.0], [0.0, -1.0]]),
-        B=np.array([[0.0], [k]]),
-        f=np.zeros(2),
-        name="dc servo",
-    )
-    return LinearPlant(
-        piece=piece,
-        C=np.array([1.0, 0.0]),
-        state_names=("position", "velocity"),
-        input_name="voltage",
-        constraints=_servo_constraints(u_min, u_max, du_max_per_s),
-    )
+    return _position_velocity(
+        [[0.0, 1.0], [0.0, -1.0]], [0.0, k], name="dc servo", input_name="voltage",
+        u_min=u_min, u_max=u_max, du_max_per_s=du_max_per_s,
+    )  # fmt: skip
 
 
 def double_integrator(
     *, u_min: float = -1.0, u_max: float = 1.0, du_max_per_s: float = np.inf
 ) -> LinearPlant:
     """Double integrator ``ẋ1 = x2``, ``ẋ2 = u``; states (position, velocity), output position."""
-    piece = AffinePiece(
-        A=np.array([[0.0, 1.0], [0.0, 0.0]]),
-        B=np.array([[0.0], [1.0]]),
-        f=np.zeros(2),
-        name="double integrator",
-    )
-    return LinearPlant(
-        piece=piece,
-        C=np.array([1.0, 0.0]),
-        state_names=("position", "velocity"),
-        input_name="force",
-        constraints=_servo_constraints(u_min, u_max, du_max_per_s),
-    )
+    return _position_velocity(
+        [[0.0, 1.0], [0.0, 0.0]], [0.0, 1.0], name="double integrator", input_name="force",
+        u_min=u_min, u_max=u_max, du_max_per_s=du_max_per_s,
+    )  # fmt: skip
