@@ -1,15 +1,18 @@
-"""CI outputs of a campaign: a JUnit XML file and a JSON summary, both from the results table.
+"""CI outputs of a campaign: a JSON summary and a JUnit XML file, both from the results table.
 
-JUnit: one ``testsuite`` per campaign, one ``testcase`` per invariant I1..I9. A gated invariant
-whose gate fails (METHOD.md §8; ``ncsverify.stats.gate_passes``) gets a ``failure`` naming its
-worst runs (run index, margin) with the command that replays each; a disabled invariant is
-``skipped``; an invariant that does not gate passes and its evidence is written to the suite's
-``system-out``. Runs that raised appear as one extra testcase ``runs`` with an ``error``. The
-document validates against both the Jenkins xunit-plugin ``junit-10.xsd`` and the stricter
-Windy Road ``JUnit.xsd`` (both shipped in tests/data/).
+Each gated invariant gets a decision (``ncsverify.stats``): ``pass``, ``fail``, ``inconclusive``
+or ``errored`` (the runs that raised could change it). The campaign verdict is ``fail`` if any
+gate fails, ``error`` if errored runs decide a gate or planned runs are missing,
+``inconclusive`` if any gate is undecided, else ``pass``; exit codes 1, 4, 3, 0 (``EXIT_CODES``).
 
-Verdict: "pass" when every gated invariant's gate passes and no run errored; otherwise "fail"
-(exit code 1): an errored run is missing evidence, never silently dropped.
+JUnit: one ``testsuite`` per campaign, one ``testcase`` per invariant. A failed gate gets a
+``failure`` naming its worst runs with the command that replays each; an inconclusive gate, a
+disabled invariant and one that cannot apply to the controller are ``skipped`` with the reason;
+a gate decided by errored runs is an ``error``; an invariant that does not gate passes and its
+evidence is written to the suite's ``system-out``. Runs that raised appear as one extra
+testcase ``runs`` with an ``error`` listing their first distinct messages. The document
+validates against both the Jenkins xunit-plugin ``junit-10.xsd`` and the stricter Windy Road
+``JUnit.xsd`` (both shipped in tests/data/).
 """
 
 from __future__ import annotations
@@ -25,8 +28,16 @@ from typing import Any
 
 import pandas as pd
 
+from ncsverify.invariants import CLF_ONLY
 from ncsverify.results import invariant_columns, write_text_atomic
-from ncsverify.stats import InvariantStats, campaign_stats
+from ncsverify.sim.controller_node import CLF_CONTROLLERS
+from ncsverify.stats import (
+    DECISIONS,
+    EXIT_CODES,
+    InvariantStats,
+    campaign_decision,
+    campaign_stats,
+)
 
 
 def replay_command(results_dir: str | Path, run: int) -> str:
@@ -54,7 +65,29 @@ def worst_runs(df: pd.DataFrame, name: str, k: int, *, violating_only: bool) -> 
     ]
 
 
-def campaign_summary(df: pd.DataFrame, spec: Any, *, results_dir: str | Path) -> dict[str, Any]:
+def error_messages(df: pd.DataFrame, limit: int = 5) -> list[dict[str, Any]]:
+    """The first ``limit`` distinct messages of errored runs (the traceback's last line), each
+    with how many runs raised it and the first of them."""
+    if "outcome" not in df.columns or not len(df):
+        return []
+    bad = df[df["outcome"] == "error"].sort_values("run_index", kind="stable")
+    out: dict[str, dict[str, Any]] = {}
+    for index, text in zip(bad["run_index"], bad["error"], strict=True):
+        lines = str(text or "").strip().splitlines()
+        message = lines[-1] if lines else "(no message)"
+        entry = out.setdefault(message, {"message": message, "runs": 0, "first_run": int(index)})
+        entry["runs"] += 1
+    return list(out.values())[:limit]
+
+
+def not_applicable(spec: Any) -> frozenset[str]:
+    """Invariants that cannot apply to the campaign's controller (they do not gate)."""
+    return frozenset() if spec.controller.kind in CLF_CONTROLLERS else CLF_ONLY
+
+
+def campaign_summary(
+    df: pd.DataFrame, spec: Any, *, results_dir: str | Path, runs_planned: int | None = None
+) -> dict[str, Any]:
     """The JSON-ready summary of a campaign's results table.
 
     Parameters
@@ -63,9 +96,13 @@ def campaign_summary(df: pd.DataFrame, spec: Any, *, results_dir: str | Path) ->
         ``ncsverify.results.read_results(results_dir)``.
     spec : CampaignSpec
         The campaign (invariant options, statistics settings, keep.worst_per_invariant).
+    runs_planned : int, optional
+        The runs the evidence must consist of (runs 0..runs_planned − 1); default
+        ``spec.runs``. A sequential campaign that stopped early plans the runs it stopped at.
     """
-    conf, sided = spec.statistics.confidence, spec.statistics.sided
-    stats = campaign_stats(df, spec.invariants, confidence=conf, sided=sided)
+    st = spec.statistics
+    stats = campaign_stats(df, spec.invariants, statistics=st, not_applicable=not_applicable(spec))
+    planned = spec.runs if runs_planned is None else int(runs_planned)
     k = max(1, spec.keep.worst_per_invariant)
     outcome = df["outcome"] if "outcome" in df.columns else pd.Series([], dtype=object)
     errored = df[outcome == "error"] if len(df) else df
@@ -75,30 +112,61 @@ def campaign_summary(df: pd.DataFrame, spec: Any, *, results_dir: str | Path) ->
         entry["worst_runs"] = worst_runs(df, s.name, k, violating_only=False)
         entry["violating_runs"] = worst_runs(df, s.name, k, violating_only=True)
         invariants[s.name] = entry
-    gates_ok = all(s.gate_pass is not False for s in stats)
     n_errors = len(errored)
-    # Evidence must be complete: exactly the planned runs 0..runs-1, each once.
+    # Evidence must be complete: exactly the planned runs 0..planned-1, each once.
     indices = set(df["run_index"].astype(int)) if len(df) else set()
-    complete = indices == set(range(spec.runs))
-    verdict = "pass" if gates_ok and n_errors == 0 and complete else "fail"
+    complete = indices == set(range(planned))
+    verdict = campaign_decision(stats, complete=complete)
+    gates = {d: [s.name for s in stats if s.gated and s.decision == d] for d in DECISIONS}
     return {
         "campaign": spec.name,
         "campaign_hash": spec.campaign_hash(),
         "seed": spec.seed,
-        "runs_planned": spec.runs,
+        "runs_planned": planned,
+        "runs_max": spec.runs,
         "runs_done": len(df),
         "complete": complete,
         "runs_failed": int((outcome == "fail").sum()),
         "runs_errored": n_errors,
         "errored_runs": [int(i) for i in errored["run_index"].head(20)] if n_errors else [],
-        "confidence": conf,
-        "sided": sided,
+        "error_messages": error_messages(df),
+        "confidence": st.confidence,
+        "sided": st.sided,
+        "stopping": st.stopping,
+        "procedure": _procedure(st),
         "results_dir": str(results_dir),
         "invariants": invariants,
-        "failed_gates": [s.name for s in stats if s.gate_pass is False],
+        "failed_gates": gates["fail"],
+        "inconclusive_gates": gates["inconclusive"],
+        "errored_gates": gates["errored"],
+        "not_applicable": sorted(not_applicable(spec) & {s.name for s in stats if s.enabled}),
         "verdict": verdict,
-        "exit_code": 0 if verdict == "pass" else 1,
+        "exit_code": EXIT_CODES[verdict],
     }
+
+
+def _procedure(st: Any) -> dict[str, Any]:
+    """The decision procedure and its parameters, as the report and README state them."""
+    alpha = 1.0 - st.confidence
+    if st.stopping == "sequential":
+        return {
+            "name": "sprt", "alpha": alpha, "beta": st.beta, "indifference": st.indifference,
+            "batch_runs": st.batch_runs,
+            "text": (
+                f"Wald's SPRT per gate: p ≥ target against p ≤ target/{st.indifference:g}; "
+                f"PASS wrong with probability ≤ {alpha:.3g}, FAIL wrong with probability ≤ "
+                f"{st.beta:.3g}, at any stopping time (Ville's inequality); runs added "
+                f"{st.batch_runs} at a time"
+            ),
+        }  # fmt: skip
+    return {
+        "name": "clopper-pearson", "alpha": alpha,
+        "text": (
+            f"fixed n, Clopper–Pearson ({st.sided}) at {st.confidence:.0%}: PASS when the upper "
+            "bound is below the target, FAIL when the lower bound is above it (or on any "
+            "violation of a hard invariant), else INCONCLUSIVE"
+        ),
+    }  # fmt: skip
 
 
 def _json_safe(value: Any) -> Any:
@@ -115,9 +183,22 @@ def _json_safe(value: Any) -> Any:
 
 
 def write_summary_json(path: str | Path, summary: dict[str, Any]) -> Path:
-    """Write the summary as indented JSON (non-finite numbers are null)."""
+    """Write a summary (or any JSON-ready mapping) as indented JSON, atomically (non-finite
+    numbers are null)."""
     text = json.dumps(_json_safe(summary), indent=2, sort_keys=True, allow_nan=False) + "\n"
     return write_text_atomic(Path(path), text)
+
+
+def with_latency(summary: dict[str, Any], latency: dict[str, Any]) -> dict[str, Any]:
+    """The summary with the latency measurement beside the verdict. Wall time decides the
+    verdict only when its gate is declared (``I7_latency = {gate = true}``): then a median step
+    latency above the budget fails the campaign."""
+    out = {**summary, "latency": latency}
+    if latency.get("decision") == "fail":
+        out["failed_gates"] = [*summary["failed_gates"], "I7_latency"]
+        out["verdict"] = "fail"
+        out["exit_code"] = EXIT_CODES["fail"]
+    return out
 
 
 def _fmt_p(x: float) -> str:
@@ -125,10 +206,11 @@ def _fmt_p(x: float) -> str:
 
 
 def _describe(s: dict[str, Any]) -> str:
+    target = "hard (any violation fails)" if s["target_p"] == 0 else _fmt_p(s["target_p"])
     return (
         f"{s['name']}: {s['violations']} of {s['checked']} checked runs violate; "
-        f"upper bound {_fmt_p(s['upper'])} at {s['confidence']:.0%} ({s['sided']}), "
-        f"target {_fmt_p(s['target_p'])}"
+        f"bounds [{_fmt_p(s['lower'])}, {_fmt_p(s['upper'])}] at {s['confidence']:.0%} "
+        f"({s['sided']}), target {target}{' (hard)' if s['hard'] and s['target_p'] else ''}"
     )
 
 
@@ -144,8 +226,9 @@ def junit_xml(
     invs: dict[str, dict[str, Any]] = summary["invariants"]
     stamp = (timestamp or _dt.datetime.now()).replace(microsecond=0, tzinfo=None)
     host = hostname or socket.gethostname() or "localhost"
-    failures = sum(1 for s in invs.values() if s["gate_pass"] is False)
-    skipped = sum(1 for s in invs.values() if not s["enabled"])
+    decisions = [s["decision"] for s in invs.values()]
+    failures = decisions.count("fail")
+    skipped = sum(d in ("disabled", "not-applicable", "inconclusive") for d in decisions)
     errors = 1 if summary["runs_errored"] else 0
     root = ET.Element("testsuites")
     suite = ET.SubElement(
@@ -159,7 +242,7 @@ def junit_xml(
             "timestamp": stamp.isoformat(timespec="seconds"),
             "tests": str(len(invs) + errors),
             "failures": str(failures),
-            "errors": str(errors),
+            "errors": str(errors + decisions.count("errored")),
             "skipped": str(skipped),
             "time": f"{max(0.0, time_s):.3f}",
         },
@@ -171,6 +254,7 @@ def junit_xml(
         "runs_planned",
         "runs_done",
         "runs_errored",
+        "stopping",
         "confidence",
         "sided",
         "verdict",
@@ -180,19 +264,38 @@ def junit_xml(
     lines = []
     for name, s in invs.items():
         case = ET.SubElement(suite, "testcase", {"name": name, "classname": classname, "time": "0"})
-        if not s["enabled"]:
+        decision = s["decision"]
+        if decision == "disabled":
             ET.SubElement(case, "skipped", {"message": "disabled in the campaign"})
             lines.append(f"{name}: disabled")
             continue
-        lines.append(_describe(s) + ("" if s["gate"] else " (not gated)"))
-        if s["gate_pass"] is False:
+        if decision == "not-applicable":
+            ET.SubElement(
+                case, "skipped", {"message": f"{name} cannot apply to the campaign's controller"}
+            )
+            lines.append(f"{name}: not applicable")
+            continue
+        lines.append(f"{_describe(s)}: {decision}")
+        if decision == "inconclusive":
+            more = s["more_runs_needed"]
+            reason = (
+                f"{more} more clean runs would decide it" if more > 0
+                else "no number of clean runs can pass it (hard invariant)" if more < 0
+                else "the sequential test has not decided it"
+            )  # fmt: skip
+            ET.SubElement(case, "skipped", {"message": f"inconclusive: {_describe(s)}; {reason}"})
+        elif decision == "errored":
+            ET.SubElement(
+                case, "error",
+                {"type": "EvidenceIncomplete",
+                 "message": f"{summary['runs_errored']} errored runs could change this gate's "
+                 f"decision: {_describe(s)}"},
+            )  # fmt: skip
+        elif decision == "fail":
             failure = ET.SubElement(
                 case,
                 "failure",
-                {
-                    "type": "GateFailed",
-                    "message": _describe(s) if s["checked"] else f"{name}: no run was checked",
-                },
+                {"type": "GateFailed", "message": _describe(s)},
             )
             worst = s["violating_runs"] or s["worst_runs"]
             failure.text = (
@@ -212,7 +315,8 @@ def junit_xml(
             "error",
             {
                 "type": "RunError",
-                "message": f"{summary['runs_errored']} runs raised an error",
+                "message": f"{summary['runs_errored']} runs raised an error"
+                + "".join(f"; {m['runs']}× {m['message']}" for m in summary["error_messages"]),
             },
         )
         err.text = "\n".join(
@@ -236,6 +340,7 @@ __all__ = [
     "campaign_summary",
     "junit_xml",
     "replay_command",
+    "with_latency",
     "worst_runs",
     "write_junit",
     "write_summary_json",

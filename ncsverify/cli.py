@@ -2,7 +2,9 @@
 
 Each subcommand is registered by a small ``_add_<name>`` function that imports its module lazily,
 so ``--help`` stays fast and a missing optional extra only affects its own command.
-Exit codes: 0 success, 1 a verified property failed, 2 bad input or environment.
+Exit codes: 0 success (``run``: every gate passes), 1 a gate failed, 2 bad input, usage or
+environment, 3 inconclusive (a gate is undecided: more runs would decide it), 4 runs errored
+(they could change a gate's decision) or an internal error.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from ncsverify.errors import NcsVerifyError
+from ncsverify.errors import ConfigError, NcsVerifyError
 
 
 def _add_plant(sub: argparse._SubParsersAction) -> None:
@@ -74,9 +76,30 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="run a campaign; exit 0 if every gate holds, 1 if not")
+    p = sub.add_parser(
+        "run",
+        help="run a campaign and decide its gates",
+        description="Run a campaign and decide each gated invariant: PASS when the upper "
+        "confidence bound on its violation probability is below its target, FAIL when the lower "
+        "bound is above it (or on any violation of a hard invariant), else INCONCLUSIVE.",
+        epilog="exit codes: 0 every gate passes; 1 a gate fails; 2 bad campaign, flag or "
+        "environment; 3 inconclusive (more runs would decide it); 4 errored runs could change a "
+        "gate's decision, or an internal error",
+    )
     p.add_argument("file", help="campaign TOML file")
-    p.add_argument("--runs", type=int, help="override the file's number of runs")
+    p.add_argument(
+        "--runs", type=int,
+        help="override the file's number of runs (with --until-decided: the most runs to use)",
+    )  # fmt: skip
+    p.add_argument(
+        "--until-decided", action="store_true",
+        help="sequential stopping: add runs in batches (statistics.batch_runs) until every gate "
+        "is decided by Wald's SPRT, or --max-runs is reached",
+    )  # fmt: skip
+    p.add_argument(
+        "--max-runs", type=int, default=None,
+        help="with --until-decided: the most runs to use (default: the file's runs)",
+    )  # fmt: skip
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--out", help="results folder (default reports/<campaign name>)")
     p.add_argument("--junit", help="also write JUnit XML here")
@@ -97,8 +120,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
         spec = load_campaign(args.file)
         out = Path(args.out) if args.out else Path("reports") / spec.name
+        if args.max_runs is not None and not args.until_decided:
+            raise ConfigError("--max-runs needs --until-decided (or use --runs)")
+        if args.max_runs is not None and args.runs is not None:
+            raise ConfigError("give --runs or --max-runs, not both")
         outcome = run_campaign(
-            spec, out_dir=out, runs=args.runs, n_jobs=args.jobs, backend=args.backend,
+            spec, out_dir=out, runs=args.runs if args.max_runs is None else args.max_runs,
+            until_decided=args.until_decided, n_jobs=args.jobs, backend=args.backend,
             scheduler=args.scheduler, resume=args.resume, chunk_runs=args.chunk_runs,
             junit=args.junit, command_line=["python", "-m", "ncsverify", *sys.argv[1:]],
         )  # fmt: skip
@@ -113,15 +141,42 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def _verdict_text(summary: dict, out: Path) -> str:
-    lines = [f"results: {out}", f"verdict: {summary['verdict']}"]
+    """The terminal's verdict: one line per invariant with its decision, then the errors."""
+    n_err = summary["runs_errored"]
+    head = f"verdict: {summary['verdict'].upper()} ({summary['runs_done']} runs"
+    head += f", {n_err} errored)" if n_err else ")"
+    lines = [f"results: {out}", head, f"  decision rule: {summary['procedure']['text']}"]
     for name, inv in summary["invariants"].items():
-        if not inv["enabled"]:
+        decision = inv["decision"]
+        if decision == "disabled":
+            continue
+        if decision == "not-applicable":
+            lines.append(f"  {name}: not applicable to this controller")
             continue
         worst = inv["worst_runs"][0]["margin"] if inv["worst_runs"] else float("nan")
-        gate = {True: "gate holds", False: "GATE FAILS", None: "not gated"}[inv["gate_pass"]]
+        target = "hard" if inv["target_p"] == 0 else f"target {inv['target_p']:.3g}"
+        text = {
+            "pass": "PASS", "fail": "FAIL", "not-gated": "not gated",
+            "errored": "UNDECIDED: errored runs could change it",
+            "inconclusive": "INCONCLUSIVE"
+            + (f", {inv['more_runs_needed']} more clean runs would decide it"
+               if inv["more_runs_needed"] > 0 and summary["stopping"] == "fixed" else ""),
+        }[decision]  # fmt: skip
         lines.append(
             f"  {name}: {inv['violations']}/{inv['checked']} runs violated, worst margin "
-            f"{worst:.4g}, p < {inv['upper']:.3g} ({inv['confidence']:.0%}), {gate}"
+            f"{worst:.4g}, p in [{inv['lower']:.3g}, {inv['upper']:.3g}] "
+            f"({inv['confidence']:.0%}), {target}: {text}"
+        )
+    if n_err:
+        lines.append(f"  {n_err} runs raised an error (evidence of nothing):")
+        lines += [f"    {m['runs']}× {m['message']} (first: run {m['first_run']})"
+                  for m in summary["error_messages"]]  # fmt: skip
+    latency = summary.get("latency") or {}
+    if latency.get("steps"):
+        lines.append(
+            f"  latency (wall time, not part of the evidence unless gated): median step time "
+            f"up to {latency['max_median_s'] * 1e3:.3g} ms over {len(latency['steps'])} steps, "
+            f"budget {latency['budget_s'] * 1e3:.3g} ms, {latency['decision']}"
         )
     return "\n".join(lines)
 
@@ -156,8 +211,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
             new, old = row.get(f"{name}_margin"), stored.get(f"{name}_margin")
             if new is None or old is None:
                 continue
-            # I7 is a measured solve time; every other margin must be reproduced exactly.
-            match = name == "I7" or (new == old or (new != new and old != old))
+            match = new == old or (new != new and old != old)  # every margin, exactly
             same &= bool(match)
             print(f"{name}: stored {old:.6g}  replayed {new:.6g}{'' if match else '  DIFFERS'}")
         print(f"outcome: stored {stored['outcome']}, replayed {row['outcome']}")

@@ -13,8 +13,7 @@ I5    0 ≤ λ*_k ≤ ramp (18): min(λ*, ramp − λ*)                         
 I6    λ*_k below ``lambda_tolerance`` and |output − reference| below
       ``tracking_tolerance`` in the last ``window_s`` of every reference segment:
       min((tol − value)/tol) of the two                                              relative
-I7    LP solved to optimality within ``budget_s``: budget − solve time
-      (a step not solved to optimality counts as −budget)                           seconds
+I7    Problem 2 solved to optimality at every step: +1 optimal, −1 not             status
 I8    realised one-step prediction error in W = B_d Wu ⊕ Wx_k (12), the
       controller's own set                                                           box widths
 I9    every delivered message's delay within the design τmax: τmax − τ              seconds
@@ -35,10 +34,10 @@ least ``window_s`` long, since a shorter one has no settled part) is *not checke
 adds no evidence either way (``InvariantResult.applies``).
 
 Scope notes. I1 checks the computed control u_k; the actuator may jump from u_{k−a} to u_k, and
-that jump is the forward disturbance u^d that I3 bounds. I7's solve time is the batched solver's
-time divided by the runs in the batch (amortised; the per-step latency of one controller is
-measured in ``benchmarks/``). In the ``on-arrival`` fidelity I3 checks every value applied in
-an interval, I4 the control held at t_k.
+that jump is the forward disturbance u^d that I3 bounds. I7 checks the solver's status only; its
+latency is measured after the runs, unbatched, and reported beside the verdict (``runner``'s
+latency pass), so nothing here depends on wall time. In the ``on-arrival`` fidelity I3 checks
+every value applied in an interval, I4 the control held at t_k.
 
 I8 may fail where I3 and I4 hold: the controller predicts from the stale x̂_k, so its true error
 is A_d (x_k − x̂_k) + B_d u^d_k, not B_d u^d_k + x^d_k (METHOD.md §8). This module imports no solver.
@@ -55,9 +54,20 @@ import numpy as np
 from ncsverify.control.problem2 import Status
 from ncsverify.sim.trace import BatchTrace
 
-__all__ = ["DEFAULTS", "INVARIANTS", "InvariantContext", "InvariantResult", "check_invariants"]
+__all__ = [
+    "CLF_ONLY",
+    "DEFAULTS",
+    "INVARIANTS",
+    "InvariantContext",
+    "InvariantResult",
+    "check_invariants",
+]
 
 INVARIANTS = tuple(f"I{i}" for i in range(1, 10))
+
+#: Invariants about λ* and the ramp (18): they cannot apply to a controller without them
+#: (``ncsverify.sim.controller_node.CLF_CONTROLLERS``), which then does not gate on them.
+CLF_ONLY = frozenset({"I5"})
 
 #: Default options per invariant (a campaign's ``[invariants]`` table overrides them).
 DEFAULTS: dict[str, dict[str, float]] = {
@@ -68,7 +78,7 @@ DEFAULTS: dict[str, dict[str, float]] = {
     "I5": {"tolerance": 1e-6},
     # λ* in units of V (P scaled to max |P_ij| = 1e4): 1 is a 1e-4 rad torsion error.
     "I6": {"tolerance": 0.0, "window_s": 1.0, "lambda_tolerance": 1.0, "tracking_tolerance": 1.0},
-    "I7": {"tolerance": 0.0, "budget_s": 2e-3},  # the paper: < 2 ms per step
+    "I7": {"tolerance": 0.0},
     "I8": {"tolerance": 1e-9},
     "I9": {"tolerance": 0.0},
 }
@@ -253,10 +263,10 @@ def _i6(tr: BatchTrace, ctx: InvariantContext, opts: Mapping[str, float]) -> np.
     return _masked(np.minimum(track_margin, lam_margin), in_window)
 
 
-def _i7(tr: BatchTrace, opts: Mapping[str, float]) -> np.ndarray:
-    budget = opts["budget_s"]
-    timing = budget - tr.solve_time_s
-    return _masked(np.where(tr.status == Status.OPTIMAL, timing, -budget))
+def _i7(tr: BatchTrace) -> np.ndarray:
+    # Deterministic by design: the solver's wall time is measured apart (the runner's latency
+    # pass), so the table and the verdict do not depend on the machine's load.
+    return _masked(np.where(tr.status == Status.OPTIMAL, 1.0, -1.0))
 
 
 _I8_BLOCK_ELEMENTS = 2_000_000
@@ -339,7 +349,7 @@ def check_invariants(
         "I4": lambda: _i4(trace),
         "I5": lambda: _i5(trace),
         "I6": lambda: _i6(trace, context, opts["I6"]),
-        "I7": lambda: _i7(trace, opts["I7"]),
+        "I7": lambda: _i7(trace),
         "I8": lambda: _i8(trace),
         "I9": lambda: _i9(trace, context),
     }

@@ -13,7 +13,7 @@ Columns, in this fixed order (:func:`results_columns`):
 * per invariant ``I<n>_margin`` (float, signed: > 0 holds, < 0 violated, in the invariant's
   units; NaN if not checked), ``I<n>_t_worst_s`` (float, time of the smallest margin),
   ``I<n>_pass`` (nullable boolean; NA if not checked);
-* ``outcome`` in {"pass", "fail", "error"}, ``error`` (text/traceback or None), ``wall_time_s``;
+* ``outcome`` in {"pass", "fail", "error"}, ``error`` (text/traceback or None);
 * ``run_spec_json``: the run's plain-data :class:`~ncsverify.campaign.RunSpec` as JSON, so any row
   can be replayed without re-expanding the campaign.
 
@@ -48,7 +48,9 @@ OUTCOMES = ("pass", "fail", "error")
 CHUNKS_DIR = "chunks"
 MANIFEST = "manifest.json"
 _HEAD = ("run_index", "seed_entropy", "seed_spawn_key")
-_TAIL = ("outcome", "error", "wall_time_s", "run_spec_json")
+# No wall-time column: the table is evidence and must be bit-identical on any machine and load
+# (timings go to the manifest, beside the verdict).
+_TAIL = ("outcome", "error", "run_spec_json")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -103,7 +105,6 @@ def make_row(
     records: Mapping[str, InvariantRecord | None],
     *,
     error: str | None = None,
-    wall_time_s: float = math.nan,
 ) -> dict[str, Any]:
     """A results row for ``run`` (a RunSpec) from its invariant records (None = not checked).
 
@@ -124,7 +125,6 @@ def make_row(
             row[m], row[t], row[p] = float(record.margin), float(record.t_worst_s), record.passed
     row["outcome"] = outcome_of(records, error)
     row["error"] = error
-    row["wall_time_s"] = float(wall_time_s)
     row["run_spec_json"] = json.dumps(run.to_dict(), sort_keys=True, allow_nan=False)
     return row
 
@@ -156,7 +156,7 @@ def results_frame(
             data[col] = pd.array(values, dtype="int64")
         elif col.endswith("_pass"):
             data[col] = pd.array([pd.NA if v is None else v for v in values], dtype="boolean")
-        elif col.endswith(("_margin", "_t_worst_s")) or col == "wall_time_s":
+        elif col.endswith(("_margin", "_t_worst_s")):
             data[col] = np.array([math.nan if v is None else v for v in values], dtype=float)
         elif col in ("seed_spawn_key", "outcome", "error", "run_spec_json"):
             data[col] = pd.array(values, dtype=object)

@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import io
 import json
+import math
 import os
 import sys
 import time
@@ -38,7 +39,13 @@ from ncsverify._malloc import reuse_freed_memory
 from ncsverify._pool import local_pool, stop_workers
 from ncsverify.campaign import CampaignSpec, RunSpec, expand
 from ncsverify.campaign.expand import absolute_overrides
-from ncsverify.ci_report import campaign_summary, write_junit, write_summary_json
+from ncsverify.ci_report import (
+    campaign_summary,
+    not_applicable,
+    with_latency,
+    write_junit,
+    write_summary_json,
+)
 from ncsverify.errors import ConfigError, EnvironmentProblem
 from ncsverify.invariants import InvariantContext, check_invariants
 from ncsverify.network import delay_process_from_config
@@ -60,8 +67,10 @@ from ncsverify.results import (
 )
 from ncsverify.sim.controller_node import ControllerDesign, design_controller
 from ncsverify.sim.engine import LoopSettings, simulate
+from ncsverify.sim.latency import RecordingController, machine_description, time_steps
 from ncsverify.sim.references import ReferenceProfile, profile_from_config
 from ncsverify.sim.trace import BatchTrace
+from ncsverify.stats import campaign_stats
 
 __all__ = [
     "BACKENDS",
@@ -188,9 +197,15 @@ def _delays(run: RunSpec, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
 
 # ------------------------------------------------------------------------------------------
 # Simulating and checking a group of runs.
-def _simulate_group(runs: Sequence[RunSpec]) -> tuple[BatchTrace, ControllerDesign, list[Plant]]:
+def _simulate_group(
+    runs: Sequence[RunSpec], *, controller: Any = None
+) -> tuple[BatchTrace, ControllerDesign, list[Plant]]:
+    """Simulate compatible runs in lockstep (``controller``: a wrapper of the design's
+    controller to simulate with instead, e.g. the latency pass's recorder)."""
     first = runs[0]
     design = _design(design_key(first))
+    if controller is not None:
+        design = dataclasses.replace(design, controller=controller)
     K = _n_steps(first)
     sim = first.simulation
     plants = [build_plant(run.plant) for run in runs]
@@ -257,7 +272,6 @@ def simulate_runs(
     rows: dict[int, dict[str, Any]] = {}
     for group in _compatible_groups(runs):
         for attempt in [group] if len(group) == 1 else [group, *[[r] for r in group]]:
-            t0 = time.perf_counter()
             try:
                 trace, design, plants = _simulate_group(attempt)
                 results, enabled = _check(trace, design, plants, attempt, invariants)
@@ -265,7 +279,6 @@ def simulate_runs(
                 if len(attempt) == 1:
                     rows[attempt[0].index] = make_row(attempt[0], {}, error=traceback.format_exc())
                 continue
-            wall = (time.perf_counter() - t0) / len(attempt)
             for r, run in enumerate(attempt):
                 # An invariant that never applied to a run (e.g. I5 for the baseline, which has
                 # no ramp) was not checked there: no evidence either way.
@@ -279,7 +292,7 @@ def simulate_runs(
                     else None
                     for name in enabled
                 }
-                rows[run.index] = make_row(run, records, wall_time_s=wall)
+                rows[run.index] = make_row(run, records)
             if len(attempt) == len(group):
                 break  # the whole group worked: no per-run retries
     return [rows[run.index] for run in runs]
@@ -432,6 +445,7 @@ def run_campaign(
     *,
     out_dir: str | Path,
     runs: int | None = None,
+    until_decided: bool = False,
     n_jobs: int = 1,
     backend: str = "loky",
     scheduler: str | None = None,
@@ -443,15 +457,24 @@ def run_campaign(
 ) -> CampaignOutcome:
     """Run a campaign into ``out_dir`` and return its table and CI summary.
 
-    ``chunk_runs=None`` (default) sizes chunks automatically (:func:`_auto_chunk_runs`).
-    Chunks are written as they finish (``out_dir/chunks``); with ``resume`` the runs already
-    written are skipped and the final table equals an uninterrupted run's. Without ``resume`` an
-    existing results folder is refused rather than overwritten (no data is ever lost).
+    ``runs`` overrides the campaign's number of runs (with sequential stopping: the most runs
+    it may use). ``until_decided`` switches the campaign to sequential stopping
+    (``statistics.stopping = "sequential"``): runs are added ``statistics.batch_runs`` at a time
+    until every gate is decided. ``chunk_runs=None`` (default) sizes chunks automatically
+    (:func:`_auto_chunk_runs`). Chunks are written as they finish (``out_dir/chunks``); with
+    ``resume`` the runs already written are skipped and the final table equals an
+    uninterrupted run's. Without ``resume`` an existing results folder is refused rather than
+    overwritten (no data is ever lost). After the runs, the controller's latency is measured
+    apart (:func:`measure_latency`) and written beside the verdict.
     """
     if backend not in BACKENDS:
         raise ConfigError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
     if n_jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {n_jobs}")
+    if until_decided:
+        spec = dataclasses.replace(
+            spec, statistics=dataclasses.replace(spec.statistics, stopping="sequential")
+        )
     if runs is not None:
         if runs < 1:
             raise ConfigError(f"--runs must be >= 1, got {runs}")
@@ -465,30 +488,51 @@ def run_campaign(
         )
     t_start = time.perf_counter()
     reuse_freed_memory()  # chunks may run in this process (--jobs 1)
-    all_runs = expand(spec)
     if done:
         _check_resumable(out, spec, done)
-    pending = [run for run in all_runs if run.index not in done]
     invariants = invariant_options(spec)
     sampled = [path for path, _ in spec.dimensions()]
-    # New chunks are numbered after the highest existing one (never reusing an id), and
-    # write_chunk refuses to replace a finished chunk.
-    next_id = 1 + max((chunk_id(p) for p in chunk_files(out)), default=-1)
-    bar = _Progress(len(pending), progress)
-    chunks = _chunks(pending, chunk_runs, n_jobs=n_jobs)
-    tasks = [([run.to_dict() for run in chunk], invariants) for chunk in chunks]
     pool = dict(n_jobs=n_jobs, backend=backend, scheduler=scheduler)
+    sequential = spec.statistics.stopping == "sequential"
+    step = spec.statistics.batch_runs if sequential else spec.runs
+    bar = _Progress(spec.runs - len(done) if not sequential else 0, progress)
+    planned = 0
     try:
-        for rows in _execute(_work, tasks, **pool):
-            write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
-            next_id += 1
-            bar.update(len(rows))
+        while True:
+            # Runs are a function of (campaign, index) alone, so the first n runs of a
+            # sequential campaign are those of a fixed-size one, and a resume re-enters here.
+            planned = min(spec.runs, planned + step)
+            pending = expand(spec, [i for i in range(planned) if i not in done])
+            if sequential:
+                bar.total += len(pending)
+            chunks = _chunks(pending, chunk_runs, n_jobs=n_jobs)
+            tasks = [([run.to_dict() for run in chunk], invariants) for chunk in chunks]
+            # New chunks are numbered after the highest existing one (never reusing an id),
+            # and write_chunk refuses to replace a finished chunk.
+            next_id = 1 + max((chunk_id(p) for p in chunk_files(out)), default=-1)
+            for rows in _execute(_work, tasks, **pool):
+                write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
+                next_id += 1
+                bar.update(len(rows))
+            done = done | {run.index for run in pending}
+            if planned >= spec.runs:
+                break
+            stats = campaign_stats(
+                _prefix(read_results(out), planned), spec.invariants,
+                statistics=spec.statistics, not_applicable=not_applicable(spec),
+            )  # fmt: skip
+            if all(s.decision in ("pass", "fail") for s in stats if s.gated):
+                break
         t_sim = time.perf_counter() - t_start
-        table = read_results(out)
+        table = _prefix(read_results(out), planned)
         kept = _keep_traces(spec, table, out, pool)
     finally:
         stop_workers()  # every chunk is on disk by now, or the campaign is being interrupted
-    summary = campaign_summary(table, spec, results_dir=out)
+    t_latency = time.perf_counter()
+    latency = measure_latency(spec, table)
+    write_summary_json(out / LATENCY_FILE, latency)
+    summary = campaign_summary(table, spec, results_dir=out, runs_planned=planned)
+    summary = with_latency(summary, latency)
     write_summary_json(out / "summary.json", summary)
     if junit is not None:
         write_junit(junit, summary)
@@ -498,13 +542,73 @@ def run_campaign(
         seed=spec.seed,
         campaign_text=spec.text,
         command_line=list(command_line),
-        timings={"simulate_s": t_sim, "total_s": time.perf_counter() - t_start},
+        timings={
+            "simulate_s": t_sim, "latency_pass_s": time.perf_counter() - t_latency,
+            "total_s": time.perf_counter() - t_start,
+        },
         extra={
-            "runs": spec.runs, "n_jobs": n_jobs, "backend": backend, "chunk_runs": chunk_runs,
-            "resumed_runs": len(done), "kept_traces": kept, "invariants": invariants,
+            "runs": spec.runs, "runs_planned": planned, "stopping": spec.statistics.stopping,
+            "n_jobs": n_jobs, "backend": backend, "chunk_runs": chunk_runs,
+            "resumed_runs": len(done) - bar.done, "kept_traces": kept, "invariants": invariants,
         },
     )  # fmt: skip
     return CampaignOutcome(results_dir=out, table=table, summary=summary)
+
+
+def _prefix(table: pd.DataFrame, n: int) -> pd.DataFrame:
+    """The rows of runs 0..n−1 in run order (a sequential campaign's evidence so far)."""
+    rows = table[table["run_index"] < n] if len(table) else table
+    return rows.sort_values("run_index", kind="stable").reset_index(drop=True)
+
+
+# ------------------------------------------------------------------------------------------
+# Latency, measured apart from the evidence.
+LATENCY_FILE = "latency.json"
+
+
+def measure_latency(spec: CampaignSpec, table: pd.DataFrame) -> dict[str, Any]:
+    """The controller's per-step latency on this machine (``spec.latency``), as plain data.
+
+    Runs and steps are chosen from deterministic data only: the runs with the largest
+    ``solver_work_max`` and a seeded random sample of runs; in each, the steps with the largest
+    ``solver_work`` and a seeded random sample of steps. Only the measured times vary between
+    executions.
+    """
+    lat = spec.latency
+    result: dict[str, Any] = {"enabled": lat.enabled, "gate": lat.gate, "budget_s": lat.budget_s}
+    ok = table[table["outcome"] != "error"] if len(table) else table
+    if not lat.enabled or not len(ok):
+        return {**result, "steps": [], "decision": "disabled" if not lat.enabled else "none"}
+    rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(3,)))
+    ranked = ok.sort_values(["solver_work_max", "run_index"], ascending=[False, True])
+    chosen = [(int(i), "largest work") for i in ranked["run_index"].head(lat.worst_runs)]
+    rest = np.setdiff1d(ok["run_index"].to_numpy(), [i for i, _ in chosen])
+    picks = rng.choice(rest, min(lat.random_runs, len(rest)), replace=False) if len(rest) else []
+    chosen += [(int(i), "random") for i in picks]
+    specs = ok.set_index("run_index")["run_spec_json"]
+    measured = []
+    for index, _why in chosen:
+        run = RunSpec.from_dict(json.loads(specs.loc[index]))
+        recorder = RecordingController(_design(design_key(run)).controller)
+        trace, _, _ = _simulate_group([run], controller=recorder)
+        work = trace.solver_work[0]
+        order = np.lexsort((np.arange(len(work)), -work))  # largest work, then earliest
+        steps = [(int(k), int(work[k]), "largest work") for k in order[: lat.worst_steps]]
+        others = np.setdiff1d(np.arange(len(work)), [k for k, _, _ in steps])
+        n_random = min(lat.random_steps, len(others))
+        steps += [(int(k), int(work[k]), "random")
+                  for k in np.sort(rng.choice(others, n_random, replace=False))]  # fmt: skip
+        measured += time_steps(recorder.inner, recorder.calls, steps, run=index,
+                               repeats=lat.repeats)  # fmt: skip
+    worst = max((m.median_s for m in measured), default=math.nan)
+    decision = ("pass" if worst <= lat.budget_s else "fail") if lat.gate else "not-gated"
+    return {
+        **result, "repeats": lat.repeats, "statistic": "median of repeats",
+        "steps": [m.to_dict() for m in measured], "max_median_s": worst,
+        "median_of_medians_s": float(np.median([m.median_s for m in measured])),
+        "within_budget": sum(m.median_s <= lat.budget_s for m in measured),
+        "decision": decision, "machine": machine_description(),
+    }  # fmt: skip
 
 
 def _check_resumable(out: Path, spec: CampaignSpec, done: frozenset[int]) -> None:

@@ -17,7 +17,7 @@ integer n > ln(1 − conf)/ln(1 − target) (the "rule of three" for conf = 0.95
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,6 +106,175 @@ def runs_needed(
     return hi
 
 
+def lower_bound(k: int, n: int, *, confidence: float = 0.95) -> float:
+    """One-sided Clopper–Pearson lower bound: ``P(low ≤ p) ≥ confidence`` (0 when k = 0)."""
+    _check(k, n, confidence, "one-sided")
+    if k == 0 or n == 0:
+        return 0.0
+    return float(betaincinv(k, n - k + 1, 1.0 - confidence))
+
+
+# ------------------------------------------------------------------------------- decisions
+#: A gate's decision. ``errored``: the runs that raised could change it (counted as clean runs
+#: it is one decision, as violations another), so the evidence does not decide the gate.
+DECISIONS = ("pass", "fail", "inconclusive", "errored", "not-applicable", "not-gated", "disabled")
+STOPPING = ("fixed", "sequential")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GateRule:
+    """How one invariant's evidence becomes a decision.
+
+    Attributes
+    ----------
+    target_p : float in [0, 1)
+        The claim is "violation probability < target_p". 0 declares the invariant *hard*.
+    hard : bool
+        Any violation is a counterexample: the gate fails on the first one (implied by
+        ``target_p = 0``, which can then never pass: no number of runs proves p = 0).
+    confidence : float
+        Fixed n: each one-sided Clopper–Pearson bound holds with this probability, so a PASS
+        is wrong with probability ≤ 1 − confidence, and so is a FAIL. Sequential: α = 1 − confidence
+        (the bound on a wrong PASS).
+    sided : {"one-sided", "two-sided"}
+        Fixed n: "two-sided" decides on the two-sided interval (each tail (1 − confidence)/2).
+    stopping : {"fixed", "sequential"}
+    beta : float
+        Sequential: the probability of a FAIL when ``p ≤ target_p / indifference``.
+    indifference : float > 1
+        Sequential: the alternative is ``p1 = target_p / indifference``; between p1 and
+        target_p either decision may be taken.
+    """
+
+    target_p: float
+    hard: bool = False
+    confidence: float = 0.95
+    sided: str = "one-sided"
+    stopping: str = "fixed"
+    beta: float = 0.05
+    indifference: float = 4.0
+
+    def __post_init__(self) -> None:
+        if self.target_p != 0.0:
+            check_in_range("target_p", self.target_p, 0.0, 1.0, closed=False)
+        check_in_range("confidence", self.confidence, 0.0, 1.0, closed=False)
+        check_choice("sided", self.sided, SIDED)
+        check_choice("stopping", self.stopping, STOPPING)
+        check_in_range("beta", self.beta, 0.0, 1.0, closed=False)
+        if not self.indifference > 1.0:
+            raise ConfigError(f"indifference must be > 1, got {self.indifference!r}")
+
+    @property
+    def is_hard(self) -> bool:
+        return self.hard or self.target_p == 0.0
+
+    @property
+    def alpha(self) -> float:
+        return 1.0 - self.confidence
+
+
+def fixed_decision(k: int, n: int, rule: GateRule) -> str:
+    """The three-valued decision from k violations in n checked runs (fixed sample size).
+
+    PASS when the upper bound is below the target; FAIL when the lower bound is above it, or on
+    any violation of a hard invariant; otherwise (and always when n = 0) INCONCLUSIVE.
+    """
+    if n == 0:
+        return "inconclusive"
+    if k and rule.is_hard:
+        return "fail"
+    low, high = clopper_pearson(k, n, confidence=rule.confidence, sided=rule.sided)
+    if rule.sided == "one-sided":
+        low = lower_bound(k, n, confidence=rule.confidence)
+    if high < rule.target_p:
+        return "pass"
+    if low > rule.target_p:
+        return "fail"
+    return "inconclusive"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Sprt:
+    """Wald's sequential probability ratio test of ``p ≥ p0`` against ``p ≤ p1 = p0/ρ``.
+
+    ``log_lr[n]`` is the log likelihood ratio of p1 against p0 after the first n checked runs.
+    Under any p ≥ p0 the ratio is a nonnegative supermartingale of mean ≤ 1, so by Ville's
+    inequality it ever reaches 1/α with probability ≤ α: PASS there is wrong with probability ≤ α
+    at *any* stopping time. Symmetrically, its inverse under p ≤ p1 ever reaches 1/β with
+    probability ≤ β: FAIL at ``log_lr ≤ log β``. The decision is the first crossing.
+    """
+
+    p0: float
+    p1: float
+    alpha: float
+    beta: float
+
+    @classmethod
+    def of(cls, rule: GateRule) -> Sprt:
+        return cls(
+            p0=rule.target_p, p1=rule.target_p / rule.indifference, alpha=rule.alpha,
+            beta=rule.beta,
+        )  # fmt: skip
+
+    @property
+    def pass_level(self) -> float:
+        return math.log(1.0 / self.alpha)
+
+    @property
+    def fail_level(self) -> float:
+        return math.log(self.beta)
+
+    def log_lr(self, violated: np.ndarray) -> np.ndarray:
+        """Cumulative log ratio after 0, 1, ..., n runs: shape (n + 1,)."""
+        clean = math.log1p(-self.p1) - math.log1p(-self.p0)
+        bad = math.log(self.p1 / self.p0)
+        steps = np.where(np.asarray(violated, dtype=bool), bad, clean)
+        return np.concatenate([[0.0], np.cumsum(steps)])
+
+    def decide(self, violated: np.ndarray) -> tuple[str, int | None]:
+        """``(decision, n at decision)`` at the first crossing; undecided: inconclusive."""
+        path = self.log_lr(violated)[1:]
+        hits = np.flatnonzero((path >= self.pass_level) | (path <= self.fail_level))
+        if not len(hits):
+            return "inconclusive", None
+        first = int(hits[0])
+        return ("pass" if path[first] >= self.pass_level else "fail"), first + 1
+
+
+def sequential_decision(violated: np.ndarray, rule: GateRule) -> tuple[str, int | None]:
+    """The sequential decision over checked runs in run order: ``(decision, n at decision)``.
+
+    A hard invariant fails at its first violation; a hard one with ``target_p = 0`` can never
+    pass. Otherwise :class:`Sprt`.
+    """
+    v = np.asarray(violated, dtype=bool)
+    if rule.is_hard and v.any():
+        return "fail", int(np.argmax(v)) + 1
+    if rule.target_p == 0.0:
+        return "inconclusive", None
+    return Sprt.of(rule).decide(v)
+
+
+def decide(violated: np.ndarray, rule: GateRule) -> tuple[str, int | None]:
+    """The decision of ``rule`` on the checked runs' violation flags (in run order)."""
+    v = np.asarray(violated, dtype=bool)
+    if rule.stopping == "sequential":
+        return sequential_decision(v, rule)
+    return fixed_decision(int(v.sum()), len(v), rule), None
+
+
+def more_runs_to_decide(k: int, n: int, rule: GateRule) -> int:
+    """Further clean runs after which the fixed-n decision would be PASS (0 if decided;
+    -1 if no number of clean runs can make it pass: a hard invariant with a violation or
+    ``target_p = 0``)."""
+    if fixed_decision(k, n, rule) != "inconclusive":
+        return 0
+    if rule.target_p == 0.0:
+        return -1
+    return max(0, runs_needed(rule.target_p, confidence=rule.confidence, failures=k,
+                              sided=rule.sided) - n)  # fmt: skip
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InvariantStats:
     """Evidence about one invariant over a campaign's runs.
@@ -113,30 +282,37 @@ class InvariantStats:
     Attributes
     ----------
     checked : int
-        Runs where the invariant was evaluated (pass flag not null; errored runs are excluded).
+        Runs where the invariant was evaluated (errored runs and runs where it does not apply
+        are excluded).
     violations : int
         Checked runs where it failed.
+    errored : int
+        Runs that raised: evidence of nothing, counted neither way.
     p_hat : float
         violations / checked (NaN if nothing was checked).
     lower, upper : float
-        Clopper–Pearson bounds at ``confidence`` (``sided``).
-    runs_needed : int
+        Clopper–Pearson bounds at ``confidence`` (``sided``; a one-sided interval has lower 0).
+    runs_needed, more_runs_needed : int
         Smallest total number of checked runs with the observed violations (the rest clean)
-        whose upper bound is below ``target_p``.
-    more_runs_needed : int
-        ``max(0, runs_needed − checked)``: clean runs still to add.
-    gate_pass : bool or None
-        None if the invariant does not gate (disabled or ``gate = false``); else True when no
-        checked run violated it or ``upper < target_p``, and False otherwise — including when no
-        run was checked (no evidence is not a pass).
+        whose upper bound is below ``target_p``, and how many clean runs that still is.
+    decision : str
+        One of :data:`DECISIONS`. Only ``gated`` invariants (enabled, ``gate = true`` and
+        applicable to the campaign's controller) decide the verdict.
+    decided_at : int or None
+        Sequential stopping: the number of checked runs at which the decision was reached.
+    procedure : str
+        ``"clopper-pearson"`` (fixed n) or ``"sprt"`` (sequential).
     """
 
     name: str
     enabled: bool
     gate: bool
+    applicable: bool
+    hard: bool
     target_p: float
     checked: int
     violations: int
+    errored: int
     p_hat: float
     lower: float
     upper: float
@@ -144,72 +320,100 @@ class InvariantStats:
     sided: str
     runs_needed: int
     more_runs_needed: int
-    gate_pass: bool | None
+    decision: str
+    decided_at: int | None
+    procedure: str
+
+    @property
+    def gated(self) -> bool:
+        return self.enabled and self.gate and self.applicable
 
     def to_dict(self) -> dict[str, Any]:
         out = {f: getattr(self, f) for f in self.__slots__}  # type: ignore[attr-defined]
         out["p_hat"] = None if math.isnan(self.p_hat) else self.p_hat
+        out["gated"] = self.gated
         return out
-
-
-def gate_passes(*, checked: int, violations: int, upper: float, target_p: float) -> bool:
-    """The gate rule: evidence exists and (no violation, or the upper bound is below target)."""
-    if checked == 0:
-        return False
-    return violations == 0 or upper < target_p
 
 
 def invariant_stats(
     name: str,
     passed: Any,
     *,
+    rule: GateRule,
+    errored: int = 0,
     enabled: bool = True,
     gate: bool = True,
-    target_p: float = 0.01,
-    confidence: float = 0.95,
-    sided: str = "one-sided",
+    applicable: bool = True,
 ) -> InvariantStats:
-    """Statistics of one invariant from its per-run pass flags (True/False, NA = not checked)."""
+    """Statistics of one invariant from its per-run pass flags in run order (True/False, NA =
+    not checked) and the number of runs that raised.
+
+    The decision is taken twice, with the errored runs appended as clean runs and as
+    violations; when the two differ the gate is ``errored``: those runs decide it.
+    """
     flags = pd.array(passed, dtype="boolean")
-    checked_mask = ~flags.isna()
-    checked = int(np.sum(checked_mask))
-    violations = int(np.sum(~flags[checked_mask].to_numpy(dtype=bool)))
-    low, high = clopper_pearson(violations, checked, confidence=confidence, sided=sided)
-    needed = runs_needed(target_p, confidence=confidence, failures=violations, sided=sided)
-    gated = enabled and gate
+    violated = ~flags[~flags.isna()].to_numpy(dtype=bool)
+    checked, violations = len(violated), int(violated.sum())
+    low, high = clopper_pearson(violations, checked, confidence=rule.confidence, sided=rule.sided)
+    needed = (
+        runs_needed(rule.target_p, confidence=rule.confidence, failures=violations,
+                    sided=rule.sided)
+        if rule.target_p else -1
+    )  # fmt: skip
+    decided_at = None
+    if not enabled:
+        decision = "disabled"
+    elif not applicable:
+        decision = "not-applicable"
+    elif not gate:
+        decision = "not-gated"
+    else:
+        best = decide(np.concatenate([violated, np.zeros(errored, bool)]), rule)
+        worst = decide(np.concatenate([violated, np.ones(errored, bool)]), rule)
+        decision = best[0] if best[0] == worst[0] else "errored"
+        decided_at = best[1] if best == worst else None
     return InvariantStats(
-        name=name,
-        enabled=enabled,
-        gate=gate,
-        target_p=target_p,
-        checked=checked,
-        violations=violations,
-        p_hat=violations / checked if checked else math.nan,
-        lower=low,
-        upper=high,
-        confidence=confidence,
-        sided=sided,
-        runs_needed=needed,
-        more_runs_needed=max(0, needed - checked),
-        gate_pass=gate_passes(checked=checked, violations=violations, upper=high, target_p=target_p)
-        if gated
-        else None,
-    )
+        name=name, enabled=enabled, gate=gate, applicable=applicable, hard=rule.is_hard,
+        target_p=rule.target_p, checked=checked, violations=violations, errored=errored,
+        p_hat=violations / checked if checked else math.nan, lower=low, upper=high,
+        confidence=rule.confidence, sided=rule.sided, runs_needed=needed,
+        more_runs_needed=more_runs_to_decide(violations, checked, rule),
+        decision=decision, decided_at=decided_at,
+        procedure="sprt" if rule.stopping == "sequential" else "clopper-pearson",
+    )  # fmt: skip
 
 
 def campaign_stats(
-    df: pd.DataFrame, invariants: Any, *, confidence: float = 0.95, sided: str = "one-sided"
+    df: pd.DataFrame,
+    invariants: Any,
+    *,
+    statistics: Any = None,
+    not_applicable: frozenset[str] = frozenset(),
 ) -> tuple[InvariantStats, ...]:
     """Per-invariant statistics from a results table (column ``<name>_pass`` per invariant).
 
     Parameters
     ----------
     df : DataFrame
-        One row per run (``ncsverify.results``); a missing ``<name>_pass`` column counts as
-        "never checked".
+        One row per run (``ncsverify.results``); rows are taken in ``run_index`` order, a
+        missing ``<name>_pass`` column counts as "never checked", and rows with
+        ``outcome == "error"`` as errored runs.
     invariants : iterable of InvariantSpec-like objects or mapping name -> options
-        Each with ``name``, ``enabled``, ``gate``, ``target_p``.
+        Each with ``name``, ``enabled``, ``gate``, ``target_p`` and optionally ``hard``.
+    statistics : StatisticsSpec-like, optional
+        ``confidence``, ``sided``, ``stopping``, ``beta``, ``indifference`` (defaults of
+        :class:`GateRule` where absent).
+    not_applicable : set of names
+        Invariants that cannot apply to the campaign's controller: they do not gate.
     """
+    if "run_index" in df.columns:
+        df = df.sort_values("run_index", kind="stable")
+    errored = int((df["outcome"] == "error").sum()) if "outcome" in df.columns else 0
+    settings = {
+        key: getattr(statistics, key)
+        for key in ("confidence", "sided", "stopping", "beta", "indifference")
+        if statistics is not None and hasattr(statistics, key)
+    }
     items = invariants.values() if isinstance(invariants, Mapping) else invariants
     out = []
     for inv in items:
@@ -217,15 +421,28 @@ def campaign_stats(
         flags = df[column] if column in df.columns else pd.Series([pd.NA] * len(df))
         if not inv.enabled:
             flags = pd.Series([pd.NA] * len(df))
+        rule = GateRule(target_p=inv.target_p, hard=bool(getattr(inv, "hard", False)), **settings)
         out.append(
             invariant_stats(
-                inv.name,
-                flags,
-                enabled=inv.enabled,
-                gate=inv.gate,
-                target_p=inv.target_p,
-                confidence=confidence,
-                sided=sided,
+                inv.name, flags, rule=rule, errored=errored, enabled=inv.enabled,
+                gate=inv.gate, applicable=inv.name not in not_applicable,
             )
         )
     return tuple(out)
+
+
+def campaign_decision(stats: Sequence[InvariantStats], *, complete: bool = True) -> str:
+    """The campaign verdict: ``fail`` if any gate fails; ``error`` if errored runs decide a
+    gate or planned runs are missing; ``inconclusive`` if any gate is; else ``pass``."""
+    decisions = {s.decision for s in stats if s.gated}
+    if "fail" in decisions:
+        return "fail"
+    if "errored" in decisions or not complete:
+        return "error"
+    if "inconclusive" in decisions:
+        return "inconclusive"
+    return "pass"
+
+
+#: Exit code of each campaign verdict (README, ``run --help``).
+EXIT_CODES = {"pass": 0, "fail": 1, "inconclusive": 3, "error": 4}

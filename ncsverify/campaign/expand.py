@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -124,11 +124,12 @@ def absolute_overrides(plant: Mapping[str, Any], nominal: Any) -> dict[str, floa
     return out
 
 
-def expand(spec: CampaignSpec) -> tuple[RunSpec, ...]:
-    """One :class:`RunSpec` per run of ``spec``, in run-index order."""
+def expand(spec: CampaignSpec, indices: Iterable[int] | None = None) -> tuple[RunSpec, ...]:
+    """One :class:`RunSpec` per run of ``spec`` (or per index in ``indices``), in that order."""
     table = sample_design(spec)
     digest = spec.campaign_hash()
-    return tuple(_build(spec, table, i, digest) for i in range(spec.runs))
+    wanted = range(spec.runs) if indices is None else indices
+    return tuple(_build(spec, table, i, digest) for i in wanted)
 
 
 def expand_one(spec: CampaignSpec, index: int) -> RunSpec:

@@ -37,7 +37,7 @@ Compact example::
     [simulation]
     fidelity = {dist = "choice", values = ["sampled", "on-arrival"]}
     [invariants]
-    I7 = {budget_s = 0.002}
+    I7_latency = {budget_s = 0.002}
     I8 = {gate = false}
 """
 
@@ -193,16 +193,26 @@ _REFERENCE_CHECKS: dict[str, Check] = {
 
 # Invariant options (METHOD.md §8). ``tolerance`` is an absolute slack on the signed margin (in the
 # invariant's units); None means the invariants module's own default.
-_INVARIANT_COMMON = ("enabled", "gate", "target_p", "tolerance")
+_INVARIANT_COMMON = ("enabled", "gate", "target_p", "hard", "tolerance")
 _INVARIANT_EXTRA: dict[str, tuple[str, ...]] = {
     "I6": ("window_s", "lambda_tolerance", "tracking_tolerance"),
-    "I7": ("budget_s",),
 }
+# I1 and I5 hold by construction of Problem 2 (the input box/rate and 0 <= λ* <= ramp are
+# constraints of the LP, METHOD.md §6): any violation is a bug, so one counterexample fails them.
+_HARD_BY_DEFAULT = ("I1", "I5")
+#: The latency measurement's key in ``[invariants]``: it is not a per-run invariant (it is
+#: measured after the runs, in wall time), so it has its own spec (:class:`LatencySpec`).
+LATENCY_KEY = "I7_latency"
 # I8 checks the model (12) itself and may fail where I3 and I4 hold (METHOD.md §8): a finding to
 # report, so it does not gate by default.
 _UNGATED_BY_DEFAULT = ("I8",)
 DEFAULT_TARGET_P = 0.01
 DEFAULT_I7_BUDGET_S = 0.002  # the paper's "< 2 ms" per step (Section 5)
+STOPPING = ("fixed", "sequential")
+
+
+def _invariant_defaults(name: str) -> dict[str, Any]:
+    return {"gate": name not in _UNGATED_BY_DEFAULT, "hard": name in _HARD_BY_DEFAULT}
 
 
 # ----------------------------------------------------------------------------------- leaves
@@ -614,20 +624,21 @@ class SimulationSpec:
 class InvariantSpec:
     """Options of one invariant I1..I9 (METHOD.md §8).
 
-    ``gate``: whether the campaign's verdict depends on it; a gate passes when no run violates
-    the invariant or the Clopper–Pearson upper bound on its violation probability is below
-    ``target_p``. ``tolerance``: absolute slack on the margin (None: the invariant's default).
-    ``budget_s`` (I7): LP solve-time budget per step. ``window_s``, ``lambda_tolerance``,
-    ``tracking_tolerance`` (I6): settling window at the end of each reference segment and the
-    thresholds on λ*_k and on the tracking error inside it.
+    ``gate``: whether the campaign's verdict depends on it (``ncsverify.stats``: PASS when the
+    upper confidence bound on its violation probability is below ``target_p``, FAIL when the
+    lower bound is above it, else INCONCLUSIVE). ``hard``: any violation fails the gate
+    (``target_p = 0`` implies it). ``tolerance``: absolute slack on the margin (None: the
+    invariant's default). ``window_s``, ``lambda_tolerance``, ``tracking_tolerance`` (I6):
+    settling window at the end of each reference segment and the thresholds on λ*_k and on the
+    tracking error inside it.
     """
 
     name: str
     enabled: bool = True
     gate: bool = True
     target_p: float = DEFAULT_TARGET_P
+    hard: bool = False
     tolerance: float | None = None
-    budget_s: float | None = None
     window_s: float | None = None
     lambda_tolerance: float | None = None
     tracking_tolerance: float | None = None
@@ -637,13 +648,13 @@ class InvariantSpec:
         check_choice("invariant name", self.name, INVARIANT_NAMES)
         _check_bool(f"{where}.enabled", self.enabled)
         _check_bool(f"{where}.gate", self.gate)
-        _check_open_unit(f"{where}.target_p", self.target_p)
+        _check_bool(f"{where}.hard", self.hard)
+        _check_probability_open_top(f"{where}.target_p", self.target_p)
         for key in ("tolerance", "lambda_tolerance", "tracking_tolerance"):
             if getattr(self, key) is not None:
                 check_nonnegative(f"{where}.{key}", getattr(self, key))
-        for key in ("budget_s", "window_s"):
-            if getattr(self, key) is not None:
-                check_positive(f"{where}.{key}", getattr(self, key))
+        if self.window_s is not None:
+            check_positive(f"{where}.window_s", self.window_s)
 
     @property
     def gated(self) -> bool:
@@ -652,6 +663,42 @@ class InvariantSpec:
 
     def to_config(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "name"}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LatencySpec:
+    """The controller-latency measurement, taken after the runs (``[invariants] I7_latency``).
+
+    Wall time is not evidence about the runs (it depends on the machine and its load), so it
+    never enters the results table: the runner re-solves, unbatched, the steps with the largest
+    deterministic solver work (``worst_runs`` runs × ``worst_steps`` steps) plus a seeded random
+    sample (``random_runs`` × ``random_steps``), each ``repeats`` times, and reports the median
+    of each step's repeats beside the verdict. With ``gate = true`` the largest of them must be
+    within ``budget_s`` (the paper: < 2 ms per sample).
+    """
+
+    enabled: bool = True
+    gate: bool = False
+    budget_s: float = DEFAULT_I7_BUDGET_S
+    worst_runs: int = 2
+    random_runs: int = 1
+    worst_steps: int = 5
+    random_steps: int = 5
+    repeats: int = 15
+
+    def __post_init__(self) -> None:
+        where = f"invariants.{LATENCY_KEY}"
+        _check_bool(f"{where}.enabled", self.enabled)
+        _check_bool(f"{where}.gate", self.gate)
+        check_positive(f"{where}.budget_s", self.budget_s)
+        for key in ("worst_runs", "random_runs", "worst_steps", "random_steps"):
+            check_int(f"{where}.{key}", getattr(self, key), minimum=0)
+        check_int(f"{where}.repeats", self.repeats, minimum=1)
+        if self.repeats > 1000:
+            raise ConfigError(f"{where}.repeats must be <= 1000, got {self.repeats}")
+
+    def to_config(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -674,17 +721,36 @@ class KeepSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class StatisticsSpec:
-    """Confidence level of the Clopper–Pearson bounds and whether they are one- or two-sided."""
+    """How runs become decisions (``ncsverify.stats``).
+
+    ``confidence``, ``sided``: the Clopper–Pearson bounds of a fixed-size campaign. ``stopping =
+    "sequential"``: runs are added ``batch_runs`` at a time (up to the campaign's ``runs``)
+    until every gate is decided by Wald's SPRT with α = 1 − confidence, ``beta`` and the
+    alternative ``target_p / indifference``.
+    """
 
     confidence: float = 0.95
     sided: str = "one-sided"
+    stopping: str = "fixed"
+    beta: float = 0.05
+    indifference: float = 4.0
+    batch_runs: int = 200
 
     def __post_init__(self) -> None:
         check_in_range("statistics.confidence", self.confidence, 0.0, 1.0, closed=False)
         check_choice("statistics.sided", self.sided, SIDED)
+        check_choice("statistics.stopping", self.stopping, STOPPING)
+        check_in_range("statistics.beta", self.beta, 0.0, 1.0, closed=False)
+        check_finite("statistics.indifference", self.indifference)
+        if not self.indifference > 1.0:
+            raise ConfigError(
+                f"statistics.indifference must be > 1 (the alternative is target_p / "
+                f"indifference), got {_fmt(self.indifference)}"
+            )
+        check_int("statistics.batch_runs", self.batch_runs, minimum=1)
 
     def to_config(self) -> dict[str, Any]:
-        return {"confidence": self.confidence, "sided": self.sided}
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -707,13 +773,9 @@ class CampaignSpec:
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     simulation: SimulationSpec = field(default_factory=SimulationSpec)
     invariants: tuple[InvariantSpec, ...] = tuple(
-        InvariantSpec(
-            name=n,
-            gate=n not in _UNGATED_BY_DEFAULT,
-            budget_s=DEFAULT_I7_BUDGET_S if n == "I7" else None,
-        )
-        for n in INVARIANT_NAMES
+        InvariantSpec(name=n, **_invariant_defaults(n)) for n in INVARIANT_NAMES
     )
+    latency: LatencySpec = field(default_factory=LatencySpec)
     keep: KeepSpec = field(default_factory=KeepSpec)
     statistics: StatisticsSpec = field(default_factory=StatisticsSpec)
     source: str = "<mapping>"
@@ -723,6 +785,13 @@ class CampaignSpec:
         _check_text("name", self.name)
         check_int("seed", self.seed, minimum=0)
         check_int("runs", self.runs, minimum=1)
+        if self.statistics.stopping == "sequential" and self.design.kind != "monte-carlo":
+            # A space-filling design's run i depends on the total number of runs; sequential
+            # stopping needs runs that are a function of (campaign, index) alone.
+            raise ConfigError(
+                f"statistics.stopping = 'sequential' needs design.kind = 'monte-carlo', got "
+                f"{self.design.kind!r}"
+            )
         names = tuple(i.name for i in self.invariants)
         if names != INVARIANT_NAMES:
             raise ConfigError(
@@ -764,6 +833,7 @@ class CampaignSpec:
             "controller": self.controller.to_config(),
             "simulation": self.simulation.to_config(),
             "invariants": {i.name: i.to_config() for i in self.invariants},
+            "latency": self.latency.to_config(),
             "keep": self.keep.to_config(),
             "statistics": self.statistics.to_config(),
         }
@@ -849,7 +919,7 @@ def parse_campaign(
     reference = _parse_reference("reference", top["reference"])
     controller = _parse_controller(top.get("controller", {}))
     simulation = _parse_simulation(top.get("simulation", {}))
-    invariants = _parse_invariants(top.get("invariants", {}))
+    invariants, latency = _parse_invariants(top.get("invariants", {}))
     keep = _parse_simple(KeepSpec, "keep", top.get("keep", {}))
     statistics = _parse_simple(StatisticsSpec, "statistics", top.get("statistics", {}))
 
@@ -864,6 +934,7 @@ def parse_campaign(
         controller=controller,
         simulation=simulation,
         invariants=invariants,
+        latency=latency,
         keep=keep,
         statistics=statistics,
         source=source,
@@ -1208,30 +1279,28 @@ def _parse_simulation(value: Any) -> SimulationSpec:
     )
 
 
-def _parse_invariants(value: Any) -> tuple[InvariantSpec, ...]:
+def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpec]:
     table = _table("invariants", value)
-    check_known_keys("invariants", table, INVARIANT_NAMES)
+    check_known_keys("invariants", table, (*INVARIANT_NAMES, LATENCY_KEY))
     out = []
     for name in INVARIANT_NAMES:
         where = f"invariants.{name}"
         opts = _table(where, table.get(name, {}))
+        if name == "I7" and "budget_s" in opts:
+            raise ConfigError(
+                f"invariants.I7.budget_s: I7 checks that Problem 2 is solved to optimality; the "
+                f"time budget is measured apart: write invariants.{LATENCY_KEY} = "
+                f"{{budget_s = {_fmt(opts['budget_s'])}}} (add gate = true to gate on it)"
+            )
         check_known_keys(where, opts, (*_INVARIANT_COMMON, *_INVARIANT_EXTRA.get(name, ())))
-        kwargs: dict[str, Any] = {"gate": name not in _UNGATED_BY_DEFAULT}
-        if name == "I7":
-            kwargs["budget_s"] = DEFAULT_I7_BUDGET_S
+        kwargs: dict[str, Any] = _invariant_defaults(name)
         kwargs.update(opts)
-        for key in (
-            "target_p",
-            "tolerance",
-            "budget_s",
-            "window_s",
-            "lambda_tolerance",
-            "tracking_tolerance",
-        ):
+        for key in ("target_p", "tolerance", "window_s", "lambda_tolerance", "tracking_tolerance"):
             if kwargs.get(key) is not None:
                 check_finite(f"{where}.{key}", kwargs[key])
         out.append(InvariantSpec(name=name, **kwargs))
-    return tuple(out)
+    latency = _parse_simple(LatencySpec, f"invariants.{LATENCY_KEY}", table.get(LATENCY_KEY, {}))
+    return tuple(out), latency
 
 
 # ------------------------------------------------------------------------ lazy delegated checks

@@ -13,6 +13,7 @@ import base64
 import functools
 import io
 import itertools
+import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -28,17 +29,19 @@ from ncsverify.errors import ConfigError
 
 __all__ = [
     "MODE_NAMES",
+    "DecisionPath",
     "EmbeddedFigure",
     "decimate",
     "embed",
     "new_figure",
+    "plot_decision_paths",
     "plot_delay_histograms",
     "plot_lambda_ramp",
+    "plot_latency",
     "plot_margin_comparison",
     "plot_margin_histograms",
     "plot_margins_vs_parameter",
     "plot_run_panels",
-    "plot_solve_times",
 ]
 
 #: Clutch modes of (27)–(28), METHOD.md §2.
@@ -467,39 +470,96 @@ def plot_lambda_ramp(frames: Sequence[pd.DataFrame], *, title: str, n_bins: int 
 
 
 @_styled
-def plot_solve_times(
-    per_step_s: np.ndarray, per_run_worst_s: np.ndarray, *, budget_s: float, title: str
+def plot_latency(
+    median_s: np.ndarray, work: np.ndarray, *, budget_s: float, title: str
 ) -> Figure:
-    """Solve-time distributions (ms, log scale) against the budget (I7).
+    """Measured controller-step latency (ms) of the latency pass against the budget.
 
-    Left: every step of the kept runs. Right: the slowest step of every run (from I7 margins).
+    Left: the distribution of the measured steps' medians (log scale). Right: each step's median
+    against its deterministic solver work, which is how the steps were chosen.
     """
     fig = new_figure(7.5, 2.4)
     axes = fig.subplots(1, 2)
-    for ax, values, what in (
-        (axes[0], per_step_s, "per step (kept runs)"),
-        (axes[1], per_run_worst_s, "slowest step per run (all runs)"),
-    ):
-        v = np.asarray(values, dtype=float)
-        v = v[np.isfinite(v) & (v > 0)] * 1e3
-        ax.set_title(what)
-        ax.set_xlabel("LP solve time (ms)")
-        ax.set_ylabel("count")
-        if v.size:
-            lo = min(v.min(), budget_s * 1e3) * 0.8
-            hi = max(v.max(), budget_s * 1e3) * 1.25
-            edges = np.geomspace(lo, hi, 40)
-            counts, _ = np.histogram(v, bins=edges)
-            ax.stairs(counts, edges, fill=True, color=_PASS, label=f"{v.size} values")
-            ax.set_xscale("log")
-            plain = FuncFormatter(lambda v, _: f"{v:g}")
-            ax.xaxis.set_major_formatter(plain)
-            ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
+    v = np.asarray(median_s, dtype=float) * 1e3
+    w = np.asarray(work, dtype=float)
+    ok = np.isfinite(v) & (v > 0)
+    left, right = axes
+    left.set_title("median of repeats, per measured step")
+    left.set_xlabel("controller step latency (ms)")
+    left.set_ylabel("steps")
+    right.set_title("latency against the solver's work")
+    right.set_xlabel("solver work (deterministic count)")
+    right.set_ylabel("latency (ms)")
+    if ok.any():
+        lo = min(v[ok].min(), budget_s * 1e3) * 0.8
+        hi = max(v[ok].max(), budget_s * 1e3) * 1.25
+        edges = np.geomspace(lo, hi, 30)
+        counts, _ = np.histogram(v[ok], bins=edges)
+        left.stairs(counts, edges, fill=True, color=_PASS, label=f"{int(ok.sum())} steps")
+        left.set_xscale("log")
+        left.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x:g}"))
+        left.xaxis.set_minor_formatter(FuncFormatter(lambda x, _: ""))
+        right.scatter(w[ok], v[ok], s=10, color=_PASS)
+        right.set_yscale("log")
+    else:
+        left.text(0.5, 0.5, "nothing measured", ha="center", va="center",
+                  transform=left.transAxes)  # fmt: skip
+    left.axvline(budget_s * 1e3, color=_FAIL, lw=1.4, label=f"budget {budget_s * 1e3:.3g} ms")
+    right.axhline(budget_s * 1e3, color=_FAIL, lw=1.4)
+    left.legend(loc="best")
+    _adjust(fig, rows=1, wspace=0.3)
+    fig.suptitle(title)
+    return fig
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DecisionPath:
+    """One gate's evidence against the number of checked runs (for :func:`plot_decision_paths`).
+
+    ``n`` (N,) checked runs; fixed n: ``lower``/``upper`` Clopper–Pearson bounds and the target;
+    sequential: ``log_lr`` with the PASS and FAIL levels.
+    """
+
+    name: str
+    n: np.ndarray
+    target_p: float
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    log_lr: np.ndarray | None = None
+    pass_level: float = math.nan
+    fail_level: float = math.nan
+
+
+@_styled
+def plot_decision_paths(paths: Sequence[DecisionPath], *, title: str) -> Figure:
+    """Each gate's bounds (or SPRT statistic) against the run count, with its thresholds."""
+    cols = min(3, max(1, len(paths)))
+    rows = -(-len(paths) // cols)
+    fig = new_figure(7.5, 2.0 * rows + 0.4)
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax, path in zip(axes, paths, strict=False):
+        ax.set_title(path.name)
+        ax.set_xlabel("checked runs")
+        if path.log_lr is not None:
+            ax.plot(path.n, path.log_lr, color=_PASS, lw=1.2, label="log likelihood ratio")
+            ax.axhline(path.pass_level, color=_REF, ls="--", lw=1, label="PASS level")
+            ax.axhline(path.fail_level, color=_FAIL, ls="--", lw=1, label="FAIL level")
+            ax.set_ylabel("log LR")
         else:
-            ax.text(0.5, 0.5, "no solve times", ha="center", va="center", transform=ax.transAxes)
-        ax.axvline(budget_s * 1e3, color=_FAIL, lw=1.4, label=f"budget {budget_s * 1e3:.3g} ms")
-        ax.legend(loc="best")
-    _adjust(fig, rows=1, wspace=0.28)
+            ax.plot(path.n, path.upper, color=_PASS, lw=1.2, label="upper bound")
+            ax.plot(path.n, np.maximum(path.lower, 1e-12), color=_BOUND, lw=1.2,
+                    label="lower bound")  # fmt: skip
+            if path.target_p > 0:
+                ax.axhline(path.target_p, color=_FAIL, ls="--", lw=1, label="target")
+            ax.set_yscale("log")
+            ax.set_ylim(max(1e-6, min(path.target_p or 1, float(np.min(path.upper))) / 3), 1.5)
+            ax.set_ylabel("violation probability")
+        ax.set_xscale("log")
+    for ax in axes[len(paths):]:
+        ax.set_visible(False)
+    if paths:
+        axes[0].legend(loc="best", fontsize=7)
+    _adjust(fig, rows=rows, wspace=0.35)
     fig.suptitle(title)
     return fig
 

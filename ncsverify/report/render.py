@@ -40,6 +40,7 @@ from ncsverify.errors import ConfigError
 from ncsverify.invariants import DEFAULTS
 from ncsverify.report import figures as F
 from ncsverify.results import INVARIANT_NAMES, invariant_columns, read_manifest, read_results
+from ncsverify.stats import GateRule, Sprt, clopper_pearson, lower_bound
 
 __all__ = [
     "INVARIANT_INFO",
@@ -102,10 +103,9 @@ INVARIANT_INFO: dict[str, InvariantInfo] = {
         unit="relative",
     ),
     "I7": InvariantInfo(
-        label="LP solved within budget",
-        meaning="every step's LP is solved to optimality within the time budget",
-        unit="ms",
-        scale=1e3,
+        label="Problem 2 solved to optimality",
+        meaning="every step's Problem 2 is solved to optimality",
+        unit="status (+1 optimal, −1 not)",
     ),
     "I8": InvariantInfo(
         label="prediction error in W (12)",
@@ -281,26 +281,20 @@ def _sentence(name: str, s: Mapping[str, Any]) -> str:
     info = INVARIANT_INFO[name]
     if not s["enabled"]:
         return f"{name} is disabled in this campaign: nothing is claimed about it."
-    gated = s["gate"]
     conf = f"{s['confidence']:.0%}"
-    target = fmt(s["target_p"], 3)
-    upper = fmt(s["upper"], 3)
-    if s["checked"] == 0:
-        tail = " No evidence is not a pass: the gate fails." if gated else ""
-        return f"No run was checked for {name}, so there is no evidence that {info.meaning}.{tail}"
+    target = "0 (hard)" if s["target_p"] == 0 else fmt(s["target_p"], 3)
+    bounds = f"between {fmt(s['lower'], 3)} and {fmt(s['upper'], 3)}"
+    decision = s["decision"]
+    if decision == "not-applicable":
+        return f"{name} cannot apply to this campaign's controller: it does not gate the verdict."
     k, n = s["violations"], s["checked"]
-    if k == 0:
+    if n == 0:
+        text = f"No run was checked for {name}, so there is no evidence that {info.meaning}."
+    elif k == 0:
         text = (
-            f"On all {n} checked runs {info.meaning}. With {conf} confidence ({s['sided']}) the "
-            f"probability that a run violates {name} is at most {upper}"
+            f"On all {n} checked runs {info.meaning}. With {conf} confidence the probability "
+            f"that a run violates {name} is {bounds} (target {target})."
         )
-        if s["upper"] < s["target_p"]:
-            text += f", below the target {target}."
-        else:
-            text += (
-                f"; {s['more_runs_needed']} more clean runs would bring that bound below the "
-                f"target {target}."
-            )
     else:
         worst = (s.get("violating_runs") or s.get("worst_runs") or [{}])[0]
         where = ""
@@ -311,28 +305,30 @@ def _sentence(name: str, s: Mapping[str, Any]) -> str:
             where = f" (worst margin {fmt(m)} {info.unit} in run {worst['run']}{at})"
         text = (
             f"{k} of {n} checked runs violate {name}: it does not always hold that {info.meaning}"
-            f"{where}. With {conf} confidence ({s['sided']}) the violation probability is at most "
-            f"{upper} (target {target})"
+            f"{where}. With {conf} confidence the violation probability is {bounds} "
+            f"(target {target})."
         )
-        if not gated:
-            text += "; this invariant does not gate the verdict."
-        elif s["gate_pass"]:
-            text += ", below the target, so the gate passes."
-        else:
-            text += ", so the gate fails."
-    if not gated and k == 0:
-        text += " It does not gate the verdict."
+    if s.get("hard") and k:
+        text += " It is declared hard, so one violation is a counterexample."
+    more = s.get("more_runs_needed", 0)
+    text += {
+        "pass": " The gate passes.",
+        "fail": " The gate fails.",
+        "inconclusive": " The evidence does not decide the gate: INCONCLUSIVE"
+        + (f"; {more} more clean runs would decide it." if more > 0 else "."),
+        "errored": " Runs that raised an error could change the decision, so it is undecided.",
+        "not-gated": " It does not gate the verdict.",
+    }.get(decision, "")
     return text
 
 
-def _order_key(s: Mapping[str, Any]) -> int:
-    if s["gate_pass"] is False:
-        return 0
-    if s["enabled"] and s["violations"] > 0:
-        return 1
-    if s["enabled"]:
-        return 2
-    return 3
+_DECISION_ORDER = ("fail", "errored", "inconclusive", "pass", "not-gated", "not-applicable",
+                   "disabled")  # fmt: skip
+
+
+def _order_key(s: Mapping[str, Any]) -> tuple[int, int]:
+    """Failed gates first, then undecided ones; violations before clean within each."""
+    return _DECISION_ORDER.index(s["decision"]), 0 if s["violations"] else 1
 
 
 def _verdict_rows(rs: ResultsSet) -> list[dict[str, Any]]:
@@ -343,15 +339,13 @@ def _verdict_rows(rs: ResultsSet) -> list[dict[str, Any]]:
         info = INVARIANT_INFO[name]
         worst = s["worst_runs"][0] if s.get("worst_runs") else None
         status = (
-            "disabled" if not s["enabled"]
-            else "fail" if s["gate_pass"] is False
-            else "violations" if s["violations"] > 0
-            else "pass"
+            "violations" if s["decision"] in ("not-gated", "pass") and s["violations"] > 0
+            else s["decision"]
         )  # fmt: skip
         rows.append(
             {
                 "name": name, "label": info.label, "unit": info.unit, "status": status,
-                "gated": bool(s["enabled"] and s["gate"]), "s": s,
+                "gated": bool(s["gated"]), "s": s,
                 "worst_margin": None if worst is None else worst["margin"],
                 "worst_margin_text": "n/a" if worst is None else fmt(worst["margin"] * info.scale),
                 "worst_run": None if worst is None else worst["run"],
@@ -381,8 +375,9 @@ def _failures(rs: ResultsSet, replay_dir: str) -> list[dict[str, Any]]:
         ]  # fmt: skip
         out.append(
             {
-                "name": name, "label": info.label, "unit": info.unit, "gate_fail": s["gate_pass"]
-                is False, "violations": s["violations"], "checked": s["checked"], "runs": runs,
+                "name": name, "label": info.label, "unit": info.unit,
+                "gate_fail": s["decision"] == "fail", "violations": s["violations"],
+                "checked": s["checked"], "runs": runs,
             }
         )  # fmt: skip
     return out
@@ -471,7 +466,7 @@ def _parameter_unit(path: str, rs: ResultsSet) -> str:
 def _sampled_columns(rs: ResultsSet) -> list[str]:
     if rs.spec is not None:
         return [p for p, _ in rs.spec.dimensions() if p in rs.table.columns]
-    fixed = {"run_index", "seed_entropy", "seed_spawn_key", "outcome", "error", "wall_time_s",
+    fixed = {"run_index", "seed_entropy", "seed_spawn_key", "outcome", "error",
              "run_spec_json"}  # fmt: skip
     inv = {c for n in INVARIANT_NAMES for c in invariant_columns(n)}
     return [c for c in rs.table.columns if c not in fixed and c not in inv]
@@ -634,30 +629,83 @@ def _lambda_section(rs, frames) -> dict[str, Any]:
             "max_ratio": fmt(np.nanmax(r)) if np.isfinite(r).any() else "n/a"}  # fmt: skip
 
 
-def _solve_section(rs, frames) -> dict[str, Any]:
-    budget = float(_invariant_options(rs, "I7").get("budget_s", DEFAULTS["I7"]["budget_s"]))
-    steps = [f["solve_time_s"].to_numpy(dtype=float) for f in frames.values()
-             if "solve_time_s" in f.columns]  # fmt: skip
-    per_step = np.concatenate(steps) if steps else np.array([])
-    margins = _margin(rs.table, "I7")
-    per_run = budget - margins
-    not_optimal = sum(int((f["status"] != 0).sum()) for f in frames.values() if "status" in f)
+def _latency_section(rs) -> dict[str, Any]:
+    """The latency pass (``latency.json`` in the summary): wall time, apart from the evidence."""
+    lat = rs.summary.get("latency") or {}
+    steps = lat.get("steps") or []
+    if not steps:
+        return {"figure": None, "enabled": bool(lat.get("enabled")), "steps": 0}
+    median = np.array([m["median_s"] for m in steps])
+    budget = float(lat["budget_s"])
     fig = F.embed(
-        F.plot_solve_times(per_step, per_run, budget_s=budget,
-                           title="Problem 2 solve times against the budget (I7)"),
-        key="solve", title="Solve times against the budget",
-        alt="Histograms of LP solve times in milliseconds, per step of the kept runs and the "
-        "slowest step of every run, with the budget marked.",
-        caption="Logarithmic time axis; the vertical line is the I7 budget.",
+        F.plot_latency(median, np.array([m["work"] for m in steps]), budget_s=budget,
+                       title="Controller step latency, measured after the runs"),
+        key="latency", title="Controller latency against the budget",
+        alt="Histogram of measured controller-step latencies in milliseconds with the budget "
+        "marked, and each step's latency against its solver work.",
+        caption=f"Each step re-solved unbatched {lat['repeats']} times; the median of the "
+        "repeats. Steps chosen by the solver's deterministic work count and at random.",
     )  # fmt: skip
-    fin = per_step[np.isfinite(per_step)]
+    machine = lat.get("machine") or {}
     return {
-        "figure": fig, "budget_ms": fmt(budget * 1e3),
-        "median_ms": fmt(float(np.median(fin)) * 1e3) if fin.size else "n/a",
-        "max_ms": fmt(float(fin.max()) * 1e3) if fin.size else "n/a",
-        "steps": int(fin.size), "not_optimal": not_optimal,
-        "runs_over": int(np.sum(margins < 0)),
+        "figure": fig, "enabled": True, "steps": len(steps), "budget_ms": fmt(budget * 1e3),
+        "max_ms": fmt(float(median.max()) * 1e3),
+        "median_ms": fmt(float(np.median(median)) * 1e3),
+        "over": int((median > budget).sum()), "repeats": lat["repeats"],
+        "decision": lat["decision"], "gate": lat["gate"],
+        "machine": f"{machine.get('cpu', '?')}, {machine.get('cores', '?')} cores, host "
+        f"{machine.get('host', '?')}, 1-min load {fmt(machine.get('load_1min'))}",
     }  # fmt: skip
+
+
+def _decision_section(rs) -> dict[str, Any]:
+    """Each gate's bounds (or sequential statistic) against the number of checked runs."""
+    summary = rs.summary
+    paths = []
+    table = rs.table.sort_values("run_index", kind="stable")
+    for name, s in summary["invariants"].items():
+        column = f"{name}_pass"
+        if not s["gated"] or column not in table.columns:
+            continue
+        flags = table[column].astype("boolean")
+        violated = ~flags[~flags.isna()].to_numpy(dtype=bool)
+        if not len(violated):
+            continue
+        n = np.unique(np.geomspace(1, len(violated), 200).round().astype(int))
+        k = np.cumsum(violated)[n - 1]
+        proc = summary["procedure"]
+        rule = GateRule(
+            target_p=s["target_p"], hard=s["hard"], confidence=s["confidence"], sided=s["sided"],
+            stopping=summary["stopping"], beta=proc.get("beta", 0.05),
+            indifference=proc.get("indifference", 4.0),
+        )  # fmt: skip
+        if rule.stopping == "sequential" and rule.target_p > 0:
+            sprt = Sprt.of(rule)
+            paths.append(F.DecisionPath(
+                name=name, n=n, target_p=s["target_p"], log_lr=sprt.log_lr(violated)[n],
+                pass_level=sprt.pass_level, fail_level=sprt.fail_level,
+            ))  # fmt: skip
+        else:
+            bounds = [clopper_pearson(int(a), int(b), confidence=rule.confidence,
+                                      sided=rule.sided) for a, b in zip(k, n, strict=True)]
+            lower = [lower_bound(int(a), int(b), confidence=rule.confidence)
+                     if rule.sided == "one-sided" else lo
+                     for a, b, (lo, _) in zip(k, n, bounds, strict=True)]  # fmt: skip
+            paths.append(F.DecisionPath(
+                name=name, n=n, target_p=s["target_p"], lower=np.array(lower),
+                upper=np.array([hi for _, hi in bounds]),
+            ))  # fmt: skip
+    if not paths:
+        return {"figure": None}
+    fig = F.embed(
+        F.plot_decision_paths(paths, title="Evidence against the number of checked runs"),
+        key="decision", title="Evidence against the run count",
+        alt="Per gated invariant, the confidence bounds on the violation probability (or the "
+        "sequential test's log likelihood ratio) against the number of checked runs, with the "
+        "decision thresholds.",
+        caption=summary["procedure"]["text"] + ".",
+    )  # fmt: skip
+    return {"figure": fig}
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> float:
@@ -866,8 +914,9 @@ def _data_block(rs: ResultsSet, failures, errors) -> str:
         worst = s["worst_runs"][0] if s.get("worst_runs") else None
         invs[name] = {
             k: s[k]
-            for k in ("enabled", "gate", "gate_pass", "checked", "violations", "upper", "lower",
-                      "target_p", "confidence", "sided", "runs_needed", "more_runs_needed")
+            for k in ("enabled", "gate", "gated", "decision", "checked", "violations", "upper",
+                      "lower", "target_p", "hard", "confidence", "sided", "runs_needed",
+                      "more_runs_needed")
         }  # fmt: skip
         invs[name]["worst_margin"] = None if worst is None else worst["margin"]
         invs[name]["worst_run"] = None if worst is None else worst["run"]
@@ -987,7 +1036,8 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         "kept": sorted(frames),
         "delays": _delay_section(rs, frames, declared, design),
         "lam": _lambda_section(rs, frames),
-        "solve": _solve_section(rs, frames),
+        "latency": _latency_section(rs),
+        "decision": _decision_section(rs),
         "parameters": _parameter_section(rs, enabled),
         "baseline": _baseline_section(rs, enabled),
         "drilldown": _drilldown(rs, frames, replay_dir),
@@ -1010,12 +1060,13 @@ def _change(old: Mapping[str, Any] | None, new: Mapping[str, Any]) -> str:
     if not new["enabled"]:
         return "disabled"
     nv = new["violations"]
+    new_fails = new["decision"] == "fail"
     if old is None or not old["enabled"] or not old["checked"]:
-        return "new failure" if nv or new["gate_pass"] is False else "clean"
+        return "new failure" if nv or new_fails else "clean"
     ov = old["violations"]
-    if (nv and not ov) or (new["gate_pass"] is False and old["gate_pass"] is not False):
+    if (nv and not ov) or (new_fails and old["decision"] != "fail"):
         return "new failure"
-    if ov and not nv and new["gate_pass"] is not False:
+    if ov and not nv and not new_fails:
         return "fixed"
     if not ov and not nv:
         return "clean"
@@ -1075,7 +1126,7 @@ def render_comparison(old_dir: str | Path, new_dir: str | Path, out_path: str | 
                 return None
             w = s["worst_runs"][0] if s.get("worst_runs") else None
             return {"checked": s["checked"], "violations": s["violations"], "upper": s["upper"],
-                    "gate_pass": s["gate_pass"], "enabled": s["enabled"],
+                    "decision": s["decision"], "enabled": s["enabled"],
                     "worst": "n/a" if w is None else fmt(w["margin"] * info.scale)}  # fmt: skip
 
         runs = _run_changes(old, new, name, replay_dir) if same else None

@@ -66,6 +66,9 @@ __all__ = [
 ]
 
 CONTROLLER_KINDS = ("mpc", "baseline")
+#: Controllers with the CLF relaxation λ* and its ramp (18); invariants about λ* (I5) cannot
+#: apply to the others.
+CLF_CONTROLLERS = ("mpc",)
 
 # Settings a campaign may override, with the paper's values (METHOD.md §6) as defaults.
 MPC_DEFAULTS: dict[str, Any] = {

@@ -18,7 +18,7 @@ __all__ = ["BatchTrace"]
 _STEP_SCALARS = {
     # name: dtype; one value per run and sample
     "u": float, "u_applied": float, "ud_lo": float, "ud_hi": float, "u_ss": float,
-    "lam": float, "ramp": float, "lam_w": float, "cost": float, "solve_time_s": float,
+    "lam": float, "ramp": float, "lam_w": float, "cost": float,
     "status": np.int8, "fallback": np.int8, "ramp_k": np.int64,
     "meas_index": np.int64, "ctrl_index": np.int64, "meas_of_ctrl": np.int64,
     "piece_hat": np.int64, "piece": np.int64, "frozen": bool,
@@ -27,7 +27,7 @@ _STEP_VECTORS = (
     "x_hat", "xd", "wx_lo", "wx_hi", "wxc_lo", "wxc_hi", "pred_error", "x_ss", "Bd_hat",
 )  # fmt: skip
 _DECISION_FIELDS = {
-    "lam": "lam", "ramp": "ramp", "lam_w": "lam_w", "cost": "cost", "solve_time_s": "solve_time_s",
+    "lam": "lam", "ramp": "ramp", "lam_w": "lam_w", "cost": "cost",
     "status": "status", "fallback": "fallback", "ramp_k": "k",
 }  # fmt: skip
 
@@ -39,7 +39,7 @@ class BatchTrace:
     Per step (R, K): ``u`` computed control u_k; ``u_applied`` input held at t_k; ``ud_lo``,
     ``ud_hi`` the range of ``u^d`` (2) over every value applied in the interval; ``lam`` λ*_k,
     ``ramp`` the bound (18), ``lam_w`` max_e λ^e, ``cost``, ``status``, ``fallback``,
-    ``solve_time_s``, ``ramp_k`` (steps since re-initialisation); ``meas_index`` m_k,
+    ``ramp_k`` (steps since re-initialisation); ``meas_index`` m_k,
     ``ctrl_index`` j_k, ``meas_of_ctrl`` m_{j_k} (−1 = pre-start); ``piece_hat`` the piece of
     x̂_k in the controller's model, ``piece`` the simulated plant's piece at t_{k+1};
     ``frozen`` whether the open-mode prediction (METHOD.md §6.5) was used.

@@ -29,7 +29,6 @@ from ncsverify.sim.engine import LoopSettings, simulate
 
 TS = 0.005
 STEP = {"kind": "step", "name": "step", "start": 10.0, "end": 15.0, "at_s": 0.1, "duration_s": 0.6}
-BUDGET = {"I7": {"budget_s": 10.0}}  # no machine needs 10 s per LP: timing never decides
 
 
 def _uniform(tau_max_s: float) -> dict:
@@ -51,7 +50,7 @@ def _mapping(*, network=None, reference=None, controller=None, invariants=None, 
         "reference": reference or STEP,
         "controller": controller or {"kind": "mpc", "solver": "exact"},
         "simulation": {"fidelity": "sampled", "Ts_s": TS},
-        "invariants": {**BUDGET, **(invariants or {})},
+        "invariants": invariants or {},
     }
 
 
@@ -130,7 +129,7 @@ def test_i3_fails_when_the_forward_delay_exceeds_the_design():
 
 
 # ---------------------------------------------------------------------------------- I4
-def _servo_loop(tau_sc, tau_ca, *, design_tau_s, u0=None, K=160, budget=10.0):
+def _servo_loop(tau_sc, tau_ca, *, design_tau_s, u0=None, K=160):
     """DC servo (rate bound 200 /s) in the sampled loop; reference step 0 -> 1 at sample 10."""
     plant = dc_servo(du_max_per_s=200.0)
     # open_mode_reset=False: the drivetrain's open-mode reading (METHOD §6.5) must not apply to
@@ -153,7 +152,7 @@ def _servo_loop(tau_sc, tau_ca, *, design_tau_s, u0=None, K=160, budget=10.0):
         tau_max_sc_s=design_tau_s, tau_max_ca_s=design_tau_s,
         output=np.stack([plant.output(trace.X[r]) for r in range(R)]),
     )  # fmt: skip
-    results = check_invariants(trace, ctx, options={"I7": {"budget_s": budget}})
+    results = check_invariants(trace, ctx)
     return trace, design, results
 
 
@@ -200,28 +199,26 @@ def test_i4_and_i3_fail_with_heavy_packet_loss_in_a_campaign():
 # ---------------------------------------------------------------------------------- I1, I7
 def test_i1_and_i7_fail_when_the_pre_start_input_is_outside_the_box():
     """u0 = u_max + 5 uΔ: box ∩ rate is empty at k = 0, Problem 2 is infeasible, the fallback
-    (box wins) applies u_max, so the rate margin is uΔ − 5 uΔ = −4 uΔ and I7 reads −budget."""
+    (box wins) applies u_max, so the rate margin is uΔ − 5 uΔ = −4 uΔ and I7 reads −1."""
     du = 200.0 * TS
     tau = np.zeros((1, 60))
     trace, _design, results = _servo_loop(
-        tau, tau, design_tau_s=0.0, u0=np.array([1.0 + 5 * du]), K=60, budget=0.5
+        tau, tau, design_tau_s=0.0, u0=np.array([1.0 + 5 * du]), K=60
     )
     assert trace.status[0, 0] == Status.INFEASIBLE and trace.fallback[0, 0] == Fallback.HOLD_SS
     assert trace.u[0, 0] == 1.0
     assert results["I1"].margin[0] == pytest.approx(-4 * du) and results["I1"].t_worst_s[0] == 0
-    assert results["I7"].margin[0] == -0.5 and not results["I7"].passed[0]
+    assert results["I7"].margin[0] == -1.0 and not results["I7"].passed[0]
 
 
-def test_i1_holds_and_i7_holds_with_a_generous_budget_fails_with_a_tiny_one():
+def test_i1_and_i7_hold_when_every_step_is_solved_to_optimality():
     trace, _design, results, runs, options = _in_bound()
     assert results["I1"].passed.all()
     assert (trace.status == Status.OPTIMAL).all()
-    assert results["I7"].passed.all()  # 10 s per LP
-    np.testing.assert_allclose(results["I7"].margin, 10.0 - trace.solve_time_s.max(axis=1))
-    tiny = simulate_runs(runs, {**options, "I7": {**options["I7"], "budget_s": 1e-9}})
-    # Any measured solve takes longer than a nanosecond.
-    assert all(row["I7_pass"] is False for row in tiny)
-    assert all(row["I7_margin"] < 0 for row in tiny)
+    assert results["I7"].passed.all()
+    np.testing.assert_array_equal(results["I7"].margin, 1.0)
+    # I7 is a status: the same runs give the same rows, whatever the machine's load.
+    assert simulate_runs(runs, options) == simulate_runs(runs, options)
 
 
 # ---------------------------------------------------------------------------------- I2
@@ -271,9 +268,9 @@ def test_i5_fails_without_the_ramp_allowance():
         results["I5"].margin, np.minimum(trace.lam, trace.ramp - trace.lam).min(axis=1)
     )
     assert not results["I5"].passed.any()
-    # ... and the non-optimal steps fail I7 by exactly −budget (a status, not a time).
+    # ... and the non-optimal steps fail I7 (a status, not a time).
     assert (trace.status[bad] == Status.INFEASIBLE).all()
-    np.testing.assert_array_equal(results["I7"].margin, -10.0)
+    np.testing.assert_array_equal(results["I7"].margin, -1.0)
 
 
 # ---------------------------------------------------------------------------------- I6

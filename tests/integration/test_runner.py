@@ -18,24 +18,21 @@ from ncsverify.results import chunk_files, read_results
 from ncsverify.runner import replay, run_campaign
 
 ROOT = Path(__file__).resolve().parents[2]
-# Measured times differ between executions; everything else must be identical.
-TIMING_COLUMNS = ["wall_time_s", "I7_margin", "I7_t_worst_s"]
 
 
 def _campaign(tmp_path: Path, *, runs: int, extra: str = "", name: str = "runner-test") -> Path:
-    """The smoke campaign with more runs and a solve-time budget no machine can miss (so the
-    outcome never depends on timing)."""
+    """The smoke campaign, shorter and with more runs."""
     text = (ROOT / "campaigns" / "smoke.toml").read_text()
     text = text.replace('name = "smoke"', f'name = "{name}"').replace("runs = 4", f"runs = {runs}")
     text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
-    text += "\n[invariants]\nI7 = { budget_s = 100.0 }\n" + extra
+    text += "\n" + extra
     path = tmp_path / f"{name}.toml"
     path.write_text(text)
     return path
 
 
 def _comparable(df: pd.DataFrame) -> pd.DataFrame:
-    return df.drop(columns=TIMING_COLUMNS).reset_index(drop=True)
+    return df.reset_index(drop=True)  # every column: no wall time is recorded
 
 
 def test_same_table_for_one_two_workers_and_dask(tmp_path):
@@ -59,8 +56,8 @@ def test_same_table_for_one_two_workers_and_dask(tmp_path):
         assert sorted(p.name for p in (tmp_path / folder / "traces").glob("*.parquet")) == names
         for name in names:
             pd.testing.assert_frame_equal(
-                pd.read_parquet(tmp_path / "one" / "traces" / name).drop(columns="solve_time_s"),
-                pd.read_parquet(tmp_path / folder / "traces" / name).drop(columns="solve_time_s"),
+                pd.read_parquet(tmp_path / "one" / "traces" / name),
+                pd.read_parquet(tmp_path / folder / "traces" / name),
             )
 
 
@@ -90,7 +87,7 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
     assert 3 <= len(survived) < 10
 
     resumed = subprocess.run([*cmd, "--resume"], cwd=ROOT, capture_output=True, text=True)
-    assert resumed.returncode in (0, 1), resumed.stderr
+    assert resumed.returncode in (0, 1, 3), resumed.stderr
     for name, frame in survived.items():  # no finished chunk was lost or rewritten
         pd.testing.assert_frame_equal(pd.read_parquet(out / "chunks" / name), frame)
     straight = run_campaign(load_campaign(path), out_dir=tmp_path / "straight").table
@@ -140,10 +137,9 @@ def test_replay_reproduces_the_stored_row(tmp_path):
     for index in (0, 2):
         _, row, frame = replay(tmp_path / "out", index)
         stored = table.set_index("run_index").loc[index]
-        for name in (f"I{i}" for i in range(1, 10)):
-            if name != "I7":  # NaN: not checked (I6 has no segment as long as its window here)
-                new, old = row[f"{name}_margin"], stored[f"{name}_margin"]
-                assert new == old or (np.isnan(new) and np.isnan(old)), name
+        for name in (f"I{i}" for i in range(1, 10)):  # NaN: not checked (I6 here: no segment
+            new, old = row[f"{name}_margin"], stored[f"{name}_margin"]  # as long as its window)
+            assert new == old or (np.isnan(new) and np.isnan(old)), name
         assert row["outcome"] == stored["outcome"]
         assert len(frame) == round(0.6 / 0.005)
 
@@ -165,7 +161,7 @@ def test_run_cli_exit_codes(tmp_path):
         cwd=ROOT, capture_output=True, text=True, env=env,
     )  # fmt: skip
     summary = pd.read_json(tmp_path / "g" / "summary.json", typ="series")
-    assert res.returncode == summary["exit_code"] and res.returncode in (0, 1), res.stderr
+    assert res.returncode == summary["exit_code"] and res.returncode in (0, 1, 3), res.stderr
     assert junit.exists() and "verdict" in res.stdout
 
 
@@ -192,7 +188,7 @@ def test_a_missing_chunk_is_recomputed_never_overwriting_and_gaps_fail_the_verdi
     files[0].unlink()
     from ncsverify.ci_report import campaign_summary
 
-    assert campaign_summary(read_results(out), spec, results_dir=out)["verdict"] == "fail"
+    assert campaign_summary(read_results(out), spec, results_dir=out)["verdict"] == "error"
     outcome = run_campaign(spec, out_dir=out, chunk_runs=1, resume=True)
     for name, frame in kept.items():  # the surviving chunks are untouched
         pd.testing.assert_frame_equal(pd.read_parquet(out / "chunks" / name), frame)

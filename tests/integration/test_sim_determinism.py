@@ -21,7 +21,6 @@ from ncsverify.runner import _batch_key, _simulate_group
 
 ROOT = Path(__file__).resolve().parents[2]
 N_RUNS = 8
-MEASURED = {"solve_time_s"}  # wall-clock measurements, the only arrays allowed to differ
 
 
 def _runs_by_fidelity():
@@ -39,9 +38,7 @@ GROUPS = _runs_by_fidelity()
 
 def _assert_same(whole, part, rows: list[int]) -> None:
     assert whole.arrays.keys() == part.arrays.keys()
-    for name, value in whole.arrays.items():
-        if name in MEASURED:
-            continue
+    for name, value in whole.arrays.items():  # no wall time is recorded: every array
         assert np.array_equal(value[rows], part.arrays[name], equal_nan=True), (
             f"{name} differs for runs {rows} simulated apart"
         )

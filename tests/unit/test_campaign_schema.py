@@ -135,7 +135,7 @@ def test_hash_is_stable_and_sensitive():
     # defaults filled in: spelling a default out does not change the hash
     m = minimal_campaign()
     m["statistics"] = {"confidence": 0.95}
-    m["invariants"] = {"I7": {"budget_s": 0.002}}
+    m["invariants"] = {"I7_latency": {"budget_s": 0.002}, "I1": {"hard": True}}
     assert parse_campaign(m).campaign_hash() == a.campaign_hash()
 
 
@@ -159,7 +159,10 @@ def test_module_docstring_example_is_a_valid_campaign():
 def test_defaults():
     spec = parse_campaign(minimal_campaign())
     assert spec.statistics.confidence == 0.95 and spec.statistics.sided == "one-sided"
-    assert spec.invariant("I7").budget_s == 0.002
+    assert spec.latency.budget_s == 0.002 and not spec.latency.gate  # wall time: opt-in gate
+    assert spec.statistics.stopping == "fixed"
+    assert spec.invariant("I1").hard and spec.invariant("I5").hard  # by construction of (22)
+    assert not spec.invariant("I3").hard
     assert not spec.invariant("I8").gate  # METHOD.md §8: I8 is a finding, not a gate
     assert all(spec.invariant(f"I{i}").gate for i in (1, 2, 3, 4, 5, 6, 7, 9))
 
@@ -188,3 +191,31 @@ def test_grid_requires_levels_for_continuous_dimensions():
         parse_campaign(m)
     m["design"]["levels"] = {"plant.parameters.k_s": 3}
     assert parse_campaign(m).runs == 3
+
+
+def test_the_i7_budget_moved_to_the_latency_measurement():
+    m = minimal_campaign()
+    m["invariants"] = {"I7": {"budget_s": 0.002}}
+    with pytest.raises(ConfigError, match=r"invariants\.I7\.budget_s.*I7_latency"):
+        parse_campaign(m)
+
+
+def test_statistics_and_hard_targets():
+    m = minimal_campaign()
+    m["invariants"] = {"I3": {"target_p": 0.0}}
+    assert parse_campaign(m).invariant("I3").target_p == 0.0  # hard: any violation fails
+    m["statistics"] = {"stopping": "sequential", "batch_runs": 50, "beta": 0.1}
+    assert parse_campaign(m).statistics.batch_runs == 50
+    for bad, key in (
+        ({"stopping": "sometimes"}, "statistics.stopping"),
+        ({"indifference": 1.0}, "statistics.indifference"),
+        ({"batch_runs": 0}, "statistics.batch_runs"),
+        ({"beta": 1.5}, "statistics.beta"),
+    ):
+        m["statistics"] = bad
+        with pytest.raises(ConfigError, match=key):
+            parse_campaign(m)
+    m["statistics"] = {"stopping": "sequential"}
+    m["design"] = {"kind": "latin-hypercube"}
+    with pytest.raises(ConfigError, match="monte-carlo"):
+        parse_campaign(m)

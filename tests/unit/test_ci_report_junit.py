@@ -40,7 +40,7 @@ def _table(spec, *, fail=None, errors=()):
                 margin=margin, t_worst_s=0.005 * (run.index % 50), passed=not bad
             )
         err = "RuntimeError: diverged" if run.index in errors else None
-        rows.append(make_row(run, records, error=err, wall_time_s=0.01))
+        rows.append(make_row(run, records, error=err))
     return results_frame(rows, sampled_paths=[p for p, _ in spec.dimensions()])
 
 
@@ -89,7 +89,10 @@ def test_failing_campaign_names_worst_runs_and_replay(schemas, paper, tmp_path):
         assert f"run {w['run']}: margin" in failure.text
         assert f"python -m ncsverify replay {tmp_path / 'res'} --run {w['run']}" in failure.text
     assert cases["runs"].find("error") is not None
-    assert doc.find("testsuite").get("errors") == "1"
+    # The errored run could have been a counterexample to the hard I1 and I5: undecided.
+    assert summary["errored_gates"] == ["I1", "I5"]
+    assert cases["I1"].find("error").get("type") == "EvidenceIncomplete"
+    assert doc.find("testsuite").get("errors") == "3"
 
 
 def test_json_summary_equals_statistics_from_the_table(paper, tmp_path):
@@ -109,10 +112,62 @@ def test_json_summary_equals_statistics_from_the_table(paper, tmp_path):
         assert entry["upper"] == pytest.approx(upper, rel=1e-12)
         margins = df.loc[col.notna(), f"{name}_margin"]
         assert entry["worst_runs"][0]["margin"] == pytest.approx(margins.min())
-        gated = paper.invariant(name).gated
-        expected = (k == 0 or upper < paper.invariant(name).target_p) if gated else None
-        assert entry["gate_pass"] == expected
+        assert entry["decision"] == _expected_decision(paper.invariant(name), k, checked, 2)
     assert back["runs_errored"] == 2 and back["verdict"] == "fail"
+    assert back["error_messages"] == [
+        {"message": "RuntimeError: diverged", "runs": 2, "first_run": 10}
+    ]
+
+
+def _expected_decision(inv, k, n, errored, conf=0.95):
+    """The gate rule from binomial tails (scipy), the errored runs counted both ways."""
+    if not inv.gated:
+        return "not-gated"
+
+    def one(k, n):
+        if k and (inv.hard or inv.target_p == 0):
+            return "fail"
+        if stats.binom.cdf(k, n, inv.target_p) < 1 - conf:
+            return "pass"
+        if stats.binom.sf(k - 1, n, inv.target_p) < 1 - conf:
+            return "fail"
+        return "inconclusive"
+
+    best, worst = one(k, n + errored), one(k + errored, n + errored)
+    return best if best == worst else "errored"
+
+
+def test_inconclusive_gates_are_skipped_with_the_runs_that_would_decide_them(schemas, tmp_path):
+    from ncsverify.campaign import parse_campaign
+    from ncsverify.campaign.strategies import minimal_campaign
+
+    m = minimal_campaign()
+    m["runs"] = 3
+    spec = parse_campaign(m)
+    summary = campaign_summary(_table(spec), spec, results_dir=tmp_path)
+    assert summary["verdict"] == "inconclusive" and summary["exit_code"] == 3
+    doc = _validate(schemas, junit_xml(summary, timestamp=STAMP, hostname="ci"))
+    case = next(c for c in doc.iter("testcase") if c.get("name") == "I3")
+    skipped = case.find("skipped")
+    assert skipped is not None and "inconclusive" in skipped.get("message")
+    assert "296 more clean runs would decide it" in skipped.get("message")  # 299 − 3
+    assert doc.find(".//failure") is None
+
+
+def test_all_runs_errored_is_an_error_verdict_not_a_failed_gate(schemas, tmp_path):
+    from ncsverify.campaign import parse_campaign
+    from ncsverify.campaign.strategies import minimal_campaign
+
+    m = minimal_campaign()
+    m["runs"] = 4
+    spec = parse_campaign(m)
+    summary = campaign_summary(_table(spec, errors={0, 1, 2, 3}), spec, results_dir=tmp_path)
+    assert summary["verdict"] == "error" and summary["exit_code"] == 4
+    assert summary["failed_gates"] == [] and summary["runs_errored"] == 4
+    doc = _validate(schemas, junit_xml(summary, timestamp=STAMP, hostname="ci"))
+    assert doc.find(".//failure") is None
+    assert doc.find("testsuite").get("errors") == str(1 + len(summary["errored_gates"]))
+    assert "RuntimeError: diverged" in doc.find(".//testcase[@name='runs']/error").get("message")
 
 
 def test_disabled_invariant_is_skipped(schemas, tmp_path):
@@ -125,5 +180,6 @@ def test_disabled_invariant_is_skipped(schemas, tmp_path):
     summary = campaign_summary(_table(spec), spec, results_dir=tmp_path)
     doc = _validate(schemas, junit_xml(summary, timestamp=STAMP, hostname="ci"))
     case = next(c for c in doc.iter("testcase") if c.get("name") == "I6")
-    assert case.find("skipped") is not None and doc.find("testsuite").get("skipped") == "1"
-    assert summary["verdict"] == "pass"
+    assert case.find("skipped").get("message") == "disabled in the campaign"
+    assert summary["invariants"]["I6"]["decision"] == "disabled"
+    assert "I6" not in summary["inconclusive_gates"]

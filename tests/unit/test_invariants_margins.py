@@ -45,7 +45,6 @@ def _trace(rng: np.random.Generator, *, wu: float = 2.0) -> tuple[BatchTrace, In
         "lam": lam,
         "ramp": lam + rng.uniform(-1.0, 4.0, (R, K)),
         "status": np.full((R, K), Status.OPTIMAL, dtype=np.int8),
-        "solve_time_s": rng.uniform(1e-5, 3e-3, (R, K)),
         "reference": np.repeat(np.where(np.arange(K) < K // 2, 10.0, 20.0)[None], R, axis=0),
         "tau_sc_s": rng.uniform(0.0, 0.02, (R, K)),
         "tau_ca_s": rng.uniform(0.0, 0.02, (R, K)),
@@ -241,16 +240,15 @@ def test_i6_bad_value_before_a_change_counts_after_it_does_not():
     assert res.passed[1] and res.passed[2]
 
 
-def test_i7_budget_minus_time_and_non_optimal_is_minus_budget(case):
+def test_i7_is_the_solver_status_only(case):
     tr, ctx = case
     tr.arrays["status"][2, 4] = Status.INFEASIBLE
-    tr.arrays["solve_time_s"][2, 4] = 0.0  # fast, but not solved: still a violation
-    budget = 2.5e-3
-    expect = np.where(tr.status == Status.OPTIMAL, budget - tr.solve_time_s, -budget)
-    res = check_invariants(tr, ctx, options={"I7": {"budget_s": budget}}, enabled=("I7",))["I7"]
-    np.testing.assert_allclose(res.step_margin, expect, atol=1e-15)
-    assert res.margin[2] <= -budget and not res.passed[2]
-    np.testing.assert_array_equal(res.passed, (tr.solve_time_s <= budget).all(axis=1) & [1, 1, 0])
+    tr.arrays["status"][1, 0] = Status.INACCURATE  # "inaccurate" is never success
+    expect = np.where(tr.status == Status.OPTIMAL, 1.0, -1.0)
+    res = check_invariants(tr, ctx, enabled=("I7",))["I7"]
+    np.testing.assert_array_equal(res.step_margin, expect)
+    np.testing.assert_array_equal(res.passed, (tr.status == Status.OPTIMAL).all(axis=1))
+    assert not res.passed[1] and not res.passed[2]
 
 
 def _i8_lp(e, lo, hi, bd, w, scale, skip):
@@ -342,7 +340,6 @@ def test_i9_all_lost_never_applies():
         ("I3", "ud_hi", (1, 6)),
         ("I4", "xd", (1, 6, 2)),
         ("I6", "lam", (1, K - 1)),
-        ("I7", "solve_time_s", (1, 6)),
         ("I8", "pred_error", (1, 6, 1)),
     ],
 )

@@ -90,7 +90,7 @@ def write_synthetic(
             for name in INVARIANT_NAMES
         }  # fmt: skip
         error = "Traceback (most recent call last):\nValueError: boom" if r in errored else None
-        rows.append(make_row(run, records, error=error, wall_time_s=0.1))
+        rows.append(make_row(run, records, error=error))
     sampled = [path for path, _ in spec.dimensions()]
     write_chunk(out, 0, results_frame(rows, sampled_paths=sampled))
     table = read_results(out)

@@ -45,7 +45,7 @@ def _rows(spec, *, fail_runs=(), error_runs=()):
             )
         records["I8"] = None  # not checked
         error = "Traceback: boom" if run.index in error_runs else None
-        rows.append(make_row(run, records, error=error, wall_time_s=0.25))
+        rows.append(make_row(run, records, error=error))
     return rows
 
 

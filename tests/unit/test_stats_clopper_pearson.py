@@ -10,9 +10,9 @@ from scipy import stats
 
 from ncsverify.errors import ConfigError
 from ncsverify.stats import (
+    GateRule,
     campaign_stats,
     clopper_pearson,
-    gate_passes,
     invariant_stats,
     runs_needed,
     upper_bound,
@@ -76,23 +76,17 @@ def test_rule_of_three():
     assert runs_needed(0.001) == pytest.approx(3000, rel=0.01)
 
 
-def test_gate_rule():
-    assert gate_passes(checked=10, violations=0, upper=0.3, target_p=0.01)
-    assert gate_passes(checked=1000, violations=1, upper=0.0047, target_p=0.01)
-    assert not gate_passes(checked=100, violations=1, upper=0.047, target_p=0.01)
-    assert not gate_passes(checked=0, violations=0, upper=1.0, target_p=0.01)
-
-
 def test_invariant_stats_counts_and_na():
     flags = [True] * 95 + [False] * 3 + [None] * 2
-    s = invariant_stats("I3", flags, target_p=0.05)
+    s = invariant_stats("I3", flags, rule=GateRule(target_p=0.05))
     assert (s.checked, s.violations) == (98, 3)
     assert s.p_hat == pytest.approx(3 / 98)
     assert s.upper == pytest.approx(stats.beta.ppf(0.95, 4, 95))
-    assert s.gate_pass is (s.upper < 0.05)
+    assert s.decision == "inconclusive"  # upper ≈ 0.079 above 0.05, lower ≈ 0.008 below it
     assert s.runs_needed == runs_needed(0.05, failures=3)
     assert s.more_runs_needed == max(0, s.runs_needed - 98)
-    assert invariant_stats("I8", flags, gate=False).gate_pass is None
+    ungated = invariant_stats("I8", flags, rule=GateRule(target_p=0.05), gate=False)
+    assert ungated.decision == "not-gated" and not ungated.gated
 
 
 def test_campaign_stats_from_a_table():
@@ -103,6 +97,6 @@ def test_campaign_stats_from_a_table():
     df = pd.DataFrame({"I1_pass": pd.array([True, False, None, True], dtype="boolean")})
     out = {s.name: s for s in campaign_stats(df, spec.invariants)}
     assert (out["I1"].checked, out["I1"].violations) == (3, 1)
-    assert out["I1"].gate_pass is False
-    assert out["I2"].checked == 0 and out["I2"].gate_pass is False  # no evidence is not a pass
-    assert out["I8"].gate_pass is None
+    assert out["I1"].decision == "fail"  # I1 is hard: one violation is a counterexample
+    assert out["I2"].checked == 0 and out["I2"].decision == "inconclusive"  # no evidence
+    assert out["I8"].decision == "not-gated"
