@@ -5,7 +5,7 @@ Usage::
     python -m benchmarks                 # everything (the campaign figures take several minutes)
     python -m benchmarks --quick         # a subset: solver, engine, small campaigns (~2 min)
     python -m benchmarks --only control  # some modules only (control, network, sim, startup,
-                                         # campaign)
+                                         # campaign, verdicts)
     python -m benchmarks --record        # also write this run as the baselines (baselines.json)
     python -m benchmarks --json out.json # also write the figures as JSON
     python -m benchmarks --show out.json # print a saved run against the baselines (no run)
@@ -14,7 +14,7 @@ Every module ``benchmarks/bench_<name>.py`` has ``run(...) -> list[{"name", "val
 Baselines live in ``benchmarks/baselines.json`` with the machine they were measured on (CPU
 model, core count, Python and numpy versions, commit). A ratio is ``value / baseline``: below 1
 is faster for times, above 1 is better for speedups and throughputs (the column ``better`` says
-which). Targets are the figures issue 8 asks for; ``met`` says whether this run meets them.
+which). ``met`` says whether this run meets a figure's target (``TARGETS``).
 Timings are medians of several repeats where a module repeats; on a shared machine they vary
 with the load (the load average at the start is printed).
 """
@@ -35,9 +35,9 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 BASELINES = HERE / "baselines.json"
-MODULES = ("control", "network", "sim", "startup", "campaign")
+MODULES = ("control", "network", "sim", "startup", "campaign", "verdicts")
 
-#: Issue 8 targets: figure -> (comparison, bound). The quick mode's 1-/2-worker ratio (200 runs of
+#: Targets: figure -> (comparison, bound). The quick mode's 1-/2-worker ratio (200 runs of
 #: 2 s, a few seconds each) is printed without one: its fixed start-up cost dominates; the
 #: target is judged on the 1,000-run campaign.
 TARGETS: dict[str, tuple[str, float]] = {
@@ -51,6 +51,14 @@ TARGETS: dict[str, tuple[str, float]] = {
     "campaign:campaign_10000x2s_peak_rss": ("<=", 2048.0),
     "campaign:quick_on_arrival_over_sampled": ("<=", 3.0),
     "startup:numba_cold_compile": ("<=", 60.0),
+    # The sequential gate's error rates must stay within the declared α = β = 0.05 (exactly, by
+    # dynamic programming; the simulated rates' intervals must cover the exact ones).
+    "verdicts:exact_wrong_decision_at_p0": ("<=", 0.05),
+    "verdicts:exact_wrong_decision_at_4p0": ("<=", 0.05),
+    "verdicts:exact_wrong_decision_at_p0_over_4": ("<=", 0.05),
+    "verdicts:sprt_wrong_decision_ci_covers_exact_at_p0": (">=", 1.0),
+    "verdicts:sprt_wrong_decision_ci_covers_exact_at_4p0": (">=", 1.0),
+    "verdicts:sprt_wrong_decision_ci_covers_exact_at_p0_over_4": (">=", 1.0),
 }
 
 _LOWER_IS_BETTER_UNITS = ("s", "ms", "us", "MB")

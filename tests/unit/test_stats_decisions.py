@@ -2,7 +2,8 @@
 
 The oracles do not use ncsverify.stats: the fixed-n decision is checked against binomial tail
 probabilities (scipy.stats.binom), and the SPRT's error probabilities are computed exactly by
-dynamic programming over the (runs, violations) lattice of a truncated test.
+dynamic programming over the (runs, violations) lattice of a truncated test (the benchmark's
+``exact_error_rates``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy import stats as sps
 
+from benchmarks.bench_verdicts import exact_error_rates
 from ncsverify.errors import ConfigError
 from ncsverify.stats import (
     GateRule,
@@ -34,7 +36,7 @@ from ncsverify.stats import (
     conf=st.sampled_from([0.9, 0.95, 0.99]),
 )
 def test_fixed_decision_is_the_binomial_tail_test(n, frac, target, conf):
-    k = int(round(frac * n))
+    k = round(frac * n)
     decision = fixed_decision(k, n, GateRule(target_p=target, confidence=conf))
     # PASS: seeing at most k violations would be rarer than 1 − conf if p were the target.
     # FAIL: seeing at least k would be rarer than 1 − conf if p were the target.
@@ -67,7 +69,7 @@ def test_hard_invariants_fail_on_one_violation_and_target_zero_never_passes():
     assert fixed_decision(0, 10**9, zero) == "inconclusive"
     assert fixed_decision(1, 10**9, zero) == "fail"
     assert more_runs_to_decide(0, 10, zero) == -1
-    assert sequential_decision(np.zeros(100, bool), GateRule(target_p=0.0)) == ("inconclusive", None)
+    assert sequential_decision(np.zeros(100, bool), zero) == ("inconclusive", None)
     assert sequential_decision(np.r_[np.zeros(5, bool), True], zero) == ("fail", 6)
 
 
@@ -101,37 +103,23 @@ def test_campaign_decision_order():
     assert campaign_decision([passing, gate([None] * 5, applicable=False)]) == "pass"
 
 
-def _exact_sprt_errors(rule: GateRule, p: float, n_max: int) -> tuple[float, float]:
-    """(P(PASS), P(FAIL)) of the SPRT truncated at n_max runs, by dynamic programming."""
-    p0, p1 = rule.target_p, rule.target_p / rule.indifference
-    upper, lower = math.log(1 / (1 - rule.confidence)), math.log(rule.beta)
-    bad, clean = math.log(p1 / p0), math.log((1 - p1) / (1 - p0))
-    mass = np.zeros(n_max + 2)
-    mass[0] = 1.0  # probability of k violations so far, not yet decided
-    p_pass = p_fail = 0.0
-    k = np.arange(n_max + 2)
-    for n in range(1, n_max + 1):
-        new = mass * (1 - p)
-        new[1:] += mass[:-1] * p
-        llr = k * bad + (n - k) * clean
-        hit_pass, hit_fail = llr >= upper, llr <= lower
-        p_pass += new[hit_pass].sum()
-        p_fail += new[hit_fail].sum()
-        new[hit_pass | hit_fail] = 0.0
-        mass = new
-    return p_pass, p_fail
-
-
 @pytest.mark.parametrize("target", [0.01, 0.05])
 def test_sprt_error_rates_exactly_within_alpha_and_beta(target):
-    rule = GateRule(target_p=target, stopping="sequential", confidence=0.95, beta=0.05)
-    n_max = int(40 / target)
+    cap = int(40 / target)
+
+    def exact(p):
+        return exact_error_rates(target, target / 4, 0.05, 0.05, p, cap)
+
     for p in (target, 4 * target):  # a PASS here is wrong
-        p_pass, _ = _exact_sprt_errors(rule, p, n_max)
-        assert p_pass <= 0.05
-    p_pass, p_fail = _exact_sprt_errors(rule, target / 4, n_max)  # a FAIL here is wrong
-    assert p_fail <= 0.05
-    assert p_pass > 0.9  # and it does decide, well before the cap
+        assert exact(p)["pass"] <= 0.05
+    assert exact(target / 4)["fail"] <= 0.05  # a FAIL here is wrong
+    assert exact(target / 4)["pass"] > 0.9  # and it does decide, well before the cap
+    # The oracle agrees with the shipped decision on simulated sequences (loosely: 400 draws).
+    rule = GateRule(target_p=target, stopping="sequential")
+    rng = np.random.default_rng(0)
+    wrong = np.mean([sequential_decision(rng.random(cap) < target, rule)[0] == "pass"
+                     for _ in range(400)])  # fmt: skip
+    assert abs(wrong - exact(target)["pass"]) < 0.04
 
 
 @given(st.lists(st.booleans(), max_size=60), st.sampled_from([0.05, 0.2, 0.5]))
