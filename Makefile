@@ -24,9 +24,11 @@ browser:
 	  else echo "chromium missing: install Debian's 'chromium' package for the browser test"; fi; }
 
 # The main job: the default campaign, its results and its HTML report under reports/.
-# Exit status 1 (a gated invariant failed) is a verdict, not an error: the report shows it.
+# Exit status 1 (a gate failed) and 3 (inconclusive) are verdicts, not errors: the report shows
+# them. 2 (bad input) and 4 (errored runs or an internal error) stop make.
 report: $(STAMP)
-	$(BIN)/python -m ncsverify run $(CAMPAIGN) --jobs $(JOBS) || [ $$? -eq 1 ]
+	rc=0; $(BIN)/python -m ncsverify run $(CAMPAIGN) --jobs $(JOBS) || rc=$$?; \
+	  [ $$rc -eq 0 ] || [ $$rc -eq 1 ] || [ $$rc -eq 3 ]
 
 test: $(STAMP) browser
 	$(BIN)/ruff check .

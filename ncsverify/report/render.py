@@ -322,13 +322,15 @@ def _sentence(name: str, s: Mapping[str, Any]) -> str:
     return text
 
 
-_DECISION_ORDER = ("fail", "errored", "inconclusive", "pass", "not-gated", "not-applicable",
-                   "disabled")  # fmt: skip
-
-
-def _order_key(s: Mapping[str, Any]) -> tuple[int, int]:
-    """Failed gates first, then undecided ones; violations before clean within each."""
-    return _DECISION_ORDER.index(s["decision"]), 0 if s["violations"] else 1
+def _order_key(s: Mapping[str, Any]) -> int:
+    """Failed gates first, then undecided ones, then any invariant a run violated, then the
+    undecided, passing, ungated, inapplicable and disabled ones."""
+    decision = s["decision"]
+    if decision in ("fail", "errored"):
+        return 0 if decision == "fail" else 1
+    if s["violations"]:
+        return 2
+    return 3 + ("inconclusive", "pass", "not-gated", "not-applicable", "disabled").index(decision)
 
 
 def _verdict_rows(rs: ResultsSet) -> list[dict[str, Any]]:

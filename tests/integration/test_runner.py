@@ -35,24 +35,38 @@ def _comparable(df: pd.DataFrame) -> pd.DataFrame:
     return df.reset_index(drop=True)  # every column: no wall time is recorded
 
 
-def test_same_table_for_one_two_workers_and_dask(tmp_path):
+def _verdict(summary: dict) -> dict:
+    """The summary without what is measured in wall time (reported beside the verdict)."""
+    return {k: v for k, v in summary.items() if k not in ("latency", "results_dir")}
+
+
+def test_same_table_verdict_and_traces_for_workers_dask_and_a_loaded_machine(tmp_path):
     spec = load_campaign(_campaign(tmp_path, runs=6))
-    one = run_campaign(spec, out_dir=tmp_path / "one", n_jobs=1, chunk_runs=2).table
-    two = run_campaign(spec, out_dir=tmp_path / "two", n_jobs=2, chunk_runs=3).table
+    one = run_campaign(spec, out_dir=tmp_path / "one", n_jobs=1, chunk_runs=2)
+    two = run_campaign(spec, out_dir=tmp_path / "two", n_jobs=2, chunk_runs=3)
+    # A CPU-bound process beside the campaign: only measured times may change, and none is
+    # recorded in the table.
+    burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        loaded = run_campaign(spec, out_dir=tmp_path / "loaded", n_jobs=1, chunk_runs=6)
+    finally:
+        burner.kill()
+        burner.wait()
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True) as cluster:
         dask = run_campaign(
             spec, out_dir=tmp_path / "dask", backend="dask", scheduler=cluster.scheduler_address,
             chunk_runs=4,
-        ).table  # fmt: skip
-    assert len(one) == 6 and list(one["run_index"]) == list(range(6))
-    assert (one["outcome"] != "error").all(), one["error"].dropna().tolist()
-    pd.testing.assert_frame_equal(_comparable(one), _comparable(two))
-    pd.testing.assert_frame_equal(_comparable(one), _comparable(dask))
+        )  # fmt: skip
+    assert len(one.table) == 6 and list(one.table["run_index"]) == list(range(6))
+    assert (one.table["outcome"] != "error").all(), one.table["error"].dropna().tolist()
+    for other in (two, loaded, dask):
+        pd.testing.assert_frame_equal(_comparable(one.table), _comparable(other.table))
+        assert _verdict(other.summary) == _verdict(one.summary)
     # Kept traces are re-simulated on the workers: the same files, whoever wrote them.
     names = sorted(p.name for p in (tmp_path / "one" / "traces").glob("*.parquet"))
     assert names and not list((tmp_path / "one" / "traces").glob("*.tmp"))
-    for folder in ("two", "dask"):
+    for folder in ("two", "loaded", "dask"):
         assert sorted(p.name for p in (tmp_path / folder / "traces").glob("*.parquet")) == names
         for name in names:
             pd.testing.assert_frame_equal(
@@ -188,7 +202,8 @@ def test_a_missing_chunk_is_recomputed_never_overwriting_and_gaps_fail_the_verdi
     files[0].unlink()
     from ncsverify.ci_report import campaign_summary
 
-    assert campaign_summary(read_results(out), spec, results_dir=out)["verdict"] == "error"
+    gap = campaign_summary(read_results(out), spec, results_dir=out)
+    assert not gap["complete"] and gap["verdict"] in ("error", "fail")  # never pass or unsure
     outcome = run_campaign(spec, out_dir=out, chunk_runs=1, resume=True)
     for name, frame in kept.items():  # the surviving chunks are untouched
         pd.testing.assert_frame_equal(pd.read_parquet(out / "chunks" / name), frame)

@@ -171,8 +171,9 @@ def test_report_numbers_equal_summary_and_table(failing_set, failing_report):
         assert float(c["upper"]) == s["upper"]
         assert float(c["target_p"]) == s["target_p"]
         assert float(c["worst_margin"]) == s["worst_runs"][0]["margin"]
-        assert c["gate_pass"] == ("" if s["gate_pass"] is None else str(s["gate_pass"]))
-        for key in ("checked", "violations", "upper", "gate_pass"):
+        assert float(c["upper"]) == s["upper"]
+        assert c["decision"] == s["decision"]
+        for key in ("checked", "violations", "upper", "lower", "decision"):
             assert embedded["invariants"][name][key] == s[key]
         # Independent of the summary: the counts recomputed from the Parquet table.
         flags = table[f"{name}_pass"].astype("boolean")
@@ -182,8 +183,9 @@ def test_report_numbers_equal_summary_and_table(failing_set, failing_report):
     # The displayed text is the same number, rounded.
     for tr in doc.xpath('//table[@id="verdict-table"]//tr[@data-invariant]'):
         upper_td = tr.xpath('td[@data-field="upper"]')[0]
-        assert float(upper_td.text_content()) == pytest.approx(float(upper_td.get("data-value")),
-                                                               rel=5e-3)  # fmt: skip
+        low, high = (float(x) for x in upper_td.text_content().strip("[]").split(","))
+        assert high == pytest.approx(float(upper_td.get("data-value")), rel=5e-3)
+        assert low == pytest.approx(float(upper_td.get("data-lower")), rel=5e-3)
     verdict = doc.get_element_by_id("verdict")
     assert verdict.get("data-verdict") == summary["verdict"] == "fail"
     assert embedded["verdict"] == summary["verdict"]
@@ -273,7 +275,10 @@ def test_errored_runs_disabled_invariants_and_no_traces(tmp_path):
     assert cells["I2"]["checked"] == "0" and cells["I1"]["checked"] == "6"
     assert doc.xpath('//tr[@data-invariant="I2"]')[0].get("class") == "disabled"
     assert "No traces were kept" in html
-    assert doc.get_element_by_id("verdict").get("data-verdict") == "fail"  # errors: no pass
+    # The errored runs could be counterexamples to the hard I1 and I5: no pass, no decision.
+    assert doc.get_element_by_id("verdict").get("data-verdict") == "error"
+    assert doc.get_element_by_id("errored-count").get("data-value") == "2"
+    assert "ValueError: boom" in doc.get_element_by_id("verdict").text_content()
 
 
 @pytest.mark.slow

@@ -1,0 +1,166 @@
+"""Verdicts that are evidence: one run is not a pass, errors are not evidence, a controller is not
+gated on what cannot apply to it, and a sequential campaign is the prefix of a fixed-size one."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from ncsverify.campaign import load_campaign
+from ncsverify.results import chunk_files, read_results
+from ncsverify.runner import run_campaign
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "CI": "true"}
+
+
+def _campaign(tmp_path: Path, name: str, *, runs: int = 2, extra: str = "", **replace) -> Path:
+    """The smoke campaign, 0.6 s long, with ``replace`` applied to its text."""
+    text = (ROOT / "campaigns" / "smoke.toml").read_text()
+    text = text.replace('name = "smoke"', f'name = "{name}"').replace("runs = 4", f"runs = {runs}")
+    text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
+    for old, new in replace.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text + "\n" + extra)
+    return path
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "ncsverify", *args], cwd=ROOT, capture_output=True, text=True,
+        env=ENV,
+    )  # fmt: skip
+
+
+def test_one_run_is_inconclusive_not_a_pass(tmp_path):
+    path = _campaign(tmp_path, "one-run", runs=1)
+    junit = tmp_path / "junit.xml"
+    res = _cli("run", str(path), "--out", str(tmp_path / "out"), "--junit", str(junit),
+               "--no-report")  # fmt: skip
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    # I6 has no settled segment in 0.6 s (not checked), I8 does not gate; every other gate has
+    # one clean run, far from the 299 that bound p below 0.01.
+    assert summary["verdict"] == "inconclusive" and res.returncode == 3, res.stdout + res.stderr
+    assert "INCONCLUSIVE" in res.stdout and "298 more clean runs would decide it" in res.stdout
+    assert "PASS" not in res.stdout.replace("PASS when", "")
+    assert "I3" in summary["inconclusive_gates"]
+    assert "inconclusive" in junit.read_text()
+
+
+def test_errored_runs_are_counted_and_named(tmp_path):
+    # A step down to 3 km/h has no steady state in first gear: every such run raises.
+    path = _campaign(tmp_path, "all-errored", runs=2, **{"end = 15.0": "end = 3.0"})
+    res = _cli("run", str(path), "--out", str(tmp_path / "out"), "--no-report")
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert res.returncode == 4 and summary["verdict"] == "error", res.stdout
+    assert summary["runs_errored"] == 2 and summary["failed_gates"] == []
+    assert "2 runs raised an error" in res.stdout and "no moving equilibrium" in res.stdout
+    assert "FAIL" not in res.stdout.replace("FAIL when", "").replace("FAIL wrong", "")
+
+
+def test_half_errored_runs_are_reported_and_cannot_pass(tmp_path):
+    reference = """[reference]
+kind = "choice"
+options = [
+  { kind = "step", name = "ok", start = 10.0, end = 15.0, at_s = 0.1, duration_s = 0.6 },
+  { kind = "step", name = "no-equilibrium", start = 10.0, end = 3.0, at_s = 0.1, duration_s = 0.6 },
+]
+"""
+    text = _campaign(tmp_path, "half", runs=6).read_text()
+    start, end = text.index("[reference]"), text.index("[controller]")
+    path = tmp_path / "half.toml"
+    path.write_text(text[:start] + reference + "\n" + text[end:]
+                    + "\n[invariants]\nI3 = { target_p = 0.9 }\n")  # fmt: skip
+    outcome = run_campaign(load_campaign(path), out_dir=tmp_path / "out")
+    s = outcome.summary
+    assert 0 < s["runs_errored"] < 6
+    assert "no moving equilibrium" in s["error_messages"][0]["message"]
+    assert s["verdict"] in ("error", "fail")  # never pass with errored runs that could matter
+    assert s["invariants"]["I1"]["decision"] == "errored"  # hard: an error could hide a violation
+
+
+def test_a_baseline_campaign_is_not_gated_on_the_clf_relaxation(tmp_path):
+    path = _campaign(tmp_path, "baseline", runs=2,
+                     **{'kind = "mpc"\nsolver = "exact"': 'kind = "baseline"'})  # fmt: skip
+    summary = run_campaign(load_campaign(path), out_dir=tmp_path / "out").summary
+    assert summary["invariants"]["I5"]["decision"] == "not-applicable"
+    assert summary["not_applicable"] == ["I5"]
+    assert "I5" not in summary["inconclusive_gates"] + summary["failed_gates"]
+
+
+SEQUENTIAL = """
+[statistics]
+stopping = "sequential"
+batch_runs = 3
+
+[invariants]
+I1 = { gate = false }
+I2 = { gate = false }
+I4 = { gate = false }
+I5 = { gate = false }
+I6 = { gate = false }
+I7 = { gate = false }
+I9 = { gate = false }
+I3 = { target_p = 0.6 }
+"""
+
+
+def _without_hash(table: pd.DataFrame) -> pd.DataFrame:
+    """The campaign hash differs between a sequential campaign and its fixed-size prefix (their
+    statistics settings differ); everything else about the runs must be identical."""
+    out = table.copy()
+    specs = [json.loads(text) for text in out["run_spec_json"]]
+    out["run_spec_json"] = [json.dumps({**s, "campaign_hash": ""}, sort_keys=True) for s in specs]
+    return out.reset_index(drop=True)
+
+
+def test_sequential_stopping_is_the_prefix_of_a_fixed_campaign_and_resumes(tmp_path):
+    design = {'kind = "latin-hypercube"': 'kind = "monte-carlo"'}
+    path = _campaign(tmp_path, "sequential", runs=30, extra=SEQUENTIAL, **design)
+    spec = load_campaign(path)
+    seq = run_campaign(spec, out_dir=tmp_path / "seq", chunk_runs=2)
+    s = seq.summary["invariants"]["I3"]
+    # p0 = 0.6 against p1 = 0.15 (indifference 4): each clean run multiplies the ratio by
+    # 0.85/0.4, so 4 clean runs pass it (log 20 / log 2.125 = 3.97); batches of 3 stop at 6.
+    assert s["decision"] == "pass" and s["decided_at"] == 4 and s["procedure"] == "sprt"
+    assert seq.summary["runs_done"] == 6 and seq.summary["runs_planned"] == 6
+    assert seq.summary["verdict"] == "pass" and seq.summary["complete"]
+
+    fixed_text = path.read_text().replace('stopping = "sequential"', 'stopping = "fixed"')
+    fixed_path = tmp_path / "fixed.toml"
+    fixed_path.write_text(fixed_text.replace("runs = 30", "runs = 6"))
+    fixed = run_campaign(load_campaign(fixed_path), out_dir=tmp_path / "fixed", chunk_runs=4)
+    pd.testing.assert_frame_equal(_without_hash(seq.table), _without_hash(fixed.table))
+
+    # Interrupted after the first batch: --resume continues to the same table.
+    partial = tmp_path / "partial"
+    shutil.copytree(tmp_path / "seq", partial)
+    for chunk in chunk_files(partial):
+        if pd.read_parquet(chunk)["run_index"].max() >= 3:
+            chunk.unlink()
+    resumed = run_campaign(spec, out_dir=partial, resume=True, chunk_runs=1)
+    pd.testing.assert_frame_equal(resumed.table, seq.table)
+    assert resumed.summary["invariants"]["I3"]["decided_at"] == 4
+
+
+def test_until_decided_flag_and_cap(tmp_path):
+    design = {'kind = "latin-hypercube"': 'kind = "monte-carlo"'}
+    path = _campaign(tmp_path, "cap", runs=30, extra=SEQUENTIAL.replace(
+        'stopping = "sequential"\n', "").replace("0.6", "0.05"), **design)  # fmt: skip
+    # target 0.05, alternative 0.0125: 78 clean runs would pass it; the cap of 5 stops first.
+    res = _cli("run", str(path), "--out", str(tmp_path / "out"), "--until-decided",
+               "--max-runs", "5", "--no-report")  # fmt: skip
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert res.returncode == 3, res.stdout + res.stderr
+    assert summary["stopping"] == "sequential" and summary["runs_done"] == 5
+    assert len(read_results(tmp_path / "out")) == 5
+    bad = _cli("run", str(path), "--out", str(tmp_path / "x"), "--max-runs", "5")
+    assert bad.returncode == 2 and "--until-decided" in bad.stderr
