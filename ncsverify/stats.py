@@ -291,7 +291,8 @@ class InvariantStats:
     p_hat : float
         violations / checked (NaN if nothing was checked).
     lower, upper : float
-        Clopper–Pearson bounds at ``confidence`` (``sided``; a one-sided interval has lower 0).
+        Clopper–Pearson bounds: one-sided, each holds with probability ``confidence`` (the
+        lower one is what a FAIL is decided on); two-sided, the interval at ``confidence``.
     runs_needed, more_runs_needed : int
         Smallest total number of checked runs with the observed violations (the rest clean)
         whose upper bound is below ``target_p``, and how many clean runs that still is.
@@ -355,6 +356,8 @@ def invariant_stats(
     violated = ~flags[~flags.isna()].to_numpy(dtype=bool)
     checked, violations = len(violated), int(violated.sum())
     low, high = clopper_pearson(violations, checked, confidence=rule.confidence, sided=rule.sided)
+    if rule.sided == "one-sided":  # the bound a FAIL is decided on
+        low = lower_bound(violations, checked, confidence=rule.confidence)
     needed = (
         runs_needed(rule.target_p, confidence=rule.confidence, failures=violations,
                     sided=rule.sided)

@@ -283,7 +283,8 @@ def _sentence(name: str, s: Mapping[str, Any]) -> str:
         return f"{name} is disabled in this campaign: nothing is claimed about it."
     conf = f"{s['confidence']:.0%}"
     target = "0 (hard)" if s["target_p"] == 0 else fmt(s["target_p"], 3)
-    bounds = f"between {fmt(s['lower'], 3)} and {fmt(s['upper'], 3)}"
+    each = "each bound " if s["sided"] == "one-sided" else ""
+    bounds = f"between {fmt(s['lower'], 3)} and {fmt(s['upper'], 3)} ({each}at {conf} confidence)"
     decision = s["decision"]
     if decision == "not-applicable":
         return f"{name} cannot apply to this campaign's controller: it does not gate the verdict."
@@ -292,8 +293,8 @@ def _sentence(name: str, s: Mapping[str, Any]) -> str:
         text = f"No run was checked for {name}, so there is no evidence that {info.meaning}."
     elif k == 0:
         text = (
-            f"On all {n} checked runs {info.meaning}. With {conf} confidence the probability "
-            f"that a run violates {name} is {bounds} (target {target})."
+            f"On all {n} checked runs {info.meaning}. The probability that a run violates "
+            f"{name} is {bounds}; target {target}."
         )
     else:
         worst = (s.get("violating_runs") or s.get("worst_runs") or [{}])[0]
@@ -305,8 +306,7 @@ def _sentence(name: str, s: Mapping[str, Any]) -> str:
             where = f" (worst margin {fmt(m)} {info.unit} in run {worst['run']}{at})"
         text = (
             f"{k} of {n} checked runs violate {name}: it does not always hold that {info.meaning}"
-            f"{where}. With {conf} confidence the violation probability is {bounds} "
-            f"(target {target})."
+            f"{where}. The violation probability is {bounds}; target {target}."
         )
     if s.get("hard") and k:
         text += " It is declared hard, so one violation is a counterexample."
