@@ -55,7 +55,16 @@ def campaign_text(*, runs: int, fidelity: str = "sampled", duration_s: float | N
     if n1 != 1 or n2 != 1:
         raise RuntimeError(f"{CAMPAIGN} no longer has one 'runs =' and one 'fidelity =' line")
     if duration_s is not None:
-        text = re.sub(r"(?m)^\[simulation\]\n", f"[simulation]\nduration_s = {duration_s}\n", text)
+        # The named acceleration (a 0 -> 30 km/h step at t = 0, 10 s) cut to duration_s: the
+        # same reference samples; a simulation shorter than its reference is refused.
+        named = '[reference]\nkind = "named"\nname = "acceleration"\n'
+        if named not in text:
+            raise RuntimeError(f"{CAMPAIGN} no longer uses the named acceleration reference")
+        text = text.replace(
+            named,
+            '[reference]\nkind = "step"\nname = "acceleration"\nstart = 0.0\nend = 30.0\n'
+            f"at_s = 0.0\nduration_s = {duration_s}\n",
+        )
     return text
 
 

@@ -96,7 +96,11 @@ def check_known_keys(where: str, mapping: Mapping[str, Any], known: Iterable[str
     options = list(known)
     for key in mapping:
         if key not in options:
-            raise ConfigError(f"unknown key {where}.{key}{_hint(key, options)}".replace("..", "."))
+            # A key from a file may hold control characters: shown escaped, never raw.
+            shown = key if isinstance(key, str) and key.isprintable() else repr(key)
+            raise ConfigError(
+                f"unknown key {where}.{shown}{_hint(key, options)}".replace("..", ".")
+            )
 
 
 def _hint(value: Any, options: list[str]) -> str:

@@ -8,6 +8,7 @@ Exit codes: 0 success, 1 a verified property failed, 2 bad input or environment.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -67,7 +68,13 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from ncsverify.campaign.summary import campaign_summary_text
 
-        print(campaign_summary_text(args.file))
+        text = campaign_summary_text(args.file)
+        try:
+            print(text, flush=True)
+        except BrokenPipeError:
+            # The reader stopped early (`validate FILE | head -1`): what it read is the answer.
+            # stdout is pointed at /dev/null so the interpreter's final flush cannot fail again.
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
 
     p.set_defaults(func=run)

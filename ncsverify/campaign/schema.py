@@ -49,12 +49,13 @@ import importlib
 import importlib.util
 import json
 import math
-import tomllib
+import re
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ncsverify._textfile import MIB, parse_toml, read_text_file
 from ncsverify._validation import (
     _fmt,
     _hint,
@@ -117,6 +118,27 @@ def _check_bool(name: str, value: Any) -> bool:
     if not isinstance(value, bool):
         raise ConfigError(f"{name} must be true or false, got {_fmt(value)}")
     return value
+
+
+def check_campaign_name(name: str, value: Any) -> str:
+    """A campaign name usable as one folder name (:data:`NAME_PATTERN`)."""
+    if not isinstance(value, str) or NAME_PATTERN.fullmatch(value) is None:
+        raise ConfigError(
+            f"{name} must be 1-64 characters from A-Z a-z 0-9 . _ - starting with a letter or "
+            f"digit (it names the results folder reports/<name>), got {_fmt(value)}"
+        )
+    return value
+
+
+def check_runs(name: str, value: Any) -> int:
+    """A number of runs in 1 .. :data:`MAX_RUNS`."""
+    runs = check_int(name, value, minimum=1)
+    if runs > MAX_RUNS:
+        raise ConfigError(
+            f"{name} must be <= {MAX_RUNS} (10**7, the most one campaign runs; split a larger "
+            f"study into campaigns with different seeds), got {runs}"
+        )
+    return runs
 
 
 def _check_text(name: str, value: Any) -> str:
@@ -202,6 +224,15 @@ _INVARIANT_EXTRA: dict[str, tuple[str, ...]] = {
 # report, so it does not gate by default.
 _UNGATED_BY_DEFAULT = ("I8",)
 DEFAULT_TARGET_P = 0.01
+# Upper bounds that keep a campaign file from exhausting the machine before any check runs.
+MAX_CAMPAIGN_FILE_BYTES = 1 * MIB  # the largest shipped campaign is ~3 KiB
+# runs <= 10**7: a results table of 10**7 rows is already ~10**11 bytes of run specs and rows
+# (see ncsverify.campaign.limits.BYTES_PER_RUN); larger studies are split into campaigns by seed.
+MAX_RUNS = 10**7
+# ``name`` labels the campaign and names the default results folder ``reports/<name>``, so it is
+# a slug: letters, digits, '.', '_' and '-', starting with a letter or digit (so never '.', '..',
+# a path, an absolute path or an option-like '-x'), at most 64 characters.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 DEFAULT_I7_BUDGET_S = 0.002  # the paper's "< 2 ms" per step (Section 5)
 
 
@@ -720,9 +751,9 @@ class CampaignSpec:
     text: str = field(default="", compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        _check_text("name", self.name)
+        check_campaign_name("name", self.name)
         check_int("seed", self.seed, minimum=0)
-        check_int("runs", self.runs, minimum=1)
+        check_runs("runs", self.runs)
         names = tuple(i.name for i in self.invariants)
         if names != INVARIANT_NAMES:
             raise ConfigError(
@@ -802,18 +833,15 @@ _TOP_KEYS = (
 
 
 def load_campaign(path: str | Path) -> CampaignSpec:
-    """Read and validate a campaign TOML file; a syntax error names the line (tomllib)."""
+    """Read and validate a campaign TOML file.
+
+    The file must be UTF-8 text of at most :data:`MAX_CAMPAIGN_FILE_BYTES`, nested at most
+    ``ncsverify._textfile.MAX_TOML_DEPTH`` levels; a syntax error names the line (tomllib).
+    Relative paths inside it (delay traces, bus files) are resolved against its folder.
+    """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(
-            f"cannot read campaign file {str(path)!r}: {exc.strerror or exc}"
-        ) from exc
-    try:
-        mapping = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: TOML syntax error: {exc}") from exc
+    text = read_text_file(path, what="campaign file", max_bytes=MAX_CAMPAIGN_FILE_BYTES)
+    mapping = parse_toml(text, label=str(path))
     return parse_campaign(mapping, source=str(path), text=text)
 
 
@@ -830,11 +858,12 @@ def parse_campaign(
     top = _table("campaign", dict(mapping))
     for key in top:
         if key not in _TOP_KEYS:
-            raise ConfigError(f"unknown key {key}{_hint(key, list(_TOP_KEYS))}")
+            shown = key if isinstance(key, str) and key.isprintable() else repr(key)
+            raise ConfigError(f"unknown key {shown}{_hint(key, list(_TOP_KEYS))}")
     for key in ("name", "seed", "network", "reference"):
         if key not in top:
             raise ConfigError(f"{key} is required")
-    name = _check_text("name", top["name"])
+    name = check_campaign_name("name", top["name"])
     description = top.get("description", "")
     if not isinstance(description, str):
         raise ConfigError(f"description must be a string, got {_fmt(description)}")
@@ -872,6 +901,9 @@ def parse_campaign(
     runs = _resolve_runs(top, design, CampaignSpec(runs=1, **probe).dimensions())
     spec = CampaignSpec(runs=runs, **probe)
     _delegate_checks(spec)
+    from ncsverify.campaign.limits import check_not_degenerate
+
+    check_not_degenerate(spec)
     return spec
 
 
@@ -902,9 +934,11 @@ def _resolve_runs(
     if design.kind != "grid":
         if "runs" not in top:
             raise ConfigError(f"runs is required for design.kind = {design.kind!r}")
-        runs = check_int("runs", top["runs"], minimum=0)
-        if runs == 0:
-            raise ConfigError("runs must be >= 1 (an empty design has nothing to verify), got 0")
+        runs = check_int("runs", top["runs"])
+        if runs < 1:
+            raise ConfigError(
+                f"runs must be >= 1 (an empty design has nothing to verify), got {runs}"
+            )
         if design.kind == "sobol" and runs & (runs - 1):
             lower = 1 << (runs.bit_length() - 1)
             raise ConfigError(
@@ -975,13 +1009,28 @@ def _parse_delay_table(where: str, value: Any) -> FrozenTable:
     return FrozenTable(items=tuple(items))
 
 
-def _corner(leaf: Leaf, u: float) -> Any:
+def corner_value(leaf: Leaf, u: float) -> Any:
+    """A leaf's value at quantile ``u`` (a fixed value is returned as is)."""
     if isinstance(leaf, DIST_TYPES):
         import numpy as np
 
         value = leaf.ppf(np.array([u]))[0]
         return value if isinstance(value, str) else float(value)
     return leaf
+
+
+# The quantiles at which every sampled leaf is probed together: the median, then both ends.
+CORNERS = (0.5, 0.0, 1.0)
+
+
+def corner_overrides(plant: PlantSpec, nominal: Any, u: float) -> dict[str, float]:
+    """Absolute plant parameter overrides with every distribution at quantile ``u``."""
+    overrides = {}
+    for name, dist in plant.parameters:
+        value = float(corner_value(dist, u))
+        relative = dist.kind == "uniform-relative"
+        overrides[name] = getattr(nominal, name) * (1 + value) if relative else value
+    return overrides
 
 
 def _heuristic_tau_max(table: Mapping[str, Any]) -> float | None:
@@ -1043,8 +1092,8 @@ def _probe_delay(where: str, probe: DelaySpec, base_dir: str | None) -> float | 
     build = _optional("ncsverify.network", "delay_process_from_config")
     assert probe.table is not None
     declared: float | None = None
-    for u in (0.5, 0.0, 1.0):
-        concrete = probe.table.realise(where, lambda _p, leaf, u=u: _corner(leaf, u))
+    for u in CORNERS:
+        concrete = probe.table.realise(where, lambda _p, leaf, u=u: corner_value(leaf, u))
         if build is not None:
             process = build(concrete, where=where, base_dir=base_dir)
             if u == 0.5:
@@ -1113,7 +1162,11 @@ def _parse_reference(where: str, value: Any, *, nested: bool = False) -> Referen
                 continue
             raise ConfigError(f"{where}.{key} is required for kind = {kind!r}")
         raw = table[key]
-        if key == "name":
+        if key == "name" and kind == "named":
+            from ncsverify.sim.references import NAMED_PROFILES
+
+            params.append((key, check_choice(f"{where}.name", raw, NAMED_PROFILES)))
+        elif key == "name":
             params.append((key, _check_text(f"{where}.name", raw)))
         elif key in _REFERENCE_LISTS:
             if not isinstance(raw, list):
@@ -1256,12 +1309,8 @@ def _delegate_checks(spec: CampaignSpec) -> None:
     names = [f.name for f in dataclasses.fields(nominal) if f.name != "gear"]
     check_known_keys("plant.parameters", dict(spec.plant.parameters), names)
     # Values at the corners of the sampled ranges must make a valid plant.
-    for u in (0.5, 0.0, 1.0):
-        overrides = {}
-        for name, dist in spec.plant.parameters:
-            value = float(_corner(dist, u))
-            relative = dist.kind == "uniform-relative"
-            overrides[name] = getattr(nominal, name) * (1 + value) if relative else value
+    for u in CORNERS:
+        overrides = corner_overrides(spec.plant, nominal, u)
         try:
             load(gear=spec.plant.gear, overrides=overrides)
         except ConfigError as exc:

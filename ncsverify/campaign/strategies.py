@@ -113,7 +113,8 @@ def campaign_specs(draw: Any) -> dict[str, Any]:
             st.one_of(_finite(1e-4, 0.05), distributions(low=1e-4, high=0.05, positive=True))
         )
         m["network"][ch] = {"kind": "uniform", "tau_max_s": tau}
-    m["network"]["design_tau_max_s"] = draw(_finite(0.0, 0.05))
+    # > 0: a design for no delay is refused while the channels delay (campaign.limits).
+    m["network"]["design_tau_max_s"] = draw(_finite(1e-3, 0.05))
     if draw(st.booleans()):
         m["reference"] = {
             "kind": "choice",
@@ -292,6 +293,19 @@ BAD_CAMPAIGN_MUTATIONS: tuple[tuple[str, Callable[[dict], dict], str], ...] = (
     ),
     ("negative keep", _set(("keep",), {"worst_per_invariant": -1}), "keep.worst_per_invariant"),
     ("negative seed", _set(("seed",), -1), "seed"),
+    # Degenerate campaigns (ncsverify.campaign.limits).
+    ("Ts in milliseconds", _set(("simulation", "Ts_s"), 5), "simulation.Ts_s"),
+    ("Ts of 10 s", _set(("simulation", "Ts_s"), 10), "simulation.Ts_s"),
+    ("Ts too coarse for the plant", _set(("simulation", "Ts_s"), 0.01), "simulation.Ts_s"),
+    ("simulation shorter than reference", _set(("simulation", "duration_s"), 0.5), "duration_s"),
+    ("reference segment too short", _set(("reference", "at_s"), 0.02), "reference"),
+    ("reference changes after the end", _set(("reference", "at_s"), 1.5), "reference"),
+    ("design for no delay", _set(("network", "design_tau_max_s"), 0.0), "design_tau_max_s"),
+    ("delay window explodes", _set(("network", "design_tau_max_s"), 1.0), "design_tau_max_s"),
+    ("too many runs", _set(("runs",), 10**12), "runs"),
+    ("name is a path", _set(("name",), "../../x"), "name"),
+    ("name is absolute", _set(("name",), "/tmp/x"), "name"),
+    ("empty name", _set(("name",), ""), "name"),
 )
 
 

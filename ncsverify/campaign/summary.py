@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
+from ncsverify.campaign import limits
 from ncsverify.campaign.schema import CampaignSpec, load_campaign
 
 
@@ -27,6 +29,7 @@ def describe(spec: CampaignSpec) -> str:
         lines.append(
             f"network    {ch}: {' | '.join(kinds)}; design τmax {spec.network.design_bound(ch)} s"
         )
+    lines.extend(limits_lines(spec))
     lines.append(f"sampled    {len(dims)} dimension(s)")
     for path, dist in dims:
         lines.append(f"  {path} ~ {dist.to_config()}")
@@ -36,6 +39,25 @@ def describe(spec: CampaignSpec) -> str:
         f"({spec.statistics.sided})"
     )
     return "\n".join(lines)
+
+
+def limits_lines(spec: CampaignSpec) -> list[str]:
+    """How far ``spec`` is from the limits of :mod:`ncsverify.campaign.limits`."""
+    Ts = spec.simulation.Ts_s
+    mode = limits.binding_mode(spec)
+    if mode is None:
+        resolve = "no plant mode constrains Ts"
+    else:
+        resolve = (
+            f"{2 * math.pi / (abs(mode.lam) * Ts):.3g} samples per period of the fastest mode to "
+            f"resolve ({abs(mode.lam):.4g} rad/s, {mode.piece}; limit Ts <= {mode.max_Ts():.3g} s)"
+        )
+    windows = limits.delay_windows(spec)
+    return [
+        f"sampling   {resolve}",
+        f"windows    a = {windows['controller_to_actuator']}, "
+        f"b = {windows['sensor_to_controller']} samples (at most {limits.MAX_DELAY_SAMPLES})",
+    ]
 
 
 def campaign_summary_text(path: str | Path) -> str:

@@ -33,9 +33,9 @@ present. Jitter is not a DBC attribute and defaults to 0. Parse errors name the 
 from __future__ import annotations
 
 import re
-import tomllib
 from pathlib import Path
 
+from ncsverify._textfile import MIB, parse_toml, read_text_file
 from ncsverify._validation import check_known_keys
 from ncsverify.errors import ConfigError, EnvironmentProblem
 from ncsverify.network.can_rta import Chain, Message, MessageSet
@@ -69,15 +69,12 @@ def load_message_set(path: str | Path, *, bitrate_bps: float | None = None) -> M
     raise ConfigError(f"{path}: unknown bus file type {suffix!r}; expected .toml or .dbc")
 
 
+# A DBC of a whole vehicle is a few MiB; this bound only stops a wrong file from being read.
+MAX_BUS_FILE_BYTES = 16 * MIB
+
+
 def _read(path: Path) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return read_text_file(path, what="bus file", max_bytes=MAX_BUS_FILE_BYTES)
 
 
 class _Locator:
@@ -140,10 +137,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
     """Load a TOML bus file (schema in the module docstring)."""
     path = Path(path)
     text = _read(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    data = parse_toml(text, label=str(path))
     where_file = str(path)
     locate = _Locator(text)
 
@@ -283,8 +277,10 @@ def load_dbc(
     try:
         db = cantools.database.load_string(text, database_format="dbc", strict=True)
     except cantools.database.UnsupportedDatabaseFormatError as exc:
-        cause = exc.__cause__ or exc
-        raise ConfigError(f"{path}: DBC parse error: {cause}") from None
+        # cantools quotes the offending line; only its position is reported (no file content).
+        where = re.search(r"line \d+, column \d+", str(exc.__cause__ or exc))
+        at = f" at {where.group(0)}" if where else ""
+        raise ConfigError(f"{path}: DBC parse error{at} (not a valid DBC file)") from None
     except (cantools.database.Error, ValueError, KeyError) as exc:
         raise ConfigError(f"{path}: invalid DBC: {exc}") from None
     file_rate = None

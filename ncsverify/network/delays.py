@@ -24,6 +24,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from scipy import special
 
+from ncsverify._textfile import MIB, read_text_file
 from ncsverify._validation import (
     check_array,
     check_choice,
@@ -36,6 +37,8 @@ from ncsverify._validation import (
 from ncsverify.errors import ConfigError
 
 _INITIAL_STATES = ("stationary", "good", "bad")
+# A trace of 10**6 messages is ~20 MiB of CSV; the bound only stops a wrong file from being read.
+MAX_TRACE_FILE_BYTES = 64 * MIB
 
 
 @runtime_checkable
@@ -491,16 +494,16 @@ class TraceReplay:
         empty receive cell = lost). Errors name the file, line and column.
         """
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read trace: {exc.strerror}") from exc
+        text = read_text_file(path, what="delay trace", max_bytes=MAX_TRACE_FILE_BYTES)
         reader = csv.DictReader(text.splitlines())
         header = reader.fieldnames or []
         wanted = [delay_column] if delay_column is not None else [send_column, receive_column]
         for col in wanted:
             if col not in header:
-                raise ConfigError(f"{path} line 1: no column {col!r}; columns are {header}")
+                # The header is file content: only its size is reported, never its text.
+                raise ConfigError(
+                    f"{path} line 1: no column {col!r} among the header's {len(header)} columns"
+                )
 
         def number(row: dict, col: str, line: int, *, empty: float) -> float:
             cell = (row.get(col) or "").strip()
@@ -509,9 +512,7 @@ class TraceReplay:
             try:
                 return float(cell)
             except ValueError:
-                raise ConfigError(
-                    f"{path} line {line}: {col} must be a number, got {cell!r}"
-                ) from None
+                raise ConfigError(f"{path} line {line}: {col} must be a number") from None
 
         sends, recvs, delays = [], [], []
         for line, row in enumerate(reader, start=2):

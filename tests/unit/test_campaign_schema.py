@@ -100,7 +100,7 @@ def test_toml_nan_is_rejected(tmp_path):
 
 
 def test_missing_file_is_a_config_error(tmp_path):
-    with pytest.raises(ConfigError, match="cannot read campaign file"):
+    with pytest.raises(ConfigError, match=r"campaign file .*absent.toml.: no such file"):
         load_campaign(tmp_path / "absent.toml")
 
 

@@ -61,7 +61,7 @@ def test_malformed_dbc_names_file_and_line(tmp_path):
     path = tmp_path / "broken.dbc"
     path.write_text(text)
     line = _line_of(text, "TorqueRequest: four")
-    with pytest.raises(ConfigError, match=rf"broken.dbc: DBC parse error: .*line {line}"):
+    with pytest.raises(ConfigError, match=rf"broken.dbc: DBC parse error at line {line},"):
         load_dbc(path)
 
 

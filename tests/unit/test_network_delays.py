@@ -223,7 +223,7 @@ def test_trace_replay_csv_errors_name_line_and_column(tmp_path):
     path = tmp_path / "bad.csv"
     path.write_text("send_s,receive_s\n0.0,0.001\n0.005,oops\n")
     with pytest.raises(
-        ConfigError, match=r"bad.csv line 3: receive_s must be a number, got 'oops'"
+        ConfigError, match=r"bad.csv line 3: receive_s must be a number$"
     ):
         TraceReplay.from_csv(path)
     path.write_text("send_s,receive_s\n0.0,0.001\n0.005,0.004\n")
