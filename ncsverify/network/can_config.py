@@ -36,7 +36,7 @@ import re
 from pathlib import Path
 
 from ncsverify._textfile import MIB, parse_toml, read_text_file
-from ncsverify._validation import check_known_keys
+from ncsverify._validation import _fmt, check_known_keys
 from ncsverify.errors import ConfigError, EnvironmentProblem
 from ncsverify.network.can_rta import Chain, Message, MessageSet
 
@@ -115,7 +115,7 @@ def _time(table: dict, base: str, where: str, *, required: bool) -> float | None
         return None
     value = table[given[0]]
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{where}.{given[0]} must be a number, got {value!r}")
+        raise ConfigError(f"{where}.{given[0]} must be a number, got {_fmt(value)}")
     return float(value) * (1e-3 if given[0] == in_ms else 1.0)
 
 
@@ -150,7 +150,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
         """Shape checks of the ``[[kind]]`` table ``i``; returns its label for messages."""
         label = f"{kind}[{i}]"
         if not isinstance(table, dict):
-            raise fail(kind, i, None, f"{label} must be a table, got {table!r}")
+            raise fail(kind, i, None, f"{label} must be a table, got {_fmt(table)}")
         if named and isinstance(table.get("name"), str):
             label += f" ({table['name']!r})"
         try:
@@ -175,7 +175,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
         raise ConfigError(f"{where_file}: {exc} (top-level tables: {_TOP_KEYS})") from None
     bus = data.get("bus", {})
     if not isinstance(bus, dict):
-        raise fail("bus", None, None, f"bus must be a table, got {bus!r}")
+        raise fail("bus", None, None, f"bus must be a table, got {_fmt(bus)}")
     try:
         check_known_keys("bus", bus, _BUS_KEYS)
     except ConfigError as exc:
@@ -185,7 +185,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
         isinstance(file_rate, bool) or not isinstance(file_rate, int | float)
     ):
         raise fail(
-            "bus", None, "bitrate_bps", f"bus.bitrate_bps must be a number, got {file_rate!r}"
+            "bus", None, "bitrate_bps", f"bus.bitrate_bps must be a number, got {_fmt(file_rate)}"
         )
 
     raw_messages = data.get("messages")
@@ -295,7 +295,7 @@ def load_dbc(
             file_rate = float(file_rate)
         except (TypeError, ValueError):
             raise ConfigError(
-                f"{path}: Baudrate attribute must be a number, got {file_rate!r}"
+                f"{path}: Baudrate attribute must be a number, got {_fmt(file_rate)}"
             ) from None
     messages = []
     for m in db.messages:
