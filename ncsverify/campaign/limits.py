@@ -318,6 +318,11 @@ def check_memory(spec: CampaignSpec, steps: int) -> None:
     )
 
 
+def check_size(spec: CampaignSpec) -> None:
+    """The memory check alone, for a validated spec whose ``runs`` changed (``run --runs N``)."""
+    check_memory(spec, _check_durations(spec, delay_windows(spec)))
+
+
 # ----------------------------------------------------------------------------------- entry
 def check_not_degenerate(spec: CampaignSpec) -> None:
     """Refuse a degenerate campaign (module docstring) with a ConfigError naming the key."""

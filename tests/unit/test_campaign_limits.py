@@ -173,6 +173,12 @@ def test_memory_estimate_against_the_machine(monkeypatch):
         parse_campaign(_campaign(runs=1000))
     monkeypatch.setattr(limits, "machine_memory_bytes", lambda: runs_bytes + trace_bytes)
     parse_campaign(_campaign(runs=1000))
+    # The same check for a runs override applied after validation (`run --runs N`).
+    monkeypatch.setattr(limits, "machine_memory_bytes", lambda: runs_bytes + trace_bytes - 1)
+    small = parse_campaign(_campaign(runs=4))
+    limits.check_size(small)
+    with pytest.raises(ConfigError, match=r"runs = 1000 needs about"):
+        limits.check_size(dataclasses.replace(small, runs=1000))
     # A run too long to hold at all: 10**6 s at 5 ms is 2e8 samples (~120 GiB of trace).
     monkeypatch.setattr(limits, "machine_memory_bytes", lambda: 2**36)
     with pytest.raises(ConfigError, match=r"a run of 200000000 samples .* shorten the simulation"):
