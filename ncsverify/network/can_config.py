@@ -33,10 +33,10 @@ present. Jitter is not a DBC attribute and defaults to 0. Parse errors name the 
 from __future__ import annotations
 
 import re
-import tomllib
 from pathlib import Path
 
-from ncsverify._validation import check_known_keys
+from ncsverify._textfile import MIB, parse_toml, read_text_file
+from ncsverify._validation import _fmt, check_known_keys
 from ncsverify.errors import ConfigError, EnvironmentProblem
 from ncsverify.network.can_rta import Chain, Message, MessageSet
 
@@ -69,15 +69,12 @@ def load_message_set(path: str | Path, *, bitrate_bps: float | None = None) -> M
     raise ConfigError(f"{path}: unknown bus file type {suffix!r}; expected .toml or .dbc")
 
 
+# A DBC of a whole vehicle is a few MiB; this bound only stops a wrong file from being read.
+MAX_BUS_FILE_BYTES = 16 * MIB
+
+
 def _read(path: Path) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return read_text_file(path, what="bus file", max_bytes=MAX_BUS_FILE_BYTES)
 
 
 class _Locator:
@@ -118,7 +115,7 @@ def _time(table: dict, base: str, where: str, *, required: bool) -> float | None
         return None
     value = table[given[0]]
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{where}.{given[0]} must be a number, got {value!r}")
+        raise ConfigError(f"{where}.{given[0]} must be a number, got {_fmt(value)}")
     return float(value) * (1e-3 if given[0] == in_ms else 1.0)
 
 
@@ -140,10 +137,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
     """Load a TOML bus file (schema in the module docstring)."""
     path = Path(path)
     text = _read(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    data = parse_toml(text, label=str(path))
     where_file = str(path)
     locate = _Locator(text)
 
@@ -156,7 +150,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
         """Shape checks of the ``[[kind]]`` table ``i``; returns its label for messages."""
         label = f"{kind}[{i}]"
         if not isinstance(table, dict):
-            raise fail(kind, i, None, f"{label} must be a table, got {table!r}")
+            raise fail(kind, i, None, f"{label} must be a table, got {_fmt(table)}")
         if named and isinstance(table.get("name"), str):
             label += f" ({table['name']!r})"
         try:
@@ -181,7 +175,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
         raise ConfigError(f"{where_file}: {exc} (top-level tables: {_TOP_KEYS})") from None
     bus = data.get("bus", {})
     if not isinstance(bus, dict):
-        raise fail("bus", None, None, f"bus must be a table, got {bus!r}")
+        raise fail("bus", None, None, f"bus must be a table, got {_fmt(bus)}")
     try:
         check_known_keys("bus", bus, _BUS_KEYS)
     except ConfigError as exc:
@@ -191,7 +185,7 @@ def load_toml(path: str | Path, *, bitrate_bps: float | None = None) -> MessageS
         isinstance(file_rate, bool) or not isinstance(file_rate, int | float)
     ):
         raise fail(
-            "bus", None, "bitrate_bps", f"bus.bitrate_bps must be a number, got {file_rate!r}"
+            "bus", None, "bitrate_bps", f"bus.bitrate_bps must be a number, got {_fmt(file_rate)}"
         )
 
     raw_messages = data.get("messages")
@@ -283,8 +277,10 @@ def load_dbc(
     try:
         db = cantools.database.load_string(text, database_format="dbc", strict=True)
     except cantools.database.UnsupportedDatabaseFormatError as exc:
-        cause = exc.__cause__ or exc
-        raise ConfigError(f"{path}: DBC parse error: {cause}") from None
+        # cantools quotes the offending line; only its position is reported (no file content).
+        where = re.search(r"line \d+, column \d+", str(exc.__cause__ or exc))
+        at = f" at {where.group(0)}" if where else ""
+        raise ConfigError(f"{path}: DBC parse error{at} (not a valid DBC file)") from None
     except (cantools.database.Error, ValueError, KeyError) as exc:
         raise ConfigError(f"{path}: invalid DBC: {exc}") from None
     file_rate = None
@@ -299,7 +295,7 @@ def load_dbc(
             file_rate = float(file_rate)
         except (TypeError, ValueError):
             raise ConfigError(
-                f"{path}: Baudrate attribute must be a number, got {file_rate!r}"
+                f"{path}: Baudrate attribute must be a number, got {_fmt(file_rate)}"
             ) from None
     messages = []
     for m in db.messages:
