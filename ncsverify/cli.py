@@ -142,6 +142,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", help="write the Fig. 7/9 panels to this PNG file")
 
     def run(args: argparse.Namespace) -> int:
+        from ncsverify.invariants import INVARIANTS
         from ncsverify.results import read_results
         from ncsverify.runner import replay
 
@@ -152,7 +153,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
         frame.to_parquet(trace_path, index=False)
         stored = read_results(args.results).set_index("run_index").loc[args.run]
         same = True
-        for name in (f"I{i}" for i in range(1, 10)):
+        for name in INVARIANTS:
             new, old = row.get(f"{name}_margin"), stored.get(f"{name}_margin")
             if new is None or old is None:
                 continue
@@ -190,7 +191,10 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
     def run(args: argparse.Namespace) -> int:
         from ncsverify._validation import check_choice
+        import pandas as pd
+
         from ncsverify.campaign import expand, parse_campaign
+        from ncsverify.invariants import INVARIANTS, LABELS, ROLES, UNITS
         from ncsverify.runner import invariant_options, simulate_runs, trace_runs
 
         tau = args.tau_max_ms / 1e3
@@ -221,9 +225,11 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         print(f"{args.scenario}: final speed {speed[-1]:.2f} km/h, peak |axle wrap| "
               f"{frame['axle_wrap'].abs().max():.3f} rad/s, final λ* {frame['lam'].iloc[-1]:.4g}, "
               f"fallback steps {int((frame['fallback'] != 0).sum())}")  # fmt: skip
-        for name in (f"I{i}" for i in range(1, 10)):
-            print(f"  {name}: margin {row[f'{name}_margin']:.4g}  "
-                  f"{'holds' if row[f'{name}_pass'] else 'VIOLATED'}")  # fmt: skip
+        for name in INVARIANTS:
+            passed = row[f"{name}_pass"]
+            verdict = "not checked" if passed is pd.NA else "holds" if passed else "VIOLATED"
+            print(f"  {name}: margin {row[f'{name}_margin']:.4g} {UNITS[name]}  {verdict}  "
+                  f"({ROLES[name]}: {LABELS[name]})")  # fmt: skip
         if args.csv:
             frame.to_csv(args.csv, index=False)
         if args.plot:

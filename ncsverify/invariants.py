@@ -1,34 +1,81 @@
-"""Invariants I1–I9 of METHOD.md §8: a batch trace in, signed margins per run out.
+"""Invariants of METHOD.md §8: a batch trace in, signed margins per run out.
 
 Every invariant gives, per step, a signed margin (> 0 holds, < 0 violated) and, per run, the worst
 margin over time with its time. A run's invariant holds when its worst margin is ≥ −tolerance.
-Units of the margins:
+:data:`REGISTRY` declares each invariant once: its role, the assumptions it depends on, a one-line
+label and the unit of its margin (the CLI, the results table and the report read them from here).
+Margins:
 
-====  ==========================================================================  ============
-I1    input within (30) and rate (5): min(u − u_min, u_max − u, uΔ − |Δu|)          input (Nm)
-I2    bounded states within (31)–(32): min over the finite bounds of x               state units
-I3    realised u^d (2) in Wu (4)/(6): w − |u^d| over every applied value             input (Nm)
-I4    realised x^d (7) in the box Wx_k (11) from the true history                    box widths
-I5    0 ≤ λ*_k ≤ ramp (18): min(λ*, ramp − λ*)                                        λ units
-I6    λ*_k below ``lambda_tolerance`` and |output − reference| below
-      ``tracking_tolerance`` in the last ``window_s`` of every reference segment:
-      min((tol − value)/tol) of the two                                              relative
-I7    LP solved to optimality within ``budget_s``: budget − solve time
-      (a step not solved to optimality counts as −budget)                           seconds
-I8    realised one-step prediction error in W = B_d Wu ⊕ Wx_k (12), the
-      controller's own set                                                           box widths
-I9    every delivered message's delay within the design τmax: τmax − τ              seconds
-====  ==========================================================================  ============
+===========  ===================================================================  ============
+I1           input within (30) and rate (5): min(u − u_min, u_max − u, uΔ − |Δu|)   input (Nm)
+I2           bounded states within (31)–(32): min over the finite bounds of x       state units
+I3           realised u^d (2) in Wu (4)/(6): w − |u^d| over every applied value     input (Nm)
+I4           realised x^d (7) in the box Wx_k (11) from the true history            box widths
+I5           0 ≤ λ*_k ≤ ramp (18): min(λ*, ramp − λ*)                               λ units
+I6           λ*_k below ``lambda_tolerance`` in the last ``window_s`` of every
+             reachable reference segment: (tol − λ*)/tol                            relative
+I6_tracking  |output − reference| below ``tracking_tolerance`` in the last
+             ``window_s`` of every reachable segment: (tol − |e|)/tol               relative
+I7           LP solved to optimality within ``budget_s``: budget − solve time
+             (a step not solved to optimality counts as −budget)                    seconds
+I8           realised one-step prediction error in W = B_d Wu ⊕ Wx_k (12), the
+             controller's own set                                                   box widths
+I9           age of the applied control and of the used measurement within the
+             design's a, b samples: min(a Ts − age_ca, b Ts − age_sc)               seconds
+I10          each reference segment (≥ ``min_segment_s``) reachable at the input
+             bounds: segment duration − time needed                                seconds
+===========  ===================================================================  ============
 
 "Box widths": the signed distance to the nearest face of the box, divided by the box's width in
 that coordinate, so state coordinates with different units compare (see :func:`_box_margin` for a
 box that never opens).
 
-**Decision, NaN.** A margin is NaN only where the invariant does not apply (I5 and the λ part of
-I6 for a controller without the ramp (18), I6 outside its windows, I8 where every coordinate is
-frozen, I9 where both messages of a step were lost). A NaN that comes from the *data* (a NaN
-input, state, λ*, bound or set half-width) is a violation of unknown size: margin ``−inf``. A
-verifier must never pass a run because a quantity could not be computed.
+Roles (:data:`ROLES`). An *assumption* is a condition the method's claims are made under; a
+*guarantee* is what the method claims under its assumptions; a *requirement* is a performance
+target of the user's that the method does not claim. A guarantee violated on a run where its
+assumptions (:data:`DEPENDS_ON`) held is a finding about the method (or a bug); violated where an
+assumption failed, it says nothing about the method. The choices:
+
+* **I9, assumption.** (6) and (11) are derived for a_k ≤ a and b_k ≤ b, a = ⌈τmax_ca/Ts⌉,
+  b = ⌈τmax_sc/Ts⌉ (METHOD.md §5). What matters is the age of what the loop *uses*, not the
+  delays of messages that arrived: a lost control leaves the actuator holding an older one, a
+  burst of losses makes it older still, and an overtaken message is discarded. I9 therefore
+  checks at every sample that the control the actuator holds at t_k was computed at t_{k−a} or
+  later (in the ``on-arrival`` fidelity it is the oldest value applied during step k, since
+  newer ones only replace it) and that the measurement the controller uses at t_k was taken at
+  t_{k−b} or later; margins in seconds against a Ts and b Ts. A delivered delay in
+  (τmax, a Ts] leaves every age within the design, so it is no violation: (6) and (11) still
+  cover it. Delays from the CAN bus simulation (``can_bus``) enter the loop like every other
+  process, as per-message delays (``inf`` = lost, e.g. wrapped in a loss process), so they feed
+  the same check.
+* **I10, assumption** (of the scenario): the plant can reach each reference segment within the
+  segment's duration at the input bounds (:mod:`ncsverify.sim.reachability`); margin = duration
+  − time needed (``−inf``: not within the search horizon). It is evaluated for segments at least
+  ``min_segment_s`` long.
+* **I1, guarantee, no assumption:** (20) imposes the box and the rate bound on u_k in every LP
+  and every fallback keeps the box (METHOD.md §6.4), whatever the network did.
+* **I3, I4, guarantees under I9:** (6) and (11) are exactly the bounds for a_k ≤ a, b_k ≤ b.
+* **I8, guarantee under I9:** the paper's model W (12) of the one-step disturbance; METHOD.md §8
+  expects it to fail where I3 and I4 hold (the prediction starts from the stale x̂_k), a finding.
+* **I2, I5, I7, guarantees under I9:** (20) constrains the *nominal* prediction and (18) bounds
+  λ in every LP, so they hold whenever Problem 2 is feasible, and the feasibility argument
+  (input-to-state stability with the disturbance in W) needs the delay bound. I7's time budget
+  is the paper's computation claim on its machine.
+* **I6, guarantee under I9, on reachable segments:** the paper's claim λ*_k → 0, checked at the
+  end of every segment long enough for ``window_s`` (the end of the run included).
+* **I6_tracking, requirement under I9, on reachable segments:** the method claims stability, not
+  a settling time; tolerance and window are the user's.
+
+I6 and I6_tracking skip the segments I10 finds unreachable (margin < −I10 tolerance) instead of
+depending on I10 run-wise (:data:`SEGMENT_ASSUMPTION`): a run whose 10 km/h coast-down is out of
+reach still has its other segments checked. The reachability comes with the context
+(``InvariantContext.reach_time_s``); without it every segment is checked.
+
+**Decision, NaN.** A margin is NaN only where the invariant does not apply (I5 and I6 for a
+controller without the ramp (18), I6/I6_tracking outside their windows, I8 where every coordinate
+is frozen, I10 outside segment starts). A NaN that comes from the *data* (a NaN input, state, λ*,
+bound or set half-width) is a violation of unknown size: margin ``−inf``. A verifier must never
+pass a run because a quantity could not be computed.
 
 A run where an invariant never applies (I5 for the baseline; I6 when no reference segment is at
 least ``window_s`` long, since a shorter one has no settled part) is *not checked* for it: it
@@ -48,16 +95,95 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ncsverify.control.problem2 import Status
-from ncsverify.sim.trace import BatchTrace
+from ncsverify.disturbance import delay_steps
+from ncsverify.sim.references import segment_bounds
 
-__all__ = ["DEFAULTS", "INVARIANTS", "InvariantContext", "InvariantResult", "check_invariants"]
+if TYPE_CHECKING:
+    from ncsverify.sim.trace import BatchTrace
 
-INVARIANTS = tuple(f"I{i}" for i in range(1, 10))
+__all__ = [
+    "DEFAULTS",
+    "DEPENDS_ON",
+    "INVARIANTS",
+    "LABELS",
+    "REGISTRY",
+    "ROLES",
+    "ROLE_NAMES",
+    "SEGMENT_ASSUMPTION",
+    "UNITS",
+    "InvariantContext",
+    "InvariantDeclaration",
+    "InvariantResult",
+    "check_invariants",
+    "resolve_options",
+]
+
+ROLE_NAMES = ("assumption", "guarantee", "requirement")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class InvariantDeclaration:
+    """One invariant: its role, the assumptions it is claimed under, its label and unit.
+
+    Attributes
+    ----------
+    name : str
+    role : {"assumption", "guarantee", "requirement"}
+    label : str
+        One line for tables and the CLI.
+    unit : str
+        Unit of the stored margin.
+    depends_on : tuple of str
+        Assumptions under which a guarantee or requirement is claimed (run-wise).
+    """
+
+    name: str
+    role: str
+    label: str
+    unit: str
+    depends_on: tuple[str, ...] = ()
+
+
+#: Every invariant, in the order of results tables and reports (reasons: module docstring).
+REGISTRY: tuple[InvariantDeclaration, ...] = (
+    InvariantDeclaration(name="I1", role="guarantee", unit="Nm",
+                         label="input within the box (30) and rate bound (5)"),
+    InvariantDeclaration(name="I2", role="guarantee", unit="state units", depends_on=("I9",),
+                         label="bounded states within (31)–(32)"),
+    InvariantDeclaration(name="I3", role="guarantee", unit="Nm", depends_on=("I9",),
+                         label="realised forward disturbance u^d (2) inside Wu (4)/(6)"),
+    InvariantDeclaration(name="I4", role="guarantee", unit="box widths", depends_on=("I9",),
+                         label="realised feedback disturbance x^d (7) inside the box Wx_k (11)"),
+    InvariantDeclaration(name="I5", role="guarantee", unit="λ units", depends_on=("I9",),
+                         label="0 ≤ λ*_k ≤ ramp (18)"),
+    InvariantDeclaration(name="I6", role="guarantee", unit="relative", depends_on=("I9",),
+                         label="λ*_k → 0 at the end of every reachable reference segment"),
+    InvariantDeclaration(name="I6_tracking", role="requirement", unit="relative",
+                         depends_on=("I9",),
+                         label="tracking settled at the end of every reachable reference segment"),
+    InvariantDeclaration(name="I7", role="guarantee", unit="s", depends_on=("I9",),
+                         label="LP solved to optimality within the time budget"),
+    InvariantDeclaration(name="I8", role="guarantee", unit="box widths", depends_on=("I9",),
+                         label="realised one-step prediction error inside W (12)"),
+    InvariantDeclaration(name="I9", role="assumption", unit="s",
+                         label="applied control and used measurement no older than the design "
+                         "bound"),
+    InvariantDeclaration(name="I10", role="assumption", unit="s",
+                         label="reference segment reachable at the input bounds"),
+)  # fmt: skip
+
+INVARIANTS = tuple(d.name for d in REGISTRY)
+ROLES: dict[str, str] = {d.name: d.role for d in REGISTRY}
+DEPENDS_ON: dict[str, tuple[str, ...]] = {d.name: d.depends_on for d in REGISTRY}
+LABELS: dict[str, str] = {d.name: d.label for d in REGISTRY}
+UNITS: dict[str, str] = {d.name: d.unit for d in REGISTRY}
+#: Invariants judged per reference segment only where this assumption holds for the segment.
+SEGMENT_ASSUMPTION: dict[str, str] = {"I6": "I10", "I6_tracking": "I10"}
 
 #: Default options per invariant (a campaign's ``[invariants]`` table overrides them).
 DEFAULTS: dict[str, dict[str, float]] = {
@@ -67,10 +193,13 @@ DEFAULTS: dict[str, dict[str, float]] = {
     "I4": {"tolerance": 1e-9},
     "I5": {"tolerance": 1e-6},
     # λ* in units of V (P scaled to max |P_ij| = 1e4): 1 is a 1e-4 rad torsion error.
-    "I6": {"tolerance": 0.0, "window_s": 1.0, "lambda_tolerance": 1.0, "tracking_tolerance": 1.0},
+    "I6": {"tolerance": 0.0, "window_s": 1.0, "lambda_tolerance": 1.0},
+    "I6_tracking": {"tolerance": 0.0, "window_s": 1.0, "tracking_tolerance": 1.0},
     "I7": {"tolerance": 0.0, "budget_s": 2e-3},  # the paper: < 2 ms per step
     "I8": {"tolerance": 1e-9},
     "I9": {"tolerance": 0.0},
+    # Segments as long as I6's default window; 30 s covers a coast-down from 30 km/h in 1st gear.
+    "I10": {"tolerance": 0.0, "min_segment_s": 1.0, "horizon_s": 30.0},
 }
 
 _TINY = 1e-12
@@ -96,7 +225,12 @@ class InvariantContext:
     tau_max_sc_s, tau_max_ca_s : float
         Design delay bounds per channel, seconds (I9).
     output : (R, K+1) array
-        The tracked quantity at t_0..t_K (drivetrain: vehicle speed, km/h) for I6.
+        The tracked quantity at t_0..t_K (drivetrain: vehicle speed, km/h) for I6_tracking.
+    reach_time_s : (R, K) array, optional
+        At the first sample of each reference segment, the time the plant needs to reach the
+        segment's reference at the input bounds (:func:`ncsverify.sim.reachability.
+        segment_reach_times`), NaN elsewhere and for segments not evaluated (I10; I6 and
+        I6_tracking skip unreachable segments). ``None``: not computed, I10 does not apply.
     """
 
     u_min: float
@@ -107,6 +241,7 @@ class InvariantContext:
     tau_max_sc_s: float
     tau_max_ca_s: float
     output: np.ndarray
+    reach_time_s: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -224,33 +359,51 @@ def _i5(tr: BatchTrace) -> np.ndarray:
     return _masked(np.minimum(lam, ramp - lam), _has_ramp(tr))
 
 
-def _i6(tr: BatchTrace, ctx: InvariantContext, opts: Mapping[str, float]) -> np.ndarray:
-    R, K = tr.u.shape
-    window = max(1, round(opts["window_s"] / tr.Ts_s))
-    ref = tr.reference
-    # Segment ends: the last sample before each reference change, and the run's end.
-    end = np.zeros((R, K), dtype=bool)
-    end[:, :-1] = ref[:, 1:] != ref[:, :-1]
-    end[:, -1] = True
-    # Samples within `window` before a segment end (inclusive), by a reverse running count.
-    idx = np.arange(K)
-    next_end = np.where(end, idx, K)
-    next_end = np.minimum.accumulate(next_end[:, ::-1], axis=1)[:, ::-1]
-    # Segment starts, forward; a segment shorter than the window has no settled part to check.
-    start = np.zeros((R, K), dtype=bool)
-    start[:, 0] = True
-    start[:, 1:] = end[:, :-1]
-    seg_start = np.maximum.accumulate(np.where(start, idx, 0), axis=1)
-    in_window = ((next_end - idx) < window) & ((next_end - seg_start + 1) >= window)
-    track = np.abs(ctx.output[:, 1:] - ref)
-    track_margin = (opts["tracking_tolerance"] - track) / max(opts["tracking_tolerance"], _TINY)
-    lam = tr.lam
-    lam_margin = np.where(
-        _has_ramp(tr),
-        (opts["lambda_tolerance"] - lam) / max(opts["lambda_tolerance"], _TINY),
-        np.inf,
-    )  # the baseline has no λ*: tracking only
-    return _masked(np.minimum(track_margin, lam_margin), in_window)
+def _segment_duration_s(tr: BatchTrace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per sample: its segment's first and last sample and the segment's duration, seconds."""
+    start, end = segment_bounds(tr.reference)
+    return start, end, (end - start + 1) * tr.Ts_s
+
+
+def _unreachable(tr: BatchTrace, ctx: InvariantContext, tolerance: float) -> np.ndarray:
+    """(R, K) bool: the sample's segment is one I10 finds unreachable (margin < −tolerance)."""
+    if ctx.reach_time_s is None:
+        return np.zeros(tr.reference.shape, dtype=bool)
+    start, _, duration = _segment_duration_s(tr)
+    need = np.take_along_axis(np.asarray(ctx.reach_time_s, dtype=float), start, axis=1)
+    with np.errstate(invalid="ignore"):
+        return ~np.isnan(need) & ~(duration - need >= -tolerance)
+
+
+def _settled_window(
+    tr: BatchTrace, ctx: InvariantContext, window_s: float, reach_tolerance: float
+) -> np.ndarray:
+    """(R, K) bool: the last ``window_s`` of every reachable segment at least that long.
+
+    A segment shorter than the window has no settled part to check; one I10 finds unreachable
+    is out of the actuator's authority (module docstring).
+    """
+    window = max(1, round(window_s / tr.Ts_s))
+    start, end, _ = _segment_duration_s(tr)
+    idx = np.arange(tr.reference.shape[1])
+    in_window = ((end - idx) < window) & ((end - start + 1) >= window)
+    return in_window & ~_unreachable(tr, ctx, reach_tolerance)
+
+
+def _i6(tr: BatchTrace, ctx: InvariantContext, opts, reach_tolerance: float) -> np.ndarray:
+    tol = opts["lambda_tolerance"]
+    lam_margin = (tol - tr.lam) / max(tol, _TINY)
+    # The baseline has no λ* (no ramp): I6 does not apply to it.
+    applies = _settled_window(tr, ctx, opts["window_s"], reach_tolerance) & _has_ramp(tr)
+    return _masked(lam_margin, applies)
+
+
+def _i6_tracking(
+    tr: BatchTrace, ctx: InvariantContext, opts, reach_tolerance: float
+) -> np.ndarray:
+    tol = opts["tracking_tolerance"]
+    track_margin = (tol - np.abs(ctx.output[:, 1:] - tr.reference)) / max(tol, _TINY)
+    return _masked(track_margin, _settled_window(tr, ctx, opts["window_s"], reach_tolerance))
 
 
 def _i7(tr: BatchTrace, opts: Mapping[str, float]) -> np.ndarray:
@@ -304,11 +457,31 @@ def _i8(tr: BatchTrace) -> np.ndarray:
 
 
 def _i9(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
-    # Lost messages (inf) are not delays; their effect shows in I3/I4.
-    sc = np.where(np.isfinite(tr.tau_sc_s), ctx.tau_max_sc_s - tr.tau_sc_s, np.inf)
-    ca = np.where(np.isfinite(tr.tau_ca_s), ctx.tau_max_ca_s - tr.tau_ca_s, np.inf)
-    delivered = np.isfinite(tr.tau_sc_s) | np.isfinite(tr.tau_ca_s)
-    return _masked(np.minimum(sc, ca), delivered)
+    # Ages at t_k of what the loop uses, against the a, b samples (6) and (11) cover.
+    a = delay_steps(ctx.tau_max_ca_s, tr.Ts_s)
+    b = delay_steps(ctx.tau_max_sc_s, tr.Ts_s)
+    ca = a * tr.Ts_s - tr.ctrl_age_s
+    sc = b * tr.Ts_s - tr.meas_age_s
+    return _masked(np.minimum(ca, sc))
+
+
+def _i10(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
+    if ctx.reach_time_s is None:
+        return np.full(tr.reference.shape, np.nan)
+    need = np.asarray(ctx.reach_time_s, dtype=float)
+    _, _, duration = _segment_duration_s(tr)
+    # Margin at each evaluated segment's first sample; a segment never reached reads −inf.
+    return np.where(np.isnan(need), np.nan, duration - need)
+
+
+def resolve_options(
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+) -> dict[str, dict[str, float]]:
+    """:data:`DEFAULTS` overridden by ``options`` (``None`` values and unknown keys ignored)."""
+    opts = {name: dict(values) for name, values in DEFAULTS.items()}
+    for name, values in (options or {}).items():
+        opts[name].update({k: v for k, v in values.items() if v is not None and k in opts[name]})
+    return opts
 
 
 def check_invariants(
@@ -329,19 +502,20 @@ def check_invariants(
     enabled : tuple of str
         Which invariants to evaluate.
     """
-    opts = {name: dict(values) for name, values in DEFAULTS.items()}
-    for name, values in (options or {}).items():
-        opts[name].update({k: v for k, v in values.items() if v is not None and k in opts[name]})
+    opts = resolve_options(options)
+    reach_tol = opts["I10"]["tolerance"]
     compute = {
         "I1": lambda: _i1(trace, context),
         "I2": lambda: _i2(trace, context),
         "I3": lambda: _i3(trace),
         "I4": lambda: _i4(trace),
         "I5": lambda: _i5(trace),
-        "I6": lambda: _i6(trace, context, opts["I6"]),
+        "I6": lambda: _i6(trace, context, opts["I6"], reach_tol),
+        "I6_tracking": lambda: _i6_tracking(trace, context, opts["I6_tracking"], reach_tol),
         "I7": lambda: _i7(trace, opts["I7"]),
         "I8": lambda: _i8(trace),
         "I9": lambda: _i9(trace, context),
+        "I10": lambda: _i10(trace, context),
     }
     return {
         name: _result(compute[name](), trace.Ts_s, opts[name]["tolerance"], lag=_LAG.get(name, 0))

@@ -42,8 +42,9 @@ import pandas as pd
 
 from ncsverify._validation import check_choice, check_int
 from ncsverify.errors import ConfigError
+from ncsverify.invariants import INVARIANTS
 
-INVARIANT_NAMES = tuple(f"I{i}" for i in range(1, 10))
+INVARIANT_NAMES = INVARIANTS  # one registry: ncsverify.invariants.REGISTRY
 OUTCOMES = ("pass", "fail", "error")
 CHUNKS_DIR = "chunks"
 MANIFEST = "manifest.json"

@@ -40,7 +40,12 @@ from ncsverify.campaign import CampaignSpec, RunSpec, expand
 from ncsverify.campaign.expand import absolute_overrides
 from ncsverify.ci_report import campaign_summary, write_junit, write_summary_json
 from ncsverify.errors import ConfigError, EnvironmentProblem
-from ncsverify.invariants import InvariantContext, check_invariants
+from ncsverify.invariants import (
+    SEGMENT_ASSUMPTION,
+    InvariantContext,
+    check_invariants,
+    resolve_options,
+)
 from ncsverify.network import delay_process_from_config
 from ncsverify.plant import Propagator, dc_servo, double_integrator, load_drivetrain_params
 from ncsverify.plant.base import Plant
@@ -60,6 +65,7 @@ from ncsverify.results import (
 )
 from ncsverify.sim.controller_node import ControllerDesign, design_controller
 from ncsverify.sim.engine import LoopSettings, simulate
+from ncsverify.sim.reachability import segment_reach_times
 from ncsverify.sim.references import ReferenceProfile, profile_from_config
 from ncsverify.sim.trace import BatchTrace
 
@@ -213,22 +219,40 @@ def _simulate_group(runs: Sequence[RunSpec]) -> tuple[BatchTrace, ControllerDesi
     return trace, design, plants
 
 
-def _context(trace: BatchTrace, design: ControllerDesign, plants, runs) -> InvariantContext:
+def _context(
+    trace: BatchTrace, design: ControllerDesign, plants, runs, *, reach: bool = True,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+) -> InvariantContext:
+    """What the invariants compare against; ``reach``: also the segments' reachability (I10)."""
     c = design.model.constraints
     tau = runs[0].network["design_tau_max_s"]
     output = np.stack([plant.output(trace.X[r]) for r, plant in enumerate(plants)])
+    reach_time = None
+    if reach:
+        opts = resolve_options(options)["I10"]
+        reach_time = segment_reach_times(
+            plants, trace.X, trace.reference,
+            np.concatenate([trace.u0[:, None], trace.u[:, :-1]], axis=1),
+            Ts_s=design.Ts_s, u_min=c.u_min, u_max=c.u_max, du_max=design.du_max,
+            substep_s=float(runs[0].simulation.get("substep_s") or DEFAULT_SUBSTEP_S),
+            min_segment_steps=round(opts["min_segment_s"] / design.Ts_s),
+            horizon_s=opts["horizon_s"],
+        )  # fmt: skip
     return InvariantContext(
         u_min=c.u_min, u_max=c.u_max, du_max=design.du_max, x_min=c.x_min, x_max=c.x_max,
         tau_max_sc_s=float(tau["sensor_to_controller"]),
         tau_max_ca_s=float(tau["controller_to_actuator"]), output=output,
+        reach_time_s=reach_time,
     )  # fmt: skip
 
 
 def _check(trace, design, plants, runs, invariants: Mapping[str, Mapping[str, Any]]):
     enabled = tuple(name for name, opts in invariants.items() if opts.get("enabled", True))
-    results = check_invariants(
-        trace, _context(trace, design, plants, runs), options=invariants, enabled=enabled
-    )
+    # Reachability is simulated only when an invariant reads it (I10, and I6/I6_tracking skip
+    # the segments it finds unreachable).
+    reach = any(name in enabled for name in ("I10", *SEGMENT_ASSUMPTION))
+    context = _context(trace, design, plants, runs, reach=reach, options=invariants)
+    results = check_invariants(trace, context, options=invariants, enabled=enabled)
     return results, enabled
 
 

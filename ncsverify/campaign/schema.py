@@ -76,12 +76,13 @@ from ncsverify.campaign.distributions import (
     parse_distribution,
 )
 from ncsverify.errors import ConfigError
+from ncsverify.invariants import INVARIANTS
 
 DESIGN_KINDS = ("monte-carlo", "latin-hypercube", "sobol", "grid")
 PLANT_KINDS = ("drivetrain", "dc-servo", "double-integrator")
 FIDELITIES = ("sampled", "on-arrival")
 CHANNELS = ("sensor_to_controller", "controller_to_actuator")
-INVARIANT_NAMES = tuple(f"I{i}" for i in range(1, 10))
+INVARIANT_NAMES = INVARIANTS  # one registry: ncsverify.invariants.REGISTRY
 SIDED = ("one-sided", "two-sided")
 
 # A leaf of a parametric table: a fixed value or a distribution to sample.
@@ -195,9 +196,13 @@ _REFERENCE_CHECKS: dict[str, Check] = {
 # invariant's units); None means the invariants module's own default.
 _INVARIANT_COMMON = ("enabled", "gate", "target_p", "tolerance")
 _INVARIANT_EXTRA: dict[str, tuple[str, ...]] = {
-    "I6": ("window_s", "lambda_tolerance", "tracking_tolerance"),
+    "I6": ("window_s", "lambda_tolerance"),
+    "I6_tracking": ("window_s", "tracking_tolerance"),
     "I7": ("budget_s",),
+    "I10": ("min_segment_s", "horizon_s"),
 }
+# Options that belonged to I6 before tracking became its own invariant: a pointer, not a guess.
+_MOVED_OPTIONS = {("I6", "tracking_tolerance"): "I6_tracking"}
 # I8 checks the model (12) itself and may fail where I3 and I4 hold (METHOD.md §8): a finding to
 # report, so it does not gate by default.
 _UNGATED_BY_DEFAULT = ("I8",)
@@ -612,14 +617,16 @@ class SimulationSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InvariantSpec:
-    """Options of one invariant I1..I9 (METHOD.md §8).
+    """Options of one invariant of ``ncsverify.invariants.INVARIANTS`` (METHOD.md §8).
 
     ``gate``: whether the campaign's verdict depends on it; a gate passes when no run violates
     the invariant or the Clopper–Pearson upper bound on its violation probability is below
     ``target_p``. ``tolerance``: absolute slack on the margin (None: the invariant's default).
-    ``budget_s`` (I7): LP solve-time budget per step. ``window_s``, ``lambda_tolerance``,
-    ``tracking_tolerance`` (I6): settling window at the end of each reference segment and the
-    thresholds on λ*_k and on the tracking error inside it.
+    ``budget_s`` (I7): LP solve-time budget per step. ``window_s`` with ``lambda_tolerance``
+    (I6) or ``tracking_tolerance`` (I6_tracking): settling window at the end of each reference
+    segment and the threshold on λ*_k or on the tracking error inside it. ``min_segment_s``,
+    ``horizon_s`` (I10): the shortest segment whose reachability is evaluated and how far past
+    its start the plant is simulated looking for the reference.
     """
 
     name: str
@@ -631,6 +638,8 @@ class InvariantSpec:
     window_s: float | None = None
     lambda_tolerance: float | None = None
     tracking_tolerance: float | None = None
+    min_segment_s: float | None = None
+    horizon_s: float | None = None
 
     def __post_init__(self) -> None:
         where = f"invariants.{self.name}"
@@ -641,7 +650,7 @@ class InvariantSpec:
         for key in ("tolerance", "lambda_tolerance", "tracking_tolerance"):
             if getattr(self, key) is not None:
                 check_nonnegative(f"{where}.{key}", getattr(self, key))
-        for key in ("budget_s", "window_s"):
+        for key in ("budget_s", "window_s", "min_segment_s", "horizon_s"):
             if getattr(self, key) is not None:
                 check_positive(f"{where}.{key}", getattr(self, key))
 
@@ -730,7 +739,7 @@ class CampaignSpec:
             )
 
     def invariant(self, name: str) -> InvariantSpec:
-        """Options of invariant ``name`` (``"I1"`` .. ``"I9"``)."""
+        """Options of invariant ``name`` (one of ``INVARIANT_NAMES``)."""
         check_choice("invariant", name, INVARIANT_NAMES)
         return self.invariants[INVARIANT_NAMES.index(name)]
 
@@ -1215,6 +1224,12 @@ def _parse_invariants(value: Any) -> tuple[InvariantSpec, ...]:
     for name in INVARIANT_NAMES:
         where = f"invariants.{name}"
         opts = _table(where, table.get(name, {}))
+        for key in opts:
+            if (name, key) in _MOVED_OPTIONS:
+                raise ConfigError(
+                    f"{where}.{key} is an option of invariants.{_MOVED_OPTIONS[name, key]} "
+                    f"(tracking is its own invariant), got it under {name}"
+                )
         check_known_keys(where, opts, (*_INVARIANT_COMMON, *_INVARIANT_EXTRA.get(name, ())))
         kwargs: dict[str, Any] = {"gate": name not in _UNGATED_BY_DEFAULT}
         if name == "I7":
@@ -1227,6 +1242,8 @@ def _parse_invariants(value: Any) -> tuple[InvariantSpec, ...]:
             "window_s",
             "lambda_tolerance",
             "tracking_tolerance",
+            "min_segment_s",
+            "horizon_s",
         ):
             if kwargs.get(key) is not None:
                 check_finite(f"{where}.{key}", kwargs[key])

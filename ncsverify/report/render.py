@@ -96,8 +96,13 @@ INVARIANT_INFO: dict[str, InvariantInfo] = {
         unit="λ units",
     ),
     "I6": InvariantInfo(
-        label="λ* → 0, tracking settles",
-        meaning="λ*_k and the tracking error fall below their tolerances at the end of every "
+        label="λ* → 0",
+        meaning="λ*_k falls below its tolerance at the end of every reachable reference segment",
+        unit="relative",
+    ),
+    "I6_tracking": InvariantInfo(
+        label="tracking settles",
+        meaning="the tracking error falls below its tolerance at the end of every reachable "
         "reference segment",
         unit="relative",
     ),
@@ -113,10 +118,17 @@ INVARIANT_INFO: dict[str, InvariantInfo] = {
         unit="box widths",
     ),
     "I9": InvariantInfo(
-        label="delays within τmax",
-        meaning="every delivered message's delay is within the design τmax",
+        label="ages within the design bound",
+        meaning="the control the actuator applies and the measurement the controller uses are "
+        "never older than the design's ⌈τmax/Ts⌉ samples (lost and discarded messages count)",
         unit="ms",
         scale=1e3,
+    ),
+    "I10": InvariantInfo(
+        label="segments reachable",
+        meaning="the plant can reach every reference segment within its duration at the input "
+        "bounds",
+        unit="s",
     ),
 }
 

@@ -131,6 +131,34 @@ NAMED_PROFILES: dict[str, ReferenceProfile] = {
 }
 
 
+def segment_bounds(reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and last sample of the reference segment each sample belongs to.
+
+    A segment is a maximal run of samples with the same reference value, so a ramp is a chain of
+    one-sample segments (each re-initialises the ramp (18)).
+
+    Parameters
+    ----------
+    reference : (R, K)
+        Sampled reference per run.
+
+    Returns
+    -------
+    start, end : (R, K) int64
+        ``start[r, k] <= k <= end[r, k]``, the segment's first and last sample indices.
+    """
+    ref = np.asarray(reference)
+    R, K = ref.shape
+    idx = np.arange(K)
+    last = np.ones((R, K), dtype=bool)
+    last[:, :-1] = ref[:, 1:] != ref[:, :-1]
+    first = np.ones((R, K), dtype=bool)
+    first[:, 1:] = last[:, :-1]
+    start = np.maximum.accumulate(np.where(first, idx, 0), axis=1)
+    end = np.minimum.accumulate(np.where(last, idx, K)[:, ::-1], axis=1)[:, ::-1]
+    return start, end
+
+
 def named_profile(name: str) -> ReferenceProfile:
     """One of :data:`NAMED_PROFILES`; an unknown name gets a did-you-mean hint."""
     check_choice("reference", name, NAMED_PROFILES)

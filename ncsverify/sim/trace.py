@@ -107,6 +107,21 @@ class BatchTrace:
         """Realised feedback delay of the applied control, j_k − m_{j_k} (R, K)."""
         return self.arrays["ctrl_index"] - self.arrays["meas_of_ctrl"]
 
+    @property
+    def ctrl_age_s(self) -> np.ndarray:
+        """Age at t_k of the control the actuator holds, t_k − t_{j_k}, seconds (R, K).
+
+        Lost and discarded messages count: it is the newest control *received*. In the
+        ``on-arrival`` fidelity it is the oldest value applied during step k (newer arrivals
+        only replace it); the pre-start input u0 is index −1.
+        """
+        return (np.arange(self.n_steps)[None, :] - self.arrays["ctrl_index"]) * self.Ts_s
+
+    @property
+    def meas_age_s(self) -> np.ndarray:
+        """Age at t_k of the measurement the controller uses, t_k − t_{m_k}, seconds (R, K)."""
+        return (np.arange(self.n_steps)[None, :] - self.arrays["meas_index"]) * self.Ts_s
+
     def select(self, runs: np.ndarray | list[int]) -> BatchTrace:
         """The trace of a subset of runs (copies)."""
         idx = np.asarray(runs, dtype=int)
@@ -137,6 +152,8 @@ class BatchTrace:
         data["b"] = self.b[run]
         data["tau_sc_s"] = a["tau_sc_s"][run]
         data["tau_ca_s"] = a["tau_ca_s"][run]
+        data["ctrl_age_s"] = self.ctrl_age_s[run]
+        data["meas_age_s"] = self.meas_age_s[run]
         if output is not None:
             data["output"] = output(X[:-1])
         if axle_wrap is not None:

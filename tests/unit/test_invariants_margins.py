@@ -1,4 +1,4 @@
-"""I1–I9 margin formulas on small synthetic traces, each against an independent recomputation.
+"""Margin formulas of every invariant on small synthetic traces, each against an independent recomputation.
 
 The recomputations below are written per run and per step with plain loops (I8: an LP solved by
 HiGHS through scipy.optimize.linprog), straight from the definitions of METHOD.md §8 and the
@@ -8,6 +8,7 @@ module docstring of ncsverify.invariants, so they share no code with the vectori
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -19,6 +20,16 @@ from ncsverify.sim.trace import BatchTrace
 
 TS = 0.005
 R, K, N = 3, 12, 3
+
+
+def _newest_received(tau: np.ndarray) -> np.ndarray:
+    """Per run and sample: the newest message j with j Ts + τ_j ≤ t_k (−1 before any), by loops."""
+    out = np.full(tau.shape, -1)
+    for r in range(tau.shape[0]):
+        for k in range(tau.shape[1]):
+            got = [j for j in range(k + 1) if j * TS + tau[r, j] <= k * TS + 1e-12]
+            out[r, k] = max(got, default=-1)
+    return out
 
 
 def _trace(rng: np.random.Generator, *, wu: float = 2.0) -> tuple[BatchTrace, InvariantContext]:
@@ -50,6 +61,8 @@ def _trace(rng: np.random.Generator, *, wu: float = 2.0) -> tuple[BatchTrace, In
         "tau_sc_s": rng.uniform(0.0, 0.02, (R, K)),
         "tau_ca_s": rng.uniform(0.0, 0.02, (R, K)),
     }
+    arrays["meas_index"] = _newest_received(arrays["tau_sc_s"])
+    arrays["ctrl_index"] = _newest_received(arrays["tau_ca_s"])
     tr = BatchTrace(Ts_s=TS, fidelity="sampled", arrays=arrays, wu=wu)
     ctx = InvariantContext(
         u_min=0.0, u_max=100.0, du_max=60.0,
@@ -191,9 +204,10 @@ def test_i5_baseline_has_no_ramp_but_nan_lambda_under_a_ramp_fails(case):
     np.testing.assert_allclose(res.t_worst_s[1], 5 * TS)
 
 
-def _i6_expected(tr, ctx, window_s, lam_tol, track_tol):
+def _settled(tr, window_s):
+    """Per run and sample: whether k lies in the last ``window_s`` of a segment that long."""
     window = max(1, round(window_s / TS))
-    out = [[None] * K for _ in range(R)]
+    out = np.zeros((R, K), dtype=bool)
     for r in range(R):
         ref = tr.reference[r]
         for k in range(K):
@@ -204,27 +218,64 @@ def _i6_expected(tr, ctx, window_s, lam_tol, track_tol):
             while start > 0 and ref[start - 1] == ref[start]:
                 start -= 1
             # Only segments at least a window long have a settled part to check.
-            if end - k < window and end - start + 1 >= window:
-                track = (track_tol - abs(ctx.output[r, k + 1] - ref[k])) / track_tol
-                lam = (lam_tol - tr.lam[r, k]) / lam_tol
-                out[r][k] = min(track, lam)
+            out[r, k] = end - k < window and end - start + 1 >= window
     return out
 
 
-@pytest.mark.parametrize("window_s", [TS, 3 * TS, 100.0])
-def test_i6_windows_at_every_segment_end(case, window_s):
-    tr, ctx = case
-    opts = {"window_s": window_s, "lambda_tolerance": 2.0, "tracking_tolerance": 1.5}
-    expect = _i6_expected(tr, ctx, window_s, 2.0, 1.5)
-    res = check_invariants(tr, ctx, options={"I6": opts}, enabled=("I6",))["I6"]
-    got = res.step_margin
+def _i6_expected(tr, ctx, window_s, lam_tol, track_tol):
+    """(λ part, tracking part) per run and sample, None outside the settled windows."""
+    settled = _settled(tr, window_s)
+    lam = [[None] * K for _ in range(R)]
+    track = [[None] * K for _ in range(R)]
+    for r in range(R):
+        for k in range(K):
+            if settled[r, k]:
+                lam[r][k] = (lam_tol - tr.lam[r, k]) / lam_tol
+                track[r][k] = (track_tol - abs(ctx.output[r, k + 1] - tr.reference[r, k])) / track_tol
+    return lam, track
+
+
+def _assert_steps(got, expect):
     for r in range(R):
         for k in range(K):
             if expect[r][k] is None:
                 assert np.isnan(got[r, k]), (r, k)
             else:
                 assert got[r, k] == pytest.approx(expect[r][k], abs=1e-12), (r, k)
-    np.testing.assert_allclose(res.margin, _worst(expect), atol=1e-12)
+
+
+@pytest.mark.parametrize("window_s", [TS, 3 * TS, 100.0])
+def test_i6_and_tracking_windows_at_every_segment_end(case, window_s):
+    tr, ctx = case
+    options = {
+        "I6": {"window_s": window_s, "lambda_tolerance": 2.0},
+        "I6_tracking": {"window_s": window_s, "tracking_tolerance": 1.5},
+    }
+    lam, track = _i6_expected(tr, ctx, window_s, 2.0, 1.5)
+    res = check_invariants(tr, ctx, options=options, enabled=("I6", "I6_tracking"))
+    _assert_steps(res["I6"].step_margin, lam)
+    _assert_steps(res["I6_tracking"].step_margin, track)
+    np.testing.assert_allclose(res["I6"].margin, _worst(lam), atol=1e-12)
+    np.testing.assert_allclose(res["I6_tracking"].margin, _worst(track), atol=1e-12)
+
+
+def test_lambda_to_zero_is_checked_apart_from_tracking():
+    """λ* → 0 with a large tracking error: I6 holds, I6_tracking fails; and the other way round."""
+    tr, ctx = _trace(np.random.default_rng(12))
+    options = {
+        "I6": {"window_s": 2 * TS, "lambda_tolerance": 1.0},
+        "I6_tracking": {"window_s": 2 * TS, "tracking_tolerance": 1.0},
+    }
+    tr.arrays["lam"][:] = 0.0
+    ctx.output[:, 1:] = tr.reference + 3.0  # 3 units off everywhere
+    res = check_invariants(tr, ctx, options=options, enabled=("I6", "I6_tracking"))
+    assert res["I6"].passed.all() and not res["I6_tracking"].passed.any()
+    np.testing.assert_allclose(res["I6_tracking"].margin, (1.0 - 3.0) / 1.0)
+    tr.arrays["lam"][:] = 5.0
+    ctx.output[:, 1:] = tr.reference
+    res = check_invariants(tr, ctx, options=options, enabled=("I6", "I6_tracking"))
+    assert not res["I6"].passed.any() and res["I6_tracking"].passed.all()
+    np.testing.assert_allclose(res["I6"].margin, (1.0 - 5.0) / 1.0)
 
 
 def test_i6_bad_value_before_a_change_counts_after_it_does_not():
@@ -232,13 +283,70 @@ def test_i6_bad_value_before_a_change_counts_after_it_does_not():
     change = K // 2  # the reference changes at sample `change`
     tr.arrays["lam"][:] = 0.0
     ctx.output[:, 1:] = tr.reference  # perfect tracking everywhere...
-    opts = {"I6": {"window_s": 2 * TS, "lambda_tolerance": 1.0, "tracking_tolerance": 1.0}}
+    opts = {"I6": {"window_s": 2 * TS, "lambda_tolerance": 1.0}}
     tr.arrays["lam"][0, change - 1] = 3.0  # ... but λ* is high at the first segment's end
     tr.arrays["lam"][1, change] = 3.0  # ... or right after the change (a transient)
     res = check_invariants(tr, ctx, options=opts, enabled=("I6",))["I6"]
     assert res.margin[0] == pytest.approx(-2.0) and not res.passed[0]
     np.testing.assert_allclose(res.t_worst_s[0], (change - 1) * TS)
     assert res.passed[1] and res.passed[2]
+
+
+def test_i6_does_not_apply_to_a_controller_without_the_ramp(case):
+    tr, ctx = case
+    tr.arrays["lam"][0] = np.nan
+    tr.arrays["ramp"][0] = np.nan  # run 0: the baseline
+    options = {"I6": {"window_s": 2 * TS}, "I6_tracking": {"window_s": 2 * TS}}
+    res = check_invariants(tr, ctx, options=options, enabled=("I6", "I6_tracking"))
+    assert not res["I6"].applies[0] and res["I6"].applies[1:].all()
+    assert res["I6_tracking"].applies.all()  # tracking applies to every controller
+
+
+def _reach(tr, need_first, need_second):
+    """reach_time_s with the two segments' times needed at their first samples."""
+    out = np.full((R, K), np.nan)
+    out[:, 0] = need_first
+    out[:, K // 2] = need_second
+    return out
+
+
+def test_i10_margin_is_duration_minus_time_needed_at_each_segment_start(case):
+    tr, ctx = case
+    duration = (K // 2) * TS  # both segments of the fixture are K/2 samples long
+    need = np.array([[0.0, duration + 0.01], [0.02, np.inf], [duration, 0.0]])
+    ctx = dataclasses.replace(ctx, reach_time_s=_reach(tr, need[:, 0], need[:, 1]))
+    res = check_invariants(tr, ctx, enabled=("I10",))["I10"]
+    assert np.isnan(res.step_margin[:, 1 : K // 2]).all()
+    np.testing.assert_allclose(res.step_margin[:, 0], duration - need[:, 0])
+    np.testing.assert_allclose(res.step_margin[:, K // 2], duration - need[:, 1])
+    np.testing.assert_allclose(res.margin, [-0.01, -np.inf, 0.0])
+    np.testing.assert_array_equal(res.passed, [False, False, True])
+    np.testing.assert_allclose(res.t_worst_s, [K // 2 * TS, K // 2 * TS, 0.0])  # 2: a tie, first
+    # Without reachability data I10 is not checked at all.
+    res = check_invariants(tr, dataclasses.replace(ctx, reach_time_s=None), enabled=("I10",))
+    assert not res["I10"].applies.any()
+
+
+def test_unreachable_segments_are_skipped_by_i6_and_tracking(case):
+    tr, ctx = case
+    duration = (K // 2) * TS
+    options = {"I6": {"window_s": 2 * TS}, "I6_tracking": {"window_s": 2 * TS}}
+    plain = check_invariants(tr, ctx, options=options, enabled=("I6", "I6_tracking"))
+    # The second segment needs more than its duration: unreachable, so not judged.
+    ctx_u = dataclasses.replace(ctx, reach_time_s=_reach(tr, 0.0, duration + TS))
+    res = check_invariants(tr, ctx_u, options=options, enabled=("I6", "I6_tracking"))
+    for name in ("I6", "I6_tracking"):
+        got, before = res[name].step_margin, plain[name].step_margin
+        assert np.isnan(got[:, K // 2 :]).all()
+        np.testing.assert_array_equal(got[:, : K // 2], before[:, : K // 2])
+    # ... unless the I10 tolerance covers the shortfall; a segment needing exactly its duration
+    # is reachable.
+    for reach_s, tol in ((duration + TS, 2 * TS), (duration, 0.0)):
+        ctx_r = dataclasses.replace(ctx, reach_time_s=_reach(tr, 0.0, reach_s))
+        opts = {**options, "I10": {"tolerance": tol}}
+        res = check_invariants(tr, ctx_r, options=opts, enabled=("I6", "I6_tracking"))
+        for name in ("I6", "I6_tracking"):
+            np.testing.assert_array_equal(res[name].step_margin, plain[name].step_margin)
 
 
 def test_i7_budget_minus_time_and_non_optimal_is_minus_budget(case):
@@ -306,32 +414,55 @@ def test_i8_membership_in_w_matches_sign():
     assert (res.step_margin < 0).all()
 
 
-def test_i9_delivered_messages_only(case):
+def _i9_expected(tr, ctx):
+    """min over both channels of (design samples − age in samples)·Ts, from the delays."""
+    a = math.ceil(ctx.tau_max_ca_s / TS - 1e-9)
+    b = math.ceil(ctx.tau_max_sc_s / TS - 1e-9)
+    ctrl = _newest_received(tr.tau_ca_s)
+    meas = _newest_received(tr.tau_sc_s)
+    return np.array([
+        [min((a - (k - ctrl[r, k])) * TS, (b - (k - meas[r, k])) * TS) for k in range(K)]
+        for r in range(R)
+    ])  # fmt: skip
+
+
+def test_i9_ages_of_what_the_loop_uses(case):
     tr, ctx = case
-    tr.arrays["tau_sc_s"][0, :] = np.inf  # every sensor message of run 0 lost
-    tr.arrays["tau_ca_s"][0, 2] = np.inf  # ... and one control: step 2 has nothing delivered
-    tr.arrays["tau_sc_s"][1, 3] = 0.5  # a delivered but far too late message
-    expect = [[None] * K for _ in range(R)]
-    for r in range(R):
-        for k in range(K):
-            cands = []
-            if np.isfinite(tr.tau_sc_s[r, k]):
-                cands.append(ctx.tau_max_sc_s - tr.tau_sc_s[r, k])
-            if np.isfinite(tr.tau_ca_s[r, k]):
-                cands.append(ctx.tau_max_ca_s - tr.tau_ca_s[r, k])
-            expect[r][k] = min(cands) if cands else None
+    expect = _i9_expected(tr, ctx)
     res = check_invariants(tr, ctx, enabled=("I9",))["I9"]
-    assert np.isnan(res.step_margin[0, 2])
-    np.testing.assert_allclose(res.margin, _worst(expect), atol=1e-15)
-    assert res.margin[1] == pytest.approx(0.017 - 0.5) and not res.passed[1]
+    np.testing.assert_allclose(res.step_margin, expect, atol=1e-15)
+    np.testing.assert_array_equal(res.passed, expect.min(axis=1) >= 0)
 
 
-def test_i9_all_lost_never_applies():
+def test_i9_counts_lost_and_late_messages():
+    tr, ctx = _trace(np.random.default_rng(8))
+    tr.arrays["tau_sc_s"][:] = 0.001
+    tr.arrays["tau_ca_s"][:] = 0.001  # every message well within both bounds...
+    tr.arrays["tau_ca_s"][0, 2:9] = np.inf  # ... but run 0 loses 7 controls in a row
+    tr.arrays["tau_sc_s"][1, 3] = 0.5  # ... and run 1 gets one measurement far too late
+    for name, tau in (("ctrl_index", "tau_ca_s"), ("meas_index", "tau_sc_s")):
+        tr.arrays[name] = _newest_received(tr.arrays[tau])
+    res = check_invariants(tr, ctx, enabled=("I9",))["I9"]
+    # Run 0 holds u_1 until u_9 arrives at t_10: at t_9 it is 8 samples old, a = 3.
+    assert res.margin[0] == pytest.approx((3 - 8) * TS) and not res.passed[0]
+    np.testing.assert_allclose(res.t_worst_s[0], 9 * TS)
+    # Run 1: measurement 3 is late but measurement 4 arrives in time: the age never exceeds 1.
+    assert res.passed[1] and res.passed[2]
+    np.testing.assert_allclose(res.step_margin, _i9_expected(tr, ctx), atol=1e-15)
+
+
+def test_i9_all_lost_fails_once_the_pre_start_messages_are_too_old():
     tr, ctx = _trace(np.random.default_rng(2))
     tr.arrays["tau_sc_s"][:] = np.inf
     tr.arrays["tau_ca_s"][:] = np.inf
+    tr.arrays["ctrl_index"][:] = -1
+    tr.arrays["meas_index"][:] = -1
     res = check_invariants(tr, ctx, enabled=("I9",))["I9"]
-    assert np.all(res.margin == np.inf) and res.passed.all() and np.isnan(res.t_worst_s).all()
+    # The pre-start input (index −1) is k + 1 samples old at t_k; a = 3 covers it to k = 2.
+    want = np.tile((2 - np.arange(K)) * TS, (R, 1))
+    np.testing.assert_allclose(res.step_margin, want, atol=1e-15)
+    np.testing.assert_allclose(res.margin, (3 - K) * TS)
+    assert not res.passed.any()
 
 
 @pytest.mark.parametrize(
@@ -350,12 +481,23 @@ def test_nan_in_the_data_is_a_violation_not_a_pass(name, array, index):
     """A quantity that could not be computed must fail its invariant (module docstring)."""
     tr, ctx = _trace(np.random.default_rng(4))
     # A window of 2 samples: both reference segments are longer, so their ends are checked.
-    opts = {"I6": {"window_s": 2 * TS, "lambda_tolerance": 1e9, "tracking_tolerance": 1e9}}
+    opts = {
+        "I6": {"window_s": 2 * TS, "lambda_tolerance": 1e9},
+        "I6_tracking": {"window_s": 2 * TS, "tracking_tolerance": 1e9},
+    }
     before = check_invariants(tr, ctx, options=opts, enabled=(name,))[name]
     tr.arrays[array][index] = np.nan
     after = check_invariants(tr, ctx, options=opts, enabled=(name,))[name]
     assert after.margin[1] == -np.inf and not after.passed[1]
     np.testing.assert_array_equal(after.margin[[0, 2]], before.margin[[0, 2]])
+
+
+def test_nan_output_is_a_tracking_violation():
+    tr, ctx = _trace(np.random.default_rng(4))
+    opts = {"I6_tracking": {"window_s": 2 * TS, "tracking_tolerance": 1e9}}
+    ctx.output[1, K] = np.nan  # the output at the run's last instant could not be computed
+    res = check_invariants(tr, ctx, options=opts, enabled=("I6_tracking",))["I6_tracking"]
+    assert res.margin[1] == -np.inf and not res.passed[1] and res.passed[[0, 2]].all()
 
 
 def test_nan_set_half_width_fails_i3():
