@@ -22,8 +22,8 @@ I8           realised one-step prediction error in W = B_d Wu ⊕ Wx_k (12), the
              controller's own set                                                   box widths
 I9           age of the applied control and of the used measurement within the
              design's a, b samples: min(a Ts − age_ca, b Ts − age_sc)               seconds
-I10          each reference segment (≥ ``min_segment_s``) reachable at the input
-             bounds: segment duration − time needed                                seconds
+I10          each reference segment judged by I6/I6_tracking reachable at the input
+             bounds: segment duration − time needed                                 seconds
 ===========  ===================================================================  ============
 
 "Box widths": the signed distance to the nearest face of the box, divided by the box's width in
@@ -50,8 +50,9 @@ assumption failed, it says nothing about the method. The choices:
   the same check.
 * **I10, assumption** (of the scenario): the plant can reach each reference segment within the
   segment's duration at the input bounds (:mod:`ncsverify.sim.reachability`); margin = duration
-  − time needed (``−inf``: not within the search horizon). It is evaluated for segments at least
-  ``min_segment_s`` long.
+  − time needed (``−inf``: not within ``horizon_s``). It is evaluated for the segments I6 and
+  I6_tracking judge, those at least as long as the shorter of their windows
+  (:func:`reach_segment_s`); a shorter one has no settled part that could depend on it.
 * **I1, guarantee, no assumption:** (20) imposes the box and the rate bound on u_k in every LP
   and every fallback keeps the box (METHOD.md §6.4), whatever the network did.
 * **I3, I4, guarantees under I9:** (6) and (11) are exactly the bounds for a_k ≤ a, b_k ≤ b.
@@ -120,6 +121,7 @@ __all__ = [
     "InvariantDeclaration",
     "InvariantResult",
     "check_invariants",
+    "reach_segment_s",
     "resolve_options",
 ]
 
@@ -198,9 +200,15 @@ DEFAULTS: dict[str, dict[str, float]] = {
     "I7": {"tolerance": 0.0, "budget_s": 2e-3},  # the paper: < 2 ms per step
     "I8": {"tolerance": 1e-9},
     "I9": {"tolerance": 0.0},
-    # Segments as long as I6's default window; 30 s covers a coast-down from 30 km/h in 1st gear.
-    "I10": {"tolerance": 0.0, "min_segment_s": 1.0, "horizon_s": 30.0},
+    # 30 s covers a coast-down from 30 km/h in 1st gear (≈ 8 s to 10 km/h).
+    "I10": {"tolerance": 0.0, "horizon_s": 30.0},
 }
+
+
+def reach_segment_s(opts: Mapping[str, Mapping[str, float]]) -> float:
+    """Shortest segment whose reachability I10 evaluates: the shorter window of I6 and
+    I6_tracking (resolved options), i.e. every segment those checks judge."""
+    return min(opts["I6"]["window_s"], opts["I6_tracking"]["window_s"])
 
 _TINY = 1e-12
 # I2 judges the state reached at t_{k+1} (the end of interval k): its worst time is stamped there.

@@ -44,6 +44,7 @@ from ncsverify.invariants import (
     SEGMENT_ASSUMPTION,
     InvariantContext,
     check_invariants,
+    reach_segment_s,
     resolve_options,
 )
 from ncsverify.network import delay_process_from_config
@@ -229,14 +230,14 @@ def _context(
     output = np.stack([plant.output(trace.X[r]) for r, plant in enumerate(plants)])
     reach_time = None
     if reach:
-        opts = resolve_options(options)["I10"]
+        opts = resolve_options(options)
         reach_time = segment_reach_times(
             plants, trace.X, trace.reference,
             np.concatenate([trace.u0[:, None], trace.u[:, :-1]], axis=1),
             Ts_s=design.Ts_s, u_min=c.u_min, u_max=c.u_max, du_max=design.du_max,
             substep_s=float(runs[0].simulation.get("substep_s") or DEFAULT_SUBSTEP_S),
-            min_segment_steps=round(opts["min_segment_s"] / design.Ts_s),
-            horizon_s=opts["horizon_s"],
+            min_segment_steps=round(reach_segment_s(opts) / design.Ts_s),
+            horizon_s=opts["I10"]["horizon_s"],
         )  # fmt: skip
     return InvariantContext(
         u_min=c.u_min, u_max=c.u_max, du_max=design.du_max, x_min=c.x_min, x_max=c.x_max,

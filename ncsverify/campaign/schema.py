@@ -199,7 +199,7 @@ _INVARIANT_EXTRA: dict[str, tuple[str, ...]] = {
     "I6": ("window_s", "lambda_tolerance"),
     "I6_tracking": ("window_s", "tracking_tolerance"),
     "I7": ("budget_s",),
-    "I10": ("min_segment_s", "horizon_s"),
+    "I10": ("horizon_s",),
 }
 # Options that belonged to I6 before tracking became its own invariant: a pointer, not a guess.
 _MOVED_OPTIONS = {("I6", "tracking_tolerance"): "I6_tracking"}
@@ -624,9 +624,8 @@ class InvariantSpec:
     ``target_p``. ``tolerance``: absolute slack on the margin (None: the invariant's default).
     ``budget_s`` (I7): LP solve-time budget per step. ``window_s`` with ``lambda_tolerance``
     (I6) or ``tracking_tolerance`` (I6_tracking): settling window at the end of each reference
-    segment and the threshold on λ*_k or on the tracking error inside it. ``min_segment_s``,
-    ``horizon_s`` (I10): the shortest segment whose reachability is evaluated and how far past
-    its start the plant is simulated looking for the reference.
+    segment and the threshold on λ*_k or on the tracking error inside it. ``horizon_s`` (I10):
+    how far past a segment's start the plant is simulated looking for its reference.
     """
 
     name: str
@@ -638,7 +637,6 @@ class InvariantSpec:
     window_s: float | None = None
     lambda_tolerance: float | None = None
     tracking_tolerance: float | None = None
-    min_segment_s: float | None = None
     horizon_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -650,7 +648,7 @@ class InvariantSpec:
         for key in ("tolerance", "lambda_tolerance", "tracking_tolerance"):
             if getattr(self, key) is not None:
                 check_nonnegative(f"{where}.{key}", getattr(self, key))
-        for key in ("budget_s", "window_s", "min_segment_s", "horizon_s"):
+        for key in ("budget_s", "window_s", "horizon_s"):
             if getattr(self, key) is not None:
                 check_positive(f"{where}.{key}", getattr(self, key))
 
@@ -1242,7 +1240,6 @@ def _parse_invariants(value: Any) -> tuple[InvariantSpec, ...]:
             "window_s",
             "lambda_tolerance",
             "tracking_tolerance",
-            "min_segment_s",
             "horizon_s",
         ):
             if kwargs.get(key) is not None:

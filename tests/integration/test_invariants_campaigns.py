@@ -1,4 +1,4 @@
-"""Every invariant I1–I9 made to hold and made to fail on purpose (issue 6, METHOD.md §8).
+"""Every invariant made to hold and made to fail on purpose (issue 6, METHOD.md §8).
 
 Two kinds of cases:
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from ncsverify.campaign import expand, parse_campaign
@@ -85,18 +86,35 @@ def _beyond_design():
 
 
 # ---------------------------------------------------------------------------------- I9 and I3
+def _age_samples(tau: np.ndarray) -> np.ndarray:
+    """k − (newest message j with j Ts + τ_j ≤ t_k, −1 if none), per run and sample, by loops."""
+    R, K = tau.shape
+    out = np.empty((R, K), dtype=int)
+    for r in range(R):
+        for k in range(K):
+            got = [j for j in range(k + 1) if j * TS + tau[r, j] <= k * TS + 1e-12]
+            out[r, k] = k - max(got, default=-1)
+    return out
+
+
+def _i9_want(trace, a: int, b: int) -> np.ndarray:
+    """Worst over the run of min(a − age_ca, b − age_sc)·Ts, from the delays alone."""
+    sc, ca = _age_samples(trace.tau_sc_s), _age_samples(trace.tau_ca_s)
+    return (np.minimum(a - ca, b - sc) * TS).min(axis=1)
+
+
 def test_i9_holds_when_every_delay_is_within_the_design_bound():
     trace, _, results, _, _ = _in_bound()
     np.testing.assert_array_less(trace.tau_sc_s, 0.017 + 1e-15)
     assert results["I9"].passed.all()
-    want = np.minimum(0.017 - trace.tau_sc_s, 0.017 - trace.tau_ca_s).min(axis=1)
-    np.testing.assert_allclose(results["I9"].margin, want, atol=1e-15)
+    np.testing.assert_allclose(results["I9"].margin, _i9_want(trace, 4, 4), atol=1e-15)
 
 
 def test_i9_fails_when_delays_exceed_the_design_bound():
-    _, _, results, _, _ = _beyond_design()
-    # Every control message takes 0.017 s against a design bound of 0.005 s.
-    np.testing.assert_allclose(results["I9"].margin, 0.005 - 0.017, atol=1e-15)
+    trace, _, results, _, _ = _beyond_design()
+    # Every control takes 0.017 s = 3.4 Ts: the actuator holds one 4 samples old, design a = 1.
+    np.testing.assert_allclose(results["I9"].margin, (1 - 4) * TS, atol=1e-15)
+    np.testing.assert_allclose(results["I9"].margin, _i9_want(trace, 1, 1), atol=1e-15)
     assert not results["I9"].passed.any()
 
 
@@ -176,7 +194,10 @@ def test_i4_fails_when_sensor_messages_are_lost_beyond_the_design():
     tau_ca = np.full((1, K), 0.004)
     trace, design, results = _servo_loop(tau_sc, tau_ca, design_tau_s=0.009)
     assert trace.b.max() > design.b_max  # the realised feedback delay leaves the design
-    assert results["I9"].passed.all()  # lost messages are not delays
+    # ... which the age check sees although every delivered delay is within the bound: I4's
+    # failure lies outside its assumption.
+    assert not results["I9"].passed.any()
+    np.testing.assert_allclose(results["I9"].margin, _i9_want(trace, 2, 2), atol=1e-15)
     assert not results["I4"].passed.any()
     k = round(results["I4"].t_worst_s[0] / TS)
     assert trace.b[0, k] > design.b_max  # the worst step is one beyond the design
@@ -192,7 +213,9 @@ def test_i4_and_i3_fail_with_heavy_packet_loss_in_a_campaign():
     }  # fmt: skip
     trace, design, results, _, _ = _campaign("loss", _mapping(network=network))
     assert (trace.a.max(axis=1) > design.a_max).all()
-    assert results["I9"].passed.all()  # every delivered delay is within 0.017 s
+    # Every delivered delay is within 0.017 s, but the losses make what the loop uses too old.
+    assert not results["I9"].passed.any()
+    np.testing.assert_allclose(results["I9"].margin, _i9_want(trace, 4, 4), atol=1e-15)
     assert not results["I4"].passed.any()
     assert not results["I3"].passed.all()
 
@@ -285,20 +308,54 @@ def test_i6_holds_when_the_reference_is_held():
     assert results["I6"].passed.all()
 
 
-def test_i6_fails_when_the_reference_is_out_of_reach_in_the_window():
-    """Double integrator |u| ≤ 1 from rest: |x(t)| ≤ t²/2 = 0.18 by t = 0.6 s, so a unit step
-    leaves a tracking error ≥ 0.82 in the last window: margin ≤ (0.1 − 0.82)/0.1."""
+def _double_integrator_step(end: float) -> list[dict]:
     mapping = _mapping(
-        reference={"kind": "step", "name": "far", "start": 0.0, "end": 1.0, "at_s": 0.0,
+        reference={"kind": "step", "name": "far", "start": 0.0, "end": end, "at_s": 0.0,
                    "duration_s": 0.6},
-        invariants={"I6": {"window_s": 0.1, "tracking_tolerance": 0.1}},
+        invariants={"I6": {"window_s": 0.1}, "I6_tracking": {"window_s": 0.1,
+                                                            "tracking_tolerance": 0.01}},
     )  # fmt: skip
     mapping["plant"] = {"kind": "double-integrator"}
-    rows = simulate_runs(expand(parse_campaign(mapping)), {"I6": mapping["invariants"]["I6"]})
+    spec = parse_campaign(mapping)
+    rows = simulate_runs(expand(spec), {inv.name: inv.to_config() for inv in spec.invariants})
     for row in rows:
         assert row["outcome"] != "error", row["error"]
-        assert row["I6_margin"] <= (0.1 - (1.0 - 0.6**2 / 2)) / 0.1 + 1e-9
-        assert row["I6_pass"] is False
+    return rows
+
+
+def test_i10_flags_a_step_out_of_reach_with_the_time_it_needs():
+    """Double integrator |u| ≤ 1 (no rate bound) from rest: x(t) = t²/2 at u = 1 reaches 1 at
+    √2 s, the first sample at or after it is ⌈√2/Ts⌉ Ts, so the 0.6 s segment is short by that
+    minus 0.6 s. Unreachable, it is not judged by I6 or I6_tracking (not checked)."""
+    need = math.ceil(math.sqrt(2.0) / TS - 1e-9) * TS
+    for row in _double_integrator_step(1.0):
+        assert row["I10_margin"] == pytest.approx(0.6 - need, abs=1e-12)
+        assert row["I10_pass"] is False and row["I10_t_worst_s"] == 0.0
+        for name in ("I6", "I6_tracking"):
+            assert row[f"{name}_pass"] is pd.NA and math.isnan(row[f"{name}_margin"])
+
+
+def test_i10_holds_for_a_reachable_step_and_tracking_is_judged():
+    """The same plant to 0.1: reached at ⌈√0.2/Ts⌉ Ts ≈ 0.45 s < 0.6 s; tracking to 0.01 within
+    the last 0.1 s is then the controller's requirement, and this one misses it."""
+    need = math.ceil(math.sqrt(0.2) / TS - 1e-9) * TS
+    for row in _double_integrator_step(0.1):
+        assert row["I10_margin"] == pytest.approx(0.6 - need, abs=1e-12) and row["I10_pass"]
+        assert row["I6_tracking_pass"] is False
+
+
+def test_lambda_to_zero_holds_where_tracking_fails_on_the_drivetrain():
+    """10 → 15 km/h in 0.5 s: λ* is 0 in the last 0.1 s (I6 holds) while the speed is still
+    about 2 km/h short, far outside a 0.01 km/h tracking tolerance: the two are separate."""
+    invariants = {"I6": {"window_s": 0.1},
+                  "I6_tracking": {"window_s": 0.1, "tracking_tolerance": 0.01}}  # fmt: skip
+    trace, design, results, _, _ = _campaign("i6-split", _mapping(invariants=invariants))
+    assert results["I10"].passed.all()  # 5 km/h up is within reach in 0.5 s
+    assert results["I6"].passed.all()
+    np.testing.assert_array_less(trace.lam[:, -20:], 1.0)
+    assert not results["I6_tracking"].passed.any()
+    speed = design.model.output(trace.X[:, -1])  # the nominal plant is the simulated one here
+    np.testing.assert_array_less(0.01, np.abs(speed - 15.0))
 
 
 # ---------------------------------------------------------------------------------- I8
