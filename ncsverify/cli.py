@@ -190,9 +190,9 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", help="write the full trace to this CSV file")
 
     def run(args: argparse.Namespace) -> int:
-        from ncsverify._validation import check_choice
         import pandas as pd
 
+        from ncsverify._validation import check_choice
         from ncsverify.campaign import expand, parse_campaign
         from ncsverify.invariants import INVARIANTS, LABELS, ROLES, UNITS
         from ncsverify.runner import invariant_options, simulate_runs, trace_runs

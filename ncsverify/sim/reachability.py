@@ -108,7 +108,8 @@ def segment_reach_times(
         states = np.empty((m, *x.shape))
         for i in range(m):
             # The rate bound (5) towards the bound, then the bound (30).
-            u = np.where(direction > 0, np.minimum(u + du_max, u_max), np.maximum(u - du_max, u_min))
+            up, down = np.minimum(u + du_max, u_max), np.maximum(u - du_max, u_min)
+            u = np.where(direction > 0, up, down)
             x, piece = propagator.advance(x, u, np.where(active, Ts_s, 0.0), piece)
             states[i] = x
         for i in np.flatnonzero(active):

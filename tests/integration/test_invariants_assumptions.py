@@ -124,11 +124,13 @@ def test_a_loss_burst_on_the_actuator_channel_is_flagged_and_explains_i3(fidelit
     assert np.isfinite(tau_lossy).sum() == K - 8
     assert (tau_lossy[np.isfinite(tau_lossy)] <= 0.009).all()  # every delivered delay is fine
     tau_sc = np.full((2, K), 0.004)
-    trace, design, res = _servo(tau_sc, np.vstack([tau_lossy, tau_clean]), fidelity=fidelity, K=K)
+    tau_ca = np.vstack([tau_lossy, tau_clean])
+    trace, _, res = _servo(tau_sc, tau_ca, fidelity=fidelity, K=K)
     # Run 0: control 11 is the newest until control 20 arrives (0.004 s < Ts: at t_21), so at
     # t_20 the actuator's control is 9 samples old against a = 2.
     age = _oldest_applied_age(tau_lossy[0], fidelity)
     assert age.max() == 9
+    np.testing.assert_allclose(trace.ctrl_age_s[0], age * TS, atol=1e-15)
     assert res["I9"].margin[0] == pytest.approx((2 - 9) * TS) and not res["I9"].passed[0]
     assert not res["I3"].passed[0]
     assert "I9" in DEPENDS_ON["I3"]
@@ -159,7 +161,8 @@ def _simulate_campaign(mapping: dict):
     spec = parse_campaign(mapping)
     runs = expand(spec)
     trace, design, plants = _simulate_group(runs)
-    results, _ = _check(trace, design, plants, runs, {i.name: i.to_config() for i in spec.invariants})
+    options = {inv.name: inv.to_config() for inv in spec.invariants}
+    results, _ = _check(trace, design, plants, runs, options)
     return trace, results
 
 
@@ -234,7 +237,7 @@ def test_closed_loop_tip_out_segment_is_an_assumption_violation_not_judged_by_i6
     mapping["runs"] = 1
     mapping["reference"] = {"kind": "piecewise", "name": "tip", "values": [30.0, 10.0, 30.0],
                             "switch_times_s": [0.2, 5.2], "duration_s": 6.6}  # fmt: skip
-    trace, results = _simulate_campaign(mapping)
+    _, results = _simulate_campaign(mapping)
     i10 = results["I10"]
     assert not i10.passed[0] and i10.t_worst_s[0] == pytest.approx(0.2)
     needed = 5.0 - i10.margin[0]

@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 
 from ncsverify.campaign import load_campaign
+from ncsverify.invariants import INVARIANTS
 from ncsverify.results import chunk_files, read_results
 from ncsverify.runner import replay, run_campaign
 
@@ -140,7 +141,7 @@ def test_replay_reproduces_the_stored_row(tmp_path):
     for index in (0, 2):
         _, row, frame = replay(tmp_path / "out", index)
         stored = table.set_index("run_index").loc[index]
-        for name in (f"I{i}" for i in range(1, 10)):
+        for name in INVARIANTS:
             if name != "I7":  # NaN: not checked (I6 has no segment as long as its window here)
                 new, old = row[f"{name}_margin"], stored[f"{name}_margin"]
                 assert new == old or (np.isnan(new) and np.isnan(old)), name

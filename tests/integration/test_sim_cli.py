@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from ncsverify.invariants import INVARIANTS
 from ncsverify.plant import drivetrain
 from ncsverify.sim.references import named_profile
 
@@ -69,7 +70,7 @@ def _check_trace(frame: pd.DataFrame, scenario: str, stdout: str) -> None:
     # The printed summary describes this trace.
     final = float(re.search(r"final speed (-?[\d.]+) km/h", stdout).group(1))
     assert final == pytest.approx(frame["output"].iloc[-1], abs=0.006)
-    assert all(f"I{i}: margin" in stdout for i in range(1, 10))
+    assert all(f"{name}: margin" in stdout for name in INVARIANTS)
 
 
 def test_simulate_acceleration_with_paper_delays(tmp_path):

@@ -1,4 +1,4 @@
-"""Margin formulas of every invariant on small synthetic traces, each against an independent recomputation.
+"""Every invariant's margins on small synthetic traces, each against an independent recomputation.
 
 The recomputations below are written per run and per step with plain loops (I8: an LP solved by
 HiGHS through scipy.optimize.linprog), straight from the definitions of METHOD.md §8 and the
@@ -231,7 +231,8 @@ def _i6_expected(tr, ctx, window_s, lam_tol, track_tol):
         for k in range(K):
             if settled[r, k]:
                 lam[r][k] = (lam_tol - tr.lam[r, k]) / lam_tol
-                track[r][k] = (track_tol - abs(ctx.output[r, k + 1] - tr.reference[r, k])) / track_tol
+                error = abs(ctx.output[r, k + 1] - tr.reference[r, k])
+                track[r][k] = (track_tol - error) / track_tol
     return lam, track
 
 

@@ -70,8 +70,8 @@ def test_fixed_column_order_and_dtypes(smoke):
 
 def test_unknown_column_and_bad_outcome_rejected(smoke):
     rows = _rows(smoke)
-    rows[0]["I10_margin"] = 1.0
-    with pytest.raises(ConfigError, match="unknown column 'I10_margin'"):
+    rows[0]["I11_margin"] = 1.0
+    with pytest.raises(ConfigError, match="unknown column 'I11_margin'"):
         results_frame(rows, sampled_paths=[p for p, _ in smoke.dimensions()])
     rows = _rows(smoke)
     rows[0]["outcome"] = "ok"
