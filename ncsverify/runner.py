@@ -2,11 +2,11 @@
 
 Data flows one way (ARCHITECTURE.md): a validated :class:`CampaignSpec` is expanded into plain-data
 :class:`RunSpec` objects; compatible runs (same timing, horizon, fidelity and controller design) are
-simulated in lockstep chunks; every run's trace is checked against I1–I9 and reduced to one results
-row; rows are written chunk by chunk, atomically, as the chunks finish. Traces are kept only for the
-runs a reviewer needs (the worst per invariant and a random sample), re-simulated at the end from
-their seeds on the campaign's workers, which is exact because a run depends only on its own seed
-stream.
+simulated in lockstep chunks; every run's trace is checked against the invariants and reduced to
+one results row; rows are written chunk by chunk, atomically, as the chunks finish. Traces are kept
+only for the runs a reviewer needs (the worst per invariant and a random sample), re-simulated at
+the end from their seeds on the campaign's workers, which is exact because a run depends only on
+its own seed stream.
 
 Parallelism: local worker processes over chunks (:mod:`ncsverify._pool`: forked on Linux, loky
 elsewhere), or a dask.distributed scheduler. The result table does not depend on the backend, the
