@@ -230,6 +230,8 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
             verdict = "not checked" if passed is pd.NA else "holds" if passed else "VIOLATED"
             print(f"  {name}: margin {row[f'{name}_margin']:.4g} {UNITS[name]}  {verdict}  "
                   f"({ROLES[name]}: {LABELS[name]})")  # fmt: skip
+        if row["I10_pass"] is False:
+            _print_unreachable(frame, row["I10_margin"], row["I10_t_worst_s"])
         if args.csv:
             frame.to_csv(args.csv, index=False)
         if args.plot:
@@ -239,6 +241,21 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         return 0
 
     p.set_defaults(func=run)
+
+
+def _print_unreachable(frame, margin: float, t_start_s: float) -> None:
+    """The worst unreachable segment of I10: its start, reference, duration and time needed."""
+    import numpy as np
+
+    from ncsverify.sim.references import segment_bounds
+
+    ref = frame["reference"].to_numpy()[None]
+    k = int(np.argmin(np.abs(frame["t_s"].to_numpy() - t_start_s)))
+    start, end = segment_bounds(ref)
+    duration = (end[0, k] - start[0, k] + 1) * (frame["t_s"].iloc[1] - frame["t_s"].iloc[0])
+    print(f"  I10: the segment at {t_start_s:g} s (reference {ref[0, k]:g}) lasts {duration:.3g} s "
+          f"but needs {duration - margin:.4g} s at the input bounds: out of the actuator's "
+          "authority, not a controller failure")
 
 
 def _add_report(sub: argparse._SubParsersAction) -> None:

@@ -96,6 +96,10 @@ def test_simulate_tip_in_out_on_arrival(tmp_path):
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
     _check_trace(pd.read_csv(csv), "tip-in-out", res.stdout)
+    # The 10 km/h segment (1 s to 6 s) is out of reach at 0 ≤ u: reported with the time needed.
+    pattern = r"segment at 1 s \(reference 10\) lasts 5 s but needs ([\d.]+) s"
+    needed = re.search(pattern, res.stdout)
+    assert needed is not None and 5.0 < float(needed.group(1)) < 30.0
 
 
 @pytest.mark.parametrize(
