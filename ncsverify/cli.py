@@ -204,6 +204,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", help="write the Fig. 7/9 panels to this PNG file")
 
     def run(args: argparse.Namespace) -> int:
+        from ncsverify.invariants import INVARIANTS
         from ncsverify.results import read_results
         from ncsverify.runner import replay
 
@@ -214,7 +215,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
         frame.to_parquet(trace_path, index=False)
         stored = read_results(args.results).set_index("run_index").loc[args.run]
         same = True
-        for name in (f"I{i}" for i in range(1, 10)):
+        for name in INVARIANTS:
             new, old = row.get(f"{name}_margin"), stored.get(f"{name}_margin")
             if new is None or old is None:
                 continue
@@ -250,8 +251,11 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", help="write the full trace to this CSV file")
 
     def run(args: argparse.Namespace) -> int:
+        import pandas as pd
+
         from ncsverify._validation import check_choice
         from ncsverify.campaign import expand, parse_campaign
+        from ncsverify.invariants import INVARIANTS, LABELS, ROLES, UNITS
         from ncsverify.runner import invariant_options, simulate_runs, trace_runs
 
         tau = args.tau_max_ms / 1e3
@@ -282,9 +286,13 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         print(f"{args.scenario}: final speed {speed[-1]:.2f} km/h, peak |axle wrap| "
               f"{frame['axle_wrap'].abs().max():.3f} rad/s, final λ* {frame['lam'].iloc[-1]:.4g}, "
               f"fallback steps {int((frame['fallback'] != 0).sum())}")  # fmt: skip
-        for name in (f"I{i}" for i in range(1, 10)):
-            print(f"  {name}: margin {row[f'{name}_margin']:.4g}  "
-                  f"{'holds' if row[f'{name}_pass'] else 'VIOLATED'}")  # fmt: skip
+        for name in INVARIANTS:
+            passed = row[f"{name}_pass"]
+            verdict = "not checked" if passed is pd.NA else "holds" if passed else "VIOLATED"
+            print(f"  {name}: margin {row[f'{name}_margin']:.4g} {UNITS[name]}  {verdict}  "
+                  f"({ROLES[name]}: {LABELS[name]})")  # fmt: skip
+        if row["I10_pass"] is False:
+            _print_unreachable(frame, row["I10_margin"], row["I10_t_worst_s"])
         if args.csv:
             frame.to_csv(args.csv, index=False)
         if args.plot:
@@ -294,6 +302,21 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         return 0
 
     p.set_defaults(func=run)
+
+
+def _print_unreachable(frame, margin: float, t_start_s: float) -> None:
+    """The worst unreachable segment of I10: its start, reference, duration and time needed."""
+    import numpy as np
+
+    from ncsverify.sim.references import segment_bounds
+
+    ref = frame["reference"].to_numpy()[None]
+    k = int(np.argmin(np.abs(frame["t_s"].to_numpy() - t_start_s)))
+    start, end = segment_bounds(ref)
+    duration = (end[0, k] - start[0, k] + 1) * (frame["t_s"].iloc[1] - frame["t_s"].iloc[0])
+    print(f"  I10: the segment at {t_start_s:g} s (reference {ref[0, k]:g}) lasts {duration:.3g} s "
+          f"but needs {duration - margin:.4g} s at the input bounds: out of the actuator's "
+          "authority, not a controller failure")
 
 
 def _add_report(sub: argparse._SubParsersAction) -> None:

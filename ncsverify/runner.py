@@ -2,11 +2,11 @@
 
 Data flows one way (ARCHITECTURE.md): a validated :class:`CampaignSpec` is expanded into plain-data
 :class:`RunSpec` objects; compatible runs (same timing, horizon, fidelity and controller design) are
-simulated in lockstep chunks; every run's trace is checked against I1–I9 and reduced to one results
-row; rows are written chunk by chunk, atomically, as the chunks finish. Traces are kept only for the
-runs a reviewer needs (the worst per invariant and a random sample), re-simulated at the end from
-their seeds on the campaign's workers, which is exact because a run depends only on its own seed
-stream.
+simulated in lockstep chunks; every run's trace is checked against the invariants and reduced to
+one results row; rows are written chunk by chunk, atomically, as the chunks finish. Traces are kept
+only for the runs a reviewer needs (the worst per invariant and a random sample), re-simulated at
+the end from their seeds on the campaign's workers, which is exact because a run depends only on
+its own seed stream.
 
 Parallelism: local worker processes over chunks (:mod:`ncsverify._pool`: forked on Linux, loky
 elsewhere), or a dask.distributed scheduler. The result table does not depend on the backend, the
@@ -47,7 +47,13 @@ from ncsverify.ci_report import (
     write_summary_json,
 )
 from ncsverify.errors import ConfigError, EnvironmentProblem
-from ncsverify.invariants import InvariantContext, check_invariants
+from ncsverify.invariants import (
+    SEGMENT_ASSUMPTION,
+    InvariantContext,
+    check_invariants,
+    reach_segment_s,
+    resolve_options,
+)
 from ncsverify.network import delay_process_from_config
 from ncsverify.plant import Propagator, dc_servo, double_integrator, load_drivetrain_params
 from ncsverify.plant.base import Plant
@@ -68,6 +74,7 @@ from ncsverify.results import (
 from ncsverify.sim.controller_node import ControllerDesign, design_controller
 from ncsverify.sim.engine import LoopSettings, simulate
 from ncsverify.sim.latency import RecordingController, machine_description, time_steps
+from ncsverify.sim.reachability import segment_reach_times
 from ncsverify.sim.references import ReferenceProfile, profile_from_config
 from ncsverify.sim.trace import BatchTrace
 from ncsverify.stats import campaign_stats
@@ -228,22 +235,40 @@ def _simulate_group(
     return trace, design, plants
 
 
-def _context(trace: BatchTrace, design: ControllerDesign, plants, runs) -> InvariantContext:
+def _context(
+    trace: BatchTrace, design: ControllerDesign, plants, runs, *, reach: bool = True,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+) -> InvariantContext:
+    """What the invariants compare against; ``reach``: also the segments' reachability (I10)."""
     c = design.model.constraints
     tau = runs[0].network["design_tau_max_s"]
     output = np.stack([plant.output(trace.X[r]) for r, plant in enumerate(plants)])
+    reach_time = None
+    if reach:
+        opts = resolve_options(options)
+        reach_time = segment_reach_times(
+            plants, trace.X, trace.reference,
+            np.concatenate([trace.u0[:, None], trace.u[:, :-1]], axis=1),
+            Ts_s=design.Ts_s, u_min=c.u_min, u_max=c.u_max, du_max=design.du_max,
+            substep_s=float(runs[0].simulation.get("substep_s") or DEFAULT_SUBSTEP_S),
+            min_segment_steps=round(reach_segment_s(opts) / design.Ts_s),
+            horizon_s=opts["I10"]["horizon_s"],
+        )  # fmt: skip
     return InvariantContext(
         u_min=c.u_min, u_max=c.u_max, du_max=design.du_max, x_min=c.x_min, x_max=c.x_max,
         tau_max_sc_s=float(tau["sensor_to_controller"]),
         tau_max_ca_s=float(tau["controller_to_actuator"]), output=output,
+        reach_time_s=reach_time,
     )  # fmt: skip
 
 
 def _check(trace, design, plants, runs, invariants: Mapping[str, Mapping[str, Any]]):
     enabled = tuple(name for name, opts in invariants.items() if opts.get("enabled", True))
-    results = check_invariants(
-        trace, _context(trace, design, plants, runs), options=invariants, enabled=enabled
-    )
+    # Reachability is simulated only when an invariant reads it (I10, and I6/I6_tracking skip
+    # the segments it finds unreachable).
+    reach = any(name in enabled for name in ("I10", *SEGMENT_ASSUMPTION))
+    context = _context(trace, design, plants, runs, reach=reach, options=invariants)
+    results = check_invariants(trace, context, options=invariants, enabled=enabled)
     return results, enabled
 
 

@@ -77,12 +77,13 @@ from ncsverify.campaign.distributions import (
     parse_distribution,
 )
 from ncsverify.errors import ConfigError
+from ncsverify.invariants import INVARIANTS
 
 DESIGN_KINDS = ("monte-carlo", "latin-hypercube", "sobol", "grid")
 PLANT_KINDS = ("drivetrain", "dc-servo", "double-integrator")
 FIDELITIES = ("sampled", "on-arrival")
 CHANNELS = ("sensor_to_controller", "controller_to_actuator")
-INVARIANT_NAMES = tuple(f"I{i}" for i in range(1, 10))
+INVARIANT_NAMES = INVARIANTS  # one registry: ncsverify.invariants.REGISTRY
 SIDED = ("one-sided", "two-sided")
 
 # A leaf of a parametric table: a fixed value or a distribution to sample.
@@ -217,14 +218,27 @@ _REFERENCE_CHECKS: dict[str, Check] = {
 # invariant's units); None means the invariants module's own default.
 _INVARIANT_COMMON = ("enabled", "gate", "target_p", "hard", "tolerance")
 _INVARIANT_EXTRA: dict[str, tuple[str, ...]] = {
-    "I6": ("window_s", "lambda_tolerance", "tracking_tolerance"),
+    "I6": ("window_s", "lambda_tolerance"),
+    "I6_tracking": ("window_s", "tracking_tolerance"),
+    "I10": ("horizon_s",),
 }
-# I1 and I5 hold by construction of Problem 2 (the input box/rate and 0 <= λ* <= ramp are
-# constraints of the LP, METHOD.md §6): any violation is a bug, so one counterexample fails them.
-_HARD_BY_DEFAULT = ("I1", "I5")
 #: The latency measurement's key in ``[invariants]``: it is not a per-run invariant (it is
 #: measured after the runs, in wall time), so it has its own spec (:class:`LatencySpec`).
 LATENCY_KEY = "I7_latency"
+# Options that belong elsewhere now: (invariant, key) -> (where they are, why). A pointer, not
+# a guess.
+_MOVED_OPTIONS = {
+    ("I6", "tracking_tolerance"): ("invariants.I6_tracking", "tracking is its own invariant"),
+    ("I7", "budget_s"): (
+        f"invariants.{LATENCY_KEY}",
+        "I7 checks that Problem 2 is solved to optimality; the latency is measured apart, and "
+        "gates only with gate = true",
+    ),
+}
+# I1 holds by construction of Problem 2 whatever the network does (the input box and rate bound
+# are constraints of every LP and every fallback keeps the box, METHOD.md §6): any violation is a
+# bug, so one counterexample fails it.
+_HARD_BY_DEFAULT = ("I1",)
 # I8 checks the model (12) itself and may fail where I3 and I4 hold (METHOD.md §8): a finding to
 # report, so it does not gate by default.
 _UNGATED_BY_DEFAULT = ("I8",)
@@ -653,15 +667,16 @@ class SimulationSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InvariantSpec:
-    """Options of one invariant I1..I9 (METHOD.md §8).
+    """Options of one invariant of ``ncsverify.invariants.INVARIANTS`` (METHOD.md §8).
 
     ``gate``: whether the campaign's verdict depends on it (``ncsverify.stats``: PASS when the
     upper confidence bound on its violation probability is below ``target_p``, FAIL when the
     lower bound is above it, else INCONCLUSIVE). ``hard``: any violation fails the gate
     (``target_p = 0`` implies it). ``tolerance``: absolute slack on the margin (None: the
-    invariant's default). ``window_s``, ``lambda_tolerance``, ``tracking_tolerance`` (I6):
-    settling window at the end of each reference segment and the thresholds on λ*_k and on the
-    tracking error inside it.
+    invariant's default). ``window_s`` with ``lambda_tolerance`` (I6) or ``tracking_tolerance``
+    (I6_tracking): settling window at the end of each reference segment and the threshold on
+    λ*_k or on the tracking error inside it. ``horizon_s`` (I10): how far past a segment's start
+    the plant is simulated looking for its reference.
     """
 
     name: str
@@ -673,6 +688,7 @@ class InvariantSpec:
     window_s: float | None = None
     lambda_tolerance: float | None = None
     tracking_tolerance: float | None = None
+    horizon_s: float | None = None
 
     def __post_init__(self) -> None:
         where = f"invariants.{self.name}"
@@ -684,8 +700,9 @@ class InvariantSpec:
         for key in ("tolerance", "lambda_tolerance", "tracking_tolerance"):
             if getattr(self, key) is not None:
                 check_nonnegative(f"{where}.{key}", getattr(self, key))
-        if self.window_s is not None:
-            check_positive(f"{where}.window_s", self.window_s)
+        for key in ("window_s", "horizon_s"):
+            if getattr(self, key) is not None:
+                check_positive(f"{where}.{key}", getattr(self, key))
 
     @property
     def gated(self) -> bool:
@@ -830,7 +847,7 @@ class CampaignSpec:
             )
 
     def invariant(self, name: str) -> InvariantSpec:
-        """Options of invariant ``name`` (``"I1"`` .. ``"I9"``)."""
+        """Options of invariant ``name`` (one of ``INVARIANT_NAMES``)."""
         check_choice("invariant", name, INVARIANT_NAMES)
         return self.invariants[INVARIANT_NAMES.index(name)]
 
@@ -1339,16 +1356,20 @@ def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpe
     for name in INVARIANT_NAMES:
         where = f"invariants.{name}"
         opts = _table(where, table.get(name, {}))
-        if name == "I7" and "budget_s" in opts:
-            raise ConfigError(
-                f"invariants.I7.budget_s: I7 checks that Problem 2 is solved to optimality; the "
-                f"time budget is measured apart: write invariants.{LATENCY_KEY} = "
-                f"{{budget_s = {_fmt(opts['budget_s'])}}} (add gate = true to gate on it)"
-            )
+        for key in opts:
+            if (name, key) in _MOVED_OPTIONS:
+                target, why = _MOVED_OPTIONS[name, key]
+                raise ConfigError(
+                    f"{where}.{key} is an option of {target} ({why}); got {_fmt(opts[key])} "
+                    f"under {name}"
+                )
         check_known_keys(where, opts, (*_INVARIANT_COMMON, *_INVARIANT_EXTRA.get(name, ())))
         kwargs: dict[str, Any] = _invariant_defaults(name)
         kwargs.update(opts)
-        for key in ("target_p", "tolerance", "window_s", "lambda_tolerance", "tracking_tolerance"):
+        for key in (
+            "target_p", "tolerance", "window_s", "lambda_tolerance", "tracking_tolerance",
+            "horizon_s",
+        ):  # fmt: skip
             if kwargs.get(key) is not None:
                 check_finite(f"{where}.{key}", kwargs[key])
         out.append(InvariantSpec(name=name, **kwargs))

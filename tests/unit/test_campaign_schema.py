@@ -161,7 +161,7 @@ def test_defaults():
     assert spec.statistics.confidence == 0.95 and spec.statistics.sided == "one-sided"
     assert spec.latency.budget_s == 0.002 and not spec.latency.gate  # wall time: opt-in gate
     assert spec.statistics.stopping == "fixed"
-    assert spec.invariant("I1").hard and spec.invariant("I5").hard  # by construction of (22)
+    assert spec.invariant("I1").hard  # by construction of (20), whatever the network does
     assert not spec.invariant("I3").hard
     assert not spec.invariant("I8").gate  # METHOD.md §8: I8 is a finding, not a gate
     assert all(spec.invariant(f"I{i}").gate for i in (1, 2, 3, 4, 5, 6, 7, 9))

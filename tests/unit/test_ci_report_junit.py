@@ -89,10 +89,10 @@ def test_failing_campaign_names_worst_runs_and_replay(schemas, paper, tmp_path):
         assert f"run {w['run']}: margin" in failure.text
         assert f"python -m ncsverify replay {tmp_path / 'res'} --run {w['run']}" in failure.text
     assert cases["runs"].find("error") is not None
-    # The errored run could have been a counterexample to the hard I1 and I5: undecided.
-    assert summary["errored_gates"] == ["I1", "I5"]
+    # The errored run could have been a counterexample to the hard I1: undecided.
+    assert summary["errored_gates"] == ["I1"]
     assert cases["I1"].find("error").get("type") == "EvidenceIncomplete"
-    assert doc.find("testsuite").get("errors") == "3"
+    assert doc.find("testsuite").get("errors") == "2"
 
 
 def test_json_summary_equals_statistics_from_the_table(paper, tmp_path):

@@ -275,7 +275,7 @@ def test_errored_runs_disabled_invariants_and_no_traces(tmp_path):
     assert cells["I2"]["checked"] == "0" and cells["I1"]["checked"] == "6"
     assert doc.xpath('//tr[@data-invariant="I2"]')[0].get("class") == "disabled"
     assert "No traces were kept" in html
-    # The errored runs could be counterexamples to the hard I1 and I5: no pass, no decision.
+    # The errored runs could be counterexamples to the hard I1: no pass, no decision.
     assert doc.get_element_by_id("verdict").get("data-verdict") == "error"
     assert doc.get_element_by_id("errored-count").get("data-value") == "2"
     assert "ValueError: boom" in doc.get_element_by_id("verdict").text_content()
