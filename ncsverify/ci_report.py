@@ -28,7 +28,7 @@ from typing import Any
 
 import pandas as pd
 
-from ncsverify.invariants import CLF_ONLY
+from ncsverify.invariants import CLF_ONLY, DEPENDS_ON, LABELS, ROLES
 from ncsverify.results import invariant_columns, write_text_atomic
 from ncsverify.sim.controller_node import CLF_CONTROLLERS
 from ncsverify.stats import (
@@ -101,7 +101,10 @@ def campaign_summary(
         ``spec.runs``. A sequential campaign that stopped early plans the runs it stopped at.
     """
     st = spec.statistics
-    stats = campaign_stats(df, spec.invariants, statistics=st, not_applicable=not_applicable(spec))
+    stats = campaign_stats(
+        df, spec.invariants, statistics=st, not_applicable=not_applicable(spec),
+        depends_on=DEPENDS_ON,
+    )  # fmt: skip
     planned = spec.runs if runs_planned is None else int(runs_planned)
     k = max(1, spec.keep.worst_per_invariant)
     outcome = df["outcome"] if "outcome" in df.columns else pd.Series([], dtype=object)
@@ -111,6 +114,8 @@ def campaign_summary(
         entry = s.to_dict()
         entry["worst_runs"] = worst_runs(df, s.name, k, violating_only=False)
         entry["violating_runs"] = worst_runs(df, s.name, k, violating_only=True)
+        entry.update(role=ROLES[s.name], depends_on=list(DEPENDS_ON[s.name]),
+                     label=LABELS[s.name], reading=_reading(s))  # fmt: skip
         invariants[s.name] = entry
     n_errors = len(errored)
     # Evidence must be complete: exactly the planned runs 0..planned-1, each once.
@@ -143,6 +148,26 @@ def campaign_summary(
         "verdict": verdict,
         "exit_code": EXIT_CODES[verdict],
     }
+
+
+def _reading(s: InvariantStats) -> str:
+    """How a reviewer reads an invariant's violations against its role and assumptions."""
+    if not s.enabled:
+        return "disabled"
+    role = ROLES[s.name]
+    if role == "assumption":
+        return (f"the assumption was violated in {s.violations} of {s.checked} runs" if s.violations
+                else f"the assumption held in all {s.checked} checked runs")  # fmt: skip
+    outside = (
+        f"; {s.excluded} runs excluded because an assumption ({', '.join(DEPENDS_ON[s.name])}) "
+        f"failed there, {s.violations_excluded} of them violating it"
+        if s.excluded else ""
+    )  # fmt: skip
+    if s.violations:
+        inside = f"violated in {s.violations} of {s.checked} runs inside its assumptions"
+        what = "a finding about the method or a bug" if role == "guarantee" else "a requirement"
+        return f"{inside} ({what}){outside}"
+    return f"held whenever its assumptions held ({s.checked} runs){outside}"
 
 
 def _procedure(st: Any) -> dict[str, Any]:

@@ -149,6 +149,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 def _verdict_text(summary: dict, out: Path) -> str:
     """The terminal's verdict: one line per invariant with its decision, then the errors."""
+    from ncsverify.invariants import UNITS
+
     n_err = summary["runs_errored"]
     head = f"verdict: {summary['verdict'].upper()} ({summary['runs_done']} runs"
     head += f", {n_err} errored)" if n_err else ")"
@@ -170,10 +172,12 @@ def _verdict_text(summary: dict, out: Path) -> str:
                if inv["more_runs_needed"] > 0 and summary["stopping"] == "fixed" else ""),
         }[decision]  # fmt: skip
         lines.append(
-            f"  {name}: {inv['violations']}/{inv['checked']} runs violated, worst margin "
-            f"{worst:.4g}, p in [{inv['lower']:.3g}, {inv['upper']:.3g}] "
-            f"({inv['confidence']:.0%}), {target}: {text}"
+            f"  {name} ({inv['role']}): {inv['violations']}/{inv['checked']} runs violated, "
+            f"worst margin {worst:.4g} {UNITS[name]}, p in [{inv['lower']:.3g}, "
+            f"{inv['upper']:.3g}] ({inv['confidence']:.0%}), {target}: {text}"
         )
+        if inv["excluded"] or (inv["violations"] and inv["role"] != "assumption"):
+            lines.append(f"      {inv['reading']}")
     if n_err:
         lines.append(f"  {n_err} runs raised an error (evidence of nothing):")
         lines += [f"    {m['runs']}× {m['message']} (first: run {m['first_run']})"

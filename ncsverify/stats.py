@@ -16,6 +16,7 @@ integer n > ln(1 − conf)/ln(1 − target) (the "rule of three" for conf = 0.95
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -303,6 +304,10 @@ class InvariantStats:
         Sequential stopping: the number of checked runs at which the decision was reached.
     procedure : str
         ``"clopper-pearson"`` (fixed n) or ``"sprt"`` (sequential).
+    excluded, violations_excluded : int
+        Runs left out because one of the invariant's assumptions failed there, and how many of
+        them violated it (:func:`campaign_stats`): evidence about the method only inside its
+        assumptions.
     """
 
     name: str
@@ -324,6 +329,8 @@ class InvariantStats:
     decision: str
     decided_at: int | None
     procedure: str
+    excluded: int = 0
+    violations_excluded: int = 0
 
     @property
     def gated(self) -> bool:
@@ -392,6 +399,7 @@ def campaign_stats(
     *,
     statistics: Any = None,
     not_applicable: frozenset[str] = frozenset(),
+    depends_on: Mapping[str, tuple[str, ...]] | None = None,
 ) -> tuple[InvariantStats, ...]:
     """Per-invariant statistics from a results table (column ``<name>_pass`` per invariant).
 
@@ -408,6 +416,11 @@ def campaign_stats(
         :class:`GateRule` where absent).
     not_applicable : set of names
         Invariants that cannot apply to the campaign's controller: they do not gate.
+    depends_on : mapping name -> assumptions
+        A guarantee is claimed only under its assumptions, so it is judged on the runs where
+        none of them was violated; the others are *excluded* from it (counted in
+        ``excluded``, with the violations seen there in ``violations_excluded``). A run where
+        an assumption was not checked is not excluded.
     """
     if "run_index" in df.columns:
         df = df.sort_values("run_index", kind="stable")
@@ -417,21 +430,35 @@ def campaign_stats(
         for key in ("confidence", "sided", "stopping", "beta", "indifference")
         if statistics is not None and hasattr(statistics, key)
     }
-    items = invariants.values() if isinstance(invariants, Mapping) else invariants
+    items = list(invariants.values() if isinstance(invariants, Mapping) else invariants)
+    enabled = {inv.name for inv in items if inv.enabled}
     out = []
     for inv in items:
-        column = f"{inv.name}_pass"
-        flags = df[column] if column in df.columns else pd.Series([pd.NA] * len(df))
-        if not inv.enabled:
-            flags = pd.Series([pd.NA] * len(df))
+        flags = _flags(df, inv.name) if inv.enabled else _flags(df, "")
+        # Runs where an (enabled) assumption of this invariant was violated.
+        outside = np.zeros(len(df), dtype=bool)
+        for assumption in (depends_on or {}).get(inv.name, ()):
+            if assumption in enabled:
+                outside |= (_flags(df, assumption) == False).fillna(False).to_numpy(bool)  # noqa: E712
+        violated_outside = int(((flags == False).fillna(False).to_numpy(bool) & outside).sum())  # noqa: E712
         rule = GateRule(target_p=inv.target_p, hard=bool(getattr(inv, "hard", False)), **settings)
-        out.append(
-            invariant_stats(
-                inv.name, flags, rule=rule, errored=errored, enabled=inv.enabled,
-                gate=inv.gate, applicable=inv.name not in not_applicable,
-            )
-        )
+        stats = invariant_stats(
+            inv.name, flags.mask(outside), rule=rule, errored=errored, enabled=inv.enabled,
+            gate=inv.gate, applicable=inv.name not in not_applicable,
+        )  # fmt: skip
+        out.append(dataclasses.replace(
+            stats, excluded=int((outside & flags.notna().to_numpy(bool)).sum()),
+            violations_excluded=violated_outside,
+        ))  # fmt: skip
     return tuple(out)
+
+
+def _flags(df: pd.DataFrame, name: str) -> pd.Series:
+    """The nullable pass flags of ``name`` (all NA when the column is absent)."""
+    column = f"{name}_pass"
+    if column in df.columns:
+        return df[column].astype("boolean").reset_index(drop=True)
+    return pd.Series(pd.array([pd.NA] * len(df), dtype="boolean"))
 
 
 def campaign_decision(stats: Sequence[InvariantStats], *, complete: bool = True) -> str:

@@ -77,7 +77,7 @@ from ncsverify.campaign.distributions import (
     parse_distribution,
 )
 from ncsverify.errors import ConfigError
-from ncsverify.invariants import INVARIANTS
+from ncsverify.invariants import INVARIANTS, ROLES
 
 DESIGN_KINDS = ("monte-carlo", "latin-hypercube", "sobol", "grid")
 PLANT_KINDS = ("drivetrain", "dc-servo", "double-integrator")
@@ -257,7 +257,10 @@ STOPPING = ("fixed", "sequential")
 
 
 def _invariant_defaults(name: str) -> dict[str, Any]:
-    return {"gate": name not in _UNGATED_BY_DEFAULT, "hard": name in _HARD_BY_DEFAULT}
+    # An assumption is reported, not gated, unless the campaign says it must hold (e.g. delays
+    # it samples within the design bound): the guarantees are judged where it held.
+    gate = name not in _UNGATED_BY_DEFAULT and ROLES[name] != "assumption"
+    return {"gate": gate, "hard": name in _HARD_BY_DEFAULT}
 
 
 # ----------------------------------------------------------------------------------- leaves

@@ -322,6 +322,17 @@ def _sentence(name: str, s: Mapping[str, Any]) -> str:
         )
     if s.get("hard") and k:
         text += " It is declared hard, so one violation is a counterexample."
+    if s.get("role") == "assumption":
+        text += (" It is an assumption of the method: the guarantees are judged on the runs "
+                 "where it held.")
+    elif s.get("excluded"):
+        text += (
+            f" {s['excluded']} runs are excluded from it because an assumption "
+            f"({', '.join(s['depends_on'])}) failed there; {s['violations_excluded']} of them "
+            "violate it, which says nothing about the method."
+        )
+    elif k and s.get("depends_on"):
+        text += " These violations are inside its assumptions: a finding about the method or a bug."
     more = s.get("more_runs_needed", 0)
     text += {
         "pass": " The gate passes.",

@@ -214,7 +214,7 @@ CASES: list[tuple[str, str | bytes, str]] = [
     ),
     ("controller rho", _toml(_with(("controller",), {"settings": {"rho": 1.5}})), "rho"),
     ("controller solver", _toml(_with(("controller",), {"solver": "gurobi"})), "solver"),
-    ("unknown invariant", _toml(_with(("invariants",), {"I10": {}})), "invariants.I10"),
+    ("unknown invariant", _toml(_with(("invariants",), {"I11": {}})), "invariants.I11"),
     ("target_p", _toml(_with(("invariants",), {"I3": {"target_p": 1.5}})), "I3.target_p"),
     ("gate not bool", _toml(_with(("invariants",), {"I3": {"gate": "yes"}})), "I3.gate"),
     ("confidence 1", _toml(_with(("statistics",), {"confidence": 1.0})), "confidence"),

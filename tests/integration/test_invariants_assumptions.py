@@ -153,7 +153,6 @@ def _can_mapping(ca: dict, *, design_tau_s: float) -> dict:
                       "duration_s": 0.4},
         "controller": {"kind": "mpc", "solver": "exact"},
         "simulation": {"fidelity": "on-arrival", "Ts_s": TS},
-        "invariants": {"I7": {"budget_s": 10.0}},
     }  # fmt: skip
 
 

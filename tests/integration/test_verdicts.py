@@ -92,7 +92,7 @@ def test_a_baseline_campaign_is_not_gated_on_the_clf_relaxation(tmp_path):
                      **{'kind = "mpc"\nsolver = "exact"': 'kind = "baseline"'})  # fmt: skip
     summary = run_campaign(load_campaign(path), out_dir=tmp_path / "out").summary
     assert summary["invariants"]["I5"]["decision"] == "not-applicable"
-    assert summary["not_applicable"] == ["I5"]
+    assert summary["not_applicable"] == ["I5", "I6"]  # λ* and its ramp (18)
     assert "I5" not in summary["inconclusive_gates"] + summary["failed_gates"]
 
 
@@ -107,6 +107,7 @@ I2 = { gate = false }
 I4 = { gate = false }
 I5 = { gate = false }
 I6 = { gate = false }
+I6_tracking = { gate = false }
 I7 = { gate = false }
 I9 = { gate = false }
 I3 = { target_p = 0.6 }

@@ -148,3 +148,33 @@ def test_rule_validation():
         GateRule(target_p=0.01, indifference=1.0)
     with pytest.raises(ConfigError, match="stopping"):
         GateRule(target_p=0.01, stopping="sometimes")
+
+
+def test_guarantees_are_judged_where_their_assumptions_held():
+    import pandas as pd
+
+    from ncsverify.campaign import parse_campaign
+    from ncsverify.campaign.strategies import minimal_campaign
+    from ncsverify.invariants import DEPENDS_ON
+    from ncsverify.stats import campaign_stats
+
+    spec = parse_campaign(minimal_campaign())
+    n = 400
+    # Runs 0..9 lost a burst of controls (I9, the age, fails) and violate I3 there; I3 holds on
+    # every run where the age stayed within the design.
+    age_ok = np.arange(n) >= 10
+    df = pd.DataFrame({
+        "run_index": np.arange(n),
+        "outcome": np.where(age_ok, "pass", "fail"),
+        "I3_pass": pd.array(age_ok, dtype="boolean"),
+        "I9_pass": pd.array(age_ok, dtype="boolean"),
+        "I1_pass": pd.array(np.ones(n, bool), dtype="boolean"),
+    })  # fmt: skip
+    out = {s.name: s for s in campaign_stats(df, spec.invariants, depends_on=DEPENDS_ON)}
+    i3 = out["I3"]
+    assert (i3.checked, i3.violations, i3.excluded, i3.violations_excluded) == (390, 0, 10, 10)
+    assert i3.decision == "pass"  # 390 clean runs inside the assumptions bound p below 0.01
+    assert out["I1"].excluded == 0 and out["I1"].checked == n  # I1 assumes nothing
+    assert out["I9"].violations == 10 and out["I9"].decision == "not-gated"  # reported
+    # Without the assumptions the same table fails I3: the verdict would mix the two.
+    assert {s.name: s for s in campaign_stats(df, spec.invariants)}["I3"].decision == "fail"
