@@ -30,8 +30,9 @@ import json
 import math
 import os
 import platform
+import secrets
+import shutil
 import subprocess
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +40,8 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from ncsverify._validation import check_choice, check_int
 from ncsverify.errors import ConfigError
@@ -47,6 +50,8 @@ INVARIANT_NAMES = tuple(f"I{i}" for i in range(1, 10))
 OUTCOMES = ("pass", "fail", "error")
 CHUNKS_DIR = "chunks"
 MANIFEST = "manifest.json"
+QUARANTINE_DIR = "quarantine"
+TEMP_SUFFIX = ".tmp"
 _HEAD = ("run_index", "seed_entropy", "seed_spawn_key")
 _TAIL = ("outcome", "error", "wall_time_s", "run_spec_json")
 
@@ -183,12 +188,19 @@ def chunk_path(out_dir: str | Path, chunk_id: int) -> Path:
 def _atomic_write_bytes(target: Path, write: Any, *, exclusive: bool = False) -> Path:
     """Write via ``write(tmp_path)`` to a hidden temp file next to ``target``, then rename.
 
-    ``exclusive``: link instead of rename, so an existing ``target`` (e.g. written meanwhile by
-    a concurrent resume) is never replaced: FileExistsError instead.
+    The temp file is created with mode 0666 minus the umask (like any file the user creates:
+    0644 under the usual umask 022), so results can be shared. ``exclusive``: link instead of
+    rename, so an existing ``target`` (e.g. written meanwhile by a concurrent resume) is never
+    replaced: FileExistsError instead.
     """
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    os.close(fd)
+    while True:
+        tmp = target.parent / f".{target.name}.{secrets.token_hex(4)}{TEMP_SUFFIX}"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            break
+        except FileExistsError:
+            continue
     try:
         write(tmp)
         with open(tmp, "rb+") as fh:
@@ -203,6 +215,34 @@ def _atomic_write_bytes(target: Path, write: Any, *, exclusive: bool = False) ->
             os.unlink(tmp)
         raise
     return target
+
+
+def chunk_schema(df: pd.DataFrame) -> pa.Schema:
+    """The Arrow schema of a results chunk: one type per column whatever its values, so every
+    chunk of a folder has the same schema and ``OUT/chunks`` reads as one dataset.
+
+    (Left to inference, a column of only missing values, e.g. ``error`` in a chunk without
+    errors, would be typed null in that chunk and string in others.)
+    """
+    fields = []
+    for col in df.columns:
+        if col in ("run_index", "seed_entropy"):
+            kind = pa.int64()
+        elif col.endswith("_pass"):
+            kind = pa.bool_()
+        elif col in ("seed_spawn_key", "outcome", "error", "run_spec_json"):
+            kind = pa.string()
+        elif pd.api.types.is_numeric_dtype(df[col].dtype):
+            kind = pa.float64()
+        else:  # a sampled choice of strings
+            kind = pa.string()
+        fields.append(pa.field(col, kind))
+    return pa.schema(fields)
+
+
+def _write_parquet(df: pd.DataFrame, path: str | Path) -> None:
+    table = pa.Table.from_pandas(df, schema=chunk_schema(df), preserve_index=False)
+    pq.write_table(table, path)
 
 
 def write_chunk(out_dir: str | Path, chunk_id: int, df: pd.DataFrame) -> Path:
@@ -220,9 +260,7 @@ def write_chunk(out_dir: str | Path, chunk_id: int, df: pd.DataFrame) -> Path:
     target = chunk_path(out_dir, chunk_id)
     if target.exists():
         raise ConfigError(f"{target} already exists: a finished chunk is never replaced")
-    return _atomic_write_bytes(
-        target, lambda tmp: df.to_parquet(tmp, engine="pyarrow", index=False), exclusive=True
-    )
+    return _atomic_write_bytes(target, lambda tmp: _write_parquet(df, tmp), exclusive=True)
 
 
 def write_text_atomic(target: Path, text: str) -> Path:
@@ -241,18 +279,42 @@ def chunk_files(out_dir: str | Path) -> list[Path]:
     return sorted(folder.glob("chunk-*.parquet")) if folder.is_dir() else []
 
 
+def read_chunk(path: str | Path, columns: Sequence[str] | None = None) -> pd.DataFrame:
+    """One chunk file; ConfigError naming it and the fix if it cannot be read (truncated,
+    overwritten, not Parquet, no ``run_index``)."""
+    path = Path(path)
+    try:
+        df = pd.read_parquet(path, engine="pyarrow", columns=None if columns is None else columns)
+        if "run_index" not in df.columns:
+            raise ValueError("no run_index column")
+    except (OSError, ValueError, pa.ArrowException) as exc:
+        folder = path.parent.parent
+        raise ConfigError(
+            f"results chunk {str(path)!r} cannot be read ({_first_line(exc)}): run the campaign "
+            f"again with --out {str(folder)!r} --resume, which moves it to "
+            f"{str(folder / QUARANTINE_DIR)!r} and simulates its runs again"
+        ) from exc
+    return df
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
+
+
 def read_results(out_dir: str | Path) -> pd.DataFrame:
     """All chunks concatenated and sorted by run index (empty frame if there are none).
 
     Raises
     ------
     ConfigError
-        If two chunks hold the same run (a resume bug that would double-count evidence).
+        If a chunk cannot be read (:func:`read_chunk`), or two chunks hold the same run (a
+        resume bug that would double-count evidence).
     """
     files = chunk_files(out_dir)
     if not files:
         return pd.DataFrame()
-    frames = [pd.read_parquet(f, engine="pyarrow") for f in files]
+    frames = [read_chunk(f) for f in files]
     df = pd.concat(frames, ignore_index=True)
     dup = df["run_index"][df["run_index"].duplicated()]
     if len(dup):
@@ -264,8 +326,55 @@ def finished_runs(out_dir: str | Path) -> frozenset[int]:
     """Run indices already in a finished chunk (for resume; any outcome counts)."""
     done: set[int] = set()
     for f in chunk_files(out_dir):
-        done.update(int(i) for i in pd.read_parquet(f, columns=["run_index"])["run_index"])
+        done.update(int(i) for i in read_chunk(f, columns=["run_index"])["run_index"])
     return frozenset(done)
+
+
+def unreadable_chunks(out_dir: str | Path) -> list[tuple[Path, str]]:
+    """``(chunk file, reason)`` for every chunk that cannot be read in full."""
+    bad = []
+    for f in chunk_files(out_dir):
+        try:
+            read_chunk(f)
+        except ConfigError as exc:
+            bad.append((f, _first_line(exc.__cause__ or exc)))
+    return bad
+
+
+def quarantine(out_dir: str | Path, files: Iterable[Path]) -> list[Path]:
+    """Move ``files`` into ``OUT/quarantine/`` (never deleting data: an existing name gets a
+    numbered suffix); returns their new paths."""
+    folder = Path(out_dir) / QUARANTINE_DIR
+    moved = []
+    for f in files:
+        folder.mkdir(parents=True, exist_ok=True)
+        target, n = folder / f.name, 1
+        while target.exists():
+            target, n = folder / f"{f.name}.{n}", n + 1
+        shutil.move(str(f), target)
+        moved.append(target)
+    return moved
+
+
+def remove_stale_temp_files(out_dir: str | Path) -> list[Path]:
+    """Delete the hidden temp files of writers that were killed before renaming them (only
+    ever partial copies of files that were not published); returns them."""
+    out = Path(out_dir)
+    stale = []
+    for folder in (out, out / CHUNKS_DIR, out / "traces"):
+        if folder.is_dir():
+            stale.extend(p for p in folder.glob(f".*{TEMP_SUFFIX}") if p.is_file())
+            stale.extend(p for p in folder.glob(f"*{TEMP_SUFFIX}") if p.is_file())
+    for p in set(stale):
+        with contextlib.suppress(FileNotFoundError):
+            p.unlink()
+    return sorted(set(stale))
+
+
+def is_results_folder(out_dir: str | Path) -> bool:
+    """Whether ``out_dir`` looks like a folder written by the runner (a manifest or chunks)."""
+    out = Path(out_dir)
+    return (out / MANIFEST).is_file() or (out / CHUNKS_DIR).is_dir()
 
 
 # ----------------------------------------------------------------------------------- manifest
@@ -346,10 +455,56 @@ def write_manifest(
     return _atomic_write_bytes(target, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
 
 
+#: Manifest keys every reader may rely on, with their types; optional keys checked if present.
+_MANIFEST_REQUIRED = {"format": int, "campaign_hash": str, "seed": int, "campaign_text": str}
+_MANIFEST_OPTIONAL = {
+    "runs": int, "invariants": dict, "kept_traces": list, "versions": dict, "git": dict,
+    "command_line": list, "timings_s": dict,
+}  # fmt: skip
+_MANIFEST_FIX = "restore it, or run the campaign again with --resume (which rewrites it)"
+
+
 def read_manifest(out_dir: str | Path) -> dict[str, Any]:
-    """The manifest written by :func:`write_manifest`."""
+    """The manifest written by :func:`write_manifest`.
+
+    Raises
+    ------
+    ConfigError
+        If it is missing, not valid JSON, or lacks a key (or has a key of the wrong type) that
+        readers rely on; the message names the file, the key and the fix.
+    """
     path = Path(out_dir) / MANIFEST
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError as exc:
-        raise ConfigError(f"no manifest at {str(path)!r}: not a results directory") from exc
+        raise ConfigError(
+            f"no manifest at {str(path)!r}: {str(out_dir)!r} is not a results folder (give a "
+            "folder written by `ncsverify run`)"
+        ) from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(
+            f"{str(path)!r} cannot be read ({_first_line(exc)}): {_MANIFEST_FIX}"
+        ) from None
+    try:
+        manifest = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(
+            f"{str(path)!r} is not valid JSON ({exc.msg} at line {exc.lineno} column "
+            f"{exc.colno}; truncated or hand-edited?): {_MANIFEST_FIX}"
+        ) from None
+    if not isinstance(manifest, dict):
+        raise ConfigError(f"{str(path)!r} must hold a JSON object: {_MANIFEST_FIX}")
+    for key, kind in {**_MANIFEST_REQUIRED, **_MANIFEST_OPTIONAL}.items():
+        if key not in manifest:
+            if key in _MANIFEST_REQUIRED:
+                raise ConfigError(f"{str(path)!r} has no key {key!r}: {_MANIFEST_FIX}")
+            continue
+        value = manifest[key]
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise ConfigError(
+                f"{str(path)!r}: key {key!r} must be a JSON {kind.__name__}, got "
+                f"{json.dumps(value)[:60]}: {_MANIFEST_FIX}"
+            )
+    if manifest["format"] != 1:
+        raise ConfigError(f"{str(path)!r}: unknown format {manifest['format']!r} (expected 1)")
+    return manifest

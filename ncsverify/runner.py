@@ -27,7 +27,6 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import as_completed
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +34,18 @@ import numpy as np
 import pandas as pd
 
 from ncsverify._malloc import reuse_freed_memory
-from ncsverify._pool import local_pool, stop_workers
+from ncsverify._pool import deferred_interrupts, local_pool, stop_workers
+from ncsverify._preflight import (
+    MAX_JOBS,
+    SCHEDULER_TIMEOUT_S,
+    available_memory_bytes,
+    check_count,
+    check_scheduler,
+    check_writable_file,
+    check_writable_folder,
+    gib,
+)
+from ncsverify._validation import check_choice
 from ncsverify.campaign import CampaignSpec, RunSpec, expand
 from ncsverify.campaign.expand import absolute_overrides
 from ncsverify.ci_report import campaign_summary, write_junit, write_summary_json
@@ -47,14 +57,23 @@ from ncsverify.plant.base import Plant
 from ncsverify.plant.batch import PlantBatch
 from ncsverify.plant.drivetrain import Drivetrain
 from ncsverify.results import (
+    MANIFEST,
+    TEMP_SUFFIX,
     InvariantRecord,
     chunk_files,
     chunk_id,
     finished_runs,
+    git_state,
+    is_results_folder,
     make_row,
+    package_versions,
+    quarantine,
+    read_chunk,
     read_manifest,
     read_results,
+    remove_stale_temp_files,
     results_frame,
+    unreadable_chunks,
     write_chunk,
     write_manifest,
 )
@@ -81,6 +100,8 @@ CHUNK_MEMORY_BUDGET_BYTES = 300 * 2**20
 _TRACE_BYTES_PER_STATE_STEP = 96  # 9 (R, K, n) float vectors + X, rounded up
 _TRACE_BYTES_PER_STEP = 160  # the (R, K) scalars of BatchTrace, rounded up
 DEFAULT_SUBSTEP_S = 5e-4
+#: Seconds between progress log lines when stderr is not a terminal.
+PROGRESS_LOG_INTERVAL_S = 10.0
 
 _LINEAR_PLANTS: dict[str, Callable[[], Plant]] = {
     "dc-servo": dc_servo,
@@ -308,6 +329,8 @@ class CampaignOutcome:
     results_dir: Path
     table: pd.DataFrame
     summary: dict[str, Any]
+    #: True if the folder already held these complete results and nothing was simulated.
+    reused: bool = False
 
     @property
     def exit_code(self) -> int:
@@ -370,52 +393,101 @@ def _trace_work(run_dicts: list[dict[str, Any]]) -> list[tuple[int, bytes]]:
 
 
 def _execute(
-    fn: Callable[..., Any], tasks: list[tuple], *, n_jobs: int, backend: str, scheduler: str | None
+    fn: Callable[..., Any],
+    tasks: list[tuple],
+    *,
+    n_jobs: int,
+    backend: str,
+    scheduler: str | None,
+    on_lost: Callable[[tuple, str], Any] | None = None,
+    tick: Callable[[], None] | None = None,
 ) -> Iterator[Any]:
-    """``fn(*task)`` for every task, on the chosen backend; results in completion order."""
-    if backend == "dask":
-        try:
-            from distributed import Client
-            from distributed import as_completed as dask_completed
-        except ImportError as exc:  # pragma: no cover - depends on the installed extras
-            raise EnvironmentProblem(
-                "--backend dask needs the 'dask' extra: pip install 'ncsverify[dask]'"
-            ) from exc
-        if not scheduler:
-            raise ConfigError("--backend dask needs --scheduler ADDRESS (e.g. tcp://host:8786)")
-        with Client(scheduler) as client:
-            futures = [client.submit(fn, *task, pure=False) for task in tasks]
-            for future in dask_completed(futures):
-                yield future.result()
-        return
-    if n_jobs == 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield fn(*task)
-        return
-    futures = [local_pool(n_jobs).submit(fn, *task) for task in tasks]
+    """``fn(*task)`` for every task, on the chosen backend; results in completion order.
+
+    The first SIGINT/SIGTERM stops starting tasks: the running ones are still yielded (so the
+    caller saves them), then KeyboardInterrupt is raised. A task whose local worker died twice
+    yields ``on_lost(task, cause)`` (:mod:`ncsverify._pool`).
+    """
+    message = "finishing the chunks in flight, then stopping (a second signal stops at once)"
+    with deferred_interrupts(message) as stop:
+        if backend == "dask":
+            yield from _execute_dask(fn, tasks, scheduler, stop)
+        elif n_jobs == 1 or len(tasks) <= 1:
+            for task in tasks:
+                if stop():
+                    break
+                yield fn(*task)
+        else:
+            yield from local_pool(n_jobs).imap_unordered(
+                fn, tasks, on_lost=on_lost, stop=stop, tick=tick
+            )
+        if stop():
+            raise KeyboardInterrupt
+
+
+def _execute_dask(fn, tasks, scheduler: str | None, stop: Callable[[], bool]) -> Iterator[Any]:
     try:
-        for future in as_completed(futures):
-            yield future.result()
-    finally:
-        for future in futures:
-            future.cancel()
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError as exc:  # pragma: no cover - depends on the installed extras
+        raise EnvironmentProblem(
+            "--backend dask needs the 'dask' extra: pip install 'ncsverify[dask]'"
+        ) from exc
+    check_scheduler(scheduler)
+    try:
+        client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+    except (OSError, TimeoutError) as exc:
+        raise EnvironmentProblem(
+            f"--scheduler {scheduler}: cannot connect to the dask scheduler ({exc}); start it "
+            "or give the right address"
+        ) from exc
+    with client:
+        futures = [client.submit(fn, *task, pure=False) for task in tasks]
+        yielded = set()
+        try:
+            for future in dask_completed(futures):
+                if stop():
+                    break
+                yielded.add(future.key)
+                yield future.result()
+            # Stopping: the chunks that finished meanwhile are still saved.
+            for future in futures:
+                if stop() and future.key not in yielded and future.status == "finished":
+                    yield future.result()
+        finally:
+            client.cancel([f for f in futures if not f.done()])
 
 
 class _Progress:
-    """A one-line progress bar with ETA on a terminal; silent otherwise (CI, pipes)."""
+    """Progress on stderr: a one-line bar with ETA on a terminal; elsewhere (CI logs, make,
+    pipes) a log line every :data:`PROGRESS_LOG_INTERVAL_S` seconds and at every tenth of the
+    runs. ``enabled=False`` is silent."""
 
     def __init__(self, total: int, enabled: bool | None) -> None:
         self.total, self.done, self.t0 = total, 0, time.perf_counter()
-        if enabled is None:
-            enabled = sys.stderr.isatty() and not os.environ.get("CI")
-        self.enabled = enabled
+        self.enabled = enabled is not False
+        self.bar = bool(enabled) or (
+            enabled is None and sys.stderr.isatty() and not os.environ.get("CI")
+        )
+        self._last_log, self._last_tenth = self.t0, 0
+
+    def _rate_eta(self) -> tuple[float, float, float]:
+        elapsed = time.perf_counter() - self.t0
+        rate = self.done / elapsed if elapsed > 0 else float("nan")
+        eta = (self.total - self.done) / rate if self.done else float("nan")
+        return elapsed, rate, eta
 
     def update(self, n: int) -> None:
         self.done += n
         if not self.enabled:
             return
-        elapsed = time.perf_counter() - self.t0
-        eta = elapsed / self.done * (self.total - self.done) if self.done else float("nan")
+        if not self.bar:
+            tenth = 10 * self.done // max(self.total, 1)
+            if tenth > self._last_tenth or self.done >= self.total:
+                self._last_tenth = tenth
+                self.log()
+            return
+        elapsed, _, eta = self._rate_eta()
         width = 30
         filled = int(width * self.done / max(self.total, 1))
         sys.stderr.write(
@@ -425,6 +497,27 @@ class _Progress:
         sys.stderr.flush()
         if self.done >= self.total:
             sys.stderr.write("\n")
+
+    def tick(self) -> None:
+        """Called while waiting for chunks: a log line if none was printed for a while."""
+        now = time.perf_counter()
+        if self.enabled and not self.bar and now - self._last_log >= PROGRESS_LOG_INTERVAL_S:
+            self.log()
+
+    def log(self) -> None:
+        self._last_log = time.perf_counter()
+        elapsed, rate, eta = self._rate_eta()
+        eta_text = f"ETA {eta:.0f} s" if eta == eta else "ETA unknown until a chunk finishes"
+        rate_text = f"{rate:.2f} runs/s" if self.done else "first chunks running"
+        say(
+            f"progress: {self.done}/{self.total} runs ({100 * self.done / max(self.total, 1):.0f}"
+            f" %), {elapsed:.0f} s, {rate_text}, {eta_text}"
+        )
+
+
+def say(message: str) -> None:
+    """A status line on stderr (stdout carries the verdict)."""
+    print(message, file=sys.stderr, flush=True)
 
 
 def run_campaign(
@@ -448,26 +541,18 @@ def run_campaign(
     written are skipped and the final table equals an uninterrupted run's. Without ``resume`` an
     existing results folder is refused rather than overwritten (no data is ever lost).
     """
-    if backend not in BACKENDS:
-        raise ConfigError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
-    if n_jobs < 1:
-        raise ConfigError(f"--jobs must be >= 1, got {n_jobs}")
+    check_flags(runs=runs, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend)
     if runs is not None:
-        if runs < 1:
-            raise ConfigError(f"--runs must be >= 1, got {runs}")
         spec = dataclasses.replace(spec, runs=int(runs))
     out = Path(out_dir)
-    done = finished_runs(out) if out.exists() else frozenset()
-    if done and not resume:
-        raise ConfigError(
-            f"--out {out} already holds results of {len(done)} runs; use --resume to complete "
-            "them or choose another folder"
-        )
+    preflight(spec, out=out, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend,
+              scheduler=scheduler, junit=junit)  # fmt: skip
+    if not resume and (reused := reuse_complete_results(spec, out, junit=junit)) is not None:
+        return reused
+    done = open_results_folder(out, spec, resume=resume)
     t_start = time.perf_counter()
     reuse_freed_memory()  # chunks may run in this process (--jobs 1)
     all_runs = expand(spec)
-    if done:
-        _check_resumable(out, spec, done)
     pending = [run for run in all_runs if run.index not in done]
     invariants = invariant_options(spec)
     sampled = [path for path, _ in spec.dimensions()]
@@ -479,7 +564,7 @@ def run_campaign(
     tasks = [([run.to_dict() for run in chunk], invariants) for chunk in chunks]
     pool = dict(n_jobs=n_jobs, backend=backend, scheduler=scheduler)
     try:
-        for rows in _execute(_work, tasks, **pool):
+        for rows in _execute(_work, tasks, on_lost=_lost_rows, tick=bar.tick, **pool):
             write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
             next_id += 1
             bar.update(len(rows))
@@ -488,6 +573,7 @@ def run_campaign(
         kept = _keep_traces(spec, table, out, pool)
     finally:
         stop_workers()  # every chunk is on disk by now, or the campaign is being interrupted
+    say(f"writing {out / 'summary.json'} and {out / MANIFEST}")
     summary = campaign_summary(table, spec, results_dir=out)
     write_summary_json(out / "summary.json", summary)
     if junit is not None:
@@ -507,20 +593,171 @@ def run_campaign(
     return CampaignOutcome(results_dir=out, table=table, summary=summary)
 
 
-def _check_resumable(out: Path, spec: CampaignSpec, done: frozenset[int]) -> None:
+def _check_resumable(out: Path, spec: CampaignSpec, table: pd.DataFrame) -> None:
     """Refuse to resume a folder holding another campaign's runs (or another --runs count,
     which changes a space-filling design): mixing them would report one campaign's evidence
-    under another's hash."""
+    under another's hash. ``table``: the folder's readable chunks."""
     digest = spec.campaign_hash()
-    foreign = sorted(i for i in done if i >= spec.runs)
-    table = read_results(out)
-    hashes = {json.loads(text)["campaign_hash"] for text in table["run_spec_json"].dropna()}
+    done = table["run_index"] if len(table) else pd.Series([], dtype="int64")
+    foreign = sorted(int(i) for i in done if i >= spec.runs)
+    hashes = {json.loads(text)["campaign_hash"] for text in table.get("run_spec_json", [])}
     if foreign or hashes - {digest}:
         raise ConfigError(
             f"--resume: {out} holds runs of another campaign (hash {sorted(hashes)[0][:12]}, "
             f"this one {digest[:12]}, runs outside 0..{spec.runs - 1}: {foreign[:5]}); "
             "use the same campaign file and --runs, or another --out folder"
         )
+
+
+#: Memory the campaign's own process holds per run (its expanded spec, task dict and results
+#: row): measured 4-11 kB per run for the shipped campaigns, rounded up for the table's copies.
+_BOOKKEEPING_BYTES_PER_RUN = 16 * 2**10
+#: Memory of a worker process before its chunk (the imported libraries, compiled kernels and
+#: controller designs; ~320 MB measured for the drivetrain).
+_WORKER_BASE_BYTES = 320 * 2**20
+
+
+def check_flags(*, runs: int | None, n_jobs: int, chunk_runs: int | None, backend: str) -> None:
+    """Bounds of the run options, each error naming its flag (``--runs 0``, ``--jobs -1``)."""
+    check_choice("--backend", backend, BACKENDS)
+    check_count("--jobs", n_jobs, maximum=MAX_JOBS)
+    check_count("--runs", runs)
+    check_count("--chunk-runs", chunk_runs)
+
+
+def _trace_bytes_per_run(spec: CampaignSpec) -> int:
+    """Trace memory of one of the campaign's runs (of its first run; 0 if that cannot be
+    built: the run then fails as an error row, not for lack of memory)."""
+    try:
+        (first,) = expand(dataclasses.replace(spec, runs=1))
+        n_x = 5 if first.plant.get("kind") == "drivetrain" else 2
+        return _n_steps(first) * (_TRACE_BYTES_PER_STEP + _TRACE_BYTES_PER_STATE_STEP * n_x)
+    except Exception:  # an estimate only
+        return 0
+
+
+def preflight(
+    spec: CampaignSpec,
+    *,
+    out: Path,
+    n_jobs: int,
+    chunk_runs: int | None,
+    backend: str,
+    scheduler: str | None,
+    junit: str | Path | None,
+) -> None:
+    """Everything that can fail before simulating, checked before simulating: the memory the
+    campaign needs against the memory available, ``out`` (not a file, not a foreign folder,
+    writable), the ``junit`` file's folder (writable) and the dask scheduler (reachable).
+    Writes nothing (probe files are removed)."""
+    per_run = _trace_bytes_per_run(spec)
+    chunk = chunk_runs or max(1, CHUNK_MEMORY_BUDGET_BYTES // max(per_run, 1))
+    chunk = min(chunk, -(-spec.runs // n_jobs))
+    local = backend != "dask"
+    work = (n_jobs if local else 1) * (chunk * per_run + (_WORKER_BASE_BYTES if local else 0))
+    table = spec.runs * _BOOKKEEPING_BYTES_PER_RUN
+    available = available_memory_bytes()
+    if available is not None and table + work > available:
+        raise ConfigError(
+            f"runs = {spec.runs} with --jobs {n_jobs} and chunks of {chunk} runs needs about "
+            f"{gib(table + work)} of memory ({gib(table)} for the runs' table, {gib(work)} for "
+            f"the chunks in flight), {gib(available)} is available: lower runs (or --runs), "
+            "--chunk-runs or --jobs, or split the campaign"
+        )
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a file; give a results folder")
+    if out.is_dir() and any(out.iterdir()) and not is_results_folder(out):
+        raise ConfigError(
+            f"--out {str(out)!r} exists and is not an ncsverify results folder (it has no "
+            f"{MANIFEST} and no chunks/); give a new or empty folder"
+        )
+    check_writable_folder(out, f"--out {str(out)!r}")
+    if junit is not None:
+        check_writable_file(junit, "--junit")
+    if backend == "dask":
+        check_scheduler(scheduler)
+
+
+def open_results_folder(out: Path, spec: CampaignSpec, *, resume: bool) -> frozenset[int]:
+    """The runs already in ``out``, after refusing a folder that must not be written to.
+
+    Without ``resume`` a folder holding results is refused (no data is ever lost). With it,
+    the folder must hold this campaign's runs; then unreadable chunks are moved to
+    ``out/quarantine/`` (their runs are simulated again) and stale temp files are removed.
+    """
+    if not is_results_folder(out):
+        return frozenset()
+    bad = unreadable_chunks(out)
+    if not resume:
+        detail = (
+            f"; chunk {bad[0][0].name} cannot be read ({bad[0][1]}), which --resume repairs"
+            if bad
+            else ""
+        )
+        raise ConfigError(
+            f"--out {str(out)!r} already holds results of this or another campaign "
+            f"({len(chunk_files(out))} chunks){detail}; use --resume to complete them, or "
+            "choose another --out folder"
+        )
+    unreadable = {path for path, _ in bad}
+    frames = [read_chunk(p) for p in chunk_files(out) if p not in unreadable]
+    _check_resumable(out, spec, pd.concat(frames, ignore_index=True) if frames else pd.DataFrame())
+    for (path, reason), moved in zip(bad, quarantine(out, [p for p, _ in bad]), strict=True):
+        say(f"resume: chunk {path.name} cannot be read ({reason}); moved to {moved}, its runs "
+            "are simulated again")  # fmt: skip
+    for stale in remove_stale_temp_files(out):
+        say(f"resume: removed the unfinished temp file {stale}")
+    return finished_runs(out)
+
+
+def reuse_complete_results(
+    spec: CampaignSpec, out: Path, *, junit: str | Path | None
+) -> CampaignOutcome | None:
+    """The outcome of ``out`` when it already holds the complete results of this campaign (same
+    campaign hash and runs, every run present, made by the same code: package versions and git
+    commit, no uncommitted changes), so running it again only reports; else None.
+
+    Nothing in ``out`` is changed (the caller re-renders the report); ``junit`` is written.
+    """
+    if not (out / MANIFEST).is_file() or not (out / "summary.json").is_file():
+        return None
+    try:
+        manifest = read_manifest(out)
+        table = read_results(out)
+    except ConfigError:
+        return None  # open_results_folder explains what is wrong with it
+    now_git = git_state()
+    same_code = (
+        manifest.get("versions") == package_versions()
+        and (manifest.get("git") or {}).get("commit") == now_git["commit"]
+        and not (manifest.get("git") or {}).get("dirty")
+        and not now_git["dirty"]
+    )
+    complete = len(table) == spec.runs and set(table["run_index"]) == set(range(spec.runs))
+    if not (manifest["campaign_hash"] == spec.campaign_hash() and complete and same_code):
+        return None
+    say(
+        f"{out} already holds the complete results of this campaign (hash "
+        f"{spec.campaign_hash()[:12]}, {spec.runs} runs, same code): reusing them; remove the "
+        "folder or give another --out to simulate again"
+    )
+    summary = campaign_summary(table, spec, results_dir=out)
+    if junit is not None:
+        write_junit(junit, summary)
+    return CampaignOutcome(results_dir=out, table=table, summary=summary, reused=True)
+
+
+def _lost_rows(task: tuple, cause: str) -> list[dict[str, Any]]:
+    """Error rows for the runs of a chunk whose worker died twice (``on_lost`` of _execute)."""
+    run_dicts, _ = task
+    error = f"the worker simulating this run's chunk died: {cause}"
+    return [make_row(RunSpec.from_dict(d), {}, error=error) for d in run_dicts]
+
+
+def _lost_traces(task: tuple, cause: str) -> list[tuple[int, bytes]]:
+    (run_dicts,) = task
+    say(f"warning: no full trace kept for runs {[d['index'] for d in run_dicts]}: {cause}")
+    return []
 
 
 def _keep_traces(
@@ -548,10 +785,11 @@ def _keep_traces(
     tasks = [(dicts[i::n_jobs],) for i in range(n_jobs) if dicts[i::n_jobs]]
     folder = out / "traces"
     folder.mkdir(parents=True, exist_ok=True)
-    for traces in _execute(_trace_work, tasks, **pool):
+    say(f"re-simulating the {len(chosen)} kept runs for their full traces")
+    for traces in _execute(_trace_work, tasks, on_lost=_lost_traces, **pool):
         for index, data in traces:
             target = folder / f"run_{index:06d}.parquet"
-            tmp = target.with_suffix(".tmp")
+            tmp = target.with_name(f".{target.name}{TEMP_SUFFIX}")
             tmp.write_bytes(data)
             os.replace(tmp, target)
     return chosen

@@ -124,7 +124,10 @@ def test_orphan_temp_file_is_invisible(tmp_path, smoke):
     df.iloc[2:].to_parquet(orphan)
     (tmp_path / "chunks" / ".chunk-000002.parquet.z.tmp").write_bytes(b"PAR1\x00partial")
     assert finished_runs(tmp_path) == {0, 1}
-    pd.testing.assert_frame_equal(read_results(tmp_path), df.iloc[:2].reset_index(drop=True))
+    # Text columns are typed string in every chunk, so even one without errors reads back as
+    # text (an all-None column in memory is of dtype object).
+    expected = df.iloc[:2].reset_index(drop=True).astype({"error": "str"})
+    pd.testing.assert_frame_equal(read_results(tmp_path), expected)
 
 
 def test_duplicate_runs_across_chunks_rejected(tmp_path, smoke):
