@@ -2,17 +2,42 @@
 
 Each subcommand is registered by a small ``_add_<name>`` function that imports its module lazily,
 so ``--help`` stays fast and a missing optional extra only affects its own command.
-Exit codes: 0 success, 1 a verified property failed, 2 bad input or environment.
+Exit codes: 0 success, 1 a verified property failed, 2 bad input or environment, 4 an internal
+error (the full traceback is written to a file whose path is printed), 130 interrupted, 141 the
+reader of stdout went away (``ncsverify plant | head``). :func:`main` guarantees that a user sees a
+one-line message on stderr, never a raw traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import datetime
+import os
+import shlex
+import signal
 import sys
+import tempfile
+import threading
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
 from ncsverify.errors import NcsVerifyError
+
+EXIT_USAGE = 2
+EXIT_INTERNAL = 4
+EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 128 + 13  # what a shell reports for a process ended by SIGPIPE
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line naming the flag, exit 2 (argparse prints the usage too)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        with contextlib.suppress(OSError):
+            print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
 
 
 def _add_plant(sub: argparse._SubParsersAction) -> None:
@@ -93,23 +118,59 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
     def run(args: argparse.Namespace) -> int:
         from ncsverify.campaign import load_campaign
-        from ncsverify.runner import run_campaign
+        from ncsverify.runner import default_results_dir, run_campaign
 
         spec = load_campaign(args.file)
-        out = Path(args.out) if args.out else Path("reports") / spec.name
-        outcome = run_campaign(
-            spec, out_dir=out, runs=args.runs, n_jobs=args.jobs, backend=args.backend,
-            scheduler=args.scheduler, resume=args.resume, chunk_runs=args.chunk_runs,
-            junit=args.junit, command_line=["python", "-m", "ncsverify", *sys.argv[1:]],
-        )  # fmt: skip
+        out = Path(args.out) if args.out else default_results_dir(spec.name)
+        args.results_dir = out
+        command = [_python(), "-m", "ncsverify", *args.argv]
+        try:
+            outcome = run_campaign(
+                spec, out_dir=out, runs=args.runs, n_jobs=args.jobs, backend=args.backend,
+                scheduler=args.scheduler, resume=args.resume, chunk_runs=args.chunk_runs,
+                junit=args.junit, command_line=command,
+            )  # fmt: skip
+        except KeyboardInterrupt:
+            _interrupted_message(out, args.runs or spec.runs, command)
+            return EXIT_INTERRUPTED
         print(_verdict_text(outcome.summary, out))
         if not args.no_report:
+            print(f"writing the HTML report to {out / 'index.html'}", file=sys.stderr, flush=True)
             report = _write_report(out)
             if report is not None:
                 print(f"report: {report}")
         return outcome.exit_code
 
     p.set_defaults(func=run)
+
+
+def _python() -> str:
+    """``python`` if that is this interpreter on PATH, else this interpreter's full path (so a
+    printed command runs with the installation that printed it)."""
+    import shutil
+
+    found = shutil.which("python")
+    same = found is not None and os.path.realpath(found) == os.path.realpath(sys.executable)
+    return "python" if same else sys.executable
+
+
+def _interrupted_message(out: Path, total: int, command: list[str]) -> None:
+    """How much of an interrupted campaign is saved, and the command that completes it."""
+    from ncsverify.results import chunk_files, finished_runs
+
+    try:
+        saved = len(finished_runs(out))
+    except NcsVerifyError:
+        saved = len(chunk_files(out))
+        what = f"{saved} chunks are"
+    else:
+        what = f"{saved} of {total} runs are"
+    resume = command if "--resume" in command else [*command, "--resume"]
+    print(
+        f"ncsverify run: interrupted: {what} saved in {out}; complete the campaign with: "
+        f"{shlex.join(resume)}",
+        file=sys.stderr,
+    )
 
 
 def _verdict_text(summary: dict, out: Path) -> str:
@@ -142,11 +203,17 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", help="write the Fig. 7/9 panels to this PNG file")
 
     def run(args: argparse.Namespace) -> int:
-        from ncsverify.results import read_results
+        from ncsverify._preflight import check_writable_file, check_writable_folder
+        from ncsverify.results import read_manifest, read_results
         from ncsverify.runner import replay
 
-        _, row, frame = replay(args.results, args.run)
+        read_manifest(args.results)  # a results folder, before anything is simulated
+        args.results_dir = Path(args.results)
         out = Path(args.out) if args.out else Path(args.results) / "replay"
+        check_writable_folder(out, f"--out {str(out)!r}")
+        if args.plot:
+            check_writable_file(args.plot, "--plot")
+        _, row, frame = replay(args.results, args.run)
         out.mkdir(parents=True, exist_ok=True)
         trace_path = out / f"run_{args.run:06d}.parquet"
         frame.to_parquet(trace_path, index=False)
@@ -254,6 +321,7 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from pathlib import Path
 
+        from ncsverify._preflight import check_writable_file
         from ncsverify.errors import ConfigError
         from ncsverify.report import render_comparison, render_report
 
@@ -262,11 +330,14 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
                 raise ConfigError("give either RESULTS or --compare OLD NEW, not both")
             old, new = args.compare
             out = args.output or Path("reports") / Path(new).resolve().name / "compare.html"
+            check_writable_file(out, "-o")
             path = render_comparison(old, new, out)
         else:
             if args.results is None:
                 raise ConfigError("report needs a RESULTS folder (or --compare OLD NEW)")
             out = args.output or Path("reports") / Path(args.results).resolve().name / "index.html"
+            check_writable_file(out, "-o")
+            args.results_dir = Path(args.results)
             path = render_report(args.results, out)
         print(f"report written to {path}")
         return 0
@@ -275,7 +346,7 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ncsverify", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="ncsverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_plant(sub)
     _add_can_bound(sub)
@@ -288,13 +359,74 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run one command; every failure becomes one line on stderr and an exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    args.argv, args.results_dir = argv, None
+    prefix = f"ncsverify {args.command}"
+    # SIGTERM (kill, CI timeouts, systemd) is handled like Ctrl-C: work in flight is saved.
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         return int(args.func(args))
     except NcsVerifyError as exc:
-        print(f"ncsverify {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        _say(f"{prefix}: error: {exc}")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        _say(f"{prefix}: interrupted")
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # The reader of our output is gone (``| head``): nothing more to say to anyone.
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+    except MemoryError:
+        _say(f"{prefix}: error: out of memory; lower --jobs, --chunk-runs or runs")
+        return EXIT_USAGE
+    except OSError as exc:
+        if exc.filename is None:
+            return _internal_error(prefix, exc, args.results_dir)
+        _say(
+            f"{prefix}: error: {exc.filename}: {exc.strerror or exc}; check the path, its "
+            "permissions and the free space"
+        )
+        return EXIT_USAGE
+    except Exception as exc:
+        return _internal_error(prefix, exc, args.results_dir)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _say(line: str) -> None:
+    with contextlib.suppress(OSError, ValueError):
+        print(line, file=sys.stderr, flush=True)
+
+
+def _internal_error(prefix: str, exc: BaseException, results_dir: Path | None) -> int:
+    """A bug: its traceback goes to a file (in the results folder if there is one), the user
+    gets one line saying where."""
+    from ncsverify.results import is_results_folder
+
+    text = "".join(traceback.format_exception(exc))
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    name = f"ncsverify-error-{stamp}-{os.getpid()}.log"
+    path = None
+    with contextlib.suppress(OSError):
+        if results_dir is not None and is_results_folder(results_dir):
+            path = Path(results_dir) / name
+            path.write_text(text, encoding="utf-8")
+    if path is None or not path.is_file():
+        with contextlib.suppress(OSError):
+            fd, tmp = tempfile.mkstemp(prefix=name.removesuffix(".log") + "-", suffix=".log")
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(text)
+            path = Path(tmp)
+    where = f"full traceback in {path}" if path is not None else "no traceback file written"
+    summary = (str(exc).strip().splitlines() or [""])[0][:200]
+    _say(f"{prefix}: internal error: {type(exc).__name__}: {summary} ({where}; please report it)")
+    return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -87,6 +87,7 @@ __all__ = [
     "CampaignOutcome",
     "build_plant",
     "controller_design",
+    "default_results_dir",
     "design_key",
     "run_campaign",
     "simulate_runs",
@@ -593,6 +594,20 @@ def run_campaign(
     return CampaignOutcome(results_dir=out, table=table, summary=summary)
 
 
+def default_results_dir(name: str, parent: str | Path = "reports") -> Path:
+    """``parent/name``, the default results folder of campaign ``name``, refused (ConfigError)
+    unless it is a folder directly inside ``parent`` (``name`` is a label, not a path)."""
+    root = Path(parent)
+    folder = root / name
+    inside = folder.resolve().parent == root.resolve()
+    if not name or Path(name).name != name or name in (".", "..") or not inside:
+        raise ConfigError(
+            f"name = {name!r} cannot name a folder inside {str(root)!r}/ (the default results "
+            "folder): use a plain name (letters, digits, '-', '_'), or give --out DIR"
+        )
+    return folder
+
+
 def _check_resumable(out: Path, spec: CampaignSpec, table: pd.DataFrame) -> None:
     """Refuse to resume a folder holding another campaign's runs (or another --runs count,
     which changes a space-filling design): mixing them would report one campaign's evidence
@@ -734,7 +749,11 @@ def reuse_complete_results(
         and not now_git["dirty"]
     )
     complete = len(table) == spec.runs and set(table["run_index"]) == set(range(spec.runs))
-    if not (manifest["campaign_hash"] == spec.campaign_hash() and complete and same_code):
+    if not (manifest["campaign_hash"] == spec.campaign_hash() and complete):
+        return None
+    if not same_code:
+        say(f"{out} holds the complete results of this campaign, but made by other code or with "
+            "uncommitted changes (package versions or git commit differ): not reused")  # fmt: skip
         return None
     say(
         f"{out} already holds the complete results of this campaign (hash "
@@ -801,7 +820,10 @@ def replay(results_dir: str | Path, run_index: int) -> tuple[RunSpec, dict[str, 
     Returns the run, its recomputed results row and its full trace. The row equals the stored
     one except measured times (wall time, solve times and I7).
     """
+    manifest = read_manifest(results_dir)
     table = read_results(results_dir)
+    if table.empty:
+        raise ConfigError(f"{results_dir} holds no results (no chunks/*.parquet)")
     match = table[table["run_index"] == run_index]
     if match.empty:
         raise ConfigError(
@@ -809,13 +831,15 @@ def replay(results_dir: str | Path, run_index: int) -> tuple[RunSpec, dict[str, 
             f"{int(table['run_index'].max())})"
         )
     run = RunSpec.from_dict(json.loads(match.iloc[0]["run_spec_json"]))
-    if not (Path(results_dir) / "manifest.json").exists():
-        raise ConfigError(f"{results_dir} has no manifest.json: not a complete results folder")
-    manifest = read_manifest(results_dir)
     if run.campaign_hash != manifest["campaign_hash"]:
         raise ConfigError(
             f"run {run_index} of {results_dir} belongs to campaign {run.campaign_hash[:12]}, "
             f"the folder's manifest to {manifest['campaign_hash'][:12]}: not a consistent folder"
+        )
+    if "invariants" not in manifest:
+        raise ConfigError(
+            f"{Path(results_dir) / MANIFEST} has no key 'invariants': restore it, or run the "
+            "campaign again with --resume (which rewrites it)"
         )
     invariants = manifest["invariants"]
     row = simulate_runs([run], invariants)[0]

@@ -1,0 +1,222 @@
+"""No lost work and no orphans: a real ``--jobs 2`` campaign is interrupted (SIGTERM, SIGKILL to
+the parent only), has a worker killed, or finds a truncated chunk; the workers never survive
+their campaign and ``--resume`` always ends with the uninterrupted table."""
+
+from __future__ import annotations
+
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from ncsverify.campaign import load_campaign
+from ncsverify.errors import ConfigError
+from ncsverify.results import chunk_files, read_results
+from ncsverify.runner import run_campaign
+
+psutil = pytest.importorskip("psutil")
+
+ROOT = Path(__file__).resolve().parents[2]
+RUNS = 6
+TIMING_COLUMNS = ["wall_time_s", "I7_margin", "I7_t_worst_s"]
+ENV = {**os.environ, "CI": "true"}
+
+
+def _campaign(folder: Path) -> Path:
+    """The smoke campaign with 0.6 s runs, one kept trace and a solve-time budget no machine
+    misses (so the outcome never depends on timing)."""
+    text = (ROOT / "campaigns" / "smoke.toml").read_text()
+    text = text.replace('name = "smoke"', 'name = "reliability"').replace("runs = 4", f"runs = {RUNS}")
+    text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
+    text = text.replace("worst_per_invariant = 1", "worst_per_invariant = 0")  # one kept trace
+    text += "\n[invariants]\nI7 = { budget_s = 100.0 }\n"
+    path = folder / "reliability.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    """The campaign file and its uninterrupted table (simulated once for the module)."""
+    folder = tmp_path_factory.mktemp("reliability")
+    path = _campaign(folder)
+    straight = run_campaign(load_campaign(path), out_dir=folder / "straight", progress=False)
+    return path, straight.table
+
+
+def _comparable(df: pd.DataFrame) -> pd.DataFrame:
+    return df.drop(columns=TIMING_COLUMNS).reset_index(drop=True)
+
+
+def _command(path: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "ncsverify", "run", str(path), "--out", str(out),
+            "--jobs", "2", "--chunk-runs", "1", "--no-report"]  # fmt: skip
+
+
+def _start(cmd: list[str]) -> tuple[subprocess.Popen, list[int]]:
+    """Start a campaign; return it and its two worker PIDs once its first chunk is written."""
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    out = Path(cmd[cmd.index("--out") + 1])
+    deadline = time.monotonic() + 60
+    workers: list[int] = []
+    while time.monotonic() < deadline and proc.poll() is None:
+        workers = [c.pid for c in psutil.Process(proc.pid).children()]
+        if len(workers) >= 2 and chunk_files(out):
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None and len(workers) == 2, "the campaign ended before the test"
+    return proc, workers
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+
+
+def _wait_gone(pids: list[int], timeout_s: float = 10.0) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.05)
+    return [p for p in pids if _alive(p)]
+
+
+def _resume(cmd: list[str]) -> subprocess.CompletedProcess:
+    res = subprocess.run(
+        [*cmd, "--resume"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120
+    )
+    assert res.returncode in (0, 1), res.stderr
+    assert "Traceback" not in res.stderr
+    return res
+
+
+def test_sigterm_saves_the_chunks_in_flight_stops_the_workers_and_resume_completes(
+    campaign, tmp_path
+):
+    path, straight = campaign
+    out = tmp_path / "out"
+    cmd = _command(path, out)
+    proc, workers = _start(cmd)
+    proc.send_signal(signal.SIGTERM)  # the parent only
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert _wait_gone(workers) == [], "workers survived their campaign"
+    saved = len(read_results(out))
+    assert 1 <= saved < RUNS
+    (line,) = [ln for ln in stderr.splitlines() if "interrupted" in ln]
+    assert f"{saved} of {RUNS} runs are saved in {out}" in line
+    printed = shlex.split(line.split("complete the campaign with: ", 1)[1])
+    assert printed[-1] == "--resume" and printed[3:] == [*cmd[3:], "--resume"]
+
+    # The printed command, as printed (its interpreter is this one: "python" on PATH or the path).
+    res = subprocess.run(
+        [sys.executable, *printed[1:]], cwd=ROOT, env=ENV, capture_output=True, text=True,
+        timeout=120,
+    )  # fmt: skip
+    assert res.returncode in (0, 1) and "Traceback" not in res.stderr, res.stderr
+    pd.testing.assert_frame_equal(_comparable(read_results(out)), _comparable(straight))
+
+
+def test_sigkill_of_the_parent_takes_the_workers_with_it_and_resume_completes(
+    campaign, tmp_path
+):
+    path, straight = campaign
+    out = tmp_path / "out"
+    cmd = _command(path, out)
+    proc, workers = _start(cmd)
+    proc.send_signal(signal.SIGKILL)  # the parent only: nothing of ours runs in it any more
+    proc.communicate(timeout=30)
+    assert _wait_gone(workers) == [], "workers survived their campaign's process"
+    assert len(read_results(out)) < RUNS
+    _resume(cmd)
+    pd.testing.assert_frame_equal(_comparable(read_results(out)), _comparable(straight))
+
+
+def test_a_killed_worker_is_replaced_and_its_chunk_retried(campaign, tmp_path):
+    path, straight = campaign
+    out = tmp_path / "out"
+    cmd = _command(path, out)
+    proc, workers = _start(cmd)
+    os.kill(workers[0], signal.SIGKILL)  # as the out-of-memory killer would
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode in (0, 1), stderr
+    assert "Traceback" not in stderr
+    table = read_results(out)
+    # Retried on a fresh worker: the same rows as without the kill (none recorded as errored).
+    pd.testing.assert_frame_equal(_comparable(table), _comparable(straight))
+
+
+def test_a_truncated_chunk_is_reported_then_quarantined_and_resimulated(campaign, tmp_path):
+    path, straight = campaign
+    out = tmp_path / "out"
+    spec = load_campaign(path)
+    run_campaign(spec, out_dir=out, chunk_runs=2, progress=False)
+    victim = chunk_files(out)[1]
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])
+    stale = out / "chunks" / ".chunk-000009.parquet.dead.tmp"
+    stale.write_bytes(b"PAR1 partial")
+
+    with pytest.raises(ConfigError, match=f"{victim.name}.*--resume"):
+        read_results(out)
+    for args in (
+        ["report", str(out), "-o", str(tmp_path / "r.html")],
+        ["replay", str(out), "--run", "0", "--out", str(tmp_path / "replay")],
+        ["run", str(path), "--out", str(out)],
+    ):
+        res = subprocess.run(
+            [sys.executable, "-m", "ncsverify", *args], cwd=ROOT, env=ENV, capture_output=True,
+            text=True,
+        )  # fmt: skip
+        assert res.returncode == 2, (args, res.stderr)
+        assert victim.name in res.stderr and "--resume" in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert not (tmp_path / "r.html").exists() and not (tmp_path / "replay").exists()
+
+    outcome = run_campaign(spec, out_dir=out, chunk_runs=2, resume=True, progress=False)
+    moved = out / "quarantine" / victim.name
+    assert moved.read_bytes() == data[: len(data) // 2]  # moved aside, never deleted
+    assert not stale.exists()
+    assert outcome.summary["complete"] is True
+    pd.testing.assert_frame_equal(_comparable(outcome.table), _comparable(straight))
+
+
+def test_the_chunks_folder_reads_as_one_dataset_and_files_are_shared(campaign, tmp_path):
+    pyarrow_dataset = pytest.importorskip("pyarrow.dataset")
+    path, _ = campaign
+    # One run raises (no equilibrium), so some chunks have error text and others none: the
+    # column must have one type in all of them.
+    text = path.read_text()
+    start, end = text.index("[reference]"), text.index("[controller]")
+    text = text[:start] + (
+        '[reference]\nkind = "choice"\noptions = [\n'
+        '  { kind = "step", name = "ok", start = 10.0, end = 15.0, at_s = 0.1, duration_s = 0.6 },\n'
+        '  { kind = "step", name = "bad", start = 10.0, end = 3.0, at_s = 0.1, duration_s = 0.6 },\n'
+        "]\n\n"
+    ) + text[end:]
+    mixed = tmp_path / "mixed.toml"
+    mixed.write_text(text)
+    out = tmp_path / "out"
+    old = os.umask(0o022)
+    try:
+        table = run_campaign(load_campaign(mixed), out_dir=out, chunk_runs=1, progress=False).table
+    finally:
+        os.umask(old)
+    assert 0 < (table["outcome"] == "error").sum() < len(table)
+    whole = pd.read_parquet(out / "chunks")
+    assert sorted(whole["run_index"]) == list(range(RUNS))
+    assert pyarrow_dataset.dataset(out / "chunks").to_table().num_rows == RUNS
+    files = [*chunk_files(out), out / "manifest.json", out / "summary.json"]
+    files += list((out / "traces").glob("*.parquet"))
+    modes = {f.name: oct(f.stat().st_mode & 0o777) for f in files}
+    assert set(modes.values()) == {"0o644"}, modes
