@@ -223,6 +223,7 @@ class WorkerPool:
                             self._spawn()
                         deaths[index] += 1
                         if deaths[index] <= RETRIES_AFTER_WORKER_DEATH:
+                            _warn(f"{cause}; its task is started again on a new worker")
                             queue.insert(0, index)
                         elif on_lost is None:
                             raise WorkerError(cause)
@@ -250,6 +251,11 @@ class WorkerPool:
                 worker.kill()
             else:
                 worker.conn.close()
+
+
+def _warn(message: str) -> None:
+    with contextlib.suppress(OSError, ValueError):
+        print(f"warning: {message}", file=sys.stderr, flush=True)
 
 
 def local_pool(n_jobs: int) -> WorkerPool:

@@ -361,7 +361,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; every failure becomes one line on stderr and an exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error already printed as one line
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     args.argv, args.results_dir = argv, None
     prefix = f"ncsverify {args.command}"
     # SIGTERM (kill, CI timeouts, systemd) is handled like Ctrl-C: work in flight is saved.
@@ -369,7 +372,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
-        return int(args.func(args))
+        code = int(args.func(args))
+        sys.stdout.flush()  # a closed pipe shows here, not after main has returned
+        return code
     except NcsVerifyError as exc:
         _say(f"{prefix}: error: {exc}")
         return EXIT_USAGE

@@ -18,6 +18,7 @@ import pytest
 from ncsverify.campaign import load_campaign
 from ncsverify.errors import ConfigError
 from ncsverify.results import chunk_files, read_results
+from ncsverify.runner import _work as _real_work
 from ncsverify.runner import run_campaign
 
 psutil = pytest.importorskip("psutil")
@@ -32,7 +33,8 @@ def _campaign(folder: Path) -> Path:
     """The smoke campaign with 0.6 s runs, one kept trace and a solve-time budget no machine
     misses (so the outcome never depends on timing)."""
     text = (ROOT / "campaigns" / "smoke.toml").read_text()
-    text = text.replace('name = "smoke"', 'name = "reliability"').replace("runs = 4", f"runs = {RUNS}")
+    text = text.replace('name = "smoke"', 'name = "reliability"')
+    text = text.replace("runs = 4", f"runs = {RUNS}")
     text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
     text = text.replace("worst_per_invariant = 1", "worst_per_invariant = 0")  # one kept trace
     text += "\n[invariants]\nI7 = { budget_s = 100.0 }\n"
@@ -127,9 +129,7 @@ def test_sigterm_saves_the_chunks_in_flight_stops_the_workers_and_resume_complet
     pd.testing.assert_frame_equal(_comparable(read_results(out)), _comparable(straight))
 
 
-def test_sigkill_of_the_parent_takes_the_workers_with_it_and_resume_completes(
-    campaign, tmp_path
-):
+def test_sigkill_of_the_parent_takes_the_workers_with_it_and_resume_completes(campaign, tmp_path):
     path, straight = campaign
     out = tmp_path / "out"
     cmd = _command(path, out)
@@ -151,9 +151,33 @@ def test_a_killed_worker_is_replaced_and_its_chunk_retried(campaign, tmp_path):
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode in (0, 1), stderr
     assert "Traceback" not in stderr
+    assert "was killed by SIGKILL" in stderr and "started again" in stderr
     table = read_results(out)
     # Retried on a fresh worker: the same rows as without the kill (none recorded as errored).
     pd.testing.assert_frame_equal(_comparable(table), _comparable(straight))
+
+
+def _work_killing_run_1(run_dicts, invariants):
+    """The runner's worker function, except that a chunk holding run 1 kills its worker."""
+    if any(d["index"] == 1 for d in run_dicts):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return _real_work(run_dicts, invariants)
+
+
+def test_a_chunk_whose_worker_always_dies_becomes_error_rows(campaign, tmp_path, monkeypatch):
+    path, straight = campaign
+    # Forked workers inherit the patched module attribute.
+    monkeypatch.setattr("ncsverify.runner._work", _work_killing_run_1)
+    table = run_campaign(
+        load_campaign(path), out_dir=tmp_path / "out", n_jobs=2, chunk_runs=1, progress=False
+    ).table
+    assert len(table) == RUNS
+    lost = table.set_index("run_index").loc[1]
+    assert lost["outcome"] == "error" and "killed by SIGKILL" in lost["error"]
+    assert "retried once" in lost["error"]
+    others = table[table["run_index"] != 1]
+    expected = straight[straight["run_index"] != 1]
+    pd.testing.assert_frame_equal(_comparable(others), _comparable(expected))
 
 
 def test_a_truncated_chunk_is_reported_then_quarantined_and_resimulated(campaign, tmp_path):
@@ -198,12 +222,10 @@ def test_the_chunks_folder_reads_as_one_dataset_and_files_are_shared(campaign, t
     # column must have one type in all of them.
     text = path.read_text()
     start, end = text.index("[reference]"), text.index("[controller]")
-    text = text[:start] + (
-        '[reference]\nkind = "choice"\noptions = [\n'
-        '  { kind = "step", name = "ok", start = 10.0, end = 15.0, at_s = 0.1, duration_s = 0.6 },\n'
-        '  { kind = "step", name = "bad", start = 10.0, end = 3.0, at_s = 0.1, duration_s = 0.6 },\n'
-        "]\n\n"
-    ) + text[end:]
+    step = '{{ kind = "step", name = "{}", start = 10.0, end = {}, at_s = 0.1, duration_s = 0.6 }}'
+    options = ",\n".join([step.format("ok", 15.0), step.format("no-equilibrium", 3.0)])
+    text = f'{text[:start]}[reference]\nkind = "choice"\noptions = [\n{options},\n]\n\n{text[end:]}'
+
     mixed = tmp_path / "mixed.toml"
     mixed.write_text(text)
     out = tmp_path / "out"
