@@ -106,7 +106,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="results folder (default reports/<campaign name>)")
     p.add_argument("--junit", help="also write JUnit XML here")
     p.add_argument("--resume", action="store_true", help="complete an interrupted campaign")
-    p.add_argument("--backend", default="loky", help="loky (default) or dask")
+    p.add_argument(
+        "--backend", default="loky", help="loky (default: local worker processes) or dask"
+    )
     p.add_argument("--scheduler", help="dask scheduler address, with --backend dask")
     p.add_argument(
         "--chunk-runs",

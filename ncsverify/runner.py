@@ -8,12 +8,12 @@ runs a reviewer needs (the worst per invariant and a random sample), re-simulate
 their seeds on the campaign's workers, which is exact because a run depends only on its own seed
 stream.
 
-Parallelism: local worker processes over chunks (:mod:`ncsverify._pool`: forked on Linux, loky
-elsewhere), or a dask.distributed scheduler. The result table does not depend on the backend, the
-worker count or the chunking (a test proves it); only measured times (wall time, solve times and
-hence I7) vary between executions. Processes that run chunks keep freed heap memory for reuse
-(:mod:`ncsverify._malloc`, a process-wide allocator setting, also applied by :func:`run_campaign`
-to its caller's process).
+Parallelism: supervised local worker processes over chunks (:mod:`ncsverify._pool`: forked on
+Linux, spawned elsewhere), or a dask.distributed scheduler. The result table does not depend on
+the backend, the worker count or the chunking (a test proves it); only measured times (wall
+time, solve times and hence I7) vary between executions. Processes that run chunks keep freed
+heap memory for reuse (:mod:`ncsverify._malloc`, a process-wide allocator setting, also applied
+by :func:`run_campaign` to its caller's process).
 """
 
 from __future__ import annotations

@@ -64,12 +64,12 @@ def test_same_table_for_one_two_workers_and_dask(tmp_path):
             )
 
 
-def test_loky_pool_gives_the_same_table(tmp_path, monkeypatch):
+def test_spawned_pool_gives_the_same_table(tmp_path, monkeypatch):
     # The pool where fork is unavailable (macOS, Windows), exercised here on Linux too.
     monkeypatch.setattr("ncsverify._pool._use_fork", lambda: False)
     spec = load_campaign(_campaign(tmp_path, runs=4))
     one = run_campaign(spec, out_dir=tmp_path / "one", n_jobs=1, chunk_runs=2).table
-    two = run_campaign(spec, out_dir=tmp_path / "loky", n_jobs=2, chunk_runs=1).table
+    two = run_campaign(spec, out_dir=tmp_path / "spawned", n_jobs=2, chunk_runs=1).table
     pd.testing.assert_frame_equal(_comparable(one), _comparable(two))
 
 
