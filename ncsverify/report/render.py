@@ -157,7 +157,16 @@ class ResultsSet:
 
     def trace(self, run: int) -> pd.DataFrame | None:
         path = self.trace_path(run)
-        return pd.read_parquet(path) if path.is_file() else None
+        if not path.is_file():
+            return None
+        try:
+            return pd.read_parquet(path)
+        except (OSError, ValueError) as exc:  # ArrowInvalid is a ValueError
+            raise ConfigError(
+                f"kept trace {str(path)!r} cannot be read ({type(exc).__name__}): run the "
+                f"campaign again with --out {str(self.results_dir)!r} --resume, which writes "
+                "the kept traces again"
+            ) from None
 
 
 def _parse_spec(manifest: Mapping[str, Any], run_specs: Sequence[Mapping[str, Any]]):
@@ -191,7 +200,14 @@ def load_results_set(results_dir: str | Path) -> ResultsSet:
     spec, problem = _parse_spec(manifest, run_specs)
     summary_path = folder / "summary.json"
     if summary_path.is_file():
-        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+        try:
+            summary = json.loads(summary_path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ConfigError(
+                f"{str(summary_path)!r} is not valid JSON ({type(exc).__name__}; truncated or "
+                "hand-edited?): restore it, or run the campaign again with --resume (which "
+                "rewrites it)"
+            ) from None
     elif spec is not None:
         summary = campaign_summary(table, spec, results_dir=folder)
     else:

@@ -246,6 +246,22 @@ def test_resume_rewrites_a_truncated_manifest(capsys, results, copy):
     assert json.loads((copy / "manifest.json").read_text())["runs"] == 2
 
 
+def test_a_damaged_summary_or_kept_trace_is_named_by_report(capsys, copy, tmp_path):
+    summary = copy / "summary.json"
+    text = summary.read_text()
+    summary.write_text(text[: len(text) // 2])
+    code, _, err = _cli(capsys, "report", copy, "-o", tmp_path / "r.html")
+    assert code == 2
+    _one_line(err, "summary.json", "--resume")
+    summary.write_text(text)
+    trace = sorted((copy / "traces").glob("*.parquet"))[0]
+    trace.write_bytes(trace.read_bytes()[:100])
+    code, _, err = _cli(capsys, "report", copy, "-o", tmp_path / "r.html")
+    assert code == 2
+    _one_line(err, trace.name, "--resume")
+    assert not (tmp_path / "r.html").exists()
+
+
 def test_replay_and_report_on_folders_that_are_not_results(capsys, tmp_path, copy):
     plain = tmp_path / "plain"
     plain.mkdir()
