@@ -540,7 +540,10 @@ def run_campaign(
     ``chunk_runs=None`` (default) sizes chunks automatically (:func:`_auto_chunk_runs`).
     Chunks are written as they finish (``out_dir/chunks``); with ``resume`` the runs already
     written are skipped and the final table equals an uninterrupted run's. Without ``resume`` an
-    existing results folder is refused rather than overwritten (no data is ever lost).
+    existing results folder is refused rather than overwritten (no data is ever lost), unless it
+    holds this campaign's complete results (:func:`reuse_complete_results`). Everything that can
+    fail before simulating is checked first (:func:`preflight`). The first SIGINT or SIGTERM
+    while simulating saves the chunks in flight, then raises KeyboardInterrupt.
     """
     check_flags(runs=runs, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend)
     if runs is not None:
