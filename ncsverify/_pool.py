@@ -140,7 +140,7 @@ def death_cause(exitcode: int | None, pid: int | None) -> str:
             name = f"signal {-exitcode}"
         hint = " (as the out-of-memory killer does)" if name == "SIGKILL" else ""
         return f"worker process {pid} was killed by {name}{hint}"
-    return f"worker process {pid} exited with status {exitcode} while running the chunk"
+    return f"worker process {pid} exited with status {exitcode}"
 
 
 class WorkerPool:
@@ -166,6 +166,18 @@ class WorkerPool:
         self._workers.remove(worker)
         worker.kill()
 
+    def _send(self, worker: _Worker, fn: Callable[..., Any], task: tuple) -> bool:
+        """Give ``worker`` a task; False (and the worker dropped) if it is dead."""
+        if worker.process.is_alive():
+            try:
+                worker.conn.send((fn, task))
+                return True
+            except (BrokenPipeError, ConnectionResetError):
+                worker.process.join(_STOP_GRACE_S)
+        _warn(f"{death_cause(worker.process.exitcode, worker.process.pid)} while idle; replaced")
+        self._drop(worker)
+        return False
+
     def imap_unordered(
         self,
         fn: Callable[..., Any],
@@ -189,10 +201,16 @@ class WorkerPool:
         try:
             while queue or any(w.task is not None for w in self._workers):
                 stopping = stop()
-                for worker in self._workers:
-                    if worker.task is None and queue and not stopping:
-                        worker.task = queue.pop(0)
-                        worker.conn.send((fn, tasks[worker.task]))
+                for worker in list(self._workers):
+                    if worker.task is not None or not queue or stopping:
+                        continue
+                    index = queue.pop(0)
+                    if not self._send(worker, fn, tasks[index]):
+                        # Died while idle: nothing was lost; a fresh worker takes the task.
+                        worker = self._spawn()
+                        if not self._send(worker, fn, tasks[index]):
+                            raise WorkerError("a new worker process died before its first task")
+                    worker.task = index
                 busy = [w for w in self._workers if w.task is not None]
                 if not busy:
                     break  # stopping with nothing left in flight

@@ -97,9 +97,25 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
     pd.testing.assert_frame_equal(_comparable(read_results(out)), _comparable(straight))
 
 
-def test_existing_results_are_never_overwritten(tmp_path):
-    spec = load_campaign(_campaign(tmp_path, runs=1))
-    run_campaign(spec, out_dir=tmp_path / "out")
+def test_existing_results_are_never_overwritten(tmp_path, monkeypatch):
+    # The code that made the results, as the manifest records it and as it is now.
+    state = {"commit": "0" * 40, "dirty": False}
+    for module in ("ncsverify.runner", "ncsverify.results"):
+        monkeypatch.setattr(f"{module}.git_state", lambda *args, **kwargs: dict(state))
+    spec = load_campaign(_campaign(tmp_path, runs=2))
+    first = run_campaign(spec, out_dir=tmp_path / "out", chunk_runs=1)
+    chunks = {p.name: p.read_bytes() for p in chunk_files(tmp_path / "out")}
+    # Complete results of the same campaign by the same code: reused, nothing simulated.
+    again = run_campaign(spec, out_dir=tmp_path / "out")
+    assert again.reused and again.exit_code == first.exit_code
+    pd.testing.assert_frame_equal(again.table, first.table)
+    assert {p.name: p.read_bytes() for p in chunk_files(tmp_path / "out")} == chunks
+    # Other code (uncommitted changes), or an incomplete folder: refused.
+    state["dirty"] = True
+    with pytest.raises(Exception, match="--resume"):
+        run_campaign(spec, out_dir=tmp_path / "out")
+    state["dirty"] = False
+    chunk_files(tmp_path / "out")[0].unlink()
     with pytest.raises(Exception, match="--resume"):
         run_campaign(spec, out_dir=tmp_path / "out")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 from pathlib import Path
 
 import pytest
@@ -116,3 +117,12 @@ def _pdeathsig() -> int:
     value = ctypes.c_int(0)
     libc.prctl(2, ctypes.byref(value), 0, 0, 0)
     return value.value
+
+
+def test_a_worker_killed_while_idle_is_replaced(pool):
+    assert sorted(pool.imap_unordered(_square, [(1,), (2,)])) == [1, 4]
+    victim = pool.pids[0]
+    os.kill(victim, signal.SIGKILL)
+    time.sleep(0.2)  # dead before the next tasks are handed out
+    assert sorted(pool.imap_unordered(_square, [(i,) for i in range(5)])) == [0, 1, 4, 9, 16]
+    assert victim not in pool.pids and len(pool.pids) == 2
