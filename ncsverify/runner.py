@@ -635,6 +635,11 @@ _BOOKKEEPING_BYTES_PER_RUN = 16 * 2**10
 _WORKER_BASE_BYTES = 320 * 2**20
 
 
+#: A campaign that cannot be expanded to one run (a grid) is expanded in full for the memory
+#: estimate up to this many runs (~1 ms per run).
+_EXPAND_FOR_ESTIMATE_MAX_RUNS = 10_000
+
+
 def check_flags(*, runs: int | None, n_jobs: int, chunk_runs: int | None, backend: str) -> None:
     """Bounds of the run options, each error naming its flag (``--runs 0``, ``--jobs -1``)."""
     check_choice("--backend", backend, BACKENDS)
@@ -647,7 +652,12 @@ def _trace_bytes_per_run(spec: CampaignSpec) -> int:
     """Trace memory of one of the campaign's runs (of its first run; 0 if that cannot be
     built: the run then fails as an error row, not for lack of memory)."""
     try:
-        (first,) = expand(dataclasses.replace(spec, runs=1))
+        try:
+            (first,) = expand(dataclasses.replace(spec, runs=1))
+        except ConfigError:  # a grid's runs are its levels' product
+            if spec.runs > _EXPAND_FOR_ESTIMATE_MAX_RUNS:
+                return 0
+            first = expand(spec)[0]
         n_x = 5 if first.plant.get("kind") == "drivetrain" else 2
         return _n_steps(first) * (_TRACE_BYTES_PER_STEP + _TRACE_BYTES_PER_STATE_STEP * n_x)
     except Exception:  # an estimate only

@@ -104,6 +104,7 @@ def _one_line(err: str, *needles: str) -> str:
         (["--runs", "-1"], "--runs"),
         (["--runs", "1.5"], "--runs"),
         (["--runs", str(10**12)], "runs"),
+        (["--runs", str(10**8)], "runs"),
         (["--chunk-runs", "0"], "--chunk-runs"),
         (["--chunk-runs", "-1"], "--chunk-runs"),
         (["--chunk-runs", str(10**9), "--runs", str(10**9)], "--chunk-runs"),

@@ -215,7 +215,7 @@ def test_a_truncated_chunk_is_reported_then_quarantined_and_resimulated(campaign
     pd.testing.assert_frame_equal(_comparable(outcome.table), _comparable(straight))
 
 
-def test_the_chunks_folder_reads_as_one_dataset_and_files_are_shared(campaign, tmp_path):
+def test_the_chunks_folder_reads_as_one_dataset_and_files_are_shared(campaign, tmp_path, capsys):
     pyarrow_dataset = pytest.importorskip("pyarrow.dataset")
     path, _ = campaign
     # One run raises (no equilibrium), so some chunks have error text and others none: the
@@ -231,9 +231,13 @@ def test_the_chunks_folder_reads_as_one_dataset_and_files_are_shared(campaign, t
     out = tmp_path / "out"
     old = os.umask(0o022)
     try:
-        table = run_campaign(load_campaign(mixed), out_dir=out, chunk_runs=1, progress=False).table
+        table = run_campaign(load_campaign(mixed), out_dir=out, chunk_runs=1).table
     finally:
         os.umask(old)
+    # stderr is no terminal here: progress comes as log lines, then what is being written.
+    log = capsys.readouterr().err
+    assert f"progress: {RUNS}/{RUNS} runs (100 %)" in log and "runs/s" in log
+    assert "re-simulating the" in log and "writing" in log and "summary.json" in log
     assert 0 < (table["outcome"] == "error").sum() < len(table)
     whole = pd.read_parquet(out / "chunks")
     assert sorted(whole["run_index"]) == list(range(RUNS))
