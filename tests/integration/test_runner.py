@@ -76,12 +76,12 @@ def test_same_table_verdict_and_traces_for_workers_dask_and_a_loaded_machine(tmp
             )
 
 
-def test_loky_pool_gives_the_same_table(tmp_path, monkeypatch):
+def test_spawned_pool_gives_the_same_table(tmp_path, monkeypatch):
     # The pool where fork is unavailable (macOS, Windows), exercised here on Linux too.
     monkeypatch.setattr("ncsverify._pool._use_fork", lambda: False)
     spec = load_campaign(_campaign(tmp_path, runs=4))
     one = run_campaign(spec, out_dir=tmp_path / "one", n_jobs=1, chunk_runs=2).table
-    two = run_campaign(spec, out_dir=tmp_path / "loky", n_jobs=2, chunk_runs=1).table
+    two = run_campaign(spec, out_dir=tmp_path / "spawned", n_jobs=2, chunk_runs=1).table
     pd.testing.assert_frame_equal(_comparable(one), _comparable(two))
 
 
@@ -109,9 +109,25 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
     pd.testing.assert_frame_equal(_comparable(read_results(out)), _comparable(straight))
 
 
-def test_existing_results_are_never_overwritten(tmp_path):
-    spec = load_campaign(_campaign(tmp_path, runs=1))
-    run_campaign(spec, out_dir=tmp_path / "out")
+def test_existing_results_are_never_overwritten(tmp_path, monkeypatch):
+    # The code that made the results, as the manifest records it and as it is now.
+    state = {"commit": "0" * 40, "dirty": False}
+    for module in ("ncsverify.runner", "ncsverify.results"):
+        monkeypatch.setattr(f"{module}.git_state", lambda *args, **kwargs: dict(state))
+    spec = load_campaign(_campaign(tmp_path, runs=2))
+    first = run_campaign(spec, out_dir=tmp_path / "out", chunk_runs=1)
+    chunks = {p.name: p.read_bytes() for p in chunk_files(tmp_path / "out")}
+    # Complete results of the same campaign by the same code: reused, nothing simulated.
+    again = run_campaign(spec, out_dir=tmp_path / "out")
+    assert again.reused and again.exit_code == first.exit_code
+    pd.testing.assert_frame_equal(again.table, first.table)
+    assert {p.name: p.read_bytes() for p in chunk_files(tmp_path / "out")} == chunks
+    # Other code (uncommitted changes), or an incomplete folder: refused.
+    state["dirty"] = True
+    with pytest.raises(Exception, match="--resume"):
+        run_campaign(spec, out_dir=tmp_path / "out")
+    state["dirty"] = False
+    chunk_files(tmp_path / "out")[0].unlink()
     with pytest.raises(Exception, match="--resume"):
         run_campaign(spec, out_dir=tmp_path / "out")
 
