@@ -48,7 +48,10 @@ OUTCOMES = ("pass", "fail", "error")
 CHUNKS_DIR = "chunks"
 MANIFEST = "manifest.json"
 _HEAD = ("run_index", "seed_entropy", "seed_spawn_key")
-_TAIL = ("outcome", "error", "wall_time_s", "run_spec_json")
+#: The exact solver's deterministic work measure per run (``BatchTrace.solver_work``): the
+#: largest per-step value, the first step attaining it, and the sum over the run.
+SOLVER_WORK_COLUMNS = ("solver_work_max", "solver_work_max_step", "solver_work_total")
+_TAIL = ("outcome", "error", *SOLVER_WORK_COLUMNS, "wall_time_s", "run_spec_json")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -98,16 +101,32 @@ def outcome_of(records: Mapping[str, InvariantRecord | None], error: str | None)
     return "fail" if any(r is not None and not r.passed for r in records.values()) else "pass"
 
 
+def solver_work_columns(work: np.ndarray) -> dict[str, int]:
+    """The :data:`SOLVER_WORK_COLUMNS` of one run from its per-step work (K,)."""
+    work = np.asarray(work, dtype=np.int64)
+    if work.size == 0:
+        return dict.fromkeys(SOLVER_WORK_COLUMNS, 0)
+    step = int(np.argmax(work))  # first occurrence of the maximum
+    return {
+        "solver_work_max": int(work[step]),
+        "solver_work_max_step": step,
+        "solver_work_total": int(work.sum()),
+    }
+
+
 def make_row(
     run: Any,
     records: Mapping[str, InvariantRecord | None],
     *,
     error: str | None = None,
     wall_time_s: float = math.nan,
+    solver_work: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """A results row for ``run`` (a RunSpec) from its invariant records (None = not checked).
 
     An errored run (``error`` given) has every invariant unchecked whatever ``records`` say.
+    ``solver_work`` (K,) is the run's per-step solver work (``BatchTrace.solver_work``); without
+    it (an errored run) the work columns are missing (NA).
     """
     row: dict[str, Any] = {
         "run_index": run.index,
@@ -124,6 +143,8 @@ def make_row(
             row[m], row[t], row[p] = float(record.margin), float(record.t_worst_s), record.passed
     row["outcome"] = outcome_of(records, error)
     row["error"] = error
+    if solver_work is not None and error is None:
+        row.update(solver_work_columns(solver_work))
     row["wall_time_s"] = float(wall_time_s)
     row["run_spec_json"] = json.dumps(run.to_dict(), sort_keys=True, allow_nan=False)
     return row
@@ -154,6 +175,8 @@ def results_frame(
         values = [row.get(col) for row in rows]
         if col in ("run_index", "seed_entropy"):
             data[col] = pd.array(values, dtype="int64")
+        elif col in SOLVER_WORK_COLUMNS:
+            data[col] = pd.array(values, dtype="Int64")
         elif col.endswith("_pass"):
             data[col] = pd.array([pd.NA if v is None else v for v in values], dtype="boolean")
         elif col.endswith(("_margin", "_t_worst_s")) or col == "wall_time_s":

@@ -279,7 +279,9 @@ def simulate_runs(
                     else None
                     for name in enabled
                 }
-                rows[run.index] = make_row(run, records, wall_time_s=wall)
+                rows[run.index] = make_row(
+                    run, records, wall_time_s=wall, solver_work=trace.solver_work[r]
+                )
             if len(attempt) == len(group):
                 break  # the whole group worked: no per-run retries
     return [rows[run.index] for run in runs]

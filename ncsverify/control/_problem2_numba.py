@@ -33,8 +33,7 @@ _NONE, _NO_RAMP, _HOLD_SS = 0, 1, 2
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _sum4(a0, a1, a2, a3):
-    """``a0 + a1 + a2 + a3`` in the order numpy's add.reduce sums a row of four (left to right,
-    checked empirically against numpy 2.4; the tests compare the two solvers)."""
+    """``((a0 + a1) + a2) + a3``: the reference's ``_sum_terms`` over the four terms."""
     return ((a0 + a1) + a2) + a3
 
 
@@ -51,9 +50,33 @@ def _terms_at(S, C, cnt, u, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _support_line(S, C, cnt, x, largest, out):
+    """Per term, the line active at ``x`` with the largest (``largest``) or smallest slope,
+    ties broken by the largest intercept, as ``out[0:4]`` slopes and ``out[4:8]`` intercepts:
+    the supporting line of ``minimize_pwl_sum``."""
+    for t in range(4):
+        m = S[t, 0] * x + C[t, 0]
+        for j in range(1, cnt[t]):
+            v = S[t, j] * x + C[t, j]
+            if v > m:
+                m = v
+        best = np.nan
+        for j in range(cnt[t]):
+            if S[t, j] * x + C[t, j] == m:
+                if best != best or (S[t, j] > best if largest else S[t, j] < best):
+                    best = S[t, j]
+        c_best = -_INF
+        for j in range(cnt[t]):
+            if S[t, j] * x + C[t, j] == m and S[t, j] == best and C[t, j] > c_best:
+                c_best = C[t, j]
+        out[t] = best
+        out[4 + t] = c_best
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
-    """Scalar version of minimize_pwl_sum for one run: (u, f, converged). ``f, dp, dm, pts``
-    (grid + 1) and ``abc`` (12) are scratch."""
+    """Scalar version of minimize_pwl_sum for one run: (u, f, converged, rounds). ``f, dp, dm,
+    pts`` (grid + 1) and ``abc`` (12) are scratch."""
     grid = frac.shape[0] - 1
     a4, b4, c4 = abc[:4], abc[4:8], abc[8:12]
     for t in range(4):
@@ -68,12 +91,13 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
         b4[t] = mc
     s_mag = _sum4(a4[0], a4[1], a4[2], a4[3])
     c_mag = _sum4(b4[0], b4[1], b4[2], b4[3])
-    tol = 16.0 * _EPS * (s_mag * max(abs(lo), abs(hi)) + c_mag)
+    c_mag = c_mag + _EPS * (s_mag * max(abs(lo), abs(hi)))
+    line = np.empty(8)
     a = lo
     b = hi
     u_best = a
     f_best = 0.0
-    for _ in range(max_rounds):
+    for rnd in range(max_rounds):
         for g in range(grid + 1):
             pts[g] = a + (b - a) * frac[g]
         pts[grid] = b
@@ -116,18 +140,25 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
         sb = dm[ir]
         if kink:
             uc = ub
+            lower = 0.0  # not used: a kink is a minimiser
         else:
+            _support_line(S, C, cnt, ua, True, line)
+            ca = _sum4(line[4], line[5], line[6], line[7])
+            _support_line(S, C, cnt, ub, False, line)
+            cb = _sum4(line[4], line[5], line[6], line[7])
             den = sa - sb
-            uc = (fb - fa + sa * ua - sb * ub) / den if den != 0.0 else np.nan
+            uc = (cb - ca) / den if den != 0.0 else np.nan
             if not np.isfinite(uc):
                 uc = ua
             uc = min(max(uc, ua), ub)
+            lower = min(sa * uc + ca, sb * uc + cb)
         _terms_at(S, C, cnt, uc, a4)
         f_c = _sum4(a4[0], a4[1], a4[2], a4[3])
-        lower = max(fa + sa * (uc - ua), fb + sb * (uc - ub))
+        tol = 16.0 * _EPS * (s_mag * abs(uc) + c_mag)
         done = (
             kink
-            or (f_c - lower <= tol + 16.0 * _EPS * abs(lower))
+            or (f_c - lower <= tol)
+            or (s_mag * (ub - ua) <= tol)
             or (ub - ua <= 4.0 * _EPS * (abs(ua) + abs(ub)))
         )
         fmin = min(fa, fb)
@@ -137,10 +168,21 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
         else:
             u_best = ua if fa <= fb else ub
         if done:
-            return u_best, f_best, True
+            return u_best, f_best, True, rnd + 1
         a = ua
         b = ub
-    return u_best, f_best, False
+    return u_best, f_best, False, max_rounds
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _touching(lo, hi, lo_br, hi_br):
+    """Reference ``problem2._touching`` for one run: ends crossing by at most their rounding
+    (``2 eps (|lo| + |hi|)``) become one point inside box ∩ rate."""
+    gap = lo - hi
+    if gap > 0 and gap <= 2.0 * _EPS * (abs(lo) + abs(hi)):
+        point = min(max(lo, lo_br), hi_br)
+        return point, point
+    return lo, hi
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -187,6 +229,8 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
         array to box instead of five, which at R = 1 is a sizeable part of the call.
     codes : (2, R) int8
         Rows ``status, fallback``.
+    work : (R,) int64
+        The work measure of ``Problem2Solution.work``.
     """
     r, _, n = vectors.shape
     p = P.shape[0]
@@ -212,6 +256,9 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
     terms, abc = work[at : at + 4], work[at + 4 :]
     out = np.empty((5, r))
     codes = np.empty((2, r), dtype=np.int8)
+    work = np.empty(r, dtype=np.int64)
+    n_rows = 2 * n + 2 * p
+    n_lines = cnt[0] + cnt[1] + cnt[2] + cnt[3]
     for i in range(r):
         # --- pwl_terms: the four ε's as maxima of lines in u -------------------------------
         _row_products(vectors, i, 0, P, pz)
@@ -248,8 +295,10 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
             C[2, 1 + j] = ((pz[j] + c0) + w_support[i, j]) * lw
             C[2, 1 + p + j] = ((c0 - pz[j]) + w_support[i, p + j]) * lw
         # --- the feasible interval: box, rate, states (20); with the ramp rows (22)+(18) ---
-        lo = max(u_min, u_prev - du_max)
-        hi = min(u_max, u_prev + du_max)
+        lo_br = max(u_min, u_prev - du_max)
+        hi_br = min(u_max, u_prev + du_max)
+        lo = lo_br
+        hi = hi_br
         bad = False
         for pass_ in range(2):
             for m in range(n):
@@ -277,16 +326,23 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
                 bad_r = bad_r or empty
         if bad_r:
             hi_r = -_INF
+        lo, hi = _touching(lo, hi, lo_br, hi_br)
+        lo_r, hi_r = _touching(lo_r, hi_r, lo_br, hi_br)
         ok_ramp = lo_r <= hi_r
         ok_n = lo <= hi
         # --- solve, or fall back (METHOD.md §6.4) -------------------------------------------
         conv = True
+        rounds = 0
         if ok_ramp:
             fb = _NONE
-            u, cost, conv = _minimize(S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, pts, abc)
+            u, cost, conv, rounds = _minimize(
+                S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, pts, abc
+            )
         elif ok_n:
             fb = _NO_RAMP
-            u, cost, conv = _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc)
+            u, cost, conv, rounds = _minimize(
+                S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc
+            )
         else:
             fb = _HOLD_SS
             u = min(max(u_ss, u_prev - du_max), u_prev + du_max)
@@ -313,8 +369,9 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
         out[2, i] = lam
         out[3, i] = lam_w
         codes[1, i] = fb
+        work[i] = n_rows + rounds * (g1 + 1) * n_lines
         if ok_ramp:
             codes[0, i] = _OPTIMAL if conv else _INACCURATE
         else:
             codes[0, i] = _INFEASIBLE
-    return out, codes
+    return out, codes, work

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import check_int
 from ncsverify.control.mpc import ControllerState, DecisionRecord
 from ncsverify.control.problem2 import Fallback, Status
@@ -65,7 +66,9 @@ class SaturatedLqr:
         r = x_hat.shape[0]
         u_min, u_max, du = (np.broadcast_to(np.asarray(v, dtype=float), (r,)) for v in u_bounds)
         u_ss = np.broadcast_to(np.asarray(u_ss, dtype=float), (r,))
-        raw = u_ss + (x_hat - x_ss) @ self.K
+        # Summed in index order, not by BLAS (whose blocking depends on R): a run's u is then
+        # the same bits in any batch.
+        raw = u_ss + rows_dot_in_order(x_hat - x_ss, self.K[None, :])[:, 0]
         u = np.clip(np.clip(raw, state.u_prev - du, state.u_prev + du), u_min, u_max)
         changed = np.broadcast_to(np.asarray(reference_changed, dtype=bool), (r,))
         k = np.where(changed, 1, state.k)
@@ -80,6 +83,7 @@ class SaturatedLqr:
             status=np.full(r, Status.OPTIMAL, dtype=np.int8),
             fallback=np.full(r, Fallback.NONE, dtype=np.int8),
             solve_time_s=np.full(r, dt),
+            work=np.zeros(r, dtype=np.int64),
             k=k,
         )
         return ControllerState(u_prev=u, lam_prev=nan, k=k + 1), record

@@ -78,6 +78,9 @@ class DecisionRecord:
         :class:`~ncsverify.control.problem2.Status` and ``Fallback`` codes.
     solve_time_s : ndarray (R,)
         Solver wall time per run.
+    work : ndarray (R,) int64
+        Deterministic work of the solve (``Problem2Solution.work``; 0 for a controller
+        without a solver).
     k : ndarray (R,) int
         Steps since the last re-initialisation (1 = re-initialised at this step).
     """
@@ -90,6 +93,7 @@ class DecisionRecord:
     status: np.ndarray
     fallback: np.ndarray
     solve_time_s: np.ndarray
+    work: np.ndarray
     k: np.ndarray
 
 
@@ -277,6 +281,7 @@ class OneStepMpc:
             status=sol.status,
             fallback=sol.fallback,
             solve_time_s=sol.solve_time_s,
+            work=sol.work,
             k=k,
         )
         new_state = ControllerState(u_prev=sol.u, lam_prev=sol.lam, k=k + 1)

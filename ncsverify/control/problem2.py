@@ -41,6 +41,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ncsverify import _kernels
 from ncsverify._linalg import rows_dot_in_order, rows_times
 from ncsverify._validation import check_choice, check_int, check_nonnegative
 from ncsverify.errors import ConfigError
@@ -378,12 +379,12 @@ def pwl_terms(data: Problem2Data) -> tuple[np.ndarray, np.ndarray]:
     return S, C
 
 
-def _intervals(data: Problem2Data, S):
+def _intervals(data: Problem2Data):
     """Box ∩ rate ∩ state interval, and its intersection with the ramp rows, in one pass.
 
     The ramp rows are term 4 of :func:`pwl_terms` before its weight ``Λ̄`` scales them, so they
-    are formed from ``P z``, ``P B`` here."""
-    del S
+    are formed from ``P z``, ``P B`` here. Each bound ``(s − c)/d`` carries two roundings, so
+    ends that cross by no more than that (:func:`_touching`) are one feasible point."""
     p = data.P.shape[0]
     n = data.z0.shape[1]
     pz, pb, _, _ = _lines(data)
@@ -399,13 +400,34 @@ def _intervals(data: Problem2Data, S):
     # NaN only from ±inf bounds (inf − inf): no constraint.
     upper[np.isnan(upper)] = np.inf
     lower[np.isnan(lower)] = -np.inf
-    lo = np.maximum(np.maximum(data.u_min, data.u_prev - data.du_max), lower[:, : 2 * n].max(1))
-    hi = np.minimum(np.minimum(data.u_max, data.u_prev + data.du_max), upper[:, : 2 * n].min(1))
+    lo_br = np.maximum(data.u_min, data.u_prev - data.du_max)
+    hi_br = np.minimum(data.u_max, data.u_prev + data.du_max)
+    lo = np.maximum(lo_br, lower[:, : 2 * n].max(1))
+    hi = np.minimum(hi_br, upper[:, : 2 * n].min(1))
     hi = np.where(bad[:, : 2 * n].any(axis=1), -np.inf, hi)
     lo_r = np.maximum(lo, lower[:, 2 * n :].max(1))
     hi_r = np.minimum(hi, upper[:, 2 * n :].min(1))
     hi_r = np.where(bad[:, 2 * n :].any(axis=1) | (data.ramp < 0), -np.inf, hi_r)
+    lo, hi = _touching(lo, hi, lo_br, hi_br)
+    lo_r, hi_r = _touching(lo_r, hi_r, lo_br, hi_br)
     return lo, hi, lo_r, hi_r
+
+
+def _touching(lo, hi, lo_br, hi_br):
+    """``[lo, hi]`` with ends that cross by at most their rounding made one point.
+
+    A bound ``(s − c)/d`` of exact data is rounded twice (the subtraction, the division), so it
+    is within ``eps·|t|`` of the exact bound; two bounds that meet in exact arithmetic (a single
+    feasible ``u``) can thus come out up to ``eps·(|lo| + |hi|)`` apart in the wrong order. Gaps
+    up to twice that are one point, taken inside box ∩ rate (``lo_br``, ``hi_br``: exact up to
+    one rounding of ``u_prev ± uΔ``, and the box (3) must hold exactly), so the step is solved
+    instead of reported infeasible."""
+    gap = lo - hi
+    touch = (gap > 0) & (gap <= 2.0 * _EPS * (np.abs(lo) + np.abs(hi)))
+    if not touch.any():
+        return lo, hi
+    point = np.minimum(np.maximum(lo, lo_br), hi_br)
+    return np.where(touch, point, lo), np.where(touch, point, hi)
 
 
 def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
@@ -419,7 +441,7 @@ def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
     lo, hi : ndarray (R,)
         Empty (infeasible) where ``lo > hi``.
     """
-    lo, hi, lo_r, hi_r = _intervals(data, None)
+    lo, hi, lo_r, hi_r = _intervals(data)
     return (lo_r, hi_r) if with_ramp else (lo, hi)
 
 
@@ -436,7 +458,7 @@ def evaluate(data: Problem2Data, u):
     terms = (S * u[:, None, None] + C).max(axis=2)
     lam = terms[:, 3] / data.lam_bar_weight if data.lam_bar_weight > 0 else _lam(data, u)
     lam_w = terms[:, 2] / data.lam_weight if data.lam_weight > 0 else _lam_w(data, u)
-    return terms.sum(axis=1), lam, lam_w
+    return _sum_terms(terms), lam, lam_w
 
 
 def _lines(data: Problem2Data):
@@ -487,6 +509,15 @@ def _flat(S, C, starts):
     return S, C, np.asarray(starts)
 
 
+def _sum_terms(x):
+    """Sum over the last axis, left to right (``((x0 + x1) + x2) + …``): the order the compiled
+    solver's scalar loop uses, fixed here instead of left to numpy's reduction internals."""
+    out = x[..., 0]
+    for t in range(1, x.shape[-1]):
+        out = out + x[..., t]
+    return out
+
+
 def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: int = 200):
     """Exact minimiser of ``f(u) = Σ_t max_{l ∈ term t} (S[:, l] u + C[:, l])`` on ``[lo, hi]``.
 
@@ -497,14 +528,21 @@ def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: in
 
     * a point with ``f'(u−) ≤ 0 ≤ f'(u+)`` is a minimiser (subgradient condition);
     * otherwise the minimiser lies between the last point with ``f'(u+) < 0`` (``a``) and the
-      first with ``f'(u+) ≥ 0`` (``b``); the supporting lines ``m_a`` (slope ``f'(a+)``) and
-      ``m_b`` (slope ``f'(b−)``) are global lower bounds of ``f``, so at their intersection
-      ``u_c``, ``f(u_c) = m_a(u_c)`` (to rounding) certifies ``u_c`` as a minimiser; failing that,
-      the bracket holds two or more kinks and the next round multi-sections it.
+      first with ``f'(u+) ≥ 0`` (``b``). Taking in every term the line active at ``a`` with the
+      largest slope gives ``m_a(u) = s_a u + c_a`` (a sum of one line per term, so a global lower
+      bound of ``f``), likewise ``m_b`` at ``b`` with the smallest slopes; at their intersection
+      ``u_c``, ``min(m_a(u_c), m_b(u_c)) ≤ min f``, so ``f(u_c) − min(m_a(u_c), m_b(u_c)) ≤ tol``
+      certifies ``u_c``; failing that, the bracket holds two or more kinks and the next round
+      multi-sections it.
 
-    Because ``f`` is piecewise linear, the certificate fires as soon as the bracket holds at most
-    one kink, so the answer is a breakpoint or an end of the interval exact to rounding (about
-    ``eps·Σ_t max_l(|S u| + |C|)``), not a bisection bracket.
+    The lower bound is evaluated at ``u_c`` from the lines themselves, so its rounding, like that
+    of ``f(u_c)``, is about ``eps·(s_mag |u_c| + c_mag)`` (``s_mag``, ``c_mag``: ``Σ_t max_l
+    |S|``, ``Σ_t max_l |C|``), the scale of the solution, not of the interval's ends (which
+    enter only at ``eps²``, so that a minimiser at 0 with zero intercepts still stops); the
+    tolerance is 16 times that. A bracket over which ``f`` varies by less (``s_mag·width ≤
+    tol``) also ends the search. Because ``f`` is piecewise linear, the certificate fires as soon
+    as the bracket holds at most one kink, so the answer is a breakpoint or an end of the
+    interval exact to rounding, not a bisection bracket.
 
     Parameters
     ----------
@@ -523,33 +561,39 @@ def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: in
         Minimiser and minimum.
     converged : ndarray (R,) bool
         False only if ``max_rounds`` ran out (reported as inaccurate by the solver).
+    rounds : ndarray (R,) int64
+        Multi-section rounds used (each evaluates every line at ``grid + 2`` points).
     """
     S, C, starts = _flat(S, C, starts)
     r = S.shape[0]
     grid = max(2, int(grid))
     seg = np.diff(np.append(starts, S.shape[1]))
-    # Rounding scale per run: Σ_t (max|S| |u| + max|C|) with |u| ≤ max(|lo|, |hi|).
-    s_mag = np.maximum.reduceat(np.abs(S), starts, axis=1).sum(axis=1)
-    c_mag = np.maximum.reduceat(np.abs(C), starts, axis=1).sum(axis=1)
-    tol = 16.0 * _EPS * (s_mag * np.maximum(np.abs(lo), np.abs(hi)) + c_mag)
+    s_mag = _sum_terms(np.maximum.reduceat(np.abs(S), starts, axis=1))
+    c_mag = _sum_terms(np.maximum.reduceat(np.abs(C), starts, axis=1))
+    # Floor of the scale: eps times the interval's, so a minimiser below eps of the interval
+    # (e.g. ~1e-226 with intercepts ~1e-226) still ends the search in ~50 rounds.
+    c_mag = c_mag + _EPS * (s_mag * np.maximum(np.abs(lo), np.abs(hi)))
     frac = np.linspace(0.0, 1.0, grid + 1)
     u_out = np.empty(r)
     f_out = np.empty(r)
     conv = np.zeros(r, dtype=bool)
+    rounds = np.zeros(r, dtype=np.int64)
     idx = np.arange(r)
     a, b = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
     for _ in range(max_rounds):
         m = idx.size
         rows = np.arange(m)
+        rounds[idx] += 1
         pts = a[:, None] + (b - a)[:, None] * frac
         pts[:, -1] = b
         vals = S[:, None, :] * pts[:, :, None] + C[:, None, :]  # (m, G+1, L)
         mx = np.maximum.reduceat(vals, starts, axis=2)  # (m, G+1, T)
-        f = mx.sum(axis=2)
+        f = _sum_terms(mx)
         act = vals == np.repeat(mx, seg, axis=2)
         s_b = np.broadcast_to(S[:, None, :], vals.shape)
-        dp = np.maximum.reduceat(np.where(act, s_b, -np.inf), starts, axis=2).sum(axis=2)
-        dm = -np.maximum.reduceat(np.where(act, -s_b, -np.inf), starts, axis=2).sum(axis=2)
+        dpt = np.maximum.reduceat(np.where(act, s_b, -np.inf), starts, axis=2)  # (m, G+1, T)
+        dmt = -np.maximum.reduceat(np.where(act, -s_b, -np.inf), starts, axis=2)
+        dp, dm = _sum_terms(dpt), _sum_terms(dmt)
         nonneg = dp >= 0
         # First point with f'(+) ≥ 0 (the last point if none: f decreasing up to b).
         ir = np.where(nonneg.any(axis=1), nonneg.argmax(axis=1), grid)
@@ -558,15 +602,23 @@ def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: in
         ua, ub = pts[rows, il], pts[rows, ir]
         fa, fb = f[rows, il], f[rows, ir]
         sa, sb = dp[rows, il], dm[rows, ir]
+        # Intercepts of the supporting lines: per term, the largest among the active lines
+        # with the chosen slope (any one line per term is a lower bound; this fixes which).
+        sel_a = act[rows, il] & (S == np.repeat(dpt[rows, il], seg, axis=1))
+        sel_b = act[rows, ir] & (S == np.repeat(dmt[rows, ir], seg, axis=1))
+        ca = _sum_terms(np.maximum.reduceat(np.where(sel_a, C, -np.inf), starts, axis=1))
+        cb = _sum_terms(np.maximum.reduceat(np.where(sel_b, C, -np.inf), starts, axis=1))
         with np.errstate(divide="ignore", invalid="ignore"):
-            uc = (fb - fa + sa * ua - sb * ub) / (sa - sb)
+            uc = (cb - ca) / (sa - sb)
         uc = np.where(kink, ub, np.clip(np.where(np.isfinite(uc), uc, ua), ua, ub))
-        f_c = S * uc[:, None] + C
-        f_c = np.maximum.reduceat(f_c, starts, axis=1).sum(axis=1)
-        lower = np.maximum(fa + sa * (uc - ua), fb + sb * (uc - ub))
+        f_c = _sum_terms(np.maximum.reduceat(S * uc[:, None] + C, starts, axis=1))
+        with np.errstate(invalid="ignore"):  # kink rows: inf − inf, not used
+            lower = np.minimum(sa * uc + ca, sb * uc + cb)
+        tol = 16.0 * _EPS * (s_mag * np.abs(uc) + c_mag)
         done = (
             kink
-            | (f_c - lower <= tol[idx] + 16.0 * _EPS * np.abs(lower))
+            | (f_c - lower <= tol)
+            | (s_mag * (ub - ua) <= tol)
             | (ub - ua <= 4.0 * _EPS * (np.abs(ua) + np.abs(ub)))
         )
         f_best = np.where(kink, fb, np.minimum(f_c, np.minimum(fa, fb)))
@@ -578,7 +630,8 @@ def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: in
         conv[idx[done]] = True
         keep = ~done
         idx, S, C, a, b = idx[keep], S[keep], C[keep], ua[keep], ub[keep]
-    return u_out, f_out, conv
+        s_mag, c_mag = s_mag[keep], c_mag[keep]
+    return u_out, f_out, conv, rounds
 
 
 # --- solvers --------------------------------------------------------------------------------------
@@ -602,6 +655,12 @@ class Problem2Solution:
         :class:`Fallback` applied.
     solve_time_s : ndarray (R,)
         Wall time per run: own time for per-run solvers, the batched call's time / R otherwise.
+    work : ndarray (R,) int64
+        Deterministic work of the step, a function of the data only (the same for any batch,
+        process or kernel), for picking the steps whose latency to measure. Exact solver: rows
+        of the interval examined plus line evaluations of the minimisation (``2n + 2p +
+        rounds·(grid + 2)·L``, ``L = 2 nx + 2 + 2 (2p + 1)`` lines); cvxpy: the interior-point
+        iterations, summed over the original solve and its fallback.
     """
 
     u: np.ndarray
@@ -611,13 +670,14 @@ class Problem2Solution:
     status: np.ndarray
     fallback: np.ndarray
     solve_time_s: np.ndarray
+    work: np.ndarray
 
 
-def _solution_from_kernel(out, codes):
+def _solution_from_kernel(out, codes, work):
     """``Problem2Solution`` of the compiled solver's rows, without the frozen ``__init__``'s
     per-field ``object.__setattr__`` (about 1 µs, a fifth of an R = 1 step): the slots are set
     through their descriptors. ``out`` rows: u, cost, lam, lam_w, solve time; ``codes`` rows:
-    status, fallback."""
+    status, fallback; ``work`` the work measure."""
     sol = _new(Problem2Solution)
     _SET_U(sol, out[0])
     _SET_COST(sol, out[1])
@@ -626,13 +686,14 @@ def _solution_from_kernel(out, codes):
     _SET_TIME(sol, out[4])
     _SET_STATUS(sol, codes[0])
     _SET_FALLBACK(sol, codes[1])
+    _SET_WORK(sol, work)
     return sol
 
 
 _new = object.__new__
-_SET_U, _SET_COST, _SET_LAM, _SET_LAM_W, _SET_TIME, _SET_STATUS, _SET_FALLBACK = (
+_SET_U, _SET_COST, _SET_LAM, _SET_LAM_W, _SET_TIME, _SET_STATUS, _SET_FALLBACK, _SET_WORK = (
     getattr(Problem2Solution, name).__set__
-    for name in ("u", "cost", "lam", "lam_w", "solve_time_s", "status", "fallback")
+    for name in ("u", "cost", "lam", "lam_w", "solve_time_s", "status", "fallback", "work")
 )
 
 
@@ -648,44 +709,37 @@ class Problem2Solver(Protocol):
 class ExactSolver:
     """Exact scalar solver: minimise the sum of the four PWL terms over the feasible interval.
 
+    Two implementations of one algorithm, chosen by :mod:`ncsverify._kernels` (the
+    ``NCSVERIFY_KERNELS`` switch): the vectorised numpy reference below, and the same operations
+    compiled, one run at a time (:mod:`ncsverify.control._problem2_numba`); they return the same
+    bits (tested), and so the same work measure.
+
     Attributes
     ----------
     grid : int
         Cells per multi-section round of :func:`minimize_pwl_sum`. Default 4: on the drivetrain
         one round settles every step, and small grids keep the batched arrays small (R = 1000:
         12 µs per run-step with 4 against 32 µs with 16).
-    backend : {"auto", "numba", "numpy"}
-        ``"numpy"``: the vectorised reference below. ``"numba"``: the same algorithm compiled,
-        one run at a time (:mod:`ncsverify.control._problem2_numba`; agrees with the reference
-        to 1e-12, tested). ``"auto"`` (default): numba when it is installed.
     """
 
     name: str = "exact"
     grid: int = 4
-    backend: str = "auto"
 
     def __post_init__(self) -> None:
         check_int("ExactSolver.grid", self.grid, minimum=1)
-        check_choice("ExactSolver.backend", self.backend, ("auto", "numba", "numpy"))
-        if self.backend != "numpy" and _numba_kernel() is None:
-            if self.backend == "numba":
-                raise ConfigError("ExactSolver(backend='numba') needs numba: pip install numba")
-            object.__setattr__(self, "backend", "numpy")
-        elif self.backend == "auto":
-            object.__setattr__(self, "backend", "numba")
 
     def solve(self, data: Problem2Data) -> Problem2Solution:
-        if self.backend == "numba":
+        if _kernels.use_numba():
             return self._solve_numba(data)
         return self._solve_numpy(data)
 
     def _solve_numba(self, data: Problem2Data) -> Problem2Solution:
         # Lean on purpose: at R = 1 each numpy call here costs as much as the compiled solve.
         t0 = time.perf_counter()
-        out, codes = _numba_kernel()(
+        out, codes, work = _kernels.load(_KERNEL_MODULE).solve_batch(
             data.vectors, data.per_run, data.w_support, data.P, data.px,
             data.r_weight, data.lam_weight, data.lam_bar_weight,
-            _grid_fractions(max(2, self.grid)), 200,
+            _grid_fractions(max(2, self.grid)), _MAX_ROUNDS,
         )  # fmt: skip
         # With a zero weight λ is not a term of the cost: the kernel leaves NaN, the reference
         # functions fill it in (same bits as the numpy path).
@@ -694,13 +748,13 @@ class ExactSolver:
         if not data.lam_weight > 0:
             out[3] = _lam_w(data, out[0])
         out[4] = (time.perf_counter() - t0) / data.n_runs
-        return _solution_from_kernel(out, codes)
+        return _solution_from_kernel(out, codes, work)
 
     def _solve_numpy(self, data: Problem2Data) -> Problem2Solution:
         t0 = time.perf_counter()
         r = data.n_runs
         S, C = pwl_terms(data)
-        lo_n, hi_n, lo_r, hi_r = _intervals(data, S)
+        lo_n, hi_n, lo_r, hi_r = _intervals(data)
         ok_ramp = lo_r <= hi_r
         if ok_ramp.all():
             lo, hi, ok_any = lo_r, hi_r, ok_ramp
@@ -716,13 +770,17 @@ class ExactSolver:
         u = np.empty(r)
         cost = np.empty(r)
         conv = np.ones(r, dtype=bool)
+        rounds = np.zeros(r, dtype=np.int64)
         sel = np.flatnonzero(ok_any)
+        grid = max(2, self.grid)
         if sel.size:
             if sel.size == r:
-                u, cost, conv = minimize_pwl_sum(S, C, lo, hi, grid=self.grid)
+                u, cost, conv, rounds = minimize_pwl_sum(
+                    S, C, lo, hi, grid=grid, max_rounds=_MAX_ROUNDS
+                )
             else:
-                u[sel], cost[sel], conv[sel] = minimize_pwl_sum(
-                    S[sel], C[sel], lo[sel], hi[sel], grid=self.grid
+                u[sel], cost[sel], conv[sel], rounds[sel] = minimize_pwl_sum(
+                    S[sel], C[sel], lo[sel], hi[sel], grid=grid, max_rounds=_MAX_ROUNDS
                 )
         hold = ~ok_any
         any_hold = not ok_any.all()
@@ -730,7 +788,7 @@ class ExactSolver:
             u[hold] = hold_input(data)[hold]
         terms = (S * u[:, None, None] + C).max(axis=2)
         if any_hold:
-            cost[hold] = terms[hold].sum(axis=1)
+            cost[hold] = _sum_terms(terms[hold])
         lb, lw = data.lam_bar_weight, data.lam_weight
         lam = terms[:, 3] / lb if lb > 0 else _lam(data, u)
         lam_w = terms[:, 2] / lw if lw > 0 else _lam_w(data, u)
@@ -739,6 +797,8 @@ class ExactSolver:
             ok_ramp, np.where(conv, Status.OPTIMAL, Status.INACCURATE), Status.INFEASIBLE
         )
         dt = (time.perf_counter() - t0) / r
+        p, nx, n = data.P.shape[0], data.px.shape[0], data.z0.shape[1]
+        n_lines = 2 * nx + 2 + 2 * (2 * p + 1)
         return Problem2Solution(
             u=u,
             lam=lam,
@@ -747,6 +807,7 @@ class ExactSolver:
             status=status.astype(np.int8),
             fallback=fb,
             solve_time_s=np.full(r, dt),
+            work=2 * n + 2 * p + rounds * (grid + 2) * n_lines,
         )
 
 
@@ -773,20 +834,8 @@ def _grid_fractions(grid: int) -> np.ndarray:
     return frac
 
 
-def _numba_kernel():
-    """The compiled batch solver, or None without numba (imported lazily: compile/load cost)."""
-    global _KERNEL
-    if _KERNEL is False:
-        try:
-            from ncsverify.control._problem2_numba import solve_batch
-        except ImportError:
-            _KERNEL = None
-        else:
-            _KERNEL = solve_batch
-    return _KERNEL
-
-
-_KERNEL = False
+_KERNEL_MODULE = "ncsverify.control._problem2_numba"
+_MAX_ROUNDS = 200
 
 
 def _map_cvxpy_status(status: str) -> Status:
@@ -815,7 +864,8 @@ class CvxpySolver:
     """Reference solver: the LP of Problem 2 in cvxpy, built once per shape (DPP), Clarabel.
 
     Problems are cached per (n, p, nx, E, finite state-bound pattern, ramp on/off); per step only
-    Parameter values change. Runs are solved one after another.
+    Parameter values change. Runs are solved one after another, each by a new Clarabel solver
+    (no warm start), so an answer does not depend on the solves before it.
 
     Attributes
     ----------
@@ -976,13 +1026,19 @@ class CvxpySolver:
             with warnings.catch_warnings():
                 # cvxpy warns on inaccurate solutions; the status map records them instead.
                 warnings.simplefilter("ignore", UserWarning)
-                lp.problem.solve(solver=self.solver, **self._options())
+                # warm_start=False: cvxpy's default keeps the Clarabel object of the previous solve
+                # and updates its data in place, so an answer depended on the solves before it
+                # (measured: ~1e-14 relative at max|P| = 2e6, up to a 1.2 % cost error after
+                # ~1,000 solves); a fresh Clarabel solver per solve is a function of the data.
+                lp.problem.solve(solver=self.solver, warm_start=False, **self._options())
             st = _map_cvxpy_status(lp.problem.status)
         except cp.SolverError:
-            st = Status.SOLVER_ERROR
+            return Status.SOLVER_ERROR, math.nan, math.nan, 0
+        iters = lp.problem.solver_stats.num_iters
+        iters = 0 if iters is None else int(iters)
         if st != Status.OPTIMAL:
-            return st, math.nan, math.nan
-        return st, float(lp.vars["u"].value), float(lp.problem.value)
+            return st, math.nan, math.nan, iters
+        return st, float(lp.vars["u"].value), float(lp.problem.value), iters
 
     def solve(self, data: Problem2Data) -> Problem2Solution:
         r = data.n_runs
@@ -991,17 +1047,19 @@ class CvxpySolver:
         status = np.empty(r, dtype=np.int8)
         fb = np.zeros(r, dtype=np.int8)
         times = np.empty(r)
+        work = np.zeros(r, dtype=np.int64)
         if self.form == "vertices" and data.w_vertices is None:
             raise ConfigError("CvxpySolver(form='vertices') needs Problem2Data.w_vertices")
         for i in range(r):
             t0 = time.perf_counter()
             with_ramp = bool(np.isfinite(data.ramp[i]))
-            st, ui, ci = self._solve_one(data, i, with_ramp)
+            st, ui, ci, work[i] = self._solve_one(data, i, with_ramp)
             status[i] = st
             if st != Status.OPTIMAL:
-                st2, ui, ci = (
-                    self._solve_one(data, i, False) if with_ramp else (st, math.nan, math.nan)
+                st2, ui, ci, extra = (
+                    self._solve_one(data, i, False) if with_ramp else (st, math.nan, math.nan, 0)
                 )
+                work[i] += extra
                 fb[i] = Fallback.NO_RAMP if st2 == Status.OPTIMAL else Fallback.HOLD_SS
             u[i], cost[i] = ui, ci
             times[i] = time.perf_counter() - t0
@@ -1011,7 +1069,8 @@ class CvxpySolver:
         c_eval, lam, lam_w = evaluate(data, u)
         cost = np.where(hold, c_eval, cost)
         return Problem2Solution(
-            u=u, lam=lam, lam_w=lam_w, cost=cost, status=status, fallback=fb, solve_time_s=times
+            u=u, lam=lam, lam_w=lam_w, cost=cost, status=status, fallback=fb, solve_time_s=times,
+            work=work,
         )
 
 

@@ -39,7 +39,13 @@ from ncsverify.ci_report import campaign_summary, replay_command, worst_runs
 from ncsverify.errors import ConfigError
 from ncsverify.invariants import DEFAULTS
 from ncsverify.report import figures as F
-from ncsverify.results import INVARIANT_NAMES, invariant_columns, read_manifest, read_results
+from ncsverify.results import (
+    INVARIANT_NAMES,
+    SOLVER_WORK_COLUMNS,
+    invariant_columns,
+    read_manifest,
+    read_results,
+)
 
 __all__ = [
     "INVARIANT_INFO",
@@ -472,7 +478,7 @@ def _sampled_columns(rs: ResultsSet) -> list[str]:
     if rs.spec is not None:
         return [p for p, _ in rs.spec.dimensions() if p in rs.table.columns]
     fixed = {"run_index", "seed_entropy", "seed_spawn_key", "outcome", "error", "wall_time_s",
-             "run_spec_json"}  # fmt: skip
+             "run_spec_json", *SOLVER_WORK_COLUMNS}  # fmt: skip
     inv = {c for n in INVARIANT_NAMES for c in invariant_columns(n)}
     return [c for c in rs.table.columns if c not in fixed and c not in inv]
 

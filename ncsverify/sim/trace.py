@@ -19,7 +19,7 @@ _STEP_SCALARS = {
     # name: dtype; one value per run and sample
     "u": float, "u_applied": float, "ud_lo": float, "ud_hi": float, "u_ss": float,
     "lam": float, "ramp": float, "lam_w": float, "cost": float, "solve_time_s": float,
-    "status": np.int8, "fallback": np.int8, "ramp_k": np.int64,
+    "status": np.int8, "fallback": np.int8, "ramp_k": np.int64, "solver_work": np.int64,
     "meas_index": np.int64, "ctrl_index": np.int64, "meas_of_ctrl": np.int64,
     "piece_hat": np.int64, "piece": np.int64, "frozen": bool,
 }  # fmt: skip
@@ -28,7 +28,7 @@ _STEP_VECTORS = (
 )  # fmt: skip
 _DECISION_FIELDS = {
     "lam": "lam", "ramp": "ramp", "lam_w": "lam_w", "cost": "cost", "solve_time_s": "solve_time_s",
-    "status": "status", "fallback": "fallback", "ramp_k": "k",
+    "status": "status", "fallback": "fallback", "ramp_k": "k", "solver_work": "work",
 }  # fmt: skip
 
 
@@ -39,7 +39,8 @@ class BatchTrace:
     Per step (R, K): ``u`` computed control u_k; ``u_applied`` input held at t_k; ``ud_lo``,
     ``ud_hi`` the range of ``u^d`` (2) over every value applied in the interval; ``lam`` λ*_k,
     ``ramp`` the bound (18), ``lam_w`` max_e λ^e, ``cost``, ``status``, ``fallback``,
-    ``solve_time_s``, ``ramp_k`` (steps since re-initialisation); ``meas_index`` m_k,
+    ``solve_time_s``, ``solver_work`` (the solver's deterministic work measure,
+    ``Problem2Solution.work``; 0 without a solver), ``ramp_k`` (steps since re-initialisation); ``meas_index`` m_k,
     ``ctrl_index`` j_k, ``meas_of_ctrl`` m_{j_k} (−1 = pre-start); ``piece_hat`` the piece of
     x̂_k in the controller's model, ``piece`` the simulated plant's piece at t_{k+1};
     ``frozen`` whether the open-mode prediction (METHOD.md §6.5) was used.

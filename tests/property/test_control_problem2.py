@@ -235,7 +235,7 @@ def test_minimize_pwl_sum_equals_breakpoint_enumeration(n_terms, n_lines, seed, 
         C = rng.normal(size=(r, n_terms, n_lines))
     lo = rng.uniform(-5, 0, size=r)
     hi = lo + rng.uniform(0, 10, size=r) * (rng.random(r) > 0.1)
-    u, f, conv = minimize_pwl_sum(S, C, lo, hi, grid=grid)
+    u, f, conv, _ = minimize_pwl_sum(S, C, lo, hi, grid=grid)
     assert np.all(conv)
     assert np.all((u >= lo) & (u <= hi))
     f_at_u = (S * u[:, None, None] + C).max(axis=2).sum(axis=1)

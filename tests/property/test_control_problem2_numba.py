@@ -2,7 +2,8 @@
 
 Both run the same algorithm on the same lines (the caller forms ``P z``, ``P B`` with the
 reference's own matmuls, and the kernel sums in numpy's order), so the answers are required to be
-the *same bits*: a campaign's table then does not depend on whether numba is installed. The
+the *same bits* (and the same work measure): a campaign's table then does not depend on the
+kernel switch (``NCSVERIFY_KERNELS``). The
 looser checks come first so that a failure shows its size: statuses exactly, costs and relaxations
 to 1e-12 relative to the problem's rounding scale ``Σ_t max_l (|S_tl| |u| + |C_tl|)`` (with ``P``
 scaled to 1e4 the terms are ~1e4 while the optimum may be ~1), and the compiled ``u`` priced by
@@ -13,6 +14,8 @@ Agreement with HiGHS and cvxpy is proven by tests/property/test_control_problem2
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
@@ -25,12 +28,17 @@ from ncsverify.control.problem2 import (
     evaluate,
     pwl_terms,
 )
+from ncsverify._kernels import kernels
 from ncsverify.testing import problem2_instances
 
 pytest.importorskip("numba")
 
-REF = ExactSolver(backend="numpy")
-FAST = ExactSolver(backend="numba")
+SOLVER = ExactSolver()
+
+
+def _solve(data, choice):
+    with kernels(choice):
+        return SOLVER.solve(data)
 _HC = [HealthCheck.too_slow, HealthCheck.data_too_large]
 RUNS = 16  # instances per example: 16 x 250 examples = 4,000 instances per test run
 
@@ -40,7 +48,7 @@ def _close(a, b, scale):
 
 
 def _assert_agree(data: Problem2Data):
-    ref, fast = REF.solve(data), FAST.solve(data)
+    ref, fast = _solve(data, "numpy"), _solve(data, "numba")
     np.testing.assert_array_equal(fast.status, ref.status)
     np.testing.assert_array_equal(fast.fallback, ref.fallback)
     assert np.all(np.isfinite(fast.u))
@@ -57,7 +65,7 @@ def _assert_agree(data: Problem2Data):
     assert _close(fast.lam[same_u], ref.lam[same_u], cost_scale[same_u])
     assert _close(fast.lam_w[same_u], ref.lam_w[same_u], cost_scale[same_u])
     assert np.all(fast.lam >= 0) and np.all(fast.lam_w >= 0)
-    for name in ("u", "cost", "lam", "lam_w"):
+    for name in ("u", "cost", "lam", "lam_w", "work"):
         np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
 
 
@@ -84,20 +92,33 @@ def test_numba_solution_of_a_run_does_not_depend_on_its_batch(kw):
     kw = dict(kw)
     vertices = kw.pop("w_vertices")
     data = build_problem2(**kw, w_vertices=vertices)
-    whole = FAST.solve(data)
+    whole = _solve(data, "numba")
     for i in range(data.n_runs):
         one = {k: (v[i : i + 1] if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == 8
                    and k not in ("P", "px", "qx") else v) for k, v in kw.items()}  # fmt: skip
-        alone = FAST.solve(build_problem2(**one, w_vertices=vertices[i : i + 1]))
-        for name in ("u", "cost", "lam", "lam_w", "status", "fallback"):
+        alone = _solve(build_problem2(**one, w_vertices=vertices[i : i + 1]), "numba")
+        for name in ("u", "cost", "lam", "lam_w", "status", "fallback", "work"):
             assert getattr(alone, name)[0] == getattr(whole, name)[i] or (
                 np.isnan(getattr(alone, name)[0]) and np.isnan(getattr(whole, name)[i])
             )
 
 
-def test_backend_choice_is_validated():
-    from ncsverify.errors import ConfigError
+def test_kernel_choice_is_one_switch(monkeypatch):
+    from ncsverify import _kernels
+    from ncsverify.errors import EnvironmentProblem
 
-    with pytest.raises(ConfigError, match="backend"):
-        ExactSolver(backend="fortran")
-    assert ExactSolver().backend == "numba"  # auto picks the compiled path when installed
+    with pytest.raises(EnvironmentProblem, match="NCSVERIFY_KERNELS"):
+        with kernels("fortran"):
+            pass
+    monkeypatch.setattr(_kernels, "_CHOICE", None)
+    monkeypatch.setenv("NCSVERIFY_KERNELS", "cuda")
+    with pytest.raises(EnvironmentProblem, match="'cuda'"):
+        _kernels.use_numba()
+    monkeypatch.setenv("NCSVERIFY_KERNELS", "numpy")
+    assert not _kernels.use_numba()
+    monkeypatch.setattr(_kernels, "_CHOICE", None)
+    monkeypatch.delenv("NCSVERIFY_KERNELS")
+    assert _kernels.active() == "numba"  # unset: the compiled path when numba is installed
+    with kernels("numpy"):
+        assert _kernels.active() == "numpy" and os.environ["NCSVERIFY_KERNELS"] == "numpy"
+    assert _kernels.active() == "numba" and "NCSVERIFY_KERNELS" not in os.environ

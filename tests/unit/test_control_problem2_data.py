@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ncsverify._kernels import kernels
 from ncsverify._linalg import rows_dot_in_order
 from ncsverify.control.problem2 import PER_RUN, VECTORS, ExactSolver, build_problem2
 from ncsverify.errors import ConfigError
@@ -83,7 +84,8 @@ def test_bad_inputs_name_the_field():
 def test_solution_is_a_frozen_record(backend):
     if backend == "numba":
         pytest.importorskip("numba")
-    sol = ExactSolver(backend=backend).solve(build_problem2(**_small()))
+    with kernels(backend):
+        sol = ExactSolver().solve(build_problem2(**_small()))
     assert sol.u.shape == sol.solve_time_s.shape == sol.status.shape == (2,)
     assert sol.status.dtype == np.int8 and np.all(sol.solve_time_s > 0)
     with pytest.raises(dataclasses.FrozenInstanceError):
