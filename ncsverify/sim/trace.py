@@ -40,9 +40,10 @@ class BatchTrace:
     ``ud_hi`` the range of ``u^d`` (2) over every value applied in the interval; ``lam`` λ*_k,
     ``ramp`` the bound (18), ``lam_w`` max_e λ^e, ``cost``, ``status``, ``fallback``,
     ``solve_time_s``, ``solver_work`` (the solver's deterministic work measure,
-    ``Problem2Solution.work``; 0 without a solver), ``ramp_k`` (steps since re-initialisation); ``meas_index`` m_k,
-    ``ctrl_index`` j_k, ``meas_of_ctrl`` m_{j_k} (−1 = pre-start); ``piece_hat`` the piece of
-    x̂_k in the controller's model, ``piece`` the simulated plant's piece at t_{k+1};
+    ``Problem2Solution.work``; 0 without a solver), ``ramp_k`` (steps since
+    re-initialisation); ``meas_index`` m_k, ``ctrl_index`` j_k, ``meas_of_ctrl`` m_{j_k}
+    (−1 = pre-start); ``piece_hat`` the piece of x̂_k in the controller's model, ``piece`` the
+    simulated plant's piece at t_{k+1};
     ``frozen`` whether the open-mode prediction (METHOD.md §6.5) was used.
     Per step (R, K, n): ``x_hat``; ``xd`` the realised x^d (7); ``wx_lo``/``wx_hi`` the box (11)
     from the true history, ``wxc_lo``/``wxc_hi`` the controller's own; ``pred_error`` the

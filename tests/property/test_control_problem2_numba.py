@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 
+from ncsverify._kernels import kernels
 from ncsverify.control.problem2 import (
     ExactSolver,
     Problem2Data,
@@ -28,7 +29,6 @@ from ncsverify.control.problem2 import (
     evaluate,
     pwl_terms,
 )
-from ncsverify._kernels import kernels
 from ncsverify.testing import problem2_instances
 
 pytest.importorskip("numba")
