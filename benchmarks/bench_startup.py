@@ -5,7 +5,8 @@ Plain script: ``python benchmarks/bench_startup.py``. ``run()`` returns ``{"name
 and the disturbance module and calls every kernel once on a tiny problem, with
 ``NUMBA_CACHE_DIR`` pointing at an empty folder (cold: everything compiles) and then at the same
 folder again (warm: the cache written by the cold run is loaded). The same process with the
-numpy backends only is the reference for what a process pays without numba.
+numpy kernels only (``NCSVERIFY_KERNELS=numpy``) is the reference for what a process pays
+without numba.
 """
 
 from __future__ import annotations
@@ -20,23 +21,22 @@ _SNIPPET = """
 import numpy as np
 from ncsverify.control.problem2 import ExactSolver, build_problem2
 from ncsverify.disturbance import feedback_box, w_support_pm
-backend = {backend!r}
-solver = ExactSolver(backend=backend)
+solver = ExactSolver()
 data = build_problem2(x_hat=np.ones((1, 2)), Ad=np.eye(2), Bd=[0.0, 1.0], fd=[0.0, 0.0],
     x_ss=np.zeros(2), u_ss=0.0, P=np.eye(2), px=np.eye(2), qx=np.eye(2), r_weight=0.25,
     lam_weight=0.01, lam_bar_weight=1.0, alpha3=[0.0], u_min=-1.0, u_max=1.0, du_max=0.5,
     u_prev=0.0, ramp=[10.0])
 solver.solve(data)
 lo, hi = feedback_box(np.eye(2), [0.0, 1.0], [0.0, 0.0], np.ones((1, 4, 2)), np.ones((1, 4)), 3,
-    1, 2, np.array([0.1]), backend=backend)
-w_support_pm(np.eye(2), np.array([[0.0, 1.0]]), np.array([0.1]), lo, hi, backend=backend)
+    1, 2, np.array([0.1]))
+w_support_pm(np.eye(2), np.array([[0.0, 1.0]]), np.array([0.1]), lo, hi)
 """
 
 
 def _time_process(backend: str, cache_dir: str) -> float:
-    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir, "NCSVERIFY_KERNELS": backend}
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", _SNIPPET.format(backend=backend)], env=env, check=True)
+    subprocess.run([sys.executable, "-c", _SNIPPET], env=env, check=True)
     return time.perf_counter() - t0
 
 

@@ -2,9 +2,11 @@
 
 Same formulas as the numpy reference (the box (11) as the hull over delay pairs, the exact support
 of ``W`` (12)), one run at a time in scalar loops, so the per-step cost is a few microseconds per
-run with no temporary (R, pairs, n, n) arrays. Dot products are summed sequentially, so results
-differ from the reference's ``einsum`` by rounding only (tests compare to 1e-12); each run is
-computed alone, so its bits do not depend on the batch.
+run with no temporary (R, pairs, n, n) arrays. Every dot product and sum is formed as the
+reference forms it (first term, then the others added left to right; the input sum of (11) over
+all ``b`` lags with zero controls beyond ``b'``), so the results are the reference's bits
+(tested with ``assert_array_equal``); each run is computed alone, so its bits do not depend on
+the batch.
 """
 
 from __future__ import annotations
@@ -53,12 +55,13 @@ def feedback_box_batch(x, u, k, a, b, w, imp, g, f_cum, rad_cum):
                 if not valid:
                     continue
                 for q in range(n):
-                    s = 0.0
-                    for j in range(n):
-                        s += imp[i, bp - 1, q, j] * x[i, m, j]
-                    t = 0.0
-                    for lag in range(bp):
-                        t += g[i, lag, q] * u[i, k - ap - lag - 1]
+                    s = imp[i, bp - 1, q, 0] * x[i, m, 0]
+                    for j in range(1, n):
+                        s = s + imp[i, bp - 1, q, j] * x[i, m, j]
+                    t = g[i, 0, q] * u[i, k - ap - 1]
+                    for lag in range(1, b):
+                        uu = u[i, k - ap - lag - 1] if lag < bp else 0.0
+                        t = t + g[i, lag, q] * uu
                     center[q] = s - t - f_cum[i, bp - 1, q]
                 for q in range(n):
                     rad = rad_cum[i, bp - 1, q] * w[i]
@@ -83,11 +86,12 @@ def support_pm_batch(P, bd, w, lo, hi):
     for i in range(r):
         for sgn in range(2):
             for j in range(p):
-                seg = 0.0
-                box = 0.0
-                for q in range(n):
+                c = P[j, 0] if sgn == 0 else -P[j, 0]
+                seg = c * bd[i, 0]
+                box = max(c * lo[i, 0], c * hi[i, 0])
+                for q in range(1, n):
                     c = P[j, q] if sgn == 0 else -P[j, q]
-                    seg += c * bd[i, q]
-                    box += max(c * lo[i, q], c * hi[i, q])
+                    seg = seg + c * bd[i, q]
+                    box = box + max(c * lo[i, q], c * hi[i, q])
                 out[i, sgn * p + j] = abs(seg) * w[i] + box
     return out

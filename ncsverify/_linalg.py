@@ -22,3 +22,13 @@ def rows_dot_in_order(x: np.ndarray, m: np.ndarray) -> np.ndarray:
     for j in range(1, x.shape[1]):
         out = out + x[:, j : j + 1] * m[:, j]
     return out
+
+
+def matvec_in_order(a: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``a[k] @ x[k]`` for a stack, summed as ``Σ_j a[:, :, j] x[:, j]`` left to right:
+    (K, m, n), (K, n) -> (K, m). The order a compiled per-run loop reproduces bit for bit (the
+    drivetrain's sub-stepping), whatever K."""
+    out = a[:, :, 0] * x[:, None, 0]
+    for j in range(1, a.shape[2]):
+        out = out + a[:, :, j] * x[:, None, j]
+    return out

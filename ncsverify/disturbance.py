@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ncsverify import _kernels
 from ncsverify._validation import check_int, check_nonnegative, check_positive
 from ncsverify.errors import ConfigError
 
@@ -187,39 +188,10 @@ def feedback_gains(Ad, Bd, fd, b_max: int) -> FeedbackGains:
     )
 
 
-def _kernels():
-    """The compiled fast paths (:mod:`ncsverify._disturbance_numba`), or None without numba."""
-    global _KERNELS
-    if _KERNELS is False:
-        try:
-            from ncsverify import _disturbance_numba
-        except ImportError:
-            _KERNELS = None
-        else:
-            _KERNELS = _disturbance_numba
-    return _KERNELS
+_KERNEL_MODULE = "ncsverify._disturbance_numba"
 
 
-_KERNELS = False
-_BACKENDS = ("auto", "numba", "numpy")
-
-
-def _use_numba(backend: str) -> bool:
-    if backend not in _BACKENDS:
-        raise ConfigError(f"backend must be one of {list(_BACKENDS)}, got {backend!r}")
-    if backend == "numpy":
-        return False
-    if _kernels() is None:
-        if backend == "numba":
-            raise ConfigError("backend='numba' needs numba: pip install numba")
-        return False
-    return True
-
-
-def feedback_box(
-    Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu, *, gains=None,
-    backend: str = "auto",
-):  # fmt: skip
+def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu, *, gains=None):
     """The box ``Wx_k`` of (11): interval hull of the feedback disturbance over all delays.
 
     For every admissible pair ``(a', b') ∈ {0..a} × {0..b}`` the feedback disturbance is, by
@@ -261,10 +233,10 @@ def feedback_box(
     gains : FeedbackGains, optional
         :func:`feedback_gains` of ``(Ad, Bd, fd, b_max)`` precomputed (e.g. per PWA piece and
         gathered per run), to keep the matrix powers out of a per-step loop.
-    backend : {"auto", "numba", "numpy"}
-        ``"numpy"``: the vectorised reference below; ``"numba"``: the same formulas compiled,
-        run by run (:mod:`ncsverify._disturbance_numba`, equal to rounding, tested); ``"auto"``:
-        numba when installed.
+
+    The numpy reference below and the compiled kernel (:mod:`ncsverify._disturbance_numba`,
+    chosen by :mod:`ncsverify._kernels`) perform the same operations in the same order (dot
+    products summed left to right), so they return the same bits (tested).
 
     Returns
     -------
@@ -295,9 +267,9 @@ def feedback_box(
     if gains is None:
         Ad, Bd, fd = _batch_model(Ad, Bd, fd, r, n)
         gains = feedback_gains(Ad, Bd, fd, b)
-    if _use_numba(backend) and gains.g.shape[0] == r and gains.g.shape[1] == b:
+    if _kernels.use_numba() and gains.g.shape[0] == r and gains.g.shape[1] == b:
         # The kernel enumerates the pairs itself (skipping those reaching before index 0).
-        lo, hi = _kernels().feedback_box_batch(  # contiguous: one layout, one compilation
+        lo, hi = _kernels.load(_KERNEL_MODULE).feedback_box_batch(  # contiguous: one layout, one compilation
             np.ascontiguousarray(x), np.ascontiguousarray(u), k, a, b, np.ascontiguousarray(w),
             gains.i_minus_power, gains.g,
             gains.f_cum, gains.rad_cum,
@@ -317,11 +289,15 @@ def feedback_box(
     ap, bp, m, uidx, used = ap[keep], bp[keep], m[keep], uidx[keep], used[keep]
     xm = x[:, m, :]  # (R, Q, n)
     um = np.where(used, u[:, np.maximum(uidx, 0)], 0.0)  # (R, Q, b)
-    center = (
-        np.einsum("rqnm,rqm->rqn", gains.i_minus_power[:, bp - 1], xm)
-        - np.einsum("rin,rqi->rqn", gains.g, um)
-        - gains.f_cum[:, bp - 1]
-    )
+    # Dot products summed left to right, as the compiled kernel's scalar loops do.
+    imp = gains.i_minus_power[:, bp - 1]  # (R, Q, n, n)
+    state = imp[..., 0] * xm[:, :, None, 0]
+    for j in range(1, n):
+        state = state + imp[..., j] * xm[:, :, None, j]
+    inputs = gains.g[:, None, 0] * um[:, :, 0:1]
+    for lag in range(1, b):
+        inputs = inputs + gains.g[:, None, lag] * um[:, :, lag : lag + 1]
+    center = state - inputs - gains.f_cum[:, bp - 1]
     rad = gains.rad_cum[:, bp - 1] * w[:, None, None]
     valid = np.all(np.isfinite(xm), axis=2) & np.all(np.isfinite(um), axis=2)  # (R, Q)
     lo = np.minimum(lo, np.where(valid[..., None], center - rad, np.inf).min(axis=1))
@@ -384,11 +360,14 @@ def support_W(directions, Bd, wu, box_lo, box_hi):
     r = max(r, b2.shape[0], c.shape[0] if c.ndim == 3 else 1)
     w = np.broadcast_to(np.asarray(wu, dtype=float), (r,))
     c3 = np.broadcast_to(c, (r, *c.shape[-2:])) if c.ndim == 2 else c
-    seg = np.abs(np.einsum("rqn,rn->rq", c3, np.broadcast_to(b2, (r, n)))) * w[:, None]
-    box = np.maximum(
-        c3 * np.broadcast_to(lo2, (r, n))[:, None, :], c3 * np.broadcast_to(hi2, (r, n))[:, None, :]
-    ).sum(axis=2)
-    h = seg + box
+    b2, lo2, hi2 = (np.broadcast_to(v, (r, n))[:, None, :] for v in (b2, lo2, hi2))
+    # Sums over the state left to right, as the compiled kernel's scalar loops do.
+    dot = c3[..., 0] * b2[..., 0]
+    box = np.maximum(c3[..., 0] * lo2[..., 0], c3[..., 0] * hi2[..., 0])
+    for q in range(1, n):
+        dot = dot + c3[..., q] * b2[..., q]
+        box = box + np.maximum(c3[..., q] * lo2[..., q], c3[..., q] * hi2[..., q])
+    h = np.abs(dot) * w[:, None] + box
     return h[0] if unbatched else h
 
 
@@ -400,7 +379,7 @@ def _rows(value, shape) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def w_support_pm(P, Bd, wu, box_lo, box_hi, *, backend: str = "auto"):
+def w_support_pm(P, Bd, wu, box_lo, box_hi):
     """Support of ``W`` in the directions ``+P_j`` then ``−P_j``: what (23) needs per CLF row.
 
     Parameters
@@ -415,13 +394,14 @@ def w_support_pm(P, Bd, wu, box_lo, box_hi, *, backend: str = "auto"):
     ndarray (2p,) or (R, 2p)
         ``[h_W(P_1), …, h_W(P_p), h_W(−P_1), …, h_W(−P_p)]``.
 
-    ``backend`` as in :func:`feedback_box` (the compiled path for batched (R, n) boxes).
+    Batched (R, n) boxes take the compiled kernel when :mod:`ncsverify._kernels` says so (the
+    same bits as :func:`support_W`, tested).
     """
     P = np.asarray(P, dtype=float)
     lo = np.asarray(box_lo, dtype=float)
-    if _use_numba(backend) and lo.ndim == 2 and P.ndim == 2:
+    if _kernels.use_numba() and lo.ndim == 2 and P.ndim == 2:
         r, n = lo.shape
-        return _kernels().support_pm_batch(
+        return _kernels.load(_KERNEL_MODULE).support_pm_batch(
             P, _rows(Bd, (r, n)), _rows(wu, (r,)), lo, _rows(box_hi, (r, n))
         )
     return support_W(np.concatenate([P, -P], axis=0), Bd, wu, box_lo, box_hi)

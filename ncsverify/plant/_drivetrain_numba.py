@@ -4,8 +4,8 @@ Per run, for its own number of whole sub-steps: the exact ZOH map of its current
 5x5 matrix-vector product), the piece of the new state from the region boundaries (28) and the
 wheel split, and the reset maps (29) until the piece is stable: the same operations as
 ``Propagator._substep`` (``locate_events=False``) with ``Drivetrain.piece_of`` / ``reset``, in
-the same order, including the order in which ``numpy.einsum`` sums the 5-term dot product (two
-interleaved accumulators, checked against numpy 2.4), so the states are the reference's bits
+the same order, including the dot product summed left to right as
+:func:`ncsverify._linalg.matvec_in_order` sums it, so the states are the reference's bits
 (tested). Each run is computed alone: bits independent of the batch.
 """
 
@@ -74,13 +74,10 @@ def substeps(x, u, piece, n_sub, Ad, Bd, fd, table_row, regions, region_row):
         p = piece[i]
         for _ in range(n_sub[i]):
             for a in range(n):
-                even = Ad[t, p, a, 0] * x[i, 0]
-                odd = Ad[t, p, a, 1] * x[i, 1]
-                for j in range(2, n, 2):
-                    even += Ad[t, p, a, j] * x[i, j]
-                for j in range(3, n, 2):
-                    odd += Ad[t, p, a, j] * x[i, j]
-                y[a] = even + odd + Bd[t, p, a] * u[i] + fd[t, p, a]
+                acc = Ad[t, p, a, 0] * x[i, 0]
+                for j in range(1, n):
+                    acc = acc + Ad[t, p, a, j] * x[i, j]
+                y[a] = acc + Bd[t, p, a] * u[i] + fd[t, p, a]
             for a in range(n):
                 x[i, a] = y[a]
             old = p

@@ -30,6 +30,8 @@ from collections import OrderedDict
 import numpy as np
 import scipy.linalg
 
+from ncsverify import _kernels
+from ncsverify._linalg import matvec_in_order
 from ncsverify._validation import check_int, check_positive
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import augmented_matrix
@@ -90,12 +92,11 @@ class Propagator:
         Zeno guard for ``locate_events``.
     cache_size : int
         Number of distinct sub-step lengths whose per-piece propagators are cached.
-    backend : {"auto", "numba", "numpy"}
-        Whole sub-steps of the plain mode for a drivetrain (or a batch of them): ``"numpy"`` the
-        batched loop below (the reference), ``"numba"`` the same operations compiled per run
-        (:mod:`ncsverify.plant._drivetrain_numba`, the same bits, tested); ``"auto"``: numba
-        when installed and the plant is a drivetrain. Other plants and ``locate_events`` always
-        use the numpy path.
+
+    Whole sub-steps of the plain mode for a drivetrain (or a batch of them) take the compiled
+    kernel (:mod:`ncsverify.plant._drivetrain_numba`, the same operations per run, the same
+    bits, tested) when :mod:`ncsverify._kernels` says so; other plants and ``locate_events``
+    always use the batched numpy loop below (the reference).
     """
 
     def __init__(
@@ -107,7 +108,6 @@ class Propagator:
         event_tol_s: float = 1e-11,
         max_events_per_substep: int = 8,
         cache_size: int = 64,
-        backend: str = "auto",
     ) -> None:
         if plant.n_u != 1:
             raise ConfigError(f"Propagator needs a plant with n_u == 1, got {plant.n_u}")
@@ -131,14 +131,7 @@ class Propagator:
         )
         self._cache: OrderedDict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._maps(self.substep_s)
-        if backend not in ("auto", "numba", "numpy"):
-            raise ConfigError(f"backend must be one of ['auto', 'numba', 'numpy'], got {backend!r}")
-        self._fast = None if backend == "numpy" or self.locate_events else self._fast_setup()
-        if backend == "numba" and self._fast is None:
-            raise ConfigError(
-                "Propagator(backend='numba') needs numba, a drivetrain plant and "
-                "locate_events=False"
-            )
+        self._fast = None if self.locate_events else self._fast_setup()
 
     def _fast_setup(self):
         """Kernel and tables of the compiled sub-stepping, or None where it does not apply."""
@@ -147,17 +140,13 @@ class Propagator:
         plants = getattr(self.plant, "plants", None) if self._batched else (self.plant,)
         if not plants or not all(isinstance(p, Drivetrain) for p in plants):
             return None
-        try:
-            from ncsverify.plant._drivetrain_numba import substeps
-        except ImportError:
-            return None
         Ad, Bd, fd = self._maps(self.substep_s)
         if not self._batched:
             Ad, Bd, fd = Ad[None], Bd[None], fd[None]
         regions = np.array(
             [[float(p.region_parameters()[name]) for name in REGION_PARAMETERS] for p in plants]
         )
-        return substeps, Ad, Bd, fd, regions
+        return Ad, Bd, fd, regions
 
     # ---------------------------------------------------------------------------------------
     def _maps(self, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -197,14 +186,14 @@ class Propagator:
         if full.any():
             maps = self._maps(self.substep_s)
             Ad, Bd, fd = (self._select(m, piece[full], rows[full]) for m in maps)
-            out[full] = np.einsum("kij,kj->ki", Ad, x[full]) + Bd * u[full, None] + fd
+            out[full] = matvec_in_order(Ad, x[full]) + Bd * u[full, None] + fd
         other = ~full
         if other.any():
             n = self._n
             M = self._select(self._M, piece[other], rows[other])
             E = expm_batch(M * tau[other, None, None])
             out[other] = (
-                np.einsum("kij,kj->ki", E[:, :n, :n], x[other])
+                matvec_in_order(E[:, :n, :n], x[other])
                 + E[:, :n, n] * u[other, None]
                 + E[:, :n, n + 1]
             )
@@ -334,10 +323,11 @@ class Propagator:
         n_full = np.floor(dt / h + 1e-9).astype(int)
         rest = np.maximum(dt - n_full * h, 0.0)
         rest[rest < 1e-12 * h] = 0.0
-        if self._fast is not None and n_full.max(initial=0) > 0:
-            kernel, Ad, Bd, fd, regions = self._fast
+        if self._fast is not None and n_full.max(initial=0) > 0 and _kernels.use_numba():
+            Ad, Bd, fd, regions = self._fast
             row = rows if self._batched else np.zeros(R, dtype=np.int64)
             piece = piece.astype(np.int64)
+            kernel = _kernels.load("ncsverify.plant._drivetrain_numba").substeps
             kernel(x, u, piece, n_full, Ad, Bd, fd, row, regions, row)
             n_full = np.zeros_like(n_full)
         full_tau = np.full(R, h)

@@ -1,8 +1,8 @@
 """Compiled feedback box (11) and support of W (12) (numba) against the numpy reference.
 
-Same formulas, summed in another order, so the results agree to 1e-12 of the magnitudes
-involved; missing history (NaN) and indices before 0 must be skipped alike. The brute-force
-soundness tests in test_disturbance_soundness.py run the default (compiled) path too.
+Same formulas in the same order of operations, so the results must be the same bits; missing
+history (NaN) and indices before 0 must be skipped alike. The brute-force soundness tests in
+test_disturbance_soundness.py run the default (compiled) path too.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ncsverify._kernels import kernels
 from ncsverify.disturbance import feedback_box, feedback_gains, w_support_pm
 
 pytest.importorskip("numba")
@@ -35,31 +36,34 @@ def test_numba_feedback_box_and_support_match_numpy(n, a, b, k, r, missing, seed
     w = rng.uniform(0, 5, size=r)
     gains = feedback_gains(ad, bd, fd, b)
     out = {}
-    for backend in ("numpy", "numba"):
-        out[backend] = feedback_box(ad, bd, fd, x, u, k, a, b, w, gains=gains, backend=backend)
-        # Without precomputed gains, too (they are then formed inside).
-        again = feedback_box(ad, bd, fd, x, u, k, a, b, w, backend=backend)
-        np.testing.assert_allclose(again[0], out[backend][0], rtol=1e-12, atol=1e-9)
+    for choice in ("numpy", "numba"):
+        with kernels(choice):
+            out[choice] = feedback_box(ad, bd, fd, x, u, k, a, b, w, gains=gains)
+            # Without precomputed gains, too (they are then formed inside).
+            again = feedback_box(ad, bd, fd, x, u, k, a, b, w)
+        np.testing.assert_array_equal(again[0], out[choice][0])
+        np.testing.assert_array_equal(again[1], out[choice][1])
+    # The looser check first, so that a failure shows its size.
     scale = 1e-12 * mag * (1 + np.abs(ad).max()) ** b
     for ref, fast in zip(out["numpy"], out["numba"], strict=True):
         assert np.all(np.abs(ref - fast) <= scale * 10 * (b + 1) * n)
+        np.testing.assert_array_equal(fast, ref)
     lo, hi = out["numpy"]
     P = rng.normal(size=(n + 2, n)) * 1e4
-    s_ref = w_support_pm(P, bd, w, lo, hi, backend="numpy")
-    s_fast = w_support_pm(P, bd, w, lo, hi, backend="numba")
-    mag = np.abs(P).sum(axis=1).max() * (1 + np.abs(lo).max() + np.abs(hi).max() + w.max())
-    np.testing.assert_allclose(s_fast, s_ref, rtol=0, atol=1e-12 * mag)
+    with kernels("numpy"):
+        s_ref = w_support_pm(P, bd, w, lo, hi)
+    with kernels("numba"):
+        s_fast = w_support_pm(P, bd, w, lo, hi)
+    np.testing.assert_array_equal(s_fast, s_ref)
 
 
-def test_numba_feedback_box_unbatched_and_backend_check():
-    from ncsverify.errors import ConfigError
-
+def test_numba_feedback_box_unbatched():
     rng = np.random.default_rng(3)
     ad, bd, fd = np.eye(2) * 0.9, np.array([0.1, 1.0]), np.zeros(2)
     x, u = rng.normal(size=(6, 2)), rng.normal(size=6)
-    ref = feedback_box(ad, bd, fd, x, u, 5, 2, 3, 0.5, backend="numpy")
-    fast = feedback_box(ad, bd, fd, x, u, 5, 2, 3, 0.5, backend="numba")
+    with kernels("numpy"):
+        ref = feedback_box(ad, bd, fd, x, u, 5, 2, 3, 0.5)
+    with kernels("numba"):
+        fast = feedback_box(ad, bd, fd, x, u, 5, 2, 3, 0.5)
     assert ref[0].shape == fast[0].shape == (2,)
-    np.testing.assert_allclose(fast, ref, rtol=1e-13, atol=1e-15)
-    with pytest.raises(ConfigError, match="backend"):
-        feedback_box(ad, bd, fd, x, u, 5, 2, 3, 0.5, backend="gpu")
+    np.testing.assert_array_equal(fast, ref)

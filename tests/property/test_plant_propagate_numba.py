@@ -1,7 +1,7 @@
 """Compiled drivetrain sub-stepping (numba) against the numpy Propagator (METHOD.md §3).
 
-The kernel repeats the reference's operations in its order (including einsum's summation order),
-so the states and pieces must be the same bits, over piece switches and resets (launch from
+The kernel repeats the reference's operations in its order (the dot product summed left to
+right, as ``ncsverify._linalg.matvec_in_order``), so the states and pieces must be the same bits, over piece switches and resets (launch from
 rest: open -> closing with the x1 reset (29); stopping wheels), for one shared plant and for a
 PlantBatch of per-run parameters, and for whole intervals plus odd remainders (the on-arrival
 actuator; the remainders go through expm_batch on both paths).
@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ncsverify.errors import ConfigError
+from ncsverify._kernels import kernels
 from ncsverify.plant import Propagator, dc_servo, drivetrain
 from ncsverify.plant.batch import PlantBatch
 from ncsverify.plant.drivetrain import Drivetrain
@@ -48,25 +48,23 @@ def test_numba_substeps_are_the_numpy_bits(seed, r, batch, odd, steps):
         ])  # fmt: skip
     else:
         plant = DT
-    ref = Propagator(plant, substep_s=5e-4, backend="numpy")
-    fast = Propagator(plant, substep_s=5e-4, backend="numba")
+    prop = Propagator(plant, substep_s=5e-4)
     xa = xb = _states(rng, r)
     pa = pb = None
     for _ in range(steps):
         u = rng.uniform(-60.0, 160.0, r)
         dt = rng.uniform(0.0, 6e-3, r) if odd else 5e-3
-        xa, pa = ref.advance(xa, u, dt, pa)
-        xb, pb = fast.advance(xb, u, dt, pb)
+        with kernels("numpy"):
+            xa, pa = prop.advance(xa, u, dt, pa)
+        with kernels("numba"):
+            xb, pb = prop.advance(xb, u, dt, pb)
         np.testing.assert_array_equal(xb, xa)
         np.testing.assert_array_equal(pb, pa)
 
 
-def test_backend_applies_to_drivetrains_only():
-    with pytest.raises(ConfigError, match="backend"):
-        Propagator(dc_servo(), backend="numba")
-    with pytest.raises(ConfigError, match="backend"):
-        Propagator(DT, backend="jax")
-    assert Propagator(dc_servo())._fast is None  # auto: the numpy path for other plants
+def test_compiled_path_applies_to_drivetrains_only():
+    assert Propagator(dc_servo())._fast is None  # the numpy path for other plants
+    assert Propagator(DT, locate_events=True)._fast is None
     assert Propagator(DT)._fast is not None
 
 
@@ -76,12 +74,13 @@ def test_launch_from_rest_switches_pieces_and_stays_bit_identical():
     r = 8
     x = np.tile(DT.steady_state(0.0).x_ss, (r, 1))
     u = np.linspace(60.0, 160.0, r)
-    ref = Propagator(DT, substep_s=5e-4, backend="numpy")
-    fast = Propagator(DT, substep_s=5e-4, backend="numba")
+    prop = Propagator(DT, substep_s=5e-4)
     xa, xb, pa, pb, seen = x, x, None, None, set()
     for _ in range(400):
-        xa, pa = ref.advance(xa, u, 5e-3, pa)
-        xb, pb = fast.advance(xb, u, 5e-3, pb)
+        with kernels("numpy"):
+            xa, pa = prop.advance(xa, u, 5e-3, pa)
+        with kernels("numba"):
+            xb, pb = prop.advance(xb, u, 5e-3, pb)
         seen.update(pa.tolist())
         np.testing.assert_array_equal(xb, xa)
         np.testing.assert_array_equal(pb, pa)
