@@ -993,6 +993,7 @@ class CvxpySolver:
             with_ramp,
         )
         pr = lp.params
+        # One run's vectors: BLAS sees the same shapes whatever the batch.
         pr["pxz"].value = data.px @ data.z0[i]
         pr["pxb"].value = data.px @ data.b[i]
         pr["qx"].value = data.qx_norm[i]

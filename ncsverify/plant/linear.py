@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import check_array, check_finite
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
@@ -79,8 +80,9 @@ class LinearPlant:
         return np.array(x, dtype=float, copy=True)
 
     def output(self, x: np.ndarray) -> np.ndarray:
-        """(R, n) -> (R,) ``x @ C``."""
-        return np.asarray(x, dtype=float) @ self.C
+        """(R, n) -> (R,) ``x @ C``, summed left to right (not BLAS: the same bits for a row
+        whatever the rows around it)."""
+        return rows_dot_in_order(np.asarray(x, dtype=float), self.C[None, :])[:, 0]
 
     def steady_state(self, reference: float) -> SteadyState:
         """Equilibrium with ``C x_ss = reference``: solve ``[A B; C 0] [x; u] = [-f; r]``.

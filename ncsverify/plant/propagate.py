@@ -65,6 +65,9 @@ def expm_batch(M: np.ndarray) -> np.ndarray:
     squarings = squarings.astype(int)
     A = M / np.ldexp(1.0, squarings)[:, None, None]
     eye = np.broadcast_to(np.eye(M.shape[-1]), M.shape)
+    # np.matmul on a stack calls BLAS once per matrix with the same (m, m, m) sizes, so each
+    # product's bits do not depend on the other matrices in the stack (tested: on-arrival runs
+    # alone and in a batch).
     E = eye + A / _TAYLOR_DEGREE
     for j in range(_TAYLOR_DEGREE - 1, 0, -1):
         E = eye + np.matmul(A, E) / j

@@ -17,7 +17,7 @@ import pytest
 
 from ncsverify.campaign import expand, parse_campaign
 from ncsverify.plant.batch import PlantBatch
-from ncsverify.runner import _batch_key, _simulate_group
+from ncsverify.runner import _batch_key, _simulate_group, simulate_runs
 
 ROOT = Path(__file__).resolve().parents[2]
 N_RUNS = 8
@@ -95,3 +95,58 @@ def test_same_seed_same_trace_twice():
     first, _, _ = _simulate_group(runs)
     second, _, _ = _simulate_group(runs)
     _assert_same(first, second, [0, 1])
+
+
+# Every controller kind on every plant kind: a run's trace and its results row (every margin,
+# the work measure) are the same bits alone and in a batch of several. The baseline computes
+# u_ss + K (x̂ − x_ss) through the ordered row products; through BLAS it differed by up to
+# ~1e-13 between batch sizes.
+_STEPS = {
+    "drivetrain": {"kind": "step", "name": "d", "start": 10.0, "end": 15.0, "at_s": 0.05,
+                   "duration_s": 0.25},
+    "dc-servo": {"kind": "step", "name": "s", "start": 0.0, "end": 1.0, "at_s": 0.05,
+                 "duration_s": 0.25},
+    "double-integrator": {"kind": "step", "name": "i", "start": 0.0, "end": 1.0, "at_s": 0.05,
+                          "duration_s": 0.25},
+}  # fmt: skip
+
+
+def _kind_runs(plant: str, controller: str) -> list:
+    mapping = tomllib.loads((ROOT / "campaigns" / "smoke.toml").read_text())
+    mapping.update(runs=5, reference=_STEPS[plant])
+    mapping["controller"] = {"kind": controller, **({"solver": "exact"} if controller == "mpc" else {})}
+    mapping["plant"] = {"kind": plant, "gear": 1} if plant == "drivetrain" else {"kind": plant}
+    if plant != "drivetrain":
+        mapping["network"]["design_tau_max_s"] = 0.009
+        for channel in ("sensor_to_controller", "controller_to_actuator"):
+            mapping["network"][channel] = {"kind": "uniform", "tau_max_s": 0.009}
+    return expand(parse_campaign(mapping, source=f"{plant}/{controller} (determinism test)"))
+
+
+@pytest.mark.parametrize("controller", ["mpc", "baseline"])
+@pytest.mark.parametrize("plant", ["drivetrain", "dc-servo", "double-integrator"])
+def test_every_controller_and_plant_is_bit_identical_alone_and_in_a_batch(plant, controller):
+    runs = _kind_runs(plant, controller)
+    groups: dict[tuple, list] = {}
+    for run in runs:
+        groups.setdefault(_batch_key(run), []).append(run)
+    assert {key[1] for key in groups} == {"sampled", "on-arrival"}  # both fidelities
+    for group in groups.values():
+        whole, _, _ = _simulate_group(group)
+        assert np.abs(whole.u).max() > 0  # the loop really acts
+        for r, run in enumerate(group):
+            alone, _, _ = _simulate_group([run])
+            _assert_same(whole, alone, [r])
+    options = {"I7": {"budget_s": 100.0}}  # outcome independent of the machine
+    together = simulate_runs(runs, options)
+    for run, row in zip(runs, together, strict=True):
+        (alone,) = simulate_runs([run], options)
+        assert row["error"] is None and alone["error"] is None, row["error"] or alone["error"]
+        for key, value in row.items():
+            if key in ("wall_time_s", "I7_margin", "I7_t_worst_s"):
+                continue  # measured times
+            assert value == alone[key] or (value != value and alone[key] != alone[key]), key
+        if controller == "mpc":
+            assert row["solver_work_max"] > 0 and row["solver_work_total"] >= row["solver_work_max"]
+        else:
+            assert row["solver_work_max"] == row["solver_work_total"] == 0
