@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from ncsverify._kernels import kernels
 from ncsverify.campaign import load_campaign
 from ncsverify.results import chunk_files, read_results
 from ncsverify.runner import replay, run_campaign
@@ -62,6 +63,24 @@ def test_same_table_for_one_two_workers_and_dask(tmp_path):
                 pd.read_parquet(tmp_path / "one" / "traces" / name).drop(columns="solve_time_s"),
                 pd.read_parquet(tmp_path / folder / "traces" / name).drop(columns="solve_time_s"),
             )
+
+
+def test_same_table_on_the_numba_and_the_numpy_kernels(tmp_path):
+    """NCSVERIFY_KERNELS changes speed only: every deterministic column (margins, outcomes, the
+    solver's work measure) is the same bits, end to end, on the smoke campaign's four runs."""
+    spec = load_campaign(_campaign(tmp_path, runs=4))
+    tables = {}
+    for choice in ("numba", "numpy"):
+        with kernels(choice):
+            tables[choice] = run_campaign(
+                spec, out_dir=tmp_path / choice, n_jobs=2 if choice == "numpy" else 1,
+                chunk_runs=2,
+            ).table  # fmt: skip
+    numba, numpy_ = tables["numba"], tables["numpy"]
+    assert (numba["outcome"] != "error").all(), numba["error"].dropna().tolist()
+    assert (numba["solver_work_max"] > 0).all()
+    assert (numba["solver_work_total"] >= numba["solver_work_max"]).all()
+    pd.testing.assert_frame_equal(_comparable(numba), _comparable(numpy_))
 
 
 def test_loky_pool_gives_the_same_table(tmp_path, monkeypatch):
