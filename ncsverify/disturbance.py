@@ -269,7 +269,8 @@ def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu,
         gains = feedback_gains(Ad, Bd, fd, b)
     if _kernels.use_numba() and gains.g.shape[0] == r and gains.g.shape[1] == b:
         # The kernel enumerates the pairs itself (skipping those reaching before index 0).
-        lo, hi = _kernels.load(_KERNEL_MODULE).feedback_box_batch(  # contiguous: one layout, one compilation
+        # Contiguous arguments: one layout, one compilation.
+        lo, hi = _kernels.load(_KERNEL_MODULE).feedback_box_batch(
             np.ascontiguousarray(x), np.ascontiguousarray(u), k, a, b, np.ascontiguousarray(w),
             gains.i_minus_power, gains.g,
             gains.f_cum, gains.rad_cum,

@@ -114,7 +114,9 @@ _STEPS = {
 def _kind_runs(plant: str, controller: str) -> list:
     mapping = tomllib.loads((ROOT / "campaigns" / "smoke.toml").read_text())
     mapping.update(runs=5, reference=_STEPS[plant])
-    mapping["controller"] = {"kind": controller, **({"solver": "exact"} if controller == "mpc" else {})}
+    mapping["controller"] = {"kind": controller}
+    if controller == "mpc":
+        mapping["controller"]["solver"] = "exact"
     mapping["plant"] = {"kind": plant, "gear": 1} if plant == "drivetrain" else {"kind": plant}
     if plant != "drivetrain":
         mapping["network"]["design_tau_max_s"] = 0.009
