@@ -3,8 +3,9 @@
 The kernel repeats the reference's operations in its order (the dot product summed left to
 right, as ``ncsverify._linalg.matvec_in_order``), so the states and pieces must be the same
 bits, over piece switches and resets (launch from rest: open -> closing with the x1 reset (29);
-stopping wheels), for one shared plant and for a PlantBatch of per-run parameters, and for whole intervals plus odd remainders (the on-arrival
-actuator; the remainders go through expm_batch on both paths).
+stopping wheels), for one shared plant and for a PlantBatch of per-run parameters, and for whole
+intervals plus odd remainders (the on-arrival actuator; the remainders go through expm_batch on
+both paths).
 """
 
 from __future__ import annotations
