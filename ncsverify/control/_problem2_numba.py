@@ -50,35 +50,13 @@ def _terms_at(S, C, cnt, u, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _support_line(S, C, cnt, x, largest, out):
-    """Per term, the line active at ``x`` with the largest (``largest``) or smallest slope,
-    ties broken by the largest intercept, as ``out[0:4]`` slopes and ``out[4:8]`` intercepts:
-    the supporting line of ``minimize_pwl_sum``."""
-    for t in range(4):
-        m = S[t, 0] * x + C[t, 0]
-        for j in range(1, cnt[t]):
-            v = S[t, j] * x + C[t, j]
-            if v > m:
-                m = v
-        best = np.nan
-        for j in range(cnt[t]):
-            if S[t, j] * x + C[t, j] == m:
-                if best != best or (S[t, j] > best if largest else S[t, j] < best):
-                    best = S[t, j]
-        c_best = -_INF
-        for j in range(cnt[t]):
-            if S[t, j] * x + C[t, j] == m and S[t, j] == best and C[t, j] > c_best:
-                c_best = C[t, j]
-        out[t] = best
-        out[4 + t] = c_best
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
+def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
     """Scalar version of minimize_pwl_sum for one run: (u, f, converged, rounds). ``f, dp, dm,
-    pts`` (grid + 1) and ``abc`` (12) are scratch."""
+    cp, cm, pts`` (grid + 1) and ``abc`` (20) are scratch. ``cp``, ``cm``: intercept sums of the
+    supporting lines (per term the active line of largest / smallest slope, ties to the largest
+    intercept), gathered in the same pass as the slopes."""
     grid = frac.shape[0] - 1
-    a4, b4, c4 = abc[:4], abc[4:8], abc[8:12]
+    a4, b4, c4, d4, e4 = abc[:4], abc[4:8], abc[8:12], abc[12:16], abc[16:20]
     for t in range(4):
         ms = abs(S[t, 0])
         mc = abs(C[t, 0])
@@ -92,7 +70,6 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
     s_mag = _sum4(a4[0], a4[1], a4[2], a4[3])
     c_mag = _sum4(b4[0], b4[1], b4[2], b4[3])
     c_mag = c_mag + _EPS * (s_mag * max(abs(lo), abs(hi)))
-    line = np.empty(8)
     a = lo
     b = hi
     u_best = a
@@ -111,18 +88,30 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
                         m = v
                 smax = -_INF
                 smin = _INF
+                cmax = -_INF
+                cmin = -_INF
                 for j in range(cnt[t]):
                     if S[t, j] * x + C[t, j] == m:
                         if S[t, j] > smax:
                             smax = S[t, j]
+                            cmax = C[t, j]
+                        elif S[t, j] == smax and C[t, j] > cmax:
+                            cmax = C[t, j]
                         if S[t, j] < smin:
                             smin = S[t, j]
+                            cmin = C[t, j]
+                        elif S[t, j] == smin and C[t, j] > cmin:
+                            cmin = C[t, j]
                 a4[t] = m
                 b4[t] = smax
                 c4[t] = smin
+                d4[t] = cmax
+                e4[t] = cmin
             f[g] = _sum4(a4[0], a4[1], a4[2], a4[3])
             dp[g] = _sum4(b4[0], b4[1], b4[2], b4[3])
             dm[g] = _sum4(c4[0], c4[1], c4[2], c4[3])
+            cp[g] = _sum4(d4[0], d4[1], d4[2], d4[3])
+            cm[g] = _sum4(e4[0], e4[1], e4[2], e4[3])
         ir = grid
         found = False
         for g in range(grid + 1):
@@ -142,10 +131,8 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
             uc = ub
             lower = 0.0  # not used: a kink is a minimiser
         else:
-            _support_line(S, C, cnt, ua, True, line)
-            ca = _sum4(line[4], line[5], line[6], line[7])
-            _support_line(S, C, cnt, ub, False, line)
-            cb = _sum4(line[4], line[5], line[6], line[7])
+            ca = cp[il]
+            cb = cm[ir]
             den = sa - sb
             uc = (cb - ca) / den if den != 0.0 else np.nan
             if not np.isfinite(uc):
@@ -243,13 +230,14 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
     cnt[3] = 2 * p + 1
     g1 = frac.shape[0]
     # One scratch allocation cut into views: at R = 1 each allocation is a visible cost.
-    work = np.empty(8 * width + 4 * g1 + 2 * p + 2 * nx + 16)
+    work = np.empty(8 * width + 6 * g1 + 2 * p + 2 * nx + 24)
     S = work[: 4 * width].reshape((4, width))
     C = work[4 * width : 8 * width].reshape((4, width))
     at = 8 * width
-    f, dp, dm, pts = work[at : at + g1], work[at + g1 : at + 2 * g1], \
-        work[at + 2 * g1 : at + 3 * g1], work[at + 3 * g1 : at + 4 * g1]  # fmt: skip
-    at += 4 * g1
+    f, dp, dm = work[at : at + g1], work[at + g1 : at + 2 * g1], work[at + 2 * g1 : at + 3 * g1]
+    cp, cm = work[at + 3 * g1 : at + 4 * g1], work[at + 4 * g1 : at + 5 * g1]
+    pts = work[at + 5 * g1 : at + 6 * g1]
+    at += 6 * g1
     pz, pb, pxz, pxb = work[at : at + p], work[at + p : at + 2 * p], \
         work[at + 2 * p : at + 2 * p + nx], work[at + 2 * p + nx : at + 2 * p + 2 * nx]  # fmt: skip
     at += 2 * p + 2 * nx
@@ -336,12 +324,12 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
         if ok_ramp:
             fb = _NONE
             u, cost, conv, rounds = _minimize(
-                S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, pts, abc
+                S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
             )
         elif ok_n:
             fb = _NO_RAMP
             u, cost, conv, rounds = _minimize(
-                S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc
+                S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
             )
         else:
             fb = _HOLD_SS

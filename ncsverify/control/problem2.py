@@ -736,7 +736,7 @@ class ExactSolver:
     def _solve_numba(self, data: Problem2Data) -> Problem2Solution:
         # Lean on purpose: at R = 1 each numpy call here costs as much as the compiled solve.
         t0 = time.perf_counter()
-        out, codes, work = _kernels.load(_KERNEL_MODULE).solve_batch(
+        out, codes, work = (_SOLVE_BATCH or _solve_batch())(
             data.vectors, data.per_run, data.w_support, data.P, data.px,
             data.r_weight, data.lam_weight, data.lam_bar_weight,
             _grid_fractions(max(2, self.grid)), _MAX_ROUNDS,
@@ -834,8 +834,15 @@ def _grid_fractions(grid: int) -> np.ndarray:
     return frac
 
 
-_KERNEL_MODULE = "ncsverify.control._problem2_numba"
 _MAX_ROUNDS = 200
+_SOLVE_BATCH = None
+
+
+def _solve_batch():
+    """The compiled batch solver, loaded on first use (kept here: a lookup per step costs)."""
+    global _SOLVE_BATCH
+    _SOLVE_BATCH = _kernels.load("ncsverify.control._problem2_numba").solve_batch
+    return _SOLVE_BATCH
 
 
 def _map_cvxpy_status(status: str) -> Status:

@@ -144,7 +144,7 @@ def test_cost_error_on_wide_intervals_scales_with_the_solution(seed, width):
     g1 = 5
     got = kernel._minimize(
         np.ascontiguousarray(S[0]), np.ascontiguousarray(C[0]), np.full(4, 2), -width, width,
-        np.linspace(0.0, 1.0, g1), 200, *(np.empty(g1) for _ in range(4)), np.empty(12),
+        np.linspace(0.0, 1.0, g1), 200, *(np.empty(g1) for _ in range(6)), np.empty(20),
     )  # fmt: skip
     assert got == (u[0], cost[0], True, rounds[0])
     # The same through the solver on a Problem 2 of one term-set: HiGHS agrees on the optimum.
