@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ncsverify import _kernels
 from ncsverify._malloc import reuse_freed_memory
 from ncsverify._pool import local_pool, stop_workers
 from ncsverify.campaign import CampaignSpec, RunSpec, expand
@@ -454,6 +455,8 @@ def run_campaign(
         raise ConfigError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
     if n_jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {n_jobs}")
+    # A bad NCSVERIFY_KERNELS is an environment error here, not an error row in every worker.
+    _kernels.active()
     if runs is not None:
         if runs < 1:
             raise ConfigError(f"--runs must be >= 1, got {runs}")

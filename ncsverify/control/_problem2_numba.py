@@ -9,7 +9,8 @@ the numpy path costs ~40 numpy calls per multi-section round, this one a few mic
 Bit-identical to the reference: both form ``P z``, ``P B``, ``Px z``, ``Px B`` as dot products
 summed in index order (:func:`ncsverify._linalg.rows_dot_in_order`; no BLAS, whose blocking and
 fused multiply-adds no scalar loop reproduces), and everything else follows the reference
-operation by operation, so a campaign's table does not depend on whether numba is installed.
+operation by operation, so a campaign's table does not depend on the kernel switch
+(:mod:`ncsverify._kernels`).
 Tests (``tests/property/test_control_problem2_numba.py``) compare the two on thousands of random
 instances. Each run is computed alone, so a run's result is the same bits whatever batch it is in
 (the property the runner's chunking relies on).

@@ -83,6 +83,18 @@ def test_same_table_on_the_numba_and_the_numpy_kernels(tmp_path):
     pd.testing.assert_frame_equal(_comparable(numba), _comparable(numpy_))
 
 
+def test_a_bad_kernel_switch_is_refused_before_any_run(tmp_path, monkeypatch):
+    from ncsverify import _kernels
+    from ncsverify.errors import EnvironmentProblem
+
+    monkeypatch.setattr(_kernels, "_CHOICE", None)
+    monkeypatch.setenv("NCSVERIFY_KERNELS", "gpu")
+    spec = load_campaign(_campaign(tmp_path, runs=2))
+    with pytest.raises(EnvironmentProblem, match="NCSVERIFY_KERNELS must be one of"):
+        run_campaign(spec, out_dir=tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
 def test_loky_pool_gives_the_same_table(tmp_path, monkeypatch):
     # The pool where fork is unavailable (macOS, Windows), exercised here on Linux too.
     monkeypatch.setattr("ncsverify._pool._use_fork", lambda: False)
