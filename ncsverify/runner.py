@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ncsverify import _kernels
 from ncsverify._malloc import reuse_freed_memory
 from ncsverify._pool import deferred_interrupts, local_pool, stop_workers
 from ncsverify._preflight import (
@@ -339,7 +340,7 @@ def simulate_runs(
                     else None
                     for name in enabled
                 }
-                rows[run.index] = make_row(run, records)
+                rows[run.index] = make_row(run, records, solver_work=trace.solver_work[r])
             if len(attempt) == len(group):
                 break  # the whole group worked: no per-run retries
     return [rows[run.index] for run in runs]
@@ -594,6 +595,8 @@ def run_campaign(
         spec = dataclasses.replace(
             spec, statistics=dataclasses.replace(spec.statistics, stopping="sequential")
         )
+    # A bad NCSVERIFY_KERNELS is an environment error here, not an error row in every worker.
+    _kernels.active()
     if runs is not None:
         spec = dataclasses.replace(spec, runs=int(runs))
     out = Path(out_dir)

@@ -9,7 +9,8 @@ the numpy path costs ~40 numpy calls per multi-section round, this one a few mic
 Bit-identical to the reference: both form ``P z``, ``P B``, ``Px z``, ``Px B`` as dot products
 summed in index order (:func:`ncsverify._linalg.rows_dot_in_order`; no BLAS, whose blocking and
 fused multiply-adds no scalar loop reproduces), and everything else follows the reference
-operation by operation, so a campaign's table does not depend on whether numba is installed.
+operation by operation, so a campaign's table does not depend on the kernel switch
+(:mod:`ncsverify._kernels`).
 Tests (``tests/property/test_control_problem2_numba.py``) compare the two on thousands of random
 instances. Each run is computed alone, so a run's result is the same bits whatever batch it is in
 (the property the runner's chunking relies on).
@@ -33,8 +34,7 @@ _NONE, _NO_RAMP, _HOLD_SS = 0, 1, 2
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _sum4(a0, a1, a2, a3):
-    """``a0 + a1 + a2 + a3`` in the order numpy's add.reduce sums a row of four (left to right,
-    checked empirically against numpy 2.4; the tests compare the two solvers)."""
+    """``((a0 + a1) + a2) + a3``: the reference's ``_sum_terms`` over the four terms."""
     return ((a0 + a1) + a2) + a3
 
 
@@ -51,11 +51,13 @@ def _terms_at(S, C, cnt, u, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
-    """Scalar version of minimize_pwl_sum for one run: (u, f, converged). ``f, dp, dm, pts``
-    (grid + 1) and ``abc`` (12) are scratch."""
+def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
+    """Scalar version of minimize_pwl_sum for one run: (u, f, converged, rounds). ``f, dp, dm,
+    cp, cm, pts`` (grid + 1) and ``abc`` (20) are scratch. ``cp``, ``cm``: intercept sums of the
+    supporting lines (per term the active line of largest / smallest slope, ties to the largest
+    intercept), gathered in the same pass as the slopes."""
     grid = frac.shape[0] - 1
-    a4, b4, c4 = abc[:4], abc[4:8], abc[8:12]
+    a4, b4, c4, d4, e4 = abc[:4], abc[4:8], abc[8:12], abc[12:16], abc[16:20]
     for t in range(4):
         ms = abs(S[t, 0])
         mc = abs(C[t, 0])
@@ -68,12 +70,12 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
         b4[t] = mc
     s_mag = _sum4(a4[0], a4[1], a4[2], a4[3])
     c_mag = _sum4(b4[0], b4[1], b4[2], b4[3])
-    tol = 16.0 * _EPS * (s_mag * max(abs(lo), abs(hi)) + c_mag)
+    c_mag = c_mag + _EPS * (s_mag * max(abs(lo), abs(hi)))
     a = lo
     b = hi
     u_best = a
     f_best = 0.0
-    for _ in range(max_rounds):
+    for rnd in range(max_rounds):
         for g in range(grid + 1):
             pts[g] = a + (b - a) * frac[g]
         pts[grid] = b
@@ -87,18 +89,30 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
                         m = v
                 smax = -_INF
                 smin = _INF
+                cmax = -_INF
+                cmin = -_INF
                 for j in range(cnt[t]):
                     if S[t, j] * x + C[t, j] == m:
                         if S[t, j] > smax:
                             smax = S[t, j]
+                            cmax = C[t, j]
+                        elif S[t, j] == smax and C[t, j] > cmax:
+                            cmax = C[t, j]
                         if S[t, j] < smin:
                             smin = S[t, j]
+                            cmin = C[t, j]
+                        elif S[t, j] == smin and C[t, j] > cmin:
+                            cmin = C[t, j]
                 a4[t] = m
                 b4[t] = smax
                 c4[t] = smin
+                d4[t] = cmax
+                e4[t] = cmin
             f[g] = _sum4(a4[0], a4[1], a4[2], a4[3])
             dp[g] = _sum4(b4[0], b4[1], b4[2], b4[3])
             dm[g] = _sum4(c4[0], c4[1], c4[2], c4[3])
+            cp[g] = _sum4(d4[0], d4[1], d4[2], d4[3])
+            cm[g] = _sum4(e4[0], e4[1], e4[2], e4[3])
         ir = grid
         found = False
         for g in range(grid + 1):
@@ -116,18 +130,23 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
         sb = dm[ir]
         if kink:
             uc = ub
+            lower = 0.0  # not used: a kink is a minimiser
         else:
+            ca = cp[il]
+            cb = cm[ir]
             den = sa - sb
-            uc = (fb - fa + sa * ua - sb * ub) / den if den != 0.0 else np.nan
+            uc = (cb - ca) / den if den != 0.0 else np.nan
             if not np.isfinite(uc):
                 uc = ua
             uc = min(max(uc, ua), ub)
+            lower = min(sa * uc + ca, sb * uc + cb)
         _terms_at(S, C, cnt, uc, a4)
         f_c = _sum4(a4[0], a4[1], a4[2], a4[3])
-        lower = max(fa + sa * (uc - ua), fb + sb * (uc - ub))
+        tol = 16.0 * _EPS * (s_mag * abs(uc) + c_mag)
         done = (
             kink
-            or (f_c - lower <= tol + 16.0 * _EPS * abs(lower))
+            or (f_c - lower <= tol)
+            or (s_mag * (ub - ua) <= tol)
             or (ub - ua <= 4.0 * _EPS * (abs(ua) + abs(ub)))
         )
         fmin = min(fa, fb)
@@ -137,10 +156,21 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc):
         else:
             u_best = ua if fa <= fb else ub
         if done:
-            return u_best, f_best, True
+            return u_best, f_best, True, rnd + 1
         a = ua
         b = ub
-    return u_best, f_best, False
+    return u_best, f_best, False, max_rounds
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _touching(lo, hi, lo_br, hi_br):
+    """Reference ``problem2._touching`` for one run: ends crossing by at most their rounding
+    (``2 eps (|lo| + |hi|)``) become one point inside box ∩ rate."""
+    gap = lo - hi
+    if gap > 0 and gap <= 2.0 * _EPS * (abs(lo) + abs(hi)):
+        point = min(max(lo, lo_br), hi_br)
+        return point, point
+    return lo, hi
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -187,6 +217,8 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
         array to box instead of five, which at R = 1 is a sizeable part of the call.
     codes : (2, R) int8
         Rows ``status, fallback``.
+    work : (R,) int64
+        The work measure of ``Problem2Solution.work``.
     """
     r, _, n = vectors.shape
     p = P.shape[0]
@@ -199,19 +231,23 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
     cnt[3] = 2 * p + 1
     g1 = frac.shape[0]
     # One scratch allocation cut into views: at R = 1 each allocation is a visible cost.
-    work = np.empty(8 * width + 4 * g1 + 2 * p + 2 * nx + 16)
+    work = np.empty(8 * width + 6 * g1 + 2 * p + 2 * nx + 24)
     S = work[: 4 * width].reshape((4, width))
     C = work[4 * width : 8 * width].reshape((4, width))
     at = 8 * width
-    f, dp, dm, pts = work[at : at + g1], work[at + g1 : at + 2 * g1], \
-        work[at + 2 * g1 : at + 3 * g1], work[at + 3 * g1 : at + 4 * g1]  # fmt: skip
-    at += 4 * g1
+    f, dp, dm = work[at : at + g1], work[at + g1 : at + 2 * g1], work[at + 2 * g1 : at + 3 * g1]
+    cp, cm = work[at + 3 * g1 : at + 4 * g1], work[at + 4 * g1 : at + 5 * g1]
+    pts = work[at + 5 * g1 : at + 6 * g1]
+    at += 6 * g1
     pz, pb, pxz, pxb = work[at : at + p], work[at + p : at + 2 * p], \
         work[at + 2 * p : at + 2 * p + nx], work[at + 2 * p + nx : at + 2 * p + 2 * nx]  # fmt: skip
     at += 2 * p + 2 * nx
     terms, abc = work[at : at + 4], work[at + 4 :]
     out = np.empty((5, r))
     codes = np.empty((2, r), dtype=np.int8)
+    work = np.empty(r, dtype=np.int64)
+    n_rows = 2 * n + 2 * p
+    n_lines = cnt[0] + cnt[1] + cnt[2] + cnt[3]
     for i in range(r):
         # --- pwl_terms: the four ε's as maxima of lines in u -------------------------------
         _row_products(vectors, i, 0, P, pz)
@@ -248,8 +284,10 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
             C[2, 1 + j] = ((pz[j] + c0) + w_support[i, j]) * lw
             C[2, 1 + p + j] = ((c0 - pz[j]) + w_support[i, p + j]) * lw
         # --- the feasible interval: box, rate, states (20); with the ramp rows (22)+(18) ---
-        lo = max(u_min, u_prev - du_max)
-        hi = min(u_max, u_prev + du_max)
+        lo_br = max(u_min, u_prev - du_max)
+        hi_br = min(u_max, u_prev + du_max)
+        lo = lo_br
+        hi = hi_br
         bad = False
         for pass_ in range(2):
             for m in range(n):
@@ -277,16 +315,23 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
                 bad_r = bad_r or empty
         if bad_r:
             hi_r = -_INF
+        lo, hi = _touching(lo, hi, lo_br, hi_br)
+        lo_r, hi_r = _touching(lo_r, hi_r, lo_br, hi_br)
         ok_ramp = lo_r <= hi_r
         ok_n = lo <= hi
         # --- solve, or fall back (METHOD.md §6.4) -------------------------------------------
         conv = True
+        rounds = 0
         if ok_ramp:
             fb = _NONE
-            u, cost, conv = _minimize(S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, pts, abc)
+            u, cost, conv, rounds = _minimize(
+                S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
+            )
         elif ok_n:
             fb = _NO_RAMP
-            u, cost, conv = _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, pts, abc)
+            u, cost, conv, rounds = _minimize(
+                S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
+            )
         else:
             fb = _HOLD_SS
             u = min(max(u_ss, u_prev - du_max), u_prev + du_max)
@@ -313,8 +358,9 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
         out[2, i] = lam
         out[3, i] = lam_w
         codes[1, i] = fb
+        work[i] = n_rows + rounds * (g1 + 1) * n_lines
         if ok_ramp:
             codes[0, i] = _OPTIMAL if conv else _INACCURATE
         else:
             codes[0, i] = _INFEASIBLE
-    return out, codes
+    return out, codes, work

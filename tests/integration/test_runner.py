@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from ncsverify._kernels import kernels
 from ncsverify.campaign import load_campaign
 from ncsverify.invariants import INVARIANTS
 from ncsverify.results import chunk_files, read_results
@@ -74,6 +75,36 @@ def test_same_table_verdict_and_traces_for_workers_dask_and_a_loaded_machine(tmp
                 pd.read_parquet(tmp_path / "one" / "traces" / name),
                 pd.read_parquet(tmp_path / folder / "traces" / name),
             )
+
+
+def test_same_table_on_the_numba_and_the_numpy_kernels(tmp_path):
+    """NCSVERIFY_KERNELS changes speed only: every deterministic column (margins, outcomes, the
+    solver's work measure) is the same bits, end to end, on the smoke campaign's four runs."""
+    spec = load_campaign(_campaign(tmp_path, runs=4))
+    tables = {}
+    for choice in ("numba", "numpy"):
+        with kernels(choice):
+            tables[choice] = run_campaign(
+                spec, out_dir=tmp_path / choice, n_jobs=2 if choice == "numpy" else 1,
+                chunk_runs=2,
+            ).table  # fmt: skip
+    numba, numpy_ = tables["numba"], tables["numpy"]
+    assert (numba["outcome"] != "error").all(), numba["error"].dropna().tolist()
+    assert (numba["solver_work_max"] > 0).all()
+    assert (numba["solver_work_total"] >= numba["solver_work_max"]).all()
+    pd.testing.assert_frame_equal(_comparable(numba), _comparable(numpy_))
+
+
+def test_a_bad_kernel_switch_is_refused_before_any_run(tmp_path, monkeypatch):
+    from ncsverify import _kernels
+    from ncsverify.errors import EnvironmentProblem
+
+    monkeypatch.setattr(_kernels, "_CHOICE", None)
+    monkeypatch.setenv("NCSVERIFY_KERNELS", "gpu")
+    spec = load_campaign(_campaign(tmp_path, runs=2))
+    with pytest.raises(EnvironmentProblem, match="NCSVERIFY_KERNELS must be one of"):
+        run_campaign(spec, out_dir=tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 def test_spawned_pool_gives_the_same_table(tmp_path, monkeypatch):
