@@ -34,8 +34,8 @@ EVIL = "<script>alert(1)</script>"
 CHROMIUM_NAMES = ("chromium", "chromium-browser")
 
 FAILING_CAMPAIGN = f"""
-name = {json.dumps(EVIL)}
-description = {json.dumps("delays beyond the design bound <img src=x onerror=alert(2)> & co")}
+name = "beyond-the-bound"
+description = {json.dumps(EVIL + " beyond the design bound <img src=x onerror=alert(2)> & co")}
 seed = 99
 runs = 2
 
@@ -178,7 +178,9 @@ def test_smoke_report_renders_in_chromium(smoke_report, tmp_path):
         shutil.copy(shot, keep / "smoke-report.png")
 
 
-def test_html_in_campaign_name_is_shown_as_text(failing_report, tmp_path):
+def test_html_in_campaign_description_is_shown_as_text(failing_report, tmp_path):
+    """User text reaches the report through the description (a name is a folder-safe label, so
+    markup in it is refused at validation)."""
     _, html = failing_report
     source = html.read_text(encoding="utf-8")
     assert EVIL not in source and "<img src=x" not in source
@@ -186,11 +188,9 @@ def test_html_in_campaign_name_is_shown_as_text(failing_report, tmp_path):
     seen = load_in_browser(html, tmp_path / "chromium")
     assert seen["console"] == [] and seen["requests"] == []
     doc = lxml.html.fromstring(seen["dom"])
-    assert doc.get_element_by_id("campaign-name").text_content() == EVIL
-    assert (
-        "<img src=x onerror=alert(2)>"
-        in doc.get_element_by_id("campaign-description").text_content()
-    )
+    assert doc.get_element_by_id("campaign-name").text_content() == "beyond-the-bound"
+    description = doc.get_element_by_id("campaign-description").text_content()
+    assert EVIL in description and "<img src=x onerror=alert(2)>" in description
     # The only script element is the inert JSON block; no image came from the description.
     assert [s.get("type") for s in doc.xpath("//script")] == ["application/json"]
     assert all(img.get("src").startswith("data:image/svg+xml") for img in doc.xpath("//img"))
