@@ -241,13 +241,15 @@ def test_report_is_self_contained(failing_report):
 
 def test_campaign_text_is_escaped(tmp_path):
     evil = "<script>alert(1)</script>"
-    spec = small_spec(name=evil, description=f"desc {evil} & <b>bold</b>", runs=6)
+    # A name is a folder-safe label (markup in it is refused); user text reaches the report
+    # through the description and the campaign text.
+    spec = small_spec(name="escaped", description=f"desc {evil} & <b>bold</b>", runs=6)
     folder = write_synthetic(tmp_path / "res", spec, seed=3)
     html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
     assert evil not in html
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in html
     doc = lxml.html.fromstring(html)
-    assert doc.get_element_by_id("campaign-name").text_content() == evil
+    assert doc.get_element_by_id("campaign-name").text_content() == "escaped"
     assert evil in doc.get_element_by_id("campaign-description").text_content()
     assert evil in doc.get_element_by_id("campaign-text").text_content()
     assert [s.get("type") for s in doc.xpath("//script")] == ["application/json"]
