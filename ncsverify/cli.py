@@ -94,13 +94,7 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from ncsverify.campaign.summary import campaign_summary_text
 
-        text = campaign_summary_text(args.file)
-        try:
-            print(text, flush=True)
-        except BrokenPipeError:
-            # The reader stopped early (`validate FILE | head -1`): what it read is the answer.
-            # stdout is pointed at /dev/null so the interpreter's final flush cannot fail again.
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        print(campaign_summary_text(args.file), flush=True)  # a closed pipe: main() handles it
         return 0
 
     p.set_defaults(func=run)

@@ -372,5 +372,5 @@ def test_validate_into_a_closed_pipe_exits_quietly():
     )
     proc.stdout.close()  # the process is still importing: its print meets a closed pipe
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err
+    assert proc.returncode == 141, err  # the shell's code for SIGPIPE (cli.EXIT_BROKEN_PIPE)
     assert b"Traceback" not in err and b"BrokenPipe" not in err, err

@@ -24,7 +24,7 @@ def _campaign_text(name: str = "cli-errors", runs: int = 2) -> str:
     text = (ROOT / "campaigns" / "smoke.toml").read_text()
     text = text.replace('name = "smoke"', f'name = "{name}"').replace("runs = 4", f"runs = {runs}")
     text = text.replace("duration_s = 3.0", "duration_s = 0.3").replace("at_s = 0.5", "at_s = 0.1")
-    return text + "\n[invariants]\nI7 = { budget_s = 100.0 }\n"
+    return text + "\n"
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,7 @@ def _campaign(folder: Path) -> Path:
     text = text.replace("runs = 4", f"runs = {RUNS}")
     text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
     text = text.replace("worst_per_invariant = 1", "worst_per_invariant = 0")  # one kept trace
-    text += "\n[invariants]\nI7 = { budget_s = 100.0 }\n"
+    text += "\n"
     path = folder / "reliability.toml"
     path.write_text(text)
     return path
