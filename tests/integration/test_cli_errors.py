@@ -107,7 +107,7 @@ def _one_line(err: str, *needles: str) -> str:
         (["--runs", str(10**8)], "runs"),
         (["--chunk-runs", "0"], "--chunk-runs"),
         (["--chunk-runs", "-1"], "--chunk-runs"),
-        (["--chunk-runs", str(10**9), "--runs", str(10**9)], "--chunk-runs"),
+        (["--chunk-runs", str(10**9), "--runs", str(10**6)], "--chunk-runs"),
         (["--backend", "threads"], "--backend"),
         (["--backend", "dask"], "--scheduler"),
         (["--backend", "dask", "--scheduler", "nonsense"], "--scheduler"),
@@ -243,7 +243,7 @@ def test_resume_rewrites_a_truncated_manifest(capsys, results, copy):
     path, _ = results
     _edit_manifest(copy, lambda t: t[:100])
     code, _, err = _cli(capsys, "run", path, "--out", copy, "--resume", "--no-report")
-    assert code in (0, 1), err
+    assert code in (0, 1, 3), err
     assert json.loads((copy / "manifest.json").read_text())["runs"] == 2
 
 

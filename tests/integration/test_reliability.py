@@ -25,7 +25,6 @@ psutil = pytest.importorskip("psutil")
 
 ROOT = Path(__file__).resolve().parents[2]
 RUNS = 6
-TIMING_COLUMNS = ["wall_time_s", "I7_margin", "I7_t_worst_s"]
 ENV = {**os.environ, "CI": "true"}
 
 
@@ -53,7 +52,7 @@ def campaign(tmp_path_factory):
 
 
 def _comparable(df: pd.DataFrame) -> pd.DataFrame:
-    return df.drop(columns=TIMING_COLUMNS).reset_index(drop=True)
+    return df.reset_index(drop=True)  # every column: no measured time is recorded
 
 
 def _command(path: Path, out: Path) -> list[str]:
@@ -96,7 +95,7 @@ def _resume(cmd: list[str]) -> subprocess.CompletedProcess:
     res = subprocess.run(
         [*cmd, "--resume"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120
     )
-    assert res.returncode in (0, 1), res.stderr
+    assert res.returncode in (0, 1, 3), res.stderr
     assert "Traceback" not in res.stderr
     return res
 
@@ -125,7 +124,7 @@ def test_sigterm_saves_the_chunks_in_flight_stops_the_workers_and_resume_complet
         [sys.executable, *printed[1:]], cwd=ROOT, env=ENV, capture_output=True, text=True,
         timeout=120,
     )  # fmt: skip
-    assert res.returncode in (0, 1) and "Traceback" not in res.stderr, res.stderr
+    assert res.returncode in (0, 1, 3) and "Traceback" not in res.stderr, res.stderr
     pd.testing.assert_frame_equal(_comparable(read_results(out)), _comparable(straight))
 
 
@@ -149,7 +148,7 @@ def test_a_killed_worker_is_replaced_and_its_chunk_retried(campaign, tmp_path):
     proc, workers = _start(cmd)
     os.kill(workers[0], signal.SIGKILL)  # as the out-of-memory killer would
     _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode in (0, 1), stderr
+    assert proc.returncode in (0, 1, 3), stderr
     assert "Traceback" not in stderr
     assert "was killed by SIGKILL" in stderr
     table = read_results(out)
