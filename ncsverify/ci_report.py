@@ -165,7 +165,8 @@ def _reading(s: InvariantStats) -> str:
     )  # fmt: skip
     if s.violations:
         inside = f"violated in {s.violations} of {s.checked} runs inside its assumptions"
-        what = "a finding about the method or a bug" if role == "guarantee" else "a requirement"
+        what = ("a finding about the method or a bug" if role == "guarantee"
+                else "a performance requirement not met")
         return f"{inside} ({what}){outside}"
     return f"held whenever its assumptions held ({s.checked} runs){outside}"
 

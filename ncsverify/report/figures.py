@@ -552,7 +552,10 @@ def plot_decision_paths(paths: Sequence[DecisionPath], *, title: str) -> Figure:
             if path.target_p > 0:
                 ax.axhline(path.target_p, color=_FAIL, ls="--", lw=1, label="target")
             ax.set_yscale("log")
-            ax.set_ylim(max(1e-6, min(path.target_p or 1, float(np.min(path.upper))) / 3), 1.5)
+            lows = path.lower[path.lower > 0]
+            bottom = min(path.target_p or 1, float(np.min(path.upper)),
+                         float(lows.min()) if lows.size else 1.0)  # fmt: skip
+            ax.set_ylim(max(1e-6, bottom / 3), 1.5)
             ax.set_ylabel("violation probability")
         ax.set_xscale("log")
     for ax in axes[len(paths):]:

@@ -354,7 +354,10 @@ def _sentence(name: str, s: Mapping[str, Any]) -> str:
             "violate it, which says nothing about the method."
         )
     elif k and s.get("depends_on"):
-        text += " These violations are inside its assumptions: a finding about the method or a bug."
+        text += " These violations are inside its assumptions: " + (
+            "a finding about the method or a bug." if s.get("role") == "guarantee"
+            else "a performance requirement the method does not claim, not met."
+        )  # fmt: skip
     more = s.get("more_runs_needed", 0)
     text += {
         "pass": " The gate passes.",
