@@ -232,7 +232,7 @@ def _verdict_text(summary: dict, out: Path) -> str:
             f"worst margin {worst:.4g} {UNITS[name]}, p in [{inv['lower']:.3g}, "
             f"{inv['upper']:.3g}] ({inv['confidence']:.0%}), {target}: {text}"
         )
-        if inv["excluded"] or (inv["violations"] and inv["role"] != "assumption"):
+        if inv["excluded"] or inv["violations"]:
             lines.append(f"      {inv['reading']}")
     if n_err:
         lines.append(f"  {n_err} runs raised an error (evidence of nothing):")
