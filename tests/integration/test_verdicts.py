@@ -165,3 +165,26 @@ def test_until_decided_flag_and_cap(tmp_path):
     assert len(read_results(tmp_path / "out")) == 5
     bad = _cli("run", str(path), "--out", str(tmp_path / "x"), "--max-runs", "5")
     assert bad.returncode == 2 and "--until-decided" in bad.stderr
+
+
+def test_runs_whose_assumptions_failed_are_excluded_from_the_guarantees(tmp_path):
+    # Bursty loss on the controller -> actuator channel: the actuator holds old controls, the age
+    # check (I9) fails on those runs, and I3/I4 are judged on the others only.
+    loss = ('controller_to_actuator = { kind = "gilbert_elliott_loss", p_gb = 0.2, p_bg = 0.3, '
+            'inner = { kind = "uniform", tau_max_s = 0.017 } }')  # fmt: skip
+    path = _campaign(tmp_path, "lossy", runs=6, **{
+        'controller_to_actuator = { kind = "uniform", tau_max_s = 0.017 }': loss})  # fmt: skip
+    outcome = run_campaign(load_campaign(path), out_dir=tmp_path / "out")
+    table, summary = outcome.table, outcome.summary
+    age_failed = table["I9_pass"].astype("boolean") == False  # noqa: E712
+    assert age_failed.any(), "the loss process should break the age bound in some run"
+    for name in ("I3", "I4"):
+        s = summary["invariants"][name]
+        flags = table[f"{name}_pass"].astype("boolean")
+        inside = flags[~age_failed.fillna(False)]
+        assert s["checked"] == int(inside.notna().sum())
+        assert s["violations"] == int((inside == False).sum())  # noqa: E712
+        assert s["excluded"] == int((age_failed.fillna(False) & flags.notna()).sum()) > 0
+        assert s["depends_on"] == ["I9"] and s["role"] == "guarantee"
+    assert summary["invariants"]["I9"]["decision"] == "not-gated"  # reported, not gated
+    assert "excluded because an assumption (I9) failed" in summary["invariants"]["I3"]["reading"]
