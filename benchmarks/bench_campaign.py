@@ -1,4 +1,4 @@
-"""Campaign-level performance (issue 8): wall time, worker scaling, run-count scaling, memory.
+"""Campaign-level performance: wall time, worker scaling, run-count scaling, memory.
 
 Plain script: ``python benchmarks/bench_campaign.py [--quick]``. ``run()`` returns a list of
 ``{"name", "value", "unit"}`` records.

@@ -1,4 +1,4 @@
-"""Per-step solve time of the Problem 2 solvers on the drivetrain (METHOD.md §6.2).
+"""Per-step solve time of the Problem 2 solvers on the drivetrain (docs/method.md §6.2).
 
 Plain script: ``python benchmarks/bench_control.py``. ``run()`` returns a list of
 ``{"name", "value", "unit"}`` records; ``main()`` prints them.

@@ -1,4 +1,4 @@
-"""Closed-loop throughput of the batched engine (ARCHITECTURE.md "Performance shape").
+"""Closed-loop throughput of the batched engine (docs/develop.md "Performance shape").
 
 Plain script: ``python benchmarks/bench_sim.py [--profile] [--quick]``. ``run()`` returns a list of
 ``{"name", "value", "unit"}`` records; ``main()`` prints them (and, with ``--profile``, the

@@ -3,11 +3,11 @@
 A chunk allocates and frees (R, K) and (R, K, n) temporaries of a few MB over and over (the
 invariant checks above all). With glibc's default, dynamically adjusted thresholds many of them
 are mmapped or trimmed back to the kernel when freed, and the next one is faulted in (and zeroed)
-page by page again: measured on a 167-run chunk of the paper campaign, 340k minor page faults and
-1.9 s of system time for 15 s of work, ~12 % slower per run. Raising the mmap and trim thresholds
-keeps that memory in the heap for the next temporary (57k faults, 0.6 s); peak RSS is unchanged,
-because what is kept is what the chunk needs anyway. A process-wide setting, so the runner applies
-it only in its own worker processes and in the process that runs a campaign in-process.
+page by page again, which costs system time on every run. Raising the mmap and trim thresholds
+keeps that memory in the heap for the next temporary (figures: docs/performance.md); peak RSS is
+unchanged, because what is kept is what the chunk needs anyway. A process-wide setting, so the
+runner applies it only in its own worker processes and in the process that runs a campaign
+in-process.
 """
 
 from __future__ import annotations

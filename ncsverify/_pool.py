@@ -2,7 +2,7 @@
 
 On Linux the workers are forked from the campaign's process (``multiprocessing``'s ``fork``
 context), so they start with everything it has imported already (numpy, scipy, pandas, numba,
-the package: ~0.7 s per worker otherwise, measured 1-2 s off a 20 s two-worker campaign). That is
+the package, which a spawned worker would import again). That is
 safe here because the pool forks from the main thread before the process has started any thread
 of its own, and the libraries that keep thread pools (OpenBLAS, Arrow) re-create them in a forked
 child. Elsewhere (macOS, Windows: no safe ``fork``) the workers are spawned, single-threaded.

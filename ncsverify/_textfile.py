@@ -2,7 +2,7 @@
 
 Every failure is one :class:`~ncsverify.errors.ConfigError` line naming the file and the problem
 (missing, a folder, too large, binary, not UTF-8, TOML syntax, nested too deeply); no message
-echoes the file's content, which may be binary or hostile (ARCHITECTURE.md rule 1).
+echoes the file's content, which may be binary or hostile (docs/develop.md rule 1).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Argument checks whose messages name the field, the value and a fix (ARCHITECTURE.md rule 1)."""
+"""Argument checks whose messages name the field, the value and a fix (docs/develop.md rule 1)."""
 
 from __future__ import annotations
 
@@ -92,7 +92,7 @@ def check_array(
 
 
 def check_known_keys(where: str, mapping: Mapping[str, Any], known: Iterable[str]) -> None:
-    """Reject keys not in ``known`` with a did-you-mean hint (ARCHITECTURE.md rule 8)."""
+    """Reject keys not in ``known`` with a did-you-mean hint (docs/develop.md rule 8)."""
     options = list(known)
     for key in mapping:
         if key not in options:

@@ -1,17 +1,17 @@
-"""Network delays as bounded disturbances: the paper's (2)–(12), METHOD.md §4–§5.
+"""Network delays as bounded disturbances: the paper's (2)–(12), docs/method.md §4–§5.
 
 Pure functions on arrays; nothing here knows about plants, networks or controllers.
 
-Timing convention (METHOD.md §4, ``sampled`` actuator): at step ``k`` the actuator applies the
+Timing convention (docs/method.md §4, ``sampled`` actuator): at step ``k`` the actuator applies the
 newest control received, index ``j_k``, so ``a_k = k − j_k``; control ``u_j`` was computed at
 ``t_j`` from the newest measurement received, index ``m_j``, so ``b_j = j − m_j``. With
 ``a_k ≤ a`` and ``b_j ≤ b`` (``a = ⌈τca_max/Ts⌉``, ``b = ⌈τsc_max/Ts⌉``):
 
 * forward disturbance (2): ``u^d_k = u_{j_k} − u_k`` lies in ``Wu = [−w, w]``,
   ``w = min(u_max − u_min, a·uΔ)`` ((4) ∩ (6));
-* feedback disturbance (7), read as METHOD §5 says: ``x^d_k = x_{m_{j_k}} − x_{j_k}`` (the state the
-  applied control was computed from minus the true state at that computation) lies in the box
-  ``Wx_k`` of (11), the interval hull over every admissible pair ``(a', b')``;
+* feedback disturbance (7), read as docs/method.md §5 says: ``x^d_k = x_{m_{j_k}} − x_{j_k}`` (the
+  state the applied control was computed from minus the true state at that computation) lies in
+  the box ``Wx_k`` of (11), the interval hull over every admissible pair ``(a', b')``;
 * the controller's disturbance set is ``W = Bd·Wu ⊕ Wx_k`` (12), given here as vertices (small
   cases, tests) or by its exact support function.
 

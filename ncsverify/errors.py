@@ -1,7 +1,7 @@
 """The one exception family of ncsverify, for misuse only.
 
 Infeasible, inaccurate, violated or diverged are *results* carried by statuses, never exceptions
-(ARCHITECTURE.md rule 3).
+(docs/develop.md rule 3).
 """
 
 

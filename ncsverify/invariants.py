@@ -1,4 +1,4 @@
-"""Invariants of METHOD.md §8: a batch trace in, signed margins per run out.
+"""Invariants of docs/method.md §8: a batch trace in, signed margins per run out.
 
 Every invariant gives, per step, a signed margin (> 0 holds, < 0 violated) and, per run, the worst
 margin over time with its time. A run's invariant holds when its worst margin is ≥ −tolerance.
@@ -6,20 +6,6 @@ margin over time with its time. A run's invariant holds when its worst margin is
 label and the unit of its margin (the CLI, the results table and the report read them from here).
 Margins:
 
-I1    input within (30) and rate (5): min(u − u_min, u_max − u, uΔ − |Δu|)          input (Nm)
-I2    bounded states within (31)–(32): min over the finite bounds of x               state units
-I3    realised u^d (2) in Wu (4)/(6): w − |u^d| over every applied value             input (Nm)
-I4    realised x^d (7) in the box Wx_k (11) from the true history                    box widths
-I5    0 ≤ λ*_k ≤ ramp (18): min(λ*, ramp − λ*)                                        λ units
-I6    λ*_k below ``lambda_tolerance`` and |output − reference| below
-      ``tracking_tolerance`` in the last ``window_s`` of every reference segment:
-      min((tol − value)/tol) of the two                                              relative
-I7    Problem 2 solved to optimality at every step: +1 optimal, −1 not             status
-I8    realised one-step prediction error in W = B_d Wu ⊕ Wx_k (12), the
-      controller's own set                                                           box widths
-I9    every delivered message's delay within the design τmax: τmax − τ              seconds
-====  ==========================================================================  ============
-=======
 ===========  ===================================================================  ============
 I1           input within (30) and rate (5): min(u − u_min, u_max − u, uΔ − |Δu|)   input (Nm)
 I2           bounded states within (31)–(32): min over the finite bounds of x       state units
@@ -50,7 +36,7 @@ assumptions (:data:`DEPENDS_ON`) held is a finding about the method (or a bug); 
 assumption failed, it says nothing about the method. The choices:
 
 * **I9, assumption.** (6) and (11) are derived for a_k ≤ a and b_k ≤ b, a = ⌈τmax_ca/Ts⌉,
-  b = ⌈τmax_sc/Ts⌉ (METHOD.md §5). What matters is the age of what the loop *uses*, not the
+  b = ⌈τmax_sc/Ts⌉ (docs/method.md §5). What matters is the age of what the loop *uses*, not the
   delays of messages that arrived: a lost control leaves the actuator holding an older one, a
   burst of losses makes it older still, and an overtaken message is discarded. I9 therefore
   checks at every sample that the control the actuator holds at t_k was computed at t_{k−a} or
@@ -67,10 +53,11 @@ assumption failed, it says nothing about the method. The choices:
   I6_tracking judge, those at least as long as the shorter of their windows
   (:func:`reach_segment_s`); a shorter one has no settled part that could depend on it.
 * **I1, guarantee, no assumption:** (20) imposes the box and the rate bound on u_k in every LP
-  and every fallback keeps the box (METHOD.md §6.4), whatever the network did.
+  and every fallback keeps the box (docs/method.md §6.4), whatever the network did.
 * **I3, I4, guarantees under I9:** (6) and (11) are exactly the bounds for a_k ≤ a, b_k ≤ b.
-* **I8, guarantee under I9:** the paper's model W (12) of the one-step disturbance; METHOD.md §8
-  expects it to fail where I3 and I4 hold (the prediction starts from the stale x̂_k), a finding.
+* **I8, guarantee under I9:** the paper's model W (12) of the one-step disturbance; docs/method.md
+  §8 expects it to fail where I3 and I4 hold (the prediction starts from the stale x̂_k), a
+  finding.
 * **I2, I5, I7, guarantees under I9:** (20) constrains the *nominal* prediction and (18) bounds
   λ in every LP, so they hold whenever Problem 2 is feasible, and the feasibility argument
   (input-to-state stability with the disturbance in W) needs the delay bound. I7 is the
@@ -103,7 +90,8 @@ latency pass), so nothing here depends on wall time. In the ``on-arrival`` fidel
 every value applied in an interval, I4 the control held at t_k.
 
 I8 may fail where I3 and I4 hold: the controller predicts from the stale x̂_k, so its true error
-is A_d (x_k − x̂_k) + B_d u^d_k, not B_d u^d_k + x^d_k (METHOD.md §8). This module imports no solver.
+is A_d (x_k − x̂_k) + B_d u^d_k, not B_d u^d_k + x^d_k (docs/method.md §8).
+This module imports no solver.
 """
 
 from __future__ import annotations
@@ -316,7 +304,9 @@ def _masked(raw: np.ndarray, applies: np.ndarray | None = None) -> np.ndarray:
 
 
 def _frozen_coordinates(tr: BatchTrace) -> np.ndarray:
-    """(R, K, n) mask of coordinates the open-mode prediction does not model (METHOD.md §6.5)."""
+    """(R, K, n) mask of coordinates the open-mode prediction does not model.
+
+    See docs/method.md §6.5."""
     return tr.frozen[..., None] & (np.arange(tr.xd.shape[2]) == 0)
 
 

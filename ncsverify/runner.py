@@ -1,6 +1,6 @@
 """Running campaigns: expanded runs -> batched simulations -> checked rows, in parallel.
 
-Data flows one way (ARCHITECTURE.md): a validated :class:`CampaignSpec` is expanded into plain-data
+Data flows one way (docs/develop.md): a validated :class:`CampaignSpec` is expanded into plain-data
 :class:`RunSpec` objects; compatible runs (same timing, horizon, fidelity and controller design) are
 simulated in lockstep chunks; every run's trace is checked against the invariants and reduced to
 one results row; rows are written chunk by chunk, atomically, as the chunks finish. Traces are kept

@@ -2,7 +2,7 @@
 
 Each checked run is a Bernoulli trial (violated or not) of the invariant under the campaign's
 sampling distribution, so k violations in n checked runs bound the violation probability p with
-the exact (Clopper–Pearson) interval (METHOD.md §8):
+the exact (Clopper–Pearson) interval (docs/method.md §8):
 
 * one-sided (the default, the claim "p < target" is one-sided): upper bound
   ``beta.ppf(conf, k + 1, n − k)`` (1 when k = n), lower bound 0;

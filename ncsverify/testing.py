@@ -26,7 +26,7 @@ __all__ = [
 ]
 
 
-# --- delays and inputs (disturbance model, METHOD.md §4–§5) -------------------------------------
+# --- delays and inputs (disturbance model, docs/method.md §4–§5) ----------------------------------
 
 
 def message_delays(n_messages: int, max_delay: int) -> st.SearchStrategy[list[int]]:
@@ -78,7 +78,7 @@ def dc_servo_discrete(ts_s: float = 0.005):
     return ad, bd[:, 0]
 
 
-# --- Problem 2 instances (METHOD.md §6) ---------------------------------------------------------
+# --- Problem 2 instances (docs/method.md §6) ------------------------------------------------------
 
 
 @st.composite
@@ -164,7 +164,7 @@ def problem2_instances(draw, *, n_runs: int = 1, max_n: int = 4):
     }
 
 
-# --- network: delay sequences and CAN message sets (METHOD.md §4, §7) ---------------------------
+# --- network: delay sequences and CAN message sets (docs/method.md §4, §7) ------------------------
 
 
 def delay_sequences(
@@ -199,7 +199,7 @@ def loop_delays(
     """Delays of one loop channel, shape (n_runs, n_steps) seconds, with the timing edge cases.
 
     Each message's delay is ``0``, an exact multiple ``m Ts`` (arrives exactly at a sampling
-    instant: counts as received there, METHOD.md §4), ``(m + f) Ts`` with ``f`` in
+    instant: counts as received there, docs/method.md §4), ``(m + f) Ts`` with ``f`` in
     ``[1e-6, 1 - 1e-6]`` (arrives strictly inside an interval, clear of the timing module's
     1e-9-sample tolerance so the intended instant is unambiguous), or ``inf`` (lost) when
     ``allow_loss``; ``m`` in ``0..max_samples``. Fractions are drawn from a small set half of
@@ -297,7 +297,7 @@ def can_message_sets(
     return MessageSet(messages=tuple(messages), bitrate_bps=bitrate)
 
 
-# --- campaigns: distributions, valid campaign mappings, invalid mutations (issue 6) -------------
+# --- campaigns: distributions, valid campaign mappings, invalid mutations -------------------------
 # Implemented in ncsverify.campaign.strategies (with minimal_campaign() and to_toml()).
 from ncsverify.campaign.strategies import (  # noqa: E402
     bad_campaign_mutations,
@@ -305,7 +305,7 @@ from ncsverify.campaign.strategies import (  # noqa: E402
     distributions,
 )
 
-# --- plants: drivetrain parameter overrides and states (METHOD.md §2, issue 2) ----------------
+# --- plants: drivetrain parameter overrides and states (docs/method.md §2) ----------------------
 # Implemented in ncsverify.plant.strategies.
 from ncsverify.plant.strategies import (  # noqa: E402
     drivetrain_params,

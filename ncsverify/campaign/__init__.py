@@ -1,6 +1,6 @@
-"""Campaigns: TOML schema, sampling designs, seeding and expansion into runs (issue 6).
+"""Campaigns: TOML schema, sampling designs, seeding and expansion into runs.
 
-Data flow (ARCHITECTURE.md): campaign TOML -> :func:`load_campaign` (validated, frozen
+Data flow (docs/develop.md): campaign TOML -> :func:`load_campaign` (validated, frozen
 :class:`CampaignSpec`) -> :func:`sample_design` -> :func:`expand` (one plain-data
 :class:`RunSpec` per run, with its own SeedSequence stream).
 """

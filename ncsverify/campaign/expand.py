@@ -6,7 +6,7 @@ settings, fidelity, Ts, sub-step, duration) as plain data, so it can be stored n
 and replayed. Randomness inside a run (delay draws, ...) comes only from the run's own stream
 ``SeedSequence(seed, spawn_key=(1, i))`` = ``SeedSequence(seed).spawn(2)[1].spawn(n)[i]``, which
 does not depend on the number of runs, the chunking, the worker count or the order of execution
-(ARCHITECTURE.md rule 6). Sampled inputs come from the design stream (``design.py``).
+(docs/develop.md rule 6). Sampled inputs come from the design stream (``design.py``).
 """
 
 from __future__ import annotations

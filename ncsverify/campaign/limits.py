@@ -7,8 +7,8 @@ and its invariants would still "hold" — evidence of nothing. :func:`check_not_
 such a campaign with one ConfigError naming the key, the value and the limit. The limits:
 
 * **Sampling vs the plant** (:func:`binding_mode`). The plant's modes are the eigenvalues λ of
-  the continuous-time matrix A of every affine piece (METHOD.md §2–§3), at the nominal parameters
-  and at the corners of the sampled parameter ranges. Each mode needs at least
+  the continuous-time matrix A of every affine piece (docs/method.md §2–§3), at the nominal
+  parameters and at the corners of the sampled parameter ranges. Each mode needs at least
   :data:`MIN_SAMPLES_PER_PERIOD` = 4 samples per 2π/|λ| (twice Nyquist's 2, so an oscillation
   is seen with its sign changes and a real mode is sampled several times per 2π time
   constants), *unless it is stiff*: time constant 1/|Re λ| ≤ Ts (it has decayed by e within one

@@ -1,12 +1,12 @@
 """The campaign TOML schema as frozen, validated dataclasses (data only).
 
 A campaign file names everything a Monte Carlo verification campaign varies: the design, the
-plant and its parameter perturbations, the delay process of each channel (Fig. 1, METHOD.md §4),
-the reference, the controller settings (METHOD.md §6), the simulation fidelity and the invariants
-with their gates (METHOD.md §8). ``parse_campaign`` checks every value and names the full key path
-in each error (``network.sensor_to_controller.tau_max_s must be > 0, got -0.001``); unknown keys at
-any level get a did-you-mean hint. The spec is deeply immutable (tuples, frozen dataclasses):
-expansion and results never write into it.
+plant and its parameter perturbations, the delay process of each channel (Fig. 1, docs/method.md
+§4), the reference, the controller settings (docs/method.md §6), the simulation fidelity and the
+invariants with their gates (docs/method.md §8). ``parse_campaign`` checks every value and names the
+full key path in each error (``network.sensor_to_controller.tau_max_s must be > 0, got -0.001``);
+unknown keys at any level get a did-you-mean hint. The spec is deeply immutable (tuples, frozen
+dataclasses): expansion and results never write into it.
 
 Numbers vs distributions: a numeric field of the network, reference and controller tables holds
 either a number (fixed for every run) or a tagged distribution table ``{dist = ...}``
@@ -154,7 +154,7 @@ def _table(where: str, value: Any) -> dict[str, Any]:
     return value
 
 
-# Delay process tables (METHOD.md §4) belong to ncsverify.network: a channel's table is exactly
+# Delay process tables (docs/method.md §4) belong to ncsverify.network: a channel's table is exactly
 # what ``ncsverify.network.delay_process_from_config`` takes (``{kind = "uniform", tau_max_s =
 # 0.017}``, nested ``good``/``bad``/``inner`` tables, ...), except that any number in it may be a
 # distribution table. This module checks what it can without the network module (a string
@@ -176,9 +176,9 @@ def _delay_number_check(key: str) -> Check:
     return check_finite
 
 
-# Controller settings overrides (METHOD.md §6; defaults live in ncsverify.control): ρ and Δ, M of
-# the ramp (18), q of α3 = ||q P (x − x_ss)||_inf, P's normalisation scale, the open-mode reset
-# reading of §6.5, and the cost weights (scalars times identity).
+# Controller settings overrides (docs/method.md §6; defaults live in ncsverify.control): ρ and Δ, M
+# of the ramp (18), q of α3 = ||q P (x − x_ss)||_inf, P's normalisation scale, the open-mode reset
+# reading of docs/method.md §6.5, and the cost weights (scalars times identity).
 CONTROLLER_SETTINGS: dict[str, dict[str, Check]] = {
     "mpc": {
         "rho": _check_open_unit,
@@ -214,8 +214,8 @@ _REFERENCE_CHECKS: dict[str, Check] = {
     "switch_times_s": check_nonnegative,
 }
 
-# Invariant options (METHOD.md §8). ``tolerance`` is an absolute slack on the signed margin (in the
-# invariant's units); None means the invariants module's own default.
+# Invariant options (docs/method.md §8). ``tolerance`` is an absolute slack on the signed margin (in
+# the invariant's units); None means the invariants module's own default.
 _INVARIANT_COMMON = ("enabled", "gate", "target_p", "hard", "tolerance")
 _INVARIANT_EXTRA: dict[str, tuple[str, ...]] = {
     "I6": ("window_s", "lambda_tolerance"),
@@ -236,11 +236,11 @@ _MOVED_OPTIONS = {
     ),
 }
 # I1 holds by construction of Problem 2 whatever the network does (the input box and rate bound
-# are constraints of every LP and every fallback keeps the box, METHOD.md §6): any violation is a
-# bug, so one counterexample fails it.
+# are constraints of every LP and every fallback keeps the box, docs/method.md §6): any violation is
+# a bug, so one counterexample fails it.
 _HARD_BY_DEFAULT = ("I1",)
-# I8 checks the model (12) itself and may fail where I3 and I4 hold (METHOD.md §8): a finding to
-# report, so it does not gate by default.
+# I8 checks the model (12) itself and may fail where I3 and I4 hold (docs/method.md §8): a finding
+# to report, so it does not gate by default.
 _UNGATED_BY_DEFAULT = ("I8",)
 DEFAULT_TARGET_P = 0.01
 # Upper bounds that keep a campaign file from exhausting the machine before any check runs.
@@ -613,7 +613,7 @@ class ReferenceSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ControllerSpec:
-    """Controller kind, LP solver (METHOD.md §6.2) and settings overrides."""
+    """Controller kind, LP solver (docs/method.md §6.2) and settings overrides."""
 
     kind: str = "mpc"
     solver: str = "exact"
@@ -637,7 +637,7 @@ class ControllerSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SimulationSpec:
-    """Actuator fidelity (METHOD.md §4), sampling period ``Ts_s``, plant sub-step, duration."""
+    """Actuator fidelity (docs/method.md §4), sampling period ``Ts_s``, plant sub-step, duration."""
 
     fidelity: str | Choice = "sampled"
     Ts_s: float = 0.005
@@ -670,7 +670,7 @@ class SimulationSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InvariantSpec:
-    """Options of one invariant of ``ncsverify.invariants.INVARIANTS`` (METHOD.md §8).
+    """Options of one invariant of ``ncsverify.invariants.INVARIANTS`` (docs/method.md §8).
 
     ``gate``: whether the campaign's verdict depends on it (``ncsverify.stats``: PASS when the
     upper confidence bound on its violation probability is below ``target_p``, FAIL when the

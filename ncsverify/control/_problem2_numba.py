@@ -319,7 +319,7 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
         lo_r, hi_r = _touching(lo_r, hi_r, lo_br, hi_br)
         ok_ramp = lo_r <= hi_r
         ok_n = lo <= hi
-        # --- solve, or fall back (METHOD.md §6.4) -------------------------------------------
+        # --- solve, or fall back (docs/method.md §6.4) -------------------------------------------
         conv = True
         rounds = 0
         if ok_ramp:

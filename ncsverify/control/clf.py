@@ -1,4 +1,4 @@
-"""Offline CLF synthesis: local LQR feedback and an ∞-norm Lyapunov matrix (METHOD.md §6.1).
+"""Offline CLF synthesis: local LQR feedback and an ∞-norm Lyapunov matrix (docs/method.md §6.1).
 
 ``V(x) = ||P x||_∞`` (21) with ``P`` (p × n, full column rank) such that
 ``||P A_cl x||_∞ ≤ ρ_V ||P x||_∞`` for ``A_cl = A_d + B_d K``.
@@ -15,11 +15,11 @@ Certificate (exact, not sampled): ``ρ_V = min ||H||_∞ s.t. H P = P A_cl``. Ro
 ``ρ_V`` *equals* the contraction factor ``max_{V(x) ≤ 1} V(A_cl x)`` (P full column rank makes the
 primal bounded). Solved with HiGHS.
 
-**Scale (decision, METHOD.md §6 "Decision scale").** ``P`` is normalised so ``max |P_ij| = 1e4``
-by default (configurable, ``max_entry``): the CLF terms (22)–(23) must dominate the small cost
-weights ``Px = 1e-4 I``, ``Qx = 2e-3 I``; with ``max |P_ij| = 1`` the prototype held ``u_ss``.
-ρ_V does not depend on the scale. The default ``α3 = q·||P (x − x_ss)||_∞`` uses ``q = 0.02``
-(set in :class:`ncsverify.control.mpc.OneStepMpc`).
+**Scale (decision, docs/method.md §6 "Decision scale").** ``P`` is normalised so
+``max |P_ij| = 1e4`` by default (configurable, ``max_entry``): the CLF terms (22)–(23) must
+dominate the small cost weights ``Px = 1e-4 I``, ``Qx = 2e-3 I``, or the cheapest step is to hold
+``u_ss``. ρ_V does not depend on the scale. The default ``α3 = q·||P (x − x_ss)||_∞`` uses
+``q = 0.02`` (set in :class:`ncsverify.control.mpc.OneStepMpc`).
 
 Bounds (14) for (21): ``α1(s) = σ_min(P)/√p · s`` and ``α2(s) = ||P||_∞ s`` (induced ∞-norm,
 max row sum): ``V(x) ≥ ||P x||_2/√p ≥ σ_min ||x||_2/√p`` and
@@ -229,7 +229,7 @@ def synthesize_clf(
     max_entry: float = 1e4,
     max_sides: int = 4096,
 ) -> ClfDesign:
-    """LQR gain and a certified ∞-norm Lyapunov matrix for ``A_d + B_d K`` (METHOD.md §6.1).
+    """LQR gain and a certified ∞-norm Lyapunov matrix for ``A_d + B_d K`` (docs/method.md §6.1).
 
     Parameters
     ----------

@@ -2,7 +2,7 @@
 
 The caller (the closed-loop simulator) owns timing, the mode of ``x̂`` and the disturbance set; per
 step it hands over the prediction model of the current mode, the steady state of the reference and
-the support of ``W`` (12). The open-mode decision of METHOD.md §6.5 is the caller's too
+the support of ``W`` (12). The open-mode decision of docs/method.md §6.5 is the caller's too
 (:func:`freeze_state_in_prediction` helps).
 
 **Ramp (18), decisions.** ``k`` counts steps since the last re-initialisation (``k = 1`` on the
@@ -118,7 +118,7 @@ def _mat(name, value, n):
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class OneStepMpc:
-    """Robust one-step MPC with the flexible CLF ``V = ||P x||_∞`` (Problem 2, METHOD.md §6).
+    """Robust one-step MPC with the flexible CLF ``V = ||P x||_∞`` (Problem 2, docs/method.md §6).
 
     Attributes
     ----------
@@ -135,7 +135,7 @@ class OneStepMpc:
     rho, delta, m_horizon
         ``ρ``, ``Δ``, ``M`` of (18). Paper: 0.99, 15000, 5.
     q : float
-        ``α3 = q·||P (x̂ − x_ss)||_∞`` (METHOD §6 "Decision α3"), default 0.02.
+        ``α3 = q·||P (x̂ − x_ss)||_∞`` (docs/method.md §6 "Decision α3"), default 0.02.
     solver : str
         ``"exact"`` (default) or ``"cvxpy"``.
     """
@@ -289,7 +289,7 @@ class OneStepMpc:
 
 
 def freeze_state_in_prediction(x_hat, Ad, Bd, fd, *, index: int = 0, mask=None):
-    """Prediction model with state ``index`` reset to 0 and frozen (METHOD.md §6.5, open mode).
+    """Prediction model with state ``index`` reset to 0 and frozen (docs/method.md §6.5, open mode).
 
     For runs in ``mask`` (default all): ``x̂[index] := 0``, row ``index`` of ``A_d`` becomes the
     unit row, and ``B_d[index] = f_d[index] = 0``, so the prediction keeps that state at 0 (the

@@ -1,4 +1,4 @@
-"""Problem 2 of the paper (24)–(25), one sampling instant, batched over runs (METHOD.md §6).
+"""Problem 2 of the paper (24)–(25), one sampling instant, batched over runs (docs/method.md §6).
 
 With ``z(u) = A_d x + B_d u + f_d − x_ss`` and ``V_now = ||P (x − x_ss)||_∞``::
 
@@ -24,7 +24,7 @@ With scalar ``u`` every term is a convex piecewise-linear function of ``u`` once
 minimised out (λ = max(0, ·)), and the constraints (20), (22)+(18) carve an interval of ``u``:
 the ``"exact"`` solver minimises that sum over that interval; ``"cvxpy"`` solves the LP.
 
-**Fallback (decision, METHOD.md §6.4).** Infeasible or non-optimal steps never raise. In order:
+**Fallback (decision, docs/method.md §6.4).** Infeasible or non-optimal steps never raise. In order:
 (1) the same problem without the ramp (18) (``Fallback.NO_RAMP``); (2) if that fails too, the
 input closest to ``u_ss`` within the box (3) and the rate bound (5), the box winning when the two
 conflict (``Fallback.HOLD_SS``). The record keeps the status of the original problem.
@@ -69,7 +69,7 @@ _EPS = np.finfo(float).eps
 
 
 class Status(IntEnum):
-    """Solver status of Problem 2 (ARCHITECTURE.md rule 4: "inaccurate" is never success)."""
+    """Solver status of Problem 2 (docs/develop.md rule 4: "inaccurate" is never success)."""
 
     OPTIMAL = 0
     INACCURATE = 1
@@ -79,7 +79,7 @@ class Status(IntEnum):
 
 
 class Fallback(IntEnum):
-    """What was applied when Problem 2 was not solved to optimality (METHOD.md §6.4)."""
+    """What was applied when Problem 2 was not solved to optimality (docs/method.md §6.4)."""
 
     NONE = 0
     NO_RAMP = 1
@@ -267,11 +267,12 @@ def build_problem2(
     Parameters
     ----------
     x_hat : array (R, n)
-        State the controller uses (``x̂_k``; the caller applies the open-mode reset of §6.5).
+        State the controller uses (``x̂_k``; the caller applies the open-mode reset of
+        docs/method.md §6.5).
     Ad : array (R, n, n) or (n, n); Bd : (R, n) or (n,); fd : (R, n) or (n,)
         Prediction model of the current mode.
     x_ss : array (R, n); u_ss : array (R,)
-        Steady state of the reference (§6.3).
+        Steady state of the reference (docs/method.md §6.3).
     P : array (p, n); px : array (nx, n); qx : array (nq, n)
         CLF matrix and the cost weights ``Px``, ``Qx``.
     r_weight, lam_weight, lam_bar_weight : float
@@ -718,8 +719,8 @@ class ExactSolver:
     ----------
     grid : int
         Cells per multi-section round of :func:`minimize_pwl_sum`. Default 4: on the drivetrain
-        one round settles every step, and small grids keep the batched arrays small (R = 1000:
-        12 µs per run-step with 4 against 32 µs with 16).
+        one round settles every step, and small grids keep the batched arrays small (faster per
+        run-step than larger grids: ``python -m benchmarks --only control``).
     """
 
     name: str = "exact"
@@ -883,8 +884,9 @@ class CvxpySolver:
         cvxpy solver name (default ``"CLARABEL"``).
     solver_options : dict or None
         Passed to ``Problem.solve``. ``None`` means, for Clarabel, feasibility and gap tolerances
-        of 1e-10 instead of the default 1e-8: with ``P`` scaled to 1e4 (METHOD §6 "Decision scale")
-        the default tolerances leave relative cost errors of ~2e-6, too loose for a reference.
+        of 1e-10 instead of the default 1e-8: with ``P`` scaled to 1e4 (docs/method.md §6 "Decision
+        scale") the default tolerances leave relative cost errors of ~2e-6, too loose for a
+        reference.
     """
 
     name: str = "cvxpy"
@@ -1035,9 +1037,9 @@ class CvxpySolver:
                 # cvxpy warns on inaccurate solutions; the status map records them instead.
                 warnings.simplefilter("ignore", UserWarning)
                 # warm_start=False: cvxpy's default keeps the Clarabel object of the previous solve
-                # and updates its data in place, so an answer depended on the solves before it
-                # (measured: ~1e-14 relative at max|P| = 2e6, up to a 1.2 % cost error after
-                # ~1,000 solves); a fresh Clarabel solver per solve is a function of the data.
+                # and updates its data in place, so an answer would depend on the solves before it
+                # (up to percent-level cost errors after many solves with a large P); a fresh
+                # Clarabel solver per solve is a function of the data.
                 lp.problem.solve(solver=self.solver, warm_start=False, **self._options())
             st = _map_cvxpy_status(lp.problem.status)
         except cp.SolverError:

@@ -1,11 +1,11 @@
-"""Discrete-event simulation of one CAN bus (TrueTime CSMA/AMP semantics, METHOD.md §7).
+"""Discrete-event simulation of one CAN bus (TrueTime CSMA/AMP semantics, docs/method.md §7).
 
 Semantics
 ---------
 * Each message instance is *nominally* released at ``offset + k T`` (e.g. the sensor's sampling
   instant) and *queued* at its node ``J`` later, with ``J`` uniform on the integer ticks of
   ``[0, jitter]`` (``jitter="random"``) or 0 (``jitter="none"``).
-* Transmission is non-preemptive and takes the worst-case stuffed frame time C (METHOD.md §7,
+* Transmission is non-preemptive and takes the worst-case stuffed frame time C (docs/method.md §7,
   including the 3-bit intermission), so the bus is idle again ``C`` after a frame starts.
 * When the bus is idle at time ``t`` (or becomes busy again after idling, at the first queueing
   instant ``t``), every frame queued before ``t + τ_bit`` takes part in arbitration: a node that
@@ -408,7 +408,7 @@ def bus_channel_delays(
     """Sensor→controller and controller→actuator delay processes of a named chain of the set.
 
     The controller's computation time is *not* added: the closed loop's timing model
-    (METHOD.md §4) accounts for when the controller runs.
+    (docs/method.md §4) accounts for when the controller runs.
     """
     for c in message_set.chains:
         if c.name == chain:

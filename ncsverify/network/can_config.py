@@ -1,4 +1,4 @@
-"""Load a CAN message set from a TOML bus file or a DBC database (METHOD.md §7).
+"""Load a CAN message set from a TOML bus file or a DBC database (docs/method.md §7).
 
 TOML schema (times in seconds ``*_s`` or milliseconds ``*_ms``, exactly one of the two)::
 

@@ -1,4 +1,4 @@
-"""CAN 2.0 frame lengths with worst-case bit stuffing (METHOD.md §7).
+"""CAN 2.0 frame lengths with worst-case bit stuffing (docs/method.md §7).
 
 Davis, Burns, Bril and Lukkien (Real-Time Systems 35, 2007), eq. (1)–(2): of a data frame's
 ``g + 8 s`` bits from the start-of-frame bit to the end of the CRC, bit stuffing may insert up to
@@ -33,7 +33,7 @@ def frame_bits(n_data_bytes: int, *, extended: bool = False) -> int:
     Returns
     -------
     int
-        ``g + 8 s + 13 + ⌊(g + 8 s − 1)/4⌋`` with g = 34 or 54 (METHOD.md §7).
+        ``g + 8 s + 13 + ⌊(g + 8 s − 1)/4⌋`` with g = 34 or 54 (docs/method.md §7).
     """
     s = check_int("n_data_bytes", n_data_bytes, minimum=0)
     if s > MAX_DATA_BYTES:

@@ -1,4 +1,4 @@
-"""CAN message sets and their worst-case response-time analysis (METHOD.md §7).
+"""CAN message sets and their worst-case response-time analysis (docs/method.md §7).
 
 The analysis is the revised one of Davis, Burns, Bril and Lukkien, "Controller Area Network (CAN)
 schedulability analysis: Refuted, revisited and revised", Real-Time Systems 35 (2007), Section 5:
@@ -121,7 +121,7 @@ class Message:
 
     @property
     def frame_bits(self) -> int:
-        """Worst-case stuffed frame length, bits (METHOD.md §7)."""
+        """Worst-case stuffed frame length, bits (docs/method.md §7)."""
         return frame_bits(self.n_bytes, extended=self.extended)
 
 
@@ -395,7 +395,7 @@ def _result(
 def response_time_analysis(
     messages: MessageSet | Sequence[Message], bitrate_bps: float | None = None
 ) -> RtaResult:
-    """Worst-case response times by the revised analysis (Davis et al. 2007; METHOD.md §7).
+    """Worst-case response times by the revised analysis (Davis et al. 2007; docs/method.md §7).
 
     Parameters
     ----------
@@ -436,7 +436,7 @@ def response_time_analysis_tindell(
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ChainBound:
-    """Delay bounds of one control chain, seconds (METHOD.md §4: τsc, τca, and their sum)."""
+    """Delay bounds of one control chain, seconds (docs/method.md §4: τsc, τca, and their sum)."""
 
     name: str
     tau_sc_max_s: float  # sensor message WCRT: sampling instant to arrival at the controller

@@ -1,10 +1,11 @@
-"""Network-delay processes: where the closed loop's τsc_k and τca_k come from (METHOD.md §4).
+"""Network-delay processes: where the closed loop's τsc_k and τca_k come from (docs/method.md §4).
 
 Every process satisfies the small :class:`DelayProcess` protocol: a declared support
 ``[tau_min_s, tau_max_s]`` and ``sample(rng, n_runs, n_messages)`` returning an array of shape
 ``(n_runs, n_messages)`` of delays in seconds, one row per Monte Carlo run, one column per message
-(in sending order). A lost message is ``np.inf`` (never delivered, METHOD.md §4) and is not part of
-the support. Randomness comes only from the generator passed in, so a seed reproduces the samples.
+(in sending order). A lost message is ``np.inf`` (never delivered, docs/method.md §4) and is not
+part of the support. Randomness comes only from the generator passed in, so a seed reproduces the
+samples.
 
 Truncation at ``tau_max_s`` is by *conditioning* (inverse CDF of the distribution restricted to
 its support, never clipping), so a truncated process has no atom at ``tau_max_s`` and its exact

@@ -1,4 +1,4 @@
-"""Text report of a bus's response-time bounds (the ``can-bound`` command, METHOD.md §7)."""
+"""Text report of a bus's response-time bounds (the ``can-bound`` command, docs/method.md §7)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Plants: affine pieces and ZOH discretization, linear plants, the PWA drivetrain (METHOD §2–§3).
+"""Plants: affine pieces, ZOH, linear plants, the PWA drivetrain (docs/method.md §2–§3).
 
 Public API (re-exported here): :class:`AffinePiece`, :class:`DiscreteAffine`,
 :func:`discretize_zoh`, the :class:`Plant` protocol with :class:`Constraints` and

@@ -1,4 +1,4 @@
-"""Affine pieces ``ẋ = A x + B u + f`` and their exact zero-order-hold discretization (METHOD §3).
+"""Affine pieces ``ẋ = A x + B u + f`` and their exact zero-order hold (docs/method.md §3).
 
 Every plant in :mod:`ncsverify.plant` is a collection of affine pieces in continuous time; the
 controller predicts with their ZOH discretizations and the simulator propagates the continuous
@@ -97,7 +97,7 @@ class DiscreteAffine:
 
 
 def augmented_matrix(A: np.ndarray, B: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """The (n+m+1)-square matrix ``[[A, B, f], [0, 0, 0], [0, 0, 0]]`` of METHOD §3.
+    """The (n+m+1)-square matrix ``[[A, B, f], [0, 0, 0], [0, 0, 0]]`` of docs/method.md §3.
 
     Its exponential times ``dt`` holds ``[Ad, Bd, fd]`` in the first ``n`` rows, because the
     input and the constant 1 are states with zero derivative over the hold interval.
@@ -114,7 +114,7 @@ def augmented_matrix(A: np.ndarray, B: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 
 def discretize_zoh(A: np.ndarray, B: np.ndarray, f: np.ndarray, dt_s: float) -> DiscreteAffine:
-    """Exact zero-order hold of ``ẋ = A x + B u + f`` over ``dt_s`` seconds (METHOD §3).
+    """Exact zero-order hold of ``ẋ = A x + B u + f`` over ``dt_s`` seconds (docs/method.md §3).
 
     Parameters
     ----------

@@ -68,7 +68,7 @@ class Constraints:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SteadyState:
-    """An equilibrium ``A x_ss + B u_ss + f = 0`` of one piece (METHOD §6.3).
+    """An equilibrium ``A x_ss + B u_ss + f = 0`` of one piece (docs/method.md §6.3).
 
     Parameters
     ----------
@@ -84,7 +84,7 @@ class SteadyState:
     drifting_states : tuple of int
         State indices whose derivative is *not* zero at ``x_ss`` by construction. Empty except
         for the drivetrain at rest: in the open mode the clutch angle x1 keeps growing at the
-        idle speed until the reset (29) discards it (METHOD §6.5), so x1 has no equilibrium.
+        idle speed until the reset (29) discards it (docs/method.md §6.5), so x1 has no equilibrium.
     """
 
     x_ss: np.ndarray
@@ -148,5 +148,5 @@ class Plant(Protocol):
         ...
 
     def steady_state(self, reference: float) -> SteadyState:
-        """The equilibrium consistent with ``reference`` (METHOD §6.3)."""
+        """The equilibrium consistent with ``reference`` (docs/method.md §6.3)."""
         ...

@@ -1,6 +1,6 @@
 """A batch of plants of one kind with per-run parameters, simulated in lockstep.
 
-Campaigns perturb plant parameters per run (ARCHITECTURE.md "Performance shape": per-run
+Campaigns perturb plant parameters per run (docs/develop.md "Performance shape": per-run
 differences are arrays). :class:`PlantBatch` stacks the runs' affine pieces into (R, P, ...)
 arrays and evaluates the piece of every run against that run's own region boundaries in one
 vectorised call, so :class:`~ncsverify.plant.propagate.Propagator` can advance R different plants

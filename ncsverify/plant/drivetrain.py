@@ -1,4 +1,4 @@
-"""Three-inertia piecewise-affine vehicle drivetrain (METHOD §2, the paper's (26)–(32)).
+"""Three-inertia piecewise-affine vehicle drivetrain (docs/method.md §2, the paper's (26)–(32)).
 
 States (26): ``x = (x1, x2, ωe, ωt, ωw)`` with x1 = θe − g_t θt (clutch torsion), x2 = θt/g_f − θw
 (driveshaft torsion), ωe engine, ωt gearbox output, ωw wheel speed (rad, rad/s); input u = Te (Nm)::
@@ -12,8 +12,8 @@ States (26): ``x = (x1, x2, ωe, ωt, ωw)`` with x1 = θe − g_t θt (clutch t
 
 Clutch modes (27)–(28): 1 open (ωe ≤ ωe_closing), 2 closing (−θ1c ≤ x1 ≤ θ1d), 3 closed
 (θ1 < |x1| ≤ θ2, split into pieces closed+ and closed−), 4 locked (|x1| > θ2, locked+ / locked−).
-κ is the continuous piecewise-linear spring of Fig. 5a (METHOD §2 Decision): slope k_c1 up to θ1,
-k_c2 up to θ2, the stop stiffness k_c3 = ratio·k_c2 beyond; drive (x1 > 0) and coast (x1 < 0)
+κ is the continuous piecewise-linear spring of Fig. 5a (docs/method.md §2 Decision): slope k_c1 up
+to θ1, k_c2 up to θ2, the stop stiffness k_c3 = ratio·k_c2 beyond; drive (x1 > 0) and coast (x1 < 0)
 sides have their own angles and stiffnesses. Each piece carries the affine offset of κ in ``f``.
 
 Decisions (each also commented in ``drivetrain.toml``):
@@ -21,8 +21,8 @@ Decisions (each also commented in ``drivetrain.toml``):
 * **Aerodynamic drag** ½ρCdA v² is not affine; it is folded into the wheel damping as its secant
   through v = 0 and ``aero_secant_speed_kmh`` (default 30 km/h): ``b_aero = ½ρCdA v_a r_w²``.
   Exact at rest and at 30 km/h, passive, and zero at rest (a tangent would push a slow car).
-* **Rolling resistance only while moving** (METHOD §2 Decision). The wheel has three regions,
-  crossed with the six clutch pieces (18 pieces):
+* **Rolling resistance only while moving** (docs/method.md §2 Decision). The wheel has three
+  regions, crossed with the six clutch pieces (18 pieces):
 
   - ``moving``    ωw > 0: T_roll = c0 m g r_w + c1 m g r_w² ωw;
   - ``stuck``     ωw ≤ 0 and Ts ≤ c0 m g r_w: the ground holds the wheel, ω̇w = 0 (static
@@ -304,13 +304,14 @@ class Drivetrain:
         return sign * (t2 + (t - k1 * t1 - k2 * (t2 - t1)) / k3)
 
     def steady_state(self, reference: float) -> SteadyState:
-        """Equilibrium at vehicle speed ``reference`` km/h (METHOD §6.3).
+        """Equilibrium at vehicle speed ``reference`` km/h (docs/method.md §6.3).
 
         For a speed > 0: the driveline turns rigidly (no slip, ωe = g_t g_f ωw), the shaft
         carries the road load, the clutch the load plus the gearbox loss, and u_ss balances the
         clutch torque plus engine drag; the piece is the engaged piece whose κ segment holds
         that torque, wheel ``moving``. For 0: the idling vehicle at rest (open / stuck, ωe at
-        idle, u_ss = b_e ωe_idle); x1 then drifts (``drifting_states == (0,)``, METHOD §6.5).
+        idle, u_ss = b_e ωe_idle); x1 then drifts (``drifting_states == (0,)``, docs/method.md
+        §6.5).
 
         Raises
         ------

@@ -44,7 +44,7 @@ _NONNEGATIVE = (
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class DrivetrainParams:
-    """Parameters of the three-inertia PWA drivetrain (METHOD §2), one gear.
+    """Parameters of the three-inertia PWA drivetrain (docs/method.md §2), one gear.
 
     Units: inertias kg m², stiffnesses ``k_*`` Nm/rad (clutch values at the clutch, i.e. per rad
     of x1 = θe − g_t θt), dampings ``c_*``/``b_*`` Nm s/rad (``b_e`` at the engine, ``b_t`` at the
@@ -140,7 +140,7 @@ class DrivetrainParams:
 
     @property
     def jw_kgm2(self) -> float:
-        """Lumped wheel inertia ``j_wheel + m r_w²`` (METHOD §2)."""
+        """Lumped wheel inertia ``j_wheel + m r_w²`` (docs/method.md §2)."""
         return self.j_wheel_kgm2 + self.mass_kg * self.r_w_m**2
 
     @property

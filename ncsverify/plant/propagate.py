@@ -1,4 +1,4 @@
-"""Exact continuous-time propagation of a PWA plant between events (METHOD §3).
+"""Exact continuous-time propagation of a PWA plant between events (docs/method.md §3).
 
 :class:`Propagator` advances a batch of R runs over per-run durations with the input held
 constant. Inside one affine piece the ZOH map ``expm([[A, B, f], [0, 0, 0], [0, 0, 0]]·h)`` is
@@ -44,7 +44,8 @@ _MAX_RESET_CHAIN = 4  # a reset may move the state into a third piece (e.g. stop
 
 # Scaling to a 1-norm of at most 4 and a degree-30 Taylor sum: truncation below 4^31/31! ≈ 6e-16.
 # A larger norm than the usual 1/2 saves two squarings, which dominate the rounding error on the
-# stiff locked pieces (measured against a long-double reference: 1.7e-12 instead of 1e-11).
+# stiff locked pieces (compared with a long-double evaluation of the same exponential, the larger
+# norm gives the smaller error).
 _TAYLOR_NORM = 4.0
 _TAYLOR_DEGREE = 30
 
@@ -126,7 +127,7 @@ class Propagator:
         )
         self.cache_size = check_int("cache_size", cache_size, minimum=1)
         self._n = plant.n_x
-        # (P, n+2, n+2) augmented generators of METHOD §3.
+        # (P, n+2, n+2) augmented generators of docs/method.md §3.
         self._M = (
             plant.generators
             if self._batched

@@ -1,8 +1,8 @@
 """Human-readable drivetrain summary for ``python -m ncsverify plant --gear N``.
 
 Lists the pieces and their regions (28), the eigenfrequencies of the linearised stage-2
-(closed+, moving) piece with the shuffle mode (METHOD §2 validation: ≈ 2.6 Hz in 1st gear,
-≈ 3.5 Hz in 2nd) and the steady states at 10 and 30 km/h (METHOD §6.3).
+(closed+, moving) piece with the shuffle mode (docs/method.md §2 validation: ≈ 2.6 Hz in 1st gear,
+≈ 3.5 Hz in 2nd) and the steady states at 10 and 30 km/h (docs/method.md §6.3).
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def plant_summary(*, gear: int) -> str:
     for f_hz, z, ev in modal_frequencies(plant.pieces[plant.piece_index("closed+")].A):
         lines.append(f"  {f_hz:9.3f} Hz  damping ratio {z:.4f}  λ = {ev.real:.3f} ± {ev.imag:.3f}i")
     lines.append(f"  shuffle mode: {freq:.3f} Hz (damping ratio {zeta:.4f})")
-    lines += ["", "Steady states (METHOD §6.3), x = (x1 rad, x2 rad, ωe, ωt, ωw rad/s):"]
+    lines += ["", "Steady states (docs/method.md §6.3), x = (x1 rad, x2 rad, ωe, ωt, ωw rad/s):"]
     for v in SUMMARY_SPEEDS_KMH:
         try:
             ss = plant.steady_state(v)

@@ -1,4 +1,4 @@
-"""HTML reports of campaign results (issue 7): one self-contained file per campaign.
+"""HTML reports of campaign results: one self-contained file per campaign.
 
 Public API: :func:`render_report` (one results folder), :func:`render_comparison` (two result
 sets, new failures first) and :func:`plot_run_panels` (the paper's Fig. 7/9 panels of one run).

@@ -1,4 +1,4 @@
-"""Figures of the campaign report (issue 7), drawn with matplotlib's Agg canvas, never pyplot.
+"""Figures of the campaign report, drawn with matplotlib's Agg canvas, never pyplot.
 
 Every figure here is aggregate (histograms, binned statistics, envelopes over runs), so its size
 does not grow with the number of runs: a 10,000-run campaign's report stays a few hundred kB.
@@ -44,7 +44,7 @@ __all__ = [
     "plot_run_panels",
 ]
 
-#: Clutch modes of (27)–(28), METHOD.md §2.
+#: Clutch modes of (27)–(28), docs/method.md §2.
 MODE_NAMES = {1: "open", 2: "closing", 3: "closed", 4: "locked"}
 
 _RC = {

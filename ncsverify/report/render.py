@@ -1,4 +1,4 @@
-"""The campaign report: one self-contained HTML file from a results folder (issue 7).
+"""The campaign report: one self-contained HTML file from a results folder.
 
 :func:`render_report` reads a results folder (``chunks/*.parquet``, ``manifest.json``,
 ``summary.json``, ``traces/``) and writes one HTML file with inline CSS and inline SVG figures
@@ -65,7 +65,7 @@ MAX_LISTED_RUNS = 20
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InvariantInfo:
-    """How the report names and scales one invariant (METHOD.md §8, ncsverify.invariants).
+    """How the report names and scales one invariant (docs/method.md §8, ncsverify.invariants).
 
     ``scale`` converts the stored margin unit to ``unit`` (1e3 for seconds shown in ms).
     """
@@ -912,7 +912,7 @@ _MAX_CERTIFIED_DESIGNS = 4
 
 def _clf_certificates(rs: ResultsSet) -> list[dict[str, Any]]:
     """Per controller design of the campaign, ``ρ_V`` of its ``P`` on every PWA piece in closed
-    loop with the design's ``K`` (METHOD.md §6.1, one LP per row of ``P``): below 1 the piece
+    loop with the design's ``K`` (docs/method.md §6.1, one LP per row of ``P``): below 1 the piece
     is certified. Designs that cannot be rebuilt are left out (their runs are error rows)."""
     from ncsverify.campaign import RunSpec
     from ncsverify.runner import controller_design, design_key

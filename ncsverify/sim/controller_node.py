@@ -2,30 +2,24 @@
 
 The controller knows only a *nominal* plant model (campaigns perturb the simulated plant, never the
 model the controller was designed on). Offline it discretizes every piece of that model at ``Ts``
-(METHOD.md §3), designs the local feedback and the CLF matrix ``P`` on the piece of the design
-reference's steady state (METHOD.md §6.1), and fixes ``Wu`` from the design delay bounds (4)/(6).
-Online, per sample, :meth:`ControllerDesign.prediction_inputs` turns the newest measurement into
-the arrays Problem 2 needs: the model of the measured piece (with the open-mode reading of
-METHOD.md §6.5), the steady state of the reference, and the support of ``W`` (12) in the ±P rows.
+(docs/method.md §3), designs the local feedback and the CLF matrix ``P`` on the piece of the design
+reference's steady state (docs/method.md §6.1), and fixes ``Wu`` from the design delay bounds
+(4)/(6). Online, per sample, :meth:`ControllerDesign.prediction_inputs` turns the newest measurement
+into the arrays Problem 2 needs: the model of the measured piece (with the open-mode reading of
+docs/method.md §6.5), the steady state of the reference, and the support of ``W`` (12) in the ±P
+rows.
 
-**Decision, local feedback weights (METHOD.md §6.1, §6 "Decision scale").** ``K`` is the LQR of
-the design piece with Bryson's-rule weights (:func:`ncsverify.control.clf.bryson_weights`) from
-physical scales (:func:`bryson_scales`), not ``Q = I, R = 1``. Reason: one-step Problem 2 trades
-``Λ̄·λ`` against ``R|u − u_ss|`` (``R = 0.25``), so the input moves only when the row of ``P`` that
-attains ``V`` has ``|P_j B_d| > R/Λ̄`` per Nm. ``P``'s rows are the real block form of
-``A_d + B_d K``, so ``K`` decides which modal coordinates ``V`` is made of. With ``Q = I`` (a
-0.1 rad torsion weighs like a 0.1 rad/s speed error) the loop hardly moves the speed mode
-(closed-loop moduli 0.995/0.990), the row that attains ``V`` at launch gains ≤ 0.63 per Nm and the
-MPC held ``u_ss``: 20 km/h after 10 s. Bryson scales (drivetrain: clutch stage-2 travel
-θ2 − θ1, the shaft torsion at Te_max in this gear, a speed tolerance of
-``lqr_output_tolerance`` = 1 km/h mapped to each shaft by the gear ratios, and Te_max for ``u``)
-make the speed error the dominant, input-controlled coordinate of ``V``: measured on the 1st-gear
-drivetrain with τmax = 17 ms, 0 → 29 km/h in 2.2 s, λ* → 0, no infeasible step.
-The scale of ``P`` stays ``max |P_ij| = 1e4`` (METHOD.md §6): the launch works for
-``P_scale`` in [5e3, 1e5] and fails at 2e3; ``q = 0.02`` works (0.05 too; 0.005 is too slow and
-0.1 leaves λ* > 0). Neither normalising ``P``'s rows in Bryson-scaled coordinates (it made the
-launch fail or overshoot) nor treating the open-mode x1 error as neutral (x1 := x1_ss instead of
-0, METHOD.md §6.5: identical trajectories) helped, so neither is used.
+**Decision, local feedback weights (docs/method.md §6.1).** ``K`` is the LQR of the design piece
+with Bryson's-rule weights (:func:`ncsverify.control.clf.bryson_weights`) from physical scales
+(:func:`bryson_scales`), not ``Q = I, R = 1``. Reason: one-step Problem 2 trades ``Λ̄·λ`` against
+``R|u − u_ss|``, so the input moves only when the row of ``P`` that attains ``V`` has
+``|P_j B_d| > R/Λ̄`` per input unit; ``P``'s rows are the real block form of ``A_d + B_d K``, so
+``K`` decides which modal coordinates ``V`` is made of. The Bryson scales (drivetrain: clutch
+stage-2 travel θ2 − θ1, the shaft torsion at Te_max in this gear, a speed tolerance of
+``lqr_output_tolerance`` km/h mapped to each shaft by the gear ratios, and Te_max for ``u``) make
+the speed error the dominant, input-controlled coordinate of ``V``. The scale of ``P`` stays
+``max |P_ij| = 1e4`` (docs/method.md §6 "Decision scale"). The evidence for both choices, and the
+alternatives tried and not used, are in docs/method.md §6 and §6.1.
 """
 
 from __future__ import annotations
@@ -70,7 +64,7 @@ CONTROLLER_KINDS = ("mpc", "baseline")
 #: apply to the others.
 CLF_CONTROLLERS = ("mpc",)
 
-# Settings a campaign may override, with the paper's values (METHOD.md §6) as defaults.
+# Settings a campaign may override, with the paper's values (docs/method.md §6) as defaults.
 MPC_DEFAULTS: dict[str, Any] = {
     "Px": 1e-4,
     "Qx": 2e-3,
@@ -81,8 +75,8 @@ MPC_DEFAULTS: dict[str, Any] = {
     "Delta": 15000.0,
     "M": 5,
     "q": 0.02,
-    "P_scale": 1e4,  # METHOD.md §6 "Decision scale": max |P_ij| = 1e4
-    "open_mode_reset": True,  # METHOD.md §6.5
+    "P_scale": 1e4,  # docs/method.md §6 "Decision scale": max |P_ij| = 1e4
+    "open_mode_reset": True,  # docs/method.md §6.5
     # Local LQR weights by Bryson's rule (module docstring, Decision): the tolerance of the
     # tracked output (drivetrain: km/h) and optional explicit scales (n states, input).
     "lqr_output_tolerance": 1.0,
@@ -111,7 +105,7 @@ class ControllerDesign:
     wu : float
         Half-width of ``Wu`` (4)/(6), input units.
     open_mode_reset : bool
-        METHOD.md §6.5: predict from ``x1 := 0`` (frozen) while the measured mode is open.
+        docs/method.md §6.5: predict from ``x1 := 0`` (frozen) while the measured mode is open.
     """
 
     model: Plant
@@ -132,7 +126,7 @@ class ControllerDesign:
 
     def __post_init__(self) -> None:
         # Every prediction model the controller can use, fixed offline: each piece as is and
-        # with the open-mode reading (x1 frozen, METHOD.md §6.5), with the powers (11) needs.
+        # with the open-mode reading (x1 frozen, docs/method.md §6.5), with the powers (11) needs.
         n = self.Ad.shape[1]
         _, A_f, B_f, f_f = freeze_state_in_prediction(np.zeros((len(self.Ad), n)), self.Ad,
                                                       self.Bd, self.fd)  # fmt: skip
@@ -154,7 +148,7 @@ class ControllerDesign:
         return self.model.constraints.du_max(self.Ts_s)
 
     def steady_state(self, reference: float) -> SteadyState:
-        """Nominal steady state of ``reference`` (METHOD.md §6.3), cached."""
+        """Nominal steady state of ``reference`` (docs/method.md §6.3), cached."""
         key = float(reference)
         if key not in self._steady:
             self._steady[key] = self.model.steady_state(key)
@@ -202,7 +196,7 @@ class ControllerDesign:
             # Only the drivetrain's mode 1 is the open clutch whose x1 the reset (29) discards.
             frozen = self.model.mode_of_piece[piece] == 1
             x_hat = np.where(frozen[:, None] & (np.arange(x_hat.shape[1]) == 0), 0.0, x_hat)
-        # Models 0..P-1 are the pieces, P..2P-1 the same with x1 frozen (METHOD.md §6.5).
+        # Models 0..P-1 are the pieces, P..2P-1 the same with x1 frozen (docs/method.md §6.5).
         model = piece + len(self.Ad) * frozen
         Ad, Bd, fd = self._models[0][model], self._models[1][model], self._models[2][model]
         gains = self._gains.take(model)
@@ -219,8 +213,8 @@ class ControllerDesign:
 def bryson_scales(model: Plant, *, output_tolerance: float) -> tuple[np.ndarray, float] | None:
     """Physical scales of the states and the input for Bryson's-rule LQR weights.
 
-    Drivetrain (METHOD.md §2): x1 the clutch's stage-2 travel ``θ2 − θ1`` (drive side, the range
-    the closed mode spans before the stop); x2 the shaft torsion that carries the peak engine
+    Drivetrain (docs/method.md §2): x1 the clutch's stage-2 travel ``θ2 − θ1`` (drive side, the
+    range the closed mode spans before the stop); x2 the shaft torsion that carries the peak engine
     torque in this gear, ``Te_max g_t g_f / k_s``; ωw the speed tolerance
     ``output_tolerance/(3.6 r_w)`` and ωt, ωe the same tolerance through ``g_f`` and ``g_t g_f``
     (rigid driveline); the input ``Te_max − Te_min``. Other plants have no physical scales known
@@ -268,7 +262,7 @@ def _lqr_weights(model: Plant, cfg: dict[str, Any]) -> tuple[np.ndarray | None, 
 
 
 def _discretize_pieces(plant: Plant, Ts_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(Ad, Bd, fd) of every piece stacked: METHOD.md §3's exact ZOH (scalar input)."""
+    """(Ad, Bd, fd) of every piece stacked: docs/method.md §3's exact ZOH (scalar input)."""
     maps = [discretize_zoh(p.A, p.B, p.f, Ts_s) for p in plant.pieces]
     return (np.stack([d.Ad for d in maps]), np.stack([d.Bd[:, 0] for d in maps]),
             np.stack([d.fd for d in maps]))  # fmt: skip
@@ -285,7 +279,7 @@ def design_controller(
     solver: str = "exact",
     settings: dict[str, Any] | None = None,
 ) -> ControllerDesign:
-    """Design the controller node offline (METHOD.md §5, §6.1).
+    """Design the controller node offline (docs/method.md §5, §6.1).
 
     Parameters
     ----------

@@ -1,13 +1,13 @@
 """The batched closed-loop NCS engine: the loop of Fig. 1 for R runs in lockstep.
 
-Per sampling instant ``t_k = k Ts`` (METHOD.md §4):
+Per sampling instant ``t_k = k Ts`` (docs/method.md §4):
 
 1. the sensor samples ``x(t_k)`` and sends it with index ``k`` (delay ``τsc_k``);
 2. the time-driven controller takes the newest measurement received, ``x̂_k = x_{m_k}``, builds
    Problem 2 from its nominal model and its received history, and sends ``u_k`` (delay ``τca_k``);
 3. the actuator applies the newest control received: held over the whole interval (``sampled``,
    the paper's discrete model) or switched the instant a newer one arrives (``on-arrival``);
-4. the plant runs in continuous time with exact per-piece propagation (METHOD.md §3).
+4. the plant runs in continuous time with exact per-piece propagation (docs/method.md §3).
 
 All message bookkeeping is precomputed from the delays (:mod:`ncsverify.sim.timing`); the loop
 runs over samples, never over runs. Everything an invariant needs is recorded as arrays with a
@@ -40,7 +40,7 @@ class LoopSettings:
     Attributes
     ----------
     fidelity : {"sampled", "on-arrival"}
-        Actuator model (METHOD.md §4).
+        Actuator model (docs/method.md §4).
     substep_s : float
         Longest plant sub-step between mode checks, seconds (see :class:`Propagator`).
     """
@@ -97,7 +97,7 @@ def simulate(
             raise ConfigError(f"{name} must have shape {(R, K)}, got {np.shape(tau)}")
     rows = np.arange(R)
 
-    # Timing, precomputed (METHOD.md §4). Histories are shifted by one: slot 0 is index −1.
+    # Timing, precomputed (docs/method.md §4). Histories are shifted by one: slot 0 is index −1.
     sc_arrival = arrival_sample(tau_sc_s, Ts)
     meas = newest_index(sc_arrival, K)  # m_k
     ctrl = newest_index(arrival_sample(tau_ca_s, Ts), K)  # j_k (sampled actuator)
@@ -123,7 +123,7 @@ def simulate(
     u_bounds = (c.u_min, c.u_max, design.du_max)
     # (11) needs x and u back to index k − a − b; the window may reach the pre-start slot 0
     # (index −1: x0 and u0, which the controller knows), so a control computed from the
-    # pre-start state still has its realised pair inside the box (review F3).
+    # pre-start state still has its realised pair inside the box.
     reach = design.a_max + design.b_max
     state = design.controller.initial_state(R, u_init)
     piece = propagator.plant.piece_of(x)

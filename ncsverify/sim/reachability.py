@@ -1,10 +1,10 @@
-"""Can the plant reach each reference segment at its input bounds? (assumption I10, METHOD.md §8)
+"""Can the plant reach each reference segment at its input bounds? (I10, docs/method.md §8)
 
 A reference segment can only be tracked, and λ*_k only driven to zero on it, if the plant can get
 to its reference at all. For every segment of a run, from the state the run is in at the
 segment's first sample, the plant is driven open loop at the input bound towards the reference
 (``u_max`` when the reference is above the output, ``u_min`` when below) and simulated with its
-own exact propagator (METHOD.md §3), never with the controller. The first sampling instant at
+own exact propagator (docs/method.md §3), never with the controller. The first sampling instant at
 which the output reaches the reference is the time that segment needs; ``inf`` if it does not
 within ``horizon_s``.
 

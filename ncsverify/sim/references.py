@@ -2,7 +2,7 @@
 
 A profile is a piecewise-linear function of time given by breakpoints; a step is two equal-time
 breakpoints. The MPC's ramp (18) is re-initialised whenever the sampled reference changes
-(METHOD.md §6), so a ramp re-initialises it at every sample of the ramp.
+(docs/method.md §6), so a ramp re-initialises it at every sample of the ramp.
 """
 
 from __future__ import annotations
@@ -122,7 +122,8 @@ def ramp(
 
 
 # The paper's scenarios (Section 5): 0 -> 30 km/h from rest, and tip-in/tip-out 30 -> 10 -> 30 km/h.
-# The paper gives no timings; these leave each segment long enough to settle (METHOD.md §8, I6).
+# The paper gives no timings; these leave each segment long enough to settle (I6,
+# docs/method.md §8).
 NAMED_PROFILES: dict[str, ReferenceProfile] = {
     "acceleration": step("acceleration", start=0.0, end=30.0, at_s=0.0, duration_s=10.0),
     "tip-in-out": piecewise_constant(

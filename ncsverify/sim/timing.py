@@ -1,4 +1,4 @@
-"""Message timing of the loop of Fig. 1 (METHOD.md §4), precomputed from the sampled delays.
+"""Message timing of the loop of Fig. 1 (docs/method.md §4), precomputed from the sampled delays.
 
 Which measurement the controller uses and which control the actuator applies depend only on the
 delays, never on the signal values, so the whole index bookkeeping is computed once per chunk of
@@ -11,7 +11,7 @@ Conventions (all arrays have a leading run axis R):
 * a message arriving exactly at ``t_k`` counts as received at ``t_k``, so the paper's
   ``a_k = ceil(tau/Ts)`` (Section 2) is the number of samples a message is late;
 * the controller and a ``sampled`` actuator act at the sampling instants and always use the newest
-  message received so far; an older message arriving later is discarded (METHOD.md §4);
+  message received so far; an older message arriving later is discarded (docs/method.md §4);
 * index ``-1`` is the pre-start message: before the first delivery the controller knows the initial
   state and the actuator holds the initial input (the loop was at rest before ``t = 0``).
 """
@@ -80,8 +80,8 @@ def intra_sample_switches(
     """Input switches inside each sampling interval for the ``on-arrival`` actuator.
 
     An ``on-arrival`` actuator applies a control the instant it arrives, if it is newer than the
-    one it holds (METHOD.md §4). At ``t_k`` it holds the same control as a ``sampled`` actuator;
-    messages arriving strictly inside ``(t_k, t_{k+1})`` then switch the input.
+    one it holds (docs/method.md §4). At ``t_k`` it holds the same control as a ``sampled``
+    actuator; messages arriving strictly inside ``(t_k, t_{k+1})`` then switch the input.
 
     Returns
     -------

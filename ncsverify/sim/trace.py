@@ -43,7 +43,7 @@ class BatchTrace:
     without a solver), ``ramp_k`` (steps since re-initialisation); ``meas_index`` m_k,
     ``ctrl_index`` j_k, ``meas_of_ctrl`` m_{j_k} (−1 = pre-start); ``piece_hat`` the piece of
     x̂_k in the controller's model, ``piece`` the simulated plant's piece at t_{k+1};
-    ``frozen`` whether the open-mode prediction (METHOD.md §6.5) was used.
+    ``frozen`` whether the open-mode prediction (docs/method.md §6.5) was used.
     Per step (R, K, n): ``x_hat``; ``xd`` the realised x^d (7); ``wx_lo``/``wx_hi`` the box (11)
     from the true history, ``wxc_lo``/``wxc_hi`` the controller's own; ``pred_error`` the
     realised error of the one-step prediction x_{k+1} − (A_d x̂_k + B_d u_k + f_d) (I8);

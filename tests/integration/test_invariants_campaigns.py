@@ -1,4 +1,4 @@
-"""Every invariant made to hold and made to fail on purpose (issue 6, METHOD.md §8).
+"""Every invariant made to hold and made to fail on purpose (docs/method.md §8).
 
 Two kinds of cases:
 
@@ -150,8 +150,8 @@ def test_i3_fails_when_the_forward_delay_exceeds_the_design():
 def _servo_loop(tau_sc, tau_ca, *, design_tau_s, u0=None, K=160):
     """DC servo (rate bound 200 /s) in the sampled loop; reference step 0 -> 1 at sample 10."""
     plant = dc_servo(du_max_per_s=200.0)
-    # open_mode_reset=False: the drivetrain's open-mode reading (METHOD §6.5) must not apply to
-    # a linear plant, whose single mode is also numbered 1 (reported: the default freezes x1).
+    # open_mode_reset=False: the drivetrain's open-mode reading (docs/method.md §6.5) must not apply
+    # to a linear plant, whose single mode is also numbered 1 (reported: the default freezes x1).
     design = design_controller(
         plant, Ts_s=TS, design_reference=1.0, tau_max_sc_s=design_tau_s,
         tau_max_ca_s=design_tau_s, settings={"open_mode_reset": False},
@@ -175,7 +175,7 @@ def _servo_loop(tau_sc, tau_ca, *, design_tau_s, u0=None, K=160):
 
 
 def test_i4_holds_exactly_on_a_linear_plant_in_the_sampled_loop():
-    """METHOD §5: for a linear plant and the sampled actuator, (11) bounds x^d exactly."""
+    """docs/method.md §5: for a linear plant and the sampled actuator, (11) bounds x^d exactly."""
     rng = np.random.default_rng(1)
     tau = rng.uniform(0.0, 0.009, (2, 2, 160))
     trace, design, results = _servo_loop(tau[0], tau[1], design_tau_s=0.009)
@@ -366,7 +366,9 @@ def test_i8_holds_with_zero_delays_on_a_linear_plant():
 
 
 def test_i8_error_is_the_model_gap_on_a_linear_plant():
-    """METHOD §8: the true one-step error is A_d (x_k − x̂_k) + B_d u^d_k (sampled, linear)."""
+    """The true one-step error is A_d (x_k − x̂_k) + B_d u^d_k (sampled, linear).
+
+    docs/method.md §8."""
     rng = np.random.default_rng(2)
     tau = rng.uniform(0.0, 0.009, (2, 1, 160))
     trace, design, _ = _servo_loop(tau[0], tau[1], design_tau_s=0.009)
@@ -378,8 +380,8 @@ def test_i8_error_is_the_model_gap_on_a_linear_plant():
 
 
 def test_i8_fails_on_the_drivetrain_where_i3_and_i4_hold():
-    """The gap METHOD §8 reports: with delays inside the design, u^d ∈ Wu and x^d ∈ Wx, yet the
-    error of the prediction from the stale x̂_k leaves W = B_d Wu ⊕ Wx_k."""
+    """The gap docs/method.md §8 reports: with delays inside the design, u^d ∈ Wu and x^d ∈ Wx, yet
+    the error of the prediction from the stale x̂_k leaves W = B_d Wu ⊕ Wx_k."""
     _, _, results, _, _ = _in_bound()
     assert results["I3"].passed.all() and results["I4"].passed.all()
     assert not results["I8"].passed.any()

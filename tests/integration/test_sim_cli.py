@@ -4,7 +4,7 @@ The tracking requirements of both scenarios are asserted in test_sim_scenarios.p
 command itself: it runs the paper's setting (1st gear, uniform delays up to τmax = 17 ms =
 3.4 Ts on both channels) without error, prints the summary of the run it wrote, and the ``--csv``
 trace is that run: one row per sample of the profile, the scenario's reference, delays inside
-τmax, and the loop's indices recomputed from the recorded delays (METHOD.md §4).
+τmax, and the loop's indices recomputed from the recorded delays (docs/method.md §4).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The paper's two drivetrain scenarios end to end: design, closed loop, and what they must show.
 
-Scenario 1: acceleration from rest to 30 km/h (clutch open at idle, METHOD.md §6.5); scenario 2:
-tip-out 30 → 10 km/h and tip-in back to 30 km/h. Both in 1st gear with i.i.d. uniform delays up
+Scenario 1: acceleration from rest to 30 km/h (clutch open at idle, docs/method.md §6.5); scenario
+2: tip-out 30 → 10 km/h and tip-in back to 30 km/h. Both in 1st gear with i.i.d. uniform delays up
 to τmax = 17 ms on both channels (the design bound). The asserted properties come from the
 requirements, not from recorded outputs:
 

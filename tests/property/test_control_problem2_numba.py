@@ -1,4 +1,4 @@
-"""The compiled exact Problem 2 solver (numba) against the numpy reference (METHOD.md §6.2).
+"""The compiled exact Problem 2 solver (numba) against the numpy reference (docs/method.md §6.2).
 
 Both run the same algorithm on the same lines (the caller forms ``P z``, ``P B`` with the
 reference's own matmuls, and the kernel sums in numpy's order), so the answers are required to be

@@ -1,5 +1,5 @@
 """Problem 2 at the edge of floating point: a single feasible point, wide intervals, and the cvxpy
-reference's independence from the solves before it (METHOD.md §6.2).
+reference's independence from the solves before it (docs/method.md §6.2).
 
 Oracles: exact rational arithmetic (``fractions.Fraction`` on the floats given), HiGHS on the
 written-out LP (``test_control_problem2.linprog_problem2``, no shared code) and fresh solver

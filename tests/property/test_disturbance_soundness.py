@@ -1,4 +1,4 @@
-"""Soundness of Wu (4)/(6) and Wx_k (11) in the paper's own discrete model (METHOD.md §4–§5).
+"""Soundness of Wu (4)/(6) and Wx_k (11) in the paper's own discrete model (docs/method.md §4–§5).
 
 A tiny discrete-time reference loop, written here and independent of ncsverify.disturbance:
 sensor message ``i`` arrives after ``d^sc_i ≤ b`` samples, control message ``i`` after
@@ -89,7 +89,7 @@ def test_realised_disturbances_lie_in_wu_and_wx(case):
         if j is None or m_of[j] is None:
             continue  # no control or no measurement behind it yet: x^d undefined
         assert k - j <= a and j - m_of[j] <= b
-        xd = x[m_of[j]] - x[j]  # (7) as METHOD §5 reads it
+        xd = x[m_of[j]] - x[j]  # (7) as docs/method.md §5 reads it
         # Simulator's view: the true history.
         lo, hi = feedback_box(ad, bd, fd, x[: k + 1], u[: k + 1], k, a, b, w)
         assert _inside(xd, lo, hi), (k, xd, lo, hi)

@@ -1,4 +1,4 @@
-"""The bus simulation never beats the analysis, and reaches it at the critical instant (METHOD §7).
+"""Bus simulation vs analysis (docs/method.md §7): never better, equal at the critical instant.
 
 Both run on the same integer-nanosecond model, so comparisons are exact (no tolerance):
 

@@ -1,4 +1,4 @@
-"""Compiled drivetrain sub-stepping (numba) against the numpy Propagator (METHOD.md §3).
+"""Compiled drivetrain sub-stepping (numba) against the numpy Propagator (docs/method.md §3).
 
 The kernel repeats the reference's operations in its order (the dot product summed left to
 right, as ``ncsverify._linalg.matvec_in_order``), so the states and pieces must be the same

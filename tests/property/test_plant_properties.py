@@ -1,4 +1,4 @@
-"""Hypothesis properties of the PWA drivetrain for random parameters (METHOD §2)."""
+"""Hypothesis properties of the PWA drivetrain for random parameters (docs/method.md §2)."""
 
 from __future__ import annotations
 

@@ -3,8 +3,7 @@
 In the paper's discrete model (linear plant, sampled actuator, delays within the design bounds)
 the box the controller computes from its received history must contain the realised feedback
 disturbance at every step, including the first samples, before measurement 0 has arrived, when the
-control in force was computed from the pre-start state (found by review: that pair used to be
-skipped).
+control in force was computed from the pre-start state (that pair must not be skipped).
 """
 
 import numpy as np

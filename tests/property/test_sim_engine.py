@@ -1,10 +1,10 @@
-"""The closed-loop engine against independent references on linear plants (METHOD.md §3–§5).
+"""The closed-loop engine against independent references on linear plants (docs/method.md §3–§5).
 
 * ``sampled`` actuator: the simulated states follow the paper's discrete model
   ``x_{k+1} = A_d x_k + B_d u_{k−a_k}`` (A_d, B_d from scipy.signal.cont2discrete of the transfer
   function's state space, written out here) to 1e-12, and every recorded index and realised
   disturbance (m_k, j_k, m_{j_k}, x̂_k, u^d (2), x^d (7)) equals a recomputation from the delays
-  alone (message j received at t_k iff j Ts + τ_j ≤ k Ts, newest wins, METHOD.md §4).
+  alone (message j received at t_k iff j Ts + τ_j ≤ k Ts, newest wins, docs/method.md §4).
 * The baseline controller's decisions equal ``clip(u_ss + K (x̂_k − x_ss))`` with the rate bound,
   so the engine hands the controller the right measurement.
 * ``on-arrival`` actuator: the states equal a scipy.integrate.solve_ivp integration of the plant
@@ -36,7 +36,7 @@ from ncsverify.testing import loop_delays
 
 TS = 0.005
 TAU_MAX = 0.017  # 3.4 Ts: a = b = 4
-TOL = 1e-9 * TS  # "exactly at a sampling instant" (METHOD.md §4, ncsverify.sim.timing)
+TOL = 1e-9 * TS  # "exactly at a sampling instant" (docs/method.md §4, ncsverify.sim.timing)
 
 
 @dataclass(frozen=True)
@@ -207,7 +207,7 @@ def test_sampled_mpc_loop_is_the_discrete_model(loop):
 
 def _input_signal(tau_row: np.ndarray, u: np.ndarray, u0: float) -> list[tuple[float, float]]:
     """The actuator's input as (switch time s, value), event by event: arrivals in time order,
-    each applied the instant it arrives if it is newer than the one held (METHOD.md §4)."""
+    each applied the instant it arrives if it is newer than the one held (docs/method.md §4)."""
     events = sorted(
         (j * TS + tau_row[j], j) for j in range(len(tau_row)) if np.isfinite(tau_row[j])
     )
@@ -317,8 +317,8 @@ def test_zero_delays_both_fidelities_agree_on_the_drivetrain():
     np.testing.assert_array_equal(a.ud_lo, np.zeros((1, K)))
 
 
-# METHOD.md §6.5 freezes the clutch torsion x1 in the prediction while the drivetrain's clutch is
-# open (its mode 1). LinearPlant.mode_of_piece is [1] too: the reading must not freeze the
+# docs/method.md §6.5 freezes the clutch torsion x1 in the prediction while the drivetrain's clutch
+# is open (its mode 1). LinearPlant.mode_of_piece is [1] too: the reading must not freeze the
 # position of the DC servo or the double integrator (it once did; the controller node now applies
 # it to the drivetrain only).
 @pytest.mark.parametrize("plant", list(CASES))

@@ -163,7 +163,7 @@ def test_defaults():
     assert spec.statistics.stopping == "fixed"
     assert spec.invariant("I1").hard  # by construction of (20), whatever the network does
     assert not spec.invariant("I3").hard
-    assert not spec.invariant("I8").gate  # METHOD.md §8: I8 is a finding, not a gate
+    assert not spec.invariant("I8").gate  # docs/method.md §8: I8 is a finding, not a gate
     assert all(spec.invariant(n).gate for n in ("I1", "I2", "I3", "I4", "I5", "I6", "I7"))
     # Assumptions are reported, not gated, unless a campaign says they must hold.
     assert not spec.invariant("I9").gate and not spec.invariant("I10").gate

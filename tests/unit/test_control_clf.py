@@ -1,4 +1,4 @@
-"""CLF synthesis (METHOD.md §6.1): LQR, the ∞-norm Lyapunov certificate, the bounds (14)."""
+"""CLF synthesis (docs/method.md §6.1): LQR, the ∞-norm Lyapunov certificate, the bounds (14)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""Problem2Data's packed storage and the ordered products both exact-solver paths use (§6.2)."""
+"""Problem2Data's packed storage and the ordered products both exact-solver paths use.
+
+docs/method.md §6.2."""
 
 from __future__ import annotations
 

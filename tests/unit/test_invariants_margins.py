@@ -1,7 +1,7 @@
 """Every invariant's margins on small synthetic traces, each against an independent recomputation.
 
 The recomputations below are written per run and per step with plain loops (I8: an LP solved by
-HiGHS through scipy.optimize.linprog), straight from the definitions of METHOD.md §8 and the
+HiGHS through scipy.optimize.linprog), straight from the definitions of docs/method.md §8 and the
 module docstring of ncsverify.invariants, so they share no code with the vectorised invariants.
 """
 
@@ -139,7 +139,7 @@ def _box_scale(lo, hi, frozen, extra=0.0):
 
 def test_i4_box_margin_in_largest_widths_and_frozen_x1_ignored(case):
     tr, ctx = case
-    tr.arrays["frozen"][:, ::3] = True  # open-mode steps: x1 is not modelled (METHOD.md §6.5)
+    tr.arrays["frozen"][:, ::3] = True  # open-mode steps: x1 is not modelled (docs/method.md §6.5)
     tr.arrays["xd"][:, ::3, 0] = 1e6  # ... so even an absurd x1 there must not count
     scale = _box_scale(tr.wx_lo, tr.wx_hi, tr.frozen)
     expect = np.empty((R, K))

@@ -48,7 +48,7 @@ def test_non_preemptive_and_priority_arbitration_by_hand():
 
 
 def test_frame_queued_during_start_of_frame_bit_joins_arbitration():
-    # METHOD §7 / Davis et al.: the + τ_bit window. "hi" queued 1 µs (half a bit) after "lo"
+    # docs/method.md §7 / Davis et al.: the + τ_bit window. "hi" queued 1 µs (half a bit) after "lo"
     # started its SOF still wins; queued exactly one bit later it waits.
     for delay_ns, hi_first in [(1_000, True), (2_000, False)]:
         msgs = [

@@ -1,4 +1,4 @@
-"""CAN frame lengths (METHOD.md §7) against published values and a brute-force stuffing oracle."""
+"""CAN frame lengths (docs/method.md §7) against published values and a stuffing oracle."""
 
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ def test_135_bits_is_270_us_at_500_kbit():
 
 @pytest.mark.parametrize("n_bytes", range(9))
 def test_linear_forms_55_plus_10s_and_80_plus_10s_bound_the_formula(n_bytes):
-    # METHOD §7 writes the lengths as 55 + 10 s and 80 + 10 s; the floor makes them an upper bound
-    # that is reached at s = 0 and s = 8.
+    # docs/method.md §7 writes the lengths as 55 + 10 s and 80 + 10 s; the floor makes them an upper
+    # bound that is reached at s = 0 and s = 8.
     assert frame_bits(n_bytes, extended=False) <= 55 + 10 * n_bytes
     assert frame_bits(n_bytes, extended=True) <= 80 + 10 * n_bytes
     assert 55 + 10 * n_bytes - frame_bits(n_bytes, extended=False) <= 2

@@ -1,4 +1,4 @@
-"""Delay processes (METHOD.md §4): support, exact distributions (KS), seeding, loss rates."""
+"""Delay processes (docs/method.md §4): support, exact distributions (KS), seeding, loss rates."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Response-time analysis (METHOD.md §7): the published refutation example and cross-checks."""
+"""Response-time analysis (docs/method.md §7): the published refutation example and cross-checks."""
 
 from __future__ import annotations
 
@@ -23,8 +23,9 @@ from ncsverify.network import (
 )
 from ncsverify.testing import can_message_sets
 
-# Davis, Burns, Bril, Lukkien (2007), Section 4 (METHOD §7 oracle): τ_bit = 8 µs (125 kbit/s),
-# J = 0, priorities A > B > C, T = 2.5 / 3.5 / 3.5 ms, C = 1 ms each (125 bits: a 7-byte frame).
+# Davis, Burns, Bril, Lukkien (2007), Section 4 (docs/method.md §7 oracle): τ_bit = 8 µs (125
+# kbit/s), J = 0, priorities A > B > C, T = 2.5 / 3.5 / 3.5 ms, C = 1 ms each (125 bits: a 7-byte
+# frame).
 REFUTATION_BITRATE = 125_000
 REFUTATION = [
     Message(name="A", can_id=1, period_s=2.5e-3, n_bytes=7),
@@ -70,7 +71,7 @@ def test_original_analysis_is_refuted_by_simulation():
 
 
 def _reference_rta(message_set: MessageSet) -> list[Fraction | None]:
-    """METHOD §7 transcribed literally in exact rationals (inputs are whole ns in these tests)."""
+    """docs/method.md §7 transcribed literally in exact rationals (inputs: whole ns here)."""
     rate = Fraction(message_set.bitrate_bps).limit_denominator(1)
     tau = 1 / rate
     msgs = list(message_set.messages)  # priority order

@@ -1,4 +1,4 @@
-"""Exact ZOH discretization of affine pieces (METHOD §3) against scipy.signal.cont2discrete."""
+"""Exact ZOH of affine pieces (docs/method.md §3) against scipy.signal.cont2discrete."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The PWA drivetrain (METHOD §2): pieces vs the written-out equations, shuffle mode, steady
+"""The PWA drivetrain (docs/method.md §2): pieces vs the written-out equations, shuffle mode, steady
 states, resets, parameter validation and the defaults file."""
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from ncsverify.plant.summary import modal_frequencies, shuffle_mode
 
 
 def physics_rhs(p, x, u):
-    """METHOD §2 written out for one state (independent of the piece matrices)."""
+    """docs/method.md §2 written out for one state (independent of the piece matrices)."""
     x1, x2, we, wt, ww = x
     t1d, t2d, t1c, t2c = (
         p.theta1_drive_rad,
@@ -109,7 +109,7 @@ def _shuffle_two_inertia_hz(p):
 
 @pytest.mark.parametrize("gear, published_hz", [(1, 2.6), (2, 3.5)])
 def test_shuffle_frequency_from_eigenvalues(gear, published_hz):
-    """METHOD §2 validation figures (≈ 2.6 Hz 1st, ≈ 3.5 Hz 2nd; 2nd-gear eigenvalue −2.40 ±
+    """docs/method.md §2 validation figures (≈ 2.6 Hz 1st, ≈ 3.5 Hz 2nd; 2nd-gear eigenvalue −2.40 ±
     22.26i ↔ 3.54 Hz) within ±15 %; measured 2.61 and 3.58 Hz. The two-inertia estimate agrees
     within 3 %."""
     plant = drivetrain(gear=gear)
@@ -153,7 +153,8 @@ def test_steady_state_at_rest_and_unreachable_speeds():
     piece = plant.pieces[ss.piece]
     residual = piece.A @ ss.x_ss + piece.B[:, 0] * ss.u_ss + piece.f
     assert ss.drifting_states == (0,)
-    assert np.max(np.abs(residual[1:])) <= 1e-12  # x1 drifts at the idle speed (METHOD §6.5)
+    # x1 drifts at the idle speed (docs/method.md §6.5)
+    assert np.max(np.abs(residual[1:])) <= 1e-12
     assert residual[0] == pytest.approx(plant.params.idle_speed_rad_s)
     with pytest.raises(ConfigError, match="reference"):
         drivetrain(gear=2).steady_state(10.0)  # 729 rpm < closing speed
@@ -232,11 +233,13 @@ def test_overrides_change_the_model():
 
 
 def test_every_default_has_a_source():
-    """Every key of drivetrain.toml carries a source tag ([M], [F], [E] or METHOD) on its line."""
+    """Every key of drivetrain.toml carries a source tag on its line.
+
+    The tags: [M], [F], [E] or a docs/method.md section."""
     text = resources.files("ncsverify.plant").joinpath("drivetrain.toml").read_text("utf-8")
     data = tomllib.loads(text)
     lines = {line.split("=")[0].strip(): line for line in text.splitlines() if "=" in line
              and not line.lstrip().startswith("#")}  # fmt: skip
     for key in data["drivetrain"]:
-        assert re.search(r"#.*(\[M\]|\[F\]|\[E\]|METHOD)", lines[key]), key
+        assert re.search(r"#.*(\[M\]|\[F\]|\[E\]|docs/method\.md)", lines[key]), key
     assert "[M]" in text.split("[gears]")[1]

@@ -1,9 +1,11 @@
-"""The exact sub-stepped propagator against scipy's solve_ivp on hybrid trajectories (METHOD §3).
+"""The exact sub-stepped propagator against scipy's solve_ivp on hybrid trajectories.
 
-The oracle integrates METHOD §2's equations written out here from the parameters (κ by linear
-interpolation of its breakpoints, the load by the moving/stuck rules), not the plant's matrices,
-with terminal events for every region boundary (direction-filtered exits) and the resets applied
-at the located event times.
+docs/method.md §3.
+
+The oracle integrates docs/method.md §2's equations written out here from the parameters (κ by
+linear interpolation of its breakpoints, the load by the moving/stuck rules), not the plant's
+matrices, with terminal events for every region boundary (direction-filtered exits) and the resets
+applied at the located event times.
 """
 
 from __future__ import annotations

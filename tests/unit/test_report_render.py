@@ -387,7 +387,7 @@ def test_cli_report_errors_exit_2(tmp_path, capsys):
 
 
 def test_clf_certificate_table_shows_each_pieces_contraction(failing_set, failing_report):
-    """METHOD.md §6.1: the report lists ρ_V of the design's P on every PWA piece."""
+    """docs/method.md §6.1: the report lists ρ_V of the design's P on every PWA piece."""
     from ncsverify.campaign import RunSpec
     from ncsverify.runner import controller_design
 

@@ -1,6 +1,6 @@
 """Message bookkeeping of the loop (ncsverify.sim.timing) against a brute-force reference.
 
-The reference is written here from METHOD.md §4 alone, per message and per instant, in the time
+The reference is written here from docs/method.md §4 alone, per message and per instant, in the time
 domain: message ``j`` is sent at ``j Ts`` and has arrived by time ``t`` iff ``j Ts + τ_j ≤ t``
 (within 1e-9 Ts, so that a delay of exactly ``m Ts`` arrives *at* ``t_{j+m}``); a lost message
 (``inf``) never arrives. The time-driven receivers (controller, ``sampled`` actuator) take at each
@@ -158,7 +158,7 @@ def test_no_input_is_applied_for_a_vanishing_time(tau):
 
 
 def test_exact_multiples_zero_and_loss_by_hand():
-    """Hand-checked cases of the conventions (derived from METHOD.md §4, not from the code)."""
+    """Hand-checked cases of the conventions (derived from docs/method.md §4, not from the code)."""
     # message 0: 0 delay (at t_0); 1: exactly 2 Ts (at t_3); 2: lost; 3: 0.5 Ts (inside [t_3, t_4))
     tau = np.array([[0.0, 2 * TS, np.inf, 0.5 * TS, 0.0]])
     np.testing.assert_array_equal(arrival_sample(tau, TS), [[0, 3, -1, 4, 4]])
