@@ -1382,7 +1382,7 @@ def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpe
 
 # ------------------------------------------------------------------------ lazy delegated checks
 def _optional(module: str, attr: str) -> Any:
-    """``module.attr`` if that module exists and defines it, else None (built in parallel)."""
+    """``module.attr`` if that module exists and defines it, else None."""
     if importlib.util.find_spec(module) is None:
         return None
     return getattr(importlib.import_module(module), attr, None)
