@@ -96,7 +96,7 @@ from ncsverify.sim.engine import LoopSettings, simulate
 from ncsverify.sim.latency import RecordingController, machine_description, time_steps
 from ncsverify.sim.reachability import segment_reach_times
 from ncsverify.sim.references import ReferenceProfile, profile_from_config
-from ncsverify.sim.trace import BatchTrace
+from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, BatchTrace, trace_bytes
 from ncsverify.stats import campaign_stats
 
 __all__ = [
@@ -112,11 +112,6 @@ __all__ = [
 
 BACKENDS = ("loky", "dask")
 DEFAULT_CHUNK_RUNS = None  # auto: see _auto_chunk_runs
-#: Trace memory one worker may hold for a chunk (bytes). A run's full trace takes ~530 bytes per
-#: sample (drivetrain, n = 5): 1.1 MB for a 10 s run, so 256 runs of 10 s fit in ~270 MB.
-CHUNK_MEMORY_BUDGET_BYTES = 300 * 2**20
-_TRACE_BYTES_PER_STATE_STEP = 96  # 9 (R, K, n) float vectors + X, rounded up
-_TRACE_BYTES_PER_STEP = 160  # the (R, K) scalars of BatchTrace, rounded up
 DEFAULT_SUBSTEP_S = 5e-4
 #: Seconds between progress log lines when stderr is not a terminal.
 PROGRESS_LOG_INTERVAL_S = 10.0
@@ -394,7 +389,7 @@ def _auto_chunk_runs(group: Sequence[RunSpec], n_jobs: int) -> int:
         n_x = 5 if group[0].plant.get("kind") == "drivetrain" else 2
     except Exception:
         return 1
-    per_run = n_steps * (_TRACE_BYTES_PER_STEP + _TRACE_BYTES_PER_STATE_STEP * n_x)
+    per_run = trace_bytes(n_steps, n_x)
     cap = max(1, CHUNK_MEMORY_BUDGET_BYTES // max(per_run, 1))
     jobs = max(1, n_jobs)
     n_chunks = max(-(-len(group) // cap), 2 * jobs)
@@ -792,7 +787,7 @@ def _trace_bytes_per_run(spec: CampaignSpec) -> int:
                 return 0
             first = expand(spec)[0]
         n_x = 5 if first.plant.get("kind") == "drivetrain" else 2
-        return _n_steps(first) * (_TRACE_BYTES_PER_STEP + _TRACE_BYTES_PER_STATE_STEP * n_x)
+        return trace_bytes(_n_steps(first), n_x)
     except Exception:  # an estimate only
         return 0
 

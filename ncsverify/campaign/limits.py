@@ -63,6 +63,7 @@ from ncsverify.campaign.schema import (
     realise_reference_table,
 )
 from ncsverify.errors import ConfigError
+from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 
 MIN_SAMPLES_PER_PERIOD = 4
 STIFF_DAMPING_RATIO = 0.1
@@ -278,10 +279,7 @@ def machine_memory_bytes() -> int | None:
 
 def run_trace_bytes(spec: CampaignSpec, steps: int) -> int:
     """Trace memory of one run of ``steps`` samples (the runner's chunk-sizing figures)."""
-    from ncsverify.runner import _TRACE_BYTES_PER_STATE_STEP, _TRACE_BYTES_PER_STEP
-
-    n_x = 5 if spec.plant.kind == "drivetrain" else 2
-    return steps * (_TRACE_BYTES_PER_STEP + _TRACE_BYTES_PER_STATE_STEP * n_x)
+    return trace_bytes(steps, 5 if spec.plant.kind == "drivetrain" else 2)
 
 
 def memory_estimate_bytes(spec: CampaignSpec, steps: int) -> tuple[int, int]:
@@ -290,8 +288,6 @@ def memory_estimate_bytes(spec: CampaignSpec, steps: int) -> tuple[int, int]:
     Runs: ``runs × BYTES_PER_RUN``. Traces: the runner's chunk budget, or one run's trace when a
     single run of ``steps`` samples is larger (a chunk holds at least one run).
     """
-    from ncsverify.runner import CHUNK_MEMORY_BUDGET_BYTES
-
     return spec.runs * BYTES_PER_RUN, max(CHUNK_MEMORY_BUDGET_BYTES, run_trace_bytes(spec, steps))
 
 

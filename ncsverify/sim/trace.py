@@ -13,7 +13,19 @@ import pandas as pd
 
 from ncsverify.control.mpc import DecisionRecord
 
-__all__ = ["BatchTrace"]
+__all__ = ["CHUNK_MEMORY_BUDGET_BYTES", "BatchTrace", "trace_bytes"]
+
+#: Trace memory one worker may hold for a chunk of runs (bytes). A run's full trace takes ~530
+#: bytes per sample (drivetrain, n = 5): 1.1 MB for a 10 s run, so 256 runs of 10 s fit in
+#: ~270 MB.
+CHUNK_MEMORY_BUDGET_BYTES = 300 * 2**20
+_BYTES_PER_STATE_STEP = 96  # the (R, K, n) float vectors and X, rounded up
+_BYTES_PER_STEP = 160  # the (R, K) scalars, rounded up
+
+
+def trace_bytes(n_steps: int, n_x: int) -> int:
+    """Memory of one run's :class:`BatchTrace` of ``n_steps`` samples and ``n_x`` states."""
+    return n_steps * (_BYTES_PER_STEP + _BYTES_PER_STATE_STEP * n_x)
 
 _STEP_SCALARS = {
     # name: dtype; one value per run and sample
