@@ -174,6 +174,15 @@ class GateRule:
         return 1.0 - self.confidence
 
 
+def decision_bounds(k: int, n: int, rule: GateRule) -> tuple[float, float]:
+    """``(lower, upper)``: the bounds a fixed-n decision is taken on. One-sided, each holds with
+    probability ``rule.confidence``; two-sided, the interval at ``rule.confidence``."""
+    low, high = clopper_pearson(k, n, confidence=rule.confidence, sided=rule.sided)
+    if rule.sided == "one-sided":
+        low = lower_bound(k, n, confidence=rule.confidence)
+    return low, high
+
+
 def fixed_decision(k: int, n: int, rule: GateRule) -> str:
     """The three-valued decision from k violations in n checked runs (fixed sample size).
 
@@ -184,9 +193,7 @@ def fixed_decision(k: int, n: int, rule: GateRule) -> str:
         return "inconclusive"
     if k and rule.is_hard:
         return "fail"
-    low, high = clopper_pearson(k, n, confidence=rule.confidence, sided=rule.sided)
-    if rule.sided == "one-sided":
-        low = lower_bound(k, n, confidence=rule.confidence)
+    low, high = decision_bounds(k, n, rule)
     if high < rule.target_p:
         return "pass"
     if low > rule.target_p:
@@ -362,9 +369,7 @@ def invariant_stats(
     flags = pd.array(passed, dtype="boolean")
     violated = ~flags[~flags.isna()].to_numpy(dtype=bool)
     checked, violations = len(violated), int(violated.sum())
-    low, high = clopper_pearson(violations, checked, confidence=rule.confidence, sided=rule.sided)
-    if rule.sided == "one-sided":  # the bound a FAIL is decided on
-        low = lower_bound(violations, checked, confidence=rule.confidence)
+    low, high = decision_bounds(violations, checked, rule)
     needed = (
         runs_needed(rule.target_p, confidence=rule.confidence, failures=violations,
                     sided=rule.sided)
@@ -435,11 +440,8 @@ def campaign_stats(
     out = []
     for inv in items:
         flags = _flags(df, inv.name) if inv.enabled else _flags(df, "")
-        # Runs where an (enabled) assumption of this invariant was violated.
-        outside = np.zeros(len(df), dtype=bool)
-        for assumption in (depends_on or {}).get(inv.name, ()):
-            if assumption in enabled:
-                outside |= (_flags(df, assumption) == False).fillna(False).to_numpy(bool)  # noqa: E712
+        assumptions = [a for a in (depends_on or {}).get(inv.name, ()) if a in enabled]
+        outside = assumptions_failed(df, assumptions)
         violated_outside = int(((flags == False).fillna(False).to_numpy(bool) & outside).sum())  # noqa: E712
         rule = GateRule(target_p=inv.target_p, hard=bool(getattr(inv, "hard", False)), **settings)
         stats = invariant_stats(
@@ -451,6 +453,39 @@ def campaign_stats(
             violations_excluded=violated_outside,
         ))  # fmt: skip
     return tuple(out)
+
+
+def assumptions_failed(df: pd.DataFrame, assumptions: Sequence[str]) -> np.ndarray:
+    """(runs,) bool, in the table's row order: some of ``assumptions`` was violated on the run
+    (a run where an assumption was not checked does not count)."""
+    out = np.zeros(len(df), dtype=bool)
+    for name in assumptions:
+        out |= (_flags(df, name) == False).fillna(False).to_numpy(bool)  # noqa: E712
+    return out
+
+
+def judged_violations(df: pd.DataFrame, name: str, assumptions: Sequence[str]) -> np.ndarray:
+    """The violation flags a gate is judged on, in run order: the checked runs of ``name``
+    where none of ``assumptions`` failed (as :func:`campaign_stats` judges them)."""
+    if "run_index" in df.columns:
+        df = df.sort_values("run_index", kind="stable")
+    flags = _flags(df, name).mask(assumptions_failed(df, assumptions))
+    return ~flags[~flags.isna()].to_numpy(dtype=bool)
+
+
+def evidence_path(violated: np.ndarray, rule: GateRule, *, points: int = 200) -> dict[str, Any]:
+    """The evidence after the first n checked runs, at up to ``points`` log-spaced n: the
+    fixed-n bounds (``lower``, ``upper``) or, for a sequential rule, the SPRT's ``log_lr`` with
+    its ``pass_level`` and ``fail_level``."""
+    v = np.asarray(violated, dtype=bool)
+    n = np.unique(np.geomspace(1, max(len(v), 1), points).round().astype(int))
+    if rule.stopping == "sequential" and rule.target_p > 0:
+        sprt = Sprt.of(rule)
+        return {"n": n, "log_lr": sprt.log_lr(v)[n], "pass_level": sprt.pass_level,
+                "fail_level": sprt.fail_level}  # fmt: skip
+    k = np.cumsum(v)[n - 1]
+    bounds = np.array([decision_bounds(int(a), int(b), rule) for a, b in zip(k, n, strict=True)])
+    return {"n": n, "lower": bounds[:, 0], "upper": bounds[:, 1]}
 
 
 def _flags(df: pd.DataFrame, name: str) -> pd.Series:

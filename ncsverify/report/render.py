@@ -46,7 +46,7 @@ from ncsverify.results import (
     read_manifest,
     read_results,
 )
-from ncsverify.stats import GateRule, Sprt, clopper_pearson, lower_bound
+from ncsverify.stats import GateRule, evidence_path, judged_violations
 
 __all__ = [
     "INVARIANT_INFO",
@@ -709,42 +709,24 @@ def _latency_section(rs) -> dict[str, Any]:
 
 
 def _decision_section(rs) -> dict[str, Any]:
-    """Each gate's bounds (or sequential statistic) against the number of checked runs."""
+    """Each gate's bounds (or sequential statistic) against the number of checked runs, on the
+    runs the gate is judged on (inside its assumptions)."""
     summary = rs.summary
+    proc = summary["procedure"]
     paths = []
-    table = rs.table.sort_values("run_index", kind="stable")
     for name, s in summary["invariants"].items():
-        column = f"{name}_pass"
-        if not s["gated"] or column not in table.columns:
+        if not s["gated"]:
             continue
-        flags = table[column].astype("boolean")
-        violated = ~flags[~flags.isna()].to_numpy(dtype=bool)
+        violated = judged_violations(rs.table, name, s.get("depends_on", ()))
         if not len(violated):
             continue
-        n = np.unique(np.geomspace(1, len(violated), 200).round().astype(int))
-        k = np.cumsum(violated)[n - 1]
-        proc = summary["procedure"]
         rule = GateRule(
             target_p=s["target_p"], hard=s["hard"], confidence=s["confidence"], sided=s["sided"],
             stopping=summary["stopping"], beta=proc.get("beta", 0.05),
             indifference=proc.get("indifference", 4.0),
         )  # fmt: skip
-        if rule.stopping == "sequential" and rule.target_p > 0:
-            sprt = Sprt.of(rule)
-            paths.append(F.DecisionPath(
-                name=name, n=n, target_p=s["target_p"], log_lr=sprt.log_lr(violated)[n],
-                pass_level=sprt.pass_level, fail_level=sprt.fail_level,
-            ))  # fmt: skip
-        else:
-            bounds = [clopper_pearson(int(a), int(b), confidence=rule.confidence,
-                                      sided=rule.sided) for a, b in zip(k, n, strict=True)]
-            lower = [lower_bound(int(a), int(b), confidence=rule.confidence)
-                     if rule.sided == "one-sided" else lo
-                     for a, b, (lo, _) in zip(k, n, bounds, strict=True)]  # fmt: skip
-            paths.append(F.DecisionPath(
-                name=name, n=n, target_p=s["target_p"], lower=np.array(lower),
-                upper=np.array([hi for _, hi in bounds]),
-            ))  # fmt: skip
+        paths.append(F.DecisionPath(name=name, target_p=s["target_p"],
+                                    **evidence_path(violated, rule)))  # fmt: skip
     if not paths:
         return {"figure": None}
     fig = F.embed(

@@ -178,3 +178,25 @@ def test_guarantees_are_judged_where_their_assumptions_held():
     assert out["I9"].violations == 10 and out["I9"].decision == "not-gated"  # reported
     # Without the assumptions the same table fails I3: the verdict would mix the two.
     assert {s.name: s for s in campaign_stats(df, spec.invariants)}["I3"].decision == "fail"
+
+
+def test_the_evidence_path_ends_at_the_decision_and_uses_the_judged_runs():
+    import pandas as pd
+
+    from ncsverify.stats import Sprt, decision_bounds, evidence_path, judged_violations
+
+    df = pd.DataFrame({
+        "run_index": [3, 0, 2, 1],  # rows out of order: the path follows run order
+        "I3_pass": pd.array([False, True, False, True], dtype="boolean"),
+        "I9_pass": pd.array([False, True, True, True], dtype="boolean"),
+    })  # fmt: skip
+    violated = judged_violations(df, "I3", ["I9"])
+    np.testing.assert_array_equal(violated, [False, False, True])  # run 3 is outside I9
+    rule = GateRule(target_p=0.2)
+    path = evidence_path(violated, rule)
+    assert list(path["n"]) == [1, 2, 3]
+    assert (path["lower"][-1], path["upper"][-1]) == decision_bounds(1, 3, rule)
+    seq = GateRule(target_p=0.2, stopping="sequential")
+    np.testing.assert_array_equal(
+        evidence_path(violated, seq)["log_lr"], Sprt.of(seq).log_lr(violated)[1:]
+    )
