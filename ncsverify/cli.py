@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import math
 import os
 import shlex
 import signal
@@ -34,7 +35,12 @@ EXIT_BROKEN_PIPE = 128 + 13  # what a shell reports for a process ended by SIGPI
 
 
 class _Parser(argparse.ArgumentParser):
-    """Usage errors as one line naming the flag, exit 2 (argparse prints the usage too)."""
+    """Usage errors as one line naming the flag, exit 2 (argparse prints the usage too); every
+    subcommand's help shows the defaults (:class:`_HelpFormatter`)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         with contextlib.suppress(OSError):
@@ -42,9 +48,44 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends "(default: X)" to an option's help, except where there is no default to show
+    (None, False, an empty list) or the help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        nothing = action.default is None or action.default is False or action.default == []
+        if "default" in text or nothing or action.default is argparse.SUPPRESS:
+            return text
+        return super()._get_help_string(action)
+
+
+class _Choices:
+    """``choices=`` read from a registry tuple in a module imported only when a value is checked
+    or a subcommand's help is shown (``ncsverify --help`` stays fast)."""
+
+    def __init__(self, module: str, name: str) -> None:
+        self._where = (module, name)
+
+    def _values(self) -> tuple[str, ...]:
+        import importlib
+
+        module, name = self._where
+        return tuple(getattr(importlib.import_module(module), name))
+
+    def __contains__(self, value: object) -> bool:
+        return value in self._values()
+
+    def __iter__(self):
+        return iter(self._values())
+
+    def __len__(self) -> int:
+        return len(self._values())
+
+
 def _add_plant(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plant", help="print drivetrain modes, shuffle frequencies, steady states")
-    p.add_argument("--gear", type=int, default=1, help="gear number (default 1)")
+    p.add_argument("--gear", type=int, default=1, help="gear number")
 
     def run(args: argparse.Namespace) -> int:
         from ncsverify.plant.summary import plant_summary
@@ -71,6 +112,12 @@ def _add_can_bound(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--controller-time-ms", type=float, default=0.0, help="controller time of --chain chains"
     )
+    p.add_argument(
+        "--aperiodic", type=_aperiodic, default=None, metavar="skip|min-interval=MS",
+        help="DBC event messages (no GenMsgCycleTime): 'skip' excludes them (listed; their "
+        "interference is then not counted), 'min-interval=MS' analyses them as sporadic, at most "
+        "one per MS ms (deadline MS ms); without it such a file is refused",
+    )  # fmt: skip
 
     def run(args: argparse.Namespace) -> int:
         from ncsverify.network.summary import can_bound_report
@@ -80,11 +127,30 @@ def _add_can_bound(sub: argparse._SubParsersAction) -> None:
             bitrate_bps=args.bitrate,
             chains=args.chain,
             controller_time_s=args.controller_time_ms * 1e-3,
+            aperiodic="error" if args.aperiodic is None else args.aperiodic,
         )
         print(report.text)
         return 0 if report.schedulable else 1
 
     p.set_defaults(func=run)
+
+
+def _aperiodic(text: str) -> str | float:
+    """``--aperiodic``: ``skip`` or ``min-interval=MS`` (a positive number of ms) -> the policy
+    of ``ncsverify.network.can_config.read_dbc`` (a minimum interval in seconds)."""
+    if text == "skip":
+        return text
+    name, _, value = text.partition("=")
+    try:
+        ms = float(value) if name == "min-interval" else math.nan
+    except ValueError:
+        ms = math.nan
+    if not (math.isfinite(ms) and ms > 0):
+        raise argparse.ArgumentTypeError(
+            f"expected 'skip' or 'min-interval=MS' with MS a positive number of milliseconds, "
+            f"got {text!r}"
+        )
+    return ms * 1e-3
 
 
 def _add_validate(sub: argparse._SubParsersAction) -> None:
@@ -125,13 +191,14 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "--max-runs", type=int, default=None,
         help="with --until-decided: the most runs to use (default: the file's runs)",
     )  # fmt: skip
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--out", help="results folder (default reports/<campaign name>)")
     p.add_argument("--junit", help="also write JUnit XML here")
     p.add_argument("--resume", action="store_true", help="complete an interrupted campaign")
     p.add_argument(
-        "--backend", default="loky", help="loky (default: local worker processes) or dask"
-    )
+        "--backend", default="loky", choices=_Choices("ncsverify.runner", "BACKENDS"),
+        help="loky: local worker processes; dask: a dask cluster (--scheduler)",
+    )  # fmt: skip
     p.add_argument("--scheduler", help="dask scheduler address, with --backend dask")
     p.add_argument(
         "--chunk-runs",
@@ -307,12 +374,26 @@ def _plot(frame, path: str, *, title: str) -> None:
 
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="run one closed loop of a named scenario")
-    p.add_argument("--scenario", default="acceleration", help="acceleration or tip-in-out")
-    p.add_argument("--delay", default="uniform", help="uniform, constant or exponential")
+    p.add_argument(
+        "--scenario", default="acceleration",
+        choices=_Choices("ncsverify.sim.references", "NAMED_PROFILES"),
+        help="the paper's named reference profile",
+    )  # fmt: skip
+    p.add_argument(
+        "--delay", default="uniform", choices=tuple(_simulate_delays(0.0)),
+        help="delay process of both channels, bounded by --tau-max-ms",
+    )  # fmt: skip
     p.add_argument("--tau-max-ms", type=float, default=17.0, help="delay bound τmax (ms)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--fidelity", default="sampled", help="sampled or on-arrival")
-    p.add_argument("--controller", default="mpc", help="mpc or baseline")
+    p.add_argument("--seed", type=int, default=1, help="campaign seed of the one run")
+    p.add_argument(
+        "--fidelity", default="sampled", choices=_Choices("ncsverify.campaign.schema", "FIDELITIES"),
+        help="when a delivered message takes effect: at the next sample, or on arrival",
+    )  # fmt: skip
+    p.add_argument(
+        "--controller", default="mpc",
+        choices=_Choices("ncsverify.sim.controller_node", "CONTROLLER_KINDS"),
+        help="the robust MPC, or the saturated-LQR baseline",
+    )  # fmt: skip
     p.add_argument("--plot", help="write the Fig. 7/9 panels to this PNG file")
     p.add_argument("--csv", help="write the full trace to this CSV file")
 
@@ -325,11 +406,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         from ncsverify.runner import invariant_options, simulate_runs, trace_runs
 
         tau = args.tau_max_ms / 1e3
-        delays = {
-            "uniform": {"kind": "uniform", "tau_max_s": tau},
-            "constant": {"kind": "constant", "delay_s": tau},
-            "exponential": {"kind": "truncated_exponential", "scale_s": tau / 3, "tau_max_s": tau},
-        }
+        delays = _simulate_delays(tau)
         check_choice("--delay", args.delay, delays)
         spec = parse_campaign(
             {
@@ -340,7 +417,9 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                     "controller_to_actuator": delays[args.delay],
                 },
                 "reference": {"kind": "named", "name": args.scenario},
-                "controller": {"kind": args.controller, "solver": "exact"},
+                # The solver choice is the MPC's; the baseline has none to give.
+                "controller": {"kind": args.controller}
+                | ({"solver": "exact"} if args.controller == "mpc" else {}),
                 "simulation": {"fidelity": args.fidelity, "Ts_s": 0.005},
             },
             source="command line",
@@ -370,6 +449,15 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _simulate_delays(tau: float) -> dict[str, dict[str, object]]:
+    """The delay processes ``simulate --delay`` offers, each bounded by ``tau`` seconds."""
+    return {
+        "uniform": {"kind": "uniform", "tau_max_s": tau},
+        "constant": {"kind": "constant", "delay_s": tau},
+        "exponential": {"kind": "truncated_exponential", "scale_s": tau / 3, "tau_max_s": tau},
+    }
+
+
 def _print_unreachable(frame, margin: float, t_start_s: float) -> None:
     """The worst unreachable segment of I10: its start, reference, duration and time needed."""
     import numpy as np
@@ -397,8 +485,8 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument(
         "-o", "--output", default=None, metavar="FILE",
-        help="HTML file to write (default reports/<results folder name>/index.html, or "
-        "reports/<NEW folder name>/compare.html with --compare)",
+        help="HTML file to write (default: RESULTS/index.html, or NEW/compare.html with "
+        "--compare)",
     )  # fmt: skip
 
     def run(args: argparse.Namespace) -> int:
@@ -412,13 +500,13 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
             if args.results is not None:
                 raise ConfigError("give either RESULTS or --compare OLD NEW, not both")
             old, new = args.compare
-            out = args.output or Path("reports") / Path(new).resolve().name / "compare.html"
+            out = args.output or Path(new) / "compare.html"
             check_writable_file(out, "-o")
             path = render_comparison(old, new, out)
         else:
             if args.results is None:
                 raise ConfigError("report needs a RESULTS folder (or --compare OLD NEW)")
-            out = args.output or Path("reports") / Path(args.results).resolve().name / "index.html"
+            out = args.output or Path(args.results) / "index.html"
             check_writable_file(out, "-o")
             args.results_dir = Path(args.results)
             path = render_report(args.results, out)
@@ -429,7 +517,17 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="ncsverify", description=__doc__.splitlines()[0])
+    from ncsverify import __version__
+
+    parser = _Parser(
+        prog="ncsverify",
+        description="Monte Carlo robustness and verification of networked control systems "
+        "(run as: python -m ncsverify COMMAND).",
+        epilog="exit codes: 0 success (run: every gate passes); 1 a gate failed; 2 bad input, "
+        "usage or environment; 3 inconclusive; 4 errored runs decide a gate, or an internal "
+        "error; 130 interrupted",
+    )  # fmt: skip
+    parser.add_argument("--version", action="version", version=f"ncsverify {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_plant(sub)
     _add_can_bound(sub)

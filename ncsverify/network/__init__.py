@@ -11,7 +11,14 @@ from ncsverify.network.can_bus import (
     simulate_bus,
     with_interferer,
 )
-from ncsverify.network.can_config import load_dbc, load_message_set, load_toml
+from ncsverify.network.can_config import (
+    BusFile,
+    load_bus_file,
+    load_dbc,
+    load_message_set,
+    load_toml,
+    read_dbc,
+)
 from ncsverify.network.can_frames import bit_time_s, frame_bits, frame_time_s
 from ncsverify.network.can_rta import (
     Chain,
@@ -69,7 +76,10 @@ __all__ = [
     "end_to_end_tau_max",
     "frame_bits",
     "frame_time_s",
+    "BusFile",
+    "load_bus_file",
     "load_dbc",
+    "read_dbc",
     "load_message_set",
     "load_toml",
     "response_time_analysis",

@@ -28,15 +28,20 @@ or where the offending key sits, and the field with its value.
 DBC (needs the ``can`` extra, cantools): each message's period is its ``GenMsgCycleTime``
 attribute (ms); the bit rate is the database's ``Baudrate`` attribute (or its declared default) if
 present. Jitter is not a DBC attribute and defaults to 0. Parse errors name the file and line.
+An event-driven message has no cycle time: it is refused unless the caller chooses what it is
+(:data:`APERIODIC_POLICIES`): excluded (``"skip"``), or analysed as sporadic with a minimum
+inter-arrival time (a number of seconds), the bound the response-time analysis needs for it
+(METHOD.md §7: T is a period or a minimum inter-arrival time; its deadline is that interval).
 """
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 from ncsverify._textfile import MIB, parse_toml, read_text_file
-from ncsverify._validation import _fmt, check_known_keys
+from ncsverify._validation import _fmt, check_known_keys, check_positive
 from ncsverify.errors import ConfigError, EnvironmentProblem
 from ncsverify.network.can_rta import Chain, Message, MessageSet
 
@@ -57,15 +62,47 @@ _MESSAGE_KEYS = [
 _CHAIN_KEYS = ["name", "sensor", "actuator", "controller_time_s", "controller_time_ms"]
 _TOP_KEYS = ["bus", "messages", "chains"]
 
+#: What a DBC message without ``GenMsgCycleTime`` becomes: refused, excluded, or sporadic with a
+#: minimum inter-arrival time (given as a number of seconds instead of a name).
+APERIODIC_POLICIES = ("error", "skip", "min-interval")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BusFile:
+    """A loaded bus file and its event-driven (aperiodic) messages.
+
+    Attributes
+    ----------
+    message_set : MessageSet
+        The messages analysed.
+    aperiodic : tuple of str
+        DBC messages without a cycle time, in file order: excluded under ``"skip"``, sporadic
+        with ``min_interval_s`` otherwise (empty for TOML files, where a period is required).
+    min_interval_s : float or None
+        The minimum inter-arrival time given to them (None: excluded).
+    """
+
+    message_set: MessageSet
+    aperiodic: tuple[str, ...] = ()
+    min_interval_s: float | None = None
+
 
 def load_message_set(path: str | Path, *, bitrate_bps: float | None = None) -> MessageSet:
     """Load ``path`` by its suffix: ``.toml`` or ``.dbc``; ``bitrate_bps`` overrides the file's."""
+    return load_bus_file(path, bitrate_bps=bitrate_bps).message_set
+
+
+def load_bus_file(
+    path: str | Path, *, bitrate_bps: float | None = None, aperiodic: str | float = "error"
+) -> BusFile:
+    """Load ``path`` by its suffix; ``aperiodic`` is the policy for DBC event messages:
+    ``"error"``, ``"skip"`` or a minimum inter-arrival time in seconds."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".toml":
-        return load_toml(path, bitrate_bps=bitrate_bps)
+        return BusFile(message_set=load_toml(path, bitrate_bps=bitrate_bps))
     if suffix == ".dbc":
-        return load_dbc(path, bitrate_bps=bitrate_bps)
+        return read_dbc(path, bitrate_bps=bitrate_bps, aperiodic=aperiodic)
     raise ConfigError(f"{path}: unknown bus file type {suffix!r}; expected .toml or .dbc")
 
 
@@ -264,8 +301,40 @@ def load_dbc(
     bitrate_bps : float, optional
         Overrides the ``Baudrate`` attribute.
     skip_aperiodic : bool
-        Drop messages without a positive cycle time instead of failing on them.
+        Drop messages without a positive cycle time instead of failing on them
+        (:func:`read_dbc` can analyse them as sporadic instead).
     """
+    policy = "skip" if skip_aperiodic else "error"
+    return read_dbc(path, bitrate_bps=bitrate_bps, aperiodic=policy).message_set
+
+
+def _aperiodic_policy(aperiodic: str | float) -> tuple[str, float | None]:
+    """(policy name of :data:`APERIODIC_POLICIES`, minimum interval in seconds or None)."""
+    if isinstance(aperiodic, str):
+        if aperiodic not in APERIODIC_POLICIES[:2]:
+            raise ConfigError(
+                f"aperiodic must be 'error', 'skip' or a minimum interval in seconds, got "
+                f"{aperiodic!r}"
+            )
+        return aperiodic, None
+    return "min-interval", check_positive("aperiodic minimum interval (s)", aperiodic)
+
+
+def read_dbc(
+    path: str | Path, *, bitrate_bps: float | None = None, aperiodic: str | float = "error"
+) -> BusFile:
+    """Load a DBC file via cantools, choosing what its event-driven messages are.
+
+    Parameters
+    ----------
+    bitrate_bps : float, optional
+        Overrides the ``Baudrate`` attribute.
+    aperiodic : {"error", "skip"} or float
+        A message without a positive ``GenMsgCycleTime``: refused (``"error"``, naming the first
+        and how many there are), excluded (``"skip"``), or analysed as a sporadic message with
+        this minimum inter-arrival time in seconds (deadline = that interval).
+    """
+    policy, min_interval = _aperiodic_policy(aperiodic)
     try:
         import cantools
     except ImportError as exc:  # pragma: no cover - cantools is in the 'can' extra
@@ -297,19 +366,24 @@ def load_dbc(
             raise ConfigError(
                 f"{path}: Baudrate attribute must be a number, got {_fmt(file_rate)}"
             ) from None
-    messages = []
+    messages, events = [], [m.name for m in db.messages if not m.cycle_time or m.cycle_time <= 0]
     for m in db.messages:
         raw_id = m.frame_id | (0x80000000 if m.is_extended_frame else 0)
         line = _dbc_line(text, raw_id, m.name)
         at = f" line {line}" if line is not None else ""
         cycle = m.cycle_time
         if not cycle or cycle <= 0:
-            if skip_aperiodic:
+            if policy == "skip":
                 continue
-            raise ConfigError(
-                f"{path}{at}: message {m.name!r} ({m.frame_id:#x}) has no GenMsgCycleTime; give it "
-                "a cycle time or load with skip_aperiodic=True"
-            )
+            if policy == "error":
+                others = f" (and {len(events) - 1} more event messages)" if len(events) > 1 else ""
+                raise ConfigError(
+                    f"{path}{at}: message {m.name!r} ({m.frame_id:#x}) has no GenMsgCycleTime"
+                    f"{others}; give it a cycle time, or choose what event messages are: "
+                    "can-bound --aperiodic min-interval=MS (sporadic, at most one per MS ms) or "
+                    "--aperiodic skip (excluded, listed)"
+                )
+            cycle = min_interval * 1e3  # the sporadic message's T (and D), ms like the attribute
         try:
             messages.append(
                 Message(
@@ -326,10 +400,11 @@ def load_dbc(
     if not messages:
         raise ConfigError(f"{path}: no periodic message (GenMsgCycleTime) in the database")
     try:
-        return MessageSet(
+        message_set = MessageSet(
             messages=tuple(messages),
             bitrate_bps=bitrate_bps if bitrate_bps is not None else file_rate,
             name=path.stem,
         )
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+    return BusFile(message_set=message_set, aperiodic=tuple(events), min_interval_s=min_interval)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ncsverify.errors import ConfigError
-from ncsverify.network.can_config import load_message_set
+from ncsverify.network.can_config import load_bus_file
 from ncsverify.network.can_rta import Chain, MessageSet, chain_bound, response_time_analysis
 
 
@@ -42,9 +42,15 @@ def can_bound_report(
     bitrate_bps: float | None = None,
     chains: Sequence[str] = (),
     controller_time_s: float = 0.0,
+    aperiodic: str | float = "error",
 ) -> BoundReport:
-    """Analyse the bus file ``path`` (TOML or DBC) and format the per-message table and chains."""
-    message_set = load_message_set(path, bitrate_bps=bitrate_bps)
+    """Analyse the bus file ``path`` (TOML or DBC) and format the per-message table and chains.
+
+    ``aperiodic``: what a DBC message without a cycle time is (``ncsverify.network.can_config.
+    read_dbc``); the excluded or sporadic ones are named in the text.
+    """
+    bus = load_bus_file(path, bitrate_bps=bitrate_bps, aperiodic=aperiodic)
+    message_set = bus.message_set
     if message_set.bitrate_bps is None:
         raise ConfigError(
             f"{path}: bitrate_bps is not given in the file (TOML bus.bitrate_bps, DBC Baudrate "
@@ -73,6 +79,19 @@ def can_bound_report(
             f"{row.name:<24}{ident:>11}{_ms(row.period_s)}{n_bytes:>6}{_ms(row.frame_time_s)}"
             f"{_ms(row.jitter_s)}{_ms(row.wcrt_s)}{_ms(row.deadline_s):>12}"
             f"  {'yes' if row.schedulable else 'NO'}"
+        )
+    if bus.aperiodic and bus.min_interval_s is None:
+        lines.append(
+            f"excluded: {len(bus.aperiodic)} event messages without GenMsgCycleTime, neither "
+            "analysed nor counted as interference, so the response times above hold only while "
+            f"they are not sent (bound them with --aperiodic min-interval=MS instead): "
+            f"{', '.join(bus.aperiodic)}"
+        )
+    elif bus.aperiodic:
+        lines.append(
+            f"sporadic: {len(bus.aperiodic)} event messages without GenMsgCycleTime analysed with "
+            f"a minimum inter-arrival time (period_ms) and deadline of "
+            f"{bus.min_interval_s * 1e3:g} ms: {', '.join(bus.aperiodic)}"
         )
     for chain in message_set.chains:
         b = chain_bound(result, chain)
