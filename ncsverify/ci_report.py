@@ -28,7 +28,7 @@ from typing import Any
 
 import pandas as pd
 
-from ncsverify.invariants import CLF_ONLY, DEPENDS_ON, LABELS, ROLES
+from ncsverify.invariants import CLF_ONLY, DEPENDS_ON, LABELS, ROLES, margin_text
 from ncsverify.results import invariant_columns, write_text_atomic
 from ncsverify.sim.controller_node import CLF_CONTROLLERS
 from ncsverify.stats import (
@@ -127,6 +127,7 @@ def campaign_summary(
         "campaign": spec.name,
         "campaign_hash": spec.campaign_hash(),
         "seed": spec.seed,
+        "plant": spec.plant.kind,  # names the unit of I2's margin (ncsverify.invariants)
         "runs_planned": planned,
         "runs_max": spec.runs,
         "runs_done": len(df),
@@ -326,7 +327,9 @@ def junit_xml(
             worst = s["violating_runs"] or s["worst_runs"]
             failure.text = (
                 "\n".join(
-                    f"run {w['run']}: margin {w['margin']:.6g} at t = {w['t_worst_s']} s; "
+                    f"run {w['run']}: margin "
+                    f"{margin_text(name, w['margin'], plant=summary.get('plant'), digits=6)} "
+                    f"at t = {w['t_worst_s']} s; "
                     f"replay: {replay_command(results_dir, w['run'])}"
                     for w in worst
                 )

@@ -272,7 +272,7 @@ def _interrupted_message(out: Path, total: int, command: list[str]) -> None:
 
 def _verdict_text(summary: dict, out: Path) -> str:
     """The terminal's verdict: one line per invariant with its decision, then the errors."""
-    from ncsverify.invariants import UNITS
+    from ncsverify.invariants import margin_text
 
     n_err = summary["runs_errored"]
     head = f"verdict: {summary['verdict'].upper()} ({summary['runs_done']} runs"
@@ -285,7 +285,7 @@ def _verdict_text(summary: dict, out: Path) -> str:
         if decision == "not-applicable":
             lines.append(f"  {name}: not applicable to this controller")
             continue
-        worst = inv["worst_runs"][0]["margin"] if inv["worst_runs"] else float("nan")
+        worst = inv["worst_runs"][0]["margin"] if inv["worst_runs"] else None
         target = "hard" if inv["target_p"] == 0 else f"target {inv['target_p']:.3g}"
         text = {
             "pass": "PASS", "fail": "FAIL", "not-gated": "not gated",
@@ -296,7 +296,8 @@ def _verdict_text(summary: dict, out: Path) -> str:
         }[decision]  # fmt: skip
         lines.append(
             f"  {name} ({inv['role']}): {inv['violations']}/{inv['checked']} runs violated, "
-            f"worst margin {worst:.4g} {UNITS[name]}, p in [{inv['lower']:.3g}, "
+            f"worst margin {margin_text(name, worst, plant=summary.get('plant'))}, "
+            f"p in [{inv['lower']:.3g}, "
             f"{inv['upper']:.3g}] ({inv['confidence']:.0%}), {target}: {text}"
         )
         if inv["excluded"] or inv["violations"]:
@@ -332,7 +333,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
 
     def run(args: argparse.Namespace) -> int:
         from ncsverify._preflight import check_writable_file, check_writable_folder
-        from ncsverify.invariants import INVARIANTS
+        from ncsverify.invariants import INVARIANTS, shown_margin, shown_unit
         from ncsverify.results import read_manifest, read_results
         from ncsverify.runner import replay
 
@@ -342,7 +343,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
         check_writable_folder(out, f"--out {str(out)!r}")
         if args.plot:
             check_writable_file(args.plot, "--plot")
-        _, row, frame = replay(args.results, args.run)
+        run_spec, row, frame = replay(args.results, args.run)
+        plant = run_spec.plant.get("kind")
         out.mkdir(parents=True, exist_ok=True)
         trace_path = out / f"run_{args.run:06d}.parquet"
         frame.to_parquet(trace_path, index=False)
@@ -354,7 +356,9 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
                 continue
             match = new == old or (new != new and old != old)  # every margin, exactly
             same &= bool(match)
-            print(f"{name}: stored {old:.6g}  replayed {new:.6g}{'' if match else '  DIFFERS'}")
+            print(f"{name}: stored {shown_margin(name, old):.6g}  replayed "
+                  f"{shown_margin(name, new):.6g} {shown_unit(name, plant)}"
+                  f"{'' if match else '  DIFFERS'}")  # fmt: skip
         print(f"outcome: stored {stored['outcome']}, replayed {row['outcome']}")
         print(f"trace: {trace_path}")
         if args.plot:
@@ -386,7 +390,8 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tau-max-ms", type=float, default=17.0, help="delay bound τmax (ms)")
     p.add_argument("--seed", type=int, default=1, help="campaign seed of the one run")
     p.add_argument(
-        "--fidelity", default="sampled", choices=_Choices("ncsverify.campaign.schema", "FIDELITIES"),
+        "--fidelity", default="sampled",
+        choices=_Choices("ncsverify.campaign.schema", "FIDELITIES"),
         help="when a delivered message takes effect: at the next sample, or on arrival",
     )  # fmt: skip
     p.add_argument(
@@ -402,7 +407,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
         from ncsverify._validation import check_choice
         from ncsverify.campaign import expand, parse_campaign
-        from ncsverify.invariants import INVARIANTS, LABELS, ROLES, UNITS
+        from ncsverify.invariants import INVARIANTS, LABELS, ROLES, margin_text
         from ncsverify.runner import invariant_options, simulate_runs, trace_runs
 
         tau = args.tau_max_ms / 1e3
@@ -434,7 +439,8 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         for name in INVARIANTS:
             passed = row[f"{name}_pass"]
             verdict = "not checked" if passed is pd.NA else "holds" if passed else "VIOLATED"
-            print(f"  {name}: margin {row[f'{name}_margin']:.4g} {UNITS[name]}  {verdict}  "
+            margin = margin_text(name, row[f"{name}_margin"], plant=spec.plant.kind)
+            print(f"  {name}: margin {margin}  {verdict}  "
                   f"({ROLES[name]}: {LABELS[name]})")  # fmt: skip
         if row["I10_pass"] is False:
             _print_unreachable(frame, row["I10_margin"], row["I10_t_worst_s"])

@@ -136,8 +136,11 @@ __all__ = [
     "InvariantDeclaration",
     "InvariantResult",
     "check_invariants",
+    "margin_text",
     "reach_segment_s",
     "resolve_options",
+    "shown_margin",
+    "shown_unit",
 ]
 
 ROLE_NAMES = ("assumption", "guarantee", "requirement")
@@ -157,6 +160,11 @@ class InvariantDeclaration:
         Unit of the stored margin.
     depends_on : tuple of str
         Assumptions under which a guarantee or requirement is claimed (run-wise).
+    shown_unit, shown_scale : str, float
+        How people read the margin: ``margin * shown_scale`` in ``shown_unit`` (default: as
+        stored), the same in the CLI, JUnit and the report.
+    plant_units : tuple of (plant kind, unit)
+        The stored unit on plants where the generic ``unit`` has a name (I2's bounded states).
     """
 
     name: str
@@ -164,19 +172,25 @@ class InvariantDeclaration:
     label: str
     unit: str
     depends_on: tuple[str, ...] = ()
+    shown_unit: str = ""
+    shown_scale: float = 1.0
+    plant_units: tuple[tuple[str, str], ...] = ()
 
 
 #: Every invariant, in the order of results tables and reports (reasons: module docstring).
 REGISTRY: tuple[InvariantDeclaration, ...] = (
     InvariantDeclaration(name="I1", role="guarantee", unit="Nm",
                          label="input within the box (30) and rate bound (5)"),
+    # The drivetrain's bounded states (31)–(32) are the engine and wheel speeds.
     InvariantDeclaration(name="I2", role="guarantee", unit="state units", depends_on=("I9",),
-                         label="bounded states within (31)–(32)"),
+                         label="bounded states within (31)–(32)",
+                         plant_units=(("drivetrain", "rad/s"),)),
     InvariantDeclaration(name="I3", role="guarantee", unit="Nm", depends_on=("I9",),
                          label="realised forward disturbance u^d (2) inside Wu (4)/(6)"),
     InvariantDeclaration(name="I4", role="guarantee", unit="box widths", depends_on=("I9",),
                          label="realised feedback disturbance x^d (7) inside the box Wx_k (11)"),
-    InvariantDeclaration(name="I5", role="guarantee", unit="λ units", depends_on=("I9",),
+    # λ* relaxes the decrease of V (18), so it is measured in units of V.
+    InvariantDeclaration(name="I5", role="guarantee", unit="V units", depends_on=("I9",),
                          label="0 ≤ λ*_k ≤ ramp (18)"),
     InvariantDeclaration(name="I6", role="guarantee", unit="relative", depends_on=("I9",),
                          label="λ*_k → 0 at the end of every reachable reference segment"),
@@ -187,7 +201,7 @@ REGISTRY: tuple[InvariantDeclaration, ...] = (
                          depends_on=("I9",), label="Problem 2 solved to optimality"),
     InvariantDeclaration(name="I8", role="guarantee", unit="box widths", depends_on=("I9",),
                          label="realised one-step prediction error inside W (12)"),
-    InvariantDeclaration(name="I9", role="assumption", unit="s",
+    InvariantDeclaration(name="I9", role="assumption", unit="s", shown_unit="ms", shown_scale=1e3,
                          label="applied control and used measurement no older than the design "
                          "bound"),
     InvariantDeclaration(name="I10", role="assumption", unit="s",
@@ -199,6 +213,27 @@ ROLES: dict[str, str] = {d.name: d.role for d in REGISTRY}
 DEPENDS_ON: dict[str, tuple[str, ...]] = {d.name: d.depends_on for d in REGISTRY}
 LABELS: dict[str, str] = {d.name: d.label for d in REGISTRY}
 UNITS: dict[str, str] = {d.name: d.unit for d in REGISTRY}
+_BY_NAME: dict[str, InvariantDeclaration] = {d.name: d for d in REGISTRY}
+
+
+def shown_unit(name: str, plant: str | None = None) -> str:
+    """The unit a margin of ``name`` is shown in (on ``plant``, a plant kind, if known)."""
+    d = _BY_NAME[name]
+    return d.shown_unit or dict(d.plant_units).get(plant or "", d.unit)
+
+
+def shown_margin(name: str, value: float) -> float:
+    """A stored margin of ``name`` in its shown unit (:func:`shown_unit`)."""
+    return float(value) * _BY_NAME[name].shown_scale
+
+
+def margin_text(
+    name: str, value: float | None, *, plant: str | None = None, digits: int = 4
+) -> str:
+    """``"<margin> <unit>"`` as the CLI, JUnit and the report print it (``n/a`` for None/NaN)."""
+    if value is None or value != value:
+        return "n/a"
+    return f"{shown_margin(name, value):.{digits}g} {shown_unit(name, plant)}"
 #: Invariants judged per reference segment only where this assumption holds for the segment.
 SEGMENT_ASSUMPTION: dict[str, str] = {"I6": "I10", "I6_tracking": "I10"}
 

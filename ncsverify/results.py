@@ -437,6 +437,13 @@ def git_state(cwd: str | Path | None = None) -> dict[str, Any]:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
+def utc_now() -> str:
+    """The current time, UTC, ISO 8601 to the second with a ``Z`` (as the manifest records it)."""
+    import datetime
+
+    return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
 def write_manifest(
     out_dir: str | Path,
     *,
@@ -447,8 +454,13 @@ def write_manifest(
     timings: Mapping[str, float] | None = None,
     extra: Mapping[str, Any] | None = None,
     cwd: str | Path | None = None,
+    started_utc: str | None = None,
 ) -> Path:
     """Write ``OUT/manifest.json`` atomically; returns its path.
+
+    Besides the arguments it records where and when: ``started_utc`` (given, ISO 8601) and
+    ``finished_utc`` (now), the machine (``ncsverify.sim.latency.machine_description``: host,
+    CPU model, cores, load), the package versions and the git commit with its dirty flag.
 
     Parameters
     ----------
@@ -460,7 +472,11 @@ def write_manifest(
         Named durations in seconds (e.g. ``{"expand_s": ..., "simulate_s": ...}``).
     extra : mapping
         Anything else JSON-serialisable (n_jobs, backend, ...).
+    started_utc : str, optional
+        When the work began (UTC, ISO 8601 with a ``Z``); ``finished_utc`` is the time of writing.
     """
+    from ncsverify.sim.latency import machine_description
+
     manifest = {
         "format": 1,
         "campaign_hash": campaign_hash,
@@ -472,6 +488,9 @@ def write_manifest(
         "python": platform.python_version(),
         "platform": platform.platform(),
         "git": git_state(cwd),
+        "started_utc": started_utc,
+        "finished_utc": utc_now(),
+        "machine": machine_description(),
         **dict(extra or {}),
     }
     text = json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False)

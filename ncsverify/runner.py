@@ -88,6 +88,7 @@ from ncsverify.results import (
     remove_stale_temp_files,
     results_frame,
     unreadable_chunks,
+    utc_now,
     write_chunk,
     write_manifest,
 )
@@ -605,7 +606,7 @@ def run_campaign(
     if not resume and (reused := reuse_complete_results(spec, out, junit=junit)) is not None:
         return reused
     done = open_results_folder(out, spec, resume=resume)
-    t_start = time.perf_counter()
+    t_start, started_utc = time.perf_counter(), utc_now()
     reuse_freed_memory()  # chunks may run in this process (--jobs 1)
     invariants = invariant_options(spec)
     sampled = [path for path, _ in spec.dimensions()]
@@ -670,6 +671,7 @@ def run_campaign(
             "n_jobs": n_jobs, "backend": backend, "chunk_runs": chunk_runs,
             "resumed_runs": len(done) - bar.done, "kept_traces": kept, "invariants": invariants,
         },
+        started_utc=started_utc,
     )  # fmt: skip
     return CampaignOutcome(results_dir=out, table=table, summary=summary)
 

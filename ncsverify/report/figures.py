@@ -15,6 +15,7 @@ import io
 import itertools
 import math
 import re
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -31,7 +32,10 @@ __all__ = [
     "MODE_NAMES",
     "DecisionPath",
     "EmbeddedFigure",
+    "aligned_edges",
+    "bin_counts",
     "decimate",
+    "degenerate",
     "embed",
     "new_figure",
     "plot_decision_paths",
@@ -270,6 +274,8 @@ class MarginSeries:
         Per-run worst margins (NaN: not checked; +inf: never applied).
     passed : (R,) float array
         1.0 held, 0.0 violated, NaN not checked.
+    tolerance : float
+        The invariant's tolerance (stored unit): a run violates it below ``−tolerance``.
     """
 
     name: str
@@ -278,6 +284,12 @@ class MarginSeries:
     scale: float
     margin: np.ndarray
     passed: np.ndarray
+    tolerance: float = 0.0
+
+    @property
+    def bound(self) -> float:
+        """The violation threshold in the displayed unit: margins below it violate."""
+        return -self.tolerance * self.scale
 
 
 def _bins(values: np.ndarray, n: int = 30) -> np.ndarray:
@@ -287,6 +299,55 @@ def _bins(values: np.ndarray, n: int = 30) -> np.ndarray:
         pad = 0.05 * abs(lo) if abs(lo) > 1e-6 else 0.5
         lo, hi = lo - pad, hi + pad
     return np.linspace(lo, hi, n + 1)
+
+
+def degenerate(values: np.ndarray) -> bool:
+    """All values (numerically) equal: a histogram would only draw one arbitrary-width bar."""
+    lo, hi = float(np.min(values)), float(np.max(values))
+    return hi - lo <= 1e-12 * max(1.0, abs(lo), abs(hi))
+
+
+def aligned_edges(lo: float, hi: float, anchor: float, *, n: int = 30,
+                  snap: Sequence[float] = ()) -> np.ndarray:  # fmt: skip
+    """About ``n`` equal bins covering ``[lo, hi]`` with ``anchor`` exactly an edge.
+
+    A declared bound as an edge means no bar straddles it: a bar on one side holds only values
+    on that side. Each value of ``snap`` (further bounds) replaces the edge nearest to it, so it is
+    an edge too (neighbouring bins then differ in width by at most half a bin).
+    """
+    lo, hi = min(lo, anchor), max(hi, anchor)
+    width = (hi - lo) / n if hi > lo else max(abs(anchor), 1.0) * 0.05
+    k0 = math.floor((lo - anchor) / width)
+    k1 = max(math.ceil((hi - anchor) / width), k0 + 1)
+    edges = anchor + width * np.arange(k0, k1 + 1, dtype=float)
+    edges[-k0] = anchor  # exactly, whatever the rounding of width * 0
+    for v in snap:
+        if edges[0] <= v <= edges[-1]:
+            i = int(np.argmin(np.abs(edges - v)))
+            if edges[i] != anchor:
+                edges[i] = v
+    return np.unique(edges)
+
+
+def bin_counts(values: np.ndarray, edges: np.ndarray, *, closed: str = "left") -> np.ndarray:
+    """Counts per bin: ``[a, b)`` bins (``closed="left"``, for lower bounds: a value at the
+    bound counts on the holding side) or ``(a, b]`` (``"right"``, for upper bounds such as
+    τmax); values outside the edges are not counted, the outermost bins are closed."""
+    v = np.asarray(values, dtype=float)
+    side = "right" if closed == "left" else "left"
+    idx = np.searchsorted(edges, v, side=side) - 1
+    n = len(edges) - 1
+    if closed == "left":
+        idx = np.where(v == edges[-1], n - 1, idx)
+    else:
+        idx = np.where(v == edges[0], 0, idx)
+    ok = (idx >= 0) & (idx < n)
+    return np.bincount(idx[ok], minlength=n)[:n]
+
+
+#: Below this share of violating runs the counts are drawn on a log axis (they would be
+#: invisible next to the holding runs).
+_LOG_SHARE = 0.05
 
 
 @_styled
@@ -299,26 +360,57 @@ def plot_margin_histograms(series: Sequence[MarginSeries], *, title: str) -> Fig
     axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
     for ax, s in zip(axes, series, strict=False):
         m = np.asarray(s.margin, dtype=float) * s.scale
-        finite = np.isfinite(m)
-        passed = np.asarray(s.passed, dtype=float) != 0.0  # unchecked (NaN) drawn as holding
-        ax.set_title(f"{s.name}: {s.label}")
-        ax.set_xlabel(f"worst margin per run ({s.unit})")
+        checked = ~np.isnan(np.asarray(s.passed, dtype=float))
+        finite = np.isfinite(m) & checked
+        passed = np.asarray(s.passed, dtype=float) != 0.0
+        bound = s.bound
+        ax.set_title("\n".join(textwrap.wrap(f"{s.name}: {s.label}", 38)), fontsize=8)
+        ax.set_xlabel(f"worst margin per run ({s.unit});\nviolated below −tolerance "
+                      f"{-bound:.3g}", fontsize=7.5)  # fmt: skip
         ax.set_ylabel("runs")
         if not finite.any():
             ax.text(0.5, 0.5, "no finite margins", ha="center", va="center",
                     transform=ax.transAxes)  # fmt: skip
             continue
-        edges = _bins(m[finite])
+        v = m[finite]
+        if degenerate(v):
+            # One value: a sentence, not a bar of arbitrary width on an arbitrary axis.
+            holds = "holds" if v[0] >= bound else "violated"
+            ax.text(0.5, 0.5, "\n".join(textwrap.wrap(
+                f"all {v.size} runs: margin {v[0]:.4g} {s.unit} ({holds}; tolerance "
+                f"{-bound:.3g})", 30)), ha="center", va="center", transform=ax.transAxes,
+                fontsize=8)  # fmt: skip
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.grid(False)
+            continue
+        lo, hi = float(v.min()), float(v.max())
+        # The bound is an edge, and on the axis unless it lies far from every run.
+        near = lo - bound <= (hi - lo)
+        edges = aligned_edges(lo, hi, bound) if near or lo < bound else _bins(v)
         # Stacked as two filled outlines (one SVG path each, not one per bar): all runs in red,
         # the holding runs drawn over them in blue, so the red part is the violating runs.
-        total, _ = np.histogram(m[finite], bins=edges)
-        good, _ = np.histogram(m[finite & passed], bins=edges)
-        if (~passed[finite]).any():
-            ax.stairs(total, edges, fill=True, color=_FAIL, label="violated")
-        ax.stairs(good, edges, fill=True, color=_PASS, label="holds")
-        if edges[0] <= 0.0 <= edges[-1]:
-            ax.axvline(0.0, color="black", lw=0.8)
-        if (~passed[finite]).any():
+        total = bin_counts(v, edges)
+        good = bin_counts(m[finite & passed], edges)
+        bad = v.size - int(passed[finite].sum())
+        log = 0 < bad < _LOG_SHARE * v.size
+        base = 0.7 if log else 0.0
+        if bad:
+            ax.stairs(np.maximum(total, base), edges, fill=True, color=_FAIL, baseline=base,
+                      label=f"violated ({bad})")  # fmt: skip
+        ax.stairs(np.maximum(good, base), edges, fill=True, color=_PASS, baseline=base,
+                  label="holds")  # fmt: skip
+        if log:
+            ax.set_yscale("log")
+            ax.set_ylim(base, max(2.0, float(total.max()) * 1.5))
+            ax.set_ylabel("runs (log)")
+        if bad:
+            # A rug: one tick per violating run's margin, visible however few they are.
+            ax.plot(m[finite & ~passed], np.zeros(bad), ls="none", marker="|", ms=9,
+                    color=_FAIL, transform=ax.get_xaxis_transform(), clip_on=False)  # fmt: skip
+        if edges[0] <= bound <= edges[-1]:
+            ax.axvline(bound, color="black", lw=0.8)
+        if bad:
             ax.legend(loc="best")
     for ax in axes[n:]:
         ax.set_visible(False)
@@ -393,9 +485,12 @@ def plot_delay_histograms(
         design = design_tau_max_s[ch] * 1e3
         declared = sorted({float(v) * 1e3 for v in declared_tau_max_s.get(ch, ())})
         top = max([design, *declared, float(d.max()) if d.size else 0.0])
-        edges = np.linspace(0.0, top * 1.05 if top > 0 else 1.0, 41)
+        low = min([0.0, float(d.min()) if d.size else 0.0])
+        # τmax is an edge and bins are (a, b]: a delay at τmax is counted inside the bound.
+        edges = aligned_edges(low, top * 1.05 if top > 0 else 1.0, design if design == design
+                              else top, n=40, snap=declared)  # fmt: skip
         if d.size:
-            counts, _ = np.histogram(d, bins=edges)
+            counts = bin_counts(d, edges, closed="right")
             ax.stairs(counts, edges, fill=True, color=_PASS, label=f"{d.size} delivered messages")
         ax.axvline(design, color=_FAIL, lw=1.4, label=f"design τmax {design:.3g} ms")
         for i, v in enumerate(declared):

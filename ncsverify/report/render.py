@@ -37,7 +37,7 @@ from ncsverify.campaign import CampaignSpec, parse_campaign
 from ncsverify.campaign.distributions import UniformRelative
 from ncsverify.ci_report import campaign_summary, replay_command, worst_runs
 from ncsverify.errors import ConfigError
-from ncsverify.invariants import DEFAULTS
+from ncsverify.invariants import LABELS, resolve_options, shown_margin, shown_unit
 from ncsverify.report import figures as F
 from ncsverify.results import (
     INVARIANT_NAMES,
@@ -49,9 +49,9 @@ from ncsverify.results import (
 from ncsverify.stats import GateRule, Sprt, clopper_pearson, lower_bound
 
 __all__ = [
-    "INVARIANT_INFO",
     "InvariantInfo",
     "ResultsSet",
+    "invariant_info",
     "load_results_set",
     "render_comparison",
     "render_report",
@@ -59,15 +59,15 @@ __all__ = [
 
 TEMPLATES = Path(__file__).with_name("templates")
 CHANNELS = ("sensor_to_controller", "controller_to_actuator")
-MAX_DRILLDOWN_RUNS = 6
 MAX_LISTED_RUNS = 20
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InvariantInfo:
-    """How the report names and scales one invariant (METHOD.md §8, ncsverify.invariants).
+    """How the report names one invariant: the registry's label and shown unit
+    (``ncsverify.invariants.REGISTRY``) and a plain-language meaning for its sentences.
 
-    ``scale`` converts the stored margin unit to ``unit`` (1e3 for seconds shown in ms).
+    ``scale`` converts the stored margin to ``unit`` (1e3 for seconds shown in ms).
     """
 
     label: str
@@ -76,67 +76,37 @@ class InvariantInfo:
     scale: float = 1.0
 
 
-INVARIANT_INFO: dict[str, InvariantInfo] = {
-    "I1": InvariantInfo(
-        label="input and rate within bounds",
-        meaning="the engine torque stays within its bounds (30) and its rate within (5)",
-        unit="Nm",
-    ),
-    "I2": InvariantInfo(
-        label="states within bounds",
-        meaning="the bounded states stay within (31)–(32)",
-        unit="state units",
-    ),
-    "I3": InvariantInfo(
-        label="u^d in Wu",
-        meaning="the realised input disturbance u^d (2) stays in Wu (4)/(6)",
-        unit="Nm",
-    ),
-    "I4": InvariantInfo(
-        label="x^d in Wx",
-        meaning="the realised state disturbance x^d (7) stays in the box Wx_k (11)",
-        unit="box widths",
-    ),
-    "I5": InvariantInfo(
-        label="0 ≤ λ* ≤ ramp (18)",
-        meaning="the relaxation λ*_k of Problem 2 stays between 0 and the ramp (18)",
-        unit="λ units",
-    ),
-    "I6": InvariantInfo(
-        label="λ* → 0",
-        meaning="λ*_k falls below its tolerance at the end of every reachable reference segment",
-        unit="relative",
-    ),
-    "I6_tracking": InvariantInfo(
-        label="tracking settles",
-        meaning="the tracking error falls below its tolerance at the end of every reachable "
-        "reference segment",
-        unit="relative",
-    ),
-    "I7": InvariantInfo(
-        label="Problem 2 solved to optimality",
-        meaning="every step's Problem 2 is solved to optimality",
-        unit="status (+1 optimal, −1 not)",
-    ),
-    "I8": InvariantInfo(
-        label="prediction error in W (12)",
-        meaning="the controller's realised one-step prediction error stays in its set W (12)",
-        unit="box widths",
-    ),
-    "I9": InvariantInfo(
-        label="ages within the design bound",
-        meaning="the control the actuator applies and the measurement the controller uses are "
-        "never older than the design's ⌈τmax/Ts⌉ samples (lost and discarded messages count)",
-        unit="ms",
-        scale=1e3,
-    ),
-    "I10": InvariantInfo(
-        label="segments reachable",
-        meaning="the plant can reach every reference segment within its duration at the input "
-        "bounds",
-        unit="s",
-    ),
+#: What the registry does not say: each invariant as a clause of a sentence ("On all n runs ...").
+_MEANINGS: dict[str, str] = {
+    "I1": "the engine torque stays within its bounds (30) and its rate within (5)",
+    "I2": "the bounded states stay within (31)–(32)",
+    "I3": "the realised input disturbance u^d (2) stays in Wu (4)/(6)",
+    "I4": "the realised state disturbance x^d (7) stays in the box Wx_k (11)",
+    "I5": "the relaxation λ*_k of Problem 2 stays between 0 and the ramp (18)",
+    "I6": "λ*_k falls below its tolerance at the end of every reachable reference segment",
+    "I6_tracking": "the tracking error falls below its tolerance at the end of every reachable "
+    "reference segment",
+    "I7": "every step's Problem 2 is solved to optimality",
+    "I8": "the controller's realised one-step prediction error stays in its set W (12)",
+    "I9": "the control the actuator applies and the measurement the controller uses are never "
+    "older than the design's ⌈τmax/Ts⌉ samples (lost and discarded messages count)",
+    "I10": "the plant can reach every reference segment within its duration at the input bounds",
 }
+
+
+def invariant_info(name: str, plant: str | None = None) -> InvariantInfo:
+    """The registry's label and shown unit of ``name`` on ``plant`` (a plant kind, if known)."""
+    return InvariantInfo(
+        label=LABELS[name], meaning=_MEANINGS[name], unit=shown_unit(name, plant),
+        scale=shown_margin(name, 1.0),
+    )  # fmt: skip
+
+
+def _plant_kind(rs: ResultsSet) -> str | None:
+    """The campaign's plant kind (it names I2's unit), from the campaign or the first run."""
+    if rs.spec is not None:
+        return rs.spec.plant.kind
+    return next((str(r["plant"].get("kind")) for r in rs.run_specs if r.get("plant")), None)
 
 
 # ------------------------------------------------------------------------------------------
@@ -285,34 +255,34 @@ def _margin(df: pd.DataFrame, name: str) -> np.ndarray:
     return df[col].to_numpy(dtype=float) if col in df.columns else np.full(len(df), np.nan)
 
 
-def _series(df: pd.DataFrame, names: Sequence[str]) -> list[F.MarginSeries]:
+def _series(rs: ResultsSet, names: Sequence[str]) -> list[F.MarginSeries]:
+    """Each invariant's margins with its shown unit and the campaign's tolerance."""
     out = []
+    plant = _plant_kind(rs)
     for name in names:
-        info = INVARIANT_INFO[name]
-        p = _passed(df, name)
+        info = invariant_info(name, plant)
         out.append(
             F.MarginSeries(
                 name=name, label=info.label, unit=info.unit, scale=info.scale,
-                margin=_margin(df, name),
-                passed=p,
+                margin=_margin(rs.table, name), passed=_passed(rs.table, name),
+                tolerance=float(_invariant_options(rs, name).get("tolerance", 0.0)),
             )
         )  # fmt: skip
     return out
 
 
 def _invariant_options(rs: ResultsSet, name: str) -> dict[str, Any]:
-    """The invariant's effective options: the campaign's values over the invariants' DEFAULTS."""
-    opts = dict(DEFAULTS.get(name, {}))
+    """The invariant's effective options: the campaign's ``[invariants]`` values over the
+    invariants' defaults (``ncsverify.invariants.resolve_options``)."""
     stored = (rs.manifest.get("invariants") or {}).get(name) or {}
-    opts.update({k: v for k, v in stored.items() if v is not None})
-    return opts
+    return resolve_options({name: stored})[name] if name in INVARIANT_NAMES else dict(stored)
 
 
 # ------------------------------------------------------------------------------------------
 # Sections.
-def _sentence(name: str, s: Mapping[str, Any]) -> str:
+def _sentence(name: str, s: Mapping[str, Any], plant: str | None = None) -> str:
     """The plain-language reading of one invariant's evidence."""
-    info = INVARIANT_INFO[name]
+    info = invariant_info(name, plant)
     if not s["enabled"]:
         return f"{name} is disabled in this campaign: nothing is claimed about it."
     conf = f"{s['confidence']:.0%}"
@@ -386,7 +356,7 @@ def _verdict_rows(rs: ResultsSet) -> list[dict[str, Any]]:
     invs = rs.summary["invariants"]
     for name in sorted(invs, key=lambda n: (_order_key(invs[n]), n)):
         s = invs[name]
-        info = INVARIANT_INFO[name]
+        info = invariant_info(name, _plant_kind(rs))
         worst = s["worst_runs"][0] if s.get("worst_runs") else None
         status = (
             "violations" if s["decision"] in ("not-gated", "pass") and s["violations"] > 0
@@ -399,10 +369,17 @@ def _verdict_rows(rs: ResultsSet) -> list[dict[str, Any]]:
                 "worst_margin": None if worst is None else worst["margin"],
                 "worst_margin_text": "n/a" if worst is None else fmt(worst["margin"] * info.scale),
                 "worst_run": None if worst is None else worst["run"],
-                "sentence": _sentence(name, s),
+                "tolerance_text": _tolerance_text(rs, name, info),
+                "sentence": _sentence(name, s, _plant_kind(rs)),
             }
         )  # fmt: skip
     return rows
+
+
+def _tolerance_text(rs: ResultsSet, name: str, info: InvariantInfo) -> str:
+    """The tolerance a margin is judged against (violated below −tolerance), in its unit."""
+    return f"{fmt(float(_invariant_options(rs, name).get('tolerance', 0.0)) * info.scale, 3)} " \
+        f"{info.unit}"  # fmt: skip
 
 
 def _failures(rs: ResultsSet, replay_dir: str) -> list[dict[str, Any]]:
@@ -413,7 +390,7 @@ def _failures(rs: ResultsSet, replay_dir: str) -> list[dict[str, Any]]:
         s = invs[name]
         if not s["enabled"] or not s["violations"]:
             continue
-        info = INVARIANT_INFO[name]
+        info = invariant_info(name, _plant_kind(rs))
         runs = [
             {
                 "run": w["run"], "margin": w["margin"],
@@ -426,6 +403,7 @@ def _failures(rs: ResultsSet, replay_dir: str) -> list[dict[str, Any]]:
         out.append(
             {
                 "name": name, "label": info.label, "unit": info.unit,
+                "tolerance_text": _tolerance_text(rs, name, info),
                 "gate_fail": s["decision"] == "fail", "violations": s["violations"],
                 "checked": s["checked"], "runs": runs,
             }
@@ -773,7 +751,7 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> float:
 def _parameter_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
     """Per sampled input: a binned figure of every margin, and one matrix row of drivers."""
     df = rs.table
-    series = _series(df, names)
+    series = _series(rs, names)
     figures, matrix = [], []
     for path in _sampled_columns(rs):
         col = df[path]
@@ -821,7 +799,8 @@ def _baseline_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
     rows = []
     for name in names:
         p = _passed(rs.table, name)
-        m = _margin(rs.table, name) * INVARIANT_INFO[name].scale
+        info = invariant_info(name, _plant_kind(rs))
+        m = _margin(rs.table, name) * info.scale
         cells = []
         for kind in unique:
             sel = (kinds == kind) & ~np.isnan(p)
@@ -833,11 +812,13 @@ def _baseline_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
                     "worst": fmt(float(fm.min())) if fm.size else "n/a",
                 }
             )  # fmt: skip
-        rows.append({"name": name, "unit": INVARIANT_INFO[name].unit, "cells": cells})
+        rows.append({"name": name, "unit": info.unit, "cells": cells})
     return {"present": True, "kinds": unique, "rows": rows}
 
 
 def _drilldown(rs: ResultsSet, frames, replay_dir: str) -> list[dict[str, Any]]:
+    """One entry per distinct run that is the worst (or first violating) run of an enabled
+    invariant: every invariant's run is shown (at most one per invariant, so no cap)."""
     invs = rs.summary["invariants"]
     chosen: dict[int, list[str]] = {}
     for name in sorted(invs, key=lambda n: (_order_key(invs[n]), n)):
@@ -853,14 +834,14 @@ def _drilldown(rs: ResultsSet, frames, replay_dir: str) -> list[dict[str, Any]]:
     df = rs.table.set_index("run_index")
     sampled = _sampled_columns(rs)
     out = []
-    for run, tags in list(chosen.items())[:MAX_DRILLDOWN_RUNS]:
+    for run, tags in chosen.items():
         row = df.loc[run]
         margins = []
         for name in INVARIANT_NAMES:
             mcol, tcol, pcol = invariant_columns(name)
             if mcol not in df.columns:
                 continue
-            info = INVARIANT_INFO[name]
+            info = invariant_info(name, _plant_kind(rs))
             passed = row[pcol]
             margins.append(
                 {
@@ -899,6 +880,9 @@ def _provenance(rs: ResultsSet) -> dict[str, Any]:
         "versions": sorted((m.get("versions") or {}).items()),
         "python": m.get("python"), "platform": m.get("platform"),
         "commit": git.get("commit"), "dirty": git.get("dirty"),
+        "started": m.get("started_utc"), "finished": m.get("finished_utc"),
+        "host": (m.get("machine") or {}).get("host"), "cpu": (m.get("machine") or {}).get("cpu"),
+        "cores": (m.get("machine") or {}).get("cores"),
         "campaign_hash": m.get("campaign_hash"), "summary_hash": rs.summary.get("campaign_hash"),
         "seed": m.get("seed"), "command": shlex.join(cmd) if cmd else None,
         "timings": sorted((m.get("timings_s") or {}).items()),
@@ -1058,7 +1042,7 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
     failures = _failures(rs, replay_dir)
     errors = _errors(rs, replay_dir)
     margins_fig = F.embed(
-        F.plot_margin_histograms(_series(rs.table, enabled),
+        F.plot_margin_histograms(_series(rs, enabled),
                                  title="Worst margin per run, per invariant"),
         key="margins", title="Distributions of the margins",
         alt="Histograms of every enabled invariant's worst margin per run, violating runs in "
@@ -1066,7 +1050,17 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         caption="One count per run: its smallest margin over time. Red: runs violating the "
         "invariant (margin below its tolerance); the black line is a zero margin.",
     )  # fmt: skip
-    nonfinite = []
+    nonfinite, degenerate = [], []
+    for s in _series(rs, enabled):
+        m = np.asarray(s.margin, dtype=float) * s.scale
+        v = m[np.isfinite(m) & ~np.isnan(np.asarray(s.passed, dtype=float))]
+        if v.size and F.degenerate(v):
+            degenerate.append(
+                f"{s.name}: every one of the {v.size} checked runs has the worst margin "
+                f"{fmt(float(v[0]))} {s.unit} (tolerance {fmt(s.tolerance * s.scale, 3)} "
+                f"{s.unit}: {'holds' if v[0] >= s.bound else 'violated'}); a histogram of one "
+                "value would say nothing more."
+            )
     for name in enabled:
         m = _margin(rs.table, name)
         checked = ~np.isnan(_passed(rs.table, name))
@@ -1083,6 +1077,7 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         "sampled": _sampled(rs, declared),
         "margins_figure": margins_fig,
         "nonfinite": nonfinite,
+        "degenerate": degenerate,
         "kept": sorted(frames),
         "delays": _delay_section(rs, frames, declared, design),
         "lam": _lambda_section(rs, frames),
@@ -1091,6 +1086,10 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         "parameters": _parameter_section(rs, enabled),
         "baseline": _baseline_section(rs, enabled),
         "drilldown": _drilldown(rs, frames, replay_dir),
+        "drilldown_invariants": sum(
+            1 for s in rs.summary["invariants"].values()
+            if s["enabled"] and (s.get("violating_runs") or s.get("worst_runs"))
+        ),
         "provenance": _provenance(rs),
         "certificates": _clf_certificates(rs),
         "data_json": _data_block(rs, failures, errors),
@@ -1138,7 +1137,7 @@ def _run_changes(old: ResultsSet, new: ResultsSet, name: str, replay_dir: str) -
         p_new=_passed(new.table, name), m_new=_margin(new.table, name)
     )
     j = a.merge(b, on="run_index", how="inner")
-    scale = INVARIANT_INFO[name].scale
+    scale = invariant_info(name, _plant_kind(new)).scale
     newly = j[(j["p_old"] == 1) & (j["p_new"] == 0)].sort_values(["m_new", "run_index"])
     fixed = j[(j["p_old"] == 0) & (j["p_new"] == 1)].sort_values("run_index")
 
@@ -1168,7 +1167,7 @@ def render_comparison(old_dir: str | Path, new_dir: str | Path, out_path: str | 
             continue
         s_new = new.summary["invariants"][name]
         s_old = old.summary["invariants"].get(name)
-        info = INVARIANT_INFO[name]
+        info = invariant_info(name, _plant_kind(new))
         change = _change(s_old, s_new)
 
         def side(s, info=info):
@@ -1190,7 +1189,7 @@ def render_comparison(old_dir: str | Path, new_dir: str | Path, out_path: str | 
     rows.sort(key=lambda r: (_CHANGE_ORDER.index(r["change"]), r["name"]))
     names = [n for n in INVARIANT_NAMES if new.summary["invariants"].get(n, {}).get("enabled")]
     fig = F.embed(
-        F.plot_margin_comparison(_series(old.table, names), _series(new.table, names),
+        F.plot_margin_comparison(_series(old, names), _series(new, names),
                                  title="Worst margin per run: old against new"),
         key="compare", title="Margin distributions, old against new",
         alt="Per invariant, step histograms of the worst margin per run of the old and the new "
