@@ -432,9 +432,10 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         (run_spec,) = expand(spec)
         (row,) = simulate_runs([run_spec], invariant_options(spec))
         ((_, frame),) = trace_runs([run_spec])
-        speed = frame["output"].to_numpy()
+        speed, lam = frame["output"].to_numpy(), float(frame["lam"].iloc[-1])
         print(f"{args.scenario}: final speed {speed[-1]:.2f} km/h, peak |axle wrap| "
-              f"{frame['axle_wrap'].abs().max():.3f} rad/s, final λ* {frame['lam'].iloc[-1]:.4g}, "
+              f"{frame['axle_wrap'].abs().max():.3f} rad/s, final λ* "
+              f"{'n/a' if lam != lam else f'{lam:.4g}'}, "
               f"fallback steps {int((frame['fallback'] != 0).sum())}")  # fmt: skip
         for name in INVARIANTS:
             passed = row[f"{name}_pass"]

@@ -36,6 +36,7 @@ __all__ = [
     "bin_counts",
     "decimate",
     "degenerate",
+    "degenerate_text",
     "embed",
     "new_figure",
     "plot_decision_paths",
@@ -307,16 +308,33 @@ def degenerate(values: np.ndarray) -> bool:
     return hi - lo <= 1e-12 * max(1.0, abs(lo), abs(hi))
 
 
-def aligned_edges(lo: float, hi: float, anchor: float, *, n: int = 30,
-                  snap: Sequence[float] = ()) -> np.ndarray:  # fmt: skip
+def degenerate_text(values: np.ndarray, s: MarginSeries) -> str:
+    """A sentence for margins that are all (numerically) equal (:func:`degenerate`)."""
+    lo, hi = float(np.min(values)), float(np.max(values))
+    holds = "all hold" if lo >= s.bound else "some violate"
+    where = f"margin {lo:.4g}" if lo == hi else f"margins from {lo:.4g} to {hi:.4g}"
+    return (f"all {values.size} runs: {where} {s.unit} ({holds}; tolerance "
+            f"{-s.bound:.3g} {s.unit})")  # fmt: skip
+
+
+def aligned_edges(
+    lo: float, hi: float, anchor: float, *, n: int = 30, snap: Sequence[float] = (),
+    floor: float | None = None,
+) -> np.ndarray:  # fmt: skip
     """About ``n`` equal bins covering ``[lo, hi]`` with ``anchor`` exactly an edge.
 
     A declared bound as an edge means no bar straddles it: a bar on one side holds only values
     on that side. Each value of ``snap`` (further bounds) replaces the edge nearest to it, so it is
-    an edge too (neighbouring bins then differ in width by at most half a bin).
+    an edge too (neighbouring bins then differ in width by at most half a bin). ``floor``, a
+    lower end of the support (a delay's 0), is the first edge: no bar lies below it.
     """
+    if floor is not None:
+        lo, snap = max(lo, floor), (*snap, floor)
     lo, hi = min(lo, anchor), max(hi, anchor)
     width = (hi - lo) / n if hi > lo else max(abs(anchor), 1.0) * 0.05
+    if floor is not None and anchor > floor:
+        # A whole number of bins between the floor and the anchor: both edges, equal widths.
+        width = (anchor - floor) / max(1, round((anchor - floor) / width))
     k0 = math.floor((lo - anchor) / width)
     k1 = max(math.ceil((hi - anchor) / width), k0 + 1)
     edges = anchor + width * np.arange(k0, k1 + 1, dtype=float)
@@ -326,6 +344,8 @@ def aligned_edges(lo: float, hi: float, anchor: float, *, n: int = 30,
             i = int(np.argmin(np.abs(edges - v)))
             if edges[i] != anchor:
                 edges[i] = v
+    if floor is not None:
+        edges = edges[edges >= floor]
     return np.unique(edges)
 
 
@@ -356,7 +376,7 @@ def plot_margin_histograms(series: Sequence[MarginSeries], *, title: str) -> Fig
     n = len(series)
     cols = 3
     rows = max(1, -(-n // cols))
-    fig = new_figure(7.5, 2.0 * rows + 0.4)
+    fig = new_figure(7.5, 2.5 * rows + 0.4)
     axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
     for ax, s in zip(axes, series, strict=False):
         m = np.asarray(s.margin, dtype=float) * s.scale
@@ -375,11 +395,8 @@ def plot_margin_histograms(series: Sequence[MarginSeries], *, title: str) -> Fig
         v = m[finite]
         if degenerate(v):
             # One value: a sentence, not a bar of arbitrary width on an arbitrary axis.
-            holds = "holds" if v[0] >= bound else "violated"
-            ax.text(0.5, 0.5, "\n".join(textwrap.wrap(
-                f"all {v.size} runs: margin {v[0]:.4g} {s.unit} ({holds}; tolerance "
-                f"{-bound:.3g})", 30)), ha="center", va="center", transform=ax.transAxes,
-                fontsize=8)  # fmt: skip
+            ax.text(0.5, 0.5, "\n".join(textwrap.wrap(degenerate_text(v, s), 30)),
+                    ha="center", va="center", transform=ax.transAxes, fontsize=8)  # fmt: skip
             ax.set_xticks([])
             ax.set_yticks([])
             ax.grid(False)
@@ -414,7 +431,7 @@ def plot_margin_histograms(series: Sequence[MarginSeries], *, title: str) -> Fig
             ax.legend(loc="best")
     for ax in axes[n:]:
         ax.set_visible(False)
-    _adjust(fig, rows=rows, hspace=0.8)
+    _adjust(fig, rows=rows, hspace=1.15, top_in=0.8)
     fig.suptitle(title)
     return fig
 
@@ -485,10 +502,10 @@ def plot_delay_histograms(
         design = design_tau_max_s[ch] * 1e3
         declared = sorted({float(v) * 1e3 for v in declared_tau_max_s.get(ch, ())})
         top = max([design, *declared, float(d.max()) if d.size else 0.0])
-        low = min([0.0, float(d.min()) if d.size else 0.0])
-        # τmax is an edge and bins are (a, b]: a delay at τmax is counted inside the bound.
-        edges = aligned_edges(low, top * 1.05 if top > 0 else 1.0, design if design == design
-                              else top, n=40, snap=declared)  # fmt: skip
+        # τmax is an edge and bins are (a, b]: a delay at τmax is counted inside the bound; 0 is
+        # the first edge, and a delay of 0 counts in the first bin.
+        edges = aligned_edges(0.0, top * 1.05 if top > 0 else 1.0, design if design == design
+                              else top, n=40, snap=declared, floor=0.0)  # fmt: skip
         if d.size:
             counts = bin_counts(d, edges, closed="right")
             ax.stairs(counts, edges, fill=True, color=_PASS, label=f"{d.size} delivered messages")

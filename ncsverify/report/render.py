@@ -1055,12 +1055,8 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         m = np.asarray(s.margin, dtype=float) * s.scale
         v = m[np.isfinite(m) & ~np.isnan(np.asarray(s.passed, dtype=float))]
         if v.size and F.degenerate(v):
-            degenerate.append(
-                f"{s.name}: every one of the {v.size} checked runs has the worst margin "
-                f"{fmt(float(v[0]))} {s.unit} (tolerance {fmt(s.tolerance * s.scale, 3)} "
-                f"{s.unit}: {'holds' if v[0] >= s.bound else 'violated'}); a histogram of one "
-                "value would say nothing more."
-            )
+            degenerate.append(f"{s.name}: {F.degenerate_text(v, s)}; drawn as this sentence, "
+                              "since a histogram of one value says nothing more.")  # fmt: skip
     for name in enabled:
         m = _margin(rs.table, name)
         checked = ~np.isnan(_passed(rs.table, name))
