@@ -23,7 +23,9 @@ ROOT = Path(__file__).resolve().parents[2]
 def _campaign_text() -> str:
     text = (ROOT / "campaigns" / "smoke.toml").read_text()
     text = text.replace('name = "smoke"', 'name = "cli-ux"').replace("runs = 4", "runs = 2")
-    return text.replace("duration_s = 3.0", "duration_s = 0.3").replace("at_s = 0.5", "at_s = 0.1")
+    text = text.replace("duration_s = 3.0", "duration_s = 0.3").replace("at_s = 0.5", "at_s = 0.1")
+    # I8 fails by construction (METHOD.md §8): as a hard gate it gives JUnit a failure to print.
+    return text + "\n[invariants]\nI8 = { gate = true, hard = true }\n"
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +111,7 @@ def test_run_prints_margins_in_the_registrys_units(ran):
     assert "rad/s" in out and " ms," in out and "λ units" not in out
     # JUnit: every failure's margins carry their unit too.
     failures = list(ET.parse(junit).getroot().iter("failure"))
-    assert len(failures) == len(summary["failed_gates"]) > 0  # the short smoke fails I4
+    assert len(failures) == len(summary["failed_gates"]) > 0
     for failure in failures:
         name = failure.get("message").split(":")[0]
         for line in failure.text.splitlines():
