@@ -459,14 +459,16 @@ def plot_margin_comparison(
             ax.text(0.5, 0.5, "no finite margins", ha="center", va="center",
                     transform=ax.transAxes)  # fmt: skip
             continue
-        edges = _bins(both)
+        lo, hi = float(both.min()), float(both.max())
+        near = hi > lo and (lo - s.bound <= hi - lo)
+        edges = aligned_edges(lo, hi, s.bound) if near or lo < s.bound else _bins(both)
         for values, color, label in ((m_old, _REF, "old"), (m_new, _PASS, "new")):
             v = values[np.isfinite(values)]
             if v.size:
-                counts, _ = np.histogram(v, bins=edges)
+                counts = bin_counts(v, edges)
                 ax.stairs(counts / v.size, edges, color=color, label=label, lw=1.2)
-        if edges[0] <= 0.0 <= edges[-1]:
-            ax.axvline(0.0, color="black", lw=0.8)
+        if edges[0] <= s.bound <= edges[-1]:
+            ax.axvline(s.bound, color="black", lw=0.8)
         ax.legend(loc="best")
     for ax in axes[n:]:
         ax.set_visible(False)
@@ -603,10 +605,15 @@ def plot_latency(
     right.set_xlabel("solver work (deterministic count)")
     right.set_ylabel("latency (ms)")
     if ok.any():
-        lo = min(v[ok].min(), budget_s * 1e3) * 0.8
-        hi = max(v[ok].max(), budget_s * 1e3) * 1.25
-        edges = np.geomspace(lo, hi, 30)
-        counts, _ = np.histogram(v[ok], bins=edges)
+        budget = budget_s * 1e3
+        lo = min(v[ok].min(), budget) * 0.8
+        hi = max(v[ok].max(), budget) * 1.25
+        # Log-spaced bins with the budget an edge, closed on the right: a step at the budget
+        # is within it.
+        log_edges = aligned_edges(math.log10(lo), math.log10(hi), math.log10(budget), n=29)
+        edges = 10.0**log_edges
+        edges[np.argmin(np.abs(log_edges - math.log10(budget)))] = budget
+        counts = bin_counts(v[ok], edges, closed="right")
         left.stairs(counts, edges, fill=True, color=_PASS, label=f"{int(ok.sum())} steps")
         left.set_xscale("log")
         left.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x:g}"))
@@ -777,7 +784,7 @@ def plot_margins_vs_parameter(
             if bad.any():
                 ax.plot(b.x[bad], b.minimum[bad], ls="none", marker="o", ms=5, color=_FAIL,
                         label="bin with violations")  # fmt: skip
-            ax.axhline(0.0, color="black", lw=0.7)
+            ax.axhline(s.bound, color="black", lw=0.7)  # violated below −tolerance
     for ax in axes[n:]:
         ax.set_visible(False)
     for ax in axes[max(0, n - cols) : n]:

@@ -175,6 +175,20 @@ def test_smoke_report_renders_in_chromium(smoke_report, tmp_path):
     rows = doc.xpath('//table[@id="verdict-table"]//tr[@data-invariant]')
     assert {tr.get("data-invariant") for tr in rows} == set(summary["invariants"])
     assert len(doc.xpath("//img[starts-with(@src, 'data:image/svg+xml')]")) >= 5
+    # Every enabled invariant's worst run is in the worst-runs section, and the page says so.
+    worst = {s["violating_runs"][0]["run"] if s["violating_runs"] else s["worst_runs"][0]["run"]
+             for s in summary["invariants"].values() if s["enabled"] and s["worst_runs"]}
+    shown = {int(d.get("data-run")) for d in doc.xpath('//section[@id="drilldown"]/div[@data-run]')}
+    assert shown == worst
+    assert f"{len(worst)} distinct runs" in doc.get_element_by_id("drilldown-count").text_content()
+    # Tolerances next to the margins; where and when the campaign ran.
+    assert len(doc.xpath('//span[@data-field="tolerance"]')) == len(summary["invariants"])
+    manifest = json.loads((results / "manifest.json").read_text())
+    place = doc.get_element_by_id("run-place").text_content()
+    assert manifest["started_utc"] in place and manifest["machine"]["host"] in place
+    # One repeated margin (I7 is +1 on every smoke run) is a sentence, not a histogram.
+    assert any(p.text_content().startswith("I7: all 4 runs: margin 1 ")
+               for p in doc.xpath('//p[contains(@class, "degenerate")]'))
     keep = Path(os.environ.get("NCSVERIFY_SCREENSHOT_DIR", tmp_path))
     if keep != tmp_path:
         keep.mkdir(parents=True, exist_ok=True)

@@ -116,3 +116,12 @@ def test_aligned_edges_hold_the_anchor_floor_and_snapped_values_exactly():
     edges = F.aligned_edges(0.0, 18.0, 17.0, n=40, snap=[15.0], floor=0.0)
     assert edges[0] == 0.0 and 17.0 in edges and 15.0 in edges
     assert (np.diff(edges) > 0).all()
+
+
+def test_no_latency_bar_lies_beyond_the_budget_the_steps_respect():
+    rng = np.random.default_rng(8)
+    median = np.r_[rng.lognormal(np.log(3e-4), 0.5, 200).clip(max=2e-3), 2e-3, 2e-3]
+    fig = F.plot_latency(median, np.arange(median.size, dtype=float), budget_s=2e-3, title="t")
+    bars = _bars(fig.axes[0])
+    assert sum(c for _, _, c in bars) == median.size
+    assert all(b <= 2.0 for _, b, _ in bars)  # ms; two steps sit exactly on the budget
