@@ -431,7 +431,7 @@ def plot_margin_histograms(series: Sequence[MarginSeries], *, title: str) -> Fig
             ax.legend(loc="best")
     for ax in axes[n:]:
         ax.set_visible(False)
-    _adjust(fig, rows=rows, hspace=1.15, top_in=0.8)
+    _adjust(fig, rows=rows, hspace=1.15, top_in=0.95)
     fig.suptitle(title)
     return fig
 
@@ -452,7 +452,7 @@ def plot_margin_comparison(
         o = old_by.get(s.name)
         m_old = np.asarray(o.margin, dtype=float) * o.scale if o is not None else np.array([])
         both = np.concatenate([m_new[np.isfinite(m_new)], m_old[np.isfinite(m_old)]])
-        ax.set_title(f"{s.name}: {s.label}")
+        ax.set_title("\n".join(textwrap.wrap(f"{s.name}: {s.label}", 38)), fontsize=8)
         ax.set_xlabel(f"worst margin per run ({s.unit})")
         ax.set_ylabel("fraction of runs")
         if both.size == 0:
@@ -765,13 +765,13 @@ def plot_margins_vs_parameter(
     n = len(series)
     cols = 3
     rows = max(1, -(-n // cols))
-    fig = new_figure(7.5, 1.75 * rows + 0.5)
+    fig = new_figure(7.5, 2.1 * rows + 0.6)
     axes = np.atleast_1d(fig.subplots(rows, cols, sharex=True)).ravel()
     for ax, s in zip(axes, series, strict=False):
         passed = np.asarray(s.passed, dtype=float)
         b = bin_margins(values, np.asarray(s.margin, dtype=float) * s.scale, passed,
                         categories=categories)  # fmt: skip
-        ax.set_title(f"{s.name}: {s.label}")
+        ax.set_title("\n".join(textwrap.wrap(f"{s.name}: {s.label}", 38)), fontsize=8)
         ax.set_ylabel(f"margin ({s.unit})")
         if b.x.size:
             # Categories are unordered: markers only; numeric bins are joined by lines.
@@ -793,6 +793,6 @@ def plot_margins_vs_parameter(
             ax.set_xticks(range(len(categories)), [c[:14] for c in categories], rotation=30)
     if n:
         axes[0].legend(loc="best")
-    _adjust(fig, rows=rows, hspace=0.8, bottom_in=0.75 if categories else 0.5)
+    _adjust(fig, rows=rows, hspace=1.0, top_in=0.95, bottom_in=0.75 if categories else 0.5)
     fig.suptitle(f"Worst margins against {parameter}")
     return fig

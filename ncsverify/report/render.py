@@ -565,7 +565,8 @@ def _sampled(rs: ResultsSet, declared: Mapping[str, np.ndarray]) -> dict[str, An
         stored = (m.get("invariants") or {}).get(name)
         if stored is None:
             continue
-        extra = {k: v for k, v in stored.items()
+        # The effective options (tolerance, windows): the campaign's over the defaults.
+        extra = {k: v for k, v in {**stored, **_invariant_options(rs, name)}.items()
                  if k not in ("enabled", "gate", "target_p") and v is not None}  # fmt: skip
         options.append({"name": name, "enabled": stored.get("enabled"), "gate": stored.get("gate"),
                         "target_p": stored.get("target_p"),
