@@ -378,8 +378,8 @@ def _verdict_rows(rs: ResultsSet) -> list[dict[str, Any]]:
 
 def _tolerance_text(rs: ResultsSet, name: str, info: InvariantInfo) -> str:
     """The tolerance a margin is judged against (violated below −tolerance), in its unit."""
-    return f"{fmt(float(_invariant_options(rs, name).get('tolerance', 0.0)) * info.scale, 3)} " \
-        f"{info.unit}"  # fmt: skip
+    tolerance = float(_invariant_options(rs, name).get("tolerance", 0.0))
+    return f"{fmt(tolerance * info.scale, 3)} {info.unit}"
 
 
 def _failures(rs: ResultsSet, replay_dir: str) -> list[dict[str, Any]]:
