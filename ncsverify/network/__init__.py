@@ -11,7 +11,14 @@ from ncsverify.network.can_bus import (
     simulate_bus,
     with_interferer,
 )
-from ncsverify.network.can_config import load_dbc, load_message_set, load_toml
+from ncsverify.network.can_config import (
+    BusFile,
+    load_bus_file,
+    load_dbc,
+    load_message_set,
+    load_toml,
+    read_dbc,
+)
 from ncsverify.network.can_frames import bit_time_s, frame_bits, frame_time_s
 from ncsverify.network.can_rta import (
     Chain,
@@ -44,6 +51,7 @@ from ncsverify.network.delays import (
 __all__ = [
     "BernoulliLoss",
     "BusDelayProcess",
+    "BusFile",
     "BusTrace",
     "Chain",
     "ChainBound",
@@ -69,9 +77,11 @@ __all__ = [
     "end_to_end_tau_max",
     "frame_bits",
     "frame_time_s",
+    "load_bus_file",
     "load_dbc",
     "load_message_set",
     "load_toml",
+    "read_dbc",
     "response_time_analysis",
     "response_time_analysis_tindell",
     "simulate_bus",

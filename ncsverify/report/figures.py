@@ -15,6 +15,7 @@ import io
 import itertools
 import math
 import re
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -31,7 +32,11 @@ __all__ = [
     "MODE_NAMES",
     "DecisionPath",
     "EmbeddedFigure",
+    "aligned_edges",
+    "bin_counts",
     "decimate",
+    "degenerate",
+    "degenerate_text",
     "embed",
     "new_figure",
     "plot_decision_paths",
@@ -270,6 +275,8 @@ class MarginSeries:
         Per-run worst margins (NaN: not checked; +inf: never applied).
     passed : (R,) float array
         1.0 held, 0.0 violated, NaN not checked.
+    tolerance : float
+        The invariant's tolerance (stored unit): a run violates it below ``−tolerance``.
     """
 
     name: str
@@ -278,6 +285,12 @@ class MarginSeries:
     scale: float
     margin: np.ndarray
     passed: np.ndarray
+    tolerance: float = 0.0
+
+    @property
+    def bound(self) -> float:
+        """The violation threshold in the displayed unit: margins below it violate."""
+        return -self.tolerance * self.scale
 
 
 def _bins(values: np.ndarray, n: int = 30) -> np.ndarray:
@@ -289,40 +302,136 @@ def _bins(values: np.ndarray, n: int = 30) -> np.ndarray:
     return np.linspace(lo, hi, n + 1)
 
 
+def degenerate(values: np.ndarray) -> bool:
+    """All values (numerically) equal: a histogram would only draw one arbitrary-width bar."""
+    lo, hi = float(np.min(values)), float(np.max(values))
+    return hi - lo <= 1e-12 * max(1.0, abs(lo), abs(hi))
+
+
+def degenerate_text(values: np.ndarray, s: MarginSeries) -> str:
+    """A sentence for margins that are all (numerically) equal (:func:`degenerate`)."""
+    lo, hi = float(np.min(values)), float(np.max(values))
+    holds = "all hold" if lo >= s.bound else "some violate"
+    where = f"margin {lo:.4g}" if lo == hi else f"margins from {lo:.4g} to {hi:.4g}"
+    return (f"all {values.size} runs: {where} {s.unit} ({holds}; tolerance "
+            f"{-s.bound:.3g} {s.unit})")  # fmt: skip
+
+
+def aligned_edges(
+    lo: float, hi: float, anchor: float, *, n: int = 30, snap: Sequence[float] = (),
+    floor: float | None = None,
+) -> np.ndarray:  # fmt: skip
+    """About ``n`` equal bins covering ``[lo, hi]`` with ``anchor`` exactly an edge.
+
+    A declared bound as an edge means no bar straddles it: a bar on one side holds only values
+    on that side. Each value of ``snap`` (further bounds) replaces the edge nearest to it, so it is
+    an edge too (neighbouring bins then differ in width by at most half a bin). ``floor``, a
+    lower end of the support (a delay's 0), is the first edge: no bar lies below it.
+    """
+    if floor is not None:
+        lo, snap = max(lo, floor), (*snap, floor)
+    lo, hi = min(lo, anchor), max(hi, anchor)
+    width = (hi - lo) / n if hi > lo else max(abs(anchor), 1.0) * 0.05
+    if floor is not None and anchor > floor:
+        # A whole number of bins between the floor and the anchor: both edges, equal widths.
+        width = (anchor - floor) / max(1, round((anchor - floor) / width))
+    k0 = math.floor((lo - anchor) / width)
+    k1 = max(math.ceil((hi - anchor) / width), k0 + 1)
+    edges = anchor + width * np.arange(k0, k1 + 1, dtype=float)
+    edges[-k0] = anchor  # exactly, whatever the rounding of width * 0
+    for v in snap:
+        if edges[0] <= v <= edges[-1]:
+            i = int(np.argmin(np.abs(edges - v)))
+            if edges[i] != anchor:
+                edges[i] = v
+    if floor is not None:
+        edges = edges[edges >= floor]
+    return np.unique(edges)
+
+
+def bin_counts(values: np.ndarray, edges: np.ndarray, *, closed: str = "left") -> np.ndarray:
+    """Counts per bin: ``[a, b)`` bins (``closed="left"``, for lower bounds: a value at the
+    bound counts on the holding side) or ``(a, b]`` (``"right"``, for upper bounds such as
+    τmax); values outside the edges are not counted, the outermost bins are closed."""
+    v = np.asarray(values, dtype=float)
+    side = "right" if closed == "left" else "left"
+    idx = np.searchsorted(edges, v, side=side) - 1
+    n = len(edges) - 1
+    if closed == "left":
+        idx = np.where(v == edges[-1], n - 1, idx)
+    else:
+        idx = np.where(v == edges[0], 0, idx)
+    ok = (idx >= 0) & (idx < n)
+    return np.bincount(idx[ok], minlength=n)[:n]
+
+
+#: Below this share of violating runs the counts are drawn on a log axis (they would be
+#: invisible next to the holding runs).
+_LOG_SHARE = 0.05
+
+
 @_styled
 def plot_margin_histograms(series: Sequence[MarginSeries], *, title: str) -> Figure:
     """Histograms of each invariant's per-run worst margin; violating runs in red, 0 marked."""
     n = len(series)
     cols = 3
     rows = max(1, -(-n // cols))
-    fig = new_figure(7.5, 2.0 * rows + 0.4)
+    fig = new_figure(7.5, 2.5 * rows + 0.4)
     axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
     for ax, s in zip(axes, series, strict=False):
         m = np.asarray(s.margin, dtype=float) * s.scale
-        finite = np.isfinite(m)
-        passed = np.asarray(s.passed, dtype=float) != 0.0  # unchecked (NaN) drawn as holding
-        ax.set_title(f"{s.name}: {s.label}")
-        ax.set_xlabel(f"worst margin per run ({s.unit})")
+        checked = ~np.isnan(np.asarray(s.passed, dtype=float))
+        finite = np.isfinite(m) & checked
+        passed = np.asarray(s.passed, dtype=float) != 0.0
+        bound = s.bound
+        ax.set_title("\n".join(textwrap.wrap(f"{s.name}: {s.label}", 38)), fontsize=8)
+        ax.set_xlabel(f"worst margin per run ({s.unit});\nviolated below −tolerance "
+                      f"{-bound:.3g}", fontsize=7.5)  # fmt: skip
         ax.set_ylabel("runs")
         if not finite.any():
             ax.text(0.5, 0.5, "no finite margins", ha="center", va="center",
                     transform=ax.transAxes)  # fmt: skip
             continue
-        edges = _bins(m[finite])
+        v = m[finite]
+        if degenerate(v):
+            # One value: a sentence, not a bar of arbitrary width on an arbitrary axis.
+            ax.text(0.5, 0.5, "\n".join(textwrap.wrap(degenerate_text(v, s), 30)),
+                    ha="center", va="center", transform=ax.transAxes, fontsize=8)  # fmt: skip
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.grid(False)
+            continue
+        lo, hi = float(v.min()), float(v.max())
+        # The bound is an edge, and on the axis unless it lies far from every run.
+        near = lo - bound <= (hi - lo)
+        edges = aligned_edges(lo, hi, bound) if near or lo < bound else _bins(v)
         # Stacked as two filled outlines (one SVG path each, not one per bar): all runs in red,
         # the holding runs drawn over them in blue, so the red part is the violating runs.
-        total, _ = np.histogram(m[finite], bins=edges)
-        good, _ = np.histogram(m[finite & passed], bins=edges)
-        if (~passed[finite]).any():
-            ax.stairs(total, edges, fill=True, color=_FAIL, label="violated")
-        ax.stairs(good, edges, fill=True, color=_PASS, label="holds")
-        if edges[0] <= 0.0 <= edges[-1]:
-            ax.axvline(0.0, color="black", lw=0.8)
-        if (~passed[finite]).any():
+        total = bin_counts(v, edges)
+        good = bin_counts(m[finite & passed], edges)
+        bad = v.size - int(passed[finite].sum())
+        log = 0 < bad < _LOG_SHARE * v.size
+        base = 0.7 if log else 0.0
+        if bad:
+            ax.stairs(np.maximum(total, base), edges, fill=True, color=_FAIL, baseline=base,
+                      label=f"violated ({bad})")  # fmt: skip
+        ax.stairs(np.maximum(good, base), edges, fill=True, color=_PASS, baseline=base,
+                  label="holds")  # fmt: skip
+        if log:
+            ax.set_yscale("log")
+            ax.set_ylim(base, max(2.0, float(total.max()) * 1.5))
+            ax.set_ylabel("runs (log)")
+        if bad:
+            # A rug: one tick per violating run's margin, visible however few they are.
+            ax.plot(m[finite & ~passed], np.zeros(bad), ls="none", marker="|", ms=9,
+                    color=_FAIL, transform=ax.get_xaxis_transform(), clip_on=False)  # fmt: skip
+        if edges[0] <= bound <= edges[-1]:
+            ax.axvline(bound, color="black", lw=0.8)
+        if bad:
             ax.legend(loc="best")
     for ax in axes[n:]:
         ax.set_visible(False)
-    _adjust(fig, rows=rows, hspace=0.8)
+    _adjust(fig, rows=rows, hspace=1.15, top_in=0.95)
     fig.suptitle(title)
     return fig
 
@@ -343,21 +452,23 @@ def plot_margin_comparison(
         o = old_by.get(s.name)
         m_old = np.asarray(o.margin, dtype=float) * o.scale if o is not None else np.array([])
         both = np.concatenate([m_new[np.isfinite(m_new)], m_old[np.isfinite(m_old)]])
-        ax.set_title(f"{s.name}: {s.label}")
+        ax.set_title("\n".join(textwrap.wrap(f"{s.name}: {s.label}", 38)), fontsize=8)
         ax.set_xlabel(f"worst margin per run ({s.unit})")
         ax.set_ylabel("fraction of runs")
         if both.size == 0:
             ax.text(0.5, 0.5, "no finite margins", ha="center", va="center",
                     transform=ax.transAxes)  # fmt: skip
             continue
-        edges = _bins(both)
+        lo, hi = float(both.min()), float(both.max())
+        near = hi > lo and (lo - s.bound <= hi - lo)
+        edges = aligned_edges(lo, hi, s.bound) if near or lo < s.bound else _bins(both)
         for values, color, label in ((m_old, _REF, "old"), (m_new, _PASS, "new")):
             v = values[np.isfinite(values)]
             if v.size:
-                counts, _ = np.histogram(v, bins=edges)
+                counts = bin_counts(v, edges)
                 ax.stairs(counts / v.size, edges, color=color, label=label, lw=1.2)
-        if edges[0] <= 0.0 <= edges[-1]:
-            ax.axvline(0.0, color="black", lw=0.8)
+        if edges[0] <= s.bound <= edges[-1]:
+            ax.axvline(s.bound, color="black", lw=0.8)
         ax.legend(loc="best")
     for ax in axes[n:]:
         ax.set_visible(False)
@@ -393,9 +504,12 @@ def plot_delay_histograms(
         design = design_tau_max_s[ch] * 1e3
         declared = sorted({float(v) * 1e3 for v in declared_tau_max_s.get(ch, ())})
         top = max([design, *declared, float(d.max()) if d.size else 0.0])
-        edges = np.linspace(0.0, top * 1.05 if top > 0 else 1.0, 41)
+        # τmax is an edge and bins are (a, b]: a delay at τmax is counted inside the bound; 0 is
+        # the first edge, and a delay of 0 counts in the first bin.
+        edges = aligned_edges(0.0, top * 1.05 if top > 0 else 1.0, design if design == design
+                              else top, n=40, snap=declared, floor=0.0)  # fmt: skip
         if d.size:
-            counts, _ = np.histogram(d, bins=edges)
+            counts = bin_counts(d, edges, closed="right")
             ax.stairs(counts, edges, fill=True, color=_PASS, label=f"{d.size} delivered messages")
         ax.axvline(design, color=_FAIL, lw=1.4, label=f"design τmax {design:.3g} ms")
         for i, v in enumerate(declared):
@@ -491,10 +605,15 @@ def plot_latency(
     right.set_xlabel("solver work (deterministic count)")
     right.set_ylabel("latency (ms)")
     if ok.any():
-        lo = min(v[ok].min(), budget_s * 1e3) * 0.8
-        hi = max(v[ok].max(), budget_s * 1e3) * 1.25
-        edges = np.geomspace(lo, hi, 30)
-        counts, _ = np.histogram(v[ok], bins=edges)
+        budget = budget_s * 1e3
+        lo = min(v[ok].min(), budget) * 0.8
+        hi = max(v[ok].max(), budget) * 1.25
+        # Log-spaced bins with the budget an edge, closed on the right: a step at the budget
+        # is within it.
+        log_edges = aligned_edges(math.log10(lo), math.log10(hi), math.log10(budget), n=29)
+        edges = 10.0**log_edges
+        edges[np.argmin(np.abs(log_edges - math.log10(budget)))] = budget
+        counts = bin_counts(v[ok], edges, closed="right")
         left.stairs(counts, edges, fill=True, color=_PASS, label=f"{int(ok.sum())} steps")
         left.set_xscale("log")
         left.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x:g}"))
@@ -646,13 +765,13 @@ def plot_margins_vs_parameter(
     n = len(series)
     cols = 3
     rows = max(1, -(-n // cols))
-    fig = new_figure(7.5, 1.75 * rows + 0.5)
+    fig = new_figure(7.5, 2.1 * rows + 0.6)
     axes = np.atleast_1d(fig.subplots(rows, cols, sharex=True)).ravel()
     for ax, s in zip(axes, series, strict=False):
         passed = np.asarray(s.passed, dtype=float)
         b = bin_margins(values, np.asarray(s.margin, dtype=float) * s.scale, passed,
                         categories=categories)  # fmt: skip
-        ax.set_title(f"{s.name}: {s.label}")
+        ax.set_title("\n".join(textwrap.wrap(f"{s.name}: {s.label}", 38)), fontsize=8)
         ax.set_ylabel(f"margin ({s.unit})")
         if b.x.size:
             # Categories are unordered: markers only; numeric bins are joined by lines.
@@ -665,7 +784,7 @@ def plot_margins_vs_parameter(
             if bad.any():
                 ax.plot(b.x[bad], b.minimum[bad], ls="none", marker="o", ms=5, color=_FAIL,
                         label="bin with violations")  # fmt: skip
-            ax.axhline(0.0, color="black", lw=0.7)
+            ax.axhline(s.bound, color="black", lw=0.7)  # violated below −tolerance
     for ax in axes[n:]:
         ax.set_visible(False)
     for ax in axes[max(0, n - cols) : n]:
@@ -674,6 +793,6 @@ def plot_margins_vs_parameter(
             ax.set_xticks(range(len(categories)), [c[:14] for c in categories], rotation=30)
     if n:
         axes[0].legend(loc="best")
-    _adjust(fig, rows=rows, hspace=0.8, bottom_in=0.75 if categories else 0.5)
+    _adjust(fig, rows=rows, hspace=1.0, top_in=0.95, bottom_in=0.75 if categories else 0.5)
     fig.suptitle(f"Worst margins against {parameter}")
     return fig
