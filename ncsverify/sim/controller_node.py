@@ -187,27 +187,40 @@ class ControllerDesign:
         Returns
         -------
         dict with ``x_hat, Ad, Bd, fd`` (the prediction model, open-mode reading applied),
-        ``piece`` (R,), ``frozen`` (R,) bool, ``wx_lo, wx_hi`` (R, n), ``w_support`` (R, 2p),
-        ``gains`` (the powers of (11) for that model, for the true-history box).
+        ``piece`` (R,), ``frozen`` (R,) bool, ``wx_lo, wx_hi`` (R, n), ``w_support`` (R, 2p).
         """
         piece = self.model.piece_of(x_hat)
         frozen = np.zeros(len(piece), dtype=bool)
         if self.open_mode_reset and isinstance(self.model, Drivetrain):
             # Only the drivetrain's mode 1 is the open clutch whose x1 the reset (29) discards.
             frozen = self.model.mode_of_piece[piece] == 1
-            x_hat = np.where(frozen[:, None] & (np.arange(x_hat.shape[1]) == 0), 0.0, x_hat)
-        # Models 0..P-1 are the pieces, P..2P-1 the same with x1 frozen (docs/method.md §6.5).
-        model = piece + len(self.Ad) * frozen
-        Ad, Bd, fd = self._models[0][model], self._models[1][model], self._models[2][model]
-        gains = self._gains.take(model)
+            x_hat = self.prediction_state(x_hat, frozen)
+        Ad, Bd, fd, gains = self.prediction_model(piece, frozen)
         lo, hi = feedback_box(
             Ad, Bd, fd, x_known, u_known, k_local, self.a_max, self.b_max, self.wu, gains=gains
         )
         support = w_support_pm(self.clf.P, Bd, self.wu, lo, hi)
         return {
             "x_hat": x_hat, "Ad": Ad, "Bd": Bd, "fd": fd, "piece": piece, "frozen": frozen,
-            "wx_lo": lo, "wx_hi": hi, "w_support": support, "gains": gains,
+            "wx_lo": lo, "wx_hi": hi, "w_support": support,
         }  # fmt: skip
+
+    def prediction_model(
+        self, piece: np.ndarray, frozen: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, FeedbackGains]:
+        """The model the controller predicts with for measured pieces ``piece`` (R,):
+        ``Ad, Bd, fd`` (R, n, n), (R, n), (R, n) and their powers for (11); ``frozen`` (R,)
+        selects the open-mode reading (docs/method.md §6.5)."""
+        # Models 0..P-1 are the pieces, P..2P-1 the same with x1 frozen.
+        model = piece + len(self.Ad) * frozen
+        Ad, Bd, fd = self._models[0][model], self._models[1][model], self._models[2][model]
+        return Ad, Bd, fd, self._gains.take(model)
+
+    @staticmethod
+    def prediction_state(x_hat: np.ndarray, frozen: np.ndarray) -> np.ndarray:
+        """The measurement ``x_hat`` (R, n) as the controller predicts from it: ``x1 := 0``
+        where ``frozen`` (R,) (the open-mode reading, docs/method.md §6.5)."""
+        return np.where(frozen[:, None] & (np.arange(x_hat.shape[1]) == 0), 0.0, x_hat)
 
 
 def bryson_scales(model: Plant, *, output_tolerance: float) -> tuple[np.ndarray, float] | None:

@@ -10,8 +10,11 @@ Per sampling instant ``t_k = k Ts`` (docs/method.md §4):
 4. the plant runs in continuous time with exact per-piece propagation (docs/method.md §3).
 
 All message bookkeeping is precomputed from the delays (:mod:`ncsverify.sim.timing`); the loop
-runs over samples, never over runs. Everything an invariant needs is recorded as arrays with a
-leading run axis (:class:`~ncsverify.sim.trace.BatchTrace`).
+runs over samples, never over runs. A step only simulates (docs/develop.md rule 12): it records
+what the controller, the actuator and the plant did as arrays with a leading run axis
+(:class:`~ncsverify.sim.trace.BatchTrace`, :func:`simulate_loop`); what only the verifier needs
+(the box (11) from the true history, the one-step prediction error) is derived from that record
+afterwards (:mod:`ncsverify.sim.verification`); :func:`simulate` does both.
 """
 
 from __future__ import annotations
@@ -21,14 +24,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ncsverify._validation import check_array, check_choice, check_positive
-from ncsverify.disturbance import feedback_box
 from ncsverify.errors import ConfigError
 from ncsverify.plant.propagate import Propagator
 from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.timing import arrival_sample, intra_sample_switches, newest_index
 from ncsverify.sim.trace import BatchTrace
+from ncsverify.sim.verification import add_verification
 
-__all__ = ["FIDELITIES", "LoopSettings", "simulate"]
+__all__ = ["FIDELITIES", "LoopSettings", "simulate", "simulate_loop"]
 
 FIDELITIES = ("sampled", "on-arrival")
 
@@ -64,7 +67,27 @@ def simulate(
     tau_ca_s: np.ndarray,
     settings: LoopSettings,
 ) -> BatchTrace:
-    """Simulate R closed loops for ``K = reference.shape[1]`` samples.
+    """Simulate R closed loops (:func:`simulate_loop`, same parameters) and derive what the
+    invariants need besides (:func:`~ncsverify.sim.verification.add_verification`)."""
+    trace = simulate_loop(
+        design, propagator, x0=x0, u0=u0, reference=reference, tau_sc_s=tau_sc_s,
+        tau_ca_s=tau_ca_s, settings=settings,
+    )  # fmt: skip
+    return add_verification(trace, design)
+
+
+def simulate_loop(
+    design: ControllerDesign,
+    propagator: Propagator,
+    *,
+    x0: np.ndarray,
+    u0: np.ndarray,
+    reference: np.ndarray,
+    tau_sc_s: np.ndarray,
+    tau_ca_s: np.ndarray,
+    settings: LoopSettings,
+) -> BatchTrace:
+    """Simulate R closed loops for ``K = reference.shape[1]`` samples, recording the loop only.
 
     Parameters
     ----------
@@ -85,6 +108,7 @@ def simulate(
     Returns
     -------
     BatchTrace
+        Without the :data:`~ncsverify.sim.trace.VERIFICATION_VECTORS`.
     """
     Ts = design.Ts_s
     ref = check_array("reference", reference, shape=(None, None))
@@ -151,11 +175,6 @@ def simulate(
             reference_changed=changed[:, k], w_support=inputs["w_support"],
         )  # fmt: skip
         U[:, k + 1] = decision.u
-        # The feedback box the controller should have used, from the true history (I4).
-        true_lo, true_hi = feedback_box(
-            inputs["Ad"], inputs["Bd"], inputs["fd"], x_win, u_win, k - lo + 1,
-            design.a_max, design.b_max, design.wu, gains=inputs["gains"],
-        )  # fmt: skip
 
         # --- actuator and plant over [t_k, t_{k+1}) ---------------------------------------
         ud_lo = np.full(R, np.inf)
@@ -172,22 +191,16 @@ def simulate(
             ud_hi = np.where(active, np.maximum(ud_hi, ud), ud_hi)
         X[:, k + 2] = x
 
-        # --- realised disturbances (2), (7) and the one-step prediction error (12) ---------
+        # --- realised disturbances (2), (7) ----------------------------------------------
         j = ctrl[:, k]
         m_of_j = np.where(j >= 0, meas[rows, np.maximum(j, 0)], -1)
         xd = X[rows, m_of_j + 1] - X[rows, j + 1]
-        prediction = (
-            np.einsum("rij,rj->ri", inputs["Ad"], inputs["x_hat"])
-            + inputs["Bd"] * decision.u[:, None]
-            + inputs["fd"]
-        )
         trace.record(
             k,
             x_hat=X[rows, m + 1], meas_index=m, ctrl_index=j, meas_of_ctrl=m_of_j,
             u=decision.u, u_applied=U[rows, ctrl[:, k] + 1], ud_lo=ud_lo, ud_hi=ud_hi, xd=xd,
-            wx_lo=true_lo, wx_hi=true_hi, wxc_lo=inputs["wx_lo"], wxc_hi=inputs["wx_hi"],
-            pred_error=x - prediction, frozen=inputs["frozen"], piece_hat=inputs["piece"],
-            Bd_hat=inputs["Bd"],
+            wxc_lo=inputs["wx_lo"], wxc_hi=inputs["wx_hi"], frozen=inputs["frozen"],
+            piece_hat=inputs["piece"], Bd_hat=inputs["Bd"],
             piece=piece, decision=decision, x_ss=x_ss[:, k], u_ss=u_ss[:, k],
         )  # fmt: skip
     trace.finish(

@@ -13,7 +13,7 @@ import pandas as pd
 
 from ncsverify.control.mpc import DecisionRecord
 
-__all__ = ["CHUNK_MEMORY_BUDGET_BYTES", "BatchTrace", "trace_bytes"]
+__all__ = ["CHUNK_MEMORY_BUDGET_BYTES", "VERIFICATION_VECTORS", "BatchTrace", "trace_bytes"]
 
 #: Trace memory one worker may hold for a chunk of runs (bytes). A run's full trace takes ~530
 #: bytes per sample (drivetrain, n = 5): 1.1 MB for a 10 s run, so 256 runs of 10 s fit in
@@ -35,9 +35,10 @@ _STEP_SCALARS = {
     "meas_index": np.int64, "ctrl_index": np.int64, "meas_of_ctrl": np.int64,
     "piece_hat": np.int64, "piece": np.int64, "frozen": bool,
 }  # fmt: skip
-_STEP_VECTORS = (
-    "x_hat", "xd", "wx_lo", "wx_hi", "wxc_lo", "wxc_hi", "pred_error", "x_ss", "Bd_hat",
-)  # fmt: skip
+_STEP_VECTORS = ("x_hat", "xd", "wxc_lo", "wxc_hi", "x_ss", "Bd_hat")
+#: Per-step vectors only the verifier needs: derived from the recorded loop afterwards
+#: (:func:`ncsverify.sim.verification.add_verification`), never by the loop itself.
+VERIFICATION_VECTORS = ("wx_lo", "wx_hi", "pred_error")
 _DECISION_FIELDS = {
     "lam": "lam", "ramp": "ramp", "lam_w": "lam_w", "cost": "cost",
     "status": "status", "fallback": "fallback", "ramp_k": "k", "solver_work": "work",
@@ -46,7 +47,8 @@ _DECISION_FIELDS = {
 
 @dataclass(slots=True, kw_only=True)
 class BatchTrace:
-    """Recorded loop of R runs (filled by :func:`ncsverify.sim.engine.simulate`).
+    """Recorded loop of R runs (filled by :func:`ncsverify.sim.engine.simulate_loop`; the
+    :data:`VERIFICATION_VECTORS` by :func:`ncsverify.sim.verification.add_verification`).
 
     Per step (R, K): ``u`` computed control u_k; ``u_applied`` input held at t_k; ``ud_lo``,
     ``ud_hi`` the range of ``u^d`` (2) over every value applied in the interval; ``lam`` λ*_k,
@@ -72,6 +74,7 @@ class BatchTrace:
 
     @classmethod
     def allocate(cls, *, R: int, K: int, n: int, Ts_s: float, fidelity: str) -> BatchTrace:
+        """Empty arrays for what the loop records (not the :data:`VERIFICATION_VECTORS`)."""
         arrays = {name: np.empty((R, K), dtype=dtype) for name, dtype in _STEP_SCALARS.items()}
         arrays.update({name: np.empty((R, K, n)) for name in _STEP_VECTORS})
         return cls(Ts_s=Ts_s, fidelity=fidelity, arrays=arrays)

@@ -1,0 +1,63 @@
+"""What only the verifier needs, derived from a recorded loop (docs/develop.md rule 12).
+
+The loop (:func:`ncsverify.sim.engine.simulate_loop`) records what the controller used: the
+measurement ``x̂_k``, the piece of the prediction model and its open-mode reading, the controls
+and the states. From that record this pass computes, per sample ``k``,
+
+* ``wx_lo``/``wx_hi``: the box ``Wx_k`` (11) from the *true* history ``x_{k−a−b} .. x_{k−1}``,
+  ``u_{k−a−b−1} .. u_{k−1}`` with the controller's prediction model of step ``k`` (I4 checks the
+  realised ``x^d_k`` (7) against it; docs/method.md §5);
+* ``pred_error``: the realised error of the one-step prediction (12),
+  ``x_{k+1} − (A_d x̂_k + B_d u_k + f_d)`` with the model and reading the controller used (I8).
+
+It calls the same kernels on the same arrays (layout included) as a computation inside the loop
+would, so the results are the same bits (docs/develop.md "Bit identity").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ncsverify.disturbance import feedback_box
+from ncsverify.sim.controller_node import ControllerDesign
+from ncsverify.sim.trace import BatchTrace
+
+__all__ = ["add_verification"]
+
+
+def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
+    """Fill ``trace``'s ``wx_lo``, ``wx_hi``, ``pred_error`` (R, K, n) in place; returns it.
+
+    Parameters
+    ----------
+    trace : BatchTrace
+        A loop recorded with ``design`` (its ``X``, ``u``, ``u0``, ``x_hat``, ``piece_hat``,
+        ``frozen``).
+    design : ControllerDesign
+        The controller node the loop ran with (prediction models, ``a``, ``b``, ``Wu``).
+    """
+    R, K = trace.u.shape
+    n = trace.X.shape[2]
+    # The loop's histories, shifted by one: slot 0 is index −1 (x0 and u0, which the controller
+    # knows), so the window of (11) may reach before the first sample as it does in the loop.
+    X = np.empty((R, K + 2, n))
+    X[:, 0] = trace.X[:, 0]
+    X[:, 1:] = trace.X
+    U = np.empty((R, K + 1))
+    U[:, 0] = trace.u0
+    U[:, 1:] = trace.u
+    reach = design.a_max + design.b_max
+    wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
+    for k in range(K):
+        frozen = trace.frozen[:, k]
+        Ad, Bd, fd, gains = design.prediction_model(trace.piece_hat[:, k], frozen)
+        lo = max(0, k - reach)  # history slots lo..k hold indices lo−1..k−1
+        wx_lo[:, k], wx_hi[:, k] = feedback_box(
+            Ad, Bd, fd, X[:, lo : k + 1], U[:, lo : k + 1], k - lo + 1,
+            design.a_max, design.b_max, design.wu, gains=gains,
+        )  # fmt: skip
+        x_hat = design.prediction_state(trace.x_hat[:, k], frozen)
+        prediction = np.einsum("rij,rj->ri", Ad, x_hat) + Bd * U[:, k + 1, None] + fd
+        pred_error[:, k] = X[:, k + 2] - prediction
+    trace.arrays.update(wx_lo=wx_lo, wx_hi=wx_hi, pred_error=pred_error)
+    return trace
