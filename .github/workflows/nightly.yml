@@ -1,8 +1,9 @@
 # Nightly robustness campaign (example workflow): thousands of Monte Carlo runs of
 # campaigns/nightly.toml, the HTML report and results uploaded as an artifact, the JUnit verdict
 # (one test case per invariant gate) published on the run, and a comparison page against last
-# night's results. The job fails exactly when `ncsverify run` says so (exit 1: a gate failed,
-# 2: a usage or environment error), after everything has been uploaded.
+# night's results. The job fails exactly when `ncsverify run` does not pass (1: a gate failed,
+# 2: a usage or environment error, 3: inconclusive, 4: errored runs or an internal error), after
+# everything has been uploaded.
 name: nightly
 
 on:
