@@ -12,6 +12,13 @@ the exact (Clopper–Pearson) interval (docs/method.md §8):
 The number of runs needed to claim p < target is the smallest n whose upper bound, with the
 observed k violations, is strictly below the target; for k = 0 one-sided it is the smallest
 integer n > ln(1 − conf)/ln(1 − target) (the "rule of three" for conf = 0.95 is n ≈ 3/target).
+
+Decisions (docs/method.md §8.1): a gate is PASS when the upper bound is below its target, FAIL
+when the (one-sided) lower bound :func:`lower_bound` is above it or a hard invariant was violated,
+else INCONCLUSIVE (:func:`fixed_decision`); with sequential stopping it is Wald's SPRT
+(:class:`Sprt`), valid at any stopping time. Runs that raised are counted both ways and a gate
+they could change is ``errored``; a guarantee is judged on the runs where its assumptions held
+(:func:`campaign_stats`).
 """
 
 from __future__ import annotations
