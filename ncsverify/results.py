@@ -51,6 +51,9 @@ INVARIANT_NAMES = INVARIANTS  # one registry: ncsverify.invariants.REGISTRY
 OUTCOMES = ("pass", "fail", "error")
 CHUNKS_DIR = "chunks"
 MANIFEST = "manifest.json"
+#: The designs and declared delay bounds of the runs, recorded at campaign time
+#: (``ncsverify.runner.design_record``) so the report reads them instead of rebuilding them.
+DESIGN_FILE = "design.json"
 QUARANTINE_DIR = "quarantine"
 TEMP_SUFFIX = ".tmp"
 _HEAD = ("run_index", "seed_entropy", "seed_spawn_key")

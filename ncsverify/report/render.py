@@ -40,6 +40,7 @@ from ncsverify.errors import ConfigError
 from ncsverify.invariants import LABELS, resolve_options, shown_margin, shown_unit
 from ncsverify.report import figures as F
 from ncsverify.results import (
+    DESIGN_FILE,
     INVARIANT_NAMES,
     SOLVER_WORK_COLUMNS,
     invariant_columns,
@@ -125,6 +126,9 @@ class ResultsSet:
         campaign text when the file is absent).
     spec : CampaignSpec or None
         The campaign re-validated from the manifest's text (None if that failed: ``spec_problem``).
+    design : dict or None
+        ``design.json`` (``ncsverify.runner.design_record``: the CLF certificates and declared
+        τmax recorded at campaign time); None for a folder written before it was recorded.
     """
 
     results_dir: Path
@@ -134,6 +138,7 @@ class ResultsSet:
     spec: CampaignSpec | None
     spec_problem: str | None
     run_specs: tuple[dict[str, Any], ...] = field(repr=False)
+    design: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
     def kept(self) -> tuple[int, ...]:
@@ -175,6 +180,17 @@ def _parse_spec(manifest: Mapping[str, Any], run_specs: Sequence[Mapping[str, An
     return spec, None
 
 
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(
+            f"{str(path)!r} is not valid JSON ({type(exc).__name__}; truncated or "
+            "hand-edited?): restore it, or run the campaign again with --resume (which "
+            "rewrites it)"
+        ) from None
+
+
 def load_results_set(results_dir: str | Path) -> ResultsSet:
     """Read a results folder (ConfigError if it is not one)."""
     folder = Path(results_dir)
@@ -188,21 +204,16 @@ def load_results_set(results_dir: str | Path) -> ResultsSet:
     spec, problem = _parse_spec(manifest, run_specs)
     summary_path = folder / "summary.json"
     if summary_path.is_file():
-        try:
-            summary = json.loads(summary_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ConfigError(
-                f"{str(summary_path)!r} is not valid JSON ({type(exc).__name__}; truncated or "
-                "hand-edited?): restore it, or run the campaign again with --resume (which "
-                "rewrites it)"
-            ) from None
+        summary = _read_json(summary_path)
     elif spec is not None:
         summary = campaign_summary(table, spec, results_dir=folder)
     else:
         raise ConfigError(f"{folder} has no summary.json and its campaign cannot be re-read")
+    design_path = folder / DESIGN_FILE
     return ResultsSet(
         results_dir=folder, table=table, manifest=manifest, summary=summary, spec=spec,
         spec_problem=problem, run_specs=run_specs,
+        design=_read_json(design_path) if design_path.is_file() else None,
     )  # fmt: skip
 
 
@@ -426,29 +437,18 @@ def _errors(rs: ResultsSet, replay_dir: str) -> list[dict[str, Any]]:
     return out
 
 
-def _declared_tau(run_specs: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
-    """Per channel and run, the declared τmax of the run's delay process (NaN if unknown)."""
-    from ncsverify.network import delay_process_from_config
-
-    cache: dict[str, float] = {}
+def _declared_tau(rs: ResultsSet) -> dict[str, np.ndarray]:
+    """Per channel and table row, the declared τmax of the run's delay process as recorded at
+    campaign time (NaN if unknown or not recorded)."""
+    recorded = (rs.design or {}).get("declared_tau_max_s") or {}
+    position = {int(r): k for k, r in enumerate(recorded.get("run_index") or ())}
+    rows = [position.get(int(r)) for r in rs.table["run_index"]]
     out = {}
     for ch in CHANNELS:
-        values = []
-        for run in run_specs:
-            net = run.get("network") or {}
-            cfg = net.get(ch)
-            if cfg is None:
-                values.append(math.nan)
-                continue
-            key = json.dumps([cfg, net.get("base_dir")], sort_keys=True)
-            if key not in cache:
-                try:
-                    process = delay_process_from_config(cfg, where=ch, base_dir=net.get("base_dir"))
-                    cache[key] = float(process.tau_max_s)
-                except Exception:  # a moved trace file: the bound is then unknown, not fatal
-                    cache[key] = math.nan
-            values.append(cache[key])
-        out[ch] = np.array(values, dtype=float)
+        values = recorded.get(ch) or ()
+        out[ch] = np.array(
+            [math.nan if k is None or values[k] is None else values[k] for k in rows], dtype=float
+        )
     return out
 
 
@@ -880,47 +880,35 @@ def _provenance(rs: ResultsSet) -> dict[str, Any]:
 _MAX_CERTIFIED_DESIGNS = 4
 
 
-def _clf_certificates(rs: ResultsSet) -> list[dict[str, Any]]:
+def _clf_certificates(rs: ResultsSet) -> list[dict[str, Any]] | None:
     """Per controller design of the campaign, ``ρ_V`` of its ``P`` on every PWA piece in closed
-    loop with the design's ``K`` (docs/method.md §6.1, one LP per row of ``P``): below 1 the piece
-    is certified. Designs that cannot be rebuilt are left out (their runs are error rows)."""
-    from ncsverify.campaign import RunSpec
-    from ncsverify.runner import controller_design, design_key
-
-    groups: dict[str, list[int]] = {}
-    runs: dict[str, RunSpec] = {}
-    for spec in rs.run_specs:
-        try:
-            run = RunSpec.from_dict(spec)
-            key = design_key(run)
-        except Exception:  # an unkeyable run is an error row already
-            continue
-        groups.setdefault(key, []).append(run.index)
-        runs.setdefault(key, run)
+    loop with the design's ``K`` (docs/method.md §6.1), as recorded at campaign time: below 1 the
+    piece is certified. Designs that could not be built are left out (their runs are error
+    rows). None when the results folder holds no record (written before it was recorded)."""
+    if rs.design is None:
+        return None
+    designs = rs.design.get("designs") or []
     out = []
-    for key in sorted(groups, key=lambda k: groups[k][0])[:_MAX_CERTIFIED_DESIGNS]:
-        try:
-            design = controller_design(runs[key])
-        except Exception:  # its runs are error rows already
+    for d in designs[:_MAX_CERTIFIED_DESIGNS]:
+        if "error" in d:
             continue
-        info = json.loads(key)
-        rho = design.rho_v_pieces
-        design_piece = design.model.steady_state(info["design_reference"]).piece
+        info = json.loads(d["key"])
+        rho = np.array([p["rho_v"] for p in d["pieces"]], dtype=float)
         out.append({
             "plant": info["plant"]["kind"] + (f", gear {info['plant']['gear']}"
                                               if info["plant"].get("gear") else ""),
             "controller": info["controller"].get("kind", "mpc"),
             "design_reference": info["design_reference"],
-            "n_runs": len(groups[key]),
+            "n_runs": len(d["runs"]),
             "rows": [
-                {"index": p, "name": piece.name, "rho": float(rho[p]), "certified": rho[p] < 1,
-                 "design": p == design_piece}
-                for p, piece in enumerate(design.model.pieces)
+                {"index": p["index"], "name": p["name"], "rho": float(p["rho_v"]),
+                 "certified": p["rho_v"] < 1, "design": p["index"] == d["design_piece"]}
+                for p in d["pieces"]
             ],
             "n_certified": int((rho < 1).sum()),
         })  # fmt: skip
-    if len(groups) > _MAX_CERTIFIED_DESIGNS:
-        out.append({"more": len(groups) - _MAX_CERTIFIED_DESIGNS})
+    if len(designs) > _MAX_CERTIFIED_DESIGNS:
+        out.append({"more": len(designs) - _MAX_CERTIFIED_DESIGNS})
     return out
 
 
@@ -1020,7 +1008,7 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
     names = [n for n in INVARIANT_NAMES if n in rs.summary["invariants"]]
     enabled = [n for n in names if rs.summary["invariants"][n]["enabled"]]
     frames = _kept_frames(rs)
-    declared = _declared_tau(rs.run_specs)
+    declared = _declared_tau(rs)
     design = _design_tau(rs.run_specs)
     failures = _failures(rs, replay_dir)
     errors = _errors(rs, replay_dir)
@@ -1071,6 +1059,8 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         ),
         "provenance": _provenance(rs),
         "certificates": _clf_certificates(rs),
+        "design_file": DESIGN_FILE,
+        "design_recorded": rs.design is not None,
         "data_json": _data_block(rs, failures, errors),
         "replay_dir": replay_dir,
         "version": (rs.manifest.get("versions") or {}).get("ncsverify"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -14,10 +15,10 @@ import pandas as pd
 import pytest
 
 from ncsverify._kernels import kernels
-from ncsverify.campaign import load_campaign
+from ncsverify.campaign import RunSpec, load_campaign
 from ncsverify.invariants import INVARIANTS
-from ncsverify.results import chunk_files, read_results
-from ncsverify.runner import replay, run_campaign
+from ncsverify.results import DESIGN_FILE, chunk_files, read_results
+from ncsverify.runner import controller_design, design_key, replay, run_campaign
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -114,6 +115,15 @@ def test_spawned_pool_gives_the_same_table(tmp_path, monkeypatch):
     one = run_campaign(spec, out_dir=tmp_path / "one", n_jobs=1, chunk_runs=2).table
     two = run_campaign(spec, out_dir=tmp_path / "spawned", n_jobs=2, chunk_runs=1).table
     pd.testing.assert_frame_equal(_comparable(one), _comparable(two))
+    # The design record (built on the parent) is the same, and it is the simulated design's.
+    record = (tmp_path / "one" / DESIGN_FILE).read_text()
+    assert (tmp_path / "spawned" / DESIGN_FILE).read_text() == record
+    (design,) = json.loads(record)["designs"]
+    run = RunSpec.from_dict(json.loads(one["run_spec_json"].iloc[0]))
+    live = controller_design(run)
+    assert design["runs"] == list(range(4)) and design["key"] == design_key(run)
+    assert [p["rho_v"] for p in design["pieces"]] == list(live.rho_v_pieces)
+    assert [p["name"] for p in design["pieces"]] == [p.name for p in live.model.pieces]
 
 
 def test_kill_then_resume_equals_uninterrupted(tmp_path):

@@ -13,7 +13,7 @@ from pathlib import Path
 import pandas as pd
 
 from ncsverify.campaign import load_campaign
-from ncsverify.results import chunk_files, read_results
+from ncsverify.results import DESIGN_FILE, chunk_files, read_results
 from ncsverify.runner import run_campaign
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -147,8 +147,11 @@ def test_sequential_stopping_is_the_prefix_of_a_fixed_campaign_and_resumes(tmp_p
     for chunk in chunk_files(partial):
         if pd.read_parquet(chunk)["run_index"].max() >= 3:
             chunk.unlink()
+    (partial / DESIGN_FILE).unlink()
     resumed = run_campaign(spec, out_dir=partial, resume=True, chunk_runs=1)
     pd.testing.assert_frame_equal(resumed.table, seq.table)
+    # The design record is written again, equal to the uninterrupted one.
+    assert (partial / DESIGN_FILE).read_text() == (tmp_path / "seq" / DESIGN_FILE).read_text()
     assert resumed.summary["invariants"]["I3"]["decided_at"] == 4
 
 

@@ -25,6 +25,7 @@ from ncsverify.ci_report import campaign_summary, replay_command, write_summary_
 from ncsverify.report import figures as F
 from ncsverify.report import plot_run_panels, render_comparison, render_report
 from ncsverify.results import (
+    DESIGN_FILE,
     INVARIANT_NAMES,
     InvariantRecord,
     make_row,
@@ -33,6 +34,7 @@ from ncsverify.results import (
     write_chunk,
     write_manifest,
 )
+from ncsverify.runner import design_record
 
 ROOT = Path(__file__).resolve().parents[2]
 # src/href attributes or CSS url(...) pointing at a network address.
@@ -109,6 +111,8 @@ def write_synthetic(
         extra={"kept_traces": kept, "invariants": {i.name: i.to_config() for i in spec.invariants}},
     )  # fmt: skip
     write_summary_json(out / "summary.json", campaign_summary(table, spec, results_dir=out))
+    runs = [json.loads(t) for t in table["run_spec_json"]]
+    write_summary_json(out / DESIGN_FILE, design_record(runs))
     return out
 
 
@@ -407,3 +411,96 @@ def test_clf_certificate_table_shows_each_pieces_contraction(failing_set, failin
     marked = [i for i, r in enumerate(rows) if "(design piece)" in r.text_content()]
     assert len(marked) == 1 and rho[marked[0]] == pytest.approx(design.clf.rho_v, rel=1e-9)
     assert rho[marked[0]] < 1
+
+
+def _recorded_sections(html: str) -> list[str]:
+    """The parts of the page drawn from the design record: the certificate tables, the delay
+    processes' table and the realised-delays section (its figure marks the declared τmax)."""
+    doc = lxml.html.fromstring(html)
+    tables = [lxml.html.tostring(t, encoding="unicode") for t in doc.xpath("//table")]
+    return [
+        *(lxml.html.tostring(t, encoding="unicode")
+          for t in doc.xpath('//table[@class="certificate"]')),
+        *(t for t in tables if "declared τmax over the runs" in t),
+        *(lxml.html.tostring(e, encoding="unicode") for e in doc.xpath('//section[@id="delays"]')),
+    ]  # fmt: skip
+
+
+def test_report_reads_the_design_record_and_rebuilds_nothing(
+    failing_set, failing_report, tmp_path, monkeypatch
+):
+    """At render time no controller design and no delay process is built: the page's certificate
+    table and declared τmax come from design.json, unchanged from the page drawn from it. (The
+    campaign text is re-validated, and the schema probes each channel's table with the network
+    module: the only delay processes built, by ncsverify.campaign.schema.)"""
+    import sys
+
+    import ncsverify.network
+    import ncsverify.runner
+    import ncsverify.sim.controller_node
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the report rebuilt a design")
+
+    for module, name in [
+        (ncsverify.runner, "controller_design"), (ncsverify.runner, "_design"),
+        (ncsverify.runner, "design_record"), (ncsverify.runner, "delay_process_from_config"),
+        (ncsverify.sim.controller_node, "design_controller"),
+    ]:  # fmt: skip
+        monkeypatch.setattr(module, name, refuse)
+    build, callers = ncsverify.network.delay_process_from_config, []
+
+    def recording(*args, **kwargs):
+        callers.append(sys._getframe(1).f_globals["__name__"])
+        return build(*args, **kwargs)
+
+    monkeypatch.setattr(ncsverify.network, "delay_process_from_config", recording)
+    html = render_report(failing_set, tmp_path / "index.html").read_text(encoding="utf-8")
+    assert set(callers) <= {"ncsverify.campaign.schema"}
+    before = _recorded_sections(failing_report[1])
+    assert len(before) == 3 and _recorded_sections(html) == before
+    assert 'id="certificate-unrecorded"' not in html
+
+
+def test_declared_tau_max_is_the_recorded_one(failing_set, tmp_path):
+    """The declared τmax on the page is the stored value (here edited to 20 ms on one channel),
+    and the stored value is the delay process's own tau_max_s (the oracle)."""
+    import shutil
+
+    from ncsverify.network import delay_process_from_config
+
+    record = json.loads((failing_set / DESIGN_FILE).read_text())
+    specs = [json.loads(t) for t in read_results(failing_set)["run_spec_json"]]
+    for ch in ("sensor_to_controller", "controller_to_actuator"):
+        own = [delay_process_from_config(s["network"][ch], where=ch).tau_max_s for s in specs]
+        assert record["declared_tau_max_s"][ch] == own
+    assert record["declared_tau_max_s"]["run_index"] == [s["index"] for s in specs]
+    folder = tmp_path / "res"
+    shutil.copytree(failing_set, folder)
+    n = len(specs)
+    record["declared_tau_max_s"]["sensor_to_controller"] = [0.02] * n
+    write_summary_json(folder / DESIGN_FILE, record)
+    doc = lxml.html.fromstring(render_report(folder, tmp_path / "i.html").read_text())
+    cells = {tr.xpath("td")[0].text_content(): tr.xpath("td")[2].text_content()
+             for tr in doc.xpath("//tr") if len(tr.xpath("td")) == 4
+             and tr.xpath("td")[0].text_content() in record["declared_tau_max_s"]}  # fmt: skip
+    assert cells["sensor_to_controller"] == "20 ms"
+    assert cells["controller_to_actuator"] == f"{own[0] * 1e3:g} ms"
+
+
+def test_a_folder_without_the_design_record_says_so(failing_set, tmp_path):
+    """An older results folder: the certificate table and the declared τmax are reported as
+    unavailable, not recomputed."""
+    import shutil
+
+    folder = tmp_path / "old"
+    shutil.copytree(failing_set, folder)
+    (folder / DESIGN_FILE).unlink()
+    html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
+    doc = lxml.html.fromstring(html)
+    assert not doc.xpath('//table[@class="certificate"]')
+    for note in ("certificate-unrecorded", "declared-unrecorded"):
+        assert DESIGN_FILE in doc.get_element_by_id(note).text_content()
+    declared = [tr.xpath("td")[2].text_content() for tr in doc.xpath("//tr")
+                if len(tr.xpath("td")) == 4 and "_to_" in tr.xpath("td")[0].text_content()]
+    assert declared == ["unknown", "unknown"]
