@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _smoke import short_smoke_text
 
 from ncsverify.campaign import load_campaign
 from ncsverify.cli import main
@@ -21,10 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _campaign_text(name: str = "cli-errors", runs: int = 2) -> str:
-    text = (ROOT / "campaigns" / "smoke.toml").read_text()
-    text = text.replace('name = "smoke"', f'name = "{name}"').replace("runs = 4", f"runs = {runs}")
-    text = text.replace("duration_s = 3.0", "duration_s = 0.3").replace("at_s = 0.5", "at_s = 0.1")
-    return text + "\n"
+    return short_smoke_text(name, runs=runs, duration_s=0.3)
 
 
 @pytest.fixture(scope="module")

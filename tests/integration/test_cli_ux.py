@@ -12,6 +12,7 @@ from pathlib import Path
 
 import lxml.html
 import pytest
+from _smoke import short_smoke_text
 
 from ncsverify import __version__
 from ncsverify.cli import build_parser, main
@@ -21,11 +22,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _campaign_text() -> str:
-    text = (ROOT / "campaigns" / "smoke.toml").read_text()
-    text = text.replace('name = "smoke"', 'name = "cli-ux"').replace("runs = 4", "runs = 2")
-    text = text.replace("duration_s = 3.0", "duration_s = 0.3").replace("at_s = 0.5", "at_s = 0.1")
+    text = short_smoke_text("cli-ux", runs=2, duration_s=0.3)
     # I8 fails by construction (METHOD.md §8): as a hard gate it gives JUnit a failure to print.
-    return text + "\n[invariants]\nI8 = { gate = true, hard = true }\n"
+    return text + "[invariants]\nI8 = { gate = true, hard = true }\n"
 
 
 @pytest.fixture(scope="module")

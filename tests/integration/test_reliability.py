@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from _smoke import short_smoke_text
 
 from ncsverify.campaign import load_campaign
 from ncsverify.errors import ConfigError
@@ -31,12 +32,9 @@ ENV = {**os.environ, "CI": "true"}
 def _campaign(folder: Path) -> Path:
     """The smoke campaign with 0.6 s runs, one kept trace and a solve-time budget no machine
     misses (so the outcome never depends on timing)."""
-    text = (ROOT / "campaigns" / "smoke.toml").read_text()
-    text = text.replace('name = "smoke"', 'name = "reliability"')
-    text = text.replace("runs = 4", f"runs = {RUNS}")
-    text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
-    text = text.replace("worst_per_invariant = 1", "worst_per_invariant = 0")  # one kept trace
-    text += "\n"
+    # worst_per_invariant = 0: only the one random kept trace
+    text = short_smoke_text("reliability", runs=RUNS,
+                            replace={"worst_per_invariant = 1": "worst_per_invariant = 0"})
     path = folder / "reliability.toml"
     path.write_text(text)
     return path

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from _smoke import short_smoke_text
 
 from ncsverify._kernels import kernels
 from ncsverify.campaign import RunSpec, load_campaign
@@ -25,10 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _campaign(tmp_path: Path, *, runs: int, extra: str = "", name: str = "runner-test") -> Path:
     """The smoke campaign, shorter and with more runs."""
-    text = (ROOT / "campaigns" / "smoke.toml").read_text()
-    text = text.replace('name = "smoke"', f'name = "{name}"').replace("runs = 4", f"runs = {runs}")
-    text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
-    text += "\n" + extra
+    text = short_smoke_text(name, runs=runs) + extra
     path = tmp_path / f"{name}.toml"
     path.write_text(text)
     return path

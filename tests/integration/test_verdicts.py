@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pandas as pd
+from _smoke import short_smoke_text
 
 from ncsverify.campaign import load_campaign
 from ncsverify.results import DESIGN_FILE, chunk_files, read_results
@@ -22,14 +23,8 @@ ENV = {**os.environ, "CI": "true"}
 
 def _campaign(tmp_path: Path, name: str, *, runs: int = 2, extra: str = "", **replace) -> Path:
     """The smoke campaign, 0.6 s long, with ``replace`` applied to its text."""
-    text = (ROOT / "campaigns" / "smoke.toml").read_text()
-    text = text.replace('name = "smoke"', f'name = "{name}"').replace("runs = 4", f"runs = {runs}")
-    text = text.replace("duration_s = 3.0", "duration_s = 0.6").replace("at_s = 0.5", "at_s = 0.1")
-    for old, new in replace.items():
-        assert old in text, old
-        text = text.replace(old, new)
     path = tmp_path / f"{name}.toml"
-    path.write_text(text + "\n" + extra)
+    path.write_text(short_smoke_text(name, runs=runs, replace=replace) + extra)
     return path
 
 
