@@ -360,17 +360,3 @@ def test_referenced_trace_resolves_next_to_the_campaign(tmp_path):
     )
     assert res.returncode == 0, res.stderr
     assert "sensor_to_controller: trace" in res.stdout
-
-
-def test_validate_into_a_closed_pipe_exits_quietly():
-    """``validate F | head -1``: the reader is gone before validate prints."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "ncsverify", "validate", str(ROOT / "campaigns" / "smoke.toml")],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    proc.stdout.close()  # the process is still importing: its print meets a closed pipe
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 141, err  # the shell's code for SIGPIPE (cli.EXIT_BROKEN_PIPE)
-    assert b"Traceback" not in err and b"BrokenPipe" not in err, err

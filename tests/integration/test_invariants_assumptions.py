@@ -13,17 +13,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _servo import servo_step_loop
 from scipy.integrate import solve_ivp
 
 from ncsverify.campaign import expand, parse_campaign
-from ncsverify.invariants import DEPENDS_ON, ROLES, InvariantContext, check_invariants
+from ncsverify.invariants import DEPENDS_ON, ROLES
 from ncsverify.network import delay_process_from_config
 from ncsverify.network.can_config import load_message_set
 from ncsverify.network.can_rta import response_time_analysis
-from ncsverify.plant import Propagator, dc_servo, drivetrain
+from ncsverify.plant import drivetrain
 from ncsverify.runner import _check, _simulate_group
-from ncsverify.sim.controller_node import design_controller
-from ncsverify.sim.engine import LoopSettings, simulate
 from ncsverify.sim.reachability import segment_reach_times
 
 TS = 0.005
@@ -55,26 +54,8 @@ def _oldest_applied_age(tau: np.ndarray, fidelity: str, grid: int = 50) -> np.nd
 def _servo(tau_sc, tau_ca, *, fidelity="sampled", design_tau_s=0.009, K=120):
     """DC servo, reference step 0 -> 1 at sample 10, both channels given. Rate bound 20 /s:
     uΔ = 0.1 per sample, so Wu (6) = [−a uΔ, a uΔ] is narrower than the box (4)."""
-    plant = dc_servo(du_max_per_s=20.0)
-    design = design_controller(
-        plant, Ts_s=TS, design_reference=1.0, tau_max_sc_s=design_tau_s,
-        tau_max_ca_s=design_tau_s, settings={"open_mode_reset": False},
-    )  # fmt: skip
-    R = tau_sc.shape[0]
-    ref = np.ones((R, K))
-    ref[:, :10] = 0.0
-    trace = simulate(
-        design, Propagator(plant, substep_s=5e-4), x0=np.zeros((R, 2)), u0=np.zeros(R),
-        reference=ref, tau_sc_s=tau_sc, tau_ca_s=tau_ca,
-        settings=LoopSettings(fidelity=fidelity),
-    )  # fmt: skip
-    c = plant.constraints
-    ctx = InvariantContext(
-        u_min=c.u_min, u_max=c.u_max, du_max=design.du_max, x_min=c.x_min, x_max=c.x_max,
-        tau_max_sc_s=design_tau_s, tau_max_ca_s=design_tau_s,
-        output=np.stack([plant.output(trace.X[r]) for r in range(R)]),
-    )  # fmt: skip
-    return trace, design, check_invariants(trace, ctx, enabled=("I3", "I9"))
+    return servo_step_loop(tau_sc, tau_ca, du_max_per_s=20.0, design_tau_s=design_tau_s,
+                           fidelity=fidelity, K=K)  # fmt: skip
 
 
 def test_roles_declare_i9_and_i10_as_assumptions_of_the_guarantees():

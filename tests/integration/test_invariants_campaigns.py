@@ -18,15 +18,14 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from _servo import servo_step_loop
 
 from ncsverify.campaign import expand, parse_campaign
 from ncsverify.control.problem2 import Fallback, Status
 from ncsverify.disturbance import delay_steps
-from ncsverify.invariants import InvariantContext, check_invariants
-from ncsverify.plant import Propagator, dc_servo, load_drivetrain_params
+from ncsverify.plant import dc_servo, load_drivetrain_params
 from ncsverify.runner import _check, _simulate_group, simulate_runs
 from ncsverify.sim.controller_node import design_controller
-from ncsverify.sim.engine import LoopSettings, simulate
 
 TS = 0.005
 STEP = {"kind": "step", "name": "step", "start": 10.0, "end": 15.0, "at_s": 0.1, "duration_s": 0.6}
@@ -149,29 +148,8 @@ def test_i3_fails_when_the_forward_delay_exceeds_the_design():
 # ---------------------------------------------------------------------------------- I4
 def _servo_loop(tau_sc, tau_ca, *, design_tau_s, u0=None, K=160):
     """DC servo (rate bound 200 /s) in the sampled loop; reference step 0 -> 1 at sample 10."""
-    plant = dc_servo(du_max_per_s=200.0)
-    # open_mode_reset=False: the drivetrain's open-mode reading (docs/method.md §6.5) must not apply
-    # to a linear plant, whose single mode is also numbered 1 (reported: the default freezes x1).
-    design = design_controller(
-        plant, Ts_s=TS, design_reference=1.0, tau_max_sc_s=design_tau_s,
-        tau_max_ca_s=design_tau_s, settings={"open_mode_reset": False},
-    )  # fmt: skip
-    R = tau_sc.shape[0]
-    ref = np.ones((R, K))
-    ref[:, :10] = 0.0
-    u0 = np.zeros(R) if u0 is None else u0
-    trace = simulate(
-        design, Propagator(plant, substep_s=5e-4), x0=np.zeros((R, 2)), u0=u0, reference=ref,
-        tau_sc_s=tau_sc, tau_ca_s=tau_ca, settings=LoopSettings(fidelity="sampled"),
-    )  # fmt: skip
-    c = plant.constraints
-    ctx = InvariantContext(
-        u_min=c.u_min, u_max=c.u_max, du_max=design.du_max, x_min=c.x_min, x_max=c.x_max,
-        tau_max_sc_s=design_tau_s, tau_max_ca_s=design_tau_s,
-        output=np.stack([plant.output(trace.X[r]) for r in range(R)]),
-    )  # fmt: skip
-    results = check_invariants(trace, ctx)
-    return trace, design, results
+    return servo_step_loop(tau_sc, tau_ca, du_max_per_s=200.0, design_tau_s=design_tau_s, u0=u0,
+                           K=K)  # fmt: skip
 
 
 def test_i4_holds_exactly_on_a_linear_plant_in_the_sampled_loop():
