@@ -145,7 +145,7 @@ def campaign_summary(
         "failed_gates": gates["fail"],
         "inconclusive_gates": gates["inconclusive"],
         "errored_gates": gates["errored"],
-        "not_applicable": sorted(not_applicable(spec) & {s.name for s in stats if s.enabled}),
+        "not_applicable": sorted(s.name for s in stats if s.decision == "not-applicable"),
         "verdict": verdict,
         "exit_code": EXIT_CODES[verdict],
     }
