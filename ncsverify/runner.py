@@ -775,13 +775,13 @@ def measure_latency(spec: CampaignSpec, table: pd.DataFrame) -> dict[str, Any]:
         return {**result, "steps": [], "decision": "disabled" if not lat.enabled else "none"}
     rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(3,)))
     ranked = ok.sort_values(["solver_work_max", "run_index"], ascending=[False, True])
-    chosen = [(int(i), "largest work") for i in ranked["run_index"].head(lat.worst_runs)]
-    rest = np.setdiff1d(ok["run_index"].to_numpy(), [i for i, _ in chosen])
+    chosen = [int(i) for i in ranked["run_index"].head(lat.worst_runs)]
+    rest = np.setdiff1d(ok["run_index"].to_numpy(), chosen)
     picks = rng.choice(rest, min(lat.random_runs, len(rest)), replace=False) if len(rest) else []
-    chosen += [(int(i), "random") for i in picks]
+    chosen += [int(i) for i in picks]
     specs = ok.set_index("run_index")["run_spec_json"]
     measured = []
-    for index, _why in chosen:
+    for index in chosen:
         run = RunSpec.from_dict(json.loads(specs.loc[index]))
         recorder = RecordingController(_design(design_key(run)).controller)
         trace, _, _ = _simulate_group([run], controller=recorder)

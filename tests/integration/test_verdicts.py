@@ -186,3 +186,28 @@ def test_runs_whose_assumptions_failed_are_excluded_from_the_guarantees(tmp_path
         assert s["depends_on"] == ["I9"] and s["role"] == "guarantee"
     assert summary["invariants"]["I9"]["decision"] == "not-gated"  # reported, not gated
     assert "excluded because an assumption (I9) failed" in summary["invariants"]["I3"]["reading"]
+
+
+def test_latency_is_measured_apart_on_deterministically_chosen_steps(tmp_path):
+    tiny = "[invariants]\nI7_latency = { budget_s = 1e-9, gate = true, repeats = 3 }\n"
+    path = _campaign(tmp_path, "latency", runs=3, extra=tiny)
+    spec = load_campaign(path)
+    first = run_campaign(spec, out_dir=tmp_path / "a")
+    second = run_campaign(spec, out_dir=tmp_path / "b", n_jobs=2)
+    lat = first.summary["latency"]
+    # The steps come from deterministic data only: the same ones in both executions.
+    chosen = [(m["run"], m["step"], m["work"], m["chosen"]) for m in lat["steps"]]
+    assert chosen == [(m["run"], m["step"], m["work"], m["chosen"])
+                      for m in second.summary["latency"]["steps"]]  # fmt: skip
+    # The run with the largest work comes first, with its largest-work step.
+    table = first.table
+    top = table.sort_values(["solver_work_max", "run_index"], ascending=[False, True]).iloc[0]
+    assert (chosen[0][0], chosen[0][1]) == (top["run_index"], top["solver_work_max_step"])
+    assert chosen[0][2] == top["solver_work_max"] and chosen[0][3] == "largest work"
+    assert all(m["repeats"] == 3 and 0 < m["min_s"] <= m["median_s"] for m in lat["steps"])
+    assert lat["machine"]["cores"] and lat["gate"]
+    # No machine solves a step in a nanosecond: the opt-in gate fails the campaign...
+    assert lat["decision"] == "fail" and first.summary["verdict"] == "fail"
+    assert "I7_latency" in first.summary["failed_gates"]
+    # ... while the evidence about the runs is untouched by it.
+    assert first.summary["invariants"] == second.summary["invariants"]
