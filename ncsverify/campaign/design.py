@@ -9,6 +9,8 @@ marginals:
   column holds exactly one point);
 * ``sobol``: scrambled ``scipy.stats.qmc.Sobol`` with n = 2^m points (``random_base2``), which keeps
   its balance properties (the schema rejects other n);
+* ``saltelli``: SALib's Saltelli cross-sampling of a Sobol' sequence, for Sobol' indices
+  (``saltelli.py``);
 * ``grid``: the Cartesian product of per-dimension levels (last dimension varies fastest);
   a continuous dimension with L levels sits at the midpoints (j + 1/2)/L of L equal-probability
   strata, a ``choice`` takes each of its values once.
@@ -141,6 +143,10 @@ def unit_cube(spec: CampaignSpec) -> np.ndarray:
         from scipy.stats import qmc
 
         return qmc.Sobol(d, scramble=design.scramble, rng=rng).random_base2(m)
+    if design.kind == "saltelli":
+        from ncsverify.campaign.saltelli import saltelli_unit_cube
+
+        return saltelli_unit_cube(d, n, rng, scramble=design.scramble)
     raise ConfigError(f"design.kind {design.kind!r} is not implemented")  # unreachable: validated
 
 

@@ -79,7 +79,7 @@ from ncsverify.campaign.distributions import (
 from ncsverify.errors import ConfigError
 from ncsverify.invariants import INVARIANTS, ROLES
 
-DESIGN_KINDS = ("monte-carlo", "latin-hypercube", "sobol", "grid")
+DESIGN_KINDS = ("monte-carlo", "latin-hypercube", "sobol", "grid", "saltelli")
 PLANT_KINDS = ("drivetrain", "dc-servo", "double-integrator")
 FIDELITIES = ("sampled", "on-arrival")
 CHANNELS = ("sensor_to_controller", "controller_to_actuator")
@@ -334,8 +334,9 @@ class DesignSpec:
     ``levels`` (grid only): number of levels per sampled dimension path; a continuous dimension
     with L levels is placed at the L midpoints ``(j + 1/2)/L`` of equal-probability strata mapped
     through its inverse CDF; a ``choice`` takes each of its values once. ``default_levels`` applies
-    to continuous dimensions not listed. ``scramble`` (latin-hypercube/sobol): randomise the
-    points with the design stream (always on by default).
+    to continuous dimensions not listed. ``scramble`` (latin-hypercube/sobol/saltelli): randomise
+    the points with the design stream (always on by default). ``saltelli``: SALib's cross-sampled
+    Sobol' points for Sobol' indices, ``runs = N·(d + 2)`` (``campaign/saltelli.py``).
     """
 
     kind: str = "monte-carlo"
@@ -1030,6 +1031,10 @@ def _resolve_runs(
             raise ConfigError(
                 f"runs must be >= 1 (an empty design has nothing to verify), got {runs}"
             )
+        if design.kind == "saltelli":
+            from ncsverify.campaign.saltelli import saltelli_base_samples
+
+            saltelli_base_samples(runs, len(dims))
         if design.kind == "sobol" and runs & (runs - 1):
             lower = 1 << (runs.bit_length() - 1)
             raise ConfigError(
