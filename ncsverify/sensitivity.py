@@ -72,8 +72,8 @@ _SHORT = {"sensor_to_controller": "sc", "controller_to_actuator": "ca"}
 #: Derived delay features per channel: key suffix -> label (with unit).
 FEATURES = {
     "mean_delay_ms": "mean delay (ms)",
-    "share_near_tau_max": f"share of messages ≥ {NEAR_TAU_MAX:g} τmax",
-    "longest_burst": "longest burst (messages)",
+    "share_near_tau_max": f"share ≥ {NEAR_TAU_MAX:g} τmax",
+    "longest_burst": "longest burst",
     "losses": "lost messages",
 }
 
@@ -295,11 +295,13 @@ def rsa(
 
 
 def _too_few(n: int, n_group: int, what: str, other: str) -> str | None:
+    if n and n_group in (0, n):
+        return f"{'all' if n_group else 'none'} of the {n} checked runs {what}: nothing to compare"
     if n < MIN_RUNS:
         return (f"{n} checked runs: too few to say anything (at least {MIN_RUNS} are needed, and "
                 f"{MIN_GROUP} in each group)")  # fmt: skip
     if min(n_group, n - n_group) < MIN_GROUP:
-        return (f"{n_group} {what} and {n - n_group} {other} among {n} checked runs: too few in "
+        return (f"{n_group} of the {n} checked runs {what}, {n - n_group} {other}: too few in "
                 f"one group to compare (at least {MIN_GROUP} each; with k runs a distance is "
                 f"resolved in steps of 1/k and chance alone reaches ≈ 1.36/√k)")  # fmt: skip
     return None
@@ -340,14 +342,14 @@ def analyse_invariant(
     cut = float(np.quantile(m, WORST_SHARE, method="lower")) if n else math.nan
     worst = m <= cut
     splits = (
-        ("pass/fail", "violating runs", violated[checked], "violating", "holding"),
+        ("pass/fail", "violating runs", violated[checked], "violate it", "hold it"),
         ("margin", f"the {int(worst.sum())} smallest margins (≤ {cut:.4g})", worst,
-         "runs in the smallest-margin group", "others"),
+         "are in the smallest-margin group", "are not"),
     )  # fmt: skip
     for split, group_name, group, what, other in splits:
         k = int(group.sum())
         reason = _too_few(n, k, what, other)
-        if reason is None and split == "margin" and np.unique(m).size < 2:
+        if n and split == "margin" and np.unique(m).size < 2:
             reason = f"the margin takes one value in all {n} checked runs: nothing to explain"
         if reason is not None:
             out.append(RsaAnalysis(invariant=name, split=split, group=group_name, n=n,

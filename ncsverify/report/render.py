@@ -39,6 +39,7 @@ from ncsverify.ci_report import campaign_summary, replay_command, worst_runs
 from ncsverify.errors import ConfigError
 from ncsverify.invariants import LABELS, resolve_options, shown_margin, shown_unit
 from ncsverify.report import figures as F
+from ncsverify.report.sensitivity_section import sensitivity_section
 from ncsverify.results import (
     DESIGN_FILE,
     INVARIANT_NAMES,
@@ -719,23 +720,11 @@ def _decision_section(rs) -> dict[str, Any]:
     return {"figure": fig}
 
 
-def _spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Rank correlation (NaN when either side is constant or fewer than 3 pairs)."""
-    ok = np.isfinite(x) & np.isfinite(y)
-    if ok.sum() < 3:
-        return math.nan
-    rx = pd.Series(x[ok]).rank().to_numpy()
-    ry = pd.Series(y[ok]).rank().to_numpy()
-    if rx.std() == 0 or ry.std() == 0:
-        return math.nan
-    return float(np.corrcoef(rx, ry)[0, 1])
-
-
 def _parameter_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
-    """Per sampled input: a binned figure of every margin, and one matrix row of drivers."""
+    """Per sampled input: a binned figure of every margin."""
     df = rs.table
     series = _series(rs, names)
-    figures, matrix = [], []
+    figures = []
     for path in _sampled_columns(rs):
         col = df[path]
         text = _is_text(col)
@@ -752,20 +741,7 @@ def _parameter_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
                 "by its value; a red point marks a bin holding a violating run.",
             )
         )  # fmt: skip
-        cells = []
-        for s in series:
-            p = _passed(df, s.name)
-            checked = ~np.isnan(p)
-            if text:
-                parts = []
-                for c in categories:
-                    sel = checked & (values == c)
-                    parts.append(f"{c}: {int((p[sel] == 0).sum())}/{int(sel.sum())}")
-                cells.append("; ".join(parts))
-            else:
-                cells.append(fmt(_spearman(values, np.asarray(s.margin, dtype=float)), 2))
-        matrix.append({"path": path, "unit": unit, "text": text, "cells": cells})
-    return {"figures": figures, "matrix": matrix, "names": list(names)}
+    return {"figures": figures}
 
 
 def _controller_kinds(rs: ResultsSet) -> np.ndarray:
@@ -1051,6 +1027,7 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         "latency": _latency_section(rs),
         "decision": _decision_section(rs),
         "parameters": _parameter_section(rs, enabled),
+        "sensitivity": sensitivity_section(rs, enabled),
         "baseline": _baseline_section(rs, enabled),
         "drilldown": _drilldown(rs, frames, replay_dir),
         "drilldown_invariants": sum(
