@@ -64,6 +64,9 @@ WORST_SHARE = 0.1
 #: Fewest checked runs, and fewest runs in each group, for which anything is ranked.
 MIN_RUNS = 20
 MIN_GROUP = 10
+#: Fewest base points N of a Saltelli design for which Sobol' indices are drawn (the estimator's
+#: error shrinks as 1/√N; at N = 32 a bootstrap half-width is still ≈ 0.1–0.3).
+MIN_SOBOL_BASE = 32
 #: Bootstrap and permutation replicates, and the level of intervals and noise levels.
 RESAMPLES = 200
 CONFIDENCE = 0.95
@@ -429,7 +432,10 @@ def sobol_indices(
         for target, y in targets:
             base = dict(invariant=name, target=target, n_base=n_base, factors=paths,
                         resamples=resamples, confidence=confidence)  # fmt: skip
-            if not complete or not checked.all():
+            if n_base < MIN_SOBOL_BASE:
+                reason = (f"N = {n_base} base points are too few to say anything (at least "
+                          f"{MIN_SOBOL_BASE}, i.e. runs = {MIN_SOBOL_BASE * (len(paths) + 2)})")
+            elif not complete or not checked.all():
                 missing = spec.runs - int(checked.sum()) if complete else spec.runs - len(table)
                 reason = (f"{missing} of the design's {spec.runs} runs have no finite {name} "
                           "margin (errored, not checked or missing): Sobol' estimators need "

@@ -46,8 +46,10 @@ def short_label(key: str, label: str) -> str:
     m = _OPTION.match(key)
     if m and m.group(1) in _CHANNEL:
         return f"{_CHANNEL[m.group(1)]} option {m.group(2)}: {m.group(3)}"
-    if key.startswith("network.") and key.removeprefix("network.") in _CHANNEL:
-        return f"{_CHANNEL[key.removeprefix('network.')]} delay process"
+    if key.startswith("network."):
+        channel, _, param = key.removeprefix("network.").partition(".")
+        if channel in _CHANNEL:
+            return f"{_CHANNEL[channel]} {param}" if param else f"{_CHANNEL[channel]} delay process"
     if key.startswith("simulation."):
         return key.removeprefix("simulation.")
     return label
@@ -59,7 +61,7 @@ def _shown(analysis: RsaAnalysis) -> list:
     return effects[: max(above, MIN_SHOWN)]
 
 
-def _panel(ax, analysis: RsaAnalysis, title: str) -> None:
+def _panel(ax, analysis: RsaAnalysis) -> None:
     effects = _shown(analysis)
     y = np.arange(len(effects))[::-1]
     d = np.array([e.distance for e in effects])
@@ -73,9 +75,8 @@ def _panel(ax, analysis: RsaAnalysis, title: str) -> None:
     ax.set_yticks(y, [short_label(e.key, e.label) for e in effects])
     ax.set_xlim(0, 1)
     hidden = len(analysis.effects) - len(effects)
-    more = f"; {hidden} more factors below their noise level" if hidden else ""
-    ax.set_xlabel(f"distance between the groups (KS; choices: total variation){more}")
-    ax.set_title(title, loc="left")
+    more = f" ({hidden} more below their noise level)" if hidden else ""
+    ax.set_xlabel(f"distance between the groups{more}")
     ax.grid(axis="y", visible=False)
 
 
@@ -94,21 +95,24 @@ def plot_rsa(analyses: Sequence[RsaAnalysis], *, title: str) -> Any:
     """One invariant's two splits side by side (a split without a ranking says why in its
     place), each panel wide enough for its own factor labels."""
     rows = max(len(_shown(a)) for a in analyses if a.effects)
-    height = 1.05 + 0.22 * rows
+    height = 1.25 + 0.22 * rows
     fig = F.new_figure(_WIDTH_IN, height)
     half = _WIDTH_IN / 2
-    bottom, top = 0.5 / height, 1 - 0.55 / height
+    bottom, top = 0.5 / height, 1 - 0.7 / height
     for i, a in enumerate(analyses):
         labels = [short_label(e.key, e.label) for e in _shown(a)] or [""]
         left_in = i * half + 0.15 + _CHAR_IN * max(len(t) for t in labels)
         ax = fig.add_axes((left_in / _WIDTH_IN, bottom,
                            ((i + 1) * half - 0.25) / _WIDTH_IN - left_in / _WIDTH_IN,
                            top - bottom))  # fmt: skip
+        heading = _title(a) if a.effects else f"{a.invariant} {a.split}: no ranking"
+        fig.text((i * half + 0.1) / _WIDTH_IN, top + 0.12 / height, heading, fontsize=8.5,
+                 ha="left", va="bottom")  # fmt: skip
         if a.effects:
-            _panel(ax, a, _title(a))
+            _panel(ax, a)
         else:
             ax.set_axis_off()
-            ax.text(0.0, 0.9, f"{a.split}: no ranking ({_short_reason(a)})", fontsize=7.5,
+            ax.text(0.0, 0.9, f"{_short_reason(a)}: see the text", fontsize=7.5,
                     color=F._REF, transform=ax.transAxes, wrap=True)  # fmt: skip
     fig.suptitle(title, x=0.01, ha="left", fontsize=9)
     return fig
@@ -116,8 +120,8 @@ def plot_rsa(analyses: Sequence[RsaAnalysis], *, title: str) -> Any:
 
 def _short_reason(a: RsaAnalysis) -> str:
     if a.split == "pass/fail":
-        return f"{a.n_group} violating of {a.n} runs"
-    return "see the text"
+        return f"{a.n_group} of {a.n} runs violate it"
+    return f"{a.n_group} of {a.n} runs in the smallest-margin group"
 
 
 @F._styled
@@ -130,9 +134,10 @@ def plot_sobol(analysis: SobolAnalysis, *, title: str) -> Any:
     c1 = np.asarray(analysis.s1_conf)[order]
     ct = np.asarray(analysis.st_conf)[order]
     y = np.arange(len(order))[::-1]
-    height = 1.0 + 0.3 * len(order)
-    fig = F.new_figure(7.0, height)
-    ax = fig.subplots()
+    height = 1.1 + 0.32 * len(order)
+    fig = F.new_figure(_WIDTH_IN, height)
+    left = (0.2 + _CHAR_IN * max(len(t) for t in names)) / _WIDTH_IN
+    ax = fig.add_axes((left, 0.55 / height, 0.7 - left, 1 - 1.0 / height))
     ax.barh(y + 0.18, st, height=0.34, color=F._FAIL, label="total (ST)", zorder=2)
     ax.barh(y - 0.18, s1, height=0.34, color=F._PASS, label="first order (S1)", zorder=2)
     ax.errorbar(st, y + 0.18, xerr=ct, fmt="none", ecolor="#222222", capsize=2.5, zorder=3)
@@ -140,10 +145,9 @@ def plot_sobol(analysis: SobolAnalysis, *, title: str) -> Any:
     ax.set_yticks(y, names)
     ax.axvline(0, color=F._REF, lw=0.8)
     ax.set_xlabel(f"Sobol' index (share of the variance of the {analysis.target})")
-    ax.set_title(title, loc="left")
-    ax.legend(loc="lower right")
+    fig.suptitle(title, x=0.01, ha="left", fontsize=9)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
     ax.grid(axis="y", visible=False)
-    fig.subplots_adjust(left=0.3, right=0.97, top=1 - 0.45 / height, bottom=0.5 / height)
     return fig
 
 

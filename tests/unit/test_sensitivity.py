@@ -24,6 +24,7 @@ from ncsverify.errors import ConfigError
 from ncsverify.sensitivity import (
     MIN_GROUP,
     MIN_RUNS,
+    MIN_SOBOL_BASE,
     Factors,
     analyse_invariant,
     delay_features,
@@ -242,12 +243,15 @@ def test_sobol_indices_of_a_linear_model_are_its_variance_shares():
         assert np.allclose(got, want, atol=0.02), got
 
 
-def test_sobol_indices_need_a_saltelli_design_and_every_run():
-    spec = _saltelli(8 * 5, UNIFORM3)
+def test_sobol_indices_need_a_saltelli_design_every_run_and_enough_of_them():
+    spec = _saltelli(MIN_SOBOL_BASE * 5, UNIFORM3)
     table = _sobol_table(spec, lambda x: x[:, 0])
     table.loc[3, "I3_pass"] = pd.NA
     margin, _ = sobol_indices(spec, table, ["I3"])
-    assert margin.reason is not None and "1 of the design's 40 runs" in margin.reason
+    assert margin.reason is not None and f"1 of the design's {spec.runs} runs" in margin.reason
+    small = _saltelli((MIN_SOBOL_BASE // 2) * 5, UNIFORM3)
+    margin, _ = sobol_indices(small, _sobol_table(small, lambda x: x[:, 0]), ["I3"])
+    assert margin.s1 == () and "too few" in margin.reason
     m = minimal_campaign()
     with pytest.raises(ConfigError, match="saltelli"):
         sobol_indices(parse_campaign(m), table, ["I3"])
