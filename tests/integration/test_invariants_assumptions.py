@@ -22,7 +22,7 @@ from ncsverify.network import delay_process_from_config
 from ncsverify.network.can_config import load_message_set
 from ncsverify.network.can_rta import response_time_analysis
 from ncsverify.plant import drivetrain
-from ncsverify.runner import _check, _simulate_group
+from ncsverify.runner import check_group, simulate_group
 from ncsverify.sim.reachability import segment_reach_times
 
 TS = 0.005
@@ -140,9 +140,9 @@ def _can_mapping(ca: dict, *, design_tau_s: float) -> dict:
 def _simulate_campaign(mapping: dict):
     spec = parse_campaign(mapping)
     runs = expand(spec)
-    trace, design, plants = _simulate_group(runs)
+    trace, design, plants = simulate_group(runs)
     options = {inv.name: inv.to_config() for inv in spec.invariants}
-    results, _ = _check(trace, design, plants, runs, options)
+    results, _ = check_group(trace, design, plants, runs, options)
     return trace, results
 
 

@@ -24,7 +24,7 @@ from ncsverify.campaign import expand, parse_campaign
 from ncsverify.control.problem2 import Fallback, Status
 from ncsverify.disturbance import delay_steps
 from ncsverify.plant import dc_servo, load_drivetrain_params
-from ncsverify.runner import _check, _simulate_group, simulate_runs
+from ncsverify.runner import check_group, simulate_group, simulate_runs
 from ncsverify.sim.controller_node import design_controller
 
 TS = 0.005
@@ -63,8 +63,8 @@ def _campaign(key: str, mapping: dict):
         spec = parse_campaign(mapping)
         runs = expand(spec)
         options = {inv.name: inv.to_config() for inv in spec.invariants}
-        trace, design, plants = _simulate_group(runs)
-        results, _ = _check(trace, design, plants, runs, options)
+        trace, design, plants = simulate_group(runs)
+        results, _ = check_group(trace, design, plants, runs, options)
         _CACHE[key] = (trace, design, results, runs, options)
     return _CACHE[key]
 

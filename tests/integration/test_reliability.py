@@ -19,8 +19,7 @@ from _smoke import short_smoke_text
 from ncsverify.campaign import load_campaign
 from ncsverify.errors import ConfigError
 from ncsverify.results import chunk_files, read_results
-from ncsverify.runner import _work as _real_work
-from ncsverify.runner import run_campaign
+from ncsverify.runner import run_campaign, simulate_chunk
 
 psutil = pytest.importorskip("psutil")
 
@@ -158,13 +157,14 @@ def _work_killing_run_1(run_dicts, invariants):
     """The runner's worker function, except that a chunk holding run 1 kills its worker."""
     if any(d["index"] == 1 for d in run_dicts):
         os.kill(os.getpid(), signal.SIGKILL)
-    return _real_work(run_dicts, invariants)
+    return simulate_chunk(run_dicts, invariants)
 
 
 def test_a_chunk_whose_worker_always_dies_becomes_error_rows(campaign, tmp_path, monkeypatch):
     path, straight = campaign
-    # Forked workers inherit the patched module attribute.
-    monkeypatch.setattr("ncsverify.runner._work", _work_killing_run_1)
+    # run_campaign looks its worker function up in ncsverify.runner.backends when it runs, and
+    # forked workers inherit the patched module attribute.
+    monkeypatch.setattr("ncsverify.runner.backends.simulate_chunk", _work_killing_run_1)
     table = run_campaign(
         load_campaign(path), out_dir=tmp_path / "out", n_jobs=2, chunk_runs=1, progress=False
     ).table

@@ -151,7 +151,7 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
 def test_existing_results_are_never_overwritten(tmp_path, monkeypatch):
     # The code that made the results, as the manifest records it and as it is now.
     state = {"commit": "0" * 40, "dirty": False}
-    for module in ("ncsverify.runner", "ncsverify.results"):
+    for module in ("ncsverify.runner.campaign", "ncsverify.results"):
         monkeypatch.setattr(f"{module}.git_state", lambda *args, **kwargs: dict(state))
     spec = load_campaign(_campaign(tmp_path, runs=2))
     first = run_campaign(spec, out_dir=tmp_path / "out", chunk_runs=1)

@@ -2,7 +2,7 @@
 
 Runs come from the smoke campaign (per-run k_s perturbation, both fidelities, paper delays) with
 more runs and a shorter profile. Each fidelity's runs are simulated through the runner's own
-group path (``ncsverify.runner._simulate_group``: seeds -> delays, per-run plants as a
+group path (``ncsverify.runner.simulate_group``: seeds -> delays, per-run plants as a
 ``PlantBatch`` or a single plant) all together, split in two, and one by one; every recorded array
 must be bit-identical (``np.array_equal``), except the measured solve times.
 """
@@ -19,7 +19,7 @@ import pytest
 from ncsverify.campaign import expand, parse_campaign
 from ncsverify.invariants import INVARIANTS
 from ncsverify.plant.batch import PlantBatch
-from ncsverify.runner import _batch_key, _simulate_group, simulate_runs
+from ncsverify.runner import batch_key, simulate_group, simulate_runs
 
 ROOT = Path(__file__).resolve().parents[2]
 N_RUNS = 8
@@ -31,7 +31,7 @@ def _runs_by_fidelity():
     mapping["reference"].update(at_s=0.05, duration_s=0.25)
     groups: dict[tuple, list] = {}
     for run in expand(parse_campaign(mapping, source="smoke (determinism test)")):
-        groups.setdefault(_batch_key(run), []).append(run)
+        groups.setdefault(batch_key(run), []).append(run)
     return {key[1]: runs for key, runs in groups.items()}
 
 
@@ -58,7 +58,7 @@ def test_the_smoke_runs_cover_both_fidelities_and_per_run_plants():
 @pytest.mark.parametrize("fidelity", ["sampled", "on-arrival"])
 def test_trace_is_bit_identical_whatever_the_batch(fidelity):
     runs = GROUPS[fidelity]
-    whole, _, plants = _simulate_group(runs)
+    whole, _, plants = simulate_group(runs)
     # Per-run parameters really differ, so the group path used a PlantBatch.
     k_s = [p.params.k_s for p in plants]
     assert len(set(k_s)) == len(runs)
@@ -68,11 +68,11 @@ def test_trace_is_bit_identical_whatever_the_batch(fidelity):
     assert not np.array_equal(whole.tau_ca_s[0], whole.tau_ca_s[1])
     for split in ([list(range(2)), list(range(2, n))], [[r] for r in range(n)]):
         for rows in split:
-            part, _, _ = _simulate_group([runs[r] for r in rows])
+            part, _, _ = simulate_group([runs[r] for r in rows])
             _assert_same(whole, part, rows)
     # Reordering the batch does not change any run either.
     order = list(reversed(range(n)))
-    rev, _, _ = _simulate_group([runs[r] for r in order])
+    rev, _, _ = simulate_group([runs[r] for r in order])
     for pos, r in enumerate(order):
         _assert_same(whole, rev.select([pos]), [r])
 
@@ -80,9 +80,9 @@ def test_trace_is_bit_identical_whatever_the_batch(fidelity):
 def test_on_arrival_batches_agree_to_rounding():
     """Independently of the bit-level check: batching never changes indices, pieces, statuses."""
     runs = GROUPS["on-arrival"]
-    whole, _, _ = _simulate_group(runs)
+    whole, _, _ = simulate_group(runs)
     for r in (0, len(runs) - 1):
-        alone, _, _ = _simulate_group([runs[r]])
+        alone, _, _ = simulate_group([runs[r]])
         scale = np.abs(alone.X).max(axis=1, keepdims=True)
         assert np.all(np.abs(whole.X[[r]] - alone.X) <= 1e-12 * scale)
         for name in ("meas_index", "ctrl_index", "piece", "status", "fallback"):
@@ -91,8 +91,8 @@ def test_on_arrival_batches_agree_to_rounding():
 
 def test_same_seed_same_trace_twice():
     runs = GROUPS["on-arrival"][:2]
-    first, _, _ = _simulate_group(runs)
-    second, _, _ = _simulate_group(runs)
+    first, _, _ = simulate_group(runs)
+    second, _, _ = simulate_group(runs)
     _assert_same(first, second, [0, 1])
 
 
@@ -130,13 +130,13 @@ def test_every_controller_and_plant_is_bit_identical_alone_and_in_a_batch(plant,
     runs = _kind_runs(plant, controller)
     groups: dict[tuple, list] = {}
     for run in runs:
-        groups.setdefault(_batch_key(run), []).append(run)
+        groups.setdefault(batch_key(run), []).append(run)
     assert {key[1] for key in groups} == {"sampled", "on-arrival"}  # both fidelities
     for group in groups.values():
-        whole, _, _ = _simulate_group(group)
+        whole, _, _ = simulate_group(group)
         assert np.abs(whole.u).max() > 0  # the loop really acts
         for r, run in enumerate(group):
-            alone, _, _ = _simulate_group([run])
+            alone, _, _ = simulate_group([run])
             _assert_same(whole, alone, [r])
     options = {name: {} for name in INVARIANTS}  # every invariant, default options
     together = simulate_runs(runs, options)

@@ -436,15 +436,19 @@ def test_report_reads_the_design_record_and_rebuilds_nothing(
     import sys
 
     import ncsverify.network
-    import ncsverify.runner
+    import ncsverify.runner.build
+    import ncsverify.runner.records
     import ncsverify.sim.controller_node
 
     def refuse(*args, **kwargs):
         raise AssertionError("the report rebuilt a design")
 
     for module, name in [
-        (ncsverify.runner, "controller_design"), (ncsverify.runner, "_design"),
-        (ncsverify.runner, "design_record"), (ncsverify.runner, "delay_process_from_config"),
+        (ncsverify.runner, "controller_design"), (ncsverify.runner.build, "controller_design"),
+        (ncsverify.runner.build, "design_for_key"), (ncsverify.runner, "design_record"),
+        (ncsverify.runner.records, "design_record"),
+        (ncsverify.runner.records, "delay_process_from_config"),
+        (ncsverify.runner.build, "delay_process_from_config"),
         (ncsverify.sim.controller_node, "design_controller"),
     ]:  # fmt: skip
         monkeypatch.setattr(module, name, refuse)

@@ -1,0 +1,294 @@
+"""Campaign orchestration: expanded runs -> chunks on the backend -> rows written as they finish
+-> kept traces, design record, latency pass, summary and manifest.
+
+Chunks are written atomically as they finish (``out/chunks``); a resumed campaign skips the runs
+already written and ends with the table an uninterrupted one would have. Traces are kept only
+for the runs a reviewer needs (the worst per invariant and a random sample), re-simulated at the
+end from their seeds on the campaign's workers, which is exact because a run depends only on its
+own seed stream.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ncsverify import _kernels
+from ncsverify._malloc import reuse_freed_memory
+from ncsverify._pool import stop_workers
+from ncsverify.campaign import CampaignSpec, RunSpec, expand
+from ncsverify.ci_report import (
+    campaign_summary,
+    not_applicable,
+    with_latency,
+    write_junit,
+    write_summary_json,
+)
+from ncsverify.errors import ConfigError
+from ncsverify.results import (
+    DESIGN_FILE,
+    MANIFEST,
+    TEMP_SUFFIX,
+    chunk_files,
+    chunk_id,
+    git_state,
+    make_row,
+    package_versions,
+    read_manifest,
+    read_results,
+    results_frame,
+    utc_now,
+    write_chunk,
+    write_manifest,
+)
+from ncsverify.runner import backends
+from ncsverify.runner.backends import DEFAULT_CHUNK_RUNS, execute, make_chunks, trace_chunk
+from ncsverify.runner.batch import invariant_options
+from ncsverify.runner.folder import check_flags, open_results_folder, preflight
+from ncsverify.runner.latency import LATENCY_FILE, measure_latency
+from ncsverify.runner.progress import Progress, say
+from ncsverify.runner.records import design_record, recorded_runs
+from ncsverify.stats import campaign_stats
+
+__all__ = ["CampaignOutcome", "keep_traces", "reuse_complete_results", "run_campaign"]
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class CampaignOutcome:
+    """What :func:`run_campaign` produced: the results folder, table and CI summary."""
+
+    results_dir: Path
+    table: pd.DataFrame
+    summary: dict[str, Any]
+    #: True if the folder already held these complete results and nothing was simulated.
+    reused: bool = False
+
+    @property
+    def exit_code(self) -> int:
+        return int(self.summary["exit_code"])
+
+
+
+def reuse_complete_results(
+    spec: CampaignSpec, out: Path, *, junit: str | Path | None
+) -> CampaignOutcome | None:
+    """The outcome of ``out`` when it already holds the complete results of this campaign (same
+    campaign hash and runs, every run present, made by the same code: package versions and git
+    commit, no uncommitted changes), so running it again only reports; else None.
+
+    Nothing in ``out`` is changed (the caller re-renders the report); ``junit`` is written.
+    """
+    if not (out / MANIFEST).is_file() or not (out / "summary.json").is_file():
+        return None
+    try:
+        manifest = read_manifest(out)
+        table = read_results(out)
+    except ConfigError:
+        return None  # open_results_folder explains what is wrong with it
+    now_git = git_state()
+    same_code = (
+        manifest.get("versions") == package_versions()
+        and (manifest.get("git") or {}).get("commit") == now_git["commit"]
+        and not (manifest.get("git") or {}).get("dirty")
+        and not now_git["dirty"]
+    )
+    complete = len(table) == spec.runs and set(table["run_index"]) == set(range(spec.runs))
+    if not (manifest["campaign_hash"] == spec.campaign_hash() and complete):
+        return None
+    if not same_code:
+        say(f"{out} holds the complete results of this campaign, but made by other code or with "
+            "uncommitted changes (package versions or git commit differ): not reused")  # fmt: skip
+        return None
+    say(
+        f"{out} already holds the complete results of this campaign (hash "
+        f"{spec.campaign_hash()[:12]}, {spec.runs} runs, same code): reusing them; remove the "
+        "folder or give another --out to simulate again"
+    )
+    summary = campaign_summary(table, spec, results_dir=out)
+    if (out / LATENCY_FILE).is_file():  # measured when the results were made: keep it
+        summary = with_latency(summary, json.loads((out / LATENCY_FILE).read_text()))
+    if junit is not None:
+        write_junit(junit, summary)
+    return CampaignOutcome(results_dir=out, table=table, summary=summary, reused=True)
+
+
+def _lost_rows(task: tuple, cause: str) -> list[dict[str, Any]]:
+    """Error rows for the runs of a chunk whose worker died twice (``on_lost`` of execute)."""
+    run_dicts, _ = task
+    error = f"the worker simulating this run's chunk died: {cause}"
+    return [make_row(RunSpec.from_dict(d), {}, error=error) for d in run_dicts]
+
+
+def _lost_traces(task: tuple, cause: str) -> list[tuple[int, bytes]]:
+    (run_dicts,) = task
+    say(f"warning: no full trace kept for runs {[d['index'] for d in run_dicts]}: {cause}")
+    return []
+
+
+def keep_traces(
+    spec: CampaignSpec, table: pd.DataFrame, out: Path, pool: Mapping[str, Any]
+) -> list[int]:
+    """Write full traces of the K worst runs per invariant and N random runs, re-simulated on
+    the campaign's workers (``pool``: the keyword arguments of
+    :func:`~ncsverify.runner.backends.execute`)."""
+    ok = table[table["outcome"] != "error"]
+    chosen: list[int] = []
+    for inv in spec.invariants:
+        column = f"{inv.name}_margin"
+        if inv.enabled and column in ok and spec.keep.worst_per_invariant:
+            worst = ok.nsmallest(spec.keep.worst_per_invariant, column, keep="first")
+            chosen.extend(int(i) for i in worst["run_index"])
+    if spec.keep.random_sample and len(ok):
+        rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(2,)))
+        n = min(spec.keep.random_sample, len(ok))
+        chosen.extend(int(i) for i in rng.choice(ok["run_index"].to_numpy(), n, replace=False))
+    chosen = sorted(set(chosen))
+    if not chosen:
+        return []
+    specs = ok.set_index("run_index")["run_spec_json"]
+    dicts = [json.loads(specs.loc[i]) for i in chosen]
+    n_jobs = max(1, int(pool["n_jobs"]))
+    tasks = [(dicts[i::n_jobs],) for i in range(n_jobs) if dicts[i::n_jobs]]
+    folder = out / "traces"
+    folder.mkdir(parents=True, exist_ok=True)
+    say(f"re-simulating the {len(chosen)} kept runs for their full traces")
+    for traces in execute(trace_chunk, tasks, on_lost=_lost_traces, **pool):
+        for index, data in traces:
+            target = folder / f"run_{index:06d}.parquet"
+            tmp = target.with_name(f".{target.name}{TEMP_SUFFIX}")
+            tmp.write_bytes(data)
+            os.replace(tmp, target)
+    return chosen
+
+
+def run_campaign(
+    spec: CampaignSpec,
+    *,
+    out_dir: str | Path,
+    runs: int | None = None,
+    until_decided: bool = False,
+    n_jobs: int = 1,
+    backend: str = "loky",
+    scheduler: str | None = None,
+    resume: bool = False,
+    chunk_runs: int | None = DEFAULT_CHUNK_RUNS,
+    junit: str | Path | None = None,
+    progress: bool | None = None,
+    command_line: Sequence[str] = (),
+) -> CampaignOutcome:
+    """Run a campaign into ``out_dir`` and return its table and CI summary.
+
+    ``runs`` overrides the campaign's number of runs (with sequential stopping: the most runs it
+    may use). ``until_decided`` switches the campaign to sequential stopping
+    (``statistics.stopping = "sequential"``): runs are added ``statistics.batch_runs`` at a time
+    until every gate is decided. ``chunk_runs=None`` (default) sizes chunks automatically
+    (:func:`~ncsverify.runner.backends.auto_chunk_runs`). Chunks are written as they finish
+    (``out_dir/chunks``); with ``resume`` the runs already written are skipped and the final
+    table equals an uninterrupted run's. Without ``resume`` an existing results folder is
+    refused rather than overwritten (no data is ever lost), unless it holds this campaign's
+    complete results (:func:`reuse_complete_results`). Everything that can fail before
+    simulating is checked first (:func:`preflight`). The first SIGINT or SIGTERM while
+    simulating saves the chunks in flight, then raises KeyboardInterrupt. After the runs, the
+    controller's latency is measured apart (:func:`measure_latency`) and written beside the
+    verdict.
+    """
+    check_flags(runs=runs, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend)
+    if until_decided:
+        spec = dataclasses.replace(
+            spec, statistics=dataclasses.replace(spec.statistics, stopping="sequential")
+        )
+    # A bad NCSVERIFY_KERNELS is an environment error here, not an error row in every worker.
+    _kernels.active()
+    if runs is not None:
+        spec = dataclasses.replace(spec, runs=int(runs))
+    out = Path(out_dir)
+    preflight(spec, out=out, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend,
+              scheduler=scheduler, junit=junit)  # fmt: skip
+    if not resume and (reused := reuse_complete_results(spec, out, junit=junit)) is not None:
+        return reused
+    done = open_results_folder(out, spec, resume=resume)
+    t_start, started_utc = time.perf_counter(), utc_now()
+    reuse_freed_memory()  # chunks may run in this process (--jobs 1)
+    invariants = invariant_options(spec)
+    sampled = [path for path, _ in spec.dimensions()]
+    pool: dict[str, Any] = dict(n_jobs=n_jobs, backend=backend, scheduler=scheduler)
+    sequential = spec.statistics.stopping == "sequential"
+    step = spec.statistics.batch_runs if sequential else spec.runs
+    bar = Progress(spec.runs - len(done) if not sequential else 0, progress)
+    planned = 0
+    try:
+        while True:
+            # Runs are a function of (campaign, index) alone, so the first n runs of a
+            # sequential campaign are those of a fixed-size one, and a resume re-enters here.
+            planned = min(spec.runs, planned + step)
+            pending = expand(spec, [i for i in range(planned) if i not in done])
+            if sequential:
+                bar.total += len(pending)
+            chunks = make_chunks(pending, chunk_runs, n_jobs=n_jobs)
+            tasks = [([run.to_dict() for run in chunk], invariants) for chunk in chunks]
+            # New chunks are numbered after the highest existing one (never reusing an id),
+            # and write_chunk refuses to replace a finished chunk.
+            next_id = 1 + max((chunk_id(p) for p in chunk_files(out)), default=-1)
+            worker = backends.simulate_chunk  # looked up now: the seam tests replace
+            for rows in execute(worker, tasks, on_lost=_lost_rows, tick=bar.tick, **pool):
+                write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
+                next_id += 1
+                bar.update(len(rows))
+            done = done | {run.index for run in pending}
+            if planned >= spec.runs:
+                break
+            stats = campaign_stats(
+                _prefix(read_results(out), planned), spec.invariants,
+                statistics=spec.statistics, not_applicable=not_applicable(spec),
+            )  # fmt: skip
+            if all(s.decision in ("pass", "fail") for s in stats if s.gated):
+                break
+        t_sim = time.perf_counter() - t_start
+        table = _prefix(read_results(out), planned)
+        kept = keep_traces(spec, table, out, pool)
+    finally:
+        stop_workers()  # every chunk is on disk by now, or the campaign is being interrupted
+    write_summary_json(out / DESIGN_FILE, design_record(recorded_runs(table)))
+    t_latency = time.perf_counter()
+    say("measuring the controller's latency (wall time, reported beside the verdict)")
+    latency = measure_latency(spec, table)
+    write_summary_json(out / LATENCY_FILE, latency)
+    say(f"writing {out / 'summary.json'} and {out / MANIFEST}")
+    summary = campaign_summary(table, spec, results_dir=out, runs_planned=planned)
+    summary = with_latency(summary, latency)
+    write_summary_json(out / "summary.json", summary)
+    if junit is not None:
+        write_junit(junit, summary)
+    write_manifest(
+        out,
+        campaign_hash=spec.campaign_hash(),
+        seed=spec.seed,
+        campaign_text=spec.text,
+        command_line=list(command_line),
+        timings={
+            "simulate_s": t_sim, "latency_pass_s": time.perf_counter() - t_latency,
+            "total_s": time.perf_counter() - t_start,
+        },
+        extra={
+            "runs": spec.runs, "runs_planned": planned, "stopping": spec.statistics.stopping,
+            "n_jobs": n_jobs, "backend": backend, "chunk_runs": chunk_runs,
+            "resumed_runs": len(done) - bar.done, "kept_traces": kept, "invariants": invariants,
+        },
+        started_utc=started_utc,
+    )  # fmt: skip
+    return CampaignOutcome(results_dir=out, table=table, summary=summary)
+
+
+def _prefix(table: pd.DataFrame, n: int) -> pd.DataFrame:
+    """The rows of runs 0..n−1 in run order (a sequential campaign's evidence so far)."""
+    rows = table[table["run_index"] < n] if len(table) else table
+    return rows.sort_values("run_index", kind="stable").reset_index(drop=True)
+
