@@ -8,8 +8,9 @@ delay sequence the run saw: its mean delay, the share of messages delivered at o
 ``NEAR_TAU_MAX`` × the design τmax, the longest burst (consecutive messages that were lost or
 that high) and the number of lost messages. A run's delays are a function of its RunSpec and
 seed alone (docs/method.md §4: one stream per run), so they are drawn again here with the
-runner's own function, which is cheap next to simulating (tests compare them with a simulated
-run's trace).
+runner's own function, which is cheap next to simulating; the draws are checked against the
+kept traces' delays (a test compares them with a simulated run's trace too), and the features
+are left out, with the reason, when they differ.
 
 **Regional sensitivity analysis** (Monte Carlo filtering; Hornberger & Spear 1981, Saltelli et
 al. 2008, *Global Sensitivity Analysis: The Primer*, ch. 5): the checked runs are split into two
@@ -72,6 +73,7 @@ RESAMPLES = 200
 CONFIDENCE = 0.95
 
 _SHORT = {"sensor_to_controller": "sc", "controller_to_actuator": "ca"}
+_TRACE_COLUMNS = {"sensor_to_controller": "tau_sc_s", "controller_to_actuator": "tau_ca_s"}
 #: Derived delay features per channel: key suffix -> label (with unit).
 FEATURES = {
     "mean_delay_ms": "mean delay (ms)",
@@ -105,11 +107,11 @@ def delay_features(delays_s: np.ndarray, design_tau_max_s: float) -> dict[str, f
     }
 
 
-def run_delays(run: RunSpec) -> dict[str, np.ndarray]:
+def delays_of(run: RunSpec) -> dict[str, np.ndarray]:
     """The delays run ``run`` saw, per channel, drawn again from its own stream."""
-    from ncsverify.runner import _delays, _n_steps  # the very draws the simulation made
+    from ncsverify.runner.build import n_steps, run_delays  # the very draws the simulation made
 
-    sc, ca = _delays(run, _n_steps(run))
+    sc, ca = run_delays(run, n_steps(run))
     return {"sensor_to_controller": sc, "controller_to_actuator": ca}
 
 
@@ -140,9 +142,17 @@ def _is_text(series: pd.Series) -> bool:
     return series.dtype == object or pd.api.types.is_string_dtype(series.dtype)
 
 
-def campaign_factors(table: pd.DataFrame, dimensions: Sequence[str]) -> Factors:
+def campaign_factors(
+    table: pd.DataFrame, dimensions: Sequence[str],
+    traces: Mapping[int, pd.DataFrame] | None = None,
+) -> Factors:
     """Every sampled dimension in ``dimensions`` (columns of ``table``) and the delay features of
-    every row's run (rebuilt from ``run_spec_json``)."""
+    every row's run (drawn again from ``run_spec_json``).
+
+    ``traces`` (run index -> kept trace with ``tau_sc_s``/``tau_ca_s``): the delays drawn again
+    for those runs must equal the trace's, or the features are left out with the reason (the
+    delay code changed since the campaign ran, so the draws are no longer the runs' delays).
+    """  # fmt: skip
     keys: list[str] = []
     labels: list[str] = []
     values: list[np.ndarray] = []
@@ -168,12 +178,22 @@ def campaign_factors(table: pd.DataFrame, dimensions: Sequence[str]) -> Factors:
             run = RunSpec.from_dict(json.loads(text))
             tau = run.network["design_tau_max_s"]
             row = {}
-            for channel, d in run_delays(run).items():
+            drawn = delays_of(run)
+            trace = (traces or {}).get(run.index)
+            if trace is not None and not all(
+                np.array_equal(trace[column].to_numpy(dtype=float), drawn[channel])
+                for channel, column in _TRACE_COLUMNS.items() if column in trace.columns
+            ):  # fmt: skip
+                raise ConfigError(
+                    f"run {run.index}'s delays drawn again differ from its kept trace (the delay "
+                    "code changed since the campaign ran)"
+                )
+            for channel, d in drawn.items():
                 for k, v in delay_features(d, float(tau[channel])).items():
                     row[f"delay.{_SHORT[channel]}.{k}"] = v
             rows.append(row)
     except (NcsVerifyError, KeyError, TypeError, ValueError, OSError) as exc:
-        problem = f"the delays could not be drawn again ({type(exc).__name__}: {exc})"
+        problem = f"the delays could not be drawn again ({exc})"
         rows = []
     if rows:
         for channel in CHANNELS:
@@ -367,13 +387,13 @@ def analyse_invariant(
 
 def sensitivity(
     table: pd.DataFrame, dimensions: Sequence[str], names: Sequence[str], *, seed: int = 0,
-    resamples: int = RESAMPLES,
+    resamples: int = RESAMPLES, traces: Mapping[int, pd.DataFrame] | None = None,
 ) -> tuple[Factors, list[tuple[RsaAnalysis, RsaAnalysis]]]:
-    """The factors and, per invariant in ``names``, its two analyses (deterministic in ``seed``;
-    the table is read in run order)."""  # fmt: skip
+    """The factors (``traces``: see :func:`campaign_factors`) and, per invariant in ``names``,
+    its two analyses (deterministic in ``seed``; the table is read in run order)."""  # fmt: skip
     if "run_index" in table.columns:
         table = table.sort_values("run_index", kind="stable").reset_index(drop=True)
-    factors = campaign_factors(table, dimensions)
+    factors = campaign_factors(table, dimensions, traces)
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
     return factors, [analyse_invariant(table, factors, n, rng=rng, resamples=resamples)
                      for n in names]  # fmt: skip

@@ -33,6 +33,8 @@ from ncsverify.sensitivity import (
     sobol_indices,
 )
 
+#: Kept traces whose delays are compared with the ones drawn again.
+TRACES_CHECKED = 8
 #: Bars shown per panel: every factor above its noise level, and at least this many.
 MIN_SHOWN = 6
 _CHANNEL = {"sensor_to_controller": "sc", "controller_to_actuator": "ca"}
@@ -173,7 +175,9 @@ def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
     names = analysed_invariants(rs.summary, enabled)
     dims = [p for p, _ in rs.spec.dimensions()] if rs.spec is not None else []
     seed = int(rs.spec.seed) if rs.spec is not None else 0
-    factors, results = sensitivity(rs.table, dims, names, seed=seed)
+    # A few kept traces check that the delays drawn again are the runs' own.
+    traces = {i: t for i in rs.kept[:TRACES_CHECKED] if (t := rs.trace(i)) is not None}
+    factors, results = sensitivity(rs.table, dims, names, seed=seed, traces=traces)
     blocks, few = [], []
     for name, (pf, mg) in zip(names, results, strict=True):
         reasons = [f"{a.split}: {a.reason}" for a in (pf, mg) if a.reason]

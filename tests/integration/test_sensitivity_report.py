@@ -2,7 +2,7 @@
 the report's section renders in headless Chromium.
 
 * a short smoke campaign: every kept trace's delays are exactly the ones
-  ``ncsverify.sensitivity.run_delays`` draws again from the run's RunSpec; its report (4 runs)
+  ``ncsverify.sensitivity.delays_of`` draws again from the run's RunSpec; its report (4 runs)
   says why nothing is ranked and draws no sensitivity figure;
 * a Saltelli campaign (N = 32 base points over k_s and the sensor channel's τmax, 128 runs): the
   report ranks factors and shows Sobol' indices, and the page loads in Chromium with no console
@@ -25,7 +25,7 @@ from ncsverify.campaign import parse_campaign
 from ncsverify.campaign.expand import RunSpec
 from ncsverify.cli import main
 from ncsverify.runner import run_campaign
-from ncsverify.sensitivity import MIN_RUNS, MIN_SOBOL_BASE, run_delays
+from ncsverify.sensitivity import MIN_RUNS, MIN_SOBOL_BASE, campaign_factors, delays_of
 
 
 def _run(tmp_path_factory, name: str, text: str) -> tuple[Path, Path]:
@@ -82,7 +82,7 @@ def test_delays_drawn_again_are_the_simulated_ones(smoke):
         index = int(path.stem.split("_")[1])
         run = RunSpec.from_dict(json.loads(table.set_index("run_index").loc[index,
                                                                              "run_spec_json"]))
-        again = run_delays(run)
+        again = delays_of(run)
         for channel, column in (("sensor_to_controller", "tau_sc_s"),
                                 ("controller_to_actuator", "tau_ca_s")):  # fmt: skip
             seen = trace[column].to_numpy(dtype=float)
@@ -90,6 +90,21 @@ def test_delays_drawn_again_are_the_simulated_ones(smoke):
             assert np.array_equal(seen, again[channel]), (index, channel)  # inf == inf here
         lost += int(np.isinf(again["controller_to_actuator"]).sum())
     assert lost > 0  # the loss process did drop messages, so "losses" was compared too
+
+
+def test_delay_features_are_left_out_when_the_draws_differ_from_a_kept_trace(smoke):
+    results, _ = smoke
+    table = pd.read_parquet(results / "chunks").sort_values("run_index")
+    path = sorted((results / "traces").glob("run_*.parquet"))[0]
+    index = int(path.stem.split("_")[1])
+    trace = pd.read_parquet(path)
+    same = campaign_factors(table, ["plant.parameters.k_s"], {index: trace})
+    assert same.problem is None and "delay.ca.losses" in same.keys
+    changed = trace.copy()
+    changed.loc[changed.index[5], "tau_sc_s"] += 1e-9
+    other = campaign_factors(table, ["plant.parameters.k_s"], {index: changed})
+    assert other.keys == ("plant.parameters.k_s",)
+    assert f"run {index}'s delays drawn again differ from its kept trace" in other.problem
 
 
 def test_too_few_runs_give_a_sentence_and_no_figure(smoke):
