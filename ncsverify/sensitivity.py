@@ -208,31 +208,37 @@ def campaign_factors(
 
 
 # ------------------------------------------------------------------------------------------
-# Distances between two groups of runs, for weight matrices (one row per replicate).
-def _ks_distance(x: np.ndarray, wa: np.ndarray, wb: np.ndarray) -> np.ndarray:
-    """KS distance between the weighted empirical CDFs of ``x`` (n,) under the weights
-    ``wa``, ``wb`` (R, n) of the two groups, per row; ties are one step of the CDF."""
+# Distances between two groups of runs. Each replicate (a column) is given by ``diff`` = the first
+# group's weights over their sum minus the second's, shape (n, replicates): the two weighted
+# empirical distributions' difference, whose cumulative sum is F₁ − F₂.
+def _ks_distance(x: np.ndarray, diff: np.ndarray) -> np.ndarray:
+    """KS distance sup |F₁ − F₂| over the values of ``x`` (n,), per column of ``diff``; ties
+    are one step of the CDFs."""
     order = np.argsort(x, kind="stable")
     xs = x[order]
     ends = np.flatnonzero(np.append(xs[1:] != xs[:-1], True))  # last index of each tie group
-    fa = np.cumsum(wa[:, order], axis=1)[:, ends] / wa.sum(axis=1, keepdims=True)
-    fb = np.cumsum(wb[:, order], axis=1)[:, ends] / wb.sum(axis=1, keepdims=True)
-    return np.abs(fa - fb).max(axis=1)
+    # (clipped: rounding in the cumulative sum may overshoot 1 by ~1e-15)
+    return np.minimum(np.abs(np.cumsum(diff[order], axis=0)[ends]).max(axis=0), 1.0)
 
 
-def _tv_distance(codes: np.ndarray, k: int, wa: np.ndarray, wb: np.ndarray) -> np.ndarray:
-    """Total variation distance between the weighted category frequencies, per row."""
-    onehot = np.zeros((codes.size, k))
-    onehot[np.arange(codes.size), codes.astype(int)] = 1.0
-    pa = (wa @ onehot) / wa.sum(axis=1, keepdims=True)
-    pb = (wb @ onehot) / wb.sum(axis=1, keepdims=True)
-    return 0.5 * np.abs(pa - pb).sum(axis=1)
+def _tv_distance(codes: np.ndarray, k: int, diff: np.ndarray) -> np.ndarray:
+    """Total variation distance ½ Σ_c |p₁(c) − p₂(c)| per column of ``diff``."""
+    onehot = np.zeros((k, codes.size), dtype=diff.dtype)
+    onehot[codes.astype(int), np.arange(codes.size)] = 1.0
+    return np.minimum(0.5 * np.abs(onehot @ diff).sum(axis=0), 1.0)
 
 
-def _distance(x, categories, wa, wb) -> np.ndarray:
+def _distance(x: np.ndarray, categories: tuple[str, ...] | None, diff: np.ndarray) -> np.ndarray:
     if categories is None:
-        return _ks_distance(x, wa, wb)
-    return _tv_distance(x, len(categories), wa, wb)
+        return _ks_distance(x, diff)
+    return _tv_distance(x, len(categories), diff)
+
+
+def _difference(wa: np.ndarray, wb: np.ndarray) -> np.ndarray:
+    """(n, R) ``diff`` of the weights (R, n) of the two groups."""
+    return np.ascontiguousarray(
+        (wa / wa.sum(axis=1, keepdims=True) - wb / wb.sum(axis=1, keepdims=True)).T
+    )
 
 
 def _bootstrap_weights(group: np.ndarray, rng: np.random.Generator, reps: int) -> np.ndarray:
@@ -293,22 +299,32 @@ def rsa(
     bootstrap interval and permutation noise level; sorted largest first. Returns the effects
     and the labels of factors constant over these runs."""  # fmt: skip
     g = np.asarray(group, dtype=bool)
-    ones = g[None, :].astype(float)
-    boot_a = _bootstrap_weights(g, rng, resamples)
-    boot_b = _bootstrap_weights(~g, rng, resamples)
+    point = _difference(g[None, :].astype(float), (~g)[None, :].astype(float))
+    boot = _difference(_bootstrap_weights(g, rng, resamples),
+                       _bootstrap_weights(~g, rng, resamples))  # fmt: skip
     perm = rng.permuted(np.tile(g, (resamples, 1)), axis=1).astype(float)
+    null_diff = _difference(perm, 1.0 - perm)
+    # For a numeric factor without ties the KS distance depends on the ranks alone, so its
+    # permutation distribution is the same for every such factor: computed once, on the ranks.
+    untied_null: np.ndarray | None = None
     alpha = 1.0 - confidence
     effects, constant = [], []
     for key, label, x, cats in zip(
         factors.keys, factors.labels, factors.values, factors.categories, strict=True
     ):
-        if np.isnan(x).any() or np.unique(x).size < 2:
+        n_unique = np.unique(x).size
+        if np.isnan(x).any() or n_unique < 2:
             constant.append(label)
             continue
-        d = float(_distance(x, cats, ones, 1.0 - ones)[0])
-        boot = _distance(x, cats, boot_a, boot_b)
-        null = _distance(x, cats, perm, 1.0 - perm)
-        lo, hi = np.quantile(boot, [alpha / 2, 1 - alpha / 2])
+        d = float(_distance(x, cats, point)[0])
+        spread = _distance(x, cats, boot)
+        if cats is None and n_unique == x.size:
+            if untied_null is None:
+                untied_null = _ks_distance(np.arange(x.size, dtype=float), null_diff)
+            null = untied_null
+        else:
+            null = _distance(x, cats, null_diff)
+        lo, hi = np.quantile(spread, [alpha / 2, 1 - alpha / 2])
         effects.append(
             FactorEffect(key=key, label=label, distance=d, low=float(lo), high=float(hi),
                          noise=float(np.quantile(null, confidence)), categorical=cats is not None)

@@ -92,7 +92,7 @@ def test_the_one_factor_the_margin_depends_on_ranks_first_and_the_others_are_noi
         assert analysis.reason is None and analysis.n == n
         first, *rest = analysis.effects
         assert first.key == "x2" and first.distance > 0.9 and first.above_noise
-        assert first.low <= first.distance <= first.high + 1e-12
+        assert first.low - 1e-9 <= first.distance <= first.high + 1e-9
         for e in rest:  # independent of the margin: at the level chance reaches
             assert e.distance < 1.3 * e.noise and e.distance < 0.1, e
     assert pf.n_group == int((margin < 0).sum())
