@@ -38,14 +38,15 @@ def table(name: str) -> pd.DataFrame:
 
 
 def table_text(frame: pd.DataFrame) -> str:
-    """The table as CSV; floats via ``repr`` (round-trip exact), missing cells as ``NA``."""
+    """The table as CSV; floats via ``repr`` (round-trip exact), missing cells as ``NA``, and
+    the clone's absolute path (run specs record the campaign's folder) as ``<repository>``."""
     out = frame.copy()
     for column in out.columns:
         if pd.api.types.is_float_dtype(out[column]):
             out[column] = [repr(float(v)) if pd.notna(v) else "NA" for v in out[column]]
     buffer = io.StringIO()
     out.to_csv(buffer, index=False, na_rep="NA", lineterminator="\n")
-    return buffer.getvalue()
+    return buffer.getvalue().replace(str(ROOT), "<repository>")
 
 
 def golden_path(name: str) -> Path:
