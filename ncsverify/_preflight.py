@@ -1,9 +1,10 @@
 """Checks made before a campaign simulates anything, so bad flags or an unusable environment fail
 in a second with a one-line message instead of after minutes of simulation (or never).
 
-Every check raises :class:`~ncsverify.errors.ConfigError` (a bad value: the flag or key and the
-value) or :class:`~ncsverify.errors.EnvironmentProblem` (a place or service that does not work:
-where, why, and what to do) and writes nothing that outlives it.
+Every check raises :class:`~ncsverify.errors.ConfigError` (a bad value: the parameter or key and
+the value, parameters as :class:`~ncsverify.errors.Param` so the CLI can name its flags) or
+:class:`~ncsverify.errors.EnvironmentProblem` (a place or service that does not work: where, why,
+and what to do) and writes nothing that outlives it.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import socket
 from pathlib import Path
 
 from ncsverify._validation import check_int
-from ncsverify.errors import ConfigError, EnvironmentProblem
+from ncsverify.errors import ConfigError, EnvironmentProblem, Param
 
 #: Seconds to wait for a dask scheduler to accept a connection.
 SCHEDULER_TIMEOUT_S = 5.0
@@ -22,13 +23,16 @@ SCHEDULER_TIMEOUT_S = 5.0
 MAX_JOBS = 1024
 
 
-def check_count(flag: str, value: object, *, maximum: int | None = None) -> int | None:
-    """``value`` as an int >= 1 (None stays None), else ConfigError naming ``flag``."""
+def check_count(name: str, value: object, *, maximum: int | None = None) -> int | None:
+    """``value`` as an int >= 1 (None stays None), else ConfigError naming parameter ``name``."""
     if value is None:
         return None
-    number = check_int(flag, value, minimum=1)
+    try:
+        number = check_int(name, value, minimum=1)
+    except ConfigError as exc:  # "NAME must ...": the name as a parameter
+        raise ConfigError(Param(name), str(exc).removeprefix(name)) from None
     if maximum is not None and number > maximum:
-        raise ConfigError(f"{flag} must be <= {maximum}, got {number}")
+        raise ConfigError(Param(name), f" must be <= {maximum}, got {number}")
     return number
 
 
@@ -39,13 +43,13 @@ def _existing_ancestor(path: Path) -> Path:
     return path
 
 
-def check_writable_folder(folder: str | Path, what: str) -> None:
+def check_writable_folder(folder: str | Path, what: str | Param) -> None:
     """``folder`` (existing or to be created) can take new files: a probe file is created in it,
-    or in its nearest existing ancestor, and removed. ``what`` names the flag in messages."""
+    or in its nearest existing ancestor, and removed. ``what`` names it in messages."""
     anchor = _existing_ancestor(Path(folder))
     if not anchor.is_dir():
         raise ConfigError(
-            f"{what}: {str(anchor)!r} is a file, not a folder; choose a path under a folder"
+            what, f": {str(anchor)!r} is a file, not a folder; choose a path under a folder"
         )
     probe = anchor / f".ncsverify-probe-{os.getpid()}"
     try:
@@ -53,7 +57,7 @@ def check_writable_folder(folder: str | Path, what: str) -> None:
         os.close(fd)
     except OSError as exc:
         raise EnvironmentProblem(
-            f"{what}: cannot write in {str(anchor)!r} ({exc.strerror or exc}); choose a "
+            what, f": cannot write in {str(anchor)!r} ({exc.strerror or exc}); choose a "
             "writable place"
         ) from None
     finally:
@@ -61,33 +65,38 @@ def check_writable_folder(folder: str | Path, what: str) -> None:
             probe.unlink()
 
 
-def check_writable_file(path: str | Path, what: str) -> None:
-    """A file can be written (atomically: a temp file next to it, renamed) at ``path``."""
+def check_writable_file(path: str | Path, what: str | Param) -> None:
+    """A file can be written (atomically: a temp file next to it, renamed) at ``path``.
+    ``what`` names it in messages (a :class:`Param` is shown with the path as its value)."""
     target = Path(path)
+    named = Param(what.name, str(target)) if isinstance(what, Param) else f"{what} {str(target)!r}"
     if target.is_dir():
-        raise ConfigError(f"{what} {str(target)!r} is a folder; give a file path")
-    check_writable_folder(target.parent, f"{what} {str(target)!r}")
+        raise ConfigError(named, " is a folder; give a file path")
+    check_writable_folder(target.parent, named)
 
 
 def check_scheduler(address: str | None) -> None:
     """A dask scheduler accepts TCP connections at ``address`` (``tcp://host:port`` or
     ``host:port``; other schemes are left to dask), within :data:`SCHEDULER_TIMEOUT_S`."""
     if not address:
-        raise ConfigError("--backend dask needs --scheduler ADDRESS (e.g. tcp://host:8786)")
+        raise ConfigError(
+            Param("backend", "dask"), " needs ", Param("scheduler"),
+            " (the dask scheduler's address, e.g. tcp://host:8786)",
+        )  # fmt: skip
     scheme, _, rest = address.rpartition("://")
     if scheme not in ("", "tcp", "tls"):
         return
     host, sep, port = rest.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ConfigError(f"--scheduler must look like tcp://HOST:PORT, got {address!r}")
+        raise ConfigError(Param("scheduler"), f" must look like tcp://HOST:PORT, got {address!r}")
     try:
         with socket.create_connection((host.strip("[]"), int(port)), SCHEDULER_TIMEOUT_S):
             pass
     except OSError as exc:
         reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
         raise EnvironmentProblem(
-            f"--scheduler {address}: no dask scheduler answers there ({reason}); start one "
-            "(`dask scheduler`) or give the address it prints"
+            Param("scheduler", address), f": no dask scheduler answers there ({reason}); start "
+            "one (`dask scheduler`) or give the address it prints"
         ) from None
 
 

@@ -33,6 +33,20 @@ EXIT_INTERNAL = 4
 EXIT_INTERRUPTED = 130
 EXIT_BROKEN_PIPE = 128 + 13  # what a shell reports for a process ended by SIGPIPE
 
+#: The flag of each Python parameter an error can name (``ncsverify.errors.Param``): the library
+#: raises with the parameter (``n_jobs=0``), the CLI reports the flag the user typed (``--jobs 0``).
+PARAMETER_FLAGS = {
+    "n_jobs": "--jobs",
+    "runs": "--runs",
+    "chunk_runs": "--chunk-runs",
+    "backend": "--backend",
+    "scheduler": "--scheduler",
+    "out_dir": "--out",
+    "junit": "--junit",
+    "resume": "--resume",
+    "run_index": "--run",
+}
+
 
 class _Parser(argparse.ArgumentParser):
     """Usage errors as one line naming the flag, exit 2 (argparse prints the usage too); every
@@ -564,7 +578,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout.flush()  # a closed pipe shows here, not after main has returned
         return code
     except NcsVerifyError as exc:
-        _say(f"{prefix}: error: {exc}")
+        _say(f"{prefix}: error: {exc.spelled(PARAMETER_FLAGS)}")
         return EXIT_USAGE
     except KeyboardInterrupt:
         _say(f"{prefix}: interrupted")

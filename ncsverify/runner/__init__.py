@@ -59,7 +59,7 @@ from ncsverify.runner.campaign import (
     run_campaign,
 )
 from ncsverify.runner.folder import (
-    check_flags,
+    check_run_options,
     default_results_dir,
     open_results_folder,
     preflight,
@@ -79,8 +79,8 @@ __all__ = [
     "auto_chunk_runs",
     "batch_key",
     "build_plant",
-    "check_flags",
     "check_group",
+    "check_run_options",
     "compatible_groups",
     "controller_design",
     "default_results_dir",

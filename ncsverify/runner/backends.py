@@ -21,7 +21,7 @@ from ncsverify._malloc import reuse_freed_memory
 from ncsverify._pool import deferred_interrupts, local_pool
 from ncsverify._preflight import SCHEDULER_TIMEOUT_S, check_scheduler
 from ncsverify.campaign import RunSpec
-from ncsverify.errors import EnvironmentProblem
+from ncsverify.errors import EnvironmentProblem, Param
 from ncsverify.runner.batch import compatible_groups, simulate_runs, trace_runs
 from ncsverify.runner.build import n_steps
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
@@ -137,15 +137,15 @@ def _execute_dask(
         from distributed import as_completed as dask_completed
     except ImportError as exc:  # pragma: no cover - depends on the installed extras
         raise EnvironmentProblem(
-            "--backend dask needs the 'dask' extra: pip install 'ncsverify[dask]'"
+            Param("backend", "dask"), " needs the 'dask' extra: pip install 'ncsverify[dask]'"
         ) from exc
     check_scheduler(scheduler)
     try:
         client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
     except (OSError, TimeoutError) as exc:
         raise EnvironmentProblem(
-            f"--scheduler {scheduler}: cannot connect to the dask scheduler ({exc}); start it "
-            "or give the right address"
+            Param("scheduler", scheduler), f": cannot connect to the dask scheduler ({exc}); "
+            "start it or give the right address"
         ) from exc
     with client:
         futures = [client.submit(fn, *task, pure=False) for task in tasks]

@@ -52,7 +52,7 @@ from ncsverify.results import (
 from ncsverify.runner import backends
 from ncsverify.runner.backends import DEFAULT_CHUNK_RUNS, execute, make_chunks, trace_chunk
 from ncsverify.runner.batch import invariant_options
-from ncsverify.runner.folder import check_flags, open_results_folder, preflight
+from ncsverify.runner.folder import check_run_options, open_results_folder, preflight
 from ncsverify.runner.latency import LATENCY_FILE, measure_latency
 from ncsverify.runner.progress import Progress, say
 from ncsverify.runner.records import design_record, recorded_runs
@@ -200,7 +200,7 @@ def run_campaign(
     controller's latency is measured apart (:func:`measure_latency`) and written beside the
     verdict.
     """
-    check_flags(runs=runs, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend)
+    check_run_options(runs=runs, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend)
     if until_decided:
         spec = dataclasses.replace(
             spec, statistics=dataclasses.replace(spec.statistics, stopping="sequential")

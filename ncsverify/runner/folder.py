@@ -20,7 +20,7 @@ from ncsverify._preflight import (
 )
 from ncsverify._validation import check_choice
 from ncsverify.campaign import CampaignSpec, expand
-from ncsverify.errors import ConfigError
+from ncsverify.errors import ConfigError, Param
 from ncsverify.results import (
     MANIFEST,
     chunk_files,
@@ -36,7 +36,7 @@ from ncsverify.runner.build import n_steps
 from ncsverify.runner.progress import say
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 
-__all__ = ["check_flags", "default_results_dir", "open_results_folder", "preflight"]
+__all__ = ["check_run_options", "default_results_dir", "open_results_folder", "preflight"]
 
 
 def default_results_dir(name: str, parent: str | Path = "reports") -> Path:
@@ -48,13 +48,13 @@ def default_results_dir(name: str, parent: str | Path = "reports") -> Path:
     if not name or Path(name).name != name or name in (".", "..") or not inside:
         raise ConfigError(
             f"name = {name!r} cannot name a folder inside {str(root)!r}/ (the default results "
-            "folder): use a plain name (letters, digits, '-', '_'), or give --out DIR"
-        )
+            "folder): use a plain name (letters, digits, '-', '_'), or give ", Param("out_dir"),
+        )  # fmt: skip
     return folder
 
 
 def check_resumable(out: Path, spec: CampaignSpec, table: pd.DataFrame) -> None:
-    """Refuse to resume a folder holding another campaign's runs (or another --runs count,
+    """Refuse to resume a folder holding another campaign's runs (or another number of runs,
     which changes a space-filling design): mixing them would report one campaign's evidence
     under another's hash. ``table``: the folder's readable chunks."""
     digest = spec.campaign_hash()
@@ -63,10 +63,11 @@ def check_resumable(out: Path, spec: CampaignSpec, table: pd.DataFrame) -> None:
     hashes = {json.loads(text)["campaign_hash"] for text in table.get("run_spec_json", [])}
     if foreign or hashes - {digest}:
         raise ConfigError(
-            f"--resume: {out} holds runs of another campaign (hash {sorted(hashes)[0][:12]}, "
-            f"this one {digest[:12]}, runs outside 0..{spec.runs - 1}: {foreign[:5]}); "
-            "use the same campaign file and --runs, or another --out folder"
-        )
+            Param("resume", True), f": {out} holds runs of another campaign (hash "
+            f"{sorted(hashes)[0][:12]}, this one {digest[:12]}, runs outside "
+            f"0..{spec.runs - 1}: {foreign[:5]}); use the same campaign file and ", Param("runs"),
+            ", or another ", Param("out_dir"), " folder",
+        )  # fmt: skip
 
 
 #: Memory the campaign's own process holds per run (its expanded spec, task dict and results
@@ -82,12 +83,19 @@ _WORKER_BASE_BYTES = 320 * 2**20
 _EXPAND_FOR_ESTIMATE_MAX_RUNS = 10_000
 
 
-def check_flags(*, runs: int | None, n_jobs: int, chunk_runs: int | None, backend: str) -> None:
-    """Bounds of the run options, each error naming its flag (``--runs 0``, ``--jobs -1``)."""
-    check_choice("--backend", backend, BACKENDS)
-    check_count("--jobs", n_jobs, maximum=MAX_JOBS)
-    check_count("--runs", runs)
-    check_count("--chunk-runs", chunk_runs)
+def check_run_options(
+    *, runs: int | None, n_jobs: int, chunk_runs: int | None, backend: str
+) -> None:
+    """Bounds of :func:`~ncsverify.runner.campaign.run_campaign`'s options, each error naming
+    its parameter (:class:`~ncsverify.errors.Param`: ``n_jobs`` from Python, ``--jobs`` from the
+    CLI)."""
+    try:
+        check_choice("backend", backend, BACKENDS)
+    except ConfigError as exc:
+        raise ConfigError(Param("backend"), str(exc).removeprefix("backend")) from None
+    check_count("n_jobs", n_jobs, maximum=MAX_JOBS)
+    check_count("runs", runs)
+    check_count("chunk_runs", chunk_runs)
 
 
 def _trace_bytes_per_run(spec: CampaignSpec) -> int:
@@ -129,21 +137,23 @@ def preflight(
     available = available_memory_bytes()
     if available is not None and table + work > available:
         raise ConfigError(
-            f"runs = {spec.runs} with --jobs {n_jobs} and chunks of {chunk} runs needs about "
-            f"{gib(table + work)} of memory ({gib(table)} for the runs' table, {gib(work)} for "
-            f"the chunks in flight), {gib(available)} is available: lower runs (or --runs), "
-            "--chunk-runs or --jobs, or split the campaign"
-        )
+            f"runs = {spec.runs} with ", Param("n_jobs", n_jobs), f" and chunks of {chunk} runs "
+            f"needs about {gib(table + work)} of memory ({gib(table)} for the runs' table, "
+            f"{gib(work)} for the chunks in flight), {gib(available)} is available: lower runs "
+            "(or ", Param("runs"), "), ", Param("chunk_runs"), " or ", Param("n_jobs"),
+            ", or split the campaign",
+        )  # fmt: skip
+    named = Param("out_dir", str(out))
     if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {str(out)!r} is a file; give a results folder")
+        raise ConfigError(named, " is a file; give a results folder")
     if out.is_dir() and any(out.iterdir()) and not is_results_folder(out):
         raise ConfigError(
-            f"--out {str(out)!r} exists and is not an ncsverify results folder (it has no "
-            f"{MANIFEST} and no chunks/); give a new or empty folder"
-        )
-    check_writable_folder(out, f"--out {str(out)!r}")
+            named, f" exists and is not an ncsverify results folder (it has no {MANIFEST} and "
+            "no chunks/); give a new or empty folder",
+        )  # fmt: skip
+    check_writable_folder(out, named)
     if junit is not None:
-        check_writable_file(junit, "--junit")
+        check_writable_file(junit, Param("junit"))
     if backend == "dask":
         check_scheduler(scheduler)
 
@@ -160,15 +170,16 @@ def open_results_folder(out: Path, spec: CampaignSpec, *, resume: bool) -> froze
     bad = unreadable_chunks(out)
     if not resume:
         detail = (
-            f"; chunk {bad[0][0].name} cannot be read ({bad[0][1]}), which --resume repairs"
+            [f"; chunk {bad[0][0].name} cannot be read ({bad[0][1]}), which ",
+             Param("resume", True), " repairs"]
             if bad
-            else ""
-        )
+            else []
+        )  # fmt: skip
         raise ConfigError(
-            f"--out {str(out)!r} already holds results of this or another campaign "
-            f"({len(chunk_files(out))} chunks){detail}; use --resume to complete them, or "
-            "choose another --out folder"
-        )
+            Param("out_dir", str(out)), " already holds results of this or another campaign "
+            f"({len(chunk_files(out))} chunks)", *detail, "; use ", Param("resume", True),
+            " to complete them, or choose another ", Param("out_dir"), " folder",
+        )  # fmt: skip
     unreadable = {path for path, _ in bad}
     frames = [read_chunk(p) for p in chunk_files(out) if p not in unreadable]
     check_resumable(out, spec, pd.concat(frames, ignore_index=True) if frames else pd.DataFrame())

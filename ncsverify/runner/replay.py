@@ -9,7 +9,7 @@ from typing import Any
 import pandas as pd
 
 from ncsverify.campaign import RunSpec
-from ncsverify.errors import ConfigError
+from ncsverify.errors import ConfigError, Param
 from ncsverify.results import MANIFEST, read_manifest, read_results
 from ncsverify.runner.batch import simulate_runs, trace_runs
 
@@ -29,8 +29,8 @@ def replay(results_dir: str | Path, run_index: int) -> tuple[RunSpec, dict[str, 
     match = table[table["run_index"] == run_index]
     if match.empty:
         raise ConfigError(
-            f"--run {run_index} is not in {results_dir} (runs {int(table['run_index'].min())}.."
-            f"{int(table['run_index'].max())})"
+            Param("run_index", run_index), f" is not in {results_dir} (runs "
+            f"{int(table['run_index'].min())}..{int(table['run_index'].max())})"
         )
     run = RunSpec.from_dict(json.loads(match.iloc[0]["run_spec_json"]))
     if run.campaign_hash != manifest["campaign_hash"]:
@@ -41,7 +41,7 @@ def replay(results_dir: str | Path, run_index: int) -> tuple[RunSpec, dict[str, 
     if "invariants" not in manifest:
         raise ConfigError(
             f"{Path(results_dir) / MANIFEST} has no key 'invariants': restore it, or run the "
-            "campaign again with --resume (which rewrites it)"
+            "campaign again with ", Param("resume", True), " (which rewrites it)"
         )
     invariants = manifest["invariants"]
     row = simulate_runs([run], invariants)[0]

@@ -16,6 +16,8 @@ from _smoke import short_smoke_text
 
 from ncsverify.campaign import load_campaign
 from ncsverify.cli import main
+from ncsverify.errors import ConfigError, NcsVerifyError
+from ncsverify.results import chunk_files
 from ncsverify.runner import run_campaign
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -120,8 +122,57 @@ def test_bad_run_flags(capsys, results, tmp_path, flags, named):
     code, _, err = _cli(capsys, "run", path, "--out", tmp_path / "out", *flags)
     assert code == 2
     _one_line(err, named)
+    # The CLI names its flags, never the Python parameters behind them.
+    assert not any(name in err for name in ("n_jobs", "chunk_runs", "out_dir", "scheduler=")), err
     assert time.monotonic() - t0 < 10  # refused up front (the scheduler within its timeout)
     assert _snapshot(tmp_path) == before and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("options", "named"),
+    [
+        ({"n_jobs": 0}, "n_jobs must be >= 1, got 0"),
+        ({"n_jobs": -1}, "n_jobs must be >= 1"),
+        ({"n_jobs": 100000}, "n_jobs must be <= 1024"),
+        ({"n_jobs": "two"}, "n_jobs must be an integer"),
+        ({"runs": 0}, "runs must be >= 1"),
+        ({"runs": 1.5}, "runs must be an integer"),
+        ({"runs": 10**12}, "runs"),
+        ({"chunk_runs": 0}, "chunk_runs must be >= 1"),
+        ({"chunk_runs": 10**9, "runs": 10**6}, "chunk_runs"),
+        ({"backend": "threads"}, "backend must be one of"),
+        ({"backend": "dask"}, "backend='dask' needs scheduler"),
+        ({"backend": "dask", "scheduler": "nonsense"}, "scheduler must look like"),
+        ({"backend": "dask", "scheduler": "tcp://127.0.0.1:1"}, "scheduler='tcp://127.0.0.1:1'"),
+    ],
+)
+def test_bad_run_campaign_arguments_name_the_python_parameters(results, tmp_path, options, named):
+    """The same bad values as test_bad_run_flags, given to run_campaign: the error names the
+    parameter (``n_jobs``), not the CLI's flag (``--jobs``)."""
+    path, _ = results
+    with pytest.raises(NcsVerifyError) as info:
+        run_campaign(load_campaign(path), out_dir=tmp_path / "out", progress=False, **options)
+    message = str(info.value)
+    assert named in message and "--" not in message, message
+    assert not (tmp_path / "out").exists()
+
+
+def test_results_folder_errors_name_out_dir_from_python_and_out_from_the_cli(
+    capsys, results, copy, tmp_path
+):
+    path, _ = results
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine")
+    with pytest.raises(ConfigError, match=f"^out_dir='{a_file}' is a file"):
+        run_campaign(load_campaign(path), out_dir=a_file, progress=False)
+    chunk_files(copy)[0].unlink()  # incomplete: neither reused nor overwritten
+    with pytest.raises(ConfigError, match="; use resume=True to complete them") as info:
+        run_campaign(load_campaign(path), out_dir=copy, progress=False)
+    assert str(info.value).startswith(f"out_dir='{copy}' already holds results")
+    assert "--" not in str(info.value)
+    code, _, err = _cli(capsys, "run", path, "--out", a_file, "--no-report")
+    assert code == 2
+    _one_line(err, f"--out {a_file} is a file")
 
 
 def test_out_is_a_file_or_read_only_or_a_foreign_folder(capsys, results, tmp_path, readonly):

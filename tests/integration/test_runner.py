@@ -163,11 +163,11 @@ def test_existing_results_are_never_overwritten(tmp_path, monkeypatch):
     assert {p.name: p.read_bytes() for p in chunk_files(tmp_path / "out")} == chunks
     # Other code (uncommitted changes), or an incomplete folder: refused.
     state["dirty"] = True
-    with pytest.raises(Exception, match="--resume"):
+    with pytest.raises(Exception, match=r"resume=True"):
         run_campaign(spec, out_dir=tmp_path / "out")
     state["dirty"] = False
     chunk_files(tmp_path / "out")[0].unlink()
-    with pytest.raises(Exception, match="--resume"):
+    with pytest.raises(Exception, match=r"resume=True"):
         run_campaign(spec, out_dir=tmp_path / "out")
 
 
