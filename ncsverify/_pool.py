@@ -1,11 +1,12 @@
 """The local worker pool for campaign chunks: supervised worker processes, one pipe each.
 
-On Linux the workers are forked from the campaign's process (``multiprocessing``'s ``fork``
-context), so they start with everything it has imported already (numpy, scipy, pandas, numba,
-the package, which a spawned worker would import again). That is
-safe here because the pool forks from the main thread before the process has started any thread
-of its own, and the libraries that keep thread pools (OpenBLAS, Arrow) re-create them in a forked
-child. Elsewhere (macOS, Windows: no safe ``fork``) the workers are spawned, single-threaded.
+With ``fork=True`` on Linux the workers are forked from the campaign's process
+(``multiprocessing``'s ``fork`` context; the global start method is left alone), so they start
+with everything it has imported already (numpy, scipy, pandas, numba, the package, which a
+spawned worker would import again). That is safe only in a process that forks from its main
+thread before starting any thread of its own (the CLI's; the libraries that keep thread pools,
+OpenBLAS and Arrow, re-create them in a forked child), so the caller decides. Otherwise, and
+elsewhere (macOS, Windows: no safe ``fork``), the workers are spawned, single-threaded.
 
 Each worker has its own pipe and runs one task at a time, so the supervisor always knows which
 task a worker held when it died (SIGKILL, the out-of-memory killer): that worker is replaced and
@@ -33,7 +34,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import wait
-from typing import Any
+from typing import Any, cast
 
 #: Thread-count variables of the BLAS/OpenMP/numba runtimes (the ones joblib sets for its loky
 #: workers too): with one process per core, threads inside a worker only oversubscribe.
@@ -47,7 +48,7 @@ RETRIES_AFTER_WORKER_DEATH = 1
 _STOP_GRACE_S = 5.0
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
-_CURRENT: dict[int, WorkerPool] = {}
+_CURRENT: dict[tuple[int, bool], WorkerPool] = {}
 
 
 def _use_fork() -> bool:
@@ -119,7 +120,10 @@ class _Worker:
             daemon=True,
             name="ncsverify-worker",
         )
+        unset = multiprocessing.get_start_method(allow_none=True) is None
         self.process.start()
+        if unset:  # starting a spawned process fixes the global default: leave it unset
+            multiprocessing.set_start_method(None, force=True)
         child_end.close()
         self.conn = parent_end
         self.task: int | None = None
@@ -144,11 +148,12 @@ def death_cause(exitcode: int | None, pid: int | None) -> str:
 
 
 class WorkerPool:
-    """``n_jobs`` supervised worker processes (see the module docstring)."""
+    """``n_jobs`` supervised worker processes, forked when ``fork`` and the platform allow it,
+    else spawned (see the module docstring)."""
 
-    def __init__(self, n_jobs: int) -> None:
+    def __init__(self, n_jobs: int, *, fork: bool = True) -> None:
         self.n_jobs = n_jobs
-        self._ctx = multiprocessing.get_context("fork" if _use_fork() else "spawn")
+        self._ctx = multiprocessing.get_context("fork" if fork and _use_fork() else "spawn")
         self._threads = str(max(1, (os.cpu_count() or 1) // n_jobs))
         self._workers: list[_Worker] = []
 
@@ -232,7 +237,7 @@ class WorkerPool:
                             yield reply[1]
                             continue
                     if worker.process.sentinel in ready or worker.conn in ready:
-                        index, pid = worker.task, worker.process.pid
+                        index, pid = cast(int, worker.task), worker.process.pid  # busy
                         worker.process.join(_STOP_GRACE_S)
                         cause = death_cause(worker.process.exitcode, pid)
                         worker.task = None
@@ -276,11 +281,11 @@ def _warn(message: str) -> None:
         print(f"warning: {message}", file=sys.stderr, flush=True)
 
 
-def local_pool(n_jobs: int) -> WorkerPool:
+def local_pool(n_jobs: int, *, fork: bool = True) -> WorkerPool:
     """The pool with ``n_jobs`` worker processes (its workers start on first use)."""
-    pool = _CURRENT.get(n_jobs)
+    pool = _CURRENT.get((n_jobs, fork))
     if pool is None:
-        pool = _CURRENT[n_jobs] = WorkerPool(n_jobs)
+        pool = _CURRENT[n_jobs, fork] = WorkerPool(n_jobs, fork=fork)
     return pool
 
 

@@ -71,7 +71,7 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         nothing = action.default is None or action.default is False or action.default == []
         if "default" in text or nothing or action.default is argparse.SUPPRESS:
             return text
-        return super()._get_help_string(action)
+        return super()._get_help_string(action) or ""
 
 
 class _Choices:
@@ -224,8 +224,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
     def run(args: argparse.Namespace) -> int:
         from ncsverify.campaign import load_campaign
-        from ncsverify.runner import default_results_dir, run_campaign
+        from ncsverify.runner import configure_process, default_results_dir, run_campaign
 
+        # The CLI owns its process: faster allocation, forked workers, Ctrl-C saves the chunks.
+        configure_process()
         spec = load_campaign(args.file)
         out = Path(args.out) if args.out else default_results_dir(spec.name)
         args.results_dir = out

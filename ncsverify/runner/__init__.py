@@ -13,10 +13,12 @@ Data flows one way through the package's modules (docs/develop.md "Layer order")
 - :mod:`~ncsverify.runner.campaign`: the orchestration (:func:`run_campaign`);
 - :mod:`~ncsverify.runner.replay`: one stored run re-simulated from its seed.
 
-The result table does not depend on the backend, the worker count or the chunking (a test proves
-it); only measured times (wall time, latency) vary between executions. Processes that run chunks
-keep freed heap memory for reuse (:mod:`ncsverify._malloc`, a process-wide allocator setting,
-also applied by :func:`run_campaign` to its caller's process).
+- :mod:`~ncsverify.runner.process`: the process-wide effects a caller opts in to
+  (:func:`configure_process`: allocator, forked workers, signal handling); a library caller's
+  process is left as it is unless it calls it.
+
+The result table does not depend on the backend, the worker count, the chunking or the process
+settings (tests prove it); only measured times (wall time, latency) vary between executions.
 
 Everything a caller needs is importable from this package (``__all__``); the submodules'
 other names are internal.
@@ -65,6 +67,7 @@ from ncsverify.runner.folder import (
     preflight,
 )
 from ncsverify.runner.latency import LATENCY_FILE, measure_latency
+from ncsverify.runner.process import ProcessSettings, configure_process, process_settings
 from ncsverify.runner.progress import Progress, say
 from ncsverify.runner.records import design_record, recorded_runs
 from ncsverify.runner.replay import replay
@@ -75,6 +78,7 @@ __all__ = [
     "DEFAULT_SUBSTEP_S",
     "LATENCY_FILE",
     "CampaignOutcome",
+    "ProcessSettings",
     "Progress",
     "auto_chunk_runs",
     "batch_key",
@@ -82,6 +86,7 @@ __all__ = [
     "check_group",
     "check_run_options",
     "compatible_groups",
+    "configure_process",
     "controller_design",
     "default_results_dir",
     "design_for_key",
@@ -96,6 +101,7 @@ __all__ = [
     "n_steps",
     "open_results_folder",
     "preflight",
+    "process_settings",
     "recorded_runs",
     "reference_profile",
     "replay",

@@ -1,9 +1,10 @@
 """Execution backends: chunks of runs on worker processes or a dask cluster.
 
 ``loky`` (the default name, kept for the CLI) runs chunks on the supervised local worker pool
-(:mod:`ncsverify._pool`: forked on Linux, spawned elsewhere), or in the calling process for one
-job or one chunk; ``dask`` submits them to a dask.distributed scheduler. The results do not
-depend on the backend, the worker count or the chunking (docs/develop.md "Bit identity").
+(:mod:`ncsverify._pool`: forked on Linux after :func:`~ncsverify.runner.process.configure_process`,
+spawned otherwise), or in the calling process for one job or one chunk; ``dask`` submits them to a
+dask.distributed scheduler. The results do not depend on the backend, the worker count or the
+chunking (docs/develop.md "Bit identity").
 
 The worker entry points :func:`simulate_chunk` and :func:`trace_chunk` are module-level so the
 pools and dask can pickle them; :func:`~ncsverify.runner.campaign.run_campaign` looks
@@ -13,17 +14,20 @@ worker inherits the replacement).
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import io
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from ncsverify._malloc import reuse_freed_memory
-from ncsverify._pool import deferred_interrupts, local_pool
+from ncsverify._pool import StopRequest, deferred_interrupts, local_pool
 from ncsverify._preflight import SCHEDULER_TIMEOUT_S, check_scheduler
 from ncsverify.campaign import RunSpec
 from ncsverify.errors import EnvironmentProblem, Param
 from ncsverify.runner.batch import compatible_groups, simulate_runs, trace_runs
 from ncsverify.runner.build import n_steps
+from ncsverify.runner.process import process_settings
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 
 __all__ = [
@@ -80,20 +84,25 @@ def simulate_chunk(
 ) -> list[dict[str, Any]]:
     """Worker entry point: the results rows of a chunk of runs given as plain dicts
     (:meth:`RunSpec.to_dict`), checked against ``invariants``."""
-    reuse_freed_memory()
     return simulate_runs([RunSpec.from_dict(d) for d in run_dicts], invariants)
 
 
 def trace_chunk(run_dicts: list[dict[str, Any]]) -> list[tuple[int, bytes]]:
     """Worker entry point for kept traces: ``(run index, Parquet bytes)`` per run, serialised in
     the worker so the parent only writes files."""
-    reuse_freed_memory()
     out = []
     for run, frame in trace_runs([RunSpec.from_dict(d) for d in run_dicts]):
         buffer = io.BytesIO()
         frame.to_parquet(buffer, index=False)
         out.append((run.index, buffer.getvalue()))
     return out
+
+
+def _in_worker(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` in a worker process, which keeps freed heap memory for the next chunk
+    (:mod:`ncsverify._malloc`; a worker is the runner's own process, the caller's is not)."""
+    reuse_freed_memory()
+    return fn(*args)
 
 
 def execute(
@@ -108,22 +117,30 @@ def execute(
 ) -> Iterator[Any]:
     """``fn(*task)`` for every task, on the chosen backend; results in completion order.
 
-    The first SIGINT/SIGTERM stops starting tasks: the running ones are still yielded (so the
-    caller saves them), then KeyboardInterrupt is raised. A task whose local worker died twice
-    yields ``on_lost(task, cause)`` (:mod:`ncsverify._pool`).
+    With ``handle_signals`` (:func:`~ncsverify.runner.process.configure_process`) the first
+    SIGINT/SIGTERM stops starting tasks: the running ones are still yielded (so the caller saves
+    them), then KeyboardInterrupt is raised. A task whose local worker died twice yields
+    ``on_lost(task, cause)`` (:mod:`ncsverify._pool`).
     """
+    settings = process_settings()
     message = "finishing the chunks in flight, then stopping (a second signal stops at once)"
-    with deferred_interrupts(message) as stop:
+    interrupts: contextlib.AbstractContextManager[StopRequest] = (
+        deferred_interrupts(message)
+        if settings.handle_signals
+        else contextlib.nullcontext(StopRequest())
+    )
+    in_worker = functools.partial(_in_worker, fn)
+    with interrupts as stop:
         if backend == "dask":
-            yield from _execute_dask(fn, tasks, scheduler, stop)
+            yield from _execute_dask(in_worker, tasks, scheduler, stop)
         elif n_jobs == 1 or len(tasks) <= 1:
             for task in tasks:
                 if stop():
                     break
                 yield fn(*task)
         else:
-            yield from local_pool(n_jobs).imap_unordered(
-                fn, tasks, on_lost=on_lost, stop=stop, tick=tick
+            yield from local_pool(n_jobs, fork=settings.fork_workers).imap_unordered(
+                in_worker, tasks, on_lost=on_lost, stop=stop, tick=tick
             )
         if stop():
             raise KeyboardInterrupt

@@ -22,7 +22,6 @@ import numpy as np
 import pandas as pd
 
 from ncsverify import _kernels
-from ncsverify._malloc import reuse_freed_memory
 from ncsverify._pool import stop_workers
 from ncsverify.campaign import CampaignSpec, RunSpec, expand
 from ncsverify.ci_report import (
@@ -195,10 +194,18 @@ def run_campaign(
     table equals an uninterrupted run's. Without ``resume`` an existing results folder is
     refused rather than overwritten (no data is ever lost), unless it holds this campaign's
     complete results (:func:`reuse_complete_results`). Everything that can fail before
-    simulating is checked first (:func:`preflight`). The first SIGINT or SIGTERM while
-    simulating saves the chunks in flight, then raises KeyboardInterrupt. After the runs, the
+    simulating is checked first (:func:`preflight`). With signal handling opted in (below), the
+    first SIGINT or SIGTERM while simulating saves the chunks in flight, then raises
+    KeyboardInterrupt. After the runs, the
     controller's latency is measured apart (:func:`measure_latency`) and written beside the
     verdict.
+
+    The calling process is left as it is unless it opted in with
+    :func:`~ncsverify.runner.process.configure_process` (as the CLI does): without it the
+    allocator is not tuned, local workers are spawned rather than forked, no signal handler is
+    installed (a SIGINT raises KeyboardInterrupt where it lands; the chunks already written
+    stay, and ``resume`` completes them), and the ``multiprocessing`` start method is never set.
+    The table is the same either way.
     """
     check_run_options(runs=runs, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend)
     if until_decided:
@@ -216,7 +223,6 @@ def run_campaign(
         return reused
     done = open_results_folder(out, spec, resume=resume)
     t_start, started_utc = time.perf_counter(), utc_now()
-    reuse_freed_memory()  # chunks may run in this process (--jobs 1)
     invariants = invariant_options(spec)
     sampled = [path for path, _ in spec.dimensions()]
     pool: dict[str, Any] = dict(n_jobs=n_jobs, backend=backend, scheduler=scheduler)

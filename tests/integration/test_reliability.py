@@ -4,6 +4,7 @@ their campaign and ``--resume`` always ends with the uninterrupted table."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shlex
 import signal
@@ -19,7 +20,7 @@ from _smoke import short_smoke_text
 from ncsverify.campaign import load_campaign
 from ncsverify.errors import ConfigError
 from ncsverify.results import chunk_files, read_results
-from ncsverify.runner import run_campaign, simulate_chunk
+from ncsverify.runner import configure_process, process_settings, run_campaign, simulate_chunk
 
 psutil = pytest.importorskip("psutil")
 
@@ -160,7 +161,20 @@ def _work_killing_run_1(run_dicts, invariants):
     return simulate_chunk(run_dicts, invariants)
 
 
-def test_a_chunk_whose_worker_always_dies_becomes_error_rows(campaign, tmp_path, monkeypatch):
+@pytest.fixture
+def forked_workers():
+    """Workers forked from this process (``configure_process``), restored afterwards."""
+    before = process_settings()
+    configure_process(
+        fork_workers=True, reuse_freed_memory=False, handle_signals=before.handle_signals
+    )
+    yield
+    configure_process(**dataclasses.asdict(before))
+
+
+def test_a_chunk_whose_worker_always_dies_becomes_error_rows(
+    campaign, tmp_path, monkeypatch, forked_workers
+):
     path, straight = campaign
     # run_campaign looks its worker function up in ncsverify.runner.backends when it runs, and
     # forked workers inherit the patched module attribute.
