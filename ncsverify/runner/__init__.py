@@ -63,6 +63,7 @@ from ncsverify.runner.campaign import (
 from ncsverify.runner.folder import (
     check_run_options,
     default_results_dir,
+    hold_results_folder,
     open_results_folder,
     preflight,
 )
@@ -93,6 +94,7 @@ __all__ = [
     "design_key",
     "design_record",
     "execute",
+    "hold_results_folder",
     "invariant_context",
     "invariant_options",
     "keep_traces",

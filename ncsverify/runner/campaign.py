@@ -51,7 +51,12 @@ from ncsverify.results import (
 from ncsverify.runner import backends
 from ncsverify.runner.backends import DEFAULT_CHUNK_RUNS, execute, make_chunks, trace_chunk
 from ncsverify.runner.batch import invariant_options
-from ncsverify.runner.folder import check_run_options, open_results_folder, preflight
+from ncsverify.runner.folder import (
+    check_run_options,
+    hold_results_folder,
+    open_results_folder,
+    preflight,
+)
 from ncsverify.runner.latency import LATENCY_FILE, measure_latency
 from ncsverify.runner.progress import Progress, say
 from ncsverify.runner.records import design_record, recorded_runs
@@ -193,7 +198,9 @@ def run_campaign(
     (``out_dir/chunks``); with ``resume`` the runs already written are skipped and the final
     table equals an uninterrupted run's. Without ``resume`` an existing results folder is
     refused rather than overwritten (no data is ever lost), unless it holds this campaign's
-    complete results (:func:`reuse_complete_results`). Everything that can fail before
+    complete results (:func:`reuse_complete_results`), and a folder another running campaign
+    writes is refused (:func:`~ncsverify.runner.folder.hold_results_folder`). Everything that
+    can fail before
     simulating is checked first (:func:`preflight`). With signal handling opted in (below), the
     first SIGINT or SIGTERM while simulating saves the chunks in flight, then raises
     KeyboardInterrupt. After the runs, the
@@ -219,6 +226,28 @@ def run_campaign(
     out = Path(out_dir)
     preflight(spec, out=out, n_jobs=n_jobs, chunk_runs=chunk_runs, backend=backend,
               scheduler=scheduler, junit=junit)  # fmt: skip
+    with hold_results_folder(out):
+        return _run_in_folder(
+            spec, out, resume=resume, junit=junit, n_jobs=n_jobs, backend=backend,
+            scheduler=scheduler, chunk_runs=chunk_runs, progress=progress,
+            command_line=command_line,
+        )  # fmt: skip
+
+
+def _run_in_folder(
+    spec: CampaignSpec,
+    out: Path,
+    *,
+    resume: bool,
+    junit: str | Path | None,
+    n_jobs: int,
+    backend: str,
+    scheduler: str | None,
+    chunk_runs: int | None,
+    progress: bool | None,
+    command_line: Sequence[str],
+) -> CampaignOutcome:
+    """:func:`run_campaign` after its checks, with ``out`` held (:func:`hold_results_folder`)."""
     if not resume and (reused := reuse_complete_results(spec, out, junit=junit)) is not None:
         return reused
     done = open_results_folder(out, spec, resume=resume)

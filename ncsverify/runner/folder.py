@@ -3,8 +3,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pandas as pd
@@ -36,7 +39,13 @@ from ncsverify.runner.build import n_steps
 from ncsverify.runner.progress import say
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 
-__all__ = ["check_run_options", "default_results_dir", "open_results_folder", "preflight"]
+__all__ = [
+    "check_run_options",
+    "default_results_dir",
+    "hold_results_folder",
+    "open_results_folder",
+    "preflight",
+]
 
 
 def default_results_dir(name: str, parent: str | Path = "reports") -> Path:
@@ -156,6 +165,39 @@ def preflight(
         check_writable_file(junit, Param("junit"))
     if backend == "dask":
         check_scheduler(scheduler)
+
+
+@contextlib.contextmanager
+def hold_results_folder(out: Path) -> Iterator[None]:
+    """Hold ``out`` (created if missing) for one campaign: while held, another campaign on it,
+    in this process or another, is refused with a ConfigError naming the folder.
+
+    The hold is an exclusive ``flock`` on the folder itself, so it writes no lock file and ends
+    with the process holding it (a killed campaign never leaves a stale lock behind). Without
+    ``fcntl`` (Windows) nothing is held.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not on POSIX
+        yield
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ConfigError(
+                Param("out_dir", str(out)), " is in use by another campaign that is still "
+                "running (it holds the folder); wait for it to end, or choose another folder",
+            ) from None  # fmt: skip
+        try:
+            yield
+        finally:
+            # Unlocked explicitly: forked workers share the descriptor and may outlive it.
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
 
 
 def open_results_folder(out: Path, spec: CampaignSpec, *, resume: bool) -> frozenset[int]:
