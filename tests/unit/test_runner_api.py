@@ -7,7 +7,7 @@ import inspect
 import re
 from pathlib import Path
 
-import ncsverify.runner
+import ncsverify.runner as api
 
 ROOT = Path(__file__).resolve().parents[2]
 #: An attribute of the runner (or of one of its modules) whose name starts with an underscore,
@@ -18,10 +18,10 @@ PRIVATE_USE = re.compile(
 
 
 def test_every_exported_name_exists_and_is_documented():
-    exported = ncsverify.runner.__all__
+    exported = api.__all__
     assert len(exported) == len(set(exported))
     for name in exported:
-        obj = getattr(ncsverify.runner, name)
+        obj = getattr(api, name)
         if inspect.isfunction(obj) or inspect.isclass(obj):
             assert inspect.getdoc(obj), f"ncsverify.runner.{name} has no docstring"
 
