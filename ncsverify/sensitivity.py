@@ -109,7 +109,7 @@ def delay_features(delays_s: np.ndarray, design_tau_max_s: float) -> dict[str, f
 
 def delays_of(run: RunSpec) -> dict[str, np.ndarray]:
     """The delays run ``run`` saw, per channel, drawn again from its own stream."""
-    from ncsverify.runner.build import n_steps, run_delays  # the very draws the simulation made
+    from ncsverify.runner import n_steps, run_delays  # the very draws the simulation made
 
     sc, ca = run_delays(run, n_steps(run))
     return {"sensor_to_controller": sc, "controller_to_actuator": ca}
