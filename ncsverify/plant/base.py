@@ -109,27 +109,65 @@ class SteadyState:
 class Plant(Protocol):
     """A PWA plant in continuous time with one input.
 
-    Attributes
-    ----------
-    n_x, n_u : int
-        State and input dimensions (``n_u == 1`` for every shipped plant).
-    state_names : tuple of str
-        Length ``n_x``.
-    input_name : str
-    pieces : tuple of AffinePiece
-        Every affine piece.
-    mode_of_piece : (n_pieces,) int array
-        The paper's mode number of each piece.
-    constraints : Constraints
+    Members are read-only (a frozen dataclass's fields satisfy them). Besides its dynamics a
+    plant declares two capabilities that code outside the plant would otherwise guess from its
+    type: which pieces the controller may predict from a reset first state
+    (:attr:`reset_on_exit`) and physical scales for the controller's weights
+    (:meth:`physical_scales`); and whether a compiled propagation kernel covers it
+    (:meth:`kernel_regions`). A plant without such a capability says so (all false, ``None``).
     """
 
-    n_x: int
-    n_u: int
-    state_names: tuple[str, ...]
-    input_name: str
-    pieces: tuple[AffinePiece, ...]
-    mode_of_piece: np.ndarray
-    constraints: Constraints
+    @property
+    def n_x(self) -> int:
+        """State dimension."""
+        ...
+
+    @property
+    def n_u(self) -> int:
+        """Input dimension (1 for every shipped plant; the propagator needs 1)."""
+        ...
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """Length ``n_x``."""
+        ...
+
+    @property
+    def input_name(self) -> str: ...
+
+    @property
+    def pieces(self) -> tuple[AffinePiece, ...]:
+        """Every affine piece."""
+        ...
+
+    @property
+    def mode_of_piece(self) -> np.ndarray:
+        """(n_pieces,) int: the paper's mode number of each piece."""
+        ...
+
+    @property
+    def constraints(self) -> Constraints: ...
+
+    @property
+    def reset_on_exit(self) -> np.ndarray:
+        """(n_pieces,) bool: pieces on whose exit the reset map sets the first state to 0.
+
+        The first state is meaningless inside them (drivetrain: the clutch torsion x1 while the
+        clutch is open, reset (29)), so the controller may predict from ``x1 := 0``
+        (docs/method.md §6.5). All false for a plant without such a reset.
+        """
+        ...
+
+    def physical_scales(self, output_tolerance: float) -> tuple[np.ndarray, float] | None:
+        """Scales of the states (n_x,) and the input for Bryson's-rule weights, given the
+        acceptable error of the tracked output in its units; ``None`` when the plant knows none
+        (docs/method.md §6.1)."""
+        ...
+
+    def kernel_regions(self) -> np.ndarray | None:
+        """The region parameters of the compiled sub-stepping kernel, in its order, or
+        ``None`` when no compiled kernel covers this plant (the numpy loop propagates it)."""
+        ...
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, n_x) -> (R,) int index into ``pieces``; total and unique for finite ``x``."""

@@ -17,7 +17,7 @@ import numpy as np
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import augmented_matrix
 from ncsverify.plant.base import Plant
-from ncsverify.plant.drivetrain import Drivetrain, piece_of_regions
+from ncsverify.plant.drivetrain import REGION_PARAMETERS, Drivetrain, piece_of_regions
 
 __all__ = ["PlantBatch"]
 
@@ -61,11 +61,22 @@ class PlantBatch:
             [np.stack([augmented_matrix(p.A, p.B, p.f) for p in plant.pieces]) for plant in plants]
         )
         self._regions: dict[str, np.ndarray] | None = None
-        if isinstance(first, Drivetrain):
+        # Drivetrain boundaries depend on the parameters: each run's own (every plant is of
+        # plants[0]'s type, checked above).
+        drivetrains = [plant for plant in plants if isinstance(plant, Drivetrain)]
+        if drivetrains:
             self._regions = {
-                name: np.array([plant.region_parameters()[name] for plant in plants])
-                for name in first.region_parameters()
+                name: np.array([plant.region_parameters()[name] for plant in drivetrains])
+                for name in REGION_PARAMETERS
             }
+
+    def kernel_regions(self) -> np.ndarray | None:
+        """(R, ·) every run's :meth:`~ncsverify.plant.base.Plant.kernel_regions`, or ``None``
+        when the compiled kernel does not cover these plants."""
+        regions = [plant.kernel_regions() for plant in self.plants]
+        if any(r is None for r in regions):
+            return None
+        return np.stack([r for r in regions if r is not None])
 
     def piece_of(self, x: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """(k, n) states of runs ``rows`` (default all, k = R) -> (k,) piece indices."""

@@ -94,6 +94,7 @@ class Drivetrain:
     pieces: tuple[AffinePiece, ...] = field(init=False)
     mode_of_piece: np.ndarray = field(init=False)
     constraints: Constraints = field(init=False)
+    reset_on_exit: np.ndarray = field(init=False)
     _clutch_of_piece: np.ndarray = field(init=False, repr=False)
     _wheel_of_piece: np.ndarray = field(init=False, repr=False)
 
@@ -118,6 +119,10 @@ class Drivetrain:
             array.setflags(write=False)
             object.__setattr__(self, name, array)
         object.__setattr__(self, "pieces", tuple(pieces))
+        # Leaving the open clutch (mode 1) resets x1 := 0 (29).
+        open_clutch = self.mode_of_piece == 1
+        open_clutch.setflags(write=False)
+        object.__setattr__(self, "reset_on_exit", open_clutch)
         p = self.params
         object.__setattr__(
             self,
@@ -242,6 +247,29 @@ class Drivetrain:
     def region_parameters(self) -> dict[str, float]:
         """The parameters the piece boundaries depend on (for stacking runs, see PlantBatch)."""
         return {name: float(getattr(self.params, name)) for name in REGION_PARAMETERS}
+
+    def kernel_regions(self) -> np.ndarray:
+        """:meth:`region_parameters` in the order of the compiled sub-stepping kernel
+        (:mod:`ncsverify.plant._drivetrain_numba`), (len(REGION_PARAMETERS),)."""
+        regions = self.region_parameters()
+        return np.array([regions[name] for name in REGION_PARAMETERS])
+
+    def physical_scales(self, output_tolerance: float) -> tuple[np.ndarray, float]:
+        """Bryson scales (docs/method.md §2, §6.1): x1 the clutch's stage-2 travel
+        ``θ2 − θ1`` (drive side, the range the closed mode spans before the stop); x2 the shaft
+        torsion that carries the peak engine torque in this gear, ``Te_max g_t g_f / k_s``; ωw
+        the speed tolerance ``output_tolerance/(3.6 r_w)`` (km/h) and ωt, ωe the same tolerance
+        through ``g_f`` and ``g_t g_f`` (rigid driveline); the input ``Te_max − Te_min``."""
+        p = self.params
+        ww = output_tolerance / 3.6 / p.r_w_m
+        x_scale = np.array([
+            p.theta2_drive_rad - p.theta1_drive_rad,
+            p.te_max_nm * p.g_t * p.g_f / p.k_s,
+            ww * p.g_t * p.g_f,
+            ww * p.g_f,
+            ww,
+        ])  # fmt: skip
+        return x_scale, float(p.te_max_nm - p.te_min_nm)
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, 5) -> (R,) piece index; regions (28) and the wheel split, total and unique.

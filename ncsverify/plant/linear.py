@@ -45,6 +45,7 @@ class LinearPlant:
     n_u: int = field(init=False)
     pieces: tuple[AffinePiece, ...] = field(init=False)
     mode_of_piece: np.ndarray = field(init=False)
+    reset_on_exit: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         n = self.piece.n_x
@@ -66,6 +67,18 @@ class LinearPlant:
         object.__setattr__(self, "n_u", 1)
         object.__setattr__(self, "pieces", (self.piece,))
         object.__setattr__(self, "mode_of_piece", modes)
+        no_reset = np.zeros(1, dtype=bool)
+        no_reset.setflags(write=False)
+        object.__setattr__(self, "reset_on_exit", no_reset)
+
+    def physical_scales(self, output_tolerance: float) -> None:
+        """``None``: a linear plant knows no physical scales (give the controller explicit
+        ``lqr_x_scale``/``lqr_u_scale`` instead)."""
+        return None
+
+    def kernel_regions(self) -> None:
+        """``None``: the numpy loop propagates a linear plant."""
+        return None
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, n) -> (R,) zeros: one piece covers the whole state space."""

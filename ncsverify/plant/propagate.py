@@ -36,6 +36,7 @@ from ncsverify._validation import check_int, check_positive
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import augmented_matrix
 from ncsverify.plant.base import Plant
+from ncsverify.plant.batch import PlantBatch
 
 __all__ = ["Propagator", "expm_batch"]
 
@@ -105,7 +106,7 @@ class Propagator:
 
     def __init__(
         self,
-        plant: Plant,
+        plant: Plant | PlantBatch,
         *,
         substep_s: float = 1e-4,
         locate_events: bool = False,
@@ -118,7 +119,8 @@ class Propagator:
         self.plant = plant
         # A PlantBatch carries per-run pieces (R, P, ...); every internal call then also passes
         # the run indices (rows) so matrices and region boundaries are each run's own.
-        self._batched = hasattr(plant, "generators")
+        self._batch = plant if isinstance(plant, PlantBatch) else None
+        self._batched = self._batch is not None
         self.substep_s = check_positive("substep_s", substep_s)
         self.locate_events = bool(locate_events)
         self.event_tol_s = check_positive("event_tol_s", event_tol_s)
@@ -129,27 +131,23 @@ class Propagator:
         self._n = plant.n_x
         # (P, n+2, n+2) augmented generators of docs/method.md §3.
         self._M = (
-            plant.generators
-            if self._batched
+            self._batch.generators
+            if self._batch is not None
             else np.stack([augmented_matrix(p.A, p.B, p.f) for p in plant.pieces])
         )
         self._cache: OrderedDict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._maps(self.substep_s)
         self._fast = None if self.locate_events else self._fast_setup()
 
-    def _fast_setup(self):
-        """Kernel and tables of the compiled sub-stepping, or None where it does not apply."""
-        from ncsverify.plant.drivetrain import REGION_PARAMETERS, Drivetrain
-
-        plants = getattr(self.plant, "plants", None) if self._batched else (self.plant,)
-        if not plants or not all(isinstance(p, Drivetrain) for p in plants):
+    def _fast_setup(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Kernel tables of the compiled sub-stepping, or None where it does not apply (the
+        plant declares no kernel regions: :meth:`~ncsverify.plant.base.Plant.kernel_regions`)."""
+        regions = self.plant.kernel_regions()
+        if regions is None:
             return None
         Ad, Bd, fd = self._maps(self.substep_s)
         if not self._batched:
-            Ad, Bd, fd = Ad[None], Bd[None], fd[None]
-        regions = np.array(
-            [[float(p.region_parameters()[name]) for name in REGION_PARAMETERS] for p in plants]
-        )
+            Ad, Bd, fd, regions = Ad[None], Bd[None], fd[None], regions[None]
         return Ad, Bd, fd, regions
 
     # ---------------------------------------------------------------------------------------
@@ -172,7 +170,9 @@ class Propagator:
         return table[rows, piece] if self._batched else table[piece]
 
     def _piece_of(self, x: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        return self.plant.piece_of(x, rows) if self._batched else self.plant.piece_of(x)
+        if self._batch is not None:
+            return self._batch.piece_of(x, rows)
+        return self.plant.piece_of(x)
 
     def _flow(
         self, x: np.ndarray, u: np.ndarray, piece: np.ndarray, tau: np.ndarray, rows: np.ndarray
@@ -309,8 +309,8 @@ class Propagator:
         if x.ndim != 2 or x.shape[1] != self._n:
             raise ConfigError(f"x must have shape (R, {self._n}), got {x.shape}")
         R = x.shape[0]
-        if self._batched and R != self.plant.n_runs:
-            raise ConfigError(f"x must hold the batch's {self.plant.n_runs} runs, got {R}")
+        if self._batch is not None and R != self._batch.n_runs:
+            raise ConfigError(f"x must hold the batch's {self._batch.n_runs} runs, got {R}")
         rows = np.arange(R)
         u = np.broadcast_to(np.asarray(u, dtype=float), (R,)).copy()
         dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (R,)).copy()

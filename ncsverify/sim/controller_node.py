@@ -49,7 +49,6 @@ from ncsverify.disturbance import (
 )
 from ncsverify.plant.affine import discretize_zoh
 from ncsverify.plant.base import Plant, SteadyState
-from ncsverify.plant.drivetrain import Drivetrain
 
 __all__ = [
     "CONTROLLER_KINDS",
@@ -123,6 +122,7 @@ class ControllerDesign:
     _steady: dict[float, SteadyState] = field(default_factory=dict, repr=False, compare=False)
     _models: tuple[np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
     _gains: FeedbackGains = field(init=False, repr=False)
+    _resets: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         # Every prediction model the controller can use, fixed offline: each piece as is and
@@ -134,6 +134,7 @@ class ControllerDesign:
                   np.concatenate([self.fd, f_f]))  # fmt: skip
         object.__setattr__(self, "_models", models)
         object.__setattr__(self, "_gains", feedback_gains(*models, self.b_max))
+        object.__setattr__(self, "_resets", bool(np.any(self.model.reset_on_exit)))
 
     @property
     def rho_v_pieces(self) -> np.ndarray:
@@ -191,9 +192,9 @@ class ControllerDesign:
         """
         piece = self.model.piece_of(x_hat)
         frozen = np.zeros(len(piece), dtype=bool)
-        if self.open_mode_reset and isinstance(self.model, Drivetrain):
-            # Only the drivetrain's mode 1 is the open clutch whose x1 the reset (29) discards.
-            frozen = self.model.mode_of_piece[piece] == 1
+        if self.open_mode_reset and self._resets:
+            # The pieces whose x1 the reset discards (drivetrain: the open clutch, (29)).
+            frozen = self.model.reset_on_exit[piece]
             x_hat = self.prediction_state(x_hat, frozen)
         Ad, Bd, fd, gains = self.prediction_model(piece, frozen)
         lo, hi = feedback_box(
@@ -224,14 +225,10 @@ class ControllerDesign:
 
 
 def bryson_scales(model: Plant, *, output_tolerance: float) -> tuple[np.ndarray, float] | None:
-    """Physical scales of the states and the input for Bryson's-rule LQR weights.
-
-    Drivetrain (docs/method.md §2): x1 the clutch's stage-2 travel ``θ2 − θ1`` (drive side, the
-    range the closed mode spans before the stop); x2 the shaft torsion that carries the peak engine
-    torque in this gear, ``Te_max g_t g_f / k_s``; ωw the speed tolerance
-    ``output_tolerance/(3.6 r_w)`` and ωt, ωe the same tolerance through ``g_f`` and ``g_t g_f``
-    (rigid driveline); the input ``Te_max − Te_min``. Other plants have no physical scales known
-    here: ``None`` (``Q = I``, ``R = 1``; pass ``lqr_x_scale``/``lqr_u_scale`` instead).
+    """Physical scales of the states and the input for Bryson's-rule LQR weights: the plant's
+    own (:meth:`~ncsverify.plant.base.Plant.physical_scales`; drivetrain: docs/method.md §2),
+    ``None`` when it knows none (``Q = I``, ``R = 1``; pass ``lqr_x_scale``/``lqr_u_scale``
+    instead).
 
     Parameters
     ----------
@@ -244,18 +241,7 @@ def bryson_scales(model: Plant, *, output_tolerance: float) -> tuple[np.ndarray,
     (x_scale (n,), u_scale) or None
     """
     check_positive("controller.settings.lqr_output_tolerance", output_tolerance)
-    if not isinstance(model, Drivetrain):
-        return None
-    p = model.params
-    ww = output_tolerance / 3.6 / p.r_w_m
-    x_scale = np.array([
-        p.theta2_drive_rad - p.theta1_drive_rad,
-        p.te_max_nm * p.g_t * p.g_f / p.k_s,
-        ww * p.g_t * p.g_f,
-        ww * p.g_f,
-        ww,
-    ])  # fmt: skip
-    return x_scale, float(p.te_max_nm - p.te_min_nm)
+    return model.physical_scales(output_tolerance)
 
 
 def _lqr_weights(model: Plant, cfg: dict[str, Any]) -> tuple[np.ndarray | None, float]:
