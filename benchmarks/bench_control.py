@@ -15,11 +15,13 @@ after a cvxpy solve (caches evicted) is reported too: ``exact_step_R1_cold_media
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
+from ncsverify.control.base import ControllerState, StepInput
 from ncsverify.control.clf import synthesize_clf
-from ncsverify.control.mpc import ControllerState, OneStepMpc
+from ncsverify.control.mpc import OneStepMpc
 from ncsverify.control.problem2 import get_solver
 from ncsverify.disturbance import feedback_box, forward_set, w_support_pm
 
@@ -53,21 +55,26 @@ def _trajectory(n_steps=400):
     for k in range(n_steps):
         x_hat = xs[max(0, k - 1)]
         lo, hi = feedback_box(ad, bd, fd, np.array(xs), np.array([*us, 0.0]), k, A_MAX, B_MAX, w)
-        inputs = dict(
+        inputs = StepInput(
+            k=k,
             x_hat=x_hat[None],
+            meas_index=np.array([max(0, k - 1)]),
+            reference=np.array([30.0]),
+            reference_changed=np.array([k == 0]),
+            x_ss=ss30.x_ss[None],
+            u_ss=np.array([ss30.u_ss]),
             Ad=ad,
             Bd=bd,
             fd=fd,
-            x_ss=ss30.x_ss[None],
-            u_ss=[ss30.u_ss],
-            u_bounds=(c.u_min, c.u_max, du),
+            u_min=c.u_min,
+            u_max=c.u_max,
+            du_max=du,
             x_min=c.x_min,
             x_max=c.x_max,
-            reference_changed=[k == 0],
             w_support=w_support_pm(design.P, bd, w, lo, hi)[None],
         )
         steps.append((state, inputs))
-        state, rec = mpc.step(state, **inputs)
+        state, rec = mpc.step(state, inputs)
         us.append(rec.u[0])
         u_applied = us[max(0, k - 1)]
         x = ad @ x + bd * u_applied + fd
@@ -78,7 +85,7 @@ def _trajectory(n_steps=400):
 
 def _data(mpc, state, inputs):
     """The controller's own Problem 2 for one step (``OneStepMpc.problem``)."""
-    return mpc.problem(state, **inputs)[0]
+    return mpc.problem(state, inputs)[0]
 
 
 def _time(fn, reps=1):
@@ -127,20 +134,23 @@ def run() -> list[dict]:
     rng = np.random.default_rng(0)
     r = 1000
     pick = rng.integers(0, len(steps), r)
-    x_hat = np.vstack([steps[i][1]["x_hat"] for i in pick]) * (1 + 1e-3 * rng.normal(size=(r, 5)))
-    big = dict(steps[0][1])
-    big.update(
-        x_hat=x_hat,
-        x_ss=np.repeat(big["x_ss"], r, 0),
-        u_ss=np.repeat(big["u_ss"], r),
-        w_support=np.vstack([steps[i][1]["w_support"] for i in pick]),
-    )
+    x_hat = np.vstack([steps[i][1].x_hat for i in pick]) * (1 + 1e-3 * rng.normal(size=(r, 5)))
+    first = steps[0][1]
     state = ControllerState(
         u_prev=np.concatenate([steps[i][0].u_prev for i in pick]),
         lam_prev=np.concatenate([steps[i][0].lam_prev for i in pick]),
         k=np.concatenate([steps[i][0].k for i in pick]),
     )
-    big["reference_changed"] = np.concatenate([steps[i][1]["reference_changed"] for i in pick])
+    big = replace(
+        first,
+        x_hat=x_hat,
+        meas_index=np.concatenate([steps[i][1].meas_index for i in pick]),
+        reference=np.repeat(first.reference, r),
+        x_ss=np.repeat(first.x_ss, r, 0),
+        u_ss=np.repeat(first.u_ss, r),
+        w_support=np.vstack([steps[i][1].w_support for i in pick]),
+        reference_changed=np.concatenate([steps[i][1].reference_changed for i in pick]),
+    )
     d_big = _data(mpc, state, big)
     exact.solve(d_big)
     t_big, _ = _time(lambda: exact.solve(d_big), reps=5)

@@ -2,9 +2,9 @@
 
 ``u_k = clip_box(clip_rate(u_ss + K (x̂_k − x_ss)))`` with the same box (3) and rate bound (5) as
 the MPC (the box wins when the two conflict, as in the MPC's fallback). No disturbance model, no
-CLF constraint: it shows what Problem 2's delay compensation adds. Same ``initial_state`` /
-``step`` shape as :class:`ncsverify.control.mpc.OneStepMpc`; arguments it does not need
-(``Ad``, ``w_support``, …) are accepted and ignored.
+CLF constraint: it shows what Problem 2's delay compensation adds. It implements
+:class:`ncsverify.control.base.Controller` and reads only part of the
+:class:`~ncsverify.control.base.StepInput` (not the prediction model or ``W``).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 
 from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import check_int
-from ncsverify.control.mpc import ControllerState, DecisionRecord
+from ncsverify.control.base import ControllerState, DecisionRecord, StepInput
 from ncsverify.control.problem2 import Fallback, Status
 from ncsverify.errors import ConfigError
 
@@ -41,7 +41,7 @@ class SaturatedLqr:
             raise ConfigError(f"SaturatedLqr.K must be a finite (n,) vector, got {self.K!r}")
         object.__setattr__(self, "K", K)
 
-    def initial_state(self, n_runs: int, u0) -> ControllerState:
+    def initial_state(self, n_runs: int, u0: float | np.ndarray) -> ControllerState:
         r = check_int("n_runs", n_runs, minimum=1)
         return ControllerState(
             u_prev=np.broadcast_to(np.asarray(u0, dtype=float), (r,)).copy(),
@@ -50,27 +50,23 @@ class SaturatedLqr:
         )
 
     def step(
-        self,
-        state: ControllerState,
-        *,
-        x_hat,
-        x_ss,
-        u_ss,
-        u_bounds,
-        reference_changed=False,
-        **_unused,
+        self, state: ControllerState, inputs: StepInput
     ) -> tuple[ControllerState, DecisionRecord]:
-        """One batched step; see the module docstring. Shapes as in ``OneStepMpc.step``."""
+        """One batched step; see the module docstring. Reads ``x_hat``, ``x_ss``, ``u_ss``, the
+        box and rate bound and ``reference_changed`` of ``inputs``."""
         t0 = time.perf_counter()
-        x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+        x_hat = np.atleast_2d(np.asarray(inputs.x_hat, dtype=float))
         r = x_hat.shape[0]
-        u_min, u_max, du = (np.broadcast_to(np.asarray(v, dtype=float), (r,)) for v in u_bounds)
-        u_ss = np.broadcast_to(np.asarray(u_ss, dtype=float), (r,))
+        u_min, u_max, du = (
+            np.broadcast_to(np.asarray(v, dtype=float), (r,))
+            for v in (inputs.u_min, inputs.u_max, inputs.du_max)
+        )
+        u_ss = np.broadcast_to(np.asarray(inputs.u_ss, dtype=float), (r,))
         # Summed in index order, not by BLAS (whose blocking depends on R): a run's u is then
         # the same bits in any batch.
-        raw = u_ss + rows_dot_in_order(x_hat - x_ss, self.K[None, :])[:, 0]
+        raw = u_ss + rows_dot_in_order(x_hat - inputs.x_ss, self.K[None, :])[:, 0]
         u = np.clip(np.clip(raw, state.u_prev - du, state.u_prev + du), u_min, u_max)
-        changed = np.broadcast_to(np.asarray(reference_changed, dtype=bool), (r,))
+        changed = np.broadcast_to(np.asarray(inputs.reference_changed, dtype=bool), (r,))
         k = np.where(changed, 1, state.k)
         nan = np.full(r, np.nan)
         dt = (time.perf_counter() - t0) / r

@@ -15,12 +15,12 @@ that a new steady state causes), so a segment's ramp depends only on that segmen
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
 from ncsverify._linalg import rows_times
 from ncsverify._validation import check_in_range, check_int, check_nonnegative
+from ncsverify.control.base import ControllerState, DecisionRecord, StepInput
 from ncsverify.control.problem2 import (
     Problem2Data,
     Problem2Solver,
@@ -30,79 +30,7 @@ from ncsverify.control.problem2 import (
 )
 from ncsverify.errors import ConfigError
 
-__all__ = [
-    "Controller",
-    "ControllerState",
-    "DecisionRecord",
-    "OneStepMpc",
-    "freeze_state_in_prediction",
-]
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class ControllerState:
-    """Controller memory between steps, arrays over runs ``R``.
-
-    Attributes
-    ----------
-    u_prev : ndarray (R,)
-        Last computed control ``u_{k−1}`` (rate bound (5)).
-    lam_prev : ndarray (R,)
-        ``λ*_{k−1}`` for the ramp (18) (NaN for controllers without one).
-    k : ndarray (R,) int
-        Step index since the last re-initialisation to use at the next step (≥ 1).
-    """
-
-    u_prev: np.ndarray
-    lam_prev: np.ndarray
-    k: np.ndarray
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class DecisionRecord:
-    """What the controller decided at one step, arrays over runs ``R``.
-
-    Attributes
-    ----------
-    u : ndarray (R,)
-        Control sent, input units.
-    lam : ndarray (R,)
-        λ*_k of (22) (NaN for the baseline).
-    ramp : ndarray (R,)
-        Bound (18) in force at this step (NaN for the baseline).
-    lam_w : ndarray (R,)
-        ``max_e λ^e`` of (23) (support form, see problem2).
-    cost : ndarray (R,)
-        Objective (24) at ``u``.
-    status, fallback : ndarray (R,) int8
-        :class:`~ncsverify.control.problem2.Status` and ``Fallback`` codes.
-    solve_time_s : ndarray (R,)
-        Solver wall time per run.
-    work : ndarray (R,) int64
-        Deterministic work of the solve (``Problem2Solution.work``; 0 for a controller
-        without a solver).
-    k : ndarray (R,) int
-        Steps since the last re-initialisation (1 = re-initialised at this step).
-    """
-
-    u: np.ndarray
-    lam: np.ndarray
-    ramp: np.ndarray
-    lam_w: np.ndarray
-    cost: np.ndarray
-    status: np.ndarray
-    fallback: np.ndarray
-    solve_time_s: np.ndarray
-    work: np.ndarray
-    k: np.ndarray
-
-
-class Controller(Protocol):
-    """What the simulator calls: an initial state, then one batched step per sample."""
-
-    def initial_state(self, n_runs: int, u0) -> ControllerState: ...
-
-    def step(self, state: ControllerState, **inputs) -> tuple[ControllerState, DecisionRecord]: ...
+__all__ = ["OneStepMpc", "freeze_state_in_prediction"]
 
 
 def _mat(name, value, n):
@@ -177,7 +105,7 @@ class OneStepMpc:
     def n_x(self) -> int:
         return self.P.shape[1]
 
-    def initial_state(self, n_runs: int, u0) -> ControllerState:
+    def initial_state(self, n_runs: int, u0: float | np.ndarray) -> ControllerState:
         """State before the first step: ramp re-initialised (``k = 1``, ``λ*_0 = 0``)."""
         r = check_int("n_runs", n_runs, minimum=1)
         return ControllerState(
@@ -187,42 +115,14 @@ class OneStepMpc:
         )
 
     def problem(
-        self,
-        state: ControllerState,
-        *,
-        x_hat,
-        Ad,
-        Bd,
-        fd,
-        x_ss,
-        u_ss,
-        u_bounds,
-        x_min=-np.inf,
-        x_max=np.inf,
-        reference_changed=False,
-        w_support=None,
-        w_vertices=None,
+        self, state: ControllerState, inputs: StepInput
     ) -> tuple[Problem2Data, np.ndarray, np.ndarray]:
         """This step's Problem 2 for every run, with the ramp (18) re-initialised where asked.
 
-        Parameters
-        ----------
-        state : ControllerState
-        x_hat : array (R, n)
-            State used at this step (newest measurement, open-mode reset applied by the caller).
-        Ad : (R, n, n); Bd : (R, n); fd : (R, n)
-            Prediction model of the mode of ``x_hat``.
-        x_ss : (R, n); u_ss : (R,)
-            Steady state of the reference.
-        u_bounds : tuple (u_min, u_max, du_max)
-            Box (3) and rate bound per sample ``uΔ`` (5); floats or (R,) arrays.
-        x_min, x_max : float, (n,) or (R, n)
-            State bounds (20), ``±inf`` allowed.
-        reference_changed : bool or (R,) bool
-            Re-initialise the ramp at this step.
-        w_support : (R, 2p), optional
-            ``h_W(±P_j)`` (:func:`ncsverify.disturbance.w_support_pm`); or ``w_vertices``
-            (R, E, n). Neither: ``W = {0}``.
+        Reads from ``inputs`` the measurement ``x_hat``, the prediction model ``Ad, Bd, fd``
+        of its piece, the steady state ``x_ss, u_ss``, the box (3) and rate bound (5), the state
+        bounds (20), ``reference_changed`` (re-initialise the ramp) and ``W`` (``w_support``, or
+        ``w_vertices``; neither: ``W = {0}``).
 
         Returns
         -------
@@ -230,24 +130,23 @@ class OneStepMpc:
         ramp : (R,) the bound (18) in ``data``
         k : (R,) int, steps since the ramp's re-initialisation
         """
-        x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+        x_hat = np.atleast_2d(np.asarray(inputs.x_hat, dtype=float))
         r = x_hat.shape[0]
         if state.u_prev.shape != (r,):
             raise ConfigError(f"state holds {state.u_prev.shape[0]} runs, x_hat has {r}")
-        changed = np.broadcast_to(np.asarray(reference_changed, dtype=bool), (r,))
+        changed = np.broadcast_to(np.asarray(inputs.reference_changed, dtype=bool), (r,))
         k = np.where(changed, 1, state.k)
         lam_prev = np.where(changed, 0.0, state.lam_prev)
         ramp = ramp_bound(lam_prev, k, rho=self.rho, m=self.m_horizon, delta=self.delta)
-        x_ss = np.broadcast_to(np.asarray(x_ss, dtype=float), (r, self.n_x))
+        x_ss = np.broadcast_to(np.asarray(inputs.x_ss, dtype=float), (r, self.n_x))
         v_now = np.abs(rows_times(x_hat - x_ss, self.P)).max(axis=1)  # α3 is made of it
-        u_min, u_max, du_max = u_bounds
         data = build_problem2(
             x_hat=x_hat,
-            Ad=Ad,
-            Bd=Bd,
-            fd=fd,
+            Ad=inputs.Ad,
+            Bd=inputs.Bd,
+            fd=inputs.fd,
             x_ss=x_ss,
-            u_ss=u_ss,
+            u_ss=inputs.u_ss,
             P=self.P,
             px=self.px,
             qx=self.qx,
@@ -255,22 +154,24 @@ class OneStepMpc:
             lam_weight=self.lam_weight,
             lam_bar_weight=self.lam_bar_weight,
             alpha3=self.q * v_now,
-            u_min=u_min,
-            u_max=u_max,
-            du_max=du_max,
+            u_min=inputs.u_min,
+            u_max=inputs.u_max,
+            du_max=inputs.du_max,
             u_prev=state.u_prev,
-            x_min=x_min,
-            x_max=x_max,
+            x_min=inputs.x_min,
+            x_max=inputs.x_max,
             ramp=ramp,
-            w_support=w_support,
-            w_vertices=w_vertices,
+            w_support=inputs.w_support,
+            w_vertices=inputs.w_vertices,
             v_now=v_now,
         )
         return data, ramp, k
 
-    def step(self, state: ControllerState, **inputs) -> tuple[ControllerState, DecisionRecord]:
-        """Solve :meth:`problem` for every run and advance the ramp; ``inputs`` as there."""
-        data, ramp, k = self.problem(state, **inputs)
+    def step(
+        self, state: ControllerState, inputs: StepInput
+    ) -> tuple[ControllerState, DecisionRecord]:
+        """Solve :meth:`problem` for every run and advance the ramp."""
+        data, ramp, k = self.problem(state, inputs)
         sol = self._solver.solve(data)
         record = DecisionRecord(
             u=sol.u,

@@ -36,6 +36,7 @@ from ncsverify._validation import (
     check_nonnegative,
     check_positive,
 )
+from ncsverify.control.base import Controller, StepInput
 from ncsverify.control.baseline import SaturatedLqr
 from ncsverify.control.clf import ClfDesign, bryson_weights, certify_pieces, synthesize_clf
 from ncsverify.control.mpc import OneStepMpc, freeze_state_in_prediction
@@ -98,7 +99,9 @@ class ControllerDesign:
         ZOH model of every piece of ``model`` at ``Ts_s``.
     clf : ClfDesign
         Local feedback ``K``, CLF matrix ``P`` and its certificate.
-    controller : OneStepMpc | SaturatedLqr
+    controller : Controller
+        :class:`~ncsverify.control.mpc.OneStepMpc` or
+        :class:`~ncsverify.control.baseline.SaturatedLqr`.
     a_max, b_max : int
         Design delay bounds in samples, ``⌈τmax/Ts⌉`` per channel.
     wu : float
@@ -113,7 +116,7 @@ class ControllerDesign:
     Bd: np.ndarray
     fd: np.ndarray
     clf: ClfDesign
-    controller: OneStepMpc | SaturatedLqr
+    controller: Controller
     a_max: int
     b_max: int
     wu: float
@@ -315,7 +318,7 @@ def design_controller(
     c = model.constraints
     wu = float(forward_set(c.u_min, c.u_max, c.du_max(Ts_s), a_max))
     if kind == "mpc":
-        controller: OneStepMpc | SaturatedLqr = OneStepMpc(
+        controller: Controller = OneStepMpc(
             P=clf.P, px=cfg["Px"], qx=cfg["Qx"], r_weight=cfg["R"], lam_weight=cfg["Lambda"],
             lam_bar_weight=cfg["Lambda_bar"], rho=cfg["rho"], delta=cfg["Delta"],
             m_horizon=int(cfg["M"]), q=cfg["q"], solver=solver,
@@ -341,9 +344,10 @@ def _warm_up(design: ControllerDesign, reference: float) -> None:
         k_local=0, x_ss=x,
     )  # fmt: skip
     c = design.model.constraints
-    design.controller.step(
-        design.controller.initial_state(1, ss.u_ss),
-        x_hat=inputs["x_hat"], Ad=inputs["Ad"], Bd=inputs["Bd"], fd=inputs["fd"], x_ss=x,
-        u_ss=np.array([ss.u_ss]), u_bounds=(c.u_min, c.u_max, design.du_max), x_min=c.x_min,
-        x_max=c.x_max, reference_changed=np.array([True]), w_support=inputs["w_support"],
+    step_input = StepInput(
+        k=0, x_hat=inputs["x_hat"], meas_index=np.array([-1]), reference=np.array([reference]),
+        reference_changed=np.array([True]), x_ss=x, u_ss=np.array([ss.u_ss]), Ad=inputs["Ad"],
+        Bd=inputs["Bd"], fd=inputs["fd"], u_min=c.u_min, u_max=c.u_max, du_max=design.du_max,
+        x_min=c.x_min, x_max=c.x_max, w_support=inputs["w_support"],
     )  # fmt: skip
+    design.controller.step(design.controller.initial_state(1, ss.u_ss), step_input)

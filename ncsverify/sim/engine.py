@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ncsverify._validation import check_array, check_choice, check_positive
+from ncsverify.control.base import StepInput
 from ncsverify.errors import ConfigError
 from ncsverify.plant.propagate import Propagator
 from ncsverify.sim.controller_node import ControllerDesign
@@ -144,7 +145,7 @@ def simulate_loop(
 
     trace = BatchTrace.allocate(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
     c = design.model.constraints
-    u_bounds = (c.u_min, c.u_max, design.du_max)
+    du_max = design.du_max
     # (11) needs x and u back to index k − a − b; the window may reach the pre-start slot 0
     # (index −1: x0 and u0, which the controller knows), so a control computed from the
     # pre-start state still has its realised pair inside the box.
@@ -168,12 +169,13 @@ def simulate_loop(
             k_local=k - lo + 1,
             x_ss=x_ss[:, k],
         )
-        state, decision = design.controller.step(
-            state,
-            x_hat=inputs["x_hat"], Ad=inputs["Ad"], Bd=inputs["Bd"], fd=inputs["fd"],
-            x_ss=x_ss[:, k], u_ss=u_ss[:, k], u_bounds=u_bounds, x_min=c.x_min, x_max=c.x_max,
-            reference_changed=changed[:, k], w_support=inputs["w_support"],
+        step_input = StepInput(
+            k=k, x_hat=inputs["x_hat"], meas_index=m, reference=ref[:, k],
+            reference_changed=changed[:, k], x_ss=x_ss[:, k], u_ss=u_ss[:, k],
+            Ad=inputs["Ad"], Bd=inputs["Bd"], fd=inputs["fd"], u_min=c.u_min, u_max=c.u_max,
+            du_max=du_max, x_min=c.x_min, x_max=c.x_max, w_support=inputs["w_support"],
         )  # fmt: skip
+        state, decision = design.controller.step(state, step_input)
         U[:, k + 1] = decision.u
 
         # --- actuator and plant over [t_k, t_{k+1}) ---------------------------------------

@@ -15,10 +15,12 @@ from __future__ import annotations
 import os
 import platform
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
+
+from ncsverify.control.base import Controller, ControllerState, DecisionRecord, StepInput
 
 __all__ = ["RecordingController", "StepLatency", "machine_description", "time_steps"]
 
@@ -27,16 +29,19 @@ __all__ = ["RecordingController", "StepLatency", "machine_description", "time_st
 class RecordingController:
     """Wraps a controller and records ``(state, inputs)`` of every step (copies of arrays)."""
 
-    inner: Any
-    calls: list[tuple[Any, dict[str, Any]]] = field(default_factory=list)
+    inner: Controller
+    calls: list[tuple[ControllerState, StepInput]] = field(default_factory=list)
 
-    def initial_state(self, n_runs: int, u0):
+    def initial_state(self, n_runs: int, u0: float | np.ndarray) -> ControllerState:
         return self.inner.initial_state(n_runs, u0)
 
-    def step(self, state, **inputs):
-        frozen = {k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in inputs.items()}
-        self.calls.append((state, frozen))
-        return self.inner.step(state, **inputs)
+    def step(
+        self, state: ControllerState, inputs: StepInput
+    ) -> tuple[ControllerState, DecisionRecord]:
+        arrays = ((f.name, getattr(inputs, f.name)) for f in fields(inputs))
+        copies: dict[str, Any] = {n: np.array(v) for n, v in arrays if isinstance(v, np.ndarray)}
+        self.calls.append((state, replace(inputs, **copies)))
+        return self.inner.step(state, inputs)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -52,12 +57,12 @@ class StepLatency:
     repeats: int
 
     def to_dict(self) -> dict[str, Any]:
-        return {f: getattr(self, f) for f in self.__slots__}  # type: ignore[attr-defined]
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 def time_steps(
-    controller: Any,
-    calls: list[tuple[Any, dict[str, Any]]],
+    controller: Controller,
+    calls: list[tuple[ControllerState, StepInput]],
     steps: list[tuple[int, int, str]],
     *,
     run: int,
@@ -67,11 +72,11 @@ def time_steps(
     out = []
     for k, work, chosen in steps:
         state, inputs = calls[k]
-        controller.step(state, **inputs)  # warm: the first call of a step pays cache misses
+        controller.step(state, inputs)  # warm: the first call of a step pays cache misses
         times = np.empty(repeats)
         for i in range(repeats):
             t0 = time.perf_counter()
-            controller.step(state, **inputs)
+            controller.step(state, inputs)
             times[i] = time.perf_counter() - t0
         median, fastest = float(np.median(times)), float(times.min())
         out.append(StepLatency(run=run, step=k, work=int(work), chosen=chosen, median_s=median,

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ncsverify.control.base import StepInput
 from ncsverify.control.baseline import SaturatedLqr
 from ncsverify.control.clf import synthesize_clf
 from ncsverify.control.mpc import OneStepMpc, freeze_state_in_prediction
@@ -39,23 +40,28 @@ def _closed_loop(mpc, refs, changes, a, b, d_ca, d_sc, *, other=None):
         x_known = np.array([xs[i] if i + d_sc[i] <= k else [np.nan] * 2 for i in range(k + 1)])
         u_known = np.array([*us, 0.0])
         lo, hi = feedback_box(AD, BD, None, x_known, u_known, k, a, b, w)
-        inputs = dict(
+        inputs = StepInput(
+            k=k,
             x_hat=x_hat[None],
+            meas_index=np.array([m]),
+            reference=np.array([refs[k]]),
+            reference_changed=np.array([changes[k]]),
+            x_ss=np.array([[refs[k], 0.0]]),
+            u_ss=np.zeros(1),
             Ad=AD,
             Bd=BD,
             fd=np.zeros(2),
-            x_ss=np.array([[refs[k], 0.0]]),
-            u_ss=np.zeros(1),
-            u_bounds=(U_MIN, U_MAX, DU),
-            x_min=[-np.inf, -50.0],
-            x_max=[np.inf, 50.0],
-            reference_changed=np.array([changes[k]]),
+            u_min=U_MIN,
+            u_max=U_MAX,
+            du_max=DU,
+            x_min=np.array([-np.inf, -50.0]),
+            x_max=np.array([np.inf, 50.0]),
             w_support=w_support_pm(DESIGN.P, BD, w, lo, hi)[None],
         )
         if other is not None:
-            _, rec_o = other.step(state, **inputs)  # same state: same data for both solvers
+            _, rec_o = other.step(state, inputs)  # same state: same data for both solvers
             recs_o.append(rec_o)
-        state, rec = mpc.step(state, **inputs)
+        state, rec = mpc.step(state, inputs)
         recs.append(rec)
         us.append(rec.u[0])
         got = [i for i in range(k + 1) if i + d_ca[i] <= k]
@@ -137,7 +143,13 @@ def test_baseline_respects_box_and_rate_and_is_lqr_inside():
     st0 = base.initial_state(3, 0.0)
     x_hat = np.array([[0.0, 0.0], [1e-4, 0.0], [-1.0, 0.0]])
     x_ss = np.zeros((3, 2))
-    _, rec = base.step(st0, x_hat=x_hat, x_ss=x_ss, u_ss=np.zeros(3), u_bounds=(-1.0, 1.0, 0.5))
+    inputs = StepInput(
+        k=0, x_hat=x_hat, meas_index=np.zeros(3, dtype=int), reference=np.zeros(3),
+        reference_changed=np.zeros(3, dtype=bool), x_ss=x_ss, u_ss=np.zeros(3),
+        Ad=np.full((3, 2, 2), np.nan), Bd=np.full((3, 2), np.nan), fd=np.full((3, 2), np.nan),
+        u_min=-1.0, u_max=1.0, du_max=0.5, x_min=np.full(2, -np.inf), x_max=np.full(2, np.inf),
+    )  # fmt: skip
+    _, rec = base.step(st0, inputs)  # the baseline reads no prediction model (NaN here)
     np.testing.assert_allclose(rec.u, [0.0, DESIGN.K @ x_hat[1], 0.5])
     assert np.all(np.isnan(rec.lam))
 
