@@ -55,6 +55,7 @@ __all__ = [
     "CONTROLLER_KINDS",
     "MPC_DEFAULTS",
     "ControllerDesign",
+    "PredictionInputs",
     "bryson_scales",
     "design_controller",
 ]
@@ -83,6 +84,39 @@ MPC_DEFAULTS: dict[str, Any] = {
     "lqr_x_scale": None,
     "lqr_u_scale": None,
 }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PredictionInputs:
+    """Problem 2's per-sample model and disturbance arrays for the measured state, R runs.
+
+    Built by :meth:`ControllerDesign.prediction_inputs` each sample (no checks: inner loop).
+
+    Attributes
+    ----------
+    x_hat : (R, n)
+        The measurement as the controller predicts from it (open-mode reading applied).
+    Ad, Bd, fd : (R, n, n), (R, n), (R, n)
+        The prediction model of the measured piece, open-mode reading applied.
+    piece : (R,) int
+        The measured piece in the nominal model.
+    frozen : (R,) bool
+        Where the open-mode reading (docs/method.md §6.5) is used.
+    wx_lo, wx_hi : (R, n)
+        The controller's box ``Wx_k`` (11) from the history it holds.
+    w_support : (R, 2p)
+        Support of ``W`` (12) in the ±P rows (:func:`ncsverify.disturbance.w_support_pm`).
+    """
+
+    x_hat: np.ndarray
+    Ad: np.ndarray
+    Bd: np.ndarray
+    fd: np.ndarray
+    piece: np.ndarray
+    frozen: np.ndarray
+    wx_lo: np.ndarray
+    wx_hi: np.ndarray
+    w_support: np.ndarray
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -175,7 +209,7 @@ class ControllerDesign:
         u_known: np.ndarray,
         k_local: int,
         x_ss: np.ndarray,
-    ) -> dict[str, np.ndarray]:
+    ) -> PredictionInputs:
         """Problem 2's per-sample model and disturbance arrays for the measured state.
 
         Parameters
@@ -190,8 +224,7 @@ class ControllerDesign:
 
         Returns
         -------
-        dict with ``x_hat, Ad, Bd, fd`` (the prediction model, open-mode reading applied),
-        ``piece`` (R,), ``frozen`` (R,) bool, ``wx_lo, wx_hi`` (R, n), ``w_support`` (R, 2p).
+        PredictionInputs
         """
         piece = self.model.piece_of(x_hat)
         frozen = np.zeros(len(piece), dtype=bool)
@@ -204,10 +237,10 @@ class ControllerDesign:
             Ad, Bd, fd, x_known, u_known, k_local, self.a_max, self.b_max, self.wu, gains=gains
         )
         support = w_support_pm(self.clf.P, Bd, self.wu, lo, hi)
-        return {
-            "x_hat": x_hat, "Ad": Ad, "Bd": Bd, "fd": fd, "piece": piece, "frozen": frozen,
-            "wx_lo": lo, "wx_hi": hi, "w_support": support,
-        }  # fmt: skip
+        return PredictionInputs(
+            x_hat=x_hat, Ad=Ad, Bd=Bd, fd=fd, piece=piece, frozen=frozen, wx_lo=lo, wx_hi=hi,
+            w_support=support,
+        )  # fmt: skip
 
     def prediction_model(
         self, piece: np.ndarray, frozen: np.ndarray
@@ -345,9 +378,9 @@ def _warm_up(design: ControllerDesign, reference: float) -> None:
     )  # fmt: skip
     c = design.model.constraints
     step_input = StepInput(
-        k=0, x_hat=inputs["x_hat"], meas_index=np.array([-1]), reference=np.array([reference]),
-        reference_changed=np.array([True]), x_ss=x, u_ss=np.array([ss.u_ss]), Ad=inputs["Ad"],
-        Bd=inputs["Bd"], fd=inputs["fd"], u_min=c.u_min, u_max=c.u_max, du_max=design.du_max,
-        x_min=c.x_min, x_max=c.x_max, w_support=inputs["w_support"],
+        k=0, x_hat=inputs.x_hat, meas_index=np.array([-1]), reference=np.array([reference]),
+        reference_changed=np.array([True]), x_ss=x, u_ss=np.array([ss.u_ss]), Ad=inputs.Ad,
+        Bd=inputs.Bd, fd=inputs.fd, u_min=c.u_min, u_max=c.u_max, du_max=design.du_max,
+        x_min=c.x_min, x_max=c.x_max, w_support=inputs.w_support,
     )  # fmt: skip
     design.controller.step(design.controller.initial_state(1, ss.u_ss), step_input)

@@ -162,7 +162,7 @@ def simulate_loop(
             known = np.concatenate([np.ones((R, 1), dtype=bool), known], axis=1)
         x_win = X[:, lo : k + 1]
         u_win = U[:, lo : k + 1]
-        inputs = design.prediction_inputs(
+        pred = design.prediction_inputs(
             x_hat=X[rows, m + 1],
             x_known=np.where(known[:, :, None], x_win, np.nan),
             u_known=u_win,
@@ -170,10 +170,10 @@ def simulate_loop(
             x_ss=x_ss[:, k],
         )
         step_input = StepInput(
-            k=k, x_hat=inputs["x_hat"], meas_index=m, reference=ref[:, k],
+            k=k, x_hat=pred.x_hat, meas_index=m, reference=ref[:, k],
             reference_changed=changed[:, k], x_ss=x_ss[:, k], u_ss=u_ss[:, k],
-            Ad=inputs["Ad"], Bd=inputs["Bd"], fd=inputs["fd"], u_min=c.u_min, u_max=c.u_max,
-            du_max=du_max, x_min=c.x_min, x_max=c.x_max, w_support=inputs["w_support"],
+            Ad=pred.Ad, Bd=pred.Bd, fd=pred.fd, u_min=c.u_min, u_max=c.u_max,
+            du_max=du_max, x_min=c.x_min, x_max=c.x_max, w_support=pred.w_support,
         )  # fmt: skip
         state, decision = design.controller.step(state, step_input)
         U[:, k + 1] = decision.u
@@ -201,8 +201,8 @@ def simulate_loop(
             k,
             x_hat=X[rows, m + 1], meas_index=m, ctrl_index=j, meas_of_ctrl=m_of_j,
             u=decision.u, u_applied=U[rows, ctrl[:, k] + 1], ud_lo=ud_lo, ud_hi=ud_hi, xd=xd,
-            wxc_lo=inputs["wx_lo"], wxc_hi=inputs["wx_hi"], frozen=inputs["frozen"],
-            piece_hat=inputs["piece"], Bd_hat=inputs["Bd"],
+            wxc_lo=pred.wx_lo, wxc_hi=pred.wx_hi, frozen=pred.frozen,
+            piece_hat=pred.piece, Bd_hat=pred.Bd,
             piece=piece, decision=decision, x_ss=x_ss[:, k], u_ss=u_ss[:, k],
         )  # fmt: skip
     trace.finish(

@@ -373,4 +373,4 @@ def test_open_mode_reset_never_freezes_a_linear_plant():
         x_hat=np.array([[0.3, 0.0]]), x_known=np.zeros((1, 0, 2)), u_known=np.zeros((1, 0)),
         k_local=0, x_ss=np.array([[1.0, 0.0]]),
     )  # fmt: skip
-    assert not inputs["frozen"].any()
+    assert not inputs.frozen.any()
