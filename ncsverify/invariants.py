@@ -395,8 +395,9 @@ def _i3(tr: BatchTrace) -> np.ndarray:
 
 
 def _i4(tr: BatchTrace) -> np.ndarray:
+    wx_lo, wx_hi, _ = tr.verification_vectors()
     return _masked(
-        _box_margin(tr.xd, tr.wx_lo, tr.wx_hi, _frozen_coordinates(tr), state=_state_magnitude(tr))
+        _box_margin(tr.xd, wx_lo, wx_hi, _frozen_coordinates(tr), state=_state_magnitude(tr))
     )
 
 
@@ -475,7 +476,7 @@ def _i8(tr: BatchTrace) -> np.ndarray:
     where two lines cross. Evaluating the envelope at those candidates is exact (no bisection
     tolerance), in blocks of steps to bound memory.
     """
-    e, lo, hi = tr.pred_error, tr.wxc_lo, tr.wxc_hi
+    e, lo, hi = tr.verification_vectors()[2], tr.wxc_lo, tr.wxc_hi
     Bd = tr.Bd_hat
     w = tr.wu
     frozen = _frozen_coordinates(tr)

@@ -29,7 +29,7 @@ from ncsverify.errors import ConfigError
 from ncsverify.plant.propagate import Propagator
 from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.timing import arrival_sample, intra_sample_switches, newest_index
-from ncsverify.sim.trace import BatchTrace
+from ncsverify.sim.trace import BatchTrace, TraceRecorder
 from ncsverify.sim.verification import add_verification
 
 __all__ = ["FIDELITIES", "LoopSettings", "simulate", "simulate_loop"]
@@ -143,7 +143,7 @@ def simulate_loop(
     changed = np.zeros((R, K), dtype=bool)
     changed[:, 1:] = ref[:, 1:] != ref[:, :-1]
 
-    trace = BatchTrace.allocate(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
+    recorder = TraceRecorder(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
     c = design.model.constraints
     du_max = design.du_max
     # (11) needs x and u back to index k − a − b; the window may reach the pre-start slot 0
@@ -197,7 +197,7 @@ def simulate_loop(
         j = ctrl[:, k]
         m_of_j = np.where(j >= 0, meas[rows, np.maximum(j, 0)], -1)
         xd = X[rows, m_of_j + 1] - X[rows, j + 1]
-        trace.record(
+        recorder.record(
             k,
             x_hat=X[rows, m + 1], meas_index=m, ctrl_index=j, meas_of_ctrl=m_of_j,
             u=decision.u, u_applied=U[rows, ctrl[:, k] + 1], ud_lo=ud_lo, ud_hi=ud_hi, xd=xd,
@@ -205,7 +205,6 @@ def simulate_loop(
             piece_hat=pred.piece, Bd_hat=pred.Bd,
             piece=piece, decision=decision, x_ss=x_ss[:, k], u_ss=u_ss[:, k],
         )  # fmt: skip
-    trace.finish(
+    return recorder.finish(
         X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, u0=u_init, wu=design.wu
     )
-    return trace

@@ -59,5 +59,5 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
         x_hat = design.prediction_state(trace.x_hat[:, k], frozen)
         prediction = np.einsum("rij,rj->ri", Ad, x_hat) + Bd * U[:, k + 1, None] + fd
         pred_error[:, k] = X[:, k + 2] - prediction
-    trace.arrays.update(wx_lo=wx_lo, wx_hi=wx_hi, pred_error=pred_error)
+    trace.wx_lo, trace.wx_hi, trace.pred_error = wx_lo, wx_hi, pred_error
     return trace

@@ -14,6 +14,7 @@ import pytest
 import ncsverify.disturbance
 import ncsverify.sim.controller_node
 import ncsverify.sim.verification
+from ncsverify.errors import ConfigError
 from ncsverify.plant import Propagator, double_integrator
 from ncsverify.sim.controller_node import design_controller
 from ncsverify.sim.engine import LoopSettings, simulate, simulate_loop
@@ -62,8 +63,9 @@ def test_the_loop_computes_no_verification_quantity(monkeypatch, fidelity):
     assert np.abs(loop.u).max() > 0  # the loop really acts
     for name, value in loop.arrays.items():
         assert np.array_equal(value, full.arrays[name], equal_nan=True), name
-    with pytest.raises(AttributeError):
-        _ = loop.wx_lo
+    assert loop.wx_lo is None and loop.wx_hi is None and loop.pred_error is None
+    with pytest.raises(ConfigError, match="not derived"):
+        loop.verification_vectors()
 
 
 def test_derived_box_is_the_enumeration_of_11_over_the_true_history():

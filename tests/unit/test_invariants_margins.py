@@ -62,7 +62,14 @@ def _trace(rng: np.random.Generator, *, wu: float = 2.0) -> tuple[BatchTrace, In
     }
     arrays["meas_index"] = _newest_received(arrays["tau_sc_s"])
     arrays["ctrl_index"] = _newest_received(arrays["tau_ca_s"])
-    tr = BatchTrace(Ts_s=TS, fidelity="sampled", arrays=arrays, wu=wu)
+    # Arrays no invariant reads: NaN or -1, so that a use would show.
+    for name in ("u_applied", "u_ss", "lam_w", "cost"):
+        arrays[name] = np.full((R, K), np.nan)
+    for name in ("fallback", "ramp_k", "solver_work", "meas_of_ctrl", "piece_hat", "piece"):
+        arrays[name] = np.full((R, K), -1)
+    for name in ("x_hat", "x_ss"):
+        arrays[name] = np.full((R, K, N), np.nan)
+    tr = BatchTrace.from_arrays(Ts_s=TS, fidelity="sampled", wu=wu, arrays=arrays)
     ctx = InvariantContext(
         u_min=0.0, u_max=100.0, du_max=60.0,
         x_min=np.array([-2.5, -np.inf, -np.inf]), x_max=np.array([2.9, np.inf, 2.0]),
@@ -97,8 +104,8 @@ def test_i1_box_and_rate_including_the_first_step(case):
 
 def test_i1_first_step_rate_is_measured_from_u0():
     tr, ctx = _trace(np.random.default_rng(5))
-    tr.arrays["u"][:] = 50.0
-    tr.arrays["u0"][:] = 50.0 + ctx.du_max + 7.0  # the first control jumps by uΔ + 7
+    tr.u[:] = 50.0
+    tr.u0[:] = 50.0 + ctx.du_max + 7.0  # the first control jumps by uΔ + 7
     res = check_invariants(tr, ctx, enabled=("I1",))["I1"]
     np.testing.assert_allclose(res.margin, -7.0)
     np.testing.assert_array_equal(res.t_worst_s, 0.0)
@@ -139,8 +146,8 @@ def _box_scale(lo, hi, frozen, extra=0.0):
 
 def test_i4_box_margin_in_largest_widths_and_frozen_x1_ignored(case):
     tr, ctx = case
-    tr.arrays["frozen"][:, ::3] = True  # open-mode steps: x1 is not modelled (docs/method.md §6.5)
-    tr.arrays["xd"][:, ::3, 0] = 1e6  # ... so even an absurd x1 there must not count
+    tr.frozen[:, ::3] = True  # open-mode steps: x1 is not modelled (docs/method.md §6.5)
+    tr.xd[:, ::3, 0] = 1e6  # ... so even an absurd x1 there must not count
     scale = _box_scale(tr.wx_lo, tr.wx_hi, tr.frozen)
     expect = np.empty((R, K))
     for r in range(R):
@@ -167,16 +174,16 @@ def test_i4_i8_degenerate_box_rounding_passes_real_excess_fails():
     tr, ctx = _trace(np.random.default_rng(7), wu=0.0)
     for name in ("wx_lo", "wx_hi", "wxc_lo", "wxc_hi"):
         tr.arrays[name][:] = 0.0
-    tr.arrays["X"][:] = 300.0  # e.g. an engine speed, rad/s
+    tr.X[:] = 300.0  # e.g. an engine speed, rad/s
     eps = np.finfo(float).eps
-    tr.arrays["xd"][:] = 0.0
-    tr.arrays["pred_error"][:] = 0.0
-    tr.arrays["xd"][:, 4, 1] = 16 * eps * 300.0
-    tr.arrays["pred_error"][:, 4, 1] = -16 * eps * 300.0
+    tr.xd[:] = 0.0
+    tr.pred_error[:] = 0.0
+    tr.xd[:, 4, 1] = 16 * eps * 300.0
+    tr.pred_error[:, 4, 1] = -16 * eps * 300.0
     res = check_invariants(tr, ctx, enabled=("I4", "I8"))
     assert res["I4"].passed.all() and res["I8"].passed.all()
-    tr.arrays["xd"][:, 4, 1] = 1e-9 * 300.0
-    tr.arrays["pred_error"][:, 4, 1] = -1e-9 * 300.0
+    tr.xd[:, 4, 1] = 1e-9 * 300.0
+    tr.pred_error[:, 4, 1] = -1e-9 * 300.0
     res = check_invariants(tr, ctx, enabled=("I4", "I8"))
     assert not res["I4"].passed.any() and not res["I8"].passed.any()
     np.testing.assert_allclose(res["I8"].t_worst_s, 4 * TS)
@@ -184,7 +191,7 @@ def test_i4_i8_degenerate_box_rounding_passes_real_excess_fails():
 
 def test_i5_min_of_lambda_and_ramp_gap(case):
     tr, ctx = case
-    tr.arrays["lam"][0, 3] = -0.25  # a negative λ* violates λ* ≥ 0 by 0.25
+    tr.lam[0, 3] = -0.25  # a negative λ* violates λ* ≥ 0 by 0.25
     expect = np.minimum(tr.lam, tr.ramp - tr.lam)
     res = check_invariants(tr, ctx, enabled=("I5",))["I5"]
     np.testing.assert_allclose(res.step_margin, expect, atol=1e-12)
@@ -194,9 +201,9 @@ def test_i5_min_of_lambda_and_ramp_gap(case):
 
 def test_i5_baseline_has_no_ramp_but_nan_lambda_under_a_ramp_fails(case):
     tr, ctx = case
-    tr.arrays["lam"][0] = np.nan
-    tr.arrays["ramp"][0] = np.nan  # run 0: the baseline (no λ*, no ramp): not applicable
-    tr.arrays["lam"][1, 5] = np.nan  # run 1: the MPC lost its λ*: a violation of unknown size
+    tr.lam[0] = np.nan
+    tr.ramp[0] = np.nan  # run 0: the baseline (no λ*, no ramp): not applicable
+    tr.lam[1, 5] = np.nan  # run 1: the MPC lost its λ*: a violation of unknown size
     res = check_invariants(tr, ctx, enabled=("I5",))["I5"]
     assert np.isinf(res.margin[0]) and res.margin[0] > 0 and res.passed[0]
     assert res.margin[1] == -np.inf and not res.passed[1]
@@ -266,12 +273,12 @@ def test_lambda_to_zero_is_checked_apart_from_tracking():
         "I6": {"window_s": 2 * TS, "lambda_tolerance": 1.0},
         "I6_tracking": {"window_s": 2 * TS, "tracking_tolerance": 1.0},
     }
-    tr.arrays["lam"][:] = 0.0
+    tr.lam[:] = 0.0
     ctx.output[:, 1:] = tr.reference + 3.0  # 3 units off everywhere
     res = check_invariants(tr, ctx, options=options, enabled=("I6", "I6_tracking"))
     assert res["I6"].passed.all() and not res["I6_tracking"].passed.any()
     np.testing.assert_allclose(res["I6_tracking"].margin, (1.0 - 3.0) / 1.0)
-    tr.arrays["lam"][:] = 5.0
+    tr.lam[:] = 5.0
     ctx.output[:, 1:] = tr.reference
     res = check_invariants(tr, ctx, options=options, enabled=("I6", "I6_tracking"))
     assert not res["I6"].passed.any() and res["I6_tracking"].passed.all()
@@ -281,11 +288,11 @@ def test_lambda_to_zero_is_checked_apart_from_tracking():
 def test_i6_bad_value_before_a_change_counts_after_it_does_not():
     tr, ctx = _trace(np.random.default_rng(11))
     change = K // 2  # the reference changes at sample `change`
-    tr.arrays["lam"][:] = 0.0
+    tr.lam[:] = 0.0
     ctx.output[:, 1:] = tr.reference  # perfect tracking everywhere...
     opts = {"I6": {"window_s": 2 * TS, "lambda_tolerance": 1.0}}
-    tr.arrays["lam"][0, change - 1] = 3.0  # ... but λ* is high at the first segment's end
-    tr.arrays["lam"][1, change] = 3.0  # ... or right after the change (a transient)
+    tr.lam[0, change - 1] = 3.0  # ... but λ* is high at the first segment's end
+    tr.lam[1, change] = 3.0  # ... or right after the change (a transient)
     res = check_invariants(tr, ctx, options=opts, enabled=("I6",))["I6"]
     assert res.margin[0] == pytest.approx(-2.0) and not res.passed[0]
     np.testing.assert_allclose(res.t_worst_s[0], (change - 1) * TS)
@@ -294,8 +301,8 @@ def test_i6_bad_value_before_a_change_counts_after_it_does_not():
 
 def test_i6_does_not_apply_to_a_controller_without_the_ramp(case):
     tr, ctx = case
-    tr.arrays["lam"][0] = np.nan
-    tr.arrays["ramp"][0] = np.nan  # run 0: the baseline
+    tr.lam[0] = np.nan
+    tr.ramp[0] = np.nan  # run 0: the baseline
     options = {"I6": {"window_s": 2 * TS}, "I6_tracking": {"window_s": 2 * TS}}
     res = check_invariants(tr, ctx, options=options, enabled=("I6", "I6_tracking"))
     assert not res["I6"].applies[0] and res["I6"].applies[1:].all()
@@ -351,8 +358,8 @@ def test_unreachable_segments_are_skipped_by_i6_and_tracking(case):
 
 def test_i7_is_the_solver_status_only(case):
     tr, ctx = case
-    tr.arrays["status"][2, 4] = Status.INFEASIBLE
-    tr.arrays["status"][1, 0] = Status.INACCURATE  # "inaccurate" is never success
+    tr.status[2, 4] = Status.INFEASIBLE
+    tr.status[1, 0] = Status.INACCURATE  # "inaccurate" is never success
     expect = np.where(tr.status == Status.OPTIMAL, 1.0, -1.0)
     res = check_invariants(tr, ctx, enabled=("I7",))["I7"]
     np.testing.assert_array_equal(res.step_margin, expect)
@@ -386,7 +393,7 @@ def test_i8_exact_maximin_over_s_against_highs(case, wu, block_elements, monkeyp
         monkeypatch.setattr("ncsverify.invariants._I8_BLOCK_ELEMENTS", block_elements)
     tr, ctx = case
     tr.wu = wu
-    tr.arrays["frozen"][:, 1::4] = True
+    tr.frozen[:, 1::4] = True
     lo, hi, bd = tr.wxc_lo, tr.wxc_hi, tr.Bd_hat
     scale = _box_scale(lo, hi, tr.frozen, 2 * wu * np.abs(bd))
     res = check_invariants(tr, ctx, enabled=("I8",))["I8"]
@@ -403,12 +410,12 @@ def test_i8_membership_in_w_matches_sign():
     tr, ctx = _trace(rng)
     s = rng.uniform(-tr.wu, tr.wu, (R, K))
     z = rng.uniform(tr.wxc_lo, tr.wxc_hi)
-    tr.arrays["pred_error"] = z + tr.Bd_hat * s[..., None]
+    tr.pred_error = z + tr.Bd_hat * s[..., None]
     res = check_invariants(tr, ctx, enabled=("I8",))["I8"]
     assert (res.step_margin >= -1e-12).all()
     # Outside: beyond the support of W in coordinate 2 (h = w|Bd_2| + hi_2).
     support = tr.wu * np.abs(tr.Bd_hat[:, :, 2]) + tr.wxc_hi[:, :, 2]
-    tr.arrays["pred_error"][:, :, 2] = support + 1e-3
+    tr.pred_error[:, :, 2] = support + 1e-3
     res = check_invariants(tr, ctx, enabled=("I8",))["I8"]
     assert (res.step_margin < 0).all()
 
@@ -435,12 +442,12 @@ def test_i9_ages_of_what_the_loop_uses(case):
 
 def test_i9_counts_lost_and_late_messages():
     tr, ctx = _trace(np.random.default_rng(8))
-    tr.arrays["tau_sc_s"][:] = 0.001
-    tr.arrays["tau_ca_s"][:] = 0.001  # every message well within both bounds...
-    tr.arrays["tau_ca_s"][0, 2:9] = np.inf  # ... but run 0 loses 7 controls in a row
-    tr.arrays["tau_sc_s"][1, 3] = 0.5  # ... and run 1 gets one measurement far too late
+    tr.tau_sc_s[:] = 0.001
+    tr.tau_ca_s[:] = 0.001  # every message well within both bounds...
+    tr.tau_ca_s[0, 2:9] = np.inf  # ... but run 0 loses 7 controls in a row
+    tr.tau_sc_s[1, 3] = 0.5  # ... and run 1 gets one measurement far too late
     for name, tau in (("ctrl_index", "tau_ca_s"), ("meas_index", "tau_sc_s")):
-        tr.arrays[name] = _newest_received(tr.arrays[tau])
+        setattr(tr, name, _newest_received(getattr(tr, tau)))
     res = check_invariants(tr, ctx, enabled=("I9",))["I9"]
     # Run 0 holds u_1 until u_9 arrives at t_10: at t_9 it is 8 samples old, a = 3.
     assert res.margin[0] == pytest.approx((3 - 8) * TS) and not res.passed[0]
@@ -452,10 +459,10 @@ def test_i9_counts_lost_and_late_messages():
 
 def test_i9_all_lost_fails_once_the_pre_start_messages_are_too_old():
     tr, ctx = _trace(np.random.default_rng(2))
-    tr.arrays["tau_sc_s"][:] = np.inf
-    tr.arrays["tau_ca_s"][:] = np.inf
-    tr.arrays["ctrl_index"][:] = -1
-    tr.arrays["meas_index"][:] = -1
+    tr.tau_sc_s[:] = np.inf
+    tr.tau_ca_s[:] = np.inf
+    tr.ctrl_index[:] = -1
+    tr.meas_index[:] = -1
     res = check_invariants(tr, ctx, enabled=("I9",))["I9"]
     # The pre-start input (index −1) is k + 1 samples old at t_k; a = 3 covers it to k = 2.
     want = np.tile((2 - np.arange(K)) * TS, (R, 1))
@@ -508,7 +515,7 @@ def test_nan_set_half_width_fails_i3():
 def test_worst_margin_and_time_per_run(case):
     tr, ctx = case
     ctx = dataclasses.replace(ctx, du_max=1e3)  # rate margins ≥ 1e3 − 104: never the worst
-    tr.arrays["u"][1, 9] = -4.0  # below u_min = 0 by 4; every other box margin is ≥ 10
+    tr.u[1, 9] = -4.0  # below u_min = 0 by 4; every other box margin is ≥ 10
     res = check_invariants(tr, ctx, enabled=("I1",))["I1"]
     step = res.step_margin
     np.testing.assert_array_equal(res.margin, step.min(axis=1))
