@@ -80,7 +80,7 @@ def simulate_group(
     sim = first.simulation
     plants = [build_plant(run.plant) for run in runs]
     target = plants[0] if all(r.plant == first.plant for r in runs) else PlantBatch(plants)
-    propagator = Propagator(target, substep_s=substep_s(first))  # type: ignore[arg-type]
+    propagator = Propagator(target, substep_s=substep_s(first))
     profiles = [reference_profile(run) for run in runs]
     reference = np.stack([p.sample(design.Ts_s, K) for p in profiles])
     starts = [plant.steady_state(p.start_value) for plant, p in zip(plants, profiles, strict=True)]
