@@ -19,13 +19,17 @@ import time
 
 _SNIPPET = """
 import numpy as np
-from ncsverify.control.problem2 import ExactSolver, build_problem2
+from ncsverify.control.base import StepInput
+from ncsverify.control.problem2 import ExactSolver, Problem2Weights, build_problem2
 from ncsverify.disturbance import feedback_box, w_support_pm
 solver = ExactSolver()
-data = build_problem2(x_hat=np.ones((1, 2)), Ad=np.eye(2), Bd=[0.0, 1.0], fd=[0.0, 0.0],
-    x_ss=np.zeros(2), u_ss=0.0, P=np.eye(2), px=np.eye(2), qx=np.eye(2), r_weight=0.25,
-    lam_weight=0.01, lam_bar_weight=1.0, alpha3=[0.0], u_min=-1.0, u_max=1.0, du_max=0.5,
-    u_prev=0.0, ramp=[10.0])
+weights = Problem2Weights(P=np.eye(2), px=np.eye(2), qx=np.eye(2), r_weight=0.25,
+    lam_weight=0.01, lam_bar_weight=1.0)
+inputs = StepInput(k=0, x_hat=np.ones((1, 2)), meas_index=np.zeros(1, dtype=int),
+    reference=np.zeros(1), reference_changed=np.zeros(1, dtype=bool), x_ss=np.zeros(2),
+    u_ss=np.zeros(1), Ad=np.eye(2), Bd=np.array([0.0, 1.0]), fd=np.zeros(2), u_min=-1.0,
+    u_max=1.0, du_max=0.5, x_min=np.full(2, -np.inf), x_max=np.full(2, np.inf))
+data = build_problem2(weights, inputs, u_prev=0.0, alpha3=np.zeros(1), ramp=np.array([10.0]))
 solver.solve(data)
 lo, hi = feedback_box(np.eye(2), [0.0, 1.0], [0.0, 0.0], np.ones((1, 4, 2)), np.ones((1, 4)), 3,
     1, 2, np.array([0.1]))

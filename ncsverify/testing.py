@@ -6,8 +6,13 @@ instances the project's own tests use. Each contributor adds strategies here wit
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from hypothesis import strategies as st
+
+from ncsverify.control.base import StepInput
+from ncsverify.control.problem2 import Problem2Data, Problem2Weights, build_problem2
 
 __all__ = [
     "bad_campaign_mutations",
@@ -21,6 +26,7 @@ __all__ = [
     "finite_states",
     "loop_delays",
     "message_delays",
+    "problem2_data",
     "problem2_instances",
     "rate_bounded_inputs",
 ]
@@ -81,9 +87,33 @@ def dc_servo_discrete(ts_s: float = 0.005):
 # --- Problem 2 instances (docs/method.md §6) ------------------------------------------------------
 
 
+_WEIGHTS = ("P", "px", "qx", "r_weight", "lam_weight", "lam_bar_weight")
+_OWN = ("u_prev", "alpha3", "ramp", "v_now")
+
+
+def problem2_data(**kw: Any) -> Problem2Data:
+    """:func:`~ncsverify.control.problem2.build_problem2` from one flat set of keywords (the
+    weights' fields, the controller's terms ``u_prev``, ``alpha3``, ``ramp``, ``v_now`` and the
+    rest as :class:`~ncsverify.control.base.StepInput` fields), as tests write instances.
+
+    ``x_min``/``x_max`` default to ``∓inf``; the step-input fields Problem 2 does not read
+    (``k``, ``meas_index``, ``reference``, ``reference_changed``) are filled in.
+    """
+    weights = Problem2Weights(**{name: kw.pop(name) for name in _WEIGHTS})
+    own = {name: kw.pop(name) for name in _OWN if name in kw}
+    r = np.atleast_2d(np.asarray(kw["x_hat"])).shape[0]
+    kw.setdefault("x_min", -np.inf)
+    kw.setdefault("x_max", np.inf)
+    inputs = StepInput(
+        k=0, meas_index=np.zeros(r, dtype=int), reference=np.full(r, np.nan),
+        reference_changed=np.zeros(r, dtype=bool), **kw,
+    )  # fmt: skip
+    return build_problem2(weights, inputs, **own)
+
+
 @st.composite
 def problem2_instances(draw, *, n_runs: int = 1, max_n: int = 4):
-    """Random raw Problem 2 inputs: keyword arguments of ``control.problem2.build_problem2``.
+    """Random raw Problem 2 inputs: keyword arguments of :func:`problem2_data`.
 
     Structural choices (sizes, which state bounds and ramp are active, degenerate pieces such as
     zero weights or a zero input column) are drawn by hypothesis; the numbers come from a

@@ -24,6 +24,7 @@ from ncsverify.control.base import ControllerState, DecisionRecord, StepInput
 from ncsverify.control.problem2 import (
     Problem2Data,
     Problem2Solver,
+    Problem2Weights,
     build_problem2,
     get_solver,
     ramp_bound,
@@ -80,6 +81,7 @@ class OneStepMpc:
     q: float = 0.02
     solver: str = "exact"
     _solver: Problem2Solver = field(init=False, repr=False, compare=False)
+    _weights: Problem2Weights = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         P = np.asarray(self.P, dtype=float)
@@ -88,10 +90,11 @@ class OneStepMpc:
         n = P.shape[1]
         # Private read-only copies: the design is frozen.
         mats = {"P": P, "px": _mat("px", self.px, n), "qx": _mat("qx", self.qx, n)}
+        own = {}
         for name, value in mats.items():
-            frozen = np.array(value, dtype=float)
-            frozen.setflags(write=False)
-            object.__setattr__(self, name, frozen)
+            own[name] = np.array(value, dtype=float)
+            own[name].setflags(write=False)
+            object.__setattr__(self, name, own[name])
         for name in ("r_weight", "lam_weight", "lam_bar_weight", "delta"):
             check_nonnegative(f"OneStepMpc.{name}", getattr(self, name))
         check_in_range("OneStepMpc.rho", self.rho, 0.0, 1.0)
@@ -100,6 +103,10 @@ class OneStepMpc:
         check_int("OneStepMpc.m_horizon", self.m_horizon, minimum=1)
         check_in_range("OneStepMpc.q", self.q, 0.0, 1.0)
         object.__setattr__(self, "_solver", get_solver(self.solver))
+        object.__setattr__(self, "_weights", Problem2Weights(
+            P=own["P"], px=own["px"], qx=own["qx"], r_weight=self.r_weight,
+            lam_weight=self.lam_weight, lam_bar_weight=self.lam_bar_weight,
+        ))  # fmt: skip
 
     @property
     def n_x(self) -> int:
@@ -141,30 +148,9 @@ class OneStepMpc:
         x_ss = np.broadcast_to(np.asarray(inputs.x_ss, dtype=float), (r, self.n_x))
         v_now = np.abs(rows_times(x_hat - x_ss, self.P)).max(axis=1)  # α3 is made of it
         data = build_problem2(
-            x_hat=x_hat,
-            Ad=inputs.Ad,
-            Bd=inputs.Bd,
-            fd=inputs.fd,
-            x_ss=x_ss,
-            u_ss=inputs.u_ss,
-            P=self.P,
-            px=self.px,
-            qx=self.qx,
-            r_weight=self.r_weight,
-            lam_weight=self.lam_weight,
-            lam_bar_weight=self.lam_bar_weight,
-            alpha3=self.q * v_now,
-            u_min=inputs.u_min,
-            u_max=inputs.u_max,
-            du_max=inputs.du_max,
-            u_prev=state.u_prev,
-            x_min=inputs.x_min,
-            x_max=inputs.x_max,
-            ramp=ramp,
-            w_support=inputs.w_support,
-            w_vertices=inputs.w_vertices,
+            self._weights, inputs, u_prev=state.u_prev, alpha3=self.q * v_now, ramp=ramp,
             v_now=v_now,
-        )
+        )  # fmt: skip
         return data, ramp, k
 
     def step(

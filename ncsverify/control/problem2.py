@@ -44,6 +44,7 @@ import numpy as np
 from ncsverify import _kernels
 from ncsverify._linalg import rows_dot_in_order, rows_times
 from ncsverify._validation import check_choice, check_int, check_nonnegative
+from ncsverify.control.base import StepInput
 from ncsverify.errors import ConfigError
 
 __all__ = [
@@ -54,6 +55,7 @@ __all__ = [
     "Problem2Data",
     "Problem2Solution",
     "Problem2Solver",
+    "Problem2Weights",
     "Status",
     "build_problem2",
     "evaluate",
@@ -236,86 +238,103 @@ def _runs(name, value, r, shape=()):
         raise ConfigError(f"{name} must broadcast to {(r, *shape)}, got {arr.shape}") from exc
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Problem2Weights:
+    """The design-time data of Problem 2: the CLF matrix and the cost weights of (24)–(25).
+
+    Attributes
+    ----------
+    P : (p, n)
+        CLF matrix of ``V(x) = ||P x||_∞`` (21).
+    px, qx : (nx, n), (nq, n)
+        Cost weights ``Px``, ``Qx`` of (25a).
+    r_weight, lam_weight, lam_bar_weight : float
+        ``R`` of (25b), ``Λ`` (the scalar of ``Λ = c·I``) of (25c), ``Λ̄`` of (25d).
+    """
+
+    P: np.ndarray
+    px: np.ndarray
+    qx: np.ndarray
+    r_weight: float
+    lam_weight: float
+    lam_bar_weight: float
+
+    def __post_init__(self) -> None:
+        P = np.asarray(self.P, dtype=float)
+        if P.ndim != 2:
+            raise ConfigError(f"Problem2Weights.P must be a (p, n) matrix, got shape {P.shape}")
+        for name in ("px", "qx"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.ndim != 2 or value.shape[1] != P.shape[1]:
+                raise ConfigError(
+                    f"Problem2Weights.{name} must have shape (·, {P.shape[1]}), got {value.shape}"
+                )
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "P", P)
+        for name in ("r_weight", "lam_weight", "lam_bar_weight"):
+            object.__setattr__(
+                self, name, check_nonnegative(f"Problem2Weights.{name}", getattr(self, name))
+            )
+
+
 def build_problem2(
+    weights: Problem2Weights,
+    inputs: StepInput,
     *,
-    x_hat,
-    Ad,
-    Bd,
-    fd,
-    x_ss,
-    u_ss,
-    P,
-    px,
-    qx,
-    r_weight: float,
-    lam_weight: float,
-    lam_bar_weight: float,
-    alpha3,
-    u_min,
-    u_max,
-    du_max,
-    u_prev,
-    x_min=-np.inf,
-    x_max=np.inf,
-    ramp=np.inf,
-    w_support=None,
-    w_vertices=None,
-    v_now=None,
+    u_prev: np.ndarray | float,
+    alpha3: np.ndarray | float,
+    ramp: np.ndarray | float = np.inf,
+    v_now: np.ndarray | None = None,
 ) -> Problem2Data:
     """Freeze one step's Problem 2 for ``R`` runs.
 
     Parameters
     ----------
-    x_hat : array (R, n)
-        State the controller uses (``x̂_k``; the caller applies the open-mode reset of
-        docs/method.md §6.5).
-    Ad : array (R, n, n) or (n, n); Bd : (R, n) or (n,); fd : (R, n) or (n,)
-        Prediction model of the current mode.
-    x_ss : array (R, n); u_ss : array (R,)
-        Steady state of the reference (docs/method.md §6.3).
-    P : array (p, n); px : array (nx, n); qx : array (nq, n)
-        CLF matrix and the cost weights ``Px``, ``Qx``.
-    r_weight, lam_weight, lam_bar_weight : float
-        ``R``, ``Λ`` (scalar times identity), ``Λ̄``.
-    alpha3 : array (R,)
+    weights : Problem2Weights
+        The design-time data: ``P`` and the cost weights.
+    inputs : StepInput
+        What the controller knows at this step; read: ``x_hat`` (R, n) (the caller applies the
+        open-mode reset of docs/method.md §6.5), the prediction model ``Ad`` (R, n, n) or
+        (n, n), ``Bd``, ``fd`` (R, n) or (n,), the steady state ``x_ss`` (R, n), ``u_ss`` (R,)
+        (docs/method.md §6.3), the box (3) ``u_min``, ``u_max`` and the rate per sample (5)
+        ``du_max`` (floats or (R,)), the state bounds (20) ``x_min``, ``x_max`` ((n,) or
+        (R, n), ``±inf`` allowed) and ``W``: ``w_support`` (R, 2p), ``[h_W(P_j)]_j`` then
+        ``[h_W(−P_j)]_j`` (:func:`ncsverify.disturbance.w_support_pm`), or ``w_vertices``
+        (R, E, n), used for the support when it is not given; neither: ``W = {0}``.
+    u_prev : float or array (R,)
+        Previous computed control ``u_{k−1}``.
+    alpha3 : float or array (R,)
         ``α3`` of (22)–(23), e.g. ``q·||P (x̂ − x_ss)||_∞``.
-    u_min, u_max, du_max, u_prev : float or array (R,)
-        Box (3), rate per sample (5), previous computed control.
-    x_min, x_max : float or array (n,) or (R, n)
-        State bounds (20), ``±inf`` allowed.
     ramp : float or array (R,)
         Bound (18) on λ (``inf``: none).
-    w_support : array (R, 2p) or None
-        ``[h_W(P_j)]_j`` then ``[h_W(−P_j)]_j`` (see :func:`ncsverify.disturbance.w_support_pm`).
-    w_vertices : array (R, E, n) or None
-        Vertices of ``W``; used for ``w_support`` when that is not given. Neither: ``W = {0}``.
     v_now : array (R,) or None
         ``||P (x̂ − x_ss)||_∞`` when the caller has it already (α3 is usually made of it);
         computed here otherwise.
     """
-    x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+    x_hat = np.atleast_2d(np.asarray(inputs.x_hat, dtype=float))
     r, n = x_hat.shape
-    P = np.asarray(P, dtype=float)
+    P = weights.P
     p = P.shape[0]
     vectors = np.empty((r, len(VECTORS), n))
     z0, bd, x_pred0 = vectors[:, 0], vectors[:, 1], vectors[:, 2]
-    _fill(bd, "Bd", Bd)
-    _fill(x_pred0, "fd", fd)
-    x_pred0 += np.einsum("rij,rj->ri", _runs("Ad", Ad, r, (n, n)), x_hat)
-    x_ss = _runs("x_ss", x_ss, r, (n,))
+    _fill(bd, "Bd", inputs.Bd)
+    _fill(x_pred0, "fd", inputs.fd)
+    x_pred0 += np.einsum("rij,rj->ri", _runs("Ad", inputs.Ad, r, (n, n)), x_hat)
+    x_ss = _runs("x_ss", inputs.x_ss, r, (n,))
     np.subtract(x_pred0, x_ss, out=z0)
-    _fill(vectors[:, 3], "x_min", x_min)
-    _fill(vectors[:, 4], "x_max", x_max)
+    _fill(vectors[:, 3], "x_min", inputs.x_min)
+    _fill(vectors[:, 4], "x_max", inputs.x_max)
     dev = x_hat - x_ss
     per_run = np.empty((r, len(PER_RUN)))
-    per_run[:, 0] = np.abs(rows_times(dev, np.asarray(qx, dtype=float))).max(axis=1)
+    per_run[:, 0] = np.abs(rows_times(dev, weights.qx)).max(axis=1)
     if v_now is None:
         v_now = np.abs(rows_times(dev, P)).max(axis=1)
     _fill(per_run[:, 1], "v_now", v_now)
-    given = dict(alpha3=alpha3, u_ss=u_ss, u_min=u_min, u_max=u_max, du_max=du_max,
-                 u_prev=u_prev, ramp=ramp)  # fmt: skip
+    given = dict(alpha3=alpha3, u_ss=inputs.u_ss, u_min=inputs.u_min, u_max=inputs.u_max,
+                 du_max=inputs.du_max, u_prev=u_prev, ramp=ramp)  # fmt: skip
     for i, name in enumerate(PER_RUN[2:], start=2):
         _fill(per_run[:, i], name, given[name])
+    w_support, w_vertices = inputs.w_support, inputs.w_vertices
     if w_support is None and w_vertices is not None:
         w_vertices = _runs("w_vertices", w_vertices, r, np.shape(w_vertices)[-2:])
         proj = np.einsum("pn,ren->rpe", P, w_vertices)
@@ -325,14 +344,14 @@ def build_problem2(
         _fill(support, "w_support", w_support)
     return Problem2Data(
         P=P,
-        px=np.asarray(px, dtype=float),
+        px=weights.px,
         vectors=vectors,
         per_run=per_run,
         w_support=support,
         w_vertices=None if w_vertices is None else np.array(w_vertices, dtype=float),
-        r_weight=float(r_weight),
-        lam_weight=float(lam_weight),
-        lam_bar_weight=float(lam_bar_weight),
+        r_weight=weights.r_weight,
+        lam_weight=weights.lam_weight,
+        lam_bar_weight=weights.lam_bar_weight,
     )
 
 
@@ -701,7 +720,10 @@ _SET_U, _SET_COST, _SET_LAM, _SET_LAM_W, _SET_TIME, _SET_STATUS, _SET_FALLBACK, 
 class Problem2Solver(Protocol):
     """Anything that solves a batch of Problem 2 instances."""
 
-    name: str
+    @property
+    def name(self) -> str:
+        """The solver's name (:data:`SOLVERS`)."""
+        ...
 
     def solve(self, data: Problem2Data) -> Problem2Solution: ...
 

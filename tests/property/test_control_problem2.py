@@ -15,7 +15,6 @@ from scipy.optimize import linprog
 from ncsverify.control.problem2 import (
     Fallback,
     Status,
-    build_problem2,
     evaluate,
     feasible_interval,
     get_solver,
@@ -23,7 +22,7 @@ from ncsverify.control.problem2 import (
     minimize_pwl_sum,
     pwl_terms,
 )
-from ncsverify.testing import problem2_instances
+from ncsverify.testing import problem2_data, problem2_instances
 
 EXACT = get_solver("exact")
 CVX = get_solver("cvxpy")
@@ -118,7 +117,7 @@ def _rel(a, b):
 @given(problem2_instances(n_runs=8))
 def test_exact_matches_highs_on_written_out_lp(kw):
     """2,400 instances per default run (300 examples × 8 runs solved as one batch)."""
-    data = build_problem2(**kw)
+    data = problem2_data(**kw)
     assume(_not_borderline(data))
     sol = EXACT.solve(data)
     lo, hi = feasible_interval(data)
@@ -166,7 +165,7 @@ def _check_pair(data, a, b):
 @settings(max_examples=150, suppress_health_check=_HC)
 @given(problem2_instances(n_runs=2))
 def test_exact_matches_cvxpy_reference_support_form(kw):
-    data = build_problem2(**kw)
+    data = problem2_data(**kw)
     assume(_not_borderline(data))
     ref = CVX.solve(data)
     # Clarabel rarely stops at its reduced tolerances ("inaccurate", never success): no reference
@@ -178,7 +177,7 @@ def test_exact_matches_cvxpy_reference_support_form(kw):
 @settings(max_examples=60, suppress_health_check=_HC)
 @given(problem2_instances(n_runs=1, max_n=3))
 def test_support_form_equals_vertex_form_in_cvxpy(kw):
-    data = build_problem2(**kw)
+    data = problem2_data(**kw)
     assume(_not_borderline(data))
     vert = CVX_VERT.solve(data)
     assume(np.all(np.isin(vert.status, [Status.OPTIMAL, Status.INFEASIBLE])))
@@ -192,7 +191,7 @@ def test_support_form_equals_vertex_form_in_cvxpy(kw):
 @given(problem2_instances(n_runs=3))
 def test_cvxpy_problem_is_dpp_and_built_once(kw):
     solver = get_solver("cvxpy")
-    data = build_problem2(**kw)
+    data = problem2_data(**kw)
     solver.solve(data)
     n_built = len(solver._cache)
     solver.solve(data)

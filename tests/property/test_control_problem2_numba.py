@@ -25,11 +25,10 @@ from ncsverify._kernels import kernels
 from ncsverify.control.problem2 import (
     ExactSolver,
     Problem2Data,
-    build_problem2,
     evaluate,
     pwl_terms,
 )
-from ncsverify.testing import problem2_instances
+from ncsverify.testing import problem2_data, problem2_instances
 
 pytest.importorskip("numba")
 
@@ -74,7 +73,7 @@ def _assert_agree(data: Problem2Data):
 def test_numba_solver_matches_numpy_reference(kw):
     kw = dict(kw)
     vertices = kw.pop("w_vertices")
-    _assert_agree(build_problem2(**kw, w_vertices=vertices))
+    _assert_agree(problem2_data(**kw, w_vertices=vertices))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=_HC)
@@ -83,7 +82,7 @@ def test_numba_solver_matches_reference_without_disturbance(kw):
     # W = {0}: h_W = 0, the (23) term coincides with (22) up to its weight.
     kw = dict(kw)
     kw.pop("w_vertices")
-    _assert_agree(build_problem2(**kw))
+    _assert_agree(problem2_data(**kw))
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=_HC)
@@ -91,12 +90,12 @@ def test_numba_solver_matches_reference_without_disturbance(kw):
 def test_numba_solution_of_a_run_does_not_depend_on_its_batch(kw):
     kw = dict(kw)
     vertices = kw.pop("w_vertices")
-    data = build_problem2(**kw, w_vertices=vertices)
+    data = problem2_data(**kw, w_vertices=vertices)
     whole = _solve(data, "numba")
     for i in range(data.n_runs):
         one = {k: (v[i : i + 1] if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == 8
                    and k not in ("P", "px", "qx") else v) for k, v in kw.items()}  # fmt: skip
-        alone = _solve(build_problem2(**one, w_vertices=vertices[i : i + 1]), "numba")
+        alone = _solve(problem2_data(**one, w_vertices=vertices[i : i + 1]), "numba")
         for name in ("u", "cost", "lam", "lam_w", "status", "fallback", "work"):
             assert getattr(alone, name)[0] == getattr(whole, name)[i] or (
                 np.isnan(getattr(alone, name)[0]) and np.isnan(getattr(whole, name)[i])

@@ -22,10 +22,10 @@ from ncsverify.control.problem2 import (
     ExactSolver,
     Fallback,
     Status,
-    build_problem2,
     feasible_interval,
     minimize_pwl_sum,
 )
+from ncsverify.testing import problem2_data
 
 EPS = np.finfo(float).eps
 
@@ -73,7 +73,7 @@ def _single_point_instance(seed: int):
 @pytest.mark.parametrize("seed", range(5))
 def test_a_single_feasible_point_is_solved_not_infeasible(seed, choice):
     kw, u_star = _single_point_instance(seed)
-    data = build_problem2(**kw)
+    data = problem2_data(**kw)
     # The rows' rounded bounds cross by about an ulp ...
     (pz,), (pb,), ramp = kw["fd"][0], kw["Bd"][0], kw["ramp"][0]
     assert 0 < u_star - (ramp - pz) / pb <= 2 * EPS * u_star
@@ -183,7 +183,7 @@ def _scaled_instances(count: int, seed: int = 1):
         x_hat = rng.normal(size=(1, n)) * 10 ** rng.uniform(-6, 2)
         x_ss = rng.normal(size=(1, n)) * 10 ** rng.uniform(-6, 1)
         v = np.abs((x_hat - x_ss) @ P.T).max()
-        out.append(build_problem2(
+        out.append(problem2_data(
             x_hat=x_hat, Ad=ad, Bd=bd, fd=np.zeros(n), x_ss=x_ss,
             u_ss=rng.uniform(-1, 1, 1) * 10 ** rng.uniform(-3, 3), P=P, px=px, qx=qx,
             r_weight=0.25, lam_weight=0.01, lam_bar_weight=1.0, alpha3=np.array([0.02 * v]),

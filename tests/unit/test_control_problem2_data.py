@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 
 from ncsverify._kernels import kernels
 from ncsverify._linalg import rows_dot_in_order
-from ncsverify.control.problem2 import PER_RUN, VECTORS, ExactSolver, build_problem2
+from ncsverify.control.problem2 import PER_RUN, VECTORS, ExactSolver
 from ncsverify.errors import ConfigError
-from ncsverify.testing import problem2_instances
+from ncsverify.testing import problem2_data, problem2_instances
 
 
 @settings(max_examples=100, deadline=None)
@@ -39,7 +39,7 @@ def test_rows_dot_in_order_is_the_matrix_product_summed_left_to_right(r, n, q, s
 @settings(max_examples=50, deadline=None)
 @given(problem2_instances(n_runs=3))
 def test_named_views_read_the_packed_tables(kw):
-    data = build_problem2(**kw)
+    data = problem2_data(**kw)
     # Every named view is the given (or derived) input, broadcast per run.
     for name in ("u_min", "u_max", "du_max", "u_prev", "u_ss", "alpha3"):
         np.testing.assert_array_equal(getattr(data, name), np.broadcast_to(kw[name], (3,)))
@@ -70,16 +70,16 @@ def test_bad_inputs_name_the_field():
     with pytest.raises(
         ConfigError, match=r"u_prev must be numbers broadcasting to \(2,\), got shape \(3,\)"
     ):
-        build_problem2(**{**_small(), "u_prev": [0.0, 0.0, 0.0]})
+        problem2_data(**{**_small(), "u_prev": [0.0, 0.0, 0.0]})
     with pytest.raises(ConfigError, match="x_max must be numbers broadcasting"):
-        build_problem2(**{**_small(), "x_max": np.zeros(5)})
-    data = build_problem2(**_small())
+        problem2_data(**{**_small(), "x_max": np.zeros(5)})
+    data = problem2_data(**_small())
     with pytest.raises(ConfigError, match=r"Problem2Data.per_run must be .* \(2, 9\)"):
         dataclasses.replace(data, per_run=data.per_run[:, :4].copy())
     with pytest.raises(ConfigError, match=r"Problem2Data.vectors must be a C-contiguous"):
         dataclasses.replace(data, vectors=np.asfortranarray(data.vectors))
     with pytest.raises(ConfigError, match="u_min and u_max must be finite"):
-        build_problem2(**{**_small(), "u_min": -np.inf})
+        problem2_data(**{**_small(), "u_min": -np.inf})
 
 
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
@@ -87,7 +87,7 @@ def test_solution_is_a_frozen_record(backend):
     if backend == "numba":
         pytest.importorskip("numba")
     with kernels(backend):
-        sol = ExactSolver().solve(build_problem2(**_small()))
+        sol = ExactSolver().solve(problem2_data(**_small()))
     assert sol.u.shape == sol.solve_time_s.shape == sol.status.shape == (2,)
     assert sol.status.dtype == np.int8 and np.all(sol.solve_time_s > 0)
     with pytest.raises(dataclasses.FrozenInstanceError):
