@@ -232,7 +232,9 @@ class WorkerPool:
                             yield reply[1]
                             continue
                     if worker.process.sentinel in ready or worker.conn in ready:
-                        index, pid = worker.task, worker.process.pid
+                        lost, pid = worker.task, worker.process.pid
+                        assert lost is not None  # every worker in ``busy`` holds a task
+                        index = lost
                         worker.process.join(_STOP_GRACE_S)
                         cause = death_cause(worker.process.exitcode, pid)
                         worker.task = None

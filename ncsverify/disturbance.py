@@ -296,8 +296,8 @@ def feedback_box(Ad, Bd, fd, x_hist, u_hist, k: int, a_max: int, b_max: int, wu,
     for j in range(1, n):
         state = state + imp[..., j] * xm[:, :, None, j]
     inputs = gains.g[:, None, 0] * um[:, :, 0:1]
-    for lag in range(1, b):
-        inputs = inputs + gains.g[:, None, lag] * um[:, :, lag : lag + 1]
+    for i in range(1, b):
+        inputs = inputs + gains.g[:, None, i] * um[:, :, i : i + 1]
     center = state - inputs - gains.f_cum[:, bp - 1]
     rad = gains.rad_cum[:, bp - 1] * w[:, None, None]
     valid = np.all(np.isfinite(xm), axis=2) & np.all(np.isfinite(um), axis=2)  # (R, Q)

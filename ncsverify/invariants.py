@@ -101,6 +101,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from ncsverify.control.problem2 import Status
 from ncsverify.disturbance import delay_steps
@@ -331,7 +332,7 @@ def _result(step: np.ndarray, Ts: float, tolerance: float, *, lag: int = 0) -> I
     )  # fmt: skip
 
 
-def _masked(raw: np.ndarray, applies: np.ndarray | None = None) -> np.ndarray:
+def _masked(raw: np.ndarray, applies: npt.ArrayLike | None = None) -> np.ndarray:
     """Step margins with the NaN decision (module docstring): NaN data -> −inf, then NaN where
     the invariant does not apply (``applies`` False)."""
     out = np.where(np.isnan(raw), -np.inf, raw)

@@ -387,7 +387,7 @@ def remove_stale_temp_files(out_dir: str | Path) -> list[Path]:
     """Delete the hidden temp files of writers that were killed before renaming them (only
     ever partial copies of files that were not published); returns them."""
     out = Path(out_dir)
-    stale = []
+    stale: list[Path] = []
     for folder in (out, out / CHUNKS_DIR, out / "traces"):
         if folder.is_dir():
             stale.extend(p for p in folder.glob(f".*{TEMP_SUFFIX}") if p.is_file())

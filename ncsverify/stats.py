@@ -351,7 +351,7 @@ class InvariantStats:
         return self.enabled and self.gate and self.applicable
 
     def to_dict(self) -> dict[str, Any]:
-        out = {f: getattr(self, f) for f in self.__slots__}  # type: ignore[attr-defined]
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         out["p_hat"] = None if math.isnan(self.p_hat) else self.p_hat
         out["gated"] = self.gated
         return out

@@ -46,17 +46,19 @@ from __future__ import annotations
 import itertools
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from ncsverify._validation import check_int
 from ncsverify.campaign.distributions import DIST_TYPES
 from ncsverify.campaign.schema import (
     CHANNELS,
     CORNERS,
     CampaignSpec,
+    Leaf,
     ReferenceSpec,
     corner_overrides,
     corner_value,
@@ -99,6 +101,11 @@ class Mode:
         return 2 * math.pi / (MIN_SAMPLES_PER_PERIOD * abs(self.lam))
 
 
+def _at_quantile(u: float) -> Callable[[str, Leaf], Any]:
+    """``value_of`` for realising a table: every leaf at quantile ``u``."""
+    return lambda _path, leaf: corner_value(leaf, u)
+
+
 # ----------------------------------------------------------------------------------- plant
 def _plants(spec: CampaignSpec) -> Iterator[Any]:
     """The campaign's plant at the nominal parameters and at each corner of the sampled ones."""
@@ -109,13 +116,12 @@ def _plants(spec: CampaignSpec) -> Iterator[Any]:
     elif spec.plant.kind == "double-integrator":
         yield double_integrator()
     else:
-        nominal = load_drivetrain_params(gear=spec.plant.gear)
-        yield drivetrain(gear=spec.plant.gear)
+        gear = check_int("plant.gear", spec.plant.gear, minimum=1)
+        nominal = load_drivetrain_params(gear=gear)
+        yield drivetrain(gear=gear)
         if spec.plant.parameters:
             for u in CORNERS:
-                yield drivetrain(
-                    gear=spec.plant.gear, overrides=corner_overrides(spec.plant, nominal, u)
-                )
+                yield drivetrain(gear=gear, overrides=corner_overrides(spec.plant, nominal, u))
 
 
 def plant_modes(spec: CampaignSpec) -> list[Mode]:
@@ -189,7 +195,7 @@ def channel_tau_max(spec: CampaignSpec, channel: str) -> float:
     highest = 0.0
     for where, table in tables:
         for u in CORNERS:
-            concrete = table.realise(where, lambda _p, leaf, u=u: corner_value(leaf, u))
+            concrete = table.realise(where, _at_quantile(u))
             process = delay_process_from_config(
                 concrete, where=where, base_dir=spec.network.base_dir
             )
@@ -230,7 +236,7 @@ def _check_durations(spec: CampaignSpec, windows: dict[str, int]) -> int:
     most_steps = 0
     for where, ref in _references(spec):
         for u in CORNERS:
-            table = realise_reference_table(ref, lambda _p, leaf, u=u: corner_value(leaf, u), where)
+            table = realise_reference_table(ref, _at_quantile(u), where)
             profile = profile_from_config(table, where=where)
             label = f"{where} ({profile.name!r}, {profile.duration_s:g} s)"
             if sim_duration is not None and sim_duration < profile.duration_s:

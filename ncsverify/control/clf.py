@@ -126,7 +126,9 @@ def contraction_factor(P, A) -> tuple[float, np.ndarray]:
 def _real_block_form(A):
     """Real basis ``T`` and blocks: list of (kind, columns, modulus) with kind 'real'/'complex'."""
     w, v = np.linalg.eig(A)
-    cols, blocks, used = [], [], np.zeros(len(w), dtype=bool)
+    cols: list[np.ndarray] = []
+    blocks: list[tuple[str, list[int], float]] = []
+    used = np.zeros(len(w), dtype=bool)
     for i in np.argsort(-np.abs(w)):
         if used[i]:
             continue

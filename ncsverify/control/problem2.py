@@ -37,7 +37,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -884,9 +884,9 @@ def _map_cvxpy_status(status: str) -> Status:
 
 @dataclass(slots=True)
 class _CvxpyLp:
-    problem: object
-    params: dict
-    vars: dict
+    problem: Any  # cvxpy.Problem (cvxpy ships no types)
+    params: dict[str, Any]
+    vars: dict[str, Any]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -1013,7 +1013,8 @@ class CvxpySolver:
 
         lo_mask = np.isfinite(data.x_min[i])
         hi_mask = np.isfinite(data.x_max[i])
-        n_vert = 0 if self.form == "support" else data.w_vertices.shape[1]
+        verts = data.w_vertices  # the vertex form's (solve() refuses that form without them)
+        n_vert = 0 if self.form == "support" or verts is None else verts.shape[1]
         lp = self.build(
             data.z0.shape[1],
             data.P.shape[0],
@@ -1042,8 +1043,8 @@ class CvxpySolver:
         if self.form == "support":
             pr["hp"].value = data.h_plus[i]
             pr["hm"].value = data.h_minus[i]
-        else:
-            pr["pw"].value = data.P @ data.w_vertices[i].T
+        elif verts is not None:
+            pr["pw"].value = data.P @ verts[i].T
         if hi_mask.any():
             pr["xp_hi"].value = data.x_pred0[i][hi_mask]
             pr["b_hi"].value = data.b[i][hi_mask]

@@ -412,11 +412,16 @@ def bus_channel_delays(
     """
     for c in message_set.chains:
         if c.name == chain:
-            kwargs = dict(bitrate_bps=bitrate_bps, interferer=interferer, jitter=jitter)
             return ChannelDelays(
-                sc=BusDelayProcess(message_set=message_set, message=c.sensor, **kwargs),
-                ca=BusDelayProcess(message_set=message_set, message=c.actuator, **kwargs),
-            )
+                sc=BusDelayProcess(
+                    message_set=message_set, message=c.sensor, bitrate_bps=bitrate_bps,
+                    interferer=interferer, jitter=jitter,
+                ),
+                ca=BusDelayProcess(
+                    message_set=message_set, message=c.actuator, bitrate_bps=bitrate_bps,
+                    interferer=interferer, jitter=jitter,
+                ),
+            )  # fmt: skip
     raise ConfigError(
         f"chain {chain!r} is not defined; known chains: {[c.name for c in message_set.chains]}"
     )

@@ -39,6 +39,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, overload
 
 from ncsverify._textfile import MIB, parse_toml, read_text_file
 from ncsverify._validation import _fmt, check_known_keys, check_positive
@@ -139,6 +140,14 @@ class _Locator:
             if inside and key is not None and re.match(rf"^\s*{re.escape(key)}\s*=", raw):
                 return no
         return header_line
+
+
+@overload
+def _time(table: dict, base: str, where: str, *, required: Literal[True]) -> float: ...
+
+
+@overload
+def _time(table: dict, base: str, where: str, *, required: Literal[False]) -> float | None: ...
 
 
 def _time(table: dict, base: str, where: str, *, required: bool) -> float | None:
@@ -352,6 +361,8 @@ def read_dbc(
         raise ConfigError(f"{path}: DBC parse error{at} (not a valid DBC file)") from None
     except (cantools.database.Error, ValueError, KeyError) as exc:
         raise ConfigError(f"{path}: invalid DBC: {exc}") from None
+    if not isinstance(db, cantools.database.can.Database):  # database_format="dbc" gives one
+        raise ConfigError(f"{path}: not a CAN database (DBC)")
     file_rate = None
     attributes = getattr(db.dbc, "attributes", None) or {}
     definitions = getattr(db.dbc, "attribute_definitions", None) or {}
@@ -371,11 +382,11 @@ def read_dbc(
         raw_id = m.frame_id | (0x80000000 if m.is_extended_frame else 0)
         line = _dbc_line(text, raw_id, m.name)
         at = f" line {line}" if line is not None else ""
-        cycle = m.cycle_time
+        cycle: float | None = m.cycle_time
         if not cycle or cycle <= 0:
             if policy == "skip":
                 continue
-            if policy == "error":
+            if min_interval is None:  # the policy is "error"
                 others = f" (and {len(events) - 1} more event messages)" if len(events) > 1 else ""
                 raise ConfigError(
                     f"{path}{at}: message {m.name!r} ({m.frame_id:#x}) has no GenMsgCycleTime"

@@ -360,7 +360,7 @@ def _tindell_wcrt_ticks(model: TickModel, i: int) -> int:
 def _result(
     method: str, message_set: MessageSet, bitrate: float, model: TickModel, rows: list[tuple]
 ) -> RtaResult:
-    responses = []
+    responses: list[MessageResponse] = []
     for msg, c, (r, busy, n_inst) in zip(message_set.messages, model.c, rows, strict=True):
         wcrt = math.inf if r < 0 else r / TICKS_PER_S
         idx = len(responses)

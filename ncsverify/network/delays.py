@@ -278,7 +278,7 @@ def two_state_chain(
     last = np.maximum.accumulate(np.where(event, cols, 0), axis=1)
     flips = np.cumsum(flip, axis=1)
     rows = np.arange(n_runs)[:, None]
-    parity = (flips - flips[rows, last]) & 1
+    parity = np.bitwise_and(flips - flips[rows, last], 1)
     return set_bad[rows, last] ^ parity.astype(bool)
 
 
@@ -681,7 +681,8 @@ def _trace_from_config(config: Mapping[str, Any], where: str, base_dir: Path | N
     try:
         if "delays_s" in keys:
             values = [math.inf if v in ("inf", "lost") else v for v in keys["delays_s"]]
-            return TraceReplay(delays_s=values, **kwargs)
+            trace = check_array("delays_s", values, shape=(None,), finite=False)
+            return TraceReplay(delays_s=trace, **kwargs)
         path = Path(keys["csv"])
         if base_dir is not None and not path.is_absolute():
             path = base_dir / path

@@ -87,7 +87,7 @@ def can_bound_report(
             f"they are not sent (bound them with --aperiodic min-interval=MS instead): "
             f"{', '.join(bus.aperiodic)}"
         )
-    elif bus.aperiodic:
+    elif bus.aperiodic and bus.min_interval_s is not None:
         lines.append(
             f"sporadic: {len(bus.aperiodic)} event messages without GenMsgCycleTime analysed with "
             f"a minimum inter-arrival time (period_ms) and deadline of "

@@ -88,7 +88,7 @@ def segment_reach_times(
     out = np.full((R, K), np.nan)
     if rows.size == 0:
         return out
-    items = [plants[r] for r in rows]
+    items = [plants[r] for r in rows.tolist()]
     x = np.array(X[rows, ks], dtype=float)
     target = reference[rows, ks]
     y0 = np.array([p.output(x[i : i + 1])[0] for i, p in enumerate(items)])
@@ -112,7 +112,7 @@ def segment_reach_times(
             u = np.where(direction > 0, up, down)
             x, piece = propagator.advance(x, u, np.where(active, Ts_s, 0.0), piece)
             states[i] = x
-        for i in np.flatnonzero(active):
+        for i in np.flatnonzero(active).tolist():
             y = items[i].output(states[:, i])
             hit = np.flatnonzero((y - target[i]) * direction[i] >= 0)
             if hit.size:

@@ -7,6 +7,7 @@ breakpoints. The MPC's ramp (18) is re-initialised whenever the sampled referenc
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -180,7 +181,10 @@ def profile_from_config(config: dict[str, Any], *, where: str = "reference") -> 
     if kind == "named":
         return named_profile(args["name"])
     args.setdefault("name", kind)
-    builder = {"step": step, "ramp": ramp, "piecewise": piecewise_constant}[kind]
+    builders: dict[str, Callable[..., ReferenceProfile]] = {
+        "step": step, "ramp": ramp, "piecewise": piecewise_constant,
+    }  # fmt: skip
+    builder = builders[kind]
     try:
         return builder(**args)
     except TypeError as exc:
