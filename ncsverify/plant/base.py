@@ -113,8 +113,10 @@ class Plant(Protocol):
     plant declares two capabilities that code outside the plant would otherwise guess from its
     type: which pieces the controller may predict from a reset first state
     (:attr:`reset_on_exit`) and physical scales for the controller's weights
-    (:meth:`physical_scales`); and whether a compiled propagation kernel covers it
-    (:meth:`kernel_regions`). A plant without such a capability says so (all false, ``None``).
+    (:meth:`physical_scales`); whether a compiled propagation kernel covers it
+    (:meth:`kernel_regions`); and what its trace tables show besides the states
+    (:meth:`trace_columns`). A plant without such a capability says so (all false, ``None``,
+    empty).
     """
 
     @property
@@ -167,6 +169,11 @@ class Plant(Protocol):
     def kernel_regions(self) -> np.ndarray | None:
         """The region parameters of the compiled sub-stepping kernel, in its order, or
         ``None`` when no compiled kernel covers this plant (the numpy loop propagates it)."""
+        ...
+
+    def trace_columns(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """(K, n_x) states of one run -> extra per-sample quantities for its trace table and
+        plots, by column name (drivetrain: ``axle_wrap``); empty when the plant has none."""
         ...
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:

@@ -310,6 +310,10 @@ class Drivetrain:
         """(R, 5) -> (R,) vehicle speed ``3.6 r_w ωw`` in km/h."""
         return 3.6 * self.params.r_w_m * np.asarray(x, dtype=float)[:, WW]
 
+    def trace_columns(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """``axle_wrap`` (:meth:`axle_wrap`), the driveline oscillation the report plots."""
+        return {"axle_wrap": self.axle_wrap(x)}
+
     def axle_wrap(self, x: np.ndarray) -> np.ndarray:
         """(R, 5) -> (R,) ``ωe/(g_t g_f) − ωw`` in rad/s (driveline oscillation measure)."""
         x = np.asarray(x, dtype=float)

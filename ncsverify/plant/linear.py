@@ -80,6 +80,10 @@ class LinearPlant:
         """``None``: the numpy loop propagates a linear plant."""
         return None
 
+    def trace_columns(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """None besides the states and the output."""
+        return {}
+
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, n) -> (R,) zeros: one piece covers the whole state space."""
         return np.zeros(np.asarray(x).shape[0], dtype=int)

@@ -204,9 +204,5 @@ def trace_runs(runs: Sequence[RunSpec]) -> list[tuple[RunSpec, pd.DataFrame]]:
     for group in compatible_groups(runs):
         trace, _, plants = simulate_group(group)
         for r, (run, plant) in enumerate(zip(group, plants, strict=True)):
-            frame = trace.run_frame(
-                r, output=plant.output, axle_wrap=getattr(plant, "axle_wrap", None),
-                mode_of_piece=plant.mode_of_piece,
-            )  # fmt: skip
-            out.append((run, frame))
+            out.append((run, trace.run_frame(r, plant=plant)))
     return out

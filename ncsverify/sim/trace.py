@@ -6,7 +6,7 @@ Shapes: ``R`` runs, ``K`` samples, ``n`` states. Per-step arrays are indexed by 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +14,7 @@ import pandas as pd
 
 from ncsverify.control.base import DecisionRecord
 from ncsverify.errors import ConfigError
+from ncsverify.plant.base import Plant
 
 __all__ = [
     "CHUNK_MEMORY_BUDGET_BYTES",
@@ -192,18 +193,12 @@ class BatchTrace:
             arrays={name: np.array(value[idx]) for name, value in self.arrays.items()},
         )  # fmt: skip
 
-    def run_frame(
-        self,
-        run: int,
-        *,
-        output: Callable[[np.ndarray], np.ndarray] | None = None,
-        axle_wrap: Callable[[np.ndarray], np.ndarray] | None = None,
-        mode_of_piece: np.ndarray | None = None,
-    ) -> pd.DataFrame:
+    def run_frame(self, run: int, *, plant: Plant | None = None) -> pd.DataFrame:
         """One run's trace as a table, one row per sample (for storage and plots).
 
-        ``output``, ``axle_wrap`` map states (K, n) to (K,) (the plant's functions), and
-        ``mode_of_piece`` maps pieces to the paper's modes; all optional.
+        With the run's ``plant``, also its tracked ``output``, its
+        :meth:`~ncsverify.plant.base.Plant.trace_columns` (drivetrain: ``axle_wrap``) and the
+        paper's ``mode`` of each sample's piece.
         """
         a = self.arrays
         wx_lo, wx_hi, pred_error = self.verification_vectors()
@@ -223,12 +218,10 @@ class BatchTrace:
         data["tau_ca_s"] = a["tau_ca_s"][run]
         data["ctrl_age_s"] = self.ctrl_age_s[run]
         data["meas_age_s"] = self.meas_age_s[run]
-        if output is not None:
-            data["output"] = output(X[:-1])
-        if axle_wrap is not None:
-            data["axle_wrap"] = axle_wrap(X[:-1])
-        if mode_of_piece is not None:
-            data["mode"] = np.asarray(mode_of_piece)[a["piece"][run]]
+        if plant is not None:
+            data["output"] = plant.output(X[:-1])
+            data.update(plant.trace_columns(X[:-1]))
+            data["mode"] = np.asarray(plant.mode_of_piece)[a["piece"][run]]
         return pd.DataFrame(data)
 
 
