@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 from ncsverify._linalg import rows_times
 from ncsverify._validation import check_in_range, check_int, check_nonnegative
@@ -34,7 +35,7 @@ from ncsverify.errors import ConfigError
 __all__ = ["OneStepMpc", "freeze_state_in_prediction"]
 
 
-def _mat(name, value, n):
+def _mat(name: str, value: npt.ArrayLike, n: int) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 0:
         arr = arr * np.eye(n)
@@ -175,7 +176,15 @@ class OneStepMpc:
         return new_state, record
 
 
-def freeze_state_in_prediction(x_hat, Ad, Bd, fd, *, index: int = 0, mask=None):
+def freeze_state_in_prediction(
+    x_hat: npt.ArrayLike,
+    Ad: npt.ArrayLike,
+    Bd: npt.ArrayLike,
+    fd: npt.ArrayLike,
+    *,
+    index: int = 0,
+    mask: npt.ArrayLike | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Prediction model with state ``index`` reset to 0 and frozen (docs/method.md §6.5, open mode).
 
     For runs in ``mask`` (default all): ``x̂[index] := 0``, row ``index`` of ``A_d`` becomes the

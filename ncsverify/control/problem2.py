@@ -40,6 +40,7 @@ from enum import IntEnum
 from typing import Any, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from ncsverify import _kernels
 from ncsverify._linalg import rows_dot_in_order, rows_times
@@ -88,7 +89,9 @@ class Fallback(IntEnum):
     HOLD_SS = 2
 
 
-def ramp_bound(lam_prev, k, *, rho: float, m: int, delta: float):
+def ramp_bound(
+    lam_prev: npt.ArrayLike, k: npt.ArrayLike, *, rho: float, m: int, delta: float
+) -> np.ndarray:
     """Upper bound of (18) on λ_k: ``ρ^{1/M} (λ*_{k−1} + ρ^{(k−1)/M} Δ)``.
 
     Parameters
@@ -228,7 +231,7 @@ def _fill(dst: np.ndarray, name: str, value) -> None:
         ) from exc
 
 
-def _runs(name, value, r, shape=()):
+def _runs(name: str, value: npt.ArrayLike, r: int, shape: tuple[int, ...] = ()) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape == (r, *shape):
         return arr
@@ -399,7 +402,7 @@ def pwl_terms(data: Problem2Data) -> tuple[np.ndarray, np.ndarray]:
     return S, C
 
 
-def _intervals(data: Problem2Data):
+def _intervals(data: Problem2Data) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Box ∩ rate ∩ state interval, and its intersection with the ramp rows, in one pass.
 
     The ramp rows are term 4 of :func:`pwl_terms` before its weight ``Λ̄`` scales them, so they
@@ -433,7 +436,9 @@ def _intervals(data: Problem2Data):
     return lo, hi, lo_r, hi_r
 
 
-def _touching(lo, hi, lo_br, hi_br):
+def _touching(
+    lo: np.ndarray, hi: np.ndarray, lo_br: np.ndarray, hi_br: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``[lo, hi]`` with ends that cross by at most their rounding made one point.
 
     A bound ``(s − c)/d`` of exact data is rounded twice (the subtraction, the division), so it
@@ -450,7 +455,9 @@ def _touching(lo, hi, lo_br, hi_br):
     return np.where(touch, point, lo), np.where(touch, point, hi)
 
 
-def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
+def feasible_interval(
+    data: Problem2Data, *, with_ramp: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Feasible ``u`` of (20), and of (22)+(18) when ``with_ramp``: an interval ``[lo, hi]``.
 
     (22)+(18) with the minimal ``λ = max(0, g(u))``: feasible iff ``ramp ≥ 0`` and
@@ -465,7 +472,7 @@ def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
     return (lo_r, hi_r) if with_ramp else (lo, hi)
 
 
-def evaluate(data: Problem2Data, u):
+def evaluate(data: Problem2Data, u: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cost (24) and minimal relaxations at given inputs, ignoring the ramp (18).
 
     Returns
@@ -481,7 +488,7 @@ def evaluate(data: Problem2Data, u):
     return _sum_terms(terms), lam, lam_w
 
 
-def _lines(data: Problem2Data):
+def _lines(data: Problem2Data) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``P z0``, ``P B_d``, ``Px z0``, ``Px B_d``, each (R, ·), summed in the order the compiled
     path reproduces (:func:`~ncsverify._linalg.rows_dot_in_order`)."""
     r, p = data.n_runs, data.P.shape[0]
@@ -489,24 +496,24 @@ def _lines(data: Problem2Data):
     return prod[:r, :p], prod[r:, :p], prod[:r, p:], prod[r:, p:]
 
 
-def _pz(data, u):
+def _pz(data: Problem2Data, u: np.ndarray) -> np.ndarray:
     """``P z(u) = P (z0 + B_d u)`` as the lines of :func:`pwl_terms` evaluate it."""
     pz, pb, _, _ = _lines(data)
     return pz + pb * u[:, None]
 
 
-def _lam(data, u):
+def _lam(data: Problem2Data, u: np.ndarray) -> np.ndarray:
     pz = _pz(data, u)
     return np.maximum(0.0, np.abs(pz).max(axis=1) - data.v_now + data.alpha3)
 
 
-def _lam_w(data, u):
+def _lam_w(data: Problem2Data, u: np.ndarray) -> np.ndarray:
     pz = _pz(data, u)
     g = np.maximum((pz + data.h_plus).max(axis=1), (-pz + data.h_minus).max(axis=1))
     return np.maximum(0.0, g - data.v_now + data.alpha3)
 
 
-def hold_input(data: Problem2Data):
+def hold_input(data: Problem2Data) -> np.ndarray:
     """Fallback input (2): closest to ``u_ss`` in box ∩ rate; the box wins if they conflict."""
     return np.clip(
         np.clip(data.u_ss, data.u_prev - data.du_max, data.u_prev + data.du_max),
@@ -518,7 +525,9 @@ def hold_input(data: Problem2Data):
 # --- exact minimisation of a sum of convex PWL functions of a scalar ------------------------------
 
 
-def _flat(S, C, starts):
+def _flat(
+    S: np.ndarray, C: np.ndarray, starts: npt.ArrayLike | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     S = np.asarray(S, dtype=float)
     C = np.asarray(C, dtype=float)
     if S.ndim == 3:
@@ -529,7 +538,7 @@ def _flat(S, C, starts):
     return S, C, np.asarray(starts)
 
 
-def _sum_terms(x):
+def _sum_terms(x: np.ndarray) -> np.ndarray:
     """Sum over the last axis, left to right (``((x0 + x1) + x2) + …``): the order the compiled
     solver's scalar loop uses, fixed here instead of left to numpy's reduction internals."""
     out = x[..., 0]
@@ -538,7 +547,16 @@ def _sum_terms(x):
     return out
 
 
-def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: int = 200):
+def minimize_pwl_sum(
+    S: np.ndarray,
+    C: np.ndarray,
+    lo: npt.ArrayLike,
+    hi: npt.ArrayLike,
+    *,
+    starts: npt.ArrayLike | None = None,
+    grid: int = 4,
+    max_rounds: int = 200,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact minimiser of ``f(u) = Σ_t max_{l ∈ term t} (S[:, l] u + C[:, l])`` on ``[lo, hi]``.
 
     Vectorised over the run axis; all runs share the same few numpy calls per round (no per-run
@@ -834,7 +852,9 @@ class ExactSolver:
         )
 
 
-def _snap_to_ramp(data: Problem2Data, u, lam, fb):
+def _snap_to_ramp(
+    data: Problem2Data, u: np.ndarray, lam: np.ndarray, fb: np.ndarray
+) -> np.ndarray:
     """λ is the LP variable: where (18) binds, (22) holds to rounding (u sits on the edge of the
     interval computed from the same rows), so report λ = ramp, not ramp + a few ulp·|P z|."""
     over = lam - data.ramp
@@ -1110,7 +1130,7 @@ class CvxpySolver:
 SOLVERS = ("exact", "cvxpy")
 
 
-def get_solver(name: str, **options) -> Problem2Solver:
+def get_solver(name: str, **options: Any) -> Problem2Solver:
     """The Problem 2 solver called ``name`` (``"exact"`` or ``"cvxpy"``), with its options."""
     check_choice("solver", name, SOLVERS)
     if name == "exact":
