@@ -36,7 +36,8 @@ class StepInput:
         The sample index (``t_k = k Ts``).
     x_hat : (R, n)
         The newest measurement received, ``x̂_k = x(t_{m_k})``, as the controller predicts from
-        it (the open-mode reading of docs/method.md §6.5 applied where ``frozen``).
+        it (the open-mode reading of docs/method.md §6.5 applied in the pieces the plant's
+        ``reset_on_exit`` marks, when the design uses it).
     meas_index : (R,) int
         Its sample index ``m_k`` (−1: the state before the start); its age is ``k − m_k``
         samples, at most ``⌈τsc/Ts⌉`` when no message is lost (docs/method.md §4).
