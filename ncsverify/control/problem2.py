@@ -37,13 +37,15 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from ncsverify import _kernels
 from ncsverify._linalg import rows_dot_in_order, rows_times
 from ncsverify._validation import check_choice, check_int, check_nonnegative
+from ncsverify.control.base import StepInput
 from ncsverify.errors import ConfigError
 
 __all__ = [
@@ -54,6 +56,7 @@ __all__ = [
     "Problem2Data",
     "Problem2Solution",
     "Problem2Solver",
+    "Problem2Weights",
     "Status",
     "build_problem2",
     "evaluate",
@@ -86,7 +89,9 @@ class Fallback(IntEnum):
     HOLD_SS = 2
 
 
-def ramp_bound(lam_prev, k, *, rho: float, m: int, delta: float):
+def ramp_bound(
+    lam_prev: npt.ArrayLike, k: npt.ArrayLike, *, rho: float, m: int, delta: float
+) -> np.ndarray:
     """Upper bound of (18) on λ_k: ``ρ^{1/M} (λ*_{k−1} + ρ^{(k−1)/M} Δ)``.
 
     Parameters
@@ -226,7 +231,7 @@ def _fill(dst: np.ndarray, name: str, value) -> None:
         ) from exc
 
 
-def _runs(name, value, r, shape=()):
+def _runs(name: str, value: npt.ArrayLike, r: int, shape: tuple[int, ...] = ()) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape == (r, *shape):
         return arr
@@ -236,86 +241,103 @@ def _runs(name, value, r, shape=()):
         raise ConfigError(f"{name} must broadcast to {(r, *shape)}, got {arr.shape}") from exc
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Problem2Weights:
+    """The design-time data of Problem 2: the CLF matrix and the cost weights of (24)–(25).
+
+    Attributes
+    ----------
+    P : (p, n)
+        CLF matrix of ``V(x) = ||P x||_∞`` (21).
+    px, qx : (nx, n), (nq, n)
+        Cost weights ``Px``, ``Qx`` of (25a).
+    r_weight, lam_weight, lam_bar_weight : float
+        ``R`` of (25b), ``Λ`` (the scalar of ``Λ = c·I``) of (25c), ``Λ̄`` of (25d).
+    """
+
+    P: np.ndarray
+    px: np.ndarray
+    qx: np.ndarray
+    r_weight: float
+    lam_weight: float
+    lam_bar_weight: float
+
+    def __post_init__(self) -> None:
+        P = np.asarray(self.P, dtype=float)
+        if P.ndim != 2:
+            raise ConfigError(f"Problem2Weights.P must be a (p, n) matrix, got shape {P.shape}")
+        for name in ("px", "qx"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.ndim != 2 or value.shape[1] != P.shape[1]:
+                raise ConfigError(
+                    f"Problem2Weights.{name} must have shape (·, {P.shape[1]}), got {value.shape}"
+                )
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "P", P)
+        for name in ("r_weight", "lam_weight", "lam_bar_weight"):
+            object.__setattr__(
+                self, name, check_nonnegative(f"Problem2Weights.{name}", getattr(self, name))
+            )
+
+
 def build_problem2(
+    weights: Problem2Weights,
+    inputs: StepInput,
     *,
-    x_hat,
-    Ad,
-    Bd,
-    fd,
-    x_ss,
-    u_ss,
-    P,
-    px,
-    qx,
-    r_weight: float,
-    lam_weight: float,
-    lam_bar_weight: float,
-    alpha3,
-    u_min,
-    u_max,
-    du_max,
-    u_prev,
-    x_min=-np.inf,
-    x_max=np.inf,
-    ramp=np.inf,
-    w_support=None,
-    w_vertices=None,
-    v_now=None,
+    u_prev: np.ndarray | float,
+    alpha3: np.ndarray | float,
+    ramp: np.ndarray | float = np.inf,
+    v_now: np.ndarray | None = None,
 ) -> Problem2Data:
     """Freeze one step's Problem 2 for ``R`` runs.
 
     Parameters
     ----------
-    x_hat : array (R, n)
-        State the controller uses (``x̂_k``; the caller applies the open-mode reset of
-        docs/method.md §6.5).
-    Ad : array (R, n, n) or (n, n); Bd : (R, n) or (n,); fd : (R, n) or (n,)
-        Prediction model of the current mode.
-    x_ss : array (R, n); u_ss : array (R,)
-        Steady state of the reference (docs/method.md §6.3).
-    P : array (p, n); px : array (nx, n); qx : array (nq, n)
-        CLF matrix and the cost weights ``Px``, ``Qx``.
-    r_weight, lam_weight, lam_bar_weight : float
-        ``R``, ``Λ`` (scalar times identity), ``Λ̄``.
-    alpha3 : array (R,)
+    weights : Problem2Weights
+        The design-time data: ``P`` and the cost weights.
+    inputs : StepInput
+        What the controller knows at this step; read: ``x_hat`` (R, n) (the caller applies the
+        open-mode reset of docs/method.md §6.5), the prediction model ``Ad`` (R, n, n) or
+        (n, n), ``Bd``, ``fd`` (R, n) or (n,), the steady state ``x_ss`` (R, n), ``u_ss`` (R,)
+        (docs/method.md §6.3), the box (3) ``u_min``, ``u_max`` and the rate per sample (5)
+        ``du_max`` (floats or (R,)), the state bounds (20) ``x_min``, ``x_max`` ((n,) or
+        (R, n), ``±inf`` allowed) and ``W``: ``w_support`` (R, 2p), ``[h_W(P_j)]_j`` then
+        ``[h_W(−P_j)]_j`` (:func:`ncsverify.disturbance.w_support_pm`), or ``w_vertices``
+        (R, E, n), used for the support when it is not given; neither: ``W = {0}``.
+    u_prev : float or array (R,)
+        Previous computed control ``u_{k−1}``.
+    alpha3 : float or array (R,)
         ``α3`` of (22)–(23), e.g. ``q·||P (x̂ − x_ss)||_∞``.
-    u_min, u_max, du_max, u_prev : float or array (R,)
-        Box (3), rate per sample (5), previous computed control.
-    x_min, x_max : float or array (n,) or (R, n)
-        State bounds (20), ``±inf`` allowed.
     ramp : float or array (R,)
         Bound (18) on λ (``inf``: none).
-    w_support : array (R, 2p) or None
-        ``[h_W(P_j)]_j`` then ``[h_W(−P_j)]_j`` (see :func:`ncsverify.disturbance.w_support_pm`).
-    w_vertices : array (R, E, n) or None
-        Vertices of ``W``; used for ``w_support`` when that is not given. Neither: ``W = {0}``.
     v_now : array (R,) or None
         ``||P (x̂ − x_ss)||_∞`` when the caller has it already (α3 is usually made of it);
         computed here otherwise.
     """
-    x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+    x_hat = np.atleast_2d(np.asarray(inputs.x_hat, dtype=float))
     r, n = x_hat.shape
-    P = np.asarray(P, dtype=float)
+    P = weights.P
     p = P.shape[0]
     vectors = np.empty((r, len(VECTORS), n))
     z0, bd, x_pred0 = vectors[:, 0], vectors[:, 1], vectors[:, 2]
-    _fill(bd, "Bd", Bd)
-    _fill(x_pred0, "fd", fd)
-    x_pred0 += np.einsum("rij,rj->ri", _runs("Ad", Ad, r, (n, n)), x_hat)
-    x_ss = _runs("x_ss", x_ss, r, (n,))
+    _fill(bd, "Bd", inputs.Bd)
+    _fill(x_pred0, "fd", inputs.fd)
+    x_pred0 += np.einsum("rij,rj->ri", _runs("Ad", inputs.Ad, r, (n, n)), x_hat)
+    x_ss = _runs("x_ss", inputs.x_ss, r, (n,))
     np.subtract(x_pred0, x_ss, out=z0)
-    _fill(vectors[:, 3], "x_min", x_min)
-    _fill(vectors[:, 4], "x_max", x_max)
+    _fill(vectors[:, 3], "x_min", inputs.x_min)
+    _fill(vectors[:, 4], "x_max", inputs.x_max)
     dev = x_hat - x_ss
     per_run = np.empty((r, len(PER_RUN)))
-    per_run[:, 0] = np.abs(rows_times(dev, np.asarray(qx, dtype=float))).max(axis=1)
+    per_run[:, 0] = np.abs(rows_times(dev, weights.qx)).max(axis=1)
     if v_now is None:
         v_now = np.abs(rows_times(dev, P)).max(axis=1)
     _fill(per_run[:, 1], "v_now", v_now)
-    given = dict(alpha3=alpha3, u_ss=u_ss, u_min=u_min, u_max=u_max, du_max=du_max,
-                 u_prev=u_prev, ramp=ramp)  # fmt: skip
+    given = dict(alpha3=alpha3, u_ss=inputs.u_ss, u_min=inputs.u_min, u_max=inputs.u_max,
+                 du_max=inputs.du_max, u_prev=u_prev, ramp=ramp)  # fmt: skip
     for i, name in enumerate(PER_RUN[2:], start=2):
         _fill(per_run[:, i], name, given[name])
+    w_support, w_vertices = inputs.w_support, inputs.w_vertices
     if w_support is None and w_vertices is not None:
         w_vertices = _runs("w_vertices", w_vertices, r, np.shape(w_vertices)[-2:])
         proj = np.einsum("pn,ren->rpe", P, w_vertices)
@@ -325,14 +347,14 @@ def build_problem2(
         _fill(support, "w_support", w_support)
     return Problem2Data(
         P=P,
-        px=np.asarray(px, dtype=float),
+        px=weights.px,
         vectors=vectors,
         per_run=per_run,
         w_support=support,
         w_vertices=None if w_vertices is None else np.array(w_vertices, dtype=float),
-        r_weight=float(r_weight),
-        lam_weight=float(lam_weight),
-        lam_bar_weight=float(lam_bar_weight),
+        r_weight=weights.r_weight,
+        lam_weight=weights.lam_weight,
+        lam_bar_weight=weights.lam_bar_weight,
     )
 
 
@@ -380,7 +402,7 @@ def pwl_terms(data: Problem2Data) -> tuple[np.ndarray, np.ndarray]:
     return S, C
 
 
-def _intervals(data: Problem2Data):
+def _intervals(data: Problem2Data) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Box ∩ rate ∩ state interval, and its intersection with the ramp rows, in one pass.
 
     The ramp rows are term 4 of :func:`pwl_terms` before its weight ``Λ̄`` scales them, so they
@@ -414,7 +436,9 @@ def _intervals(data: Problem2Data):
     return lo, hi, lo_r, hi_r
 
 
-def _touching(lo, hi, lo_br, hi_br):
+def _touching(
+    lo: np.ndarray, hi: np.ndarray, lo_br: np.ndarray, hi_br: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``[lo, hi]`` with ends that cross by at most their rounding made one point.
 
     A bound ``(s − c)/d`` of exact data is rounded twice (the subtraction, the division), so it
@@ -431,7 +455,9 @@ def _touching(lo, hi, lo_br, hi_br):
     return np.where(touch, point, lo), np.where(touch, point, hi)
 
 
-def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
+def feasible_interval(
+    data: Problem2Data, *, with_ramp: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Feasible ``u`` of (20), and of (22)+(18) when ``with_ramp``: an interval ``[lo, hi]``.
 
     (22)+(18) with the minimal ``λ = max(0, g(u))``: feasible iff ``ramp ≥ 0`` and
@@ -446,7 +472,7 @@ def feasible_interval(data: Problem2Data, *, with_ramp: bool = True):
     return (lo_r, hi_r) if with_ramp else (lo, hi)
 
 
-def evaluate(data: Problem2Data, u):
+def evaluate(data: Problem2Data, u: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cost (24) and minimal relaxations at given inputs, ignoring the ramp (18).
 
     Returns
@@ -462,7 +488,7 @@ def evaluate(data: Problem2Data, u):
     return _sum_terms(terms), lam, lam_w
 
 
-def _lines(data: Problem2Data):
+def _lines(data: Problem2Data) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``P z0``, ``P B_d``, ``Px z0``, ``Px B_d``, each (R, ·), summed in the order the compiled
     path reproduces (:func:`~ncsverify._linalg.rows_dot_in_order`)."""
     r, p = data.n_runs, data.P.shape[0]
@@ -470,24 +496,24 @@ def _lines(data: Problem2Data):
     return prod[:r, :p], prod[r:, :p], prod[:r, p:], prod[r:, p:]
 
 
-def _pz(data, u):
+def _pz(data: Problem2Data, u: np.ndarray) -> np.ndarray:
     """``P z(u) = P (z0 + B_d u)`` as the lines of :func:`pwl_terms` evaluate it."""
     pz, pb, _, _ = _lines(data)
     return pz + pb * u[:, None]
 
 
-def _lam(data, u):
+def _lam(data: Problem2Data, u: np.ndarray) -> np.ndarray:
     pz = _pz(data, u)
     return np.maximum(0.0, np.abs(pz).max(axis=1) - data.v_now + data.alpha3)
 
 
-def _lam_w(data, u):
+def _lam_w(data: Problem2Data, u: np.ndarray) -> np.ndarray:
     pz = _pz(data, u)
     g = np.maximum((pz + data.h_plus).max(axis=1), (-pz + data.h_minus).max(axis=1))
     return np.maximum(0.0, g - data.v_now + data.alpha3)
 
 
-def hold_input(data: Problem2Data):
+def hold_input(data: Problem2Data) -> np.ndarray:
     """Fallback input (2): closest to ``u_ss`` in box ∩ rate; the box wins if they conflict."""
     return np.clip(
         np.clip(data.u_ss, data.u_prev - data.du_max, data.u_prev + data.du_max),
@@ -499,7 +525,9 @@ def hold_input(data: Problem2Data):
 # --- exact minimisation of a sum of convex PWL functions of a scalar ------------------------------
 
 
-def _flat(S, C, starts):
+def _flat(
+    S: np.ndarray, C: np.ndarray, starts: npt.ArrayLike | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     S = np.asarray(S, dtype=float)
     C = np.asarray(C, dtype=float)
     if S.ndim == 3:
@@ -510,7 +538,7 @@ def _flat(S, C, starts):
     return S, C, np.asarray(starts)
 
 
-def _sum_terms(x):
+def _sum_terms(x: np.ndarray) -> np.ndarray:
     """Sum over the last axis, left to right (``((x0 + x1) + x2) + …``): the order the compiled
     solver's scalar loop uses, fixed here instead of left to numpy's reduction internals."""
     out = x[..., 0]
@@ -519,7 +547,16 @@ def _sum_terms(x):
     return out
 
 
-def minimize_pwl_sum(S, C, lo, hi, *, starts=None, grid: int = 4, max_rounds: int = 200):
+def minimize_pwl_sum(
+    S: np.ndarray,
+    C: np.ndarray,
+    lo: npt.ArrayLike,
+    hi: npt.ArrayLike,
+    *,
+    starts: npt.ArrayLike | None = None,
+    grid: int = 4,
+    max_rounds: int = 200,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact minimiser of ``f(u) = Σ_t max_{l ∈ term t} (S[:, l] u + C[:, l])`` on ``[lo, hi]``.
 
     Vectorised over the run axis; all runs share the same few numpy calls per round (no per-run
@@ -701,7 +738,10 @@ _SET_U, _SET_COST, _SET_LAM, _SET_LAM_W, _SET_TIME, _SET_STATUS, _SET_FALLBACK, 
 class Problem2Solver(Protocol):
     """Anything that solves a batch of Problem 2 instances."""
 
-    name: str
+    @property
+    def name(self) -> str:
+        """The solver's name (:data:`SOLVERS`)."""
+        ...
 
     def solve(self, data: Problem2Data) -> Problem2Solution: ...
 
@@ -812,7 +852,9 @@ class ExactSolver:
         )
 
 
-def _snap_to_ramp(data: Problem2Data, u, lam, fb):
+def _snap_to_ramp(
+    data: Problem2Data, u: np.ndarray, lam: np.ndarray, fb: np.ndarray
+) -> np.ndarray:
     """λ is the LP variable: where (18) binds, (22) holds to rounding (u sits on the edge of the
     interval computed from the same rows), so report λ = ramp, not ramp + a few ulp·|P z|."""
     over = lam - data.ramp
@@ -862,9 +904,9 @@ def _map_cvxpy_status(status: str) -> Status:
 
 @dataclass(slots=True)
 class _CvxpyLp:
-    problem: object
-    params: dict
-    vars: dict
+    problem: Any  # cvxpy.Problem (cvxpy ships no types)
+    params: dict[str, Any]
+    vars: dict[str, Any]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -991,7 +1033,8 @@ class CvxpySolver:
 
         lo_mask = np.isfinite(data.x_min[i])
         hi_mask = np.isfinite(data.x_max[i])
-        n_vert = 0 if self.form == "support" else data.w_vertices.shape[1]
+        verts = data.w_vertices  # the vertex form's (solve() refuses that form without them)
+        n_vert = 0 if self.form == "support" or verts is None else verts.shape[1]
         lp = self.build(
             data.z0.shape[1],
             data.P.shape[0],
@@ -1020,8 +1063,8 @@ class CvxpySolver:
         if self.form == "support":
             pr["hp"].value = data.h_plus[i]
             pr["hm"].value = data.h_minus[i]
-        else:
-            pr["pw"].value = data.P @ data.w_vertices[i].T
+        elif verts is not None:
+            pr["pw"].value = data.P @ verts[i].T
         if hi_mask.any():
             pr["xp_hi"].value = data.x_pred0[i][hi_mask]
             pr["b_hi"].value = data.b[i][hi_mask]
@@ -1087,7 +1130,7 @@ class CvxpySolver:
 SOLVERS = ("exact", "cvxpy")
 
 
-def get_solver(name: str, **options) -> Problem2Solver:
+def get_solver(name: str, **options: Any) -> Problem2Solver:
     """The Problem 2 solver called ``name`` (``"exact"`` or ``"cvxpy"``), with its options."""
     check_choice("solver", name, SOLVERS)
     if name == "exact":

@@ -80,7 +80,7 @@ def simulate_group(
     sim = first.simulation
     plants = [build_plant(run.plant) for run in runs]
     target = plants[0] if all(r.plant == first.plant for r in runs) else PlantBatch(plants)
-    propagator = Propagator(target, substep_s=substep_s(first))  # type: ignore[arg-type]
+    propagator = Propagator(target, substep_s=substep_s(first))
     profiles = [reference_profile(run) for run in runs]
     reference = np.stack([p.sample(design.Ts_s, K) for p in profiles])
     starts = [plant.steady_state(p.start_value) for plant, p in zip(plants, profiles, strict=True)]
@@ -204,9 +204,5 @@ def trace_runs(runs: Sequence[RunSpec]) -> list[tuple[RunSpec, pd.DataFrame]]:
     for group in compatible_groups(runs):
         trace, _, plants = simulate_group(group)
         for r, (run, plant) in enumerate(zip(group, plants, strict=True)):
-            frame = trace.run_frame(
-                r, output=plant.output, axle_wrap=getattr(plant, "axle_wrap", None),
-                mode_of_piece=plant.mode_of_piece,
-            )  # fmt: skip
-            out.append((run, frame))
+            out.append((run, trace.run_frame(r, plant=plant)))
     return out
