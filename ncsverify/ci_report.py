@@ -30,7 +30,7 @@ import pandas as pd
 
 from ncsverify.invariants import CLF_ONLY, DEPENDS_ON, LABELS, ROLES, margin_text
 from ncsverify.results import invariant_columns, write_text_atomic
-from ncsverify.sim.controller_node import CLF_CONTROLLERS
+from ncsverify.sim.controller_node import CONTROLLERS
 from ncsverify.stats import (
     DECISIONS,
     EXIT_CODES,
@@ -81,8 +81,14 @@ def error_messages(df: pd.DataFrame, limit: int = 5) -> list[dict[str, Any]]:
 
 
 def not_applicable(spec: Any) -> frozenset[str]:
-    """Invariants that cannot apply to the campaign's controller (they do not gate)."""
-    return frozenset() if spec.controller.kind in CLF_CONTROLLERS else CLF_ONLY
+    """Invariants that cannot apply to any of the campaign's controllers (they do not gate).
+
+    With compared controllers, the invariants about λ* apply when one of them has it; the
+    runs of the others are not checked for them (``InvariantResult.applies``), so such a gate
+    is judged on the runs where it applies."""
+    if any(CONTROLLERS[kind].clf for kind in spec.controller.kinds):
+        return frozenset()
+    return CLF_ONLY
 
 
 def campaign_summary(

@@ -57,7 +57,7 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         nothing = action.default is None or action.default is False or action.default == []
         if "default" in text or nothing or action.default is argparse.SUPPRESS:
             return text
-        return super()._get_help_string(action)
+        return super()._get_help_string(action) or ""
 
 
 class _Choices:
@@ -391,12 +391,12 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=1, help="campaign seed of the one run")
     p.add_argument(
         "--fidelity", default="sampled",
-        choices=_Choices("ncsverify.campaign.schema", "FIDELITIES"),
+        choices=_Choices("ncsverify.sim.engine", "FIDELITIES"),
         help="when a delivered message takes effect: at the next sample, or on arrival",
     )  # fmt: skip
     p.add_argument(
         "--controller", default="mpc",
-        choices=_Choices("ncsverify.sim.controller_node", "CONTROLLER_KINDS"),
+        choices=_Choices("ncsverify.sim.controller_node", "CONTROLLERS"),
         help="the robust MPC, or the saturated-LQR baseline",
     )  # fmt: skip
     p.add_argument("--plot", help="write the Fig. 7/9 panels to this PNG file")
@@ -416,15 +416,13 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         spec = parse_campaign(
             {
                 "name": f"simulate-{args.scenario}", "seed": args.seed, "runs": 1,
-                "design": {"kind": "monte-carlo"}, "plant": {"kind": "drivetrain", "gear": 1},
+                # The default design and plant (the paper's drivetrain, 1st gear).
                 "network": {
                     "design_tau_max_s": tau, "sensor_to_controller": delays[args.delay],
                     "controller_to_actuator": delays[args.delay],
                 },
                 "reference": {"kind": "named", "name": args.scenario},
-                # The solver choice is the MPC's; the baseline has none to give.
-                "controller": {"kind": args.controller}
-                | ({"solver": "exact"} if args.controller == "mpc" else {}),
+                "controller": {"kind": args.controller},
                 "simulation": {"fidelity": args.fidelity, "Ts_s": 0.005},
             },
             source="command line",
@@ -458,11 +456,13 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 def _simulate_delays(tau: float) -> dict[str, dict[str, object]]:
     """The delay processes ``simulate --delay`` offers, each bounded by ``tau`` seconds."""
-    return {
-        "uniform": {"kind": "uniform", "tau_max_s": tau},
-        "constant": {"kind": "constant", "delay_s": tau},
-        "exponential": {"kind": "truncated_exponential", "scale_s": tau / 3, "tau_max_s": tau},
-    }
+    tables: tuple[dict[str, object], ...] = (
+        {"kind": "uniform", "tau_max_s": tau},
+        {"kind": "constant", "delay_s": tau},
+        {"kind": "truncated_exponential", "scale_s": tau / 3, "tau_max_s": tau},
+    )
+    # Named by their kinds (``exponential`` for the truncated exponential).
+    return {str(t["kind"]).removeprefix("truncated_"): t for t in tables}
 
 
 def _print_unreachable(frame, margin: float, t_start_s: float) -> None:

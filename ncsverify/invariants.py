@@ -115,6 +115,7 @@ __all__ = [
     "DEPENDS_ON",
     "INVARIANTS",
     "LABELS",
+    "MEANINGS",
     "REGISTRY",
     "ROLES",
     "ROLE_NAMES",
@@ -124,7 +125,9 @@ __all__ = [
     "InvariantDeclaration",
     "InvariantResult",
     "check_invariants",
+    "invariant_defaults",
     "margin_text",
+    "option_keys",
     "reach_segment_s",
     "resolve_options",
     "shown_margin",
@@ -153,6 +156,12 @@ class InvariantDeclaration:
         stored), the same in the CLI, JUnit and the report.
     plant_units : tuple of (plant kind, unit)
         The stored unit on plants where the generic ``unit`` has a name (I2's bounded states).
+    meaning : str
+        The invariant as a clause of a sentence ("On all n runs <meaning>"), for the report.
+    gate, hard : bool
+        Campaign defaults: whether it decides the verdict, and whether one violation fails it
+        (``[invariants] IN = {gate = ..., hard = ...}`` overrides them). An assumption never
+        gates by default (the guarantees are judged where it held).
     """
 
     name: str
@@ -163,37 +172,66 @@ class InvariantDeclaration:
     shown_unit: str = ""
     shown_scale: float = 1.0
     plant_units: tuple[tuple[str, str], ...] = ()
+    meaning: str = ""
+    gate: bool = True
+    hard: bool = False
 
 
 #: Every invariant, in the order of results tables and reports (reasons: module docstring).
 REGISTRY: tuple[InvariantDeclaration, ...] = (
-    InvariantDeclaration(name="I1", role="guarantee", unit="Nm",
-                         label="input within the box (30) and rate bound (5)"),
+    # I1 holds by construction of Problem 2 whatever the network does (the input box and rate
+    # bound are constraints of every LP and every fallback keeps the box, docs/method.md §6):
+    # any violation is a bug, so one counterexample fails it.
+    InvariantDeclaration(name="I1", role="guarantee", unit="Nm", hard=True,
+                         label="input within the box (30) and rate bound (5)",
+                         meaning="the engine torque stays within its bounds (30) and its rate "
+                         "within (5)"),
     # The drivetrain's bounded states (31)–(32) are the engine and wheel speeds.
     InvariantDeclaration(name="I2", role="guarantee", unit="state units", depends_on=("I9",),
                          label="bounded states within (31)–(32)",
+                         meaning="the bounded states stay within (31)–(32)",
                          plant_units=(("drivetrain", "rad/s"),)),
     InvariantDeclaration(name="I3", role="guarantee", unit="Nm", depends_on=("I9",),
-                         label="realised forward disturbance u^d (2) inside Wu (4)/(6)"),
+                         label="realised forward disturbance u^d (2) inside Wu (4)/(6)",
+                         meaning="the realised input disturbance u^d (2) stays in Wu (4)/(6)"),
     InvariantDeclaration(name="I4", role="guarantee", unit="box widths", depends_on=("I9",),
-                         label="realised feedback disturbance x^d (7) inside the box Wx_k (11)"),
+                         label="realised feedback disturbance x^d (7) inside the box Wx_k (11)",
+                         meaning="the realised state disturbance x^d (7) stays in the box Wx_k "
+                         "(11)"),
     # λ* relaxes the decrease of V (18), so it is measured in units of V.
     InvariantDeclaration(name="I5", role="guarantee", unit="V units", depends_on=("I9",),
-                         label="0 ≤ λ*_k ≤ ramp (18)"),
+                         label="0 ≤ λ*_k ≤ ramp (18)",
+                         meaning="the relaxation λ*_k of Problem 2 stays between 0 and the ramp "
+                         "(18)"),
     InvariantDeclaration(name="I6", role="guarantee", unit="relative", depends_on=("I9",),
-                         label="λ*_k → 0 at the end of every reachable reference segment"),
+                         label="λ*_k → 0 at the end of every reachable reference segment",
+                         meaning="λ*_k falls below its tolerance at the end of every reachable "
+                         "reference segment"),
     InvariantDeclaration(name="I6_tracking", role="requirement", unit="relative",
                          depends_on=("I9",),
-                         label="tracking settled at the end of every reachable reference segment"),
+                         label="tracking settled at the end of every reachable reference segment",
+                         meaning="the tracking error falls below its tolerance at the end of "
+                         "every reachable reference segment"),
     InvariantDeclaration(name="I7", role="guarantee", unit="status (+1 optimal, −1 not)",
-                         depends_on=("I9",), label="Problem 2 solved to optimality"),
+                         depends_on=("I9",), label="Problem 2 solved to optimality",
+                         meaning="every step's Problem 2 is solved to optimality"),
+    # I8 checks the model (12) itself and may fail where I3 and I4 hold (docs/method.md §8): a
+    # finding to report, so it does not gate by default.
     InvariantDeclaration(name="I8", role="guarantee", unit="box widths", depends_on=("I9",),
-                         label="realised one-step prediction error inside W (12)"),
+                         gate=False,
+                         label="realised one-step prediction error inside W (12)",
+                         meaning="the controller's realised one-step prediction error stays in "
+                         "its set W (12)"),
     InvariantDeclaration(name="I9", role="assumption", unit="s", shown_unit="ms", shown_scale=1e3,
                          label="applied control and used measurement no older than the design "
-                         "bound"),
+                         "bound",
+                         meaning="the control the actuator applies and the measurement the "
+                         "controller uses are never older than the design's ⌈τmax/Ts⌉ samples "
+                         "(lost and discarded messages count)"),
     InvariantDeclaration(name="I10", role="assumption", unit="s",
-                         label="reference segment reachable at the input bounds"),
+                         label="reference segment reachable at the input bounds",
+                         meaning="the plant can reach every reference segment within its "
+                         "duration at the input bounds"),
 )  # fmt: skip
 
 INVARIANTS = tuple(d.name for d in REGISTRY)
@@ -201,6 +239,7 @@ ROLES: dict[str, str] = {d.name: d.role for d in REGISTRY}
 DEPENDS_ON: dict[str, tuple[str, ...]] = {d.name: d.depends_on for d in REGISTRY}
 LABELS: dict[str, str] = {d.name: d.label for d in REGISTRY}
 UNITS: dict[str, str] = {d.name: d.unit for d in REGISTRY}
+MEANINGS: dict[str, str] = {d.name: d.meaning for d in REGISTRY}
 _BY_NAME: dict[str, InvariantDeclaration] = {d.name: d for d in REGISTRY}
 
 
@@ -226,7 +265,8 @@ def margin_text(
 SEGMENT_ASSUMPTION: dict[str, str] = {"I6": "I10", "I6_tracking": "I10"}
 
 #: Invariants about λ* and the ramp (18): they cannot apply to a controller without them
-#: (``ncsverify.sim.controller_node.CLF_CONTROLLERS``), which then does not gate on them.
+#: (entries of ``ncsverify.sim.controller_node.CONTROLLERS`` without ``clf``), which then do
+#: not gate on them.
 CLF_ONLY = frozenset({"I5", "I6"})
 
 #: Default options per invariant (a campaign's ``[invariants]`` table overrides them).
@@ -245,6 +285,20 @@ DEFAULTS: dict[str, dict[str, float]] = {
     # 30 s covers a coast-down from 30 km/h in 1st gear (≈ 8 s to 10 km/h).
     "I10": {"tolerance": 0.0, "horizon_s": 30.0},
 }
+
+
+def option_keys(name: str) -> tuple[str, ...]:
+    """The options of invariant ``name`` beyond the common ones (gate, tolerance, ...): the keys
+    of its :data:`DEFAULTS` besides ``tolerance`` (I6's window and λ tolerance, ...)."""
+    return tuple(k for k in DEFAULTS[_BY_NAME[name].name] if k != "tolerance")
+
+
+def invariant_defaults(name: str) -> dict[str, bool]:
+    """``{"gate", "hard"}`` of invariant ``name`` when a campaign does not say: an assumption
+    is reported, not gated, unless the campaign says it must hold (e.g. delays it samples
+    within the design bound); the guarantees are judged where it held."""
+    d = _BY_NAME[name]
+    return {"gate": d.gate and d.role != "assumption", "hard": d.hard}
 
 
 def reach_segment_s(opts: Mapping[str, Mapping[str, float]]) -> float:

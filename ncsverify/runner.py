@@ -66,10 +66,10 @@ from ncsverify.invariants import (
     resolve_options,
 )
 from ncsverify.network import delay_process_from_config
-from ncsverify.plant import Propagator, dc_servo, double_integrator, load_drivetrain_params
+from ncsverify.plant import Propagator
 from ncsverify.plant.base import Plant
 from ncsverify.plant.batch import PlantBatch
-from ncsverify.plant.drivetrain import Drivetrain
+from ncsverify.plant.registry import PLANTS
 from ncsverify.results import (
     DESIGN_FILE,
     MANIFEST,
@@ -94,7 +94,7 @@ from ncsverify.results import (
     write_manifest,
 )
 from ncsverify.sim.controller_node import ControllerDesign, design_controller
-from ncsverify.sim.engine import LoopSettings, simulate
+from ncsverify.sim.engine import DEFAULT_SUBSTEP_S, LoopSettings, simulate
 from ncsverify.sim.latency import RecordingController, machine_description, time_steps
 from ncsverify.sim.reachability import segment_reach_times
 from ncsverify.sim.references import ReferenceProfile, profile_from_config
@@ -115,15 +115,8 @@ __all__ = [
 
 BACKENDS = ("loky", "dask")
 DEFAULT_CHUNK_RUNS = None  # auto: see _auto_chunk_runs
-DEFAULT_SUBSTEP_S = 5e-4
 #: Seconds between progress log lines when stderr is not a terminal.
 PROGRESS_LOG_INTERVAL_S = 10.0
-
-_LINEAR_PLANTS: dict[str, Callable[[], Plant]] = {
-    "dc-servo": dc_servo,
-    "double-integrator": double_integrator,
-}
-
 
 # ------------------------------------------------------------------------------------------
 # Building one run's objects from its plain data.
@@ -142,17 +135,14 @@ def _build_plant_cached(key: str, nominal: bool) -> Plant:
 
 
 def _build_plant(plant: Mapping[str, Any], *, nominal: bool = False) -> Plant:
-    kind = plant["kind"]
-    if kind == "drivetrain":
-        params = load_drivetrain_params(gear=int(plant["gear"]))
-        overrides = {} if nominal else absolute_overrides(plant, params)
-        gear = int(plant["gear"])
-        return Drivetrain(params=load_drivetrain_params(gear=gear, overrides=overrides))
-    if kind in _LINEAR_PLANTS:
-        if not nominal and (plant.get("overrides") or plant.get("relative")):
-            raise ConfigError(f"plant.parameters are not supported for plant.kind={kind!r}")
-        return _LINEAR_PLANTS[kind]()
-    raise ConfigError(f"plant.kind must be one of {['drivetrain', *_LINEAR_PLANTS]}, got {kind!r}")
+    entry = PLANTS.get("plant.kind", plant["kind"])
+    gear = None if plant.get("gear") is None else int(plant["gear"])
+    overrides: dict[str, float] = {}
+    if not nominal and (plant.get("overrides") or plant.get("relative")):
+        if entry.nominal is None:
+            raise ConfigError(f"plant.parameters are not supported for plant.kind={entry.name!r}")
+        overrides = absolute_overrides(plant, entry.nominal(gear))
+    return entry.factory(gear, overrides)
 
 
 def _profile(run: RunSpec) -> ReferenceProfile:
@@ -389,7 +379,7 @@ def _auto_chunk_runs(group: Sequence[RunSpec], n_jobs: int) -> int:
     """
     try:
         n_steps = _n_steps(group[0])
-        n_x = 5 if group[0].plant.get("kind") == "drivetrain" else 2
+        n_x = PLANTS[group[0].plant["kind"]].n_x
     except Exception:
         return 1
     per_run = trace_bytes(n_steps, n_x)
@@ -606,7 +596,7 @@ def run_campaign(
     t_start, started_utc = time.perf_counter(), utc_now()
     reuse_freed_memory()  # chunks may run in this process (--jobs 1)
     invariants = invariant_options(spec)
-    sampled = [path for path, _ in spec.dimensions()]
+    sampled = list(spec.sampled_paths())
     pool = dict(n_jobs=n_jobs, backend=backend, scheduler=scheduler)
     sequential = spec.statistics.stopping == "sequential"
     step = spec.statistics.batch_runs if sequential else spec.runs
@@ -866,7 +856,7 @@ def _trace_bytes_per_run(spec: CampaignSpec) -> int:
             if spec.runs > _EXPAND_FOR_ESTIMATE_MAX_RUNS:
                 return 0
             first = expand(spec)[0]
-        n_x = 5 if first.plant.get("kind") == "drivetrain" else 2
+        n_x = PLANTS[first.plant["kind"]].n_x
         return trace_bytes(_n_steps(first), n_x)
     except Exception:  # an estimate only
         return 0

@@ -20,15 +20,18 @@ share draws and a run's stream does not depend on how many runs, chunks or worke
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from ncsverify._validation import _hint
-from ncsverify.campaign.distributions import Choice, Distribution
-from ncsverify.campaign.schema import CampaignSpec, DesignSpec
+from ncsverify.campaign.designs import DESIGNS, grid_levels
+from ncsverify.campaign.schema import CampaignSpec
 from ncsverify.errors import ConfigError
+
+__all__ = [
+    "DESIGN_SPAWN_KEY", "RUNS_SPAWN_KEY", "DesignTable", "design_seed_sequence", "grid_levels",
+    "sample_design", "unit_cube",
+]  # fmt: skip
 
 DESIGN_SPAWN_KEY = (0,)
 RUNS_SPAWN_KEY = (1,)
@@ -70,82 +73,24 @@ class DesignTable:
         return out
 
 
-def grid_levels(design: DesignSpec, dims: tuple[tuple[str, Distribution], ...]) -> list[int]:
-    """Number of levels of each dimension of a grid design, checking ``design.levels``."""
-    if not dims:
-        raise ConfigError(
-            "design.kind = 'grid' needs at least one sampled dimension (a distribution in the "
-            "campaign); an empty grid has no runs"
-        )
-    paths = [p for p, _ in dims]
-    given = dict(design.levels)
-    for path in given:
-        if path not in paths:
-            raise ConfigError(
-                f"design.levels.{path} is not a sampled dimension{_hint(path, paths)}; "
-                f"dimensions: {paths}"
-            )
-    counts = []
-    for path, dist in dims:
-        if isinstance(dist, Choice):
-            if dist.weights is not None:
-                raise ConfigError(
-                    f"{path}: a grid takes every value of a choice once, so weights are "
-                    f"meaningless there; remove {path}.weights"
-                )
-            k = len(dist.values)
-            if path in given and given[path] != k:
-                raise ConfigError(
-                    f"design.levels.{path} must equal the number of values of its choice ({k}), "
-                    f"got {given[path]}"
-                )
-            counts.append(k)
-        elif path in given:
-            counts.append(given[path])
-        elif design.default_levels is not None:
-            counts.append(design.default_levels)
-        else:
-            raise ConfigError(
-                f"design.levels.{path} is required for a grid over the continuous dimension "
-                f"{path} (or set design.default_levels)"
-            )
-    return counts
-
-
 def unit_cube(spec: CampaignSpec) -> np.ndarray:
-    """The design's points in (0, 1)^d, shape (spec.runs, d), d = number of sampled dimensions."""
+    """The design's points in (0, 1)^d, shape (spec.scenarios, d), d = number of sampled
+    dimensions; the point set is the design entry's (:data:`ncsverify.campaign.designs.DESIGNS`)."""
     dims = spec.dimensions()
-    n, d = spec.runs, len(dims)
-    design = spec.design
+    n = spec.scenarios
     if n < 1:
         raise ConfigError(f"runs must be >= 1 (an empty design), got {n}")
-    if design.kind == "grid":
-        counts = grid_levels(design, dims)
-        if math.prod(counts) != n:
-            raise ConfigError(f"runs = {n} disagrees with the grid size {math.prod(counts)}")
-        axes = [(np.arange(k) + 0.5) / k for k in counts]
-        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(n, d)
-    if d == 0:
+    entry = DESIGNS.get("design.kind", spec.design.kind)
+    if not dims and not entry.levels:
         return np.empty((n, 0))
     rng = np.random.default_rng(design_seed_sequence(spec.seed))
-    if design.kind == "monte-carlo":
-        return rng.random((n, d))
-    if design.kind == "latin-hypercube":
-        from scipy.stats import qmc  # here: scipy.stats costs ~0.5 s to import
-
-        return qmc.LatinHypercube(d, scramble=design.scramble, rng=rng).random(n)
-    if design.kind == "sobol":
-        m = n.bit_length() - 1
-        if 1 << m != n:
-            raise ConfigError(f"runs must be a power of 2 for design.kind = 'sobol', got {n}")
-        from scipy.stats import qmc
-
-        return qmc.Sobol(d, scramble=design.scramble, rng=rng).random_base2(m)
-    raise ConfigError(f"design.kind {design.kind!r} is not implemented")  # unreachable: validated
+    return entry.factory(rng, n, dims, spec.design)
 
 
 def sample_design(spec: CampaignSpec) -> DesignTable:
-    """Sample every dimension of ``spec`` for every run (deterministic in ``spec.seed``)."""
+    """Sample every dimension of ``spec`` for every scenario (deterministic in ``spec.seed``):
+    one row per run, or per group of runs when controllers are compared
+    (:attr:`CampaignSpec.scenarios`)."""
     dims = spec.dimensions()
     unit = unit_cube(spec)
     columns = tuple(dist.ppf(unit[:, j]) for j, (_, dist) in enumerate(dims))

@@ -6,7 +6,10 @@ settings, fidelity, Ts, sub-step, duration) as plain data, so it can be stored n
 and replayed. Randomness inside a run (delay draws, ...) comes only from the run's own stream
 ``SeedSequence(seed, spawn_key=(1, i))`` = ``SeedSequence(seed).spawn(2)[1].spawn(n)[i]``, which
 does not depend on the number of runs, the chunking, the worker count or the order of execution
-(docs/develop.md rule 6). Sampled inputs come from the design stream (``design.py``).
+(docs/develop.md rule 6). Sampled inputs come from the design stream (``design.py``). When a
+campaign compares controllers (``controller.kind`` a choice of k kinds), ``i`` is the scenario
+``run // k``: the k runs of a scenario share its design point and its delay stream, and differ
+only in the controller (``run % k``), which draws nothing from the stream.
 """
 
 from __future__ import annotations
@@ -24,13 +27,13 @@ from ncsverify.campaign.design import RUNS_SPAWN_KEY, DesignTable, sample_design
 from ncsverify.campaign.distributions import DIST_TYPES, Constant, UniformRelative
 from ncsverify.campaign.schema import (
     CHANNELS,
-    CONTROLLER_SETTINGS,
     CampaignSpec,
     Leaf,
     _check_fidelity,
     realise_reference_table,
 )
 from ncsverify.errors import ConfigError
+from ncsverify.sim.controller_node import CONTROLLERS
 
 
 def run_seed_sequence(seed: int, index: int) -> np.random.SeedSequence:
@@ -141,7 +144,12 @@ def expand_one(spec: CampaignSpec, index: int) -> RunSpec:
 
 
 def _build(spec: CampaignSpec, table: DesignTable, index: int, digest: str) -> RunSpec:
-    sampled = table.row(index)
+    # Compared controllers are crossed with the design: run ``index`` is scenario
+    # ``index // k`` (its design point and its delay stream) under controller ``index % k``,
+    # so every controller meets the same delays (a paired comparison).
+    kinds = spec.controller.kinds
+    scenario, kind = divmod(index, len(kinds))
+    sampled = table.row(scenario)
 
     def value_of(path: str, leaf: Leaf) -> Any:
         if isinstance(leaf, Constant):
@@ -154,11 +162,13 @@ def _build(spec: CampaignSpec, table: DesignTable, index: int, digest: str) -> R
         plant = _plant(spec, value_of)
         network = _network(spec, value_of)
         reference = _reference(spec, sampled, value_of)
-        controller = _controller(spec, value_of)
+        controller = _controller(spec, kinds[kind], value_of)
         simulation = _simulation(spec, reference, value_of)
     except ConfigError as exc:
         raise ConfigError(f"run {index}: {exc}") from exc
-    ss = run_seed_sequence(spec.seed, index)
+    if len(kinds) > 1:
+        sampled["controller.kind"] = kinds[kind]
+    ss = run_seed_sequence(spec.seed, scenario)
     return RunSpec(
         index=index,
         seed_entropy=int(ss.entropy),
@@ -202,13 +212,13 @@ def _reference(spec: CampaignSpec, sampled: Mapping[str, Any], value_of: Any) ->
     return realise_reference_table(ref.options[i], value_of, f"reference.options[{i}]")
 
 
-def _controller(spec: CampaignSpec, value_of: Any) -> dict[str, Any]:
-    checks = CONTROLLER_SETTINGS[spec.controller.kind]
+def _controller(spec: CampaignSpec, kind: str, value_of: Any) -> dict[str, Any]:
+    checks = {s.key: s.check for s in CONTROLLERS[kind].settings}
     settings = {}
     for key, leaf in spec.controller.settings:
         path = f"controller.settings.{key}"
         settings[key] = checks[key](path, value_of(path, leaf))
-    return {"kind": spec.controller.kind, "solver": spec.controller.solver, "settings": settings}
+    return {"kind": kind, "solver": spec.controller.solver, "settings": settings}
 
 
 def _simulation(spec: CampaignSpec, reference: dict[str, Any], value_of: Any) -> dict[str, Any]:

@@ -63,6 +63,7 @@ from ncsverify.campaign.schema import (
     realise_reference_table,
 )
 from ncsverify.errors import ConfigError
+from ncsverify.plant.registry import PLANTS
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 
 MIN_SAMPLES_PER_PERIOD = 4
@@ -102,20 +103,12 @@ class Mode:
 # ----------------------------------------------------------------------------------- plant
 def _plants(spec: CampaignSpec) -> Iterator[Any]:
     """The campaign's plant at the nominal parameters and at each corner of the sampled ones."""
-    from ncsverify.plant import dc_servo, double_integrator, drivetrain, load_drivetrain_params
-
-    if spec.plant.kind == "dc-servo":
-        yield dc_servo()
-    elif spec.plant.kind == "double-integrator":
-        yield double_integrator()
-    else:
-        nominal = load_drivetrain_params(gear=spec.plant.gear)
-        yield drivetrain(gear=spec.plant.gear)
-        if spec.plant.parameters:
-            for u in CORNERS:
-                yield drivetrain(
-                    gear=spec.plant.gear, overrides=corner_overrides(spec.plant, nominal, u)
-                )
+    entry = PLANTS[spec.plant.kind]
+    yield entry.factory(spec.plant.gear, {})
+    if spec.plant.parameters and entry.nominal is not None:
+        nominal = entry.nominal(spec.plant.gear)
+        for u in CORNERS:
+            yield entry.factory(spec.plant.gear, corner_overrides(spec.plant, nominal, u))
 
 
 def plant_modes(spec: CampaignSpec) -> list[Mode]:
@@ -279,7 +272,7 @@ def machine_memory_bytes() -> int | None:
 
 def run_trace_bytes(spec: CampaignSpec, steps: int) -> int:
     """Trace memory of one run of ``steps`` samples (the runner's chunk-sizing figures)."""
-    return trace_bytes(steps, 5 if spec.plant.kind == "drivetrain" else 2)
+    return trace_bytes(steps, PLANTS[spec.plant.kind].n_x)
 
 
 def memory_estimate_bytes(spec: CampaignSpec, steps: int) -> tuple[int, int]:

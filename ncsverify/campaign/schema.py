@@ -45,8 +45,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
-import importlib.util
 import json
 import math
 import re
@@ -67,6 +65,7 @@ from ncsverify._validation import (
     check_nonnegative,
     check_positive,
 )
+from ncsverify.campaign.designs import DESIGNS
 from ncsverify.campaign.distributions import (
     DIST_TYPES,
     Choice,
@@ -76,14 +75,21 @@ from ncsverify.campaign.distributions import (
     is_distribution_table,
     parse_distribution,
 )
+from ncsverify.control.problem2 import SOLVERS
 from ncsverify.errors import ConfigError
-from ncsverify.invariants import INVARIANTS, ROLES
+from ncsverify.invariants import INVARIANTS, invariant_defaults, option_keys
+from ncsverify.network.delays import delay_process_from_config, setting_check
+from ncsverify.plant.registry import PLANTS, parameter_names
+from ncsverify.registry import Setting, check_bool
+from ncsverify.sim.controller_node import CONTROLLERS
+from ncsverify.sim.engine import FIDELITIES
+from ncsverify.sim.references import REFERENCES, profile_from_config
 
-DESIGN_KINDS = ("monte-carlo", "latin-hypercube", "sobol", "grid")
-PLANT_KINDS = ("drivetrain", "dc-servo", "double-integrator")
-FIDELITIES = ("sampled", "on-arrival")
+# The accepted kinds are the registries' (``ncsverify.registry``): DESIGNS, PLANTS, CONTROLLERS,
+# SOLVERS, FIDELITIES, REFERENCES, the delay processes of ``ncsverify.network`` and the
+# invariants of ``ncsverify.invariants``; nothing here lists them.
 CHANNELS = ("sensor_to_controller", "controller_to_actuator")
-INVARIANT_NAMES = INVARIANTS  # one registry: ncsverify.invariants.REGISTRY
+INVARIANT_NAMES = INVARIANTS
 SIDED = ("one-sided", "two-sided")
 
 # A leaf of a parametric table: a fixed value or a distribution to sample.
@@ -105,20 +111,7 @@ def _check_probability_open_bottom(name: str, value: Any) -> float:
     return number
 
 
-def _check_open_unit(name: str, value: Any) -> float:
-    return check_in_range(name, value, 0.0, 1.0, closed=False)
-
-
-def _check_int_ge1(name: str, value: Any) -> int:
-    if isinstance(value, float) and value.is_integer():
-        value = int(value)
-    return check_int(name, value, minimum=1)
-
-
-def _check_bool(name: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(f"{name} must be true or false, got {_fmt(value)}")
-    return value
+_check_bool = check_bool
 
 
 def check_campaign_name(name: str, value: Any) -> str:
@@ -157,71 +150,14 @@ def _table(where: str, value: Any) -> dict[str, Any]:
 # Delay process tables (docs/method.md §4) belong to ncsverify.network: a channel's table is exactly
 # what ``ncsverify.network.delay_process_from_config`` takes (``{kind = "uniform", tau_max_s =
 # 0.017}``, nested ``good``/``bad``/``inner`` tables, ...), except that any number in it may be a
-# distribution table. This module checks what it can without the network module (a string
-# ``kind``; finite numbers; by key name: ``tau_max_s`` > 0, other ``*_s`` >= 0, ``p_*``/``loss_*``
-# probabilities in [0, 1]); the network module, when importable, then validates the structure
-# (kinds, unknown keys, orderings) at the median and at both corners of the sampled ranges.
+# distribution table. Every number is checked by its key (``ncsverify.network.delays.
+# setting_check``), then the network module validates the structure (kinds, unknown keys,
+# orderings) at the median and at both corners of the sampled ranges.
 DELAY_NESTED_KEYS = ("good", "bad", "inner", "interferer")
-
-
-def _delay_number_check(key: str) -> Check:
-    if key == "tau_max_s":
-        return check_positive
-    if key.endswith("_s"):
-        return check_nonnegative
-    if key.startswith(("p_", "loss_")) or key == "probability":
-        return lambda name, value: check_in_range(name, value, 0.0, 1.0)
-    if key.endswith("_bps"):
-        return check_positive
-    return check_finite
-
-
-# Controller settings overrides (docs/method.md §6; defaults live in ncsverify.control): ρ and Δ, M
-# of the ramp (18), q of α3 = ||q P (x − x_ss)||_inf, P's normalisation scale, the open-mode reset
-# reading of docs/method.md §6.5, and the cost weights (scalars times identity).
-CONTROLLER_SETTINGS: dict[str, dict[str, Check]] = {
-    "mpc": {
-        "rho": _check_open_unit,
-        "Delta": check_nonnegative,
-        "M": _check_int_ge1,
-        "q": _check_open_unit,
-        "P_scale": check_positive,
-        "open_mode_reset": _check_bool,
-        "Px": check_positive,
-        "Qx": check_positive,
-        "R": check_positive,
-        "Lambda": check_positive,
-        "Lambda_bar": check_positive,
-    },
-    "baseline": {},
-}
-
-REFERENCE_KINDS: dict[str, tuple[str, ...]] = {
-    "named": ("name",),
-    "step": ("name", "start", "end", "at_s", "duration_s"),
-    "ramp": ("name", "start", "end", "from_s", "to_s", "duration_s"),
-    "piecewise": ("name", "values", "switch_times_s", "duration_s"),
-}
-_REFERENCE_LISTS = ("values", "switch_times_s")
-_REFERENCE_CHECKS: dict[str, Check] = {
-    "start": check_finite,
-    "end": check_finite,
-    "at_s": check_nonnegative,
-    "from_s": check_nonnegative,
-    "to_s": check_nonnegative,
-    "duration_s": check_positive,
-    "values": check_finite,
-    "switch_times_s": check_nonnegative,
-}
-
-# Invariant options (docs/method.md §8). ``tolerance`` is an absolute slack on the signed margin (in
-# the invariant's units); None means the invariants module's own default.
+# Invariant options (docs/method.md §8): the common ones, and per invariant the keys of its
+# defaults (``ncsverify.invariants.option_keys``). ``tolerance`` is an absolute slack on the
+# signed margin (in the invariant's units); None means the invariants module's own default.
 _INVARIANT_COMMON = ("enabled", "gate", "target_p", "hard", "tolerance")
-_INVARIANT_EXTRA: dict[str, tuple[str, ...]] = {
-    "I6": ("window_s", "lambda_tolerance"),
-    "I6_tracking": ("window_s", "tracking_tolerance"),
-    "I10": ("horizon_s",),
-}
 #: The latency measurement's key in ``[invariants]``: it is not a per-run invariant (it is
 #: measured after the runs, in wall time), so it has its own spec (:class:`LatencySpec`).
 LATENCY_KEY = "I7_latency"
@@ -235,13 +171,6 @@ _MOVED_OPTIONS = {
         "gates only with gate = true",
     ),
 }
-# I1 holds by construction of Problem 2 whatever the network does (the input box and rate bound
-# are constraints of every LP and every fallback keeps the box, docs/method.md §6): any violation is
-# a bug, so one counterexample fails it.
-_HARD_BY_DEFAULT = ("I1",)
-# I8 checks the model (12) itself and may fail where I3 and I4 hold (docs/method.md §8): a finding
-# to report, so it does not gate by default.
-_UNGATED_BY_DEFAULT = ("I8",)
 DEFAULT_TARGET_P = 0.01
 # Upper bounds that keep a campaign file from exhausting the machine before any check runs.
 MAX_CAMPAIGN_FILE_BYTES = 1 * MIB  # the largest shipped campaign is ~3 KiB
@@ -254,13 +183,6 @@ MAX_RUNS = 10**7
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 DEFAULT_I7_BUDGET_S = 0.002  # the paper's "< 2 ms" per step (Section 5)
 STOPPING = ("fixed", "sequential")
-
-
-def _invariant_defaults(name: str) -> dict[str, Any]:
-    # An assumption is reported, not gated, unless the campaign says it must hold (e.g. delays
-    # it samples within the design bound): the guarantees are judged where it held.
-    gate = name not in _UNGATED_BY_DEFAULT and ROLES[name] != "assumption"
-    return {"gate": gate, "hard": name in _HARD_BY_DEFAULT}
 
 
 # ----------------------------------------------------------------------------------- leaves
@@ -329,7 +251,7 @@ def _leaf_config(leaf: Leaf) -> Any:
 # ----------------------------------------------------------------------------------- sections
 @dataclass(frozen=True, slots=True, kw_only=True)
 class DesignSpec:
-    """Sampling design: ``kind`` in DESIGN_KINDS.
+    """Sampling design: ``kind`` a name in ``ncsverify.campaign.designs.DESIGNS``.
 
     ``levels`` (grid only): number of levels per sampled dimension path; a continuous dimension
     with L levels is placed at the L midpoints ``(j + 1/2)/L`` of equal-probability strata mapped
@@ -338,21 +260,22 @@ class DesignSpec:
     points with the design stream (always on by default).
     """
 
-    kind: str = "monte-carlo"
+    kind: str = DESIGNS.default or ""
     levels: tuple[tuple[str, int], ...] = ()
     default_levels: int | None = None
     scramble: bool = True
 
     def __post_init__(self) -> None:
-        check_choice("design.kind", self.kind, DESIGN_KINDS)
+        entry = DESIGNS.get("design.kind", self.kind)
         for path, n in self.levels:
             check_int(f"design.levels.{path}", n, minimum=1)
         if self.default_levels is not None:
             check_int("design.default_levels", self.default_levels, minimum=1)
-        if self.kind != "grid" and (self.levels or self.default_levels is not None):
+        if not entry.levels and (self.levels or self.default_levels is not None):
+            grids = [d.name for d in DESIGNS.entries() if d.levels]
             raise ConfigError(
-                f"design.levels and design.default_levels apply only to kind = 'grid', "
-                f"got kind = {self.kind!r}"
+                f"design.levels and design.default_levels apply only to kind = "
+                f"{' or '.join(map(repr, grids))}, got kind = {self.kind!r}"
             )
 
     def to_config(self) -> dict[str, Any]:
@@ -368,16 +291,18 @@ class DesignSpec:
 class PlantSpec:
     """Plant model and parameter perturbations ``parameters`` (name -> distribution)."""
 
-    kind: str = "drivetrain"
+    kind: str = PLANTS.default or ""
     gear: int | None = 1
     parameters: tuple[tuple[str, Distribution], ...] = ()
 
     def __post_init__(self) -> None:
-        check_choice("plant.kind", self.kind, PLANT_KINDS)
-        if self.kind == "drivetrain":
+        entry = PLANTS.get("plant.kind", self.kind)
+        if entry.takes_gear:
             check_int("plant.gear", self.gear, minimum=1)
         elif self.gear is not None:
-            raise ConfigError(f"plant.gear applies only to kind = 'drivetrain', got {self.gear!r}")
+            raise ConfigError(
+                f"plant.gear does not apply to kind = {self.kind!r}, got {self.gear!r}"
+            )
 
     def leaves(self) -> Iterator[tuple[str, Leaf]]:
         for name, dist in self.parameters:
@@ -572,7 +497,7 @@ class ReferenceSpec:
     weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        check_choice("reference.kind", self.kind, (*REFERENCE_KINDS, "choice"))
+        check_choice("reference.kind", self.kind, (*REFERENCES, "choice"))
         if self.kind == "choice" and not self.options:
             raise ConfigError(
                 "reference.options must list at least one profile for kind = 'choice'"
@@ -613,15 +538,41 @@ class ReferenceSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ControllerSpec:
-    """Controller kind, LP solver (docs/method.md §6.2) and settings overrides."""
+    """Controller kind, LP solver (docs/method.md §6.2) and settings overrides.
 
-    kind: str = "mpc"
-    solver: str = "exact"
+    ``kind`` is a name in ``ncsverify.sim.controller_node.CONTROLLERS``, or a ``choice`` of
+    several (``kind = {dist = "choice", values = ["mpc", "baseline"]}``) to compare them: the
+    choice is crossed with the design, not drawn from it — every scenario (design point and
+    delay stream) is run once under each listed controller, in that order, so the controllers
+    are compared on the same delay streams (:attr:`CampaignSpec.scenarios`). Every setting must
+    be one that each listed kind takes.
+    """
+
+    kind: str | Choice = CONTROLLERS.default or ""
+    solver: str = SOLVERS.default or ""
     settings: tuple[tuple[str, Leaf], ...] = ()
 
     def __post_init__(self) -> None:
-        check_choice("controller.kind", self.kind, CONTROLLER_SETTINGS)
-        check_choice("controller.solver", self.solver, ("exact", "cvxpy"))
+        if isinstance(self.kind, Choice):
+            if self.kind.weights is not None:
+                raise ConfigError(
+                    "controller.kind.weights: a choice of controllers runs every scenario under "
+                    "each of them, so weights are meaningless; remove them"
+                )
+            if len(set(self.kind.values)) != len(self.kind.values):
+                raise ConfigError(
+                    f"controller.kind.values must be distinct, got {list(self.kind.values)}"
+                )
+        for kind in self.kinds:
+            CONTROLLERS.get("controller.kind", kind)
+        SOLVERS.get("controller.solver", self.solver)
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The controller kinds every scenario is run under (one unless compared)."""
+        if isinstance(self.kind, Choice):
+            return tuple(str(v) for v in self.kind.values)
+        return (self.kind,)
 
     def leaves(self) -> Iterator[tuple[str, Leaf]]:
         for name, leaf in self.settings:
@@ -629,7 +580,7 @@ class ControllerSpec:
 
     def to_config(self) -> dict[str, Any]:
         return {
-            "kind": self.kind,
+            "kind": _leaf_config(self.kind),
             "solver": self.solver,
             "settings": {k: _leaf_config(v) for k, v in self.settings},
         }
@@ -639,7 +590,7 @@ class ControllerSpec:
 class SimulationSpec:
     """Actuator fidelity (docs/method.md §4), sampling period ``Ts_s``, plant sub-step, duration."""
 
-    fidelity: str | Choice = "sampled"
+    fidelity: str | Choice = FIDELITIES.default or ""
     Ts_s: float = 0.005
     substep_s: float | None = None
     duration_s: float | None = None
@@ -824,7 +775,7 @@ class CampaignSpec:
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     simulation: SimulationSpec = field(default_factory=SimulationSpec)
     invariants: tuple[InvariantSpec, ...] = tuple(
-        InvariantSpec(name=n, **_invariant_defaults(n)) for n in INVARIANT_NAMES
+        InvariantSpec(name=n, **invariant_defaults(n)) for n in INVARIANT_NAMES
     )
     latency: LatencySpec = field(default_factory=LatencySpec)
     keep: KeepSpec = field(default_factory=KeepSpec)
@@ -836,18 +787,38 @@ class CampaignSpec:
         check_campaign_name("name", self.name)
         check_int("seed", self.seed, minimum=0)
         check_runs("runs", self.runs)
-        if self.statistics.stopping == "sequential" and self.design.kind != "monte-carlo":
+        if self.statistics.stopping == "sequential" and not DESIGNS[self.design.kind].sequential:
             # A space-filling design's run i depends on the total number of runs; sequential
             # stopping needs runs that are a function of (campaign, index) alone.
+            ok = " or ".join(repr(d.name) for d in DESIGNS.entries() if d.sequential)
             raise ConfigError(
-                f"statistics.stopping = 'sequential' needs design.kind = 'monte-carlo', got "
+                f"statistics.stopping = 'sequential' needs design.kind = {ok}, got "
                 f"{self.design.kind!r}"
+            )
+        compared = len(self.controller.kinds)
+        if self.runs % compared:
+            raise ConfigError(
+                f"runs must be a multiple of the {compared} compared controllers "
+                f"{list(self.controller.kinds)} (each scenario runs under every one), got "
+                f"{self.runs}"
             )
         names = tuple(i.name for i in self.invariants)
         if names != INVARIANT_NAMES:
             raise ConfigError(
                 f"invariants must be {list(INVARIANT_NAMES)} in order, got {list(names)}"
             )
+
+    @property
+    def scenarios(self) -> int:
+        """Design points (each with its own delay stream): ``runs`` divided by the number of
+        compared controllers; run i is scenario ``i // k`` under controller ``i % k``."""
+        return self.runs // len(self.controller.kinds)
+
+    def sampled_paths(self) -> tuple[str, ...]:
+        """The results table's input columns: the sampled dimensions, then ``controller.kind``
+        when controllers are compared."""
+        paths = tuple(p for p, _ in self.dimensions())
+        return (*paths, "controller.kind") if len(self.controller.kinds) > 1 else paths
 
     def invariant(self, name: str) -> InvariantSpec:
         """Options of invariant ``name`` (one of ``INVARIANT_NAMES``)."""
@@ -989,9 +960,12 @@ def parse_campaign(
         source=source,
         text=text,
     )
-    runs = _resolve_runs(top, design, CampaignSpec(runs=1, **probe).dimensions())
+    compared = len(controller.kinds)
+    runs = _resolve_runs(
+        top, design, CampaignSpec(runs=compared, **probe).dimensions(), compared
+    )
     spec = CampaignSpec(runs=runs, **probe)
-    _delegate_checks(spec)
+    _check_plant_parameters(spec)
     from ncsverify.campaign.limits import check_not_degenerate
 
     check_not_degenerate(spec)
@@ -1007,7 +981,7 @@ def _parse_simple(cls: Any, where: str, value: Any) -> Any:
 def _parse_design(value: Any) -> DesignSpec:
     table = _table("design", value)
     check_known_keys("design", table, ("kind", "levels", "default_levels", "scramble"))
-    kind = check_choice("design.kind", table.get("kind", "monte-carlo"), DESIGN_KINDS)
+    kind = DESIGNS.get("design.kind", table.get("kind", DESIGNS.default)).name
     levels = _table("design.levels", table.get("levels", {}))
     pairs = tuple(
         (str(k), check_int(f"design.levels.{k}", v, minimum=1)) for k, v in levels.items()
@@ -1020,9 +994,15 @@ def _parse_design(value: Any) -> DesignSpec:
 
 
 def _resolve_runs(
-    top: Mapping[str, Any], design: DesignSpec, dims: tuple[tuple[str, Distribution], ...]
+    top: Mapping[str, Any],
+    design: DesignSpec,
+    dims: tuple[tuple[str, Distribution], ...],
+    compared: int = 1,
 ) -> int:
-    if design.kind != "grid":
+    """``runs``: given, or the grid's size; times ``compared`` controllers per scenario."""
+    entry = DESIGNS[design.kind]
+    per = f" ({compared} compared controllers per scenario)" if compared > 1 else ""
+    if not entry.levels:
         if "runs" not in top:
             raise ConfigError(f"runs is required for design.kind = {design.kind!r}")
         runs = check_int("runs", top["runs"])
@@ -1030,23 +1010,28 @@ def _resolve_runs(
             raise ConfigError(
                 f"runs must be >= 1 (an empty design has nothing to verify), got {runs}"
             )
-        if design.kind == "sobol" and runs & (runs - 1):
-            lower = 1 << (runs.bit_length() - 1)
+        if runs % compared:
+            raise ConfigError(f"runs must be a multiple of {compared}{per}, got {runs}")
+        scenarios = runs // compared
+        if entry.power_of_two and scenarios & (scenarios - 1):
+            lower = (1 << (scenarios.bit_length() - 1)) * compared
             raise ConfigError(
-                f"runs must be a power of 2 for design.kind = 'sobol' (Sobol' balance "
-                f"properties), got {runs}; use {lower} or {lower * 2}"
+                f"runs{' / ' + str(compared) if compared > 1 else ''} must be a power of 2 for "
+                f"design.kind = {design.kind!r} (its balance properties), got {runs}{per}; use "
+                f"{lower} or {lower * 2}"
             )
         return runs
-    from ncsverify.campaign.design import grid_levels
+    from ncsverify.campaign.designs import grid_levels
 
     counts = grid_levels(design, dims)
-    runs = math.prod(counts)
+    runs = math.prod(counts) * compared
     if "runs" in top:
         given = check_int("runs", top["runs"], minimum=0)
         if given != runs:
             raise ConfigError(
-                f"runs must equal the grid size {' x '.join(map(str, counts))} = {runs} for "
-                f"design.kind = 'grid' (or be omitted), got {given}"
+                f"runs must equal the grid size {' x '.join(map(str, counts))}"
+                f"{' x ' + str(compared) if compared > 1 else ''} = {runs} for "
+                f"design.kind = {design.kind!r}{per} (or be omitted), got {given}"
             )
     return runs
 
@@ -1054,14 +1039,14 @@ def _resolve_runs(
 def _parse_plant(value: Any) -> PlantSpec:
     table = _table("plant", value)
     check_known_keys("plant", table, ("kind", "gear", "parameters"))
-    kind = check_choice("plant.kind", table.get("kind", "drivetrain"), PLANT_KINDS)
-    if kind == "drivetrain":
-        gear = check_int("plant.gear", table.get("gear", 1), minimum=1)
+    entry = PLANTS.get("plant.kind", table.get("kind", PLANTS.default))
+    kind = entry.name
+    settings = {s.key: s for s in entry.settings}
+    if "gear" in settings:
+        gear = settings["gear"].check("plant.gear", table.get("gear", settings["gear"].default))
     else:
         if "gear" in table:
-            raise ConfigError(
-                f"plant.gear applies only to kind = 'drivetrain', got kind = {kind!r}"
-            )
+            raise ConfigError(f"plant.gear does not apply to kind = {kind!r}")
         gear = None
     params = _table("plant.parameters", table.get("parameters", {}))
     parsed = []
@@ -1080,7 +1065,7 @@ def _parse_delay_table(where: str, value: Any) -> FrozenTable:
         if key == "kind":
             items.append((key, _check_text(path, raw)))
         elif is_distribution_table(raw):
-            items.append((key, _parse_leaf(path, raw, _delay_number_check(key))))
+            items.append((key, _parse_leaf(path, raw, setting_check(key))))
         elif isinstance(raw, dict):
             items.append((key, _parse_delay_table(path, raw)))
         elif isinstance(raw, list):
@@ -1093,10 +1078,10 @@ def _parse_delay_table(where: str, value: Any) -> FrozenTable:
         elif isinstance(raw, bool | str):
             items.append((key, raw))
         elif isinstance(raw, int):
-            _delay_number_check(key)(path, raw)
+            setting_check(key)(path, raw)
             items.append((key, raw))  # ints stay ints (CAN ids, byte counts)
         else:
-            items.append((key, _delay_number_check(key)(path, raw)))
+            items.append((key, setting_check(key)(path, raw)))
     return FrozenTable(items=tuple(items))
 
 
@@ -1122,18 +1107,6 @@ def corner_overrides(plant: PlantSpec, nominal: Any, u: float) -> dict[str, floa
         relative = dist.kind == "uniform-relative"
         overrides[name] = getattr(nominal, name) * (1 + value) if relative else value
     return overrides
-
-
-def _heuristic_tau_max(table: Mapping[str, Any]) -> float | None:
-    """A process's τmax read off its table, when the network module is not importable."""
-    if table.get("kind") == "constant" and "delay_s" in table:
-        return float(table["delay_s"])
-    if "tau_max_s" in table:
-        return float(table["tau_max_s"])
-    inner = [_heuristic_tau_max(table[k]) for k in ("good", "bad", "inner") if k in table]
-    if inner and all(x is not None for x in inner):
-        return max(x for x in inner if x is not None)
-    return None
 
 
 def _parse_channel(channel: str, value: Any, base_dir: str | None) -> DelaySpec:
@@ -1180,17 +1153,13 @@ def _parse_channel(channel: str, value: Any, base_dir: str | None) -> DelaySpec:
 
 def _probe_delay(where: str, probe: DelaySpec, base_dir: str | None) -> float | None:
     """Validate a single table with the network module (median and both corners); its τmax."""
-    build = _optional("ncsverify.network", "delay_process_from_config")
     assert probe.table is not None
     declared: float | None = None
     for u in CORNERS:
         concrete = probe.table.realise(where, lambda _p, leaf, u=u: corner_value(leaf, u))
-        if build is not None:
-            process = build(concrete, where=where, base_dir=base_dir)
-            if u == 0.5:
-                declared = float(process.tau_max_s)
-        elif u == 0.5:
-            declared = _heuristic_tau_max(concrete)
+        process = delay_process_from_config(concrete, where=where, base_dir=base_dir)
+        if u == 0.5:
+            declared = float(process.tau_max_s)
         if not probe.is_sampled():
             break
     return declared
@@ -1219,7 +1188,7 @@ def _parse_network(value: Any, base_dir: str | None) -> NetworkSpec:
 
 def _parse_reference(where: str, value: Any, *, nested: bool = False) -> ReferenceSpec:
     table = _table(where, value)
-    kinds = tuple(REFERENCE_KINDS) if nested else (*REFERENCE_KINDS, "choice")
+    kinds = tuple(REFERENCES) if nested else (*REFERENCES, "choice")
     if "kind" not in table:
         raise ConfigError(f"{where}.kind is required, one of {list(kinds)}")
     kind = check_choice(f"{where}.kind", table["kind"], kinds)
@@ -1245,38 +1214,34 @@ def _parse_reference(where: str, value: Any, *, nested: bool = False) -> Referen
             )
             weights = sel.weights  # type: ignore[union-attr]
         return ReferenceSpec(kind=kind, options=parsed, labels=labels, weights=weights)
-    check_known_keys(where, table, ("kind", *REFERENCE_KINDS[kind]))
+    settings = REFERENCES[kind].settings
+    check_known_keys(where, table, ("kind", *(s.key for s in settings)))
     params: list[tuple[str, Leaf]] = []
-    for key in REFERENCE_KINDS[kind]:
+    for setting in settings:
+        key = setting.key
         if key not in table:
-            if key == "name" and kind != "named":
-                continue
-            raise ConfigError(f"{where}.{key} is required for kind = {kind!r}")
+            if setting.required:
+                raise ConfigError(f"{where}.{key} is required for kind = {kind!r}")
+            continue
         raw = table[key]
-        if key == "name" and kind == "named":
-            from ncsverify.sim.references import NAMED_PROFILES
-
-            params.append((key, check_choice(f"{where}.name", raw, NAMED_PROFILES)))
-        elif key == "name":
-            params.append((key, _check_text(f"{where}.name", raw)))
-        elif key in _REFERENCE_LISTS:
+        if not setting.sampled:
+            params.append((key, setting.check(f"{where}.{key}", raw)))
+        elif setting.is_list:
             if not isinstance(raw, list):
                 raise ConfigError(f"{where}.{key} must be a list, got {_fmt(raw)}")
             params.append(
                 (
                     key,
                     tuple(
-                        _parse_leaf(f"{where}.{key}[{i}]", x, _REFERENCE_CHECKS[key])
+                        _parse_leaf(f"{where}.{key}[{i}]", x, setting.check)
                         for i, x in enumerate(raw)
                     ),
                 )
             )
         else:
-            params.append((key, _parse_leaf(f"{where}.{key}", raw, _REFERENCE_CHECKS[key])))
+            params.append((key, _parse_leaf(f"{where}.{key}", raw, setting.check)))
     spec = ReferenceSpec(kind=kind, params=tuple(params))
     # Structure check with representative numbers (medians): counts, orderings, named profiles.
-    from ncsverify.sim.references import profile_from_config
-
     profile_from_config(
         realise_reference_table(spec, lambda _p, leaf: leaf_median(leaf), where), where=where
     )
@@ -1306,31 +1271,59 @@ def realise_reference_table(
 def _parse_controller(value: Any) -> ControllerSpec:
     table = _table("controller", value)
     check_known_keys("controller", table, ("kind", "solver", "settings"))
-    kind = check_choice("controller.kind", table.get("kind", "mpc"), CONTROLLER_SETTINGS)
-    if kind != "mpc" and "solver" in table:
-        raise ConfigError(f"controller.solver applies only to kind = 'mpc', got kind = {kind!r}")
-    solver = check_choice("controller.solver", table.get("solver", "exact"), ("exact", "cvxpy"))
+    raw = table.get("kind", CONTROLLERS.default)
+    kind: str | Choice
+    if is_distribution_table(raw):
+        dist = parse_distribution("controller.kind", raw, allow_text=True)
+        if not isinstance(dist, Choice):
+            raise ConfigError(
+                f"controller.kind must be a controller kind or a 'choice' of them, got {_fmt(raw)}"
+            )
+        _check_support("controller.kind", dist, lambda w, v: CONTROLLERS.get(w, v).name)
+        kind = dist
+    else:
+        kind = CONTROLLERS.get("controller.kind", raw).name
+    kinds = kind.values if isinstance(kind, Choice) else (kind,)
+    entries = [CONTROLLERS[str(k)] for k in kinds]
+    if "solver" in table and not any(e.solver for e in entries):
+        raise ConfigError(
+            f"controller.solver applies only to controllers that solve Problem 2 "
+            f"({[e.name for e in CONTROLLERS.entries() if e.solver]}), got kind = {_fmt(raw)}"
+        )
+    solver = SOLVERS.get("controller.solver", table.get("solver", SOLVERS.default)).name
     settings = _table("controller.settings", table.get("settings", {}))
-    known = CONTROLLER_SETTINGS[kind]
+    # The keys every compared kind takes (one kind: its own settings schema).
+    known: dict[str, Setting] = {s.key: s for s in entries[0].settings}
+    for entry in entries[1:]:
+        own = {s.key for s in entry.settings}
+        for key in list(known):
+            if key not in own and key in settings:
+                raise ConfigError(
+                    f"controller.settings.{key} is not a setting of controller kind "
+                    f"{entry.name!r}, which is compared here; got {_fmt(settings[key])}"
+                )
+            if key not in own:
+                del known[key]
     check_known_keys("controller.settings", settings, known)
     parsed: list[tuple[str, Leaf]] = []
-    for key, raw in settings.items():
+    for key, raw_value in settings.items():
         where = f"controller.settings.{key}"
-        if known[key] is _check_bool:
-            parsed.append((key, _check_bool(where, raw)))
+        setting = known[key]
+        if setting.sampled:
+            parsed.append((key, _parse_leaf(where, raw_value, setting.check)))
         else:
-            parsed.append((key, _parse_leaf(where, raw, known[key])))
+            parsed.append((key, setting.check(where, raw_value)))
     return ControllerSpec(kind=kind, solver=solver, settings=tuple(parsed))
 
 
 def _check_fidelity(name: str, value: Any) -> str:
-    return check_choice(name, value, FIDELITIES)
+    return FIDELITIES.get(name, value).name
 
 
 def _parse_simulation(value: Any) -> SimulationSpec:
     table = _table("simulation", value)
     check_known_keys("simulation", table, ("fidelity", "Ts_s", "substep_s", "duration_s"))
-    raw = table.get("fidelity", "sampled")
+    raw = table.get("fidelity", FIDELITIES.default)
     if is_distribution_table(raw):
         dist = parse_distribution("simulation.fidelity", raw, allow_text=True)
         if not isinstance(dist, Choice | Constant):
@@ -1366,8 +1359,8 @@ def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpe
                     f"{where}.{key} is an option of {target} ({why}); got {_fmt(opts[key])} "
                     f"under {name}"
                 )
-        check_known_keys(where, opts, (*_INVARIANT_COMMON, *_INVARIANT_EXTRA.get(name, ())))
-        kwargs: dict[str, Any] = _invariant_defaults(name)
+        check_known_keys(where, opts, (*_INVARIANT_COMMON, *option_keys(name)))
+        kwargs: dict[str, Any] = invariant_defaults(name)
         kwargs.update(opts)
         for key in (
             "target_p", "tolerance", "window_s", "lambda_tolerance", "tracking_tolerance",
@@ -1380,32 +1373,28 @@ def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpe
     return tuple(out), latency
 
 
-# ------------------------------------------------------------------------ lazy delegated checks
-def _optional(module: str, attr: str) -> Any:
-    """``module.attr`` if that module exists and defines it, else None."""
-    if importlib.util.find_spec(module) is None:
-        return None
-    return getattr(importlib.import_module(module), attr, None)
-
-
-def _delegate_checks(spec: CampaignSpec) -> None:
-    """Ask the plant module, when present, whether the parameter names exist."""
-    load = _optional("ncsverify.plant", "load_drivetrain_params")
-    if load is None or spec.plant.kind != "drivetrain":
+# ------------------------------------------------------------------------ plant parameters
+def _check_plant_parameters(spec: CampaignSpec) -> None:
+    """The parameter names exist for the plant kind, and the values at the corners of the
+    sampled ranges make a valid plant (the plant's own checks)."""
+    entry = PLANTS[spec.plant.kind]
+    if entry.nominal is None:
+        if spec.plant.parameters:
+            raise ConfigError(
+                f"plant.parameters are not supported for plant.kind = {entry.name!r}, got "
+                f"{[name for name, _ in spec.plant.parameters]}"
+            )
         return
     try:
-        nominal = load(gear=spec.plant.gear)
+        nominal = entry.nominal(spec.plant.gear)
     except ConfigError as exc:
         raise ConfigError(f"plant.gear: {exc}") from exc
-    if not dataclasses.is_dataclass(nominal):
-        return
-    names = [f.name for f in dataclasses.fields(nominal) if f.name != "gear"]
+    names = parameter_names(entry, spec.plant.gear)
     check_known_keys("plant.parameters", dict(spec.plant.parameters), names)
-    # Values at the corners of the sampled ranges must make a valid plant.
     for u in CORNERS:
         overrides = corner_overrides(spec.plant, nominal, u)
         try:
-            load(gear=spec.plant.gear, overrides=overrides)
+            entry.factory(spec.plant.gear, overrides)
         except ConfigError as exc:
             raise ConfigError(
                 f"plant.parameters: {exc} (at the sampled values {overrides})"

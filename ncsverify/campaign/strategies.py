@@ -17,6 +17,10 @@ from typing import Any
 
 from hypothesis import strategies as st
 
+from ncsverify.campaign.designs import DESIGNS
+from ncsverify.campaign.distributions import Constant
+from ncsverify.sim.engine import FIDELITIES
+
 _FINITE = {"allow_nan": False, "allow_infinity": False}
 
 
@@ -99,7 +103,7 @@ def campaign_specs(draw: Any) -> dict[str, Any]:
     """Valid campaign mappings: random designs, plant perturbations, delays, references."""
     m = minimal_campaign()
     m["seed"] = draw(st.integers(0, 2**32 - 1))
-    kind = draw(st.sampled_from(["monte-carlo", "latin-hypercube", "sobol", "grid"]))
+    kind = draw(st.sampled_from(DESIGNS.names))
     m["design"] = {"kind": kind}
     params = {}
     for name in draw(
@@ -127,18 +131,15 @@ def campaign_specs(draw: Any) -> dict[str, Any]:
         m["reference"]["end"] = draw(
             st.one_of(_finite(0.0, 40.0), distributions(low=0.0, high=40.0))
         )
-    m["simulation"]["fidelity"] = draw(
-        st.sampled_from(
-            ["sampled", "on-arrival", {"dist": "choice", "values": ["sampled", "on-arrival"]}]
-        )
-    )
-    if kind == "sobol":
+    every_fidelity = {"dist": "choice", "values": list(FIDELITIES.names)}
+    m["simulation"]["fidelity"] = draw(st.sampled_from([*FIDELITIES.names, every_fidelity]))
+    if DESIGNS[kind].power_of_two:
         m["runs"] = draw(st.sampled_from([1, 2, 4, 8, 16]))
-    elif kind == "grid":
+    elif DESIGNS[kind].levels:
         m.pop("runs")
         m["design"]["default_levels"] = draw(st.integers(1, 3))
         if not _has_dimension(m):
-            m["simulation"]["fidelity"] = {"dist": "choice", "values": ["sampled", "on-arrival"]}
+            m["simulation"]["fidelity"] = every_fidelity
     else:
         m["runs"] = draw(st.integers(1, 12))
     return m
@@ -146,7 +147,7 @@ def campaign_specs(draw: Any) -> dict[str, Any]:
 
 def _has_dimension(m: dict[str, Any]) -> bool:
     def sampled(x: Any) -> bool:
-        return isinstance(x, dict) and "dist" in x and x["dist"] != "constant"
+        return isinstance(x, dict) and "dist" in x and x["dist"] != Constant.kind
 
     if m["plant"]["parameters"] or m["reference"]["kind"] == "choice":
         return True

@@ -7,6 +7,18 @@ from pathlib import Path
 
 from ncsverify.campaign import limits
 from ncsverify.campaign.schema import CampaignSpec, load_campaign
+from ncsverify.sim.controller_node import CONTROLLERS
+
+
+def _controllers(spec: CampaignSpec) -> str:
+    """``mpc (exact)``, or the compared kinds with ``vs`` (each scenario runs under every one)."""
+    kinds = [
+        kind + (f" ({spec.controller.solver})" if CONTROLLERS[kind].solver else "")
+        for kind in spec.controller.kinds
+    ]
+    if len(kinds) == 1:
+        return kinds[0]
+    return " vs ".join(kinds) + f"  ({spec.scenarios} scenarios, each under every controller)"
 
 
 def describe(spec: CampaignSpec) -> str:
@@ -19,8 +31,7 @@ def describe(spec: CampaignSpec) -> str:
         f"design     {spec.design.kind}",
         f"seed       {spec.seed}",
         f"plant      {spec.plant.kind}" + (f", gear {spec.plant.gear}" if spec.plant.gear else ""),
-        f"controller {spec.controller.kind}"
-        + (f" ({spec.controller.solver})" if spec.controller.kind == "mpc" else ""),
+        f"controller {_controllers(spec)}",
         f"Ts         {spec.simulation.Ts_s} s",
     ]
     for ch in ("sensor_to_controller", "controller_to_actuator"):

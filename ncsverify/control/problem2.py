@@ -45,6 +45,7 @@ from ncsverify import _kernels
 from ncsverify._linalg import rows_dot_in_order, rows_times
 from ncsverify._validation import check_choice, check_int, check_nonnegative
 from ncsverify.errors import ConfigError
+from ncsverify.registry import Entry, Registry
 
 __all__ = [
     "SOLVERS",
@@ -1084,12 +1085,18 @@ class CvxpySolver:
         )
 
 
-SOLVERS = ("exact", "cvxpy")
+#: Problem 2 solvers: what ``controller.solver`` accepts (``factory(**options)``).
+SOLVERS: Registry[Entry] = Registry(
+    "Problem 2 solver",
+    (
+        Entry(name="exact", label="exact one-step solver (sorted breakpoints)",
+              factory=ExactSolver),
+        Entry(name="cvxpy", label="cvxpy LP (reference)", factory=CvxpySolver),
+    ),
+    default="exact",
+)  # fmt: skip
 
 
 def get_solver(name: str, **options) -> Problem2Solver:
-    """The Problem 2 solver called ``name`` (``"exact"`` or ``"cvxpy"``), with its options."""
-    check_choice("solver", name, SOLVERS)
-    if name == "exact":
-        return ExactSolver(**options)
-    return CvxpySolver(**options)
+    """The Problem 2 solver called ``name`` (a name in :data:`SOLVERS`), with its options."""
+    return SOLVERS.get("solver", name).factory(**options)

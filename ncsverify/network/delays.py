@@ -29,6 +29,7 @@ from ncsverify._textfile import MIB, read_text_file
 from ncsverify._validation import (
     check_array,
     check_choice,
+    check_finite,
     check_in_range,
     check_int,
     check_known_keys,
@@ -36,6 +37,7 @@ from ncsverify._validation import (
     check_positive,
 )
 from ncsverify.errors import ConfigError
+from ncsverify.registry import Entry, Registry, Setting
 
 _INITIAL_STATES = ("stationary", "good", "bad")
 # A trace of 10**6 messages is ~20 MiB of CSV; the bound only stops a wrong file from being read.
@@ -722,20 +724,127 @@ def _can_bus_from_config(config: Mapping[str, Any], where: str, base_dir: Path |
         raise ConfigError(f"{where}: {exc}") from None
 
 
-_SIMPLE_KINDS: dict[str, type] = {
-    "constant": ConstantDelay,
-    "uniform": UniformDelay,
-    "truncated_exponential": TruncatedExponentialDelay,
-    "truncated_gamma": TruncatedGammaDelay,
-}
-_KINDS = [
-    *_SIMPLE_KINDS,
-    "markov_modulated",
-    "bernoulli_loss",
-    "gilbert_elliott_loss",
-    "trace",
-    "can_bus",
-]
+def setting_check(key: str) -> Any:
+    """The check of a number in a delay table, by its key's name (seconds, probabilities, bit
+    rates): ``tau_max_s`` > 0, other ``*_s`` >= 0, ``p_*``/``loss_*``/``probability`` in [0, 1],
+    ``*_bps`` > 0, anything else finite. The campaign schema applies it to every sampled value
+    of a delay table before the process itself is built."""
+    if key == "tau_max_s":
+        return check_positive
+    if key.endswith("_s"):
+        return check_nonnegative
+    if key.startswith(("p_", "loss_")) or key == "probability":
+        return lambda name, value: check_in_range(name, value, 0.0, 1.0)
+    if key.endswith("_bps"):
+        return check_positive
+    return check_finite
+
+
+def _field_settings(cls: type, *, nested: tuple[str, ...] = ()) -> tuple[Setting, ...]:
+    """The settings schema of a process built from its dataclass fields (nested processes are
+    tables of their own)."""
+    out = []
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        out.append(
+            Setting(
+                key=f.name, check=setting_check(f.name), required=required,
+                default=None if required else f.default, sampled=f.name not in nested,
+            )
+        )  # fmt: skip
+    return tuple(out)
+
+
+def _simple(cls: type) -> Any:
+    def build(config: Mapping[str, Any], where: str, base: Path | None) -> DelayProcess:
+        return _build(cls, config, where)
+
+    return build
+
+
+def _markov(config: Mapping[str, Any], where: str, base: Path | None) -> DelayProcess:
+    rest = {k: v for k, v in config.items() if k not in ("good", "bad")}
+    check_known_keys(where, config, ["kind", "good", "bad", "p_gb", "p_bg", "initial"])
+    return _build(
+        MarkovModulatedDelay,
+        rest,
+        where,
+        good=_nested(config, "good", where, base),
+        bad=_nested(config, "bad", where, base),
+    )  # type: ignore[no-any-return]
+
+
+def _loss(cls: type) -> Any:
+    def build(config: Mapping[str, Any], where: str, base: Path | None) -> DelayProcess:
+        check_known_keys(where, config, ["kind", *(f.name for f in dataclasses.fields(cls))])
+        rest = {k: v for k, v in config.items() if k != "inner"}
+        return _build(cls, rest, where, inner=_nested(config, "inner", where, base))
+
+    return build
+
+
+def _as_given(name: str, value: Any) -> Any:
+    # Files, names and nested tables: the process validates them when it is built.
+    return value
+
+
+_TRACE_SETTINGS = (
+    Setting(key="delays_s", check=_as_given, is_list=True, sampled=False,
+            doc='the delays, seconds ("inf" or "lost" = lost); or csv'),
+    Setting(key="csv", check=_as_given, sampled=False, doc="a CSV file of delays"),
+    Setting(key="delay_column", check=_as_given, sampled=False, doc="column of delays, s"),
+    Setting(key="send_column", check=_as_given, sampled=False, doc="column of send times, s"),
+    Setting(key="receive_column", check=_as_given, sampled=False,
+            doc="column of receive times, s"),
+    Setting(key="tau_min_s", check=check_nonnegative, doc="declared least delay, s"),
+    Setting(key="tau_max_s", check=check_positive, doc="declared bound, s"),
+    Setting(key="random_start", check=_as_given, default=True, sampled=False,
+            doc="start each run at a random offset"),
+)  # fmt: skip
+_CAN_SETTINGS = (
+    Setting(key="bus", check=_as_given, required=True, sampled=False,
+            doc="bus file (.toml or .dbc)"),
+    Setting(key="message", check=_as_given, required=True, sampled=False,
+            doc="the message carrying this channel"),
+    Setting(key="bitrate_bps", check=check_positive, doc="bit rate (default: the bus file's)"),
+    Setting(key="interferer", check=_as_given, sampled=False,
+            doc="{period_s, probability, can_id, n_bytes, …}"),
+    Setting(key="jitter", check=_as_given, default="random", sampled=False,
+            doc="release jitter of the senders"),
+)  # fmt: skip
+
+#: Delay process kinds: what ``network.<channel>.kind`` accepts (seconds throughout);
+#: ``factory(config, where, base_dir)`` -> the process.
+DELAY_PROCESSES: Registry[Entry] = Registry(
+    "delay process kind",
+    (
+        Entry(name="constant", label="constant delay", unit="s", factory=_simple(ConstantDelay),
+              settings=_field_settings(ConstantDelay)),
+        Entry(name="uniform", label="uniform delay", unit="s", factory=_simple(UniformDelay),
+              settings=_field_settings(UniformDelay)),
+        Entry(name="truncated_exponential", label="truncated exponential delay", unit="s",
+              factory=_simple(TruncatedExponentialDelay),
+              settings=_field_settings(TruncatedExponentialDelay)),
+        Entry(name="truncated_gamma", label="truncated gamma delay", unit="s",
+              factory=_simple(TruncatedGammaDelay),
+              settings=_field_settings(TruncatedGammaDelay)),
+        Entry(name="markov_modulated", label="Markov-modulated delay (good/bad)", unit="s",
+              factory=_markov,
+              settings=_field_settings(MarkovModulatedDelay, nested=("good", "bad"))),
+        Entry(name="bernoulli_loss", label="Bernoulli message loss", unit="s",
+              factory=_loss(BernoulliLoss),
+              settings=_field_settings(BernoulliLoss, nested=("inner",))),
+        Entry(name="gilbert_elliott_loss", label="Gilbert–Elliott burst loss", unit="s",
+              factory=_loss(GilbertElliottLoss),
+              settings=_field_settings(GilbertElliottLoss, nested=("inner",))),
+        Entry(name="trace", label="recorded delay trace", unit="s", factory=_trace_from_config,
+              settings=_TRACE_SETTINGS),
+        Entry(name="can_bus", label="CAN bus simulation", unit="s",
+              factory=_can_bus_from_config, settings=_CAN_SETTINGS),
+    ),
+)  # fmt: skip
 
 
 def delay_process_from_config(
@@ -743,49 +852,19 @@ def delay_process_from_config(
 ) -> DelayProcess:
     """A delay process from a tagged mapping: ``{"kind": "uniform", "tau_max_s": 0.017}``.
 
-    Kinds and keys (seconds throughout):
-
-    * ``constant``: delay_s
-    * ``uniform``: tau_max_s, low_s = 0
-    * ``truncated_exponential``: scale_s, tau_max_s, offset_s = 0
-    * ``truncated_gamma``: shape, scale_s, tau_max_s, offset_s = 0
-    * ``markov_modulated``: good {…}, bad {…}, p_gb, p_bg, initial = "stationary"
-    * ``bernoulli_loss``: inner {…}, p_loss
-    * ``gilbert_elliott_loss``: inner {…}, p_gb, p_bg, loss_good = 0, loss_bad = 1, initial
-    * ``trace``: delays_s [list, "inf" = lost] or csv "path" (+ delay_column / send_column /
-      receive_column), tau_min_s, tau_max_s, random_start = true
-    * ``can_bus``: bus "file.toml|file.dbc", message "name", bitrate_bps, jitter,
-      interferer {period_s, probability, can_id, n_bytes, …}
-
-    Errors are :class:`ConfigError` naming the key path (``where`` prefix) and the value.
-    ``base_dir`` resolves relative file paths (the campaign file's folder).
+    ``kind`` is a name in :data:`DELAY_PROCESSES`, whose entries list each kind's keys
+    (``python -m ncsverify validate`` prints the choices on a wrong kind); nested processes
+    (``good``, ``bad``, ``inner``) are tables of the same form. Errors are :class:`ConfigError`
+    naming the key path (``where`` prefix) and the value. ``base_dir`` resolves relative file
+    paths (the campaign file's folder).
     """
     if not isinstance(config, Mapping):
         raise ConfigError(f"{where} must be a table with a 'kind' key, got {config!r}")
     if "kind" not in config:
-        raise ConfigError(f"{where}.kind is required; one of {_KINDS}")
-    kind = check_choice(f"{where}.kind", config["kind"], _KINDS)
+        raise ConfigError(f"{where}.kind is required; one of {list(DELAY_PROCESSES)}")
+    entry = DELAY_PROCESSES.get(f"{where}.kind", config["kind"])
     base = Path(base_dir) if base_dir is not None else None
-    if kind in _SIMPLE_KINDS:
-        return _build(_SIMPLE_KINDS[kind], config, where)
-    if kind == "markov_modulated":
-        rest = {k: v for k, v in config.items() if k not in ("good", "bad")}
-        check_known_keys(where, config, ["kind", "good", "bad", "p_gb", "p_bg", "initial"])
-        return _build(
-            MarkovModulatedDelay,
-            rest,
-            where,
-            good=_nested(config, "good", where, base),
-            bad=_nested(config, "bad", where, base),
-        )
-    if kind in ("bernoulli_loss", "gilbert_elliott_loss"):
-        cls = BernoulliLoss if kind == "bernoulli_loss" else GilbertElliottLoss
-        check_known_keys(where, config, ["kind", *(f.name for f in dataclasses.fields(cls))])
-        rest = {k: v for k, v in config.items() if k != "inner"}
-        return _build(cls, rest, where, inner=_nested(config, "inner", where, base))
-    if kind == "trace":
-        return _trace_from_config(config, where, base)
-    return _can_bus_from_config(config, where, base)
+    return entry.factory(config, where, base)  # type: ignore[no-any-return]
 
 
 def channel_delays_from_config(

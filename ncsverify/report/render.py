@@ -34,10 +34,13 @@ import numpy as np
 import pandas as pd
 
 from ncsverify.campaign import CampaignSpec, parse_campaign
+from ncsverify.campaign.designs import DESIGNS
 from ncsverify.campaign.distributions import UniformRelative
 from ncsverify.ci_report import campaign_summary, replay_command, worst_runs
 from ncsverify.errors import ConfigError
-from ncsverify.invariants import LABELS, resolve_options, shown_margin, shown_unit
+from ncsverify.invariants import LABELS, MEANINGS, resolve_options, shown_margin, shown_unit
+from ncsverify.plant.registry import PLANTS
+from ncsverify.registry import Registry
 from ncsverify.report import figures as F
 from ncsverify.results import (
     DESIGN_FILE,
@@ -47,6 +50,7 @@ from ncsverify.results import (
     read_manifest,
     read_results,
 )
+from ncsverify.sim.controller_node import CONTROLLERS
 from ncsverify.stats import GateRule, evidence_path, judged_violations
 
 __all__ = [
@@ -65,8 +69,8 @@ MAX_LISTED_RUNS = 20
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InvariantInfo:
-    """How the report names one invariant: the registry's label and shown unit
-    (``ncsverify.invariants.REGISTRY``) and a plain-language meaning for its sentences.
+    """How the report names one invariant: the registry's label, shown unit and plain-language
+    meaning for its sentences (``ncsverify.invariants.REGISTRY``).
 
     ``scale`` converts the stored margin to ``unit`` (1e3 for seconds shown in ms).
     """
@@ -77,28 +81,10 @@ class InvariantInfo:
     scale: float = 1.0
 
 
-#: What the registry does not say: each invariant as a clause of a sentence ("On all n runs ...").
-_MEANINGS: dict[str, str] = {
-    "I1": "the engine torque stays within its bounds (30) and its rate within (5)",
-    "I2": "the bounded states stay within (31)–(32)",
-    "I3": "the realised input disturbance u^d (2) stays in Wu (4)/(6)",
-    "I4": "the realised state disturbance x^d (7) stays in the box Wx_k (11)",
-    "I5": "the relaxation λ*_k of Problem 2 stays between 0 and the ramp (18)",
-    "I6": "λ*_k falls below its tolerance at the end of every reachable reference segment",
-    "I6_tracking": "the tracking error falls below its tolerance at the end of every reachable "
-    "reference segment",
-    "I7": "every step's Problem 2 is solved to optimality",
-    "I8": "the controller's realised one-step prediction error stays in its set W (12)",
-    "I9": "the control the actuator applies and the measurement the controller uses are never "
-    "older than the design's ⌈τmax/Ts⌉ samples (lost and discarded messages count)",
-    "I10": "the plant can reach every reference segment within its duration at the input bounds",
-}
-
-
 def invariant_info(name: str, plant: str | None = None) -> InvariantInfo:
     """The registry's label and shown unit of ``name`` on ``plant`` (a plant kind, if known)."""
     return InvariantInfo(
-        label=LABELS[name], meaning=_MEANINGS[name], unit=shown_unit(name, plant),
+        label=LABELS[name], meaning=MEANINGS[name], unit=shown_unit(name, plant),
         scale=shown_margin(name, 1.0),
     )  # fmt: skip
 
@@ -493,7 +479,7 @@ def _parameter_unit(path: str, rs: ResultsSet) -> str:
 
 def _sampled_columns(rs: ResultsSet) -> list[str]:
     if rs.spec is not None:
-        return [p for p, _ in rs.spec.dimensions() if p in rs.table.columns]
+        return [p for p in rs.spec.sampled_paths() if p in rs.table.columns]
     fixed = {"run_index", "seed_entropy", "seed_spawn_key", "outcome", "error",
              "run_spec_json", *SOLVER_WORK_COLUMNS}  # fmt: skip
     inv = {c for n in INVARIANT_NAMES for c in invariant_columns(n)}
@@ -511,6 +497,13 @@ def _observed(series: pd.Series) -> str:
     return _range_text(series.to_numpy(dtype=float))
 
 
+def kind_label(registry: Registry[Any], name: str) -> str:
+    """``label (name)`` of a registered kind, as the report names it (the name alone if the
+    kind is no longer registered)."""
+    label = registry.label(name)
+    return name if label == name else f"{label} ({name})"
+
+
 def _sampled(rs: ResultsSet, declared: Mapping[str, np.ndarray]) -> dict[str, Any]:
     spec, m = rs.spec, rs.manifest
     runs = f"{rs.summary['runs_planned']} / {rs.summary['runs_done']}"
@@ -519,8 +512,11 @@ def _sampled(rs: ResultsSet, declared: Mapping[str, np.ndarray]) -> dict[str, An
     design = _design_tau(rs.run_specs)
     if spec is not None:
         overview += [
-            ("sampling design", spec.design.kind),
-            ("plant", spec.plant.kind + (f", gear {spec.plant.gear}" if spec.plant.gear else "")),
+            ("sampling design", kind_label(DESIGNS, spec.design.kind)),
+            ("plant", kind_label(PLANTS, spec.plant.kind)
+             + (f", gear {spec.plant.gear}" if spec.plant.gear else "")),
+            ("controller kind", ", ".join(kind_label(CONTROLLERS, k)
+                                          for k in spec.controller.kinds)),
             ("controller", _compact(spec.controller.to_config())),
             ("simulation", _compact(spec.simulation.to_config())),
             ("statistics", f"{spec.statistics.confidence:.0%} confidence, {spec.statistics.sided}"),

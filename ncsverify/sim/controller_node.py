@@ -24,6 +24,7 @@ alternatives tried and not used, are in docs/method.md §6 and §6.1.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,8 +32,8 @@ import numpy as np
 
 from ncsverify._validation import (
     check_array,
-    check_choice,
-    check_known_keys,
+    check_in_range,
+    check_int,
     check_nonnegative,
     check_positive,
 )
@@ -47,42 +48,132 @@ from ncsverify.disturbance import (
     forward_set,
     w_support_pm,
 )
+from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import discretize_zoh
 from ncsverify.plant.base import Plant, SteadyState
 from ncsverify.plant.drivetrain import Drivetrain
+from ncsverify.registry import Registry, Setting, check_bool, check_settings, settings_defaults
 
 __all__ = [
-    "CONTROLLER_KINDS",
-    "MPC_DEFAULTS",
+    "CONTROLLERS",
     "ControllerDesign",
+    "ControllerEntry",
     "bryson_scales",
+    "controller_defaults",
     "design_controller",
 ]
 
-CONTROLLER_KINDS = ("mpc", "baseline")
-#: Controllers with the CLF relaxation λ* and its ramp (18); invariants about λ* (I5) cannot
-#: apply to the others.
-CLF_CONTROLLERS = ("mpc",)
+def _check_open_unit(name: str, value: Any) -> float:
+    return check_in_range(name, value, 0.0, 1.0, closed=False)
 
-# Settings a campaign may override, with the paper's values (docs/method.md §6) as defaults.
-MPC_DEFAULTS: dict[str, Any] = {
-    "Px": 1e-4,
-    "Qx": 2e-3,
-    "R": 0.25,
-    "Lambda": 0.01,
-    "Lambda_bar": 1.0,
-    "rho": 0.99,
-    "Delta": 15000.0,
-    "M": 5,
-    "q": 0.02,
-    "P_scale": 1e4,  # docs/method.md §6 "Decision scale": max |P_ij| = 1e4
-    "open_mode_reset": True,  # docs/method.md §6.5
-    # Local LQR weights by Bryson's rule (module docstring, Decision): the tolerance of the
-    # tracked output (drivetrain: km/h) and optional explicit scales (n states, input).
-    "lqr_output_tolerance": 1.0,
-    "lqr_x_scale": None,
-    "lqr_u_scale": None,
-}
+
+def _check_int_ge1(name: str, value: Any) -> int:
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    return check_int(name, value, minimum=1)
+
+
+def _check_optional_positive(name: str, value: Any) -> float | None:
+    return None if value is None else check_positive(name, value)
+
+
+def _check_optional_scales(name: str, value: Any) -> tuple[float, ...] | None:
+    # The length is the plant's state count, checked when the controller is designed.
+    if value is None:
+        return None
+    if not isinstance(value, list | tuple) or not value:
+        raise ConfigError(f"{name} must be a non-empty list of numbers > 0, got {value!r}")
+    return tuple(check_positive(f"{name}[{i}]", x) for i, x in enumerate(value))
+
+
+# The local feedback K (LQR by Bryson's rule, module docstring, Decision) and the open-mode
+# reading (docs/method.md §6.5) belong to every controller built on this node.
+_LQR_SETTINGS = (
+    Setting(key="open_mode_reset", check=check_bool, default=True, sampled=False,
+            doc="predict from x1 := 0 while the measured mode is open (docs/method.md §6.5)"),
+    Setting(key="lqr_output_tolerance", check=check_positive, default=1.0,
+            doc="Bryson scale of the tracked output, its unit (drivetrain: km/h)"),
+    Setting(key="lqr_x_scale", check=_check_optional_scales, default=None, sampled=False,
+            doc="explicit Bryson scales of the n states (None: the plant's own)"),
+    Setting(key="lqr_u_scale", check=_check_optional_positive, default=None,
+            doc="explicit Bryson scale of the input (None: the plant's own)"),
+)  # fmt: skip
+# The paper's values (docs/method.md §6): ρ and Δ, M of the ramp (18), q of
+# α3 = ||q P (x − x_ss)||_inf, P's normalisation scale, and the cost weights (scalars times
+# identity).
+_MPC_SETTINGS = (
+    Setting(key="Px", check=check_positive, default=1e-4, doc="state cost weight"),
+    Setting(key="Qx", check=check_positive, default=2e-3, doc="terminal state cost weight"),
+    Setting(key="R", check=check_positive, default=0.25, doc="input cost weight"),
+    Setting(key="Lambda", check=check_positive, default=0.01, doc="cost weight of λ"),
+    Setting(key="Lambda_bar", check=check_positive, default=1.0, doc="cost weight of λ̄"),
+    Setting(key="rho", check=_check_open_unit, default=0.99, doc="decrease rate ρ of V (18)"),
+    Setting(key="Delta", check=check_nonnegative, default=15000.0, doc="ramp height Δ (18)"),
+    Setting(key="M", check=_check_int_ge1, default=5, doc="ramp length M (18), samples"),
+    Setting(key="q", check=_check_open_unit, default=0.02,
+            doc="q of α3 = ||q P (x − x_ss)||_inf"),
+    Setting(key="P_scale", check=check_positive, default=1e4,
+            doc="max |P_ij| (docs/method.md §6 \"Decision scale\")"),
+    *_LQR_SETTINGS,
+)  # fmt: skip
+
+
+def _mpc(clf: ClfDesign, cfg: Mapping[str, Any], solver: str) -> OneStepMpc:
+    return OneStepMpc(
+        P=clf.P, px=cfg["Px"], qx=cfg["Qx"], r_weight=cfg["R"], lam_weight=cfg["Lambda"],
+        lam_bar_weight=cfg["Lambda_bar"], rho=cfg["rho"], delta=cfg["Delta"],
+        m_horizon=int(cfg["M"]), q=cfg["q"], solver=solver,
+    )  # fmt: skip
+
+
+def _baseline(clf: ClfDesign, cfg: Mapping[str, Any], solver: str) -> SaturatedLqr:
+    return SaturatedLqr(K=clf.K)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ControllerEntry:
+    """A controller kind (``ncsverify.registry``).
+
+    Attributes
+    ----------
+    name, label : str
+    factory : callable
+        ``factory(clf, settings, solver)`` -> the controller, from the CLF design of the
+        design piece (``K``, ``P``), the resolved settings and the Problem 2 solver's name.
+    settings : tuple of Setting
+        What ``controller.settings`` may hold for this kind, with defaults.
+    clf : bool
+        Whether it has the CLF relaxation λ* and its ramp (18): the invariants about them
+        (``ncsverify.invariants.CLF_ONLY``) cannot apply to the others.
+    solver : bool
+        Whether it solves Problem 2 (``controller.solver`` applies).
+    """
+
+    name: str
+    label: str
+    factory: Callable[[ClfDesign, Mapping[str, Any], str], OneStepMpc | SaturatedLqr]
+    unit: str = ""
+    settings: tuple[Setting, ...] = ()
+    clf: bool = False
+    solver: bool = False
+
+
+#: Controller kinds: what ``controller.kind`` accepts, in the CLI's and the report's order.
+CONTROLLERS: Registry[ControllerEntry] = Registry(
+    "controller kind",
+    (
+        ControllerEntry(name="mpc", label="robust one-step MPC (Problem 2)", factory=_mpc,
+                        settings=_MPC_SETTINGS, clf=True, solver=True),
+        ControllerEntry(name="baseline", label="saturated LQR baseline", factory=_baseline,
+                        settings=_LQR_SETTINGS),
+    ),
+    default="mpc",
+)  # fmt: skip
+
+
+def controller_defaults(kind: str) -> dict[str, Any]:
+    """The settings controller ``kind`` is designed with when a campaign gives none."""
+    return settings_defaults(CONTROLLERS.get("controller.kind", kind).settings)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -306,36 +397,34 @@ def design_controller(
     tau_max_sc_s, tau_max_ca_s : float
         Design delay bounds of the sensor→controller and controller→actuator channels, seconds;
         they fix ``b``, ``a`` and hence ``Wu`` and ``Wx`` (4), (6), (11).
-    kind : {"mpc", "baseline"}
-    solver : {"exact", "cvxpy"}
+    kind : str
+        A name in :data:`CONTROLLERS`.
+    solver : str
+        A name in ``ncsverify.control.problem2.SOLVERS`` (used by kinds with ``solver``).
     settings : dict, optional
-        Overrides of :data:`MPC_DEFAULTS` (unknown keys are errors with a did-you-mean).
+        Overrides of the kind's settings (:func:`controller_defaults`; unknown keys are errors
+        with a did-you-mean).
     """
     check_positive("Ts_s", Ts_s)
     check_nonnegative("tau_max_sc_s", tau_max_sc_s)
     check_nonnegative("tau_max_ca_s", tau_max_ca_s)
-    check_choice("controller.kind", kind, CONTROLLER_KINDS)
-    options = dict(settings or {})
-    check_known_keys("controller.settings", options, MPC_DEFAULTS)
-    cfg = {**MPC_DEFAULTS, **options}
+    entry = CONTROLLERS.get("controller.kind", kind)
+    options = check_settings("controller.settings", dict(settings or {}), entry.settings)
+    cfg = {**settings_defaults(entry.settings), **options}
     Ad, Bd, fd = _discretize_pieces(model, Ts_s)
     design_piece = model.steady_state(design_reference).piece
     lqr_q, lqr_r = _lqr_weights(model, cfg)
+    # P's scale matters only to a controller with the CLF constraint; the others keep the
+    # campaign default (the same K either way: the scale multiplies P, not the LQR).
+    p_scale = cfg.get("P_scale", settings_defaults(_MPC_SETTINGS)["P_scale"])
     clf = synthesize_clf(
-        Ad[design_piece], Bd[design_piece], Q=lqr_q, R=lqr_r, max_entry=float(cfg["P_scale"])
+        Ad[design_piece], Bd[design_piece], Q=lqr_q, R=lqr_r, max_entry=float(p_scale)
     )
     a_max = delay_steps(tau_max_ca_s, Ts_s)
     b_max = delay_steps(tau_max_sc_s, Ts_s)
     c = model.constraints
     wu = float(forward_set(c.u_min, c.u_max, c.du_max(Ts_s), a_max))
-    if kind == "mpc":
-        controller: OneStepMpc | SaturatedLqr = OneStepMpc(
-            P=clf.P, px=cfg["Px"], qx=cfg["Qx"], r_weight=cfg["R"], lam_weight=cfg["Lambda"],
-            lam_bar_weight=cfg["Lambda_bar"], rho=cfg["rho"], delta=cfg["Delta"],
-            m_horizon=int(cfg["M"]), q=cfg["q"], solver=solver,
-        )  # fmt: skip
-    else:
-        controller = SaturatedLqr(K=clf.K)
+    controller = entry.factory(clf, cfg, solver)
     design = ControllerDesign(
         model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf,
         controller=controller, a_max=a_max, b_max=b_max, wu=wu,

@@ -26,14 +26,47 @@ import numpy as np
 from ncsverify._validation import check_array, check_choice, check_positive
 from ncsverify.errors import ConfigError
 from ncsverify.plant.propagate import Propagator
+from ncsverify.registry import Entry, Registry
 from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.timing import arrival_sample, intra_sample_switches, newest_index
 from ncsverify.sim.trace import BatchTrace
 from ncsverify.sim.verification import add_verification
 
-__all__ = ["FIDELITIES", "LoopSettings", "simulate", "simulate_loop"]
+__all__ = ["DEFAULT_SUBSTEP_S", "FIDELITIES", "LoopSettings", "simulate", "simulate_loop"]
 
-FIDELITIES = ("sampled", "on-arrival")
+#: Longest plant sub-step between mode checks when a campaign gives none, seconds.
+DEFAULT_SUBSTEP_S = 5e-4
+
+
+def _sampled_segments(
+    tau_ca_s: np.ndarray, ctrl: np.ndarray, Ts: float, K: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's discrete model: the newest control held over the whole interval."""
+    return ctrl[:, :, None], np.full((ctrl.shape[0], K, 1), Ts)
+
+
+def _on_arrival_segments(
+    tau_ca_s: np.ndarray, ctrl: np.ndarray, Ts: float, K: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each control applied from the instant it arrives (sub-intervals of a sample)."""
+    seg_offset, seg_index = intra_sample_switches(tau_ca_s, Ts, K)
+    seg_end = np.concatenate([seg_offset[:, :, 1:], np.full((ctrl.shape[0], K, 1), Ts)], axis=2)
+    return seg_index, np.maximum(seg_end - seg_offset, 0.0)
+
+
+#: Actuator fidelities (docs/method.md §4): ``factory(tau_ca_s, ctrl, Ts, K)`` -> the index of
+#: the control applied in each sub-interval of every sample and the sub-intervals' lengths,
+#: (R, K, S) each, from the controller-to-actuator delays and the sampled actuator's indices.
+FIDELITIES: Registry[Entry] = Registry(
+    "simulation fidelity",
+    (
+        Entry(name="sampled", label="sampled actuator (applied at the next sample)",
+              factory=_sampled_segments),
+        Entry(name="on-arrival", label="actuator switches on arrival",
+              factory=_on_arrival_segments),
+    ),
+    default="sampled",
+)  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -42,14 +75,14 @@ class LoopSettings:
 
     Attributes
     ----------
-    fidelity : {"sampled", "on-arrival"}
-        Actuator model (docs/method.md §4).
+    fidelity : str
+        Actuator model (docs/method.md §4), a name in :data:`FIDELITIES`.
     substep_s : float
         Longest plant sub-step between mode checks, seconds (see :class:`Propagator`).
     """
 
     fidelity: str = "sampled"
-    substep_s: float = 5e-4
+    substep_s: float = DEFAULT_SUBSTEP_S
 
     def __post_init__(self) -> None:
         check_choice("simulation.fidelity", self.fidelity, FIDELITIES)
@@ -125,13 +158,7 @@ def simulate_loop(
     sc_arrival = arrival_sample(tau_sc_s, Ts)
     meas = newest_index(sc_arrival, K)  # m_k
     ctrl = newest_index(arrival_sample(tau_ca_s, Ts), K)  # j_k (sampled actuator)
-    if settings.fidelity == "on-arrival":
-        seg_offset, seg_index = intra_sample_switches(tau_ca_s, Ts, K)
-        seg_end = np.concatenate([seg_offset[:, :, 1:], np.full((R, K, 1), Ts)], axis=2)
-        seg_len = np.maximum(seg_end - seg_offset, 0.0)
-    else:
-        seg_index = ctrl[:, :, None]
-        seg_len = np.full((R, K, 1), Ts)
+    seg_index, seg_len = FIDELITIES[settings.fidelity].factory(tau_ca_s, ctrl, Ts, K)
 
     X = np.empty((R, K + 2, n))  # X[:, j + 1] = x(t_j); X[:, 0] = pre-start state
     X[:, 0] = x

@@ -12,8 +12,16 @@ from typing import Any
 
 import numpy as np
 
-from ncsverify._validation import check_array, check_choice, check_known_keys, check_positive
+from ncsverify._validation import (
+    check_array,
+    check_choice,
+    check_finite,
+    check_known_keys,
+    check_nonnegative,
+    check_positive,
+)
 from ncsverify.errors import ConfigError
+from ncsverify.registry import Entry, Registry, Setting
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -166,22 +174,62 @@ def named_profile(name: str) -> ReferenceProfile:
     return NAMED_PROFILES[name]
 
 
+def _check_name(name: str, value: Any) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise ConfigError(f"{name} must be a non-empty string, got {value!r}")
+    return value
+
+
+def _check_named(name: str, value: Any) -> str:
+    return check_choice(name, value, NAMED_PROFILES)
+
+
+def _named(*, name: str) -> ReferenceProfile:
+    return named_profile(name)
+
+
+_LABEL = Setting(key="name", check=_check_name, sampled=False, doc="label in reports")
+_DURATION = Setting(key="duration_s", check=check_positive, required=True, doc="run length, s")
+_START = Setting(key="start", check=check_finite, required=True, doc="value before, plant unit")
+_END = Setting(key="end", check=check_finite, required=True, doc="value after, plant unit")
+
+#: Reference profile kinds: ``[reference] kind`` and its keys; ``factory(**keys)`` -> profile.
+REFERENCES: Registry[Entry] = Registry(
+    "reference kind",
+    (
+        Entry(name="named", label="a named scenario of the paper", factory=_named,
+              settings=(Setting(key="name", check=_check_named, required=True, sampled=False,
+                                doc="one of NAMED_PROFILES"),)),
+        Entry(name="step", label="step", factory=step, unit="s",
+              settings=(_LABEL, _START, _END,
+                        Setting(key="at_s", check=check_nonnegative, required=True,
+                                doc="time of the step, s"), _DURATION)),
+        Entry(name="ramp", label="ramp", factory=ramp, unit="s",
+              settings=(_LABEL, _START, _END,
+                        Setting(key="from_s", check=check_nonnegative, required=True,
+                                doc="start of the ramp, s"),
+                        Setting(key="to_s", check=check_nonnegative, required=True,
+                                doc="end of the ramp, s"), _DURATION)),
+        Entry(name="piecewise", label="piecewise constant", factory=piecewise_constant,
+              unit="s",
+              settings=(_LABEL,
+                        Setting(key="values", check=check_finite, required=True, is_list=True,
+                                doc="value of each segment, plant unit"),
+                        Setting(key="switch_times_s", check=check_nonnegative, required=True,
+                                is_list=True, doc="times between the segments, s"),
+                        _DURATION)),
+    ),
+)  # fmt: skip
+
+
 def profile_from_config(config: dict[str, Any], *, where: str = "reference") -> ReferenceProfile:
-    """Build a profile from a tagged table: ``{kind = "step"|"ramp"|"piecewise"|"named", ...}``."""
-    kinds = {
-        "named": ("kind", "name"),
-        "step": ("kind", "name", "start", "end", "at_s", "duration_s"),
-        "ramp": ("kind", "name", "start", "end", "from_s", "to_s", "duration_s"),
-        "piecewise": ("kind", "name", "values", "switch_times_s", "duration_s"),
-    }
-    kind = check_choice(f"{where}.kind", config.get("kind"), kinds)
-    check_known_keys(where, config, kinds[kind])
+    """Build a profile from a tagged table ``{kind = ..., keys}`` (a kind of :data:`REFERENCES`)."""
+    entry = REFERENCES.get(f"{where}.kind", config.get("kind"))
+    check_known_keys(where, config, ("kind", *(s.key for s in entry.settings)))
     args = {k: v for k, v in config.items() if k != "kind"}
-    if kind == "named":
-        return named_profile(args["name"])
-    args.setdefault("name", kind)
-    builder = {"step": step, "ramp": ramp, "piecewise": piecewise_constant}[kind]
+    if "name" not in args and entry.name != "named":
+        args["name"] = entry.name
     try:
-        return builder(**args)
+        return entry.factory(**args)
     except TypeError as exc:
         raise ConfigError(f"{where}: {exc}") from exc

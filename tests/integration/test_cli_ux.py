@@ -56,9 +56,9 @@ def _subparsers():
 
 
 def test_help_is_plain_text_with_defaults_and_registry_choices():
-    from ncsverify.campaign.schema import FIDELITIES
     from ncsverify.runner import BACKENDS
-    from ncsverify.sim.controller_node import CONTROLLER_KINDS
+    from ncsverify.sim.controller_node import CONTROLLERS
+    from ncsverify.sim.engine import FIDELITIES
     from ncsverify.sim.references import NAMED_PROFILES
 
     parser, subs = _subparsers()
@@ -75,8 +75,8 @@ def test_help_is_plain_text_with_defaults_and_registry_choices():
     choices = {(n, a.dest): tuple(a.choices) for n, p in subs.items() for a in p._actions
                if a.choices is not None}  # fmt: skip
     assert choices[("run", "backend")] == BACKENDS
-    assert choices[("simulate", "controller")] == CONTROLLER_KINDS
-    assert choices[("simulate", "fidelity")] == FIDELITIES
+    assert choices[("simulate", "controller")] == CONTROLLERS.names
+    assert choices[("simulate", "fidelity")] == FIDELITIES.names
     assert choices[("simulate", "scenario")] == tuple(NAMED_PROFILES)
 
 

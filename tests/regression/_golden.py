@@ -34,7 +34,7 @@ def table(name: str) -> pd.DataFrame:
     spec = load_campaign(ROOT / "campaigns" / f"{name}.toml")
     runs = expand(spec, run_indices(spec.runs))
     rows = simulate_runs(runs, invariant_options(spec))
-    return results_frame(rows, sampled_paths=[path for path, _ in spec.dimensions()])
+    return results_frame(rows, sampled_paths=list(spec.sampled_paths()))
 
 
 def table_text(frame: pd.DataFrame) -> str:
