@@ -39,6 +39,7 @@ __all__ = [
     "degenerate_text",
     "embed",
     "new_figure",
+    "plot_controller_comparison",
     "plot_decision_paths",
     "plot_delay_histograms",
     "plot_lambda_ramp",
@@ -795,4 +796,89 @@ def plot_margins_vs_parameter(
         axes[0].legend(loc="best")
     _adjust(fig, rows=rows, hspace=1.0, top_in=0.95, bottom_in=0.75 if categories else 0.5)
     fig.suptitle(f"Worst margins against {parameter}")
+    return fig
+
+
+@_styled
+def plot_controller_comparison(
+    peaks: Mapping[str, Mapping[str, np.ndarray]],
+    violations: Sequence[tuple[str, Mapping[str, tuple[int, int]]]],
+    *,
+    peak_label: str,
+    title: str,
+) -> Figure:
+    """Compared controllers side by side, on the same delay streams.
+
+    Parameters
+    ----------
+    peaks : mapping window -> (mapping kind -> (S,) array)
+        Per time window of the runs (e.g. "whole run", "second half") and controller kind, the
+        peak of the compared trace quantity (``peak_label``, e.g. |axle wrap|) on each of the
+        same S delay streams (NaN where the run has no kept trace). Left panel: one dot per
+        stream, a grey line joining the runs of one stream, black bars at the medians.
+    violations : sequence of (invariant, {kind: (violated, checked)})
+        Right panel: the share of checked runs each kind violated, per invariant, with the
+        counts ("n/a" where a kind is not checked for it).
+    """
+    kinds = list(dict.fromkeys([*(k for w in peaks.values() for k in w),
+                                *(k for _, v in violations for k in v)]))  # fmt: skip
+    # Neutral colours: red means a failure everywhere else in the report.
+    palette = (_PASS, _BOUND, _REF, "#7d3c98")
+    colors = {k: palette[i % len(palette)] for i, k in enumerate(kinds)}
+    fig = new_figure(7.5, max(2.8, 0.3 * len(violations) + 1.1))
+    left, right = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.2, 1.3]})
+    drawn = False
+    ticks, labels = [], []
+    for w, (window, by_kind) in enumerate(peaks.items()):
+        own = [k for k in kinds if k in by_kind]
+        if not own:
+            continue
+        table = np.array([np.asarray(by_kind[k], dtype=float) for k in own])
+        x = w * (len(kinds) + 1) + np.arange(len(own), dtype=float)
+        for s in np.flatnonzero(np.all(np.isfinite(table), axis=0)):
+            left.plot(x, table[:, s], color=_REF, lw=0.5, alpha=0.35)
+        for i, kind in enumerate(own):
+            v = table[i][np.isfinite(table[i])]
+            if not v.size:
+                continue
+            drawn = True
+            left.scatter(np.full(v.size, x[i]), v, s=9, color=colors[kind], zorder=3,
+                         label=f"{kind} (n = {v.size})" if w == 0 else None)  # fmt: skip
+            left.hlines(np.median(v), x[i] - 0.3, x[i] + 0.3, color="black", lw=1.2, zorder=4)
+            ticks.append(x[i])
+            labels.append(kind)
+        left.annotate(window, xy=(float(x.mean()), 0.0), xycoords=("data", "axes fraction"),
+                      xytext=(0, -24), textcoords="offset points", ha="center", fontsize=7.5)
+    if drawn:
+        left.set_xticks(ticks, labels, fontsize=7)
+        left.set_ylim(bottom=0.0)
+        left.set_ylabel(peak_label)
+        left.set_title(f"(a) {peak_label} per delay stream")
+        left.legend(loc="best")
+    else:
+        left.set_axis_off()
+        left.text(0.5, 0.5, "no kept traces to compare", ha="center", va="center",
+                  transform=left.transAxes)  # fmt: skip
+    names = [name for name, _ in violations]
+    y = np.arange(len(names), dtype=float)
+    height = 0.8 / max(len(kinds), 1)
+    for i, kind in enumerate(kinds):
+        share, text = [], []
+        for _, counts in violations:
+            bad, checked = counts.get(kind, (0, 0))
+            share.append(bad / checked if checked else 0.0)
+            text.append(f"{bad}/{checked}" if checked else "n/a")
+        pos = y - 0.4 + height * (i + 0.5)
+        right.barh(pos, share, height=height * 0.9, color=colors[kind], label=kind)
+        for p, s, t in zip(pos, share, text, strict=True):
+            right.text(min(s, 1.0) + 0.01, p, t, va="center", fontsize=6.5)
+    right.set_yticks(y, names)
+    right.invert_yaxis()
+    right.set_xlim(0.0, 1.25)
+    right.set_xticks([0.0, 0.25, 0.5, 0.75, 1.0])
+    right.set_xlabel("share of checked runs violated")
+    right.set_title("(b) violations per invariant")
+    right.legend(loc="lower right")
+    _adjust(fig, rows=1, wspace=0.45, left=0.08)
+    fig.suptitle(title)
     return fig

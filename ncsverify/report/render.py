@@ -792,7 +792,50 @@ def _baseline_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
                 }
             )  # fmt: skip
         rows.append({"name": name, "unit": info.unit, "cells": cells})
-    return {"present": True, "kinds": unique, "rows": rows}
+    return {"present": True, "kinds": unique, "rows": rows,
+            "figure": _controller_figure(rs, unique, rows)}  # fmt: skip
+
+
+def _controller_figure(rs: ResultsSet, kinds: Sequence[str], rows: Sequence[Mapping[str, Any]]):
+    """The compared controllers in one figure: the peak |axle wrap| of every kept run over the
+    whole run and over its second half (after the transients of a launch), paired by delay
+    stream (the runs of one stream share its seed), and the violations per invariant."""
+    streams = rs.table["seed_spawn_key"].astype(str).to_numpy()
+    order = {s: i for i, s in enumerate(dict.fromkeys(streams.tolist()))}
+    windows = ("whole run", "second half")
+    peaks = {w: {k: np.full(len(order), np.nan) for k in kinds} for w in windows}
+    kept = set(rs.kept)
+    for run, kind, stream in zip(rs.table["run_index"], _controller_kinds(rs), streams,
+                                 strict=True):  # fmt: skip
+        frame = rs.trace(int(run)) if int(run) in kept else None
+        if frame is None or "axle_wrap" not in frame.columns or not len(frame):
+            continue
+        wrap = np.abs(frame["axle_wrap"].to_numpy(dtype=float))
+        t = frame["t_s"].to_numpy(dtype=float)
+        peaks["whole run"][kind][order[stream]] = float(np.nanmax(wrap))
+        peaks["second half"][kind][order[stream]] = float(np.nanmax(wrap[t >= t[-1] / 2]))
+    traced = {w: {k: v for k, v in by.items() if np.isfinite(v).any()} for w, by in peaks.items()}
+    violations = [
+        (r["name"], {c["kind"]: (c["violations"], c["checked"]) for c in r["cells"]})
+        for r in rows if any(c["checked"] for c in r["cells"])
+    ]  # fmt: skip
+    n = {k: int(np.isfinite(v).sum()) for k, v in traced["whole run"].items()}
+    return F.embed(
+        F.plot_controller_comparison(
+            traced, violations, peak_label="peak |axle wrap| (rad/s)",
+            title="Controllers compared on the same delay streams",
+        ),
+        key="controllers", title="Controllers side by side",
+        alt="Left: peak absolute axle wrap of each kept run per controller, runs of the same "
+        "delay stream joined by a line. Right: share of checked runs violating each invariant, "
+        "one bar per controller.",
+        caption="(a) The largest |ωe/(g_t g_f) − ωw| over each kept run and over its second "
+        "half (kept runs: "
+        + ", ".join(f"{k} {c}" for k, c in n.items())
+        + "; a line joins the runs of one delay stream; black: median). (b) Violated / checked "
+        "runs per invariant and controller; an invariant about λ* is not checked for a "
+        "controller without it (n/a).",
+    )  # fmt: skip
 
 
 def _drilldown(rs: ResultsSet, frames, replay_dir: str) -> list[dict[str, Any]]:
