@@ -559,7 +559,7 @@ def _i8(tr: BatchTrace) -> np.ndarray:
         with np.errstate(invalid="ignore"):
             envelope = (ak[..., None, :] + bk[..., None, :] * cand[..., :, None]).min(axis=-1)
         best[:, ks] = envelope.max(axis=-1)
-    return _masked(best, ~frozen.all(axis=-1))
+    return _masked(best, np.asarray(~frozen.all(axis=-1)))
 
 
 def _i9(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:

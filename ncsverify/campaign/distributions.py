@@ -349,7 +349,7 @@ def is_sampled(dist: Distribution) -> bool:
 
 # Concrete classes for fast isinstance checks (a runtime_checkable Protocol check is ~50x slower,
 # and expansion does it for every leaf of every run).
-DIST_TYPES: tuple[type, ...] = (
+DIST_TYPES = (
     Constant,
     Uniform,
     UniformRelative,

@@ -171,7 +171,7 @@ def _build(spec: CampaignSpec, table: DesignTable, index: int, digest: str) -> R
     ss = run_seed_sequence(spec.seed, scenario)
     return RunSpec(
         index=index,
-        seed_entropy=int(ss.entropy),
+        seed_entropy=int(ss.entropy),  # type: ignore[arg-type]  # an int: given as one
         seed_spawn_key=tuple(ss.spawn_key),
         sampled=sampled,
         plant=plant,
@@ -184,7 +184,8 @@ def _build(spec: CampaignSpec, table: DesignTable, index: int, digest: str) -> R
 
 
 def _plant(spec: CampaignSpec, value_of: Any) -> dict[str, Any]:
-    overrides, relative = {}, {}
+    overrides: dict[str, float] = {}
+    relative: dict[str, float] = {}
     for name, dist in spec.plant.parameters:
         value = float(value_of(f"plant.parameters.{name}", dist))
         (relative if isinstance(dist, UniformRelative) else overrides)[name] = value

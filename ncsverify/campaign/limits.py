@@ -58,8 +58,8 @@ from ncsverify.campaign.schema import (
     CORNERS,
     CampaignSpec,
     ReferenceSpec,
+    at_quantile,
     corner_overrides,
-    corner_value,
     realise_reference_table,
 )
 from ncsverify.errors import ConfigError
@@ -182,7 +182,7 @@ def channel_tau_max(spec: CampaignSpec, channel: str) -> float:
     highest = 0.0
     for where, table in tables:
         for u in CORNERS:
-            concrete = table.realise(where, lambda _p, leaf, u=u: corner_value(leaf, u))
+            concrete = table.realise(where, at_quantile(u))
             process = delay_process_from_config(
                 concrete, where=where, base_dir=spec.network.base_dir
             )
@@ -223,7 +223,7 @@ def _check_durations(spec: CampaignSpec, windows: dict[str, int]) -> int:
     most_steps = 0
     for where, ref in _references(spec):
         for u in CORNERS:
-            table = realise_reference_table(ref, lambda _p, leaf, u=u: corner_value(leaf, u), where)
+            table = realise_reference_table(ref, at_quantile(u), where)
             profile = profile_from_config(table, where=where)
             label = f"{where} ({profile.name!r}, {profile.duration_s:g} s)"
             if sim_duration is not None and sim_duration < profile.duration_s:

@@ -71,7 +71,6 @@ from ncsverify.campaign.distributions import (
     Choice,
     Constant,
     Distribution,
-    Normal,
     is_distribution_table,
     parse_distribution,
 )
@@ -215,19 +214,6 @@ def _check_support(where: str, dist: Distribution, check: Check) -> None:
         return
     for name, value in bounds:
         check(f"{where}.{name}", value)
-
-
-def leaf_extent(leaf: Leaf) -> tuple[float, float]:
-    """Smallest and largest value a numeric leaf can take."""
-    if isinstance(leaf, Normal):
-        return (-math.inf, math.inf)
-    if isinstance(leaf, Choice):
-        return (min(leaf.values), max(leaf.values))  # type: ignore[type-var]
-    if isinstance(leaf, Constant):
-        return (float(leaf.value), float(leaf.value))
-    if hasattr(leaf, "low"):
-        return (float(leaf.low), float(leaf.high))
-    return (float(leaf), float(leaf))
 
 
 def leaf_median(leaf: Leaf) -> Any:
@@ -1095,6 +1081,15 @@ def corner_value(leaf: Leaf, u: float) -> Any:
     return leaf
 
 
+def at_quantile(u: float) -> Callable[[str, Leaf], Any]:
+    """A ``value_of`` for ``realise``: every leaf at quantile ``u`` (:func:`corner_value`)."""
+
+    def value_of(_path: str, leaf: Leaf) -> Any:
+        return corner_value(leaf, u)
+
+    return value_of
+
+
 # The quantiles at which every sampled leaf is probed together: the median, then both ends.
 CORNERS = (0.5, 0.0, 1.0)
 
@@ -1141,7 +1136,7 @@ def _parse_channel(channel: str, value: Any, base_dir: str | None) -> DelaySpec:
                 {"dist": "choice", "values": list(labels), "weights": table["weights"]},
                 allow_text=True,
             )
-            weights = sel.weights  # type: ignore[union-attr]
+            weights = sel.weights if isinstance(sel, Choice) else None
         return DelaySpec(channel=channel, options=tuple(parsed), labels=labels, weights=weights)
     frozen = _parse_delay_table(where, table)
     probe = DelaySpec(channel=channel, table=frozen)
@@ -1156,7 +1151,7 @@ def _probe_delay(where: str, probe: DelaySpec, base_dir: str | None) -> float | 
     assert probe.table is not None
     declared: float | None = None
     for u in CORNERS:
-        concrete = probe.table.realise(where, lambda _p, leaf, u=u: corner_value(leaf, u))
+        concrete = probe.table.realise(where, at_quantile(u))
         process = delay_process_from_config(concrete, where=where, base_dir=base_dir)
         if u == 0.5:
             declared = float(process.tau_max_s)
@@ -1212,7 +1207,7 @@ def _parse_reference(where: str, value: Any, *, nested: bool = False) -> Referen
                 {"dist": "choice", "values": list(labels), "weights": table["weights"]},
                 allow_text=True,
             )
-            weights = sel.weights  # type: ignore[union-attr]
+            weights = sel.weights if isinstance(sel, Choice) else None
         return ReferenceSpec(kind=kind, options=parsed, labels=labels, weights=weights)
     settings = REFERENCES[kind].settings
     check_known_keys(where, table, ("kind", *(s.key for s in settings)))

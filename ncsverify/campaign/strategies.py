@@ -21,11 +21,9 @@ from ncsverify.campaign.designs import DESIGNS
 from ncsverify.campaign.distributions import Constant
 from ncsverify.sim.engine import FIDELITIES
 
-_FINITE = {"allow_nan": False, "allow_infinity": False}
-
 
 def _finite(lo: float, hi: float) -> st.SearchStrategy[float]:
-    return st.floats(min_value=lo, max_value=hi, **_FINITE)
+    return st.floats(min_value=lo, max_value=hi, allow_nan=False, allow_infinity=False)
 
 
 @st.composite
@@ -60,7 +58,7 @@ def distributions(
     choice = st.lists(_finite(lo, high), min_size=1, max_size=4, unique=True).map(
         lambda v: {"dist": "choice", "values": v}
     )
-    options = [uniform, constant, trunc, choice]
+    options: list[st.SearchStrategy[dict[str, Any]]] = [uniform, constant, trunc, choice]
     if positive:
         options.append(
             _ordered(lo, high, gap).map(

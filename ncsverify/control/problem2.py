@@ -37,7 +37,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -863,7 +863,7 @@ def _map_cvxpy_status(status: str) -> Status:
 
 @dataclass(slots=True)
 class _CvxpyLp:
-    problem: object
+    problem: Any  # a cvxpy.Problem
     params: dict
     vars: dict
 
@@ -992,7 +992,11 @@ class CvxpySolver:
 
         lo_mask = np.isfinite(data.x_min[i])
         hi_mask = np.isfinite(data.x_max[i])
-        n_vert = 0 if self.form == "support" else data.w_vertices.shape[1]
+        n_vert = 0
+        if self.form != "support":
+            if data.w_vertices is None:
+                raise ConfigError("CvxpySolver(form='vertices') needs Problem2Data.w_vertices")
+            n_vert = data.w_vertices.shape[1]
         lp = self.build(
             data.z0.shape[1],
             data.P.shape[0],
@@ -1021,7 +1025,7 @@ class CvxpySolver:
         if self.form == "support":
             pr["hp"].value = data.h_plus[i]
             pr["hm"].value = data.h_minus[i]
-        else:
+        elif data.w_vertices is not None:
             pr["pw"].value = data.P @ data.w_vertices[i].T
         if hi_mask.any():
             pr["xp_hi"].value = data.x_pred0[i][hi_mask]

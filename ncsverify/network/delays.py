@@ -280,7 +280,7 @@ def two_state_chain(
     last = np.maximum.accumulate(np.where(event, cols, 0), axis=1)
     flips = np.cumsum(flip, axis=1)
     rows = np.arange(n_runs)[:, None]
-    parity = (flips - flips[rows, last]) & 1
+    parity = np.asarray((flips - flips[rows, last]) & 1)
     return set_bad[rows, last] ^ parity.astype(bool)
 
 
@@ -683,7 +683,8 @@ def _trace_from_config(config: Mapping[str, Any], where: str, base_dir: Path | N
     try:
         if "delays_s" in keys:
             values = [math.inf if v in ("inf", "lost") else v for v in keys["delays_s"]]
-            return TraceReplay(delays_s=values, **kwargs)
+            # A list: TraceReplay's own check converts it and names a bad entry.
+            return TraceReplay(delays_s=values, **kwargs)  # type: ignore[arg-type]
         path = Path(keys["csv"])
         if base_dir is not None and not path.is_absolute():
             path = base_dir / path
@@ -773,7 +774,7 @@ def _markov(config: Mapping[str, Any], where: str, base: Path | None) -> DelayPr
         where,
         good=_nested(config, "good", where, base),
         bad=_nested(config, "bad", where, base),
-    )  # type: ignore[no-any-return]
+    )
 
 
 def _loss(cls: type) -> Any:
@@ -864,7 +865,7 @@ def delay_process_from_config(
         raise ConfigError(f"{where}.kind is required; one of {list(DELAY_PROCESSES)}")
     entry = DELAY_PROCESSES.get(f"{where}.kind", config["kind"])
     base = Path(base_dir) if base_dir is not None else None
-    return entry.factory(config, where, base)  # type: ignore[no-any-return]
+    return entry.factory(config, where, base)
 
 
 def channel_delays_from_config(

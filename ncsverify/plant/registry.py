@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 from ncsverify._validation import check_int
 from ncsverify.errors import ConfigError
@@ -63,7 +63,8 @@ class PlantEntry:
 
 
 def _drivetrain(gear: int | None, overrides: Mapping[str, float]) -> Plant:
-    return Drivetrain(params=load_drivetrain_params(gear=gear or 1, overrides=dict(overrides)))
+    params = load_drivetrain_params(gear=gear or 1, overrides=dict(overrides))
+    return cast(Plant, Drivetrain(params=params))
 
 
 def _drivetrain_nominal(gear: int | None) -> Any:
@@ -71,12 +72,12 @@ def _drivetrain_nominal(gear: int | None) -> Any:
 
 
 def _fixed(
-    build: Callable[[], Plant], name: str
+    build: Callable[[], Any], name: str
 ) -> Callable[[int | None, Mapping[str, float]], Plant]:
     def factory(gear: int | None, overrides: Mapping[str, float]) -> Plant:
         if overrides:
             raise ConfigError(f"plant.parameters are not supported for plant.kind={name!r}")
-        return build()
+        return cast(Plant, build())
 
     return factory
 

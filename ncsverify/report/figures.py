@@ -18,6 +18,7 @@ import re
 import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -25,6 +26,7 @@ from matplotlib import rc_context
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
+from matplotlib.typing import RcKeyType
 
 from ncsverify.errors import ConfigError
 
@@ -53,7 +55,7 @@ __all__ = [
 #: Clutch modes of (27)–(28), docs/method.md §2.
 MODE_NAMES = {1: "open", 2: "closing", 3: "closed", 4: "locked"}
 
-_RC = {
+_RC: dict[RcKeyType, Any] = {
     "svg.fonttype": "none",  # text as <text>, not paths: far smaller files
     "svg.hashsalt": "ncsverify",  # deterministic element ids
     "font.size": 8.5,
@@ -355,7 +357,7 @@ def bin_counts(values: np.ndarray, edges: np.ndarray, *, closed: str = "left") -
     bound counts on the holding side) or ``(a, b]`` (``"right"``, for upper bounds such as
     τmax); values outside the edges are not counted, the outermost bins are closed."""
     v = np.asarray(values, dtype=float)
-    side = "right" if closed == "left" else "left"
+    side: Literal["left", "right"] = "right" if closed == "left" else "left"
     idx = np.searchsorted(edges, v, side=side) - 1
     n = len(edges) - 1
     if closed == "left":
@@ -665,7 +667,7 @@ def plot_decision_paths(paths: Sequence[DecisionPath], *, title: str) -> Figure:
             ax.axhline(path.pass_level, color=_REF, ls="--", lw=1, label="PASS level")
             ax.axhline(path.fail_level, color=_FAIL, ls="--", lw=1, label="FAIL level")
             ax.set_ylabel("log LR")
-        else:
+        elif path.upper is not None and path.lower is not None:
             ax.plot(path.n, path.upper, color=_PASS, lw=1.2, label="upper bound")
             ax.plot(path.n, np.maximum(path.lower, 1e-12), color=_BOUND, lw=1.2,
                     label="lower bound")  # fmt: skip
@@ -733,7 +735,8 @@ def bin_margins(
         codes = np.where(finite, codes, -1)
         keys = np.arange(max(len(edges) - 1, 1))
         xs = np.array([np.median(v[codes == k]) if (codes == k).any() else np.nan for k in keys])
-    out = {"x": [], "minimum": [], "median": [], "violations": [], "runs": []}
+    out: dict[str, list[float]] = {"x": [], "minimum": [], "median": [], "violations": [],
+                                   "runs": []}  # fmt: skip
     for k, x in zip(keys, xs, strict=True):
         sel = (codes == k) & checked
         if not sel.any():
@@ -863,15 +866,16 @@ def plot_controller_comparison(
     y = np.arange(len(names), dtype=float)
     height = 0.8 / max(len(kinds), 1)
     for i, kind in enumerate(kinds):
-        share, text = [], []
+        share: list[float] = []
+        text: list[str] = []
         for _, counts in violations:
             bad, checked = counts.get(kind, (0, 0))
             share.append(bad / checked if checked else 0.0)
             text.append(f"{bad}/{checked}" if checked else "n/a")
         pos = y - 0.4 + height * (i + 0.5)
         right.barh(pos, share, height=height * 0.9, color=colors[kind], label=kind)
-        for p, s, t in zip(pos, share, text, strict=True):
-            right.text(min(s, 1.0) + 0.01, p, t, va="center", fontsize=6.5)
+        for p, frac, t in zip(pos, share, text, strict=True):
+            right.text(min(frac, 1.0) + 0.01, float(p), t, va="center", fontsize=6.5)
     right.set_yticks(y, names)
     right.invert_yaxis()
     right.set_xlim(0.0, 1.25)

@@ -754,7 +754,7 @@ def _parameter_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
             checked = ~np.isnan(p)
             if text:
                 parts = []
-                for c in categories:
+                for c in categories or ():
                     sel = checked & (values == c)
                     parts.append(f"{c}: {int((p[sel] == 0).sum())}/{int(sel.sum())}")
                 cells.append("; ".join(parts))
