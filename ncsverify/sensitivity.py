@@ -53,6 +53,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from ncsverify.campaign.designs import DESIGNS
 from ncsverify.campaign.expand import RunSpec
 from ncsverify.campaign.schema import CHANNELS, CampaignSpec
 from ncsverify.errors import ConfigError, NcsVerifyError
@@ -449,9 +450,10 @@ def sobol_indices(
     runs violate it and some do not."""  # fmt: skip
     from ncsverify.campaign.saltelli import saltelli_base_samples
 
-    if spec.design.kind != "saltelli":
+    if not DESIGNS[spec.design.kind].variance_based:
         raise ConfigError(
-            f"Sobol' indices need design.kind = 'saltelli', got {spec.design.kind!r}"
+            f"Sobol' indices need a variance-based design (design.kind = 'saltelli'), got "
+            f"{spec.design.kind!r}"
         )
     paths = tuple(p for p, _ in spec.dimensions())
     n_base = saltelli_base_samples(spec.runs, len(paths))

@@ -46,25 +46,24 @@ from __future__ import annotations
 import itertools
 import math
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ncsverify._validation import check_int
 from ncsverify.campaign.distributions import DIST_TYPES
 from ncsverify.campaign.schema import (
     CHANNELS,
     CORNERS,
     CampaignSpec,
-    Leaf,
     ReferenceSpec,
+    at_quantile,
     corner_overrides,
-    corner_value,
     realise_reference_table,
 )
 from ncsverify.errors import ConfigError
+from ncsverify.plant.registry import PLANTS
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 
 MIN_SAMPLES_PER_PERIOD = 4
@@ -101,27 +100,15 @@ class Mode:
         return 2 * math.pi / (MIN_SAMPLES_PER_PERIOD * abs(self.lam))
 
 
-def _at_quantile(u: float) -> Callable[[str, Leaf], Any]:
-    """``value_of`` for realising a table: every leaf at quantile ``u``."""
-    return lambda _path, leaf: corner_value(leaf, u)
-
-
 # ----------------------------------------------------------------------------------- plant
 def _plants(spec: CampaignSpec) -> Iterator[Any]:
     """The campaign's plant at the nominal parameters and at each corner of the sampled ones."""
-    from ncsverify.plant import dc_servo, double_integrator, drivetrain, load_drivetrain_params
-
-    if spec.plant.kind == "dc-servo":
-        yield dc_servo()
-    elif spec.plant.kind == "double-integrator":
-        yield double_integrator()
-    else:
-        gear = check_int("plant.gear", spec.plant.gear, minimum=1)
-        nominal = load_drivetrain_params(gear=gear)
-        yield drivetrain(gear=gear)
-        if spec.plant.parameters:
-            for u in CORNERS:
-                yield drivetrain(gear=gear, overrides=corner_overrides(spec.plant, nominal, u))
+    entry = PLANTS[spec.plant.kind]
+    yield entry.factory(spec.plant.gear, {})
+    if spec.plant.parameters and entry.nominal is not None:
+        nominal = entry.nominal(spec.plant.gear)
+        for u in CORNERS:
+            yield entry.factory(spec.plant.gear, corner_overrides(spec.plant, nominal, u))
 
 
 def plant_modes(spec: CampaignSpec) -> list[Mode]:
@@ -195,7 +182,7 @@ def channel_tau_max(spec: CampaignSpec, channel: str) -> float:
     highest = 0.0
     for where, table in tables:
         for u in CORNERS:
-            concrete = table.realise(where, _at_quantile(u))
+            concrete = table.realise(where, at_quantile(u))
             process = delay_process_from_config(
                 concrete, where=where, base_dir=spec.network.base_dir
             )
@@ -236,7 +223,7 @@ def _check_durations(spec: CampaignSpec, windows: dict[str, int]) -> int:
     most_steps = 0
     for where, ref in _references(spec):
         for u in CORNERS:
-            table = realise_reference_table(ref, _at_quantile(u), where)
+            table = realise_reference_table(ref, at_quantile(u), where)
             profile = profile_from_config(table, where=where)
             label = f"{where} ({profile.name!r}, {profile.duration_s:g} s)"
             if sim_duration is not None and sim_duration < profile.duration_s:
@@ -285,7 +272,7 @@ def machine_memory_bytes() -> int | None:
 
 def run_trace_bytes(spec: CampaignSpec, steps: int) -> int:
     """Trace memory of one run of ``steps`` samples (the runner's chunk-sizing figures)."""
-    return trace_bytes(steps, 5 if spec.plant.kind == "drivetrain" else 2)
+    return trace_bytes(steps, PLANTS[spec.plant.kind].n_x)
 
 
 def memory_estimate_bytes(spec: CampaignSpec, steps: int) -> tuple[int, int]:

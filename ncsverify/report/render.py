@@ -34,10 +34,13 @@ import numpy as np
 import pandas as pd
 
 from ncsverify.campaign import CampaignSpec, parse_campaign
+from ncsverify.campaign.designs import DESIGNS
 from ncsverify.campaign.distributions import UniformRelative
 from ncsverify.ci_report import campaign_summary, replay_command, worst_runs
 from ncsverify.errors import ConfigError
-from ncsverify.invariants import LABELS, resolve_options, shown_margin, shown_unit
+from ncsverify.invariants import LABELS, MEANINGS, resolve_options, shown_margin, shown_unit
+from ncsverify.plant.registry import PLANTS
+from ncsverify.registry import Registry
 from ncsverify.report import figures as F
 from ncsverify.report.sensitivity_section import sensitivity_section
 from ncsverify.results import (
@@ -48,6 +51,7 @@ from ncsverify.results import (
     read_manifest,
     read_results,
 )
+from ncsverify.sim.controller_node import CONTROLLERS
 from ncsverify.stats import GateRule, evidence_path, judged_violations
 
 __all__ = [
@@ -66,8 +70,8 @@ MAX_LISTED_RUNS = 20
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InvariantInfo:
-    """How the report names one invariant: the registry's label and shown unit
-    (``ncsverify.invariants.REGISTRY``) and a plain-language meaning for its sentences.
+    """How the report names one invariant: the registry's label, shown unit and plain-language
+    meaning for its sentences (``ncsverify.invariants.REGISTRY``).
 
     ``scale`` converts the stored margin to ``unit`` (1e3 for seconds shown in ms).
     """
@@ -78,28 +82,10 @@ class InvariantInfo:
     scale: float = 1.0
 
 
-#: What the registry does not say: each invariant as a clause of a sentence ("On all n runs ...").
-_MEANINGS: dict[str, str] = {
-    "I1": "the engine torque stays within its bounds (30) and its rate within (5)",
-    "I2": "the bounded states stay within (31)–(32)",
-    "I3": "the realised input disturbance u^d (2) stays in Wu (4)/(6)",
-    "I4": "the realised state disturbance x^d (7) stays in the box Wx_k (11)",
-    "I5": "the relaxation λ*_k of Problem 2 stays between 0 and the ramp (18)",
-    "I6": "λ*_k falls below its tolerance at the end of every reachable reference segment",
-    "I6_tracking": "the tracking error falls below its tolerance at the end of every reachable "
-    "reference segment",
-    "I7": "every step's Problem 2 is solved to optimality",
-    "I8": "the controller's realised one-step prediction error stays in its set W (12)",
-    "I9": "the control the actuator applies and the measurement the controller uses are never "
-    "older than the design's ⌈τmax/Ts⌉ samples (lost and discarded messages count)",
-    "I10": "the plant can reach every reference segment within its duration at the input bounds",
-}
-
-
 def invariant_info(name: str, plant: str | None = None) -> InvariantInfo:
     """The registry's label and shown unit of ``name`` on ``plant`` (a plant kind, if known)."""
     return InvariantInfo(
-        label=LABELS[name], meaning=_MEANINGS[name], unit=shown_unit(name, plant),
+        label=LABELS[name], meaning=MEANINGS[name], unit=shown_unit(name, plant),
         scale=shown_margin(name, 1.0),
     )  # fmt: skip
 
@@ -494,7 +480,7 @@ def _parameter_unit(path: str, rs: ResultsSet) -> str:
 
 def _sampled_columns(rs: ResultsSet) -> list[str]:
     if rs.spec is not None:
-        return [p for p, _ in rs.spec.dimensions() if p in rs.table.columns]
+        return [p for p in rs.spec.sampled_paths() if p in rs.table.columns]
     fixed = {"run_index", "seed_entropy", "seed_spawn_key", "outcome", "error",
              "run_spec_json", *SOLVER_WORK_COLUMNS}  # fmt: skip
     inv = {c for n in INVARIANT_NAMES for c in invariant_columns(n)}
@@ -512,6 +498,13 @@ def _observed(series: pd.Series) -> str:
     return _range_text(series.to_numpy(dtype=float))
 
 
+def kind_label(registry: Registry[Any], name: str) -> str:
+    """``label (name)`` of a registered kind, as the report names it (the name alone if the
+    kind is no longer registered)."""
+    label = registry.label(name)
+    return name if label == name else f"{label} ({name})"
+
+
 def _sampled(rs: ResultsSet, declared: Mapping[str, np.ndarray]) -> dict[str, Any]:
     spec, m = rs.spec, rs.manifest
     runs = f"{rs.summary['runs_planned']} / {rs.summary['runs_done']}"
@@ -520,8 +513,11 @@ def _sampled(rs: ResultsSet, declared: Mapping[str, np.ndarray]) -> dict[str, An
     design = _design_tau(rs.run_specs)
     if spec is not None:
         overview += [
-            ("sampling design", spec.design.kind),
-            ("plant", spec.plant.kind + (f", gear {spec.plant.gear}" if spec.plant.gear else "")),
+            ("sampling design", kind_label(DESIGNS, spec.design.kind)),
+            ("plant", kind_label(PLANTS, spec.plant.kind)
+             + (f", gear {spec.plant.gear}" if spec.plant.gear else "")),
+            ("controller kind", ", ".join(kind_label(CONTROLLERS, k)
+                                          for k in spec.controller.kinds)),
             ("controller", _compact(spec.controller.to_config())),
             ("simulation", _compact(spec.simulation.to_config())),
             ("statistics", f"{spec.statistics.confidence:.0%} confidence, {spec.statistics.sided}"),
@@ -772,7 +768,50 @@ def _baseline_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
                 }
             )  # fmt: skip
         rows.append({"name": name, "unit": info.unit, "cells": cells})
-    return {"present": True, "kinds": unique, "rows": rows}
+    return {"present": True, "kinds": unique, "rows": rows,
+            "figure": _controller_figure(rs, unique, rows)}  # fmt: skip
+
+
+def _controller_figure(rs: ResultsSet, kinds: Sequence[str], rows: Sequence[Mapping[str, Any]]):
+    """The compared controllers in one figure: the peak |axle wrap| of every kept run over the
+    whole run and over its second half (after the transients of a launch), paired by delay
+    stream (the runs of one stream share its seed), and the violations per invariant."""
+    streams = rs.table["seed_spawn_key"].astype(str).to_numpy()
+    order = {s: i for i, s in enumerate(dict.fromkeys(streams.tolist()))}
+    windows = ("whole run", "second half")
+    peaks = {w: {k: np.full(len(order), np.nan) for k in kinds} for w in windows}
+    kept = set(rs.kept)
+    for run, kind, stream in zip(rs.table["run_index"], _controller_kinds(rs), streams,
+                                 strict=True):  # fmt: skip
+        frame = rs.trace(int(run)) if int(run) in kept else None
+        if frame is None or "axle_wrap" not in frame.columns or not len(frame):
+            continue
+        wrap = np.abs(frame["axle_wrap"].to_numpy(dtype=float))
+        t = frame["t_s"].to_numpy(dtype=float)
+        peaks["whole run"][kind][order[stream]] = float(np.nanmax(wrap))
+        peaks["second half"][kind][order[stream]] = float(np.nanmax(wrap[t >= t[-1] / 2]))
+    traced = {w: {k: v for k, v in by.items() if np.isfinite(v).any()} for w, by in peaks.items()}
+    violations = [
+        (r["name"], {c["kind"]: (c["violations"], c["checked"]) for c in r["cells"]})
+        for r in rows if any(c["checked"] for c in r["cells"])
+    ]  # fmt: skip
+    n = {k: int(np.isfinite(v).sum()) for k, v in traced["whole run"].items()}
+    return F.embed(
+        F.plot_controller_comparison(
+            traced, violations, peak_label="peak |axle wrap| (rad/s)",
+            title="Controllers compared on the same delay streams",
+        ),
+        key="controllers", title="Controllers side by side",
+        alt="Left: peak absolute axle wrap of each kept run per controller, runs of the same "
+        "delay stream joined by a line. Right: share of checked runs violating each invariant, "
+        "one bar per controller.",
+        caption="(a) The largest |ωe/(g_t g_f) − ωw| over each kept run and over its second "
+        "half (kept runs: "
+        + ", ".join(f"{k} {c}" for k, c in n.items())
+        + "; a line joins the runs of one delay stream; black: median). (b) Violated / checked "
+        "runs per invariant and controller; an invariant about λ* is not checked for a "
+        "controller without it (n/a).",
+    )  # fmt: skip
 
 
 def _drilldown(rs: ResultsSet, frames, replay_dir: str) -> list[dict[str, Any]]:

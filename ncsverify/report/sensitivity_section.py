@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ncsverify.campaign.designs import DESIGNS
 from ncsverify.invariants import ROLES
 from ncsverify.report import figures as F
 from ncsverify.sensitivity import (
@@ -199,7 +200,8 @@ def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
                        "tables": [{"title": _title(a), "rows": _rows(a)}
                                   for a in (pf, mg) if a.effects]})  # fmt: skip
     sobol = []
-    if rs.spec is not None and rs.spec.design.kind == "saltelli":
+    variance_based = rs.spec is not None and DESIGNS[rs.spec.design.kind].variance_based
+    if rs.spec is not None and variance_based:
         for s in sobol_indices(rs.spec, rs.table, names):
             label = f"{s.invariant}: Sobol' indices of the {s.target}"
             fig = None
@@ -216,8 +218,8 @@ def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
             sobol.append({"label": label, "figure": fig, "reason": s.reason})
     n_checked = len(rs.table)
     return {
-        "names": names, "blocks": blocks, "few": few, "sobol": sobol,
-        "saltelli": rs.spec is not None and rs.spec.design.kind == "saltelli",
+        "names": names, "blocks": blocks, "few": few, "sobol_figures": sobol,
+        "variance_based": variance_based,
         "n": n_checked, "min_runs": MIN_RUNS, "min_group": MIN_GROUP,
         "n_factors": len(factors.keys), "n_dims": len(dims), "near": f"{NEAR_TAU_MAX:g}",
         "features": list(FEATURES.values()), "delay_problem": factors.problem,

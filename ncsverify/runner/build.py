@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Callable, Mapping
-from typing import Any, cast
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -18,10 +18,10 @@ from ncsverify.campaign import RunSpec
 from ncsverify.campaign.expand import absolute_overrides
 from ncsverify.errors import ConfigError
 from ncsverify.network import delay_process_from_config
-from ncsverify.plant import dc_servo, double_integrator, load_drivetrain_params
 from ncsverify.plant.base import Plant
-from ncsverify.plant.drivetrain import Drivetrain
+from ncsverify.plant.registry import PLANTS
 from ncsverify.sim.controller_node import ControllerDesign, design_controller
+from ncsverify.sim.engine import DEFAULT_SUBSTEP_S
 from ncsverify.sim.references import ReferenceProfile, profile_from_config
 
 __all__ = [
@@ -36,15 +36,6 @@ __all__ = [
     "run_delays",
     "substep_s",
 ]
-
-#: The plant's integration sub-step when ``simulation.substep_s`` is not given (seconds).
-DEFAULT_SUBSTEP_S = 5e-4
-
-_LINEAR_PLANTS: dict[str, Callable[[], Plant]] = {
-    "dc-servo": cast(Callable[[], Plant], dc_servo),
-    "double-integrator": cast(Callable[[], Plant], double_integrator),
-}
-
 
 def build_plant(plant: Mapping[str, Any], *, nominal: bool = False) -> Plant:
     """The simulated plant of a run (``nominal=True``: without the run's perturbations).
@@ -61,18 +52,14 @@ def _build_plant_cached(key: str, nominal: bool) -> Plant:
 
 
 def _build_plant(plant: Mapping[str, Any], *, nominal: bool = False) -> Plant:
-    kind = plant["kind"]
-    if kind == "drivetrain":
-        params = load_drivetrain_params(gear=int(plant["gear"]))
-        overrides = {} if nominal else absolute_overrides(plant, params)
-        gear = int(plant["gear"])
-        params = load_drivetrain_params(gear=gear, overrides=overrides)
-        return cast(Plant, Drivetrain(params=params))
-    if kind in _LINEAR_PLANTS:
-        if not nominal and (plant.get("overrides") or plant.get("relative")):
-            raise ConfigError(f"plant.parameters are not supported for plant.kind={kind!r}")
-        return _LINEAR_PLANTS[kind]()
-    raise ConfigError(f"plant.kind must be one of {['drivetrain', *_LINEAR_PLANTS]}, got {kind!r}")
+    entry = PLANTS.get("plant.kind", plant["kind"])
+    gear = None if plant.get("gear") is None else int(plant["gear"])
+    overrides: dict[str, float] = {}
+    if not nominal and (plant.get("overrides") or plant.get("relative")):
+        if entry.nominal is None:
+            raise ConfigError(f"plant.parameters are not supported for plant.kind={entry.name!r}")
+        overrides = absolute_overrides(plant, entry.nominal(gear))
+    return entry.factory(gear, overrides)
 
 
 def reference_profile(run: RunSpec) -> ReferenceProfile:

@@ -4,11 +4,13 @@ the check can fail). One mypy run, with the project's configuration, on two smal
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-mypy_api = pytest.importorskip("mypy.api")
+pytest.importorskip("mypy")
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -54,10 +56,13 @@ controller: Controller = Keywords()
 def test_shipped_implementations_satisfy_their_protocols_and_others_do_not(tmp_path):
     (tmp_path / "conforming.py").write_text(CONFORMING)
     (tmp_path / "not_a_controller.py").write_text(NOT_A_CONTROLLER)
-    out, err, _ = mypy_api.run([
+    # In a child process: mypy raises the interpreter's recursion limit for good.
+    done = subprocess.run([
+        sys.executable, "-m", "mypy",
         "--config-file", str(ROOT / "pyproject.toml"), "--cache-dir", str(ROOT / ".mypy_cache"),
         str(tmp_path / "conforming.py"), str(tmp_path / "not_a_controller.py"),
-    ])  # fmt: skip
+    ], capture_output=True, text=True, check=False)  # fmt: skip
+    out, err = done.stdout, done.stderr
     errors = [line for line in (out + err).splitlines() if ": error:" in line]
     assert not [e for e in errors if "conforming.py" in e and "not_a_" not in e], out + err
     assert [e for e in errors if "not_a_controller.py" in e] == [
