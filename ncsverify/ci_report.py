@@ -23,6 +23,8 @@ import math
 import shlex
 import socket
 import xml.etree.ElementTree as ET
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +47,224 @@ def replay_command(results_dir: str | Path, run: int) -> str:
     return f"python -m ncsverify replay {shlex.quote(str(results_dir))} --run {int(run)}"
 
 
-def worst_runs(df: pd.DataFrame, name: str, k: int, *, violating_only: bool) -> list[dict]:
+def _field_names(obj: Any) -> tuple[str, ...]:
+    return tuple(f.name for f in fields(obj))
+
+
+def _float(value: Any) -> float:
+    """A JSON number back to a float (null, written for a non-finite value, reads as NaN)."""
+    return math.nan if value is None else float(value)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorstRun:
+    """One run's worst margin of an invariant and its time (``t_worst_s`` None: never applied).
+
+    A non-finite margin is written to JSON as null and reads back as NaN."""
+
+    run: int
+    margin: float
+    t_worst_s: float | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"run": self.run, "margin": self.margin, "t_worst_s": self.t_worst_s}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> WorstRun:
+        t = data.get("t_worst_s")
+        return cls(run=int(data["run"]), margin=_float(data["margin"]),
+                   t_worst_s=None if t is None else float(t))  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ErrorMessage:
+    """A distinct message of errored runs (the traceback's last line), how many runs raised it
+    and the first of them."""
+
+    message: str
+    runs: int
+    first_run: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"message": self.message, "runs": self.runs, "first_run": self.first_run}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> ErrorMessage:
+        return cls(message=str(data["message"]), runs=int(data["runs"]),
+                   first_run=int(data["first_run"]))  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Procedure:
+    """The decision procedure and its parameters, as the report and README state them
+    (``beta``, ``indifference``, ``batch_runs``: the sequential test's only)."""
+
+    name: str
+    alpha: float
+    text: str
+    beta: float | None = None
+    indifference: float | None = None
+    batch_runs: int | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"name": self.name, "alpha": self.alpha, "text": self.text}
+        for key in ("beta", "indifference", "batch_runs"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        return out
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Procedure:
+        return cls(
+            name=str(data["name"]), alpha=float(data["alpha"]), text=str(data["text"]),
+            beta=data.get("beta"), indifference=data.get("indifference"),
+            batch_runs=data.get("batch_runs"),
+        )  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class InvariantSummary:
+    """One invariant's evidence (:class:`ncsverify.stats.InvariantStats`), its worst and its
+    worst violating runs (up to ``keep.worst_per_invariant`` each), its role, assumptions,
+    label and how a reviewer reads it."""
+
+    name: str
+    enabled: bool
+    gate: bool
+    applicable: bool
+    gated: bool
+    hard: bool
+    target_p: float
+    checked: int
+    violations: int
+    errored: int
+    p_hat: float
+    lower: float
+    upper: float
+    confidence: float
+    sided: str
+    runs_needed: int
+    more_runs_needed: int
+    decision: str
+    decided_at: int | None
+    procedure: str
+    excluded: int
+    violations_excluded: int
+    worst_runs: tuple[WorstRun, ...]
+    violating_runs: tuple[WorstRun, ...]
+    role: str
+    depends_on: tuple[str, ...]
+    label: str
+    reading: str
+
+    @property
+    def worst(self) -> WorstRun | None:
+        """The run with the smallest margin (None if nothing was checked)."""
+        return self.worst_runs[0] if self.worst_runs else None
+
+    @property
+    def first_violating(self) -> WorstRun | None:
+        """The violating run with the smallest margin, else the worst run."""
+        return (self.violating_runs or self.worst_runs or (None,))[0]
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name in _field_names(self):
+            value = getattr(self, name)
+            if name in ("worst_runs", "violating_runs"):
+                value = [w.to_json() for w in value]
+            elif name == "depends_on":
+                value = list(value)
+            elif name == "p_hat" and math.isnan(value):
+                value = None
+            out[name] = value
+        return out
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> InvariantSummary:
+        kwargs: dict[str, Any] = {
+            name: data[name] for name in _field_names(cls)
+            if name not in ("worst_runs", "violating_runs", "depends_on", "p_hat")
+        }  # fmt: skip
+        for name in ("lower", "upper", "target_p", "confidence"):
+            kwargs[name] = _float(kwargs[name])
+        return cls(
+            **kwargs, p_hat=_float(data["p_hat"]), depends_on=tuple(data["depends_on"]),
+            worst_runs=tuple(WorstRun.from_json(w) for w in data["worst_runs"]),
+            violating_runs=tuple(WorstRun.from_json(w) for w in data["violating_runs"]),
+        )  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CampaignSummary:
+    """The verdict of a campaign's results table (``summary.json``).
+
+    ``invariants`` is in the results table's order; ``latency`` is the latency pass's record
+    (``latency.json``, :func:`with_latency`) or None. ``to_json``/``from_json`` read and write
+    the file's format (non-finite numbers become null).
+    """
+
+    campaign: str
+    campaign_hash: str
+    seed: int
+    plant: str | None
+    runs_planned: int
+    runs_max: int
+    runs_done: int
+    complete: bool
+    runs_failed: int
+    runs_errored: int
+    errored_runs: tuple[int, ...]
+    error_messages: tuple[ErrorMessage, ...]
+    confidence: float
+    sided: str
+    stopping: str
+    procedure: Procedure
+    results_dir: str
+    invariants: Mapping[str, InvariantSummary]
+    failed_gates: tuple[str, ...]
+    inconclusive_gates: tuple[str, ...]
+    errored_gates: tuple[str, ...]
+    not_applicable: tuple[str, ...]
+    verdict: str
+    exit_code: int
+    latency: Mapping[str, Any] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name in _field_names(self):
+            value = getattr(self, name)
+            if name == "invariants":
+                value = {k: v.to_json() for k, v in value.items()}
+            elif name == "error_messages":
+                value = [m.to_json() for m in value]
+            elif name == "procedure":
+                value = value.to_json()
+            elif name == "latency":
+                if value is None:
+                    continue
+                value = dict(value)
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[name] = value
+        return out
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> CampaignSummary:
+        tuples = ("errored_runs", "failed_gates", "inconclusive_gates", "errored_gates",
+                  "not_applicable")  # fmt: skip
+        special = ("invariants", "error_messages", "procedure", "latency", *tuples)
+        kwargs: dict[str, Any] = {n: data[n] for n in _field_names(cls) if n not in special}
+        kwargs.update({n: tuple(data[n]) for n in tuples})
+        return cls(
+            **kwargs,
+            invariants={k: InvariantSummary.from_json(v) for k, v in data["invariants"].items()},
+            error_messages=tuple(ErrorMessage.from_json(m) for m in data["error_messages"]),
+            procedure=Procedure.from_json(data["procedure"]), latency=data.get("latency"),
+        )  # fmt: skip
+
+
+def worst_runs(df: pd.DataFrame, name: str, k: int, *, violating_only: bool) -> list[WorstRun]:
     """The ``k`` checked runs with the smallest ``<name>_margin`` (optionally only violations)."""
     margin, t_worst, passed = invariant_columns(name)
     if margin not in df.columns or len(df) == 0:
@@ -56,28 +275,28 @@ def worst_runs(df: pd.DataFrame, name: str, k: int, *, violating_only: bool) -> 
         mask &= ~flags.fillna(True)
     sub = df[mask.to_numpy(dtype=bool)].sort_values([margin, "run_index"], kind="stable").head(k)
     return [
-        {
-            "run": int(r["run_index"]),
-            "margin": float(r[margin]),
-            "t_worst_s": None if math.isnan(float(r[t_worst])) else float(r[t_worst]),
-        }
+        WorstRun(
+            run=int(r["run_index"]), margin=float(r[margin]),
+            t_worst_s=None if math.isnan(float(r[t_worst])) else float(r[t_worst]),
+        )
         for _, r in sub.iterrows()
     ]
 
 
-def error_messages(df: pd.DataFrame, limit: int = 5) -> list[dict[str, Any]]:
+def error_messages(df: pd.DataFrame, limit: int = 5) -> list[ErrorMessage]:
     """The first ``limit`` distinct messages of errored runs (the traceback's last line), each
     with how many runs raised it and the first of them."""
     if "outcome" not in df.columns or not len(df):
         return []
     bad = df[df["outcome"] == "error"].sort_values("run_index", kind="stable")
-    out: dict[str, dict[str, Any]] = {}
+    counts: dict[str, list[int]] = {}
     for index, text in zip(bad["run_index"], bad["error"], strict=True):
         lines = str(text or "").strip().splitlines()
         message = lines[-1] if lines else "(no message)"
-        entry = out.setdefault(message, {"message": message, "runs": 0, "first_run": int(index)})
-        entry["runs"] += 1
-    return list(out.values())[:limit]
+        entry = counts.setdefault(message, [0, int(index)])
+        entry[0] += 1
+    return [ErrorMessage(message=m, runs=n, first_run=first)
+            for m, (n, first) in list(counts.items())[:limit]]  # fmt: skip
 
 
 def not_applicable(spec: Any) -> frozenset[str]:
@@ -87,8 +306,8 @@ def not_applicable(spec: Any) -> frozenset[str]:
 
 def campaign_summary(
     df: pd.DataFrame, spec: Any, *, results_dir: str | Path, runs_planned: int | None = None
-) -> dict[str, Any]:
-    """The JSON-ready summary of a campaign's results table.
+) -> CampaignSummary:
+    """The summary of a campaign's results table.
 
     Parameters
     ----------
@@ -112,43 +331,46 @@ def campaign_summary(
     invariants = {}
     for s in stats:
         entry = s.to_dict()
-        entry["worst_runs"] = worst_runs(df, s.name, k, violating_only=False)
-        entry["violating_runs"] = worst_runs(df, s.name, k, violating_only=True)
-        entry.update(role=ROLES[s.name], depends_on=list(DEPENDS_ON[s.name]),
-                     label=LABELS[s.name], reading=_reading(s))  # fmt: skip
-        invariants[s.name] = entry
+        entry["p_hat"] = s.p_hat
+        invariants[s.name] = InvariantSummary(
+            **entry,
+            worst_runs=tuple(worst_runs(df, s.name, k, violating_only=False)),
+            violating_runs=tuple(worst_runs(df, s.name, k, violating_only=True)),
+            role=ROLES[s.name], depends_on=tuple(DEPENDS_ON[s.name]), label=LABELS[s.name],
+            reading=_reading(s),
+        )  # fmt: skip
     n_errors = len(errored)
     # Evidence must be complete: exactly the planned runs 0..planned-1, each once.
     indices = set(df["run_index"].astype(int)) if len(df) else set()
     complete = indices == set(range(planned))
     verdict = campaign_decision(stats, complete=complete)
-    gates = {d: [s.name for s in stats if s.gated and s.decision == d] for d in DECISIONS}
-    return {
-        "campaign": spec.name,
-        "campaign_hash": spec.campaign_hash(),
-        "seed": spec.seed,
-        "plant": spec.plant.kind,  # names the unit of I2's margin (ncsverify.invariants)
-        "runs_planned": planned,
-        "runs_max": spec.runs,
-        "runs_done": len(df),
-        "complete": complete,
-        "runs_failed": int((outcome == "fail").sum()),
-        "runs_errored": n_errors,
-        "errored_runs": [int(i) for i in errored["run_index"].head(20)] if n_errors else [],
-        "error_messages": error_messages(df),
-        "confidence": st.confidence,
-        "sided": st.sided,
-        "stopping": st.stopping,
-        "procedure": _procedure(st),
-        "results_dir": str(results_dir),
-        "invariants": invariants,
-        "failed_gates": gates["fail"],
-        "inconclusive_gates": gates["inconclusive"],
-        "errored_gates": gates["errored"],
-        "not_applicable": sorted(s.name for s in stats if s.decision == "not-applicable"),
-        "verdict": verdict,
-        "exit_code": EXIT_CODES[verdict],
-    }
+    gates = {d: tuple(s.name for s in stats if s.gated and s.decision == d) for d in DECISIONS}
+    return CampaignSummary(
+        campaign=spec.name,
+        campaign_hash=spec.campaign_hash(),
+        seed=spec.seed,
+        plant=spec.plant.kind,  # names the unit of I2's margin (ncsverify.invariants)
+        runs_planned=planned,
+        runs_max=spec.runs,
+        runs_done=len(df),
+        complete=complete,
+        runs_failed=int((outcome == "fail").sum()),
+        runs_errored=n_errors,
+        errored_runs=tuple(int(i) for i in errored["run_index"].head(20)) if n_errors else (),
+        error_messages=tuple(error_messages(df)),
+        confidence=st.confidence,
+        sided=st.sided,
+        stopping=st.stopping,
+        procedure=_procedure(st),
+        results_dir=str(results_dir),
+        invariants=invariants,
+        failed_gates=gates["fail"],
+        inconclusive_gates=gates["inconclusive"],
+        errored_gates=gates["errored"],
+        not_applicable=tuple(sorted(s.name for s in stats if s.decision == "not-applicable")),
+        verdict=verdict,
+        exit_code=EXIT_CODES[verdict],
+    )
 
 
 def _reading(s: InvariantStats) -> str:
@@ -172,28 +394,28 @@ def _reading(s: InvariantStats) -> str:
     return f"held whenever its assumptions held ({s.checked} runs){outside}"
 
 
-def _procedure(st: Any) -> dict[str, Any]:
+def _procedure(st: Any) -> Procedure:
     """The decision procedure and its parameters, as the report and README state them."""
     alpha = 1.0 - st.confidence
     if st.stopping == "sequential":
-        return {
-            "name": "sprt", "alpha": alpha, "beta": st.beta, "indifference": st.indifference,
-            "batch_runs": st.batch_runs,
-            "text": (
+        return Procedure(
+            name="sprt", alpha=alpha, beta=st.beta, indifference=st.indifference,
+            batch_runs=st.batch_runs,
+            text=(
                 f"Wald's SPRT per gate: p ≥ target against p ≤ target/{st.indifference:g}; "
                 f"PASS wrong with probability ≤ {alpha:.3g}, FAIL wrong with probability ≤ "
                 f"{st.beta:.3g}, at any stopping time (Ville's inequality); runs added "
                 f"{st.batch_runs} at a time"
             ),
-        }  # fmt: skip
-    return {
-        "name": "clopper-pearson", "alpha": alpha,
-        "text": (
+        )  # fmt: skip
+    return Procedure(
+        name="clopper-pearson", alpha=alpha,
+        text=(
             f"fixed n, Clopper–Pearson ({st.sided}) at {st.confidence:.0%}: PASS when the upper "
             "bound is below the target, FAIL when the lower bound is above it (or on any "
             "violation of a hard invariant), else INCONCLUSIVE"
         ),
-    }  # fmt: skip
+    )  # fmt: skip
 
 
 def _json_safe(value: Any) -> Any:
@@ -209,60 +431,61 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def write_summary_json(path: str | Path, summary: dict[str, Any]) -> Path:
+def write_summary_json(path: str | Path, summary: CampaignSummary | Mapping[str, Any]) -> Path:
     """Write a summary (or any JSON-ready mapping) as indented JSON, atomically (non-finite
     numbers are null)."""
-    text = json.dumps(_json_safe(summary), indent=2, sort_keys=True, allow_nan=False) + "\n"
+    data = summary.to_json() if isinstance(summary, CampaignSummary) else summary
+    text = json.dumps(_json_safe(data), indent=2, sort_keys=True, allow_nan=False) + "\n"
     return write_text_atomic(Path(path), text)
 
 
-def with_latency(summary: dict[str, Any], latency: dict[str, Any]) -> dict[str, Any]:
+def with_latency(summary: CampaignSummary, latency: Mapping[str, Any]) -> CampaignSummary:
     """The summary with the latency measurement beside the verdict. Wall time decides the
     verdict only when its gate is declared (``I7_latency = {gate = true}``): then a median step
     latency above the budget fails the campaign."""
-    out = {**summary, "latency": latency}
-    if latency.get("decision") == "fail":
-        out["failed_gates"] = [*summary["failed_gates"], "I7_latency"]
-        out["verdict"] = "fail"
-        out["exit_code"] = EXIT_CODES["fail"]
-    return out
+    if latency.get("decision") != "fail":
+        return replace(summary, latency=latency)
+    return replace(
+        summary, latency=latency, failed_gates=(*summary.failed_gates, "I7_latency"),
+        verdict="fail", exit_code=EXIT_CODES["fail"],
+    )  # fmt: skip
 
 
 def _fmt_p(x: float) -> str:
     return f"{x:.3g}"
 
 
-def _describe(s: dict[str, Any]) -> str:
-    target = "hard (any violation fails)" if s["target_p"] == 0 else _fmt_p(s["target_p"])
+def _describe(s: InvariantSummary) -> str:
+    target = "hard (any violation fails)" if s.target_p == 0 else _fmt_p(s.target_p)
     return (
-        f"{s['name']}: {s['violations']} of {s['checked']} checked runs violate; "
-        f"bounds [{_fmt_p(s['lower'])}, {_fmt_p(s['upper'])}] at {s['confidence']:.0%} "
-        f"({s['sided']}), target {target}{' (hard)' if s['hard'] and s['target_p'] else ''}"
+        f"{s.name}: {s.violations} of {s.checked} checked runs violate; "
+        f"bounds [{_fmt_p(s.lower)}, {_fmt_p(s.upper)}] at {s.confidence:.0%} "
+        f"({s.sided}), target {target}{' (hard)' if s.hard and s.target_p else ''}"
     )
 
 
 def junit_xml(
-    summary: dict[str, Any],
+    summary: CampaignSummary,
     *,
     timestamp: _dt.datetime | None = None,
     hostname: str | None = None,
     time_s: float = 0.0,
 ) -> str:
     """The JUnit XML document (a ``testsuites`` root holding one ``testsuite``) as text."""
-    results_dir = summary["results_dir"]
-    invs: dict[str, dict[str, Any]] = summary["invariants"]
+    results_dir = summary.results_dir
+    invs = summary.invariants
     stamp = (timestamp or _dt.datetime.now()).replace(microsecond=0, tzinfo=None)
     host = hostname or socket.gethostname() or "localhost"
-    decisions = [s["decision"] for s in invs.values()]
+    decisions = [s.decision for s in invs.values()]
     failures = decisions.count("fail")
     skipped = sum(d in ("disabled", "not-applicable", "inconclusive") for d in decisions)
-    errors = 1 if summary["runs_errored"] else 0
+    errors = 1 if summary.runs_errored else 0
     root = ET.Element("testsuites")
     suite = ET.SubElement(
         root,
         "testsuite",
         {
-            "name": summary["campaign"],
+            "name": summary.campaign,
             "package": "ncsverify.campaigns",
             "id": "0",
             "hostname": host,
@@ -286,12 +509,12 @@ def junit_xml(
         "sided",
         "verdict",
     ):
-        ET.SubElement(props, "property", {"name": key, "value": str(summary[key])})
-    classname = f"ncsverify.{summary['campaign']}"
+        ET.SubElement(props, "property", {"name": key, "value": str(getattr(summary, key))})
+    classname = f"ncsverify.{summary.campaign}"
     lines = []
     for name, s in invs.items():
         case = ET.SubElement(suite, "testcase", {"name": name, "classname": classname, "time": "0"})
-        decision = s["decision"]
+        decision = s.decision
         if decision == "disabled":
             ET.SubElement(case, "skipped", {"message": "disabled in the campaign"})
             lines.append(f"{name}: disabled")
@@ -304,7 +527,7 @@ def junit_xml(
             continue
         lines.append(f"{_describe(s)}: {decision}")
         if decision == "inconclusive":
-            more = s["more_runs_needed"]
+            more = s.more_runs_needed
             reason = (
                 f"{more} more clean runs would decide it" if more > 0
                 else "no number of clean runs can pass it (hard invariant)" if more < 0
@@ -315,7 +538,7 @@ def junit_xml(
             ET.SubElement(
                 case, "error",
                 {"type": "EvidenceIncomplete",
-                 "message": f"{summary['runs_errored']} errored runs could change this gate's "
+                 "message": f"{summary.runs_errored} errored runs could change this gate's "
                  f"decision: {_describe(s)}"},
             )  # fmt: skip
         elif decision == "fail":
@@ -324,13 +547,13 @@ def junit_xml(
                 "failure",
                 {"type": "GateFailed", "message": _describe(s)},
             )
-            worst = s["violating_runs"] or s["worst_runs"]
+            worst = s.violating_runs or s.worst_runs
             failure.text = (
                 "\n".join(
-                    f"run {w['run']}: margin "
-                    f"{margin_text(name, w['margin'], plant=summary.get('plant'), digits=6)} "
-                    f"at t = {w['t_worst_s']} s; "
-                    f"replay: {replay_command(results_dir, w['run'])}"
+                    f"run {w.run}: margin "
+                    f"{margin_text(name, w.margin, plant=summary.plant, digits=6)} "
+                    f"at t = {w.t_worst_s} s; "
+                    f"replay: {replay_command(results_dir, w.run)}"
                     for w in worst
                 )
                 or "no checked runs"
@@ -344,28 +567,33 @@ def junit_xml(
             "error",
             {
                 "type": "RunError",
-                "message": f"{summary['runs_errored']} runs raised an error"
-                + "".join(f"; {m['runs']}× {m['message']}" for m in summary["error_messages"]),
+                "message": f"{summary.runs_errored} runs raised an error"
+                + "".join(f"; {m.runs}× {m.message}" for m in summary.error_messages),
             },
         )
         err.text = "\n".join(
-            f"run {i}: {replay_command(results_dir, i)}" for i in summary["errored_runs"]
+            f"run {i}: {replay_command(results_dir, i)}" for i in summary.errored_runs
         )
-    lines.append(f"verdict: {summary['verdict']}")
+    lines.append(f"verdict: {summary.verdict}")
     ET.SubElement(suite, "system-out").text = "\n".join(lines)
     ET.SubElement(suite, "system-err").text = ""
     ET.indent(root)
     return ET.tostring(root, encoding="unicode", xml_declaration=False) + "\n"
 
 
-def write_junit(path: str | Path, summary: dict[str, Any], **kwargs: Any) -> Path:
+def write_junit(path: str | Path, summary: CampaignSummary, **kwargs: Any) -> Path:
     """Write :func:`junit_xml` to ``path`` (UTF-8, with an XML declaration)."""
     text = '<?xml version="1.0" encoding="UTF-8"?>\n' + junit_xml(summary, **kwargs)
     return write_text_atomic(Path(path), text)
 
 
 __all__ = [
+    "CampaignSummary",
+    "ErrorMessage",
     "InvariantStats",
+    "InvariantSummary",
+    "Procedure",
+    "WorstRun",
     "campaign_summary",
     "junit_xml",
     "replay_command",

@@ -25,8 +25,12 @@ import threading
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ncsverify.errors import ConfigError, NcsVerifyError
+
+if TYPE_CHECKING:
+    from ncsverify.ci_report import CampaignSummary
 
 EXIT_USAGE = 2
 EXIT_INTERNAL = 4
@@ -57,7 +61,7 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         nothing = action.default is None or action.default is False or action.default == []
         if "default" in text or nothing or action.default is argparse.SUPPRESS:
             return text
-        return super()._get_help_string(action)
+        return super()._get_help_string(action) or ""
 
 
 class _Choices:
@@ -270,43 +274,43 @@ def _interrupted_message(out: Path, total: int, command: list[str]) -> None:
     )
 
 
-def _verdict_text(summary: dict, out: Path) -> str:
+def _verdict_text(summary: CampaignSummary, out: Path) -> str:
     """The terminal's verdict: one line per invariant with its decision, then the errors."""
     from ncsverify.invariants import margin_text
 
-    n_err = summary["runs_errored"]
-    head = f"verdict: {summary['verdict'].upper()} ({summary['runs_done']} runs"
+    n_err = summary.runs_errored
+    head = f"verdict: {summary.verdict.upper()} ({summary.runs_done} runs"
     head += f", {n_err} errored)" if n_err else ")"
-    lines = [f"results: {out}", head, f"  decision rule: {summary['procedure']['text']}"]
-    for name, inv in summary["invariants"].items():
-        decision = inv["decision"]
+    lines = [f"results: {out}", head, f"  decision rule: {summary.procedure.text}"]
+    for name, inv in summary.invariants.items():
+        decision = inv.decision
         if decision == "disabled":
             continue
         if decision == "not-applicable":
             lines.append(f"  {name}: not applicable to this controller")
             continue
-        worst = inv["worst_runs"][0]["margin"] if inv["worst_runs"] else None
-        target = "hard" if inv["target_p"] == 0 else f"target {inv['target_p']:.3g}"
+        worst = inv.worst.margin if inv.worst is not None else None
+        target = "hard" if inv.target_p == 0 else f"target {inv.target_p:.3g}"
         text = {
             "pass": "PASS", "fail": "FAIL", "not-gated": "not gated",
             "errored": "UNDECIDED: errored runs could change it",
             "inconclusive": "INCONCLUSIVE"
-            + (f", {inv['more_runs_needed']} more clean runs would decide it"
-               if inv["more_runs_needed"] > 0 and summary["stopping"] == "fixed" else ""),
+            + (f", {inv.more_runs_needed} more clean runs would decide it"
+               if inv.more_runs_needed > 0 and summary.stopping == "fixed" else ""),
         }[decision]  # fmt: skip
         lines.append(
-            f"  {name} ({inv['role']}): {inv['violations']}/{inv['checked']} runs violated, "
-            f"worst margin {margin_text(name, worst, plant=summary.get('plant'))}, "
-            f"p in [{inv['lower']:.3g}, "
-            f"{inv['upper']:.3g}] ({inv['confidence']:.0%}), {target}: {text}"
+            f"  {name} ({inv.role}): {inv.violations}/{inv.checked} runs violated, "
+            f"worst margin {margin_text(name, worst, plant=summary.plant)}, "
+            f"p in [{inv.lower:.3g}, "
+            f"{inv.upper:.3g}] ({inv.confidence:.0%}), {target}: {text}"
         )
-        if inv["excluded"] or inv["violations"]:
-            lines.append(f"      {inv['reading']}")
+        if inv.excluded or inv.violations:
+            lines.append(f"      {inv.reading}")
     if n_err:
         lines.append(f"  {n_err} runs raised an error (evidence of nothing):")
-        lines += [f"    {m['runs']}× {m['message']} (first: run {m['first_run']})"
-                  for m in summary["error_messages"]]  # fmt: skip
-    latency = summary.get("latency") or {}
+        lines += [f"    {m.runs}× {m.message} (first: run {m.first_run})"
+                  for m in summary.error_messages]  # fmt: skip
+    latency = summary.latency or {}
     if latency.get("steps"):
         lines.append(
             f"  latency (wall time, not part of the evidence unless gated): median step time "

@@ -51,6 +51,7 @@ from ncsverify._validation import check_choice
 from ncsverify.campaign import CampaignSpec, RunSpec, expand
 from ncsverify.campaign.expand import absolute_overrides
 from ncsverify.ci_report import (
+    CampaignSummary,
     campaign_summary,
     not_applicable,
     with_latency,
@@ -344,18 +345,50 @@ def simulate_runs(
     return [rows[run.index] for run in runs]
 
 
-def trace_runs(runs: Sequence[RunSpec]) -> list[tuple[RunSpec, pd.DataFrame]]:
-    """Full per-step traces of ``runs`` (re-simulated from their seeds), one frame each."""
+def trace_runs(
+    runs: Sequence[RunSpec], invariants: Mapping[str, Mapping[str, Any]] | None = None
+) -> list[tuple[RunSpec, pd.DataFrame]]:
+    """Full per-step traces of ``runs`` (re-simulated from their seeds), one frame each.
+
+    With ``invariants`` (the campaign's options) each frame also holds what the report draws a
+    violation against (:func:`_verification_columns`)."""
     out = []
     for group in _compatible_groups(runs):
-        trace, _, plants = _simulate_group(group)
+        trace, design, plants = _simulate_group(group)
+        results = _check(trace, design, plants, group, invariants)[0] if invariants else None
         for r, (run, plant) in enumerate(zip(group, plants, strict=True)):
             frame = trace.run_frame(
                 r, output=plant.output, axle_wrap=getattr(plant, "axle_wrap", None),
                 mode_of_piece=plant.mode_of_piece,
             )  # fmt: skip
+            if results is not None:
+                frame = pd.concat([frame, _verification_columns(trace, design, results, r)],
+                                  axis=1)  # fmt: skip
             out.append((run, frame))
     return out
+
+
+def _verification_columns(
+    trace: BatchTrace, design: ControllerDesign, results: Mapping[str, Any], r: int
+) -> pd.DataFrame:
+    """Run ``r``'s per-step margin of every checked invariant (``margin_<name>``, as
+    ``check_invariants`` computed it) and the bounds they are checked against: the input box
+    (30), the state bounds (31)–(32), the half-width of Wu, the controller's own box Wx_k and
+    prediction input vector of (12) (docs/method.md §8)."""
+    c = design.model.constraints
+    K = trace.n_steps
+    data: dict[str, np.ndarray] = {
+        f"margin_{name}": np.asarray(res.step_margin[r], dtype=float)
+        for name, res in results.items()
+    }
+    data["u_min"], data["u_max"] = np.full(K, float(c.u_min)), np.full(K, float(c.u_max))
+    data["wu"] = np.full(K, float(trace.wu))
+    for i in range(trace.X.shape[2]):
+        data[f"x_min{i + 1}"] = np.full(K, float(c.x_min[i]))
+        data[f"x_max{i + 1}"] = np.full(K, float(c.x_max[i]))
+        for name in ("wxc_lo", "wxc_hi", "Bd_hat"):
+            data[f"{name}{i + 1}"] = trace.arrays[name][r, :, i]
+    return pd.DataFrame(data)
 
 
 # ------------------------------------------------------------------------------------------
@@ -366,13 +399,13 @@ class CampaignOutcome:
 
     results_dir: Path
     table: pd.DataFrame
-    summary: dict[str, Any]
+    summary: CampaignSummary
     #: True if the folder already held these complete results and nothing was simulated.
     reused: bool = False
 
     @property
     def exit_code(self) -> int:
-        return int(self.summary["exit_code"])
+        return self.summary.exit_code
 
 
 def invariant_options(spec: CampaignSpec) -> dict[str, dict[str, Any]]:
@@ -418,12 +451,14 @@ def _work(run_dicts: list[dict[str, Any]], invariants: dict[str, dict[str, Any]]
     return simulate_runs([RunSpec.from_dict(d) for d in run_dicts], invariants)
 
 
-def _trace_work(run_dicts: list[dict[str, Any]]) -> list[tuple[int, bytes]]:
+def _trace_work(
+    run_dicts: list[dict[str, Any]], invariants: Mapping[str, Mapping[str, Any]]
+) -> list[tuple[int, bytes]]:
     """Worker entry point for kept traces: ``(run index, Parquet bytes)`` per run, serialised in
     the worker so the parent only writes files."""
     reuse_freed_memory()
-    out = []
-    for run, frame in trace_runs([RunSpec.from_dict(d) for d in run_dicts]):
+    out: list[tuple[int, bytes]] = []
+    for run, frame in trace_runs([RunSpec.from_dict(d) for d in run_dicts], invariants):
         buffer = io.BytesIO()
         frame.to_parquet(buffer, index=False)
         out.append((run.index, buffer.getvalue()))
@@ -643,7 +678,7 @@ def run_campaign(
         kept = _keep_traces(spec, table, out, pool)
     finally:
         stop_workers()  # every chunk is on disk by now, or the campaign is being interrupted
-    write_summary_json(out / DESIGN_FILE, design_record(_recorded_runs(table)))
+    write_summary_json(out / DESIGN_FILE, design_record(_recorded_runs(table), spec))
     t_latency = time.perf_counter()
     say("measuring the controller's latency (wall time, reported beside the verdict)")
     latency = measure_latency(spec, table)
@@ -701,7 +736,9 @@ def _piece_certificates(design: ControllerDesign, design_reference: float) -> di
     }
 
 
-def design_record(run_specs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+def design_record(
+    run_specs: Sequence[Mapping[str, Any]], spec: CampaignSpec | None = None
+) -> dict[str, Any]:
     """The CLF certificate of every controller design and the declared τmax of every run's delay
     processes, as plain data (``DESIGN_FILE`` beside the results, read by the report).
 
@@ -710,7 +747,10 @@ def design_record(run_specs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     (docs/method.md §6.1; below 1 the piece is certified), or ``error`` when the design cannot
     be built (its runs are error rows). ``declared_tau_max_s``: per channel, aligned with
     ``run_index``, the ``tau_max_s`` of the run's delay process (null when it cannot be built,
-    e.g. a moved trace file). Each design and each distinct process is built once.
+    e.g. a moved trace file). Each design and each distinct process is built once. With
+    ``spec``, ``campaign``: the validated campaign (``config``, its canonical plain data, and
+    ``dimensions``, the sampled inputs with their distributions), so the report never
+    re-validates the campaign text with today's schema.
     """
     groups: dict[str, list[int]] = {}
     for data in run_specs:
@@ -748,7 +788,13 @@ def design_record(run_specs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                 except Exception:  # a moved trace file: the bound is then unknown, not fatal
                     cache[key] = math.nan
             declared[ch].append(cache[key])
+    record: dict[str, Any] = {} if spec is None else {"campaign": {
+        "config": spec.to_config(),
+        "dimensions": [{"path": path, "distribution": dist.to_config()}
+                       for path, dist in spec.dimensions()],
+    }}  # fmt: skip
     return {
+        **record,
         "format": 1,
         "designs": designs,
         "declared_tau_max_s": {"run_index": [int(d["index"]) for d in run_specs], **declared},
@@ -997,7 +1043,7 @@ def _lost_rows(task: tuple, cause: str) -> list[dict[str, Any]]:
 
 
 def _lost_traces(task: tuple, cause: str) -> list[tuple[int, bytes]]:
-    (run_dicts,) = task
+    run_dicts, _ = task
     say(f"warning: no full trace kept for runs {[d['index'] for d in run_dicts]}: {cause}")
     return []
 
@@ -1024,7 +1070,8 @@ def _keep_traces(
     specs = ok.set_index("run_index")["run_spec_json"]
     dicts = [json.loads(specs.loc[i]) for i in chosen]
     n_jobs = max(1, int(pool["n_jobs"]))
-    tasks = [(dicts[i::n_jobs],) for i in range(n_jobs) if dicts[i::n_jobs]]
+    options = invariant_options(spec)
+    tasks = [(dicts[i::n_jobs], options) for i in range(n_jobs) if dicts[i::n_jobs]]
     folder = out / "traces"
     folder.mkdir(parents=True, exist_ok=True)
     say(f"re-simulating the {len(chosen)} kept runs for their full traces")

@@ -18,6 +18,7 @@ import re
 import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -47,12 +48,13 @@ __all__ = [
     "plot_margin_histograms",
     "plot_margins_vs_parameter",
     "plot_run_panels",
+    "plot_violation",
 ]
 
 #: Clutch modes of (27)–(28), docs/method.md §2.
 MODE_NAMES = {1: "open", 2: "closing", 3: "closed", 4: "locked"}
 
-_RC = {
+_RC: dict[Any, Any] = {
     "svg.fonttype": "none",  # text as <text>, not paths: far smaller files
     "svg.hashsalt": "ncsverify",  # deterministic element ids
     "font.size": 8.5,
@@ -255,6 +257,91 @@ def plot_run_panels(frame: pd.DataFrame, *, title: str, max_points: int = 2000) 
     return fig
 
 
+@_styled
+def plot_violation(
+    t: np.ndarray,
+    value: np.ndarray | None,
+    lo: np.ndarray | None,
+    hi: np.ndarray | None,
+    *,
+    value_hi: np.ndarray | None = None,
+    label: str = "",
+    step_margin: np.ndarray | None = None,
+    tolerance: float = 0.0,
+    margin_label: str = "margin per step",
+    t_worst: float,
+    pieces: np.ndarray | None = None,
+    title: str,
+    window_s: float = 0.25,
+) -> Figure:
+    """A violated quantity against its bound, and the per-step margin, the worst time marked.
+
+    Top (when ``value`` is given): within ``window_s`` (at least 50 samples) either side of
+    ``t_worst``, the signal (``value``, or the range ``value``..``value_hi`` per step) with the
+    allowed set ``[lo, hi]`` shaded (NaN: unbounded on that side). Bottom (when ``step_margin``
+    is given): the margin per step over the whole run against ``−tolerance``, the top panel's
+    window shaded. Grey ticks mark the steps where ``pieces`` changes (a PWA piece switch).
+    """
+    if value is None and step_margin is None:
+        raise ConfigError("plot_violation needs the signal or the per-step margin")
+    panels = (["signal"] if value is not None else []) + (
+        ["margin"] if step_margin is not None else [])  # fmt: skip
+    fig = new_figure(7.5, 1.9 * len(panels) + 0.7)
+    axes = np.atleast_1d(fig.subplots(len(panels), 1))
+    Ts = float(t[1] - t[0]) if t.size > 1 else 1.0
+    half = max(window_s, 50 * Ts)
+    w0, w1 = max(float(t[0]), t_worst - half), min(float(t[-1]), t_worst + half)
+    switch = (t[1:][pieces[1:] != pieces[:-1]] if pieces is not None and len(pieces) > 1
+              else np.array([]))  # fmt: skip
+    for ax, panel in zip(axes, panels, strict=True):
+        if panel == "signal":
+            assert value is not None
+            sel = (t >= w0) & (t <= w1)
+            ts = t[sel]
+            lo_s = np.full(ts.size, np.nan) if lo is None else np.asarray(lo, float)[sel]
+            hi_s = np.full(ts.size, np.nan) if hi is None else np.asarray(hi, float)[sel]
+            v = np.asarray(value, float)[sel]
+            vh = None if value_hi is None else np.asarray(value_hi, float)[sel]
+            top = np.nanmax(np.concatenate([v, hi_s, vh if vh is not None else v]))
+            bottom = np.nanmin(np.concatenate([v, lo_s, vh if vh is not None else v]))
+            span = top - bottom if np.isfinite(top - bottom) and top > bottom else 1.0
+            a = np.where(np.isfinite(lo_s), lo_s, bottom - span)
+            b = np.where(np.isfinite(hi_s), hi_s, top + span)
+            ax.fill_between(ts, a, b, step="post", color=_PASS, alpha=0.15, lw=0,
+                            label="allowed set")
+            for bound in (lo_s, hi_s):
+                if np.isfinite(bound).any():
+                    ax.plot(ts, bound, color=_BOUND, lw=0.9, drawstyle="steps-post")
+            if vh is not None:
+                ax.fill_between(ts, v, vh, step="post", color=_FAIL, alpha=0.5, lw=0)
+                ax.plot(ts, vh, color=_FAIL, lw=0.8, drawstyle="steps-post")
+            ax.plot(ts, v, color=_FAIL, lw=1.1, drawstyle="steps-post", label=label or "signal")
+            ax.set_ylim(bottom - 0.15 * span, top + 0.15 * span)
+            ax.set_xlim(w0, w1)
+            ax.set_title(label or "signal against its bound")
+            for x in switch[(switch >= w0) & (switch <= w1)]:
+                ax.axvline(x, color=_REF, lw=0.5, alpha=0.4)
+        else:
+            assert step_margin is not None
+            m = np.asarray(step_margin, float)
+            finite = np.where(np.isfinite(m), m, np.nan)
+            ax.plot(*decimate(t, finite, max_points=1500), color=_PASS, lw=0.9)
+            ax.axhline(-tolerance, color=_FAIL, lw=1.0, label=f"−tolerance ({tolerance:.3g})")
+            ax.axhline(0.0, color="black", lw=0.6)
+            ax.axvspan(w0, w1, color=_BOUND, alpha=0.12, lw=0)
+            ax.set_title(margin_label)
+            if switch.size:
+                ax.plot(switch, np.zeros(switch.size), "|", color=_REF, ms=6, alpha=0.6,
+                        label="piece change")
+        ax.axvline(t_worst, color=_FAIL, ls="--", lw=1.0)
+        ax.set_xlabel("time (s)")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best")
+    _adjust(fig, rows=len(panels), hspace=0.75, left=0.12)
+    fig.suptitle(title)
+    return fig
+
+
 # ------------------------------------------------------------------------------------------
 # Aggregate figures.
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -354,7 +441,7 @@ def bin_counts(values: np.ndarray, edges: np.ndarray, *, closed: str = "left") -
     bound counts on the holding side) or ``(a, b]`` (``"right"``, for upper bounds such as
     τmax); values outside the edges are not counted, the outermost bins are closed."""
     v = np.asarray(values, dtype=float)
-    side = "right" if closed == "left" else "left"
+    side: Literal["left", "right"] = "right" if closed == "left" else "left"
     idx = np.searchsorted(edges, v, side=side) - 1
     n = len(edges) - 1
     if closed == "left":
@@ -665,6 +752,7 @@ def plot_decision_paths(paths: Sequence[DecisionPath], *, title: str) -> Figure:
             ax.axhline(path.fail_level, color=_FAIL, ls="--", lw=1, label="FAIL level")
             ax.set_ylabel("log LR")
         else:
+            assert path.lower is not None and path.upper is not None  # fixed n: both bounds
             ax.plot(path.n, path.upper, color=_PASS, lw=1.2, label="upper bound")
             ax.plot(path.n, np.maximum(path.lower, 1e-12), color=_BOUND, lw=1.2,
                     label="lower bound")  # fmt: skip
@@ -732,7 +820,8 @@ def bin_margins(
         codes = np.where(finite, codes, -1)
         keys = np.arange(max(len(edges) - 1, 1))
         xs = np.array([np.median(v[codes == k]) if (codes == k).any() else np.nan for k in keys])
-    out = {"x": [], "minimum": [], "median": [], "violations": [], "runs": []}
+    out: dict[str, list[float]] = {"x": [], "minimum": [], "median": [], "violations": [],
+                                   "runs": []}  # fmt: skip
     for k, x in zip(keys, xs, strict=True):
         sel = (codes == k) & checked
         if not sel.any():

@@ -208,7 +208,7 @@ def test_a_truncated_chunk_is_reported_then_quarantined_and_resimulated(campaign
     moved = out / "quarantine" / victim.name
     assert moved.read_bytes() == data[: len(data) // 2]  # moved aside, never deleted
     assert not stale.exists()
-    assert outcome.summary["complete"] is True
+    assert outcome.summary.complete is True
     pd.testing.assert_frame_equal(_comparable(outcome.table), _comparable(straight))
 
 

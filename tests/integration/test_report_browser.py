@@ -22,6 +22,7 @@ from pathlib import Path
 
 import lxml.html
 import numpy as np
+import pandas as pd
 import pytest
 
 from ncsverify.campaign import load_campaign, parse_campaign
@@ -229,3 +230,52 @@ def test_failures_first_and_replay_reproduces_them(failing_report):
     _, row, _ = replay(results, run)
     assert row["I9_pass"] is False
     assert np.float64(row["I9_margin"]) == margin
+
+
+@pytest.mark.parametrize("which", ["smoke_report", "failing_report"])
+def test_failures_are_diagnosed_where_they_appear(which, request, tmp_path):
+    """Each violated invariant's failure block holds its diagnosis (sentences from the data, the
+    violated quantity of its worst run against the bound, the certificate for I4); the worst-run
+    headings name the invariants each run violates, checked against the results table."""
+    from ncsverify.results import DESIGN_FILE, read_results
+
+    results, html = request.getfixturevalue(which)
+    seen = load_in_browser(html, tmp_path / "chromium")
+    assert seen["rc"] == (0, 0) and seen["console"] == [] and seen["requests"] == []
+    doc = lxml.html.fromstring(seen["dom"])
+    summary = json.loads((results / "summary.json").read_text())
+    table = read_results(results).set_index("run_index")
+    kept = set(json.loads((results / "manifest.json").read_text())["kept_traces"])
+    violated = [n for n, s in summary["invariants"].items() if s["enabled"] and s["violations"]]
+    assert violated, "the fixture campaign should violate an invariant"
+    shown = {d.get("data-invariant") for d in doc.xpath('//div[@class="diagnosis"]')}
+    assert shown == set(violated)
+    for name in violated:
+        block = doc.get_element_by_id(f"diagnosis-{name}")
+        facts = [li.text_content() for li in block.xpath('.//ul[@class="diagnosis-facts"]/li')]
+        n = summary["invariants"][name]["violations"]
+        assert any(f"worst points of the {n} violating run" in f for f in facts), facts
+        worst = summary["invariants"][name]["violating_runs"][0]["run"]
+        figures = block.xpath(f'.//figure[@id="fig-violation-{name}-{worst}"]//img')
+        notes = block.xpath('.//p[contains(@class, "trace-note")]')
+        assert figures or notes
+        if worst in kept and name != "I10":
+            assert figures, f"{name}: the kept trace of run {worst} should be drawn"
+            assert figures[0].get("src").startswith("data:image/svg+xml;base64,")
+            assert not notes, notes[0].text_content()  # the trace records the margin per step
+    if "I4" in violated:
+        record = json.loads((results / DESIGN_FILE).read_text())
+        rows = doc.get_element_by_id("diagnosis-I4").xpath(
+            './/table[@class="certificate-near"]//tr[@data-piece]')
+        assert [float(r.get("data-rho")) for r in rows] == [
+            p["rho_v"] for p in record["designs"][0]["pieces"]]
+    for div in doc.xpath('//section[@id="drilldown"]/div[@data-run]'):
+        run = int(div.get("data-run"))
+        heading = div.xpath("h3")[0]
+        flags = {n: table.loc[run, f"{n}_pass"] for n in summary["invariants"]
+                 if f"{n}_pass" in table.columns}
+        expected = [n for n, v in flags.items() if v is not pd.NA and v is not None and not v]
+        got = heading.get("data-violated").split()
+        assert sorted(got) == sorted(expected), heading.text_content()
+        text = heading.text_content()
+        assert ("violates " + ", ".join(got)) in text if got else "violates nothing" in text

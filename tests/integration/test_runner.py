@@ -17,6 +17,7 @@ from _smoke import short_smoke_text
 
 from ncsverify._kernels import kernels
 from ncsverify.campaign import RunSpec, load_campaign
+from ncsverify.ci_report import CampaignSummary
 from ncsverify.invariants import INVARIANTS
 from ncsverify.results import DESIGN_FILE, chunk_files, read_results
 from ncsverify.runner import controller_design, design_key, replay, run_campaign
@@ -36,9 +37,9 @@ def _comparable(df: pd.DataFrame) -> pd.DataFrame:
     return df.reset_index(drop=True)  # every column: no wall time is recorded
 
 
-def _verdict(summary: dict) -> dict:
+def _verdict(summary: CampaignSummary) -> dict:
     """The summary without what is measured in wall time (reported beside the verdict)."""
-    return {k: v for k, v in summary.items() if k not in ("latency", "results_dir")}
+    return {k: v for k, v in summary.to_json().items() if k not in ("latency", "results_dir")}
 
 
 def test_same_table_verdict_and_traces_for_workers_dask_and_a_loaded_machine(tmp_path):
@@ -259,9 +260,9 @@ def test_a_missing_chunk_is_recomputed_never_overwriting_and_gaps_fail_the_verdi
     from ncsverify.ci_report import campaign_summary
 
     gap = campaign_summary(read_results(out), spec, results_dir=out)
-    assert not gap["complete"] and gap["verdict"] in ("error", "fail")  # never pass or unsure
+    assert not gap.complete and gap.verdict in ("error", "fail")  # never pass or unsure
     outcome = run_campaign(spec, out_dir=out, chunk_runs=1, resume=True)
     for name, frame in kept.items():  # the surviving chunks are untouched
         pd.testing.assert_frame_equal(pd.read_parquet(out / "chunks" / name), frame)
     assert sorted(outcome.table["run_index"]) == [0, 1, 2]
-    assert outcome.summary["complete"] is True
+    assert outcome.summary.complete is True

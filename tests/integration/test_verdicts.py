@@ -76,19 +76,19 @@ options = [
                     + "\n[invariants]\nI3 = { target_p = 0.9 }\n")  # fmt: skip
     outcome = run_campaign(load_campaign(path), out_dir=tmp_path / "out")
     s = outcome.summary
-    assert 0 < s["runs_errored"] < 6
-    assert "no moving equilibrium" in s["error_messages"][0]["message"]
-    assert s["verdict"] in ("error", "fail")  # never pass with errored runs that could matter
-    assert s["invariants"]["I1"]["decision"] == "errored"  # hard: an error could hide a violation
+    assert 0 < s.runs_errored < 6
+    assert "no moving equilibrium" in s.error_messages[0].message
+    assert s.verdict in ("error", "fail")  # never pass with errored runs that could matter
+    assert s.invariants["I1"].decision == "errored"  # hard: an error could hide a violation
 
 
 def test_a_baseline_campaign_is_not_gated_on_the_clf_relaxation(tmp_path):
     path = _campaign(tmp_path, "baseline", runs=2,
                      **{'kind = "mpc"\nsolver = "exact"': 'kind = "baseline"'})  # fmt: skip
     summary = run_campaign(load_campaign(path), out_dir=tmp_path / "out").summary
-    assert summary["invariants"]["I5"]["decision"] == "not-applicable"
-    assert summary["not_applicable"] == ["I5", "I6"]  # λ* and its ramp (18)
-    assert "I5" not in summary["inconclusive_gates"] + summary["failed_gates"]
+    assert summary.invariants["I5"].decision == "not-applicable"
+    assert summary.not_applicable == ("I5", "I6")  # λ* and its ramp (18)
+    assert "I5" not in summary.inconclusive_gates + summary.failed_gates
 
 
 SEQUENTIAL = """
@@ -123,12 +123,12 @@ def test_sequential_stopping_is_the_prefix_of_a_fixed_campaign_and_resumes(tmp_p
     path = _campaign(tmp_path, "sequential", runs=30, extra=SEQUENTIAL, **design)
     spec = load_campaign(path)
     seq = run_campaign(spec, out_dir=tmp_path / "seq", chunk_runs=2)
-    s = seq.summary["invariants"]["I3"]
+    s = seq.summary.invariants["I3"]
     # p0 = 0.6 against p1 = 0.15 (indifference 4): each clean run multiplies the ratio by
     # 0.85/0.4, so 4 clean runs pass it (log 20 / log 2.125 = 3.97); batches of 3 stop at 6.
-    assert s["decision"] == "pass" and s["decided_at"] == 4 and s["procedure"] == "sprt"
-    assert seq.summary["runs_done"] == 6 and seq.summary["runs_planned"] == 6
-    assert seq.summary["verdict"] == "pass" and seq.summary["complete"]
+    assert s.decision == "pass" and s.decided_at == 4 and s.procedure == "sprt"
+    assert seq.summary.runs_done == 6 and seq.summary.runs_planned == 6
+    assert seq.summary.verdict == "pass" and seq.summary.complete
 
     fixed_text = path.read_text().replace('stopping = "sequential"', 'stopping = "fixed"')
     fixed_path = tmp_path / "fixed.toml"
@@ -147,7 +147,7 @@ def test_sequential_stopping_is_the_prefix_of_a_fixed_campaign_and_resumes(tmp_p
     pd.testing.assert_frame_equal(resumed.table, seq.table)
     # The design record is written again, equal to the uninterrupted one.
     assert (partial / DESIGN_FILE).read_text() == (tmp_path / "seq" / DESIGN_FILE).read_text()
-    assert resumed.summary["invariants"]["I3"]["decided_at"] == 4
+    assert resumed.summary.invariants["I3"].decided_at == 4
 
 
 def test_until_decided_flag_and_cap(tmp_path):
@@ -177,15 +177,15 @@ def test_runs_whose_assumptions_failed_are_excluded_from_the_guarantees(tmp_path
     age_failed = table["I9_pass"].astype("boolean") == False  # noqa: E712
     assert age_failed.any(), "the loss process should break the age bound in some run"
     for name in ("I3", "I4"):
-        s = summary["invariants"][name]
+        s = summary.invariants[name]
         flags = table[f"{name}_pass"].astype("boolean")
         inside = flags[~age_failed.fillna(False)]
-        assert s["checked"] == int(inside.notna().sum())
-        assert s["violations"] == int((inside == False).sum())  # noqa: E712
-        assert s["excluded"] == int((age_failed.fillna(False) & flags.notna()).sum()) > 0
-        assert s["depends_on"] == ["I9"] and s["role"] == "guarantee"
-    assert summary["invariants"]["I9"]["decision"] == "not-gated"  # reported, not gated
-    assert "excluded because an assumption (I9) failed" in summary["invariants"]["I3"]["reading"]
+        assert s.checked == int(inside.notna().sum())
+        assert s.violations == int((inside == False).sum())  # noqa: E712
+        assert s.excluded == int((age_failed.fillna(False) & flags.notna()).sum()) > 0
+        assert s.depends_on == ("I9",) and s.role == "guarantee"
+    assert summary.invariants["I9"].decision == "not-gated"  # reported, not gated
+    assert "excluded because an assumption (I9) failed" in summary.invariants["I3"].reading
 
 
 def test_latency_is_measured_apart_on_deterministically_chosen_steps(tmp_path):
@@ -194,11 +194,11 @@ def test_latency_is_measured_apart_on_deterministically_chosen_steps(tmp_path):
     spec = load_campaign(path)
     first = run_campaign(spec, out_dir=tmp_path / "a")
     second = run_campaign(spec, out_dir=tmp_path / "b", n_jobs=2)
-    lat = first.summary["latency"]
+    lat = first.summary.latency
     # The steps come from deterministic data only: the same ones in both executions.
     chosen = [(m["run"], m["step"], m["work"], m["chosen"]) for m in lat["steps"]]
     assert chosen == [(m["run"], m["step"], m["work"], m["chosen"])
-                      for m in second.summary["latency"]["steps"]]  # fmt: skip
+                      for m in second.summary.latency["steps"]]  # fmt: skip
     # The run with the largest work comes first, with its largest-work step.
     table = first.table
     top = table.sort_values(["solver_work_max", "run_index"], ascending=[False, True]).iloc[0]
@@ -207,7 +207,7 @@ def test_latency_is_measured_apart_on_deterministically_chosen_steps(tmp_path):
     assert all(m["repeats"] == 3 and 0 < m["min_s"] <= m["median_s"] for m in lat["steps"])
     assert lat["machine"]["cores"] and lat["gate"]
     # No machine solves a step in a nanosecond: the opt-in gate fails the campaign...
-    assert lat["decision"] == "fail" and first.summary["verdict"] == "fail"
-    assert "I7_latency" in first.summary["failed_gates"]
+    assert lat["decision"] == "fail" and first.summary.verdict == "fail"
+    assert "I7_latency" in first.summary.failed_gates
     # ... while the evidence about the runs is untouched by it.
-    assert first.summary["invariants"] == second.summary["invariants"]
+    assert first.summary.invariants == second.summary.invariants

@@ -11,7 +11,13 @@ from lxml import etree
 from scipy import stats
 
 from ncsverify.campaign import expand, load_campaign
-from ncsverify.ci_report import campaign_summary, junit_xml, write_junit, write_summary_json
+from ncsverify.ci_report import (
+    CampaignSummary,
+    campaign_summary,
+    junit_xml,
+    write_junit,
+    write_summary_json,
+)
 from ncsverify.results import INVARIANT_NAMES, InvariantRecord, make_row, results_frame
 
 ROOT = Path(__file__).parents[2]
@@ -57,7 +63,7 @@ def _validate(schemas, text):
 def test_passing_campaign(schemas, paper, tmp_path):
     df = _table(paper)
     summary = campaign_summary(df, paper, results_dir=tmp_path)
-    assert summary["verdict"] == "pass" and summary["exit_code"] == 0
+    assert summary.verdict == "pass" and summary.exit_code == 0
     doc = _validate(schemas, junit_xml(summary, timestamp=STAMP, hostname="ci"))
     suite = doc.find("testsuite")
     assert suite.get("name") == "paper-acceleration"
@@ -73,9 +79,9 @@ def test_failing_campaign_names_worst_runs_and_replay(schemas, paper, tmp_path):
     fail = {"I3": set(range(0, 1000, 50)), "I4": {7}, "I8": set(range(300))}
     df = _table(paper, fail=fail, errors={999})
     summary = campaign_summary(df, paper, results_dir=tmp_path / "res")
-    assert summary["failed_gates"] == ["I3"]
-    assert summary["verdict"] == "fail" and summary["exit_code"] == 1
-    assert summary["runs_errored"] == 1 and summary["errored_runs"] == [999]
+    assert summary.failed_gates == ("I3",)
+    assert summary.verdict == "fail" and summary.exit_code == 1
+    assert summary.runs_errored == 1 and summary.errored_runs == (999,)
     path = write_junit(tmp_path / "junit.xml", summary, timestamp=STAMP, hostname="ci")
     doc = _validate(schemas, path.read_text().split("\n", 1)[1])
     cases = {c.get("name"): c for c in doc.iter("testcase")}
@@ -83,14 +89,14 @@ def test_failing_campaign_names_worst_runs_and_replay(schemas, paper, tmp_path):
     assert failure is not None and cases["I4"].find("failure") is None
     assert cases["I8"].find("failure") is None
     k = paper.keep.worst_per_invariant
-    worst = summary["invariants"]["I3"]["violating_runs"]
+    worst = summary.invariants["I3"].violating_runs
     assert len(worst) == k
     for w in worst:
-        assert f"run {w['run']}: margin" in failure.text
-        assert f"python -m ncsverify replay {tmp_path / 'res'} --run {w['run']}" in failure.text
+        assert f"run {w.run}: margin" in failure.text
+        assert f"python -m ncsverify replay {tmp_path / 'res'} --run {w.run}" in failure.text
     assert cases["runs"].find("error") is not None
     # The errored run could have been a counterexample to the hard I1: undecided.
-    assert summary["errored_gates"] == ["I1"]
+    assert summary.errored_gates == ("I1",)
     assert cases["I1"].find("error").get("type") == "EvidenceIncomplete"
     assert doc.find("testsuite").get("errors") == "2"
 
@@ -117,6 +123,8 @@ def test_json_summary_equals_statistics_from_the_table(paper, tmp_path):
     assert back["error_messages"] == [
         {"message": "RuntimeError: diverged", "runs": 2, "first_run": 10}
     ]
+    # The file reads back into the same object (non-finite numbers aside, none here).
+    assert CampaignSummary.from_json(back) == summary
 
 
 def _expected_decision(inv, k, n, errored, conf=0.95):
@@ -145,7 +153,7 @@ def test_inconclusive_gates_are_skipped_with_the_runs_that_would_decide_them(sch
     m["runs"] = 3
     spec = parse_campaign(m)
     summary = campaign_summary(_table(spec), spec, results_dir=tmp_path)
-    assert summary["verdict"] == "inconclusive" and summary["exit_code"] == 3
+    assert summary.verdict == "inconclusive" and summary.exit_code == 3
     doc = _validate(schemas, junit_xml(summary, timestamp=STAMP, hostname="ci"))
     case = next(c for c in doc.iter("testcase") if c.get("name") == "I3")
     skipped = case.find("skipped")
@@ -162,11 +170,11 @@ def test_all_runs_errored_is_an_error_verdict_not_a_failed_gate(schemas, tmp_pat
     m["runs"] = 4
     spec = parse_campaign(m)
     summary = campaign_summary(_table(spec, errors={0, 1, 2, 3}), spec, results_dir=tmp_path)
-    assert summary["verdict"] == "error" and summary["exit_code"] == 4
-    assert summary["failed_gates"] == [] and summary["runs_errored"] == 4
+    assert summary.verdict == "error" and summary.exit_code == 4
+    assert summary.failed_gates == () and summary.runs_errored == 4
     doc = _validate(schemas, junit_xml(summary, timestamp=STAMP, hostname="ci"))
     assert doc.find(".//failure") is None
-    assert doc.find("testsuite").get("errors") == str(1 + len(summary["errored_gates"]))
+    assert doc.find("testsuite").get("errors") == str(1 + len(summary.errored_gates))
     assert "RuntimeError: diverged" in doc.find(".//testcase[@name='runs']/error").get("message")
 
 
@@ -181,5 +189,5 @@ def test_disabled_invariant_is_skipped(schemas, tmp_path):
     doc = _validate(schemas, junit_xml(summary, timestamp=STAMP, hostname="ci"))
     case = next(c for c in doc.iter("testcase") if c.get("name") == "I6")
     assert case.find("skipped").get("message") == "disabled in the campaign"
-    assert summary["invariants"]["I6"]["decision"] == "disabled"
-    assert "I6" not in summary["inconclusive_gates"]
+    assert summary.invariants["I6"].decision == "disabled"
+    assert "I6" not in summary.inconclusive_gates

@@ -112,7 +112,7 @@ def write_synthetic(
     )  # fmt: skip
     write_summary_json(out / "summary.json", campaign_summary(table, spec, results_dir=out))
     runs = [json.loads(t) for t in table["run_spec_json"]]
-    write_summary_json(out / DESIGN_FILE, design_record(runs))
+    write_summary_json(out / DESIGN_FILE, design_record(runs, spec))
     return out
 
 
@@ -369,16 +369,18 @@ def test_bin_margins_matches_a_groupby():
     np.testing.assert_array_equal(b.runs, g.size().to_numpy())
 
 
-def test_summary_is_recomputed_when_absent(tmp_path):
+def test_a_folder_without_its_summary_is_refused_in_one_line(tmp_path, capsys):
+    """The report reads the verdict recorded at campaign time and never recomputes it: without
+    summary.json the command exits 2 naming the file and the fix."""
+    from ncsverify.cli import main
+
     spec = small_spec(runs=6)
     folder = write_synthetic(tmp_path / "res", spec, seed=6, violate={"I4": np.arange(6) < 2})
-    expected = json.loads((folder / "summary.json").read_text())
     (folder / "summary.json").unlink()
-    html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
-    cells = verdict_cells(lxml.html.fromstring(html))
-    for name, s in expected["invariants"].items():
-        assert int(cells[name]["violations"]) == s["violations"]
-        assert float(cells[name]["upper"]) == s["upper"]
+    assert main(["report", str(folder), "-o", str(tmp_path / "index.html")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "summary.json" in err[0] and "--resume" in err[0]
+    assert not (tmp_path / "index.html").exists()
 
 
 def test_cli_report_errors_exit_2(tmp_path, capsys):
@@ -429,12 +431,14 @@ def _recorded_sections(html: str) -> list[str]:
 def test_report_reads_the_design_record_and_rebuilds_nothing(
     failing_set, failing_report, tmp_path, monkeypatch
 ):
-    """At render time no controller design and no delay process is built: the page's certificate
-    table and declared τmax come from design.json, unchanged from the page drawn from it. (The
-    campaign text is re-validated, and the schema probes each channel's table with the network
-    module: the only delay processes built, by ncsverify.campaign.schema.)"""
+    """At render time no controller design and no delay process is built and the campaign is
+    not re-validated: the page's certificate table and declared τmax come from design.json,
+    unchanged from the page drawn from it."""
     import sys
 
+    import ncsverify.campaign
+    import ncsverify.campaign.schema
+    import ncsverify.ci_report
     import ncsverify.network
     import ncsverify.runner
     import ncsverify.sim.controller_node
@@ -446,6 +450,8 @@ def test_report_reads_the_design_record_and_rebuilds_nothing(
         (ncsverify.runner, "controller_design"), (ncsverify.runner, "_design"),
         (ncsverify.runner, "design_record"), (ncsverify.runner, "delay_process_from_config"),
         (ncsverify.sim.controller_node, "design_controller"),
+        (ncsverify.campaign, "parse_campaign"), (ncsverify.campaign.schema, "parse_campaign"),
+        (ncsverify.ci_report, "campaign_summary"),
     ]:  # fmt: skip
         monkeypatch.setattr(module, name, refuse)
     build, callers = ncsverify.network.delay_process_from_config, []
@@ -456,7 +462,7 @@ def test_report_reads_the_design_record_and_rebuilds_nothing(
 
     monkeypatch.setattr(ncsverify.network, "delay_process_from_config", recording)
     html = render_report(failing_set, tmp_path / "index.html").read_text(encoding="utf-8")
-    assert set(callers) <= {"ncsverify.campaign.schema"}
+    assert callers == []
     before = _recorded_sections(failing_report[1])
     assert len(before) == 3 and _recorded_sections(html) == before
     assert 'id="certificate-unrecorded"' not in html

@@ -10,7 +10,7 @@ import numpy as np
 from test_report_render import small_spec, write_synthetic
 
 from ncsverify.invariants import INVARIANTS, LABELS, resolve_options, shown_margin, shown_unit
-from ncsverify.report import render as R
+from ncsverify.report import data as R
 from ncsverify.report import render_report
 
 
