@@ -318,6 +318,7 @@ class Quantity:
     lo: np.ndarray
     hi: np.ndarray
     value_hi: np.ndarray | None = None  # a range per step (u^d over the interval)
+    note: str = ""  # how to read the drawing, when the bound is not the set itself
 
 
 def _cols(frame: pd.DataFrame, *names: str) -> bool:
@@ -379,14 +380,18 @@ def quantity(rs: ResultsSet, name: str, frame: pd.DataFrame, run: int, k: int) -
             lo = np.column_stack([frame[f"wxc_lo{i + 1}"].to_numpy(float) for i in range(m)])
             hi = np.column_stack([frame[f"wxc_hi{i + 1}"].to_numpy(float) for i in range(m)])
             lo, hi = lo - reach, hi + reach
-            label = "prediction error e_{i} against W (12), its extent in x{i}"
+            label = "prediction error e_{i} against the extent of W (12) in x{i}"
         else:
             return None
         if "frozen" in frame.columns:  # the open-mode prediction does not model x1 (§6.5)
             frozen = frame["frozen"].to_numpy(bool)
             v[frozen, 0] = np.nan
         i = _binding(v, lo, hi, k)
-        return Quantity(label=label.format(i=i + 1), value=v[:, i], lo=lo[:, i], hi=hi[:, i])
+        note = "" if name == "I4" else (
+            "W = B_d Wu ⊕ Wx_k is not a box: the shaded band is its extent in one coordinate, so "
+            "an error inside every band can still lie outside W; the margin below is W's own.")
+        return Quantity(label=label.format(i=i + 1), value=v[:, i], lo=lo[:, i], hi=hi[:, i],
+                        note=note)  # fmt: skip
     if name == "I5" and _cols(frame, "lam", "ramp"):
         return Quantity(label="λ*_k against the ramp (18) (V units)",
                         value=frame["lam"].to_numpy(float), lo=np.zeros(n),
@@ -446,7 +451,7 @@ def _figure(rs: ResultsSet, name: str, run: int, t_worst: float,
         pieces=frame["piece"].to_numpy() if "piece" in frame.columns else None,
         title=f"Run {run}: {name} against its bound (worst at t = {fmt(t_mark, 4)} s)",
     )  # fmt: skip
-    note = None
+    note = q.note if q is not None and q.note else None
     if step is None:
         note = (f"This trace holds no per-step margin of {name} (kept before it was recorded): "
                 "only the signal is drawn.")  # fmt: skip

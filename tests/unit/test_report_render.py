@@ -505,8 +505,10 @@ def test_a_folder_without_the_design_record_says_so(failing_set, tmp_path):
     html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
     doc = lxml.html.fromstring(html)
     assert not doc.xpath('//table[@class="certificate"]')
-    for note in ("certificate-unrecorded", "declared-unrecorded"):
+    for note in ("certificate-unrecorded", "declared-unrecorded", "campaign-unrecorded"):
         assert DESIGN_FILE in doc.get_element_by_id(note).text_content()
+    # The sampled inputs are still read from the table, without their distributions.
+    assert "(campaign not recorded)" in html
     declared = [tr.xpath("td")[2].text_content() for tr in doc.xpath("//tr")
                 if len(tr.xpath("td")) == 4 and "_to_" in tr.xpath("td")[0].text_content()]
     assert declared == ["unknown", "unknown"]
