@@ -140,7 +140,7 @@ def _design_of(rs: ResultsSet, run: int) -> dict[str, Any] | None:
 
 # ------------------------------------------------------------------------------------------
 # The numbers.
-def _when(name: str, t: np.ndarray, frames: Frames) -> list[str]:
+def _when(t: np.ndarray, frames: Frames) -> list[str]:
     """Sentences on when the worst points fall (``t``: the violating runs' t_worst)."""
     t = t[np.isfinite(t)]
     if not t.size:
@@ -148,10 +148,14 @@ def _when(name: str, t: np.ndarray, frames: Frames) -> list[str]:
     q50, q90 = np.quantile(t, [0.5, 0.9])
     durations = [float(f["t_s"].iloc[-1] + _ts(f)) for f in frames.values() if len(f) > 1]
     of = f" of the {fmt(max(durations), 3)} s runs" if durations else ""
-    out = [
-        f"The worst points of the {t.size} violating runs lie between t = {fmt(t.min(), 3)} s "
-        f"and {fmt(t.max(), 3)} s{of} (median {fmt(q50, 3)} s, 90 % by {fmt(q90, 3)} s)."
-    ]
+    if t.size == 1:
+        out = [f"The worst point of the 1 violating run lies at t = {fmt(t[0], 3)} s{of}."]
+    else:
+        out = [
+            f"The worst points of the {t.size} violating runs lie between t = "
+            f"{fmt(t.min(), 3)} s and {fmt(t.max(), 3)} s{of} (median {fmt(q50, 3)} s, 90 % by "
+            f"{fmt(q90, 3)} s)."
+        ]
     ends = [e for e in (launch_end_s(f) for f in frames.values()) if e is not None]
     if ends:
         window = float(np.median(ends))
@@ -234,6 +238,11 @@ def _where(
             text += (f"; the most frequent change there: “{names.get(a, a)}” → "
                      f"“{names.get(b, b)}” (in {count})")  # fmt: skip
         out.append(text + ".")
+        if name in _LOOK_BACK and switched >= 0.8 * looked:
+            # (11) and (12) predict the history with one affine model (docs/method.md §5, §8).
+            out.append(f"So {switched / looked:.0%} of these worst points follow a piece change "
+                       f"inside the window over which {_LOOK_BACK[name]} assumes one affine "
+                       "model of the plant.")  # fmt: skip
     if mismatch:
         out.append(f"In {mismatch} of {n} the controller's model piece (from its stale "
                    "measurement) differed from the plant's at that time.")  # fmt: skip
@@ -482,7 +491,7 @@ def diagnoses(rs: ResultsSet, frames: Frames) -> list[Diagnosis]:
         bad = rs.passed(name) == 0
         table = rs.table[bad].sort_values([mcol, "run_index"], kind="stable")
         runs = [(int(r), float(t)) for r, t in zip(table["run_index"], table[tcol], strict=True)]
-        sentences = _when(name, table[tcol].to_numpy(float), frames)
+        sentences = _when(table[tcol].to_numpy(float), frames)
         where, pieces = _where(rs, name, [(r, t) for r, t in runs if r in frames], frames)
         if not any(r in frames for r, _ in runs):
             where = ["No violating run's trace was kept, so the plant's piece at the worst time "

@@ -254,7 +254,7 @@ def test_failures_are_diagnosed_where_they_appear(which, request, tmp_path):
         block = doc.get_element_by_id(f"diagnosis-{name}")
         facts = [li.text_content() for li in block.xpath('.//ul[@class="diagnosis-facts"]/li')]
         n = summary["invariants"][name]["violations"]
-        assert any(f"worst points of the {n} violating run" in f for f in facts), facts
+        assert any(f" of the {n} violating run" in f for f in facts), facts
         worst = summary["invariants"][name]["violating_runs"][0]["run"]
         figures = block.xpath(f'.//figure[@id="fig-violation-{name}-{worst}"]//img')
         notes = block.xpath('.//p[contains(@class, "trace-note")]')
@@ -269,6 +269,16 @@ def test_failures_are_diagnosed_where_they_appear(which, request, tmp_path):
             './/table[@class="certificate-near"]//tr[@data-piece]')
         assert [float(r.get("data-rho")) for r in rows] == [
             p["rho_v"] for p in record["designs"][0]["pieces"]]
+    # The kept traces' per-step margins are the campaign's: their minimum over time is the
+    # run's worst margin in the results table (a trace is re-simulated in another batch, and
+    # results are bit-identical whatever the batching).
+    for run in kept:
+        frame = pd.read_parquet(results / "traces" / f"run_{run:06d}.parquet")
+        for name in summary["invariants"]:
+            col = f"margin_{name}"
+            if col not in frame.columns or not frame[col].notna().any():
+                continue
+            assert frame[col].min() == table.loc[run, f"{name}_margin"], (run, name)
     for div in doc.xpath('//section[@id="drilldown"]/div[@data-run]'):
         run = int(div.get("data-run"))
         heading = div.xpath("h3")[0]
