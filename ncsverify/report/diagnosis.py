@@ -249,7 +249,7 @@ def _where(
     uncertified = sum(int(r["runs"]) for r in rows if r["certified"] is False)
     if uncertified and rho:
         out.append(f"{uncertified} of {n} worst points lie in pieces the design's P does not "
-                   "certify (ρ_V ≥ 1; table below).")  # fmt: skip
+                   "certify (ρ_V ≥ 1 in the certificate table).")  # fmt: skip
     return out, rows
 
 

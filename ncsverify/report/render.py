@@ -41,6 +41,7 @@ from ncsverify.report.page import environment, json_for_script, write_page
 from ncsverify.results import DESIGN_FILE, INVARIANT_NAMES
 
 __all__ = [
+    "GENERIC_TEMPLATE",
     "OPTIONAL_SECTIONS",
     "OptionalSection",
     "render_comparison",
@@ -48,18 +49,25 @@ __all__ = [
 ]
 
 
+#: The template of an optional section that brings none of its own.
+GENERIC_TEMPLATE = "_optional.html.j2"
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class OptionalSection:
     """A section a separate module adds to the report (before the provenance).
 
     ``template`` names a file under ``ncsverify/report/templates/`` that renders the section's
-    body from ``context`` (available to it as ``section``); ``key`` is its HTML id.
+    body from ``context`` (available to it as ``section``); the default,
+    :data:`GENERIC_TEMPLATE`, draws ``context``'s ``paragraphs`` (texts), ``tables``
+    (``{"caption", "head", "rows"}``) and ``figures`` (``figures.embed`` results). ``key`` is
+    its HTML id.
     """
 
     key: str
     title: str
-    template: str
     context: Mapping[str, Any]
+    template: str = GENERIC_TEMPLATE
 
 
 SectionBuilder = Callable[[ResultsSet, Mapping[int, pd.DataFrame]], OptionalSection | None]

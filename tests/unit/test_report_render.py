@@ -516,3 +516,30 @@ def test_a_folder_without_the_design_record_says_so(failing_set, tmp_path):
     declared = [tr.xpath("td")[2].text_content() for tr in doc.xpath("//tr")
                 if len(tr.xpath("td")) == 4 and "_to_" in tr.xpath("td")[0].text_content()]
     assert declared == ["unknown", "unknown"]
+
+
+def test_an_optional_section_is_rendered_before_the_provenance(failing_set, tmp_path, monkeypatch):
+    """A module adds a section through render.OPTIONAL_SECTIONS: it is numbered after the worst
+    runs, listed in the contents, its text escaped; a builder returning None adds nothing."""
+    from ncsverify.report import render as R
+
+    seen = []
+
+    def extra(rs, frames):
+        seen.append((rs.summary.campaign, sorted(frames)))
+        return R.OptionalSection(key="extra-section", title="An extra section", context={
+            "paragraphs": ["<b>not bold</b>"],
+            "tables": [{"caption": "t", "head": ["a", "b"], "rows": [[1, 2]]}],
+        })  # fmt: skip
+
+    monkeypatch.setattr(R, "OPTIONAL_SECTIONS", (extra, lambda rs, frames: None))
+    html = render_report(failing_set, tmp_path / "index.html").read_text(encoding="utf-8")
+    doc = lxml.html.fromstring(html)
+    section = doc.get_element_by_id("extra-section")
+    assert section.xpath("h2")[0].text_content() == "11. An extra section"
+    assert doc.xpath('//section[@id="provenance"]/h2')[0].text_content() == "12. Provenance"
+    assert doc.xpath('//nav//a[@href="#extra-section"]')
+    assert "&lt;b&gt;not bold&lt;/b&gt;" in html and not section.xpath(".//b")
+    assert [c.text_content() for c in section.xpath(".//td")] == ["1", "2"]
+    kept = json.loads((failing_set / "manifest.json").read_text())["kept_traces"]
+    assert seen == [("synthetic", sorted(kept))]
