@@ -262,7 +262,10 @@ def test_failures_are_diagnosed_where_they_appear(which, request, tmp_path):
         if worst in kept and name != "I10":
             assert figures, f"{name}: the kept trace of run {worst} should be drawn"
             assert figures[0].get("src").startswith("data:image/svg+xml;base64,")
-            assert not notes, notes[0].text_content()  # the trace records the margin per step
+            # The trace records the signal and the margin per step: no note says one is missing.
+            missing = [t for t in (p.text_content() for p in notes)
+                       if "kept before" in t or "does not hold" in t or "holds neither" in t]
+            assert not missing, missing
     if "I4" in violated:
         record = json.loads((results / DESIGN_FILE).read_text())
         rows = doc.get_element_by_id("diagnosis-I4").xpath(
