@@ -140,8 +140,9 @@ def _design_of(rs: ResultsSet, run: int) -> dict[str, Any] | None:
 
 # ------------------------------------------------------------------------------------------
 # The numbers.
-def _when(t: np.ndarray, frames: Frames) -> list[str]:
-    """Sentences on when the worst points fall (``t``: the violating runs' t_worst)."""
+def _when(runs: Sequence[tuple[int, float]], frames: Frames) -> list[str]:
+    """Sentences on when the worst points fall (``runs``: the violating runs' (run, t_worst))."""
+    t = np.array([w for _, w in runs], dtype=float)
     t = t[np.isfinite(t)]
     if not t.size:
         return ["No violating run has a worst time (the violation is of unknown time)."]
@@ -157,13 +158,33 @@ def _when(t: np.ndarray, frames: Frames) -> list[str]:
             f"{fmt(q90, 3)} s)."
         ]
     ends = [e for e in (launch_end_s(f) for f in frames.values()) if e is not None]
-    if ends:
-        window = float(np.median(ends))
+    window = float(np.median(ends)) if ends else math.nan
+    if ends and window > 0:
         inside = int((t <= window).sum())
         out.append(
             f"{inside} of {t.size} ({inside / t.size:.0%}) lie in the launch window, the first "
             f"{fmt(window, 3)} s (the median over {len(ends)} kept traces of when the plant "
             f"first stays {fmt(SETTLED_S)} s in one piece)."
+        )
+    elif ends:
+        out.append(f"The plant starts settled (in the {len(ends)} kept traces it stays "
+                   f"{fmt(SETTLED_S)} s in its first piece): the run has no launch window.")
+    # Against the reference: how long after its last change before the worst point.
+    after = []
+    for run, w in runs:
+        frame = frames.get(run)
+        if frame is None or "reference" not in frame.columns or not math.isfinite(w):
+            continue
+        ref, ts = frame["reference"].to_numpy(float), frame["t_s"].to_numpy(float)
+        changes = ts[1:][ref[1:] != ref[:-1]]
+        before = changes[changes <= w]
+        if before.size:
+            after.append(w - float(before[-1]))
+    if after:
+        out.append(
+            f"In {len(after)} kept violating run{'s' if len(after) > 1 else ''} the worst "
+            f"point follows the last reference change before it by {fmt(min(after), 3)} to "
+            f"{fmt(max(after), 3)} s (median {fmt(float(np.median(after)), 3)} s)."
         )
     return out
 
@@ -491,7 +512,7 @@ def diagnoses(rs: ResultsSet, frames: Frames) -> list[Diagnosis]:
         bad = rs.passed(name) == 0
         table = rs.table[bad].sort_values([mcol, "run_index"], kind="stable")
         runs = [(int(r), float(t)) for r, t in zip(table["run_index"], table[tcol], strict=True)]
-        sentences = _when(table[tcol].to_numpy(float), frames)
+        sentences = _when(runs, frames)
         where, pieces = _where(rs, name, [(r, t) for r, t in runs if r in frames], frames)
         if not any(r in frames for r, _ in runs):
             where = ["No violating run's trace was kept, so the plant's piece at the worst time "
