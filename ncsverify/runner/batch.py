@@ -80,7 +80,7 @@ def simulate_group(
     sim = first.simulation
     plants = [build_plant(run.plant) for run in runs]
     target = plants[0] if all(r.plant == first.plant for r in runs) else PlantBatch(plants)
-    propagator = Propagator(target, substep_s=substep_s(first))  # type: ignore[arg-type]
+    propagator = Propagator(target, substep_s=substep_s(first))
     profiles = [reference_profile(run) for run in runs]
     reference = np.stack([p.sample(design.Ts_s, K) for p in profiles])
     starts = [plant.steady_state(p.start_value) for plant, p in zip(plants, profiles, strict=True)]
@@ -210,10 +210,7 @@ def trace_runs(
         trace, design, plants = simulate_group(group)
         results = check_group(trace, design, plants, group, invariants)[0] if invariants else None
         for r, (run, plant) in enumerate(zip(group, plants, strict=True)):
-            frame = trace.run_frame(
-                r, output=plant.output, axle_wrap=getattr(plant, "axle_wrap", None),
-                mode_of_piece=plant.mode_of_piece,
-            )  # fmt: skip
+            frame = trace.run_frame(r, plant=plant)
             if results is not None:
                 frame = pd.concat([frame, verification_columns(trace, design, results, r)],
                                   axis=1)  # fmt: skip
@@ -239,6 +236,7 @@ def verification_columns(
     for i in range(trace.X.shape[2]):
         data[f"x_min{i + 1}"] = np.full(K, float(c.x_min[i]))
         data[f"x_max{i + 1}"] = np.full(K, float(c.x_max[i]))
-        for name in ("wxc_lo", "wxc_hi", "Bd_hat"):
-            data[f"{name}{i + 1}"] = trace.arrays[name][r, :, i]
+        data[f"wxc_lo{i + 1}"] = trace.wxc_lo[r, :, i]
+        data[f"wxc_hi{i + 1}"] = trace.wxc_hi[r, :, i]
+        data[f"Bd_hat{i + 1}"] = trace.Bd_hat[r, :, i]
     return pd.DataFrame(data)
