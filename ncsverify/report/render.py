@@ -38,6 +38,7 @@ from ncsverify.report.compare import render_comparison
 from ncsverify.report.data import ResultsSet, load_results_set
 from ncsverify.report.diagnosis import diagnoses, drilldown
 from ncsverify.report.page import environment, json_for_script, write_page
+from ncsverify.report.sensitivity_section import sensitivity_section
 from ncsverify.results import DESIGN_FILE, INVARIANT_NAMES
 
 __all__ = [
@@ -192,6 +193,7 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
         "latency": S.latency_section(rs),
         "decision": S.decision_section(rs),
         "parameters": S.parameter_section(rs, enabled),
+        "sensitivity": sensitivity_section(rs, enabled),
         "baseline": S.baseline_section(rs, enabled),
         "drilldown": drill,
         "drilldown_invariants": sum(

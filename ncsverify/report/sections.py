@@ -440,23 +440,11 @@ def decision_section(rs: ResultsSet) -> dict[str, Any]:
     return {"figure": fig}
 
 
-def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Rank correlation (NaN when either side is constant or fewer than 3 pairs)."""
-    ok = np.isfinite(x) & np.isfinite(y)
-    if ok.sum() < 3:
-        return math.nan
-    rx = pd.Series(x[ok]).rank().to_numpy()
-    ry = pd.Series(y[ok]).rank().to_numpy()
-    if rx.std() == 0 or ry.std() == 0:
-        return math.nan
-    return float(np.corrcoef(rx, ry)[0, 1])
-
-
 def parameter_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
-    """Per sampled input: a binned figure of every margin, and one matrix row of drivers."""
+    """Per sampled input: a binned figure of every margin."""
     df = rs.table
     series = rs.series(names)
-    figures, matrix = [], []
+    figures = []
     for path in sampled_columns(rs):
         col = df[path]
         text = is_text(col)
@@ -473,20 +461,7 @@ def parameter_section(rs: ResultsSet, names: Sequence[str]) -> dict[str, Any]:
                 "by its value; a red point marks a bin holding a violating run.",
             )
         )  # fmt: skip
-        cells = []
-        for s in series:
-            p = rs.passed(s.name)
-            checked = ~np.isnan(p)
-            if categories is not None:
-                parts = []
-                for c in categories:
-                    sel = checked & (values == c)
-                    parts.append(f"{c}: {int((p[sel] == 0).sum())}/{int(sel.sum())}")
-                cells.append("; ".join(parts))
-            else:
-                cells.append(fmt(spearman(values, np.asarray(s.margin, dtype=float)), 2))
-        matrix.append({"path": path, "unit": unit, "text": text, "cells": cells})
-    return {"figures": figures, "matrix": matrix, "names": list(names)}
+    return {"figures": figures}
 
 
 def _controller_kinds(rs: ResultsSet) -> np.ndarray:
