@@ -163,6 +163,16 @@ class InvariantDeclaration:
         Campaign defaults: whether it decides the verdict, and whether one violation fails it
         (``[invariants] IN = {gate = ..., hard = ...}`` overrides them). An assumption never
         gates by default (the guarantees are judged where it held).
+    worst_row_lag : int
+        Its worst time is stamped this many samples after the trace row that produced it (I2
+        judges the state reached at t_{k+1}).
+    window_set : str
+        The paper's equation of the set it checks against, when that set is built from the
+        a + b samples before t_k ((11), (12)); empty otherwise. The report relates failures to
+        piece changes inside that window.
+    rests_on_clf : bool
+        Whether it rests on the CLF's certified decrease (§6.1), so that the report shows the
+        certificate next to its failures.
     """
 
     name: str
@@ -176,6 +186,9 @@ class InvariantDeclaration:
     meaning: str = ""
     gate: bool = True
     hard: bool = False
+    worst_row_lag: int = 0
+    window_set: str = ""
+    rests_on_clf: bool = False
 
 
 #: Every invariant, in the order of results tables and reports (reasons: module docstring).
@@ -189,6 +202,7 @@ REGISTRY: tuple[InvariantDeclaration, ...] = (
                          "within (5)"),
     # The drivetrain's bounded states (31)–(32) are the engine and wheel speeds.
     InvariantDeclaration(name="I2", role="guarantee", unit="state units", depends_on=("I9",),
+                         worst_row_lag=1,
                          label="bounded states within (31)–(32)",
                          meaning="the bounded states stay within (31)–(32)",
                          plant_units=(("drivetrain", "rad/s"),)),
@@ -196,15 +210,18 @@ REGISTRY: tuple[InvariantDeclaration, ...] = (
                          label="realised forward disturbance u^d (2) inside Wu (4)/(6)",
                          meaning="the realised input disturbance u^d (2) stays in Wu (4)/(6)"),
     InvariantDeclaration(name="I4", role="guarantee", unit="box widths", depends_on=("I9",),
+                         window_set="(11)", rests_on_clf=True,
                          label="realised feedback disturbance x^d (7) inside the box Wx_k (11)",
                          meaning="the realised state disturbance x^d (7) stays in the box Wx_k "
                          "(11)"),
     # λ* relaxes the decrease of V (18), so it is measured in units of V.
     InvariantDeclaration(name="I5", role="guarantee", unit="V units", depends_on=("I9",),
+                         rests_on_clf=True,
                          label="0 ≤ λ*_k ≤ ramp (18)",
                          meaning="the relaxation λ*_k of Problem 2 stays between 0 and the ramp "
                          "(18)"),
     InvariantDeclaration(name="I6", role="guarantee", unit="relative", depends_on=("I9",),
+                         rests_on_clf=True,
                          label="λ*_k → 0 at the end of every reachable reference segment",
                          meaning="λ*_k falls below its tolerance at the end of every reachable "
                          "reference segment"),
@@ -219,6 +236,7 @@ REGISTRY: tuple[InvariantDeclaration, ...] = (
     # I8 checks the model (12) itself and may fail where I3 and I4 hold (docs/method.md §8): a
     # finding to report, so it does not gate by default.
     InvariantDeclaration(name="I8", role="guarantee", unit="box widths", depends_on=("I9",),
+                         window_set="(12)", rests_on_clf=True,
                          gate=False,
                          label="realised one-step prediction error inside W (12)",
                          meaning="the controller's realised one-step prediction error stays in "
@@ -241,18 +259,18 @@ DEPENDS_ON: dict[str, tuple[str, ...]] = {d.name: d.depends_on for d in REGISTRY
 LABELS: dict[str, str] = {d.name: d.label for d in REGISTRY}
 UNITS: dict[str, str] = {d.name: d.unit for d in REGISTRY}
 MEANINGS: dict[str, str] = {d.name: d.meaning for d in REGISTRY}
-_BY_NAME: dict[str, InvariantDeclaration] = {d.name: d for d in REGISTRY}
+DECLARATIONS: dict[str, InvariantDeclaration] = {d.name: d for d in REGISTRY}
 
 
 def shown_unit(name: str, plant: str | None = None) -> str:
     """The unit a margin of ``name`` is shown in (on ``plant``, a plant kind, if known)."""
-    d = _BY_NAME[name]
+    d = DECLARATIONS[name]
     return d.shown_unit or dict(d.plant_units).get(plant or "", d.unit)
 
 
 def shown_margin(name: str, value: float) -> float:
     """A stored margin of ``name`` in its shown unit (:func:`shown_unit`)."""
-    return float(value) * _BY_NAME[name].shown_scale
+    return float(value) * DECLARATIONS[name].shown_scale
 
 
 def margin_text(
@@ -291,14 +309,14 @@ DEFAULTS: dict[str, dict[str, float]] = {
 def option_keys(name: str) -> tuple[str, ...]:
     """The options of invariant ``name`` beyond the common ones (gate, tolerance, ...): the keys
     of its :data:`DEFAULTS` besides ``tolerance`` (I6's window and λ tolerance, ...)."""
-    return tuple(k for k in DEFAULTS[_BY_NAME[name].name] if k != "tolerance")
+    return tuple(k for k in DEFAULTS[DECLARATIONS[name].name] if k != "tolerance")
 
 
 def invariant_defaults(name: str) -> dict[str, bool]:
     """``{"gate", "hard"}`` of invariant ``name`` when a campaign does not say: an assumption
     is reported, not gated, unless the campaign says it must hold (e.g. delays it samples
     within the design bound); the guarantees are judged where it held."""
-    d = _BY_NAME[name]
+    d = DECLARATIONS[name]
     return {"gate": d.gate and d.role != "assumption", "hard": d.hard}
 
 

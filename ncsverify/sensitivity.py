@@ -441,8 +441,24 @@ class SobolAnalysis:
     confidence: float = CONFIDENCE
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SampledDesign:
+    """What Sobol' indices need of a campaign: its design kind, sampled paths (in order), number
+    of runs and seed — from a :class:`CampaignSpec` (:meth:`of`) or a recorded campaign."""
+
+    kind: str
+    paths: tuple[str, ...]
+    runs: int
+    seed: int
+
+    @classmethod
+    def of(cls, spec: CampaignSpec) -> SampledDesign:
+        return cls(kind=spec.design.kind, paths=tuple(p for p, _ in spec.dimensions()),
+                   runs=spec.runs, seed=spec.seed)  # fmt: skip
+
+
 def sobol_indices(
-    spec: CampaignSpec, table: pd.DataFrame, names: Sequence[str], *,
+    design: SampledDesign, table: pd.DataFrame, names: Sequence[str], *,
     resamples: int = RESAMPLES, confidence: float = CONFIDENCE,
 ) -> list[SobolAnalysis]:
     """Sobol' indices of each invariant in ``names`` for a ``design.kind = "saltelli"`` campaign
@@ -450,20 +466,20 @@ def sobol_indices(
     runs violate it and some do not."""  # fmt: skip
     from ncsverify.campaign.saltelli import saltelli_base_samples
 
-    if not DESIGNS[spec.design.kind].variance_based:
+    if not DESIGNS[design.kind].variance_based:
         raise ConfigError(
             f"Sobol' indices need a variance-based design (design.kind = 'saltelli'), got "
-            f"{spec.design.kind!r}"
+            f"{design.kind!r}"
         )
-    paths = tuple(p for p, _ in spec.dimensions())
-    n_base = saltelli_base_samples(spec.runs, len(paths))
+    paths = design.paths
+    n_base = saltelli_base_samples(design.runs, len(paths))
     if "run_index" in table.columns:
         table = table.sort_values("run_index", kind="stable").reset_index(drop=True)
     complete = "run_index" in table.columns and table["run_index"].tolist() == list(
-        range(spec.runs)
+        range(design.runs)
     )
     out = []
-    seed = int(np.random.SeedSequence(spec.seed, spawn_key=(3,)).generate_state(1)[0]) | 1
+    seed = int(np.random.SeedSequence(design.seed, spawn_key=(3,)).generate_state(1)[0]) | 1
     for name in names:
         checked, violated, margin = _checked(table, name)
         targets = (("margin", margin), ("violation", violated.astype(float)))
@@ -474,14 +490,14 @@ def sobol_indices(
                 reason = (f"N = {n_base} base points are too few to say anything (at least "
                           f"{MIN_SOBOL_BASE}, i.e. runs = {MIN_SOBOL_BASE * (len(paths) + 2)})")
             elif not complete or not checked.all():
-                missing = spec.runs - int(checked.sum()) if complete else spec.runs - len(table)
-                reason = (f"{missing} of the design's {spec.runs} runs have no finite {name} "
+                missing = design.runs - int(checked.sum()) if complete else design.runs - len(table)
+                reason = (f"{missing} of the design's {design.runs} runs have no finite {name} "
                           "margin (errored, not checked or missing): Sobol' estimators need "
                           "every run of the design")  # fmt: skip
             elif target == "margin" and not np.isfinite(y).all():
                 reason = f"{int((~np.isfinite(y)).sum())} runs have an infinite margin"
             elif np.ptp(y) == 0:
-                reason = (f"the {target} of {name} is the same in all {spec.runs} runs: no "
+                reason = (f"the {target} of {name} is the same in all {design.runs} runs: no "
                           "variance to apportion")  # fmt: skip
             else:
                 reason = None

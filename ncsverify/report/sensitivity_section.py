@@ -29,6 +29,7 @@ from ncsverify.sensitivity import (
     RESAMPLES,
     WORST_SHARE,
     RsaAnalysis,
+    SampledDesign,
     SobolAnalysis,
     sensitivity,
     sobol_indices,
@@ -163,19 +164,25 @@ def _rows(a: RsaAnalysis) -> list[dict[str, str]]:
     ]  # fmt: skip
 
 
-def analysed_invariants(summary: dict[str, Any], enabled: Sequence[str]) -> list[str]:
+def analysed_invariants(summary: Any, enabled: Sequence[str]) -> list[str]:
     """The gated invariants and the assumptions, in the page's order."""
-    inv = summary["invariants"]
+    inv = summary.invariants
     return [n for n in enabled
-            if inv.get(n, {}).get("gated") or ROLES.get(n) == "assumption"]  # fmt: skip
+            if (n in inv and inv[n].gated) or ROLES.get(n) == "assumption"]  # fmt: skip
 
 
 def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
     """The context of ``_sensitivity.html.j2`` for the results set ``rs`` (a
     ``ncsverify.report.render.ResultsSet``) and its enabled invariants."""
     names = analysed_invariants(rs.summary, enabled)
-    dims = [p for p, _ in rs.spec.dimensions()] if rs.spec is not None else []
-    seed = int(rs.spec.seed) if rs.spec is not None else 0
+    rec = rs.campaign  # the campaign as recorded at campaign time (None: not recorded)
+    dims = [p for p, _ in rec.dimensions] if rec is not None else []
+    seed = int(rec.config["seed"]) if rec is not None else 0
+    kind = str(rec.section("design").get("kind") or DESIGNS.default) if rec is not None else ""
+    design = None
+    if rec is not None and kind in DESIGNS and DESIGNS[kind].variance_based:
+        design = SampledDesign(kind=kind, paths=tuple(dims), runs=int(rec.config["runs"]),
+                               seed=seed)  # fmt: skip
     # A few kept traces check that the delays drawn again are the runs' own.
     traces = {i: t for i in rs.kept[:TRACES_CHECKED] if (t := rs.trace(i)) is not None}
     factors, results = sensitivity(rs.table, dims, names, seed=seed, traces=traces)
@@ -200,9 +207,8 @@ def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
                        "tables": [{"title": _title(a), "rows": _rows(a)}
                                   for a in (pf, mg) if a.effects]})  # fmt: skip
     sobol = []
-    variance_based = rs.spec is not None and DESIGNS[rs.spec.design.kind].variance_based
-    if rs.spec is not None and variance_based:
-        for s in sobol_indices(rs.spec, rs.table, names):
+    if design is not None:
+        for s in sobol_indices(design, rs.table, names):
             label = f"{s.invariant}: Sobol' indices of the {s.target}"
             fig = None
             if s.reason is None:
@@ -211,7 +217,7 @@ def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
                     title=label,
                     alt=f"First-order and total Sobol' indices of {s.invariant}'s {s.target} "
                     "per sampled input, with intervals.",
-                    caption=f"Saltelli design, N = {s.n_base} base points ({rs.spec.runs} runs). "
+                    caption=f"Saltelli design, N = {s.n_base} base points ({design.runs} runs). "
                     f"Whiskers: ±{CONFIDENCE:.0%} bootstrap interval half-width "
                     f"({s.resamples} resamples, SALib).",
                 )  # fmt: skip
@@ -219,7 +225,7 @@ def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
     n_checked = len(rs.table)
     return {
         "names": names, "blocks": blocks, "few": few, "sobol_figures": sobol,
-        "variance_based": variance_based,
+        "variance_based": design is not None,
         "n": n_checked, "min_runs": MIN_RUNS, "min_group": MIN_GROUP,
         "n_factors": len(factors.keys), "n_dims": len(dims), "near": f"{NEAR_TAU_MAX:g}",
         "features": list(FEATURES.values()), "delay_problem": factors.problem,

@@ -17,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 from ncsverify._malloc import reuse_freed_memory
@@ -88,11 +88,14 @@ def simulate_chunk(
     return simulate_runs([RunSpec.from_dict(d) for d in run_dicts], invariants)
 
 
-def trace_chunk(run_dicts: list[dict[str, Any]]) -> list[tuple[int, bytes]]:
+def trace_chunk(
+    run_dicts: list[dict[str, Any]], invariants: Mapping[str, Mapping[str, Any]]
+) -> list[tuple[int, bytes]]:
     """Worker entry point for kept traces: ``(run index, Parquet bytes)`` per run, serialised in
-    the worker so the parent only writes files."""
-    out = []
-    for run, frame in trace_runs([RunSpec.from_dict(d) for d in run_dicts]):
+    the worker so the parent only writes files (``invariants``: the campaign's options, for the
+    per-step margins the traces record)."""
+    out: list[tuple[int, bytes]] = []
+    for run, frame in trace_runs([RunSpec.from_dict(d) for d in run_dicts], invariants):
         buffer = io.BytesIO()
         frame.to_parquet(buffer, index=False)
         out.append((run.index, buffer.getvalue()))

@@ -198,11 +198,45 @@ def simulate_runs(runs: Sequence[RunSpec], invariants: InvariantOptions) -> list
     return [rows[run.index] for run in runs]
 
 
-def trace_runs(runs: Sequence[RunSpec]) -> list[tuple[RunSpec, pd.DataFrame]]:
-    """Full per-step traces of ``runs`` (re-simulated from their seeds), one frame each."""
+def trace_runs(
+    runs: Sequence[RunSpec], invariants: InvariantOptions | None = None
+) -> list[tuple[RunSpec, pd.DataFrame]]:
+    """Full per-step traces of ``runs`` (re-simulated from their seeds), one frame each.
+
+    With ``invariants`` (the campaign's options) each frame also holds what the report draws a
+    violation against (:func:`verification_columns`)."""
     out = []
     for group in compatible_groups(runs):
-        trace, _, plants = simulate_group(group)
+        trace, design, plants = simulate_group(group)
+        results = check_group(trace, design, plants, group, invariants)[0] if invariants else None
         for r, (run, plant) in enumerate(zip(group, plants, strict=True)):
-            out.append((run, trace.run_frame(r, plant=plant)))
+            frame = trace.run_frame(r, plant=plant)
+            if results is not None:
+                frame = pd.concat([frame, verification_columns(trace, design, results, r)],
+                                  axis=1)  # fmt: skip
+            out.append((run, frame))
     return out
+
+
+def verification_columns(
+    trace: BatchTrace, design: ControllerDesign, results: Mapping[str, InvariantResult], r: int
+) -> pd.DataFrame:
+    """Run ``r``'s per-step margin of every checked invariant (``margin_<name>``, as
+    ``check_invariants`` computed it) and the bounds they are checked against: the input box
+    (30), the state bounds (31)–(32), the half-width of Wu, the controller's own box Wx_k and
+    prediction input vector of (12) (docs/method.md §8)."""
+    c = design.model.constraints
+    K = trace.n_steps
+    data: dict[str, np.ndarray] = {
+        f"margin_{name}": np.asarray(res.step_margin[r], dtype=float)
+        for name, res in results.items()
+    }
+    data["u_min"], data["u_max"] = np.full(K, float(c.u_min)), np.full(K, float(c.u_max))
+    data["wu"] = np.full(K, float(trace.wu))
+    for i in range(trace.X.shape[2]):
+        data[f"x_min{i + 1}"] = np.full(K, float(c.x_min[i]))
+        data[f"x_max{i + 1}"] = np.full(K, float(c.x_max[i]))
+        data[f"wxc_lo{i + 1}"] = trace.wxc_lo[r, :, i]
+        data[f"wxc_hi{i + 1}"] = trace.wxc_hi[r, :, i]
+        data[f"Bd_hat{i + 1}"] = trace.Bd_hat[r, :, i]
+    return pd.DataFrame(data)

@@ -25,6 +25,7 @@ from ncsverify import _kernels
 from ncsverify._pool import stop_workers
 from ncsverify.campaign import CampaignSpec, RunSpec, expand
 from ncsverify.ci_report import (
+    CampaignSummary,
     campaign_summary,
     not_applicable,
     with_latency,
@@ -71,13 +72,13 @@ class CampaignOutcome:
 
     results_dir: Path
     table: pd.DataFrame
-    summary: dict[str, Any]
+    summary: CampaignSummary
     #: True if the folder already held these complete results and nothing was simulated.
     reused: bool = False
 
     @property
     def exit_code(self) -> int:
-        return int(self.summary["exit_code"])
+        return self.summary.exit_code
 
 
 
@@ -132,7 +133,7 @@ def _lost_rows(task: tuple, cause: str) -> list[dict[str, Any]]:
 
 
 def _lost_traces(task: tuple, cause: str) -> list[tuple[int, bytes]]:
-    (run_dicts,) = task
+    run_dicts, _ = task
     say(f"warning: no full trace kept for runs {[d['index'] for d in run_dicts]}: {cause}")
     return []
 
@@ -160,7 +161,8 @@ def keep_traces(
     specs = ok.set_index("run_index")["run_spec_json"]
     dicts = [json.loads(specs.loc[i]) for i in chosen]
     n_jobs = max(1, int(pool["n_jobs"]))
-    tasks = [(dicts[i::n_jobs],) for i in range(n_jobs) if dicts[i::n_jobs]]
+    options = invariant_options(spec)
+    tasks = [(dicts[i::n_jobs], options) for i in range(n_jobs) if dicts[i::n_jobs]]
     folder = out / "traces"
     folder.mkdir(parents=True, exist_ok=True)
     say(f"re-simulating the {len(chosen)} kept runs for their full traces")
@@ -291,7 +293,7 @@ def _run_in_folder(
         kept = keep_traces(spec, table, out, pool)
     finally:
         stop_workers()  # every chunk is on disk by now, or the campaign is being interrupted
-    write_summary_json(out / DESIGN_FILE, design_record(recorded_runs(table)))
+    write_summary_json(out / DESIGN_FILE, design_record(recorded_runs(table), spec))
     t_latency = time.perf_counter()
     say("measuring the controller's latency (wall time, reported beside the verdict)")
     latency = measure_latency(spec, table)

@@ -10,7 +10,7 @@ from typing import Any
 
 import pandas as pd
 
-from ncsverify.campaign import RunSpec
+from ncsverify.campaign import CampaignSpec, RunSpec
 from ncsverify.network import delay_process_from_config
 from ncsverify.runner.build import design_for_key, design_key
 from ncsverify.sim.controller_node import ControllerDesign
@@ -36,7 +36,9 @@ def _piece_certificates(design: ControllerDesign, design_reference: float) -> di
     }
 
 
-def design_record(run_specs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+def design_record(
+    run_specs: Sequence[Mapping[str, Any]], spec: CampaignSpec | None = None
+) -> dict[str, Any]:
     """The CLF certificate of every controller design and the declared τmax of every run's delay
     processes, as plain data (``DESIGN_FILE`` beside the results, read by the report).
 
@@ -45,7 +47,10 @@ def design_record(run_specs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     (docs/method.md §6.1; below 1 the piece is certified), or ``error`` when the design cannot
     be built (its runs are error rows). ``declared_tau_max_s``: per channel, aligned with
     ``run_index``, the ``tau_max_s`` of the run's delay process (null when it cannot be built,
-    e.g. a moved trace file). Each design and each distinct process is built once.
+    e.g. a moved trace file). Each design and each distinct process is built once. With
+    ``spec``, ``campaign``: the validated campaign (``config``, its canonical plain data, and
+    ``dimensions``, the sampled inputs with their distributions), so the report never
+    re-validates the campaign text with today's schema.
     """
     groups: dict[str, list[int]] = {}
     for data in run_specs:
@@ -83,7 +88,13 @@ def design_record(run_specs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                 except Exception:  # a moved trace file: the bound is then unknown, not fatal
                     cache[key] = math.nan
             declared[ch].append(cache[key])
+    record: dict[str, Any] = {} if spec is None else {"campaign": {
+        "config": spec.to_config(),
+        "dimensions": [{"path": path, "distribution": dist.to_config()}
+                       for path, dist in spec.dimensions()],
+    }}  # fmt: skip
     return {
+        **record,
         "format": 1,
         "designs": designs,
         "declared_tau_max_s": {"run_index": [int(d["index"]) for d in run_specs], **declared},

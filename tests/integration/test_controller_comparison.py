@@ -89,7 +89,7 @@ def test_clf_invariants_are_judged_on_the_runs_where_they_apply(tmp_path):
     spec = parse_campaign(_campaign(BOTH, runs=4))
     outcome = run_campaign(spec, out_dir=tmp_path / "out", progress=False)
     summary = outcome.summary
-    assert summary["not_applicable"] == []
+    assert list(summary.not_applicable) == []
     table = outcome.table
     kinds = table["controller.kind"].astype(str).to_numpy()
     assert list(kinds) == ["mpc", "baseline", "mpc", "baseline"]
@@ -97,9 +97,9 @@ def test_clf_invariants_are_judged_on_the_runs_where_they_apply(tmp_path):
         passed = table[f"{name}_pass"]
         assert passed[kinds == "baseline"].isna().all()
         assert passed[kinds == "mpc"].notna().all()
-        entry = summary["invariants"][name]
-        assert entry["checked"] == 2 and entry["gated"] and entry["applicable"]
-    assert summary["invariants"]["I1"]["checked"] == 4
+        entry = summary.invariants[name]
+        assert entry.checked == 2 and entry.gated and entry.applicable
+    assert summary.invariants["I1"].checked == 4
     html = render_report(tmp_path / "out", tmp_path / "index.html").read_text(encoding="utf-8")
     section = html[html.index('id="baseline"') : html.index('id="drilldown"')]
     assert "Controllers side by side" in section and "data:image/svg+xml;base64," in section

@@ -174,7 +174,7 @@ def _dummy_controller() -> ControllerEntry:
 
 
 def test_a_new_controller_is_accepted_by_schema_cli_and_report():
-    from ncsverify.report.render import kind_label
+    from ncsverify.report.sections import kind_label
 
     with CONTROLLERS.temporarily(_dummy_controller()):
         spec = parse_campaign(
@@ -192,7 +192,7 @@ def test_a_new_controller_is_accepted_by_schema_cli_and_report():
 
 
 def test_a_new_plant_is_accepted_by_schema_and_report():
-    from ncsverify.report.render import kind_label
+    from ncsverify.report.sections import kind_label
     from ncsverify.runner import build_plant
 
     entry = PlantEntry(name="dummy-plant", label="dummy servo", unit="rad",
@@ -228,7 +228,7 @@ def test_a_new_delay_process_is_accepted_by_the_schema():
 
 
 def test_a_new_design_is_accepted_by_the_schema_and_samples():
-    from ncsverify.report.render import kind_label
+    from ncsverify.report.sections import kind_label
 
     def factory(rng, n, dims, design):
         return np.full((n, len(dims)), 0.25)

@@ -112,7 +112,7 @@ def write_synthetic(
     )  # fmt: skip
     write_summary_json(out / "summary.json", campaign_summary(table, spec, results_dir=out))
     runs = [json.loads(t) for t in table["run_spec_json"]]
-    write_summary_json(out / DESIGN_FILE, design_record(runs))
+    write_summary_json(out / DESIGN_FILE, design_record(runs, spec))
     return out
 
 
@@ -369,16 +369,18 @@ def test_bin_margins_matches_a_groupby():
     np.testing.assert_array_equal(b.runs, g.size().to_numpy())
 
 
-def test_summary_is_recomputed_when_absent(tmp_path):
+def test_a_folder_without_its_summary_is_refused_in_one_line(tmp_path, capsys):
+    """The report reads the verdict recorded at campaign time and never recomputes it: without
+    summary.json the command exits 2 naming the file and the fix."""
+    from ncsverify.cli import main
+
     spec = small_spec(runs=6)
     folder = write_synthetic(tmp_path / "res", spec, seed=6, violate={"I4": np.arange(6) < 2})
-    expected = json.loads((folder / "summary.json").read_text())
     (folder / "summary.json").unlink()
-    html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
-    cells = verdict_cells(lxml.html.fromstring(html))
-    for name, s in expected["invariants"].items():
-        assert int(cells[name]["violations"]) == s["violations"]
-        assert float(cells[name]["upper"]) == s["upper"]
+    assert main(["report", str(folder), "-o", str(tmp_path / "index.html")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "summary.json" in err[0] and "--resume" in err[0]
+    assert not (tmp_path / "index.html").exists()
 
 
 def test_cli_report_errors_exit_2(tmp_path, capsys):
@@ -429,12 +431,14 @@ def _recorded_sections(html: str) -> list[str]:
 def test_report_reads_the_design_record_and_rebuilds_nothing(
     failing_set, failing_report, tmp_path, monkeypatch
 ):
-    """At render time no controller design and no delay process is built: the page's certificate
-    table and declared τmax come from design.json, unchanged from the page drawn from it. (The
-    campaign text is re-validated, and the schema probes each channel's table with the network
-    module: the only delay processes built, by ncsverify.campaign.schema.)"""
+    """At render time no controller design and no delay process is built and the campaign is
+    not re-validated: the page's certificate table and declared τmax come from design.json,
+    unchanged from the page drawn from it."""
     import sys
 
+    import ncsverify.campaign
+    import ncsverify.campaign.schema
+    import ncsverify.ci_report
     import ncsverify.network
     import ncsverify.runner.build
     import ncsverify.runner.records
@@ -450,6 +454,8 @@ def test_report_reads_the_design_record_and_rebuilds_nothing(
         (ncsverify.runner.records, "delay_process_from_config"),
         (ncsverify.runner.build, "delay_process_from_config"),
         (ncsverify.sim.controller_node, "design_controller"),
+        (ncsverify.campaign, "parse_campaign"), (ncsverify.campaign.schema, "parse_campaign"),
+        (ncsverify.ci_report, "campaign_summary"),
     ]:  # fmt: skip
         monkeypatch.setattr(module, name, refuse)
     build, callers = ncsverify.network.delay_process_from_config, []
@@ -470,7 +476,7 @@ def test_report_reads_the_design_record_and_rebuilds_nothing(
     monkeypatch.setattr(ncsverify.sensitivity, "delays_of", no_delays)
     html = render_report(failing_set, tmp_path / "index.html").read_text(encoding="utf-8")
     assert "The delay features are missing: the delays could not be drawn again" in html
-    assert set(callers) <= {"ncsverify.campaign.schema"}
+    assert callers == []
     before = _recorded_sections(failing_report[1])
     assert len(before) == 3 and _recorded_sections(html) == before
     assert 'id="certificate-unrecorded"' not in html
@@ -513,8 +519,37 @@ def test_a_folder_without_the_design_record_says_so(failing_set, tmp_path):
     html = render_report(folder, tmp_path / "index.html").read_text(encoding="utf-8")
     doc = lxml.html.fromstring(html)
     assert not doc.xpath('//table[@class="certificate"]')
-    for note in ("certificate-unrecorded", "declared-unrecorded"):
+    for note in ("certificate-unrecorded", "declared-unrecorded", "campaign-unrecorded"):
         assert DESIGN_FILE in doc.get_element_by_id(note).text_content()
+    # The sampled inputs are still read from the table, without their distributions.
+    assert "(campaign not recorded)" in html
     declared = [tr.xpath("td")[2].text_content() for tr in doc.xpath("//tr")
                 if len(tr.xpath("td")) == 4 and "_to_" in tr.xpath("td")[0].text_content()]
     assert declared == ["unknown", "unknown"]
+
+
+def test_an_optional_section_is_rendered_before_the_provenance(failing_set, tmp_path, monkeypatch):
+    """A module adds a section through render.OPTIONAL_SECTIONS: it is numbered after the worst
+    runs, listed in the contents, its text escaped; a builder returning None adds nothing."""
+    from ncsverify.report import render as R
+
+    seen = []
+
+    def extra(rs, frames):
+        seen.append((rs.summary.campaign, sorted(frames)))
+        return R.OptionalSection(key="extra-section", title="An extra section", context={
+            "paragraphs": ["<b>not bold</b>"],
+            "tables": [{"caption": "t", "head": ["a", "b"], "rows": [[1, 2]]}],
+        })  # fmt: skip
+
+    monkeypatch.setattr(R, "OPTIONAL_SECTIONS", (extra, lambda rs, frames: None))
+    html = render_report(failing_set, tmp_path / "index.html").read_text(encoding="utf-8")
+    doc = lxml.html.fromstring(html)
+    section = doc.get_element_by_id("extra-section")
+    assert section.xpath("h2")[0].text_content() == "11. An extra section"
+    assert doc.xpath('//section[@id="provenance"]/h2')[0].text_content() == "12. Provenance"
+    assert doc.xpath('//nav//a[@href="#extra-section"]')
+    assert "&lt;b&gt;not bold&lt;/b&gt;" in html and not section.xpath(".//b")
+    assert [c.text_content() for c in section.xpath(".//td")] == ["1", "2"]
+    kept = json.loads((failing_set / "manifest.json").read_text())["kept_traces"]
+    assert seen == [("synthetic", sorted(kept))]

@@ -26,6 +26,7 @@ from ncsverify.sensitivity import (
     MIN_RUNS,
     MIN_SOBOL_BASE,
     Factors,
+    SampledDesign,
     analyse_invariant,
     delay_features,
     rsa,
@@ -209,7 +210,7 @@ def test_sobol_indices_of_the_ishigami_function_match_the_closed_form():
         return np.sin(x[:, 0]) + a * np.sin(x[:, 1]) ** 2 + b * x[:, 2] ** 4 * np.sin(x[:, 0])
 
     table = _sobol_table(spec, ishigami)
-    (margin, violation) = sobol_indices(spec, table, ["I3"])
+    (margin, violation) = sobol_indices(SampledDesign.of(spec), table, ["I3"])
     # Ishigami & Homma (1990); Sobol' & Levitan (1999): the partial variances.
     pi4, pi8 = math.pi**4, math.pi**8
     v1 = 0.5 * (1 + b * pi4 / 5) ** 2
@@ -236,7 +237,7 @@ def test_sobol_indices_of_a_linear_model_are_its_variance_shares():
     spec = _saltelli(1024 * 5, params, seed=2)
     coef = np.array([1.0, 1.0, 0.0])
     table = _sobol_table(spec, lambda x: x @ coef)
-    (margin, _) = sobol_indices(spec, table, ["I3"])
+    (margin, _) = sobol_indices(SampledDesign.of(spec), table, ["I3"])
     variances = coef**2 * np.array([1.0, 4.0, 1.0]) / 12  # Var U(0, w) = w²/12
     want = variances / variances.sum()  # additive: S1 = ST = the variance share
     for got in (margin.s1, margin.st):
@@ -247,11 +248,12 @@ def test_sobol_indices_need_a_saltelli_design_every_run_and_enough_of_them():
     spec = _saltelli(MIN_SOBOL_BASE * 5, UNIFORM3)
     table = _sobol_table(spec, lambda x: x[:, 0])
     table.loc[3, "I3_pass"] = pd.NA
-    margin, _ = sobol_indices(spec, table, ["I3"])
+    margin, _ = sobol_indices(SampledDesign.of(spec), table, ["I3"])
     assert margin.reason is not None and f"1 of the design's {spec.runs} runs" in margin.reason
     small = _saltelli((MIN_SOBOL_BASE // 2) * 5, UNIFORM3)
-    margin, _ = sobol_indices(small, _sobol_table(small, lambda x: x[:, 0]), ["I3"])
+    table = _sobol_table(small, lambda x: x[:, 0])
+    margin, _ = sobol_indices(SampledDesign.of(small), table, ["I3"])
     assert margin.s1 == () and "too few" in margin.reason
     m = minimal_campaign()
     with pytest.raises(ConfigError, match="saltelli"):
-        sobol_indices(parse_campaign(m), table, ["I3"])
+        sobol_indices(SampledDesign.of(parse_campaign(m)), table, ["I3"])
