@@ -36,9 +36,7 @@ def irwin_hall_tail(k: int, t: Fraction | float) -> float:
         return 0.0
     if s >= k:
         return 1.0
-    total = sum(
-        (-1) ** j * math.comb(k, j) * (s - j) ** k for j in range(math.floor(s) + 1)
-    )
+    total = sum((-1) ** j * math.comb(k, j) * (s - j) ** k for j in range(math.floor(s) + 1))
     return float(Fraction(total) / math.factorial(k))
 
 

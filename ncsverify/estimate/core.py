@@ -201,7 +201,7 @@ def cross_entropy(
     budget: int,
     n_per_stage: int = 1000,
     groups: np.ndarray | None = None,
-    family: str = "exponential",
+    family: str = "normal",
     rho: float = 0.1,
     smoothing: float = 0.7,
     max_stages: int = 30,
@@ -265,8 +265,14 @@ def cross_entropy(
         u, g, lw, stat = _draw(limit_state, rng, family, theta, group, n_per_stage)
         used += n_per_stage
         if np.any(np.isnan(g)):
-            return _refused("cross-entropy", "a margin is NaN (an evaluation failed)", stages,
-                            used, confidence, levels)
+            return _refused(
+                "cross-entropy",
+                "a margin is NaN (an evaluation failed)",
+                stages,
+                used,
+                confidence,
+                levels,
+            )
         order = np.sort(g)
         gamma = max(float(order[n_keep - 1]), 0.0)
         stages.append(_ce_stage("ce-stage", index, u, g, lw, theta, gamma))
@@ -288,7 +294,11 @@ def cross_entropy(
             f"the stages did not reach the failure region (g < 0) within the budget of {budget} "
             f"evaluations ({len(stages)} stages, last elite margin "
             f"{levels[-1] if levels else math.nan:.3g})",
-            stages, used, confidence, levels)
+            stages,
+            used,
+            confidence,
+            levels,
+        )
 
     # Final sample: independent of the stages given θ, so the estimate is unbiased.
     us: list[np.ndarray] = []
@@ -307,8 +317,14 @@ def cross_entropy(
     u, g, lw = np.concatenate(us), np.concatenate(gs), np.concatenate(lws)
     stages.append(_ce_stage("ce-final", len(stages), u, g, lw, theta, 0.0))
     if np.any(np.isnan(g)):
-        return _refused("cross-entropy", "a margin is NaN (an evaluation failed)", stages, used,
-                        confidence, levels)
+        return _refused(
+            "cross-entropy",
+            "a margin is NaN (an evaluation failed)",
+            stages,
+            used,
+            confidence,
+            levels,
+        )
     p, cov, se = _is_moments(g, lw)
     failed = g < 0
     ess, share = weight_diagnostics(failed, lw)
@@ -318,15 +334,21 @@ def cross_entropy(
     if n_fail == 0:
         refused = f"no failure in the final sample of {g.size}"
     elif k_hat > MAX_PARETO_K:
-        refused = (f"weights degenerate: their tail shape k̂ = {k_hat:.2f} exceeds "
-                   f"{MAX_PARETO_K} (heavy-tailed likelihood ratios; the variance estimate "
-                   "cannot be trusted)")
+        refused = (
+            f"weights degenerate: their tail shape k̂ = {k_hat:.2f} exceeds "
+            f"{MAX_PARETO_K} (heavy-tailed likelihood ratios; the variance estimate "
+            "cannot be trusted)"
+        )
     elif ess < min_ess:
-        refused = (f"weights degenerate: effective sample size {ess:.1f} of the {n_fail} failing "
-                   f"samples is below {min_ess:g}")
+        refused = (
+            f"weights degenerate: effective sample size {ess:.1f} of the {n_fail} failing "
+            f"samples is below {min_ess:g}"
+        )
     elif share > max_weight_share:
-        refused = (f"weights degenerate: one sample carries {share:.2f} of the failing weight "
-                   f"(limit {max_weight_share:g})")
+        refused = (
+            f"weights degenerate: one sample carries {share:.2f} of the failing weight "
+            f"(limit {max_weight_share:g})"
+        )
     z = _z(confidence)
     return Estimate(
         method="cross-entropy",
@@ -346,8 +368,12 @@ def cross_entropy(
 
 
 def _draw(
-    limit_state: LimitState, rng: np.random.Generator, family: str, theta: np.ndarray,
-    group: np.ndarray, n: int,
+    limit_state: LimitState,
+    rng: np.random.Generator,
+    family: str,
+    theta: np.ndarray,
+    group: np.ndarray,
+    n: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``n`` points of the tilted density: cube points, margins, log weights, statistics.
 
@@ -375,19 +401,46 @@ def _is_moments(g: np.ndarray, lw: np.ndarray) -> tuple[float, float, float]:
     return p, (se / p if p > 0 else math.inf), se
 
 
-def _ce_stage(kind: str, index: int, u: np.ndarray, g: np.ndarray, lw: np.ndarray,
-              theta: np.ndarray, threshold: float) -> Stage:
+def _ce_stage(
+    kind: str,
+    index: int,
+    u: np.ndarray,
+    g: np.ndarray,
+    lw: np.ndarray,
+    theta: np.ndarray,
+    threshold: float,
+) -> Stage:
     n = u.shape[0]
-    return Stage(kind=kind, index=index, u=u, margins=g, log_weights=lw, theta=theta.copy(),
-                 threshold=threshold, accepted=np.ones(n, dtype=bool), chain=np.full(n, -1))
+    return Stage(
+        kind=kind,
+        index=index,
+        u=u,
+        margins=g,
+        log_weights=lw,
+        theta=theta.copy(),
+        threshold=threshold,
+        accepted=np.ones(n, dtype=bool),
+        chain=np.full(n, -1),
+    )
 
 
-def _refused(method: str, reason: str, stages: list[Stage], used: int, confidence: float,
-             levels: list[float]) -> Estimate:
-    return Estimate(method=method, probability=None, cov=math.inf, interval=(math.nan, math.nan),
-                    confidence=confidence, n_evaluations=used, n_failures=0, ess=0.0,
-                    max_weight_share=1.0, refused=reason, stages=tuple(stages),
-                    levels=tuple(levels))
+def _refused(
+    method: str, reason: str, stages: list[Stage], used: int, confidence: float, levels: list[float]
+) -> Estimate:
+    return Estimate(
+        method=method,
+        probability=None,
+        cov=math.inf,
+        interval=(math.nan, math.nan),
+        confidence=confidence,
+        n_evaluations=used,
+        n_failures=0,
+        ess=0.0,
+        max_weight_share=1.0,
+        refused=reason,
+        stages=tuple(stages),
+        levels=tuple(levels),
+    )
 
 
 def subset_simulation(
@@ -430,9 +483,19 @@ def subset_simulation(
     u = _to_cube(z)
     g = _margins(limit_state, u)
     used = n
-    stages = [Stage(kind="subset-level", index=0, u=u, margins=g, log_weights=np.zeros(n),
-                    theta=np.zeros(0), threshold=math.inf, accepted=np.ones(n, dtype=bool),
-                    chain=np.full(n, -1))]
+    stages = [
+        Stage(
+            kind="subset-level",
+            index=0,
+            u=u,
+            margins=g,
+            log_weights=np.zeros(n),
+            theta=np.zeros(0),
+            threshold=math.inf,
+            accepted=np.ones(n, dtype=bool),
+            chain=np.full(n, -1),
+        )
+    ]
     chains = np.full(n, -1)
     deltas2: list[float] = []
     ess_levels: list[float] = []
@@ -440,8 +503,9 @@ def subset_simulation(
     p_level = 1.0
     while True:
         if np.any(np.isnan(g)) or np.any(np.isnan(stages[-1].margins)):
-            return _refused("subset", "a margin is NaN (an evaluation failed)", stages, used,
-                            confidence, levels)
+            return _refused(
+                "subset", "a margin is NaN (an evaluation failed)", stages, used, confidence, levels
+            )
         order = np.argsort(g, kind="stable")
         g_sorted = g[order]
         b = 0.5 * (g_sorted[n_seeds - 1] + g_sorted[n_seeds])
@@ -463,18 +527,39 @@ def subset_simulation(
                 f"the failure region (g < 0) was not reached within the budget of {budget} "
                 f"evaluations ({len(levels)} levels, last level margin {b:.3g}, "
                 f"P(g < {b:.3g}) ≈ {p_level:.3g})",
-                stages, used, confidence, levels)
+                stages,
+                used,
+                confidence,
+                levels,
+            )
         seeds = order[:n_seeds]
         z, g, chains, proposals, acceptance = _grow_chains(
-            limit_state, rng, z[seeds], g[seeds], b, sigma, chain_length)
+            limit_state, rng, z[seeds], g[seeds], b, sigma, chain_length
+        )
         used += n - n_seeds
-        stages.append(Stage(kind="subset-level", index=len(stages), u=_to_cube(proposals[0]),
-                            margins=proposals[1], log_weights=np.zeros(n - n_seeds),
-                            theta=np.zeros(0), threshold=float(b), accepted=proposals[2],
-                            chain=proposals[3], acceptance=acceptance))
+        stages.append(
+            Stage(
+                kind="subset-level",
+                index=len(stages),
+                u=_to_cube(proposals[0]),
+                margins=proposals[1],
+                log_weights=np.zeros(n - n_seeds),
+                theta=np.zeros(0),
+                threshold=float(b),
+                accepted=proposals[2],
+                chain=proposals[3],
+                acceptance=acceptance,
+            )
+        )
         if acceptance == 0.0:
-            return _refused("subset", f"no move was accepted at level {len(levels)} (b = {b:.3g})",
-                            stages, used, confidence, levels)
+            return _refused(
+                "subset",
+                f"no move was accepted at level {len(levels)} (b = {b:.3g})",
+                stages,
+                used,
+                confidence,
+                levels,
+            )
         # Between levels only: aim at the 0.44 acceptance rate (Papaioannou et al. 2015, §4).
         sigma = float(np.clip(sigma * math.exp(acceptance - 0.44), 0.05, 0.999))
 
@@ -510,8 +595,13 @@ def _to_cube(z: np.ndarray) -> np.ndarray:
 
 
 def _grow_chains(
-    limit_state: LimitState, rng: np.random.Generator, z0: np.ndarray, g0: np.ndarray, b: float,
-    sigma: float, length: int,
+    limit_state: LimitState,
+    rng: np.random.Generator,
+    z0: np.ndarray,
+    g0: np.ndarray,
+    b: float,
+    sigma: float,
+    length: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, ...], float]:
     """All seeds' chains advanced in lockstep, one batch of ``len(seeds)`` evaluations per step.
 
