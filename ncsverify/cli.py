@@ -523,6 +523,92 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_estimate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "estimate",
+        help="estimate a rare violation probability (importance sampling, subset simulation)",
+        description="Estimate the probability that a run of the campaign violates one "
+        "invariant, far below 1/runs: cross-entropy importance sampling of the campaign's own "
+        "delay, loss and parameter distributions (exact likelihood ratios), or subset "
+        "simulation on the invariant's margin. Every simulated run is written like a campaign "
+        "run and can be replayed.",
+        epilog="exit codes: 0 estimate reported with a coefficient of variation at most "
+        "--target-cov; 2 bad campaign or flag; 3 no estimate (degenerate weights, failure "
+        "region not reached within the budget) or coefficient of variation above the target; "
+        "4 runs errored, or an internal error",
+    )
+    p.add_argument("file", help="campaign TOML file")
+    p.add_argument("--invariant", required=True, help="the invariant whose violation to estimate")
+    p.add_argument(
+        "--method", default="cross-entropy", choices=_Choices("ncsverify.estimate", "METHODS"),
+        help="cross-entropy importance sampling, or subset simulation",
+    )  # fmt: skip
+    p.add_argument("--budget", type=int, default=20_000, help="simulations at most")
+    p.add_argument(
+        "--target-cov", type=float, default=0.3,
+        help="cross-entropy stops its final sample once its coefficient of variation is this",
+    )  # fmt: skip
+    p.add_argument("--seed", type=int, help="the estimator's seed (default: the campaign's)")
+    p.add_argument(
+        "--per-stage", type=int, default=1000,
+        help="simulations per cross-entropy stage or per subset level",
+    )  # fmt: skip
+    p.add_argument(
+        "--tilt", default="normal", choices=_Choices("ncsverify.estimate.core", "FAMILIES"),
+        help="cross-entropy tilt: normal mean shift of Φ⁻¹(u), or exponential tilt of u "
+        "toward an end of each delay's range",
+    )  # fmt: skip
+    p.add_argument(
+        "--segments", type=int, default=8,
+        help="cross-entropy: each channel's messages share one tilt per segment of the run",
+    )  # fmt: skip
+    p.add_argument("--jobs", type=int, default=1, help="worker processes")
+    p.add_argument("--out", help="results folder (default reports/<campaign name>-estimate-<I>)")
+
+    def run(args: argparse.Namespace) -> int:
+        from ncsverify.campaign import load_campaign
+        from ncsverify.estimate.campaign import EstimateSettings, estimate_campaign
+        from ncsverify.runner import default_results_dir
+
+        settings = EstimateSettings(
+            invariant=args.invariant, method=args.method, budget=args.budget,
+            target_cov=args.target_cov, seed=args.seed, per_stage=args.per_stage,
+            tilt=args.tilt, segments=args.segments, jobs=args.jobs,
+        )  # fmt: skip
+        spec = load_campaign(args.file)
+        out = (
+            Path(args.out)
+            if args.out
+            else default_results_dir(f"{spec.name}-estimate-{args.invariant}")
+        )
+        args.results_dir = out
+        command = [_python(), "-m", "ncsverify", *args.argv]
+        outcome = estimate_campaign(spec, settings, out_dir=out, command_line=command)
+        s = outcome.summary
+        if s["reported"]:
+            lo, hi = s["interval"]
+            print(
+                f"{args.invariant}: p = {s['probability']:.4g} "
+                f"({100 * s['confidence']:.0f} % interval {lo:.3g} .. {hi:.3g}, CoV "
+                f"{s['cov']:.3g}, ESS {s['ess']:.0f}) from {s['evaluations']} simulations"
+            )
+            if s["cov"] > settings.target_cov:
+                print(f"coefficient of variation above --target-cov {settings.target_cov}")
+        else:
+            print(f"{args.invariant}: no estimate: {s['refused']}")
+        if outcome.n_errored:
+            print(f"{outcome.n_errored} runs errored: {'; '.join(s['errors'])}")
+        if s["most_likely_failure"] is not None:
+            print(
+                f"most likely failing run: python -m ncsverify replay {out} "
+                f"--run {s['most_likely_failure']}"
+            )
+        print(f"report: {out / 'estimate.html'}")
+        return outcome.exit_code
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ncsverify import __version__
 
@@ -541,6 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_validate(sub)
     _add_run(sub)
     _add_replay(sub)
+    _add_estimate(sub)
     _add_simulate(sub)
     _add_report(sub)
     return parser
