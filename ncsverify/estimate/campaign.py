@@ -103,9 +103,14 @@ class _CampaignLimitState:
     """Points -> the invariant's margin + tolerance; every batch simulated and written."""
 
     def __init__(
-        self, model: InputModel, invariant: str, options: dict[str, dict[str, Any]], out: Path,
-        sampled_paths: Sequence[str], jobs: int,
-    ) -> None:  # fmt: skip
+        self,
+        model: InputModel,
+        invariant: str,
+        options: dict[str, dict[str, Any]],
+        out: Path,
+        sampled_paths: Sequence[str],
+        jobs: int,
+    ) -> None:
         from ncsverify.invariants import resolve_options
 
         self.model, self.invariant, self.options, self.out = model, invariant, options, out
@@ -150,7 +155,7 @@ class _CampaignLimitState:
             row
             for part in _execute(
                 _work, tasks, n_jobs=self.jobs, backend="loky", scheduler=None, on_lost=_lost_rows
-            )  # fmt: skip
+            )
             for row in part
         ]
         return sorted(rows, key=lambda row: int(row["run_index"]))
@@ -213,15 +218,26 @@ def estimate_campaign(
     try:
         if settings.method == "cross-entropy":
             est = cross_entropy(
-                limit, model.dim, rng, budget=settings.budget, n_per_stage=settings.per_stage,
-                groups=model.groups(), family=settings.tilt, target_cov=settings.target_cov,
+                limit,
+                model.dim,
+                rng,
+                budget=settings.budget,
+                n_per_stage=settings.per_stage,
+                groups=model.groups(),
+                family=settings.tilt,
+                target_cov=settings.target_cov,
                 confidence=settings.confidence,
-            )  # fmt: skip
+            )
         else:
             est = subset_simulation(
-                limit, model.dim, rng, budget=settings.budget, n_per_level=settings.per_stage,
-                p0=settings.p0, confidence=settings.confidence,
-            )  # fmt: skip
+                limit,
+                model.dim,
+                rng,
+                budget=settings.budget,
+                n_per_level=settings.per_stage,
+                p0=settings.p0,
+                confidence=settings.confidence,
+            )
     finally:
         if settings.jobs > 1:
             from ncsverify.runner import stop_workers
@@ -234,11 +250,15 @@ def estimate_campaign(
     summary = estimate_summary(est, settings, model, evaluations, limit)
     write_summary_json(out / ESTIMATE_FILE, summary)
     write_manifest(
-        out, campaign_hash=spec.campaign_hash(), seed=spec.seed, campaign_text=spec.text,
-        command_line=list(command_line), timings={"total_s": time.perf_counter() - t0},
+        out,
+        campaign_hash=spec.campaign_hash(),
+        seed=spec.seed,
+        campaign_text=spec.text,
+        command_line=list(command_line),
+        timings={"total_s": time.perf_counter() - t0},
         extra={"runs": limit.count, "invariants": options, "estimate": summary["settings"]},
         started_utc=started,
-    )  # fmt: skip
+    )
     from ncsverify.estimate.page import write_page
 
     write_page(out, summary)
@@ -289,27 +309,35 @@ def _float(x: float | None) -> float | None:
 
 
 def estimate_summary(
-    est: Estimate, settings: EstimateSettings, model: InputModel, evaluations: pd.DataFrame,
+    est: Estimate,
+    settings: EstimateSettings,
+    model: InputModel,
+    evaluations: pd.DataFrame,
     limit: _CampaignLimitState,
-) -> dict[str, Any]:  # fmt: skip
+) -> dict[str, Any]:
     """JSON-ready record of the estimate (``estimate.json``)."""
     failing = evaluations[evaluations["failed"]].sort_values("z_norm", kind="stable")
     failures = [
         {
-            "run_index": int(r.run_index), "stage": f"{r.stage_kind} {int(r.stage)}",
-            "limit_state": float(r.limit_state), "log_weight": float(r.log_weight),
+            "run_index": int(r.run_index),
+            "stage": f"{r.stage_kind} {int(r.stage)}",
+            "limit_state": float(r.limit_state),
+            "log_weight": float(r.log_weight),
             "z_norm": float(r.z_norm),
         }
         for r in failing.head(_LISTED_FAILURES).itertuples()
-    ]  # fmt: skip
+    ]
     labels = model.describe_groups()
     stages = []
     for s in est.stages:
         entry: dict[str, Any] = {
-            "kind": s.kind, "index": s.index, "evaluations": int(s.margins.size),
-            "failures": int(np.sum(s.margins < 0)), "threshold": _float(s.threshold),
+            "kind": s.kind,
+            "index": s.index,
+            "evaluations": int(s.margins.size),
+            "failures": int(np.sum(s.margins < 0)),
+            "threshold": _float(s.threshold),
             "acceptance": _float(s.acceptance),
-        }  # fmt: skip
+        }
         if s.theta.size:
             order = np.argsort(-np.abs(s.theta), kind="stable")[:8]
             entry["largest_tilts"] = {labels[i]: float(s.theta[i]) for i in order}
@@ -341,7 +369,7 @@ def estimate_summary(
             "messages": model.n_messages,
             "uniforms_per_message": list(model.slots),
             "tilt_groups": len(labels),
-        },  # fmt: skip
+        },
         "settings": {
             "invariant": settings.invariant,
             "method": settings.method,
@@ -353,5 +381,5 @@ def estimate_summary(
             "segments": settings.segments,
             "p0": settings.p0,
             "confidence": settings.confidence,
-        },  # fmt: skip
+        },
     }

@@ -53,9 +53,14 @@ from ncsverify.network.delays import (
 )
 
 SUPPORTED_KINDS = (
-    "constant", "uniform", "truncated_exponential", "truncated_gamma", "bernoulli_loss",
-    "gilbert_elliott_loss", "markov_modulated",
-)  # fmt: skip
+    "constant",
+    "uniform",
+    "truncated_exponential",
+    "truncated_gamma",
+    "bernoulli_loss",
+    "gilbert_elliott_loss",
+    "markov_modulated",
+)
 # At most this many combinations of choice values are tried to find the longest run.
 _MAX_CHOICE_CORNERS = 256
 
@@ -214,8 +219,9 @@ class InputModel:
                 needed = max(needed, uniforms_per_message(process, prefix))
             slots.append(needed)
         design = spec.dimensions()
-        model = cls(spec=spec, design=design, n_messages=1, slots=(slots[0], slots[1]),
-                    segments=segments)  # fmt: skip
+        model = cls(
+            spec=spec, design=design, n_messages=1, slots=(slots[0], slots[1]), segments=segments
+        )
         # The horizon may depend on a choice (of reference, say): the longest over the choices.
         choices = [(i, d) for i, (_, d) in enumerate(design) if isinstance(d, Choice)]
         grids = [[(j + 0.5) / len(d.values) for j in range(len(d.values))] for _, d in choices]
@@ -225,8 +231,13 @@ class InputModel:
             for (i, _), v in zip(choices, combo, strict=True):
                 u[i] = v
             steps = max(steps, _n_steps(model.base_run(u, 0)))
-        return cls(spec=spec, design=design, n_messages=steps, slots=model.slots,
-                   segments=min(segments, steps))  # fmt: skip
+        return cls(
+            spec=spec,
+            design=design,
+            n_messages=steps,
+            slots=model.slots,
+            segments=min(segments, steps),
+        )
 
     @property
     def n_design(self) -> int:
@@ -310,7 +321,14 @@ def explicit_trace(delays: np.ndarray, process: DelayProcess) -> dict[str, Any]:
 
 def _with_network(base: RunSpec, network: Mapping[str, Any]) -> RunSpec:
     return RunSpec(
-        index=base.index, seed_entropy=base.seed_entropy, seed_spawn_key=base.seed_spawn_key,
-        sampled=base.sampled, plant=base.plant, network=dict(network), reference=base.reference,
-        controller=base.controller, simulation=base.simulation, campaign_hash=base.campaign_hash,
-    )  # fmt: skip
+        index=base.index,
+        seed_entropy=base.seed_entropy,
+        seed_spawn_key=base.seed_spawn_key,
+        sampled=base.sampled,
+        plant=base.plant,
+        network=dict(network),
+        reference=base.reference,
+        controller=base.controller,
+        simulation=base.simulation,
+        campaign_hash=base.campaign_hash,
+    )
