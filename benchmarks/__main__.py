@@ -5,7 +5,7 @@ Usage::
     python -m benchmarks                 # everything (the campaign figures take several minutes)
     python -m benchmarks --quick         # a subset: solver, engine, small campaigns (~2 min)
     python -m benchmarks --only control  # some modules only (control, network, sim, startup,
-                                         # campaign, verdicts)
+                                         # campaign, verdicts, estimate)
     python -m benchmarks --record        # also write this run as the baselines (baselines.json)
     python -m benchmarks --json out.json # also write the figures as JSON
     python -m benchmarks --show out.json # print a saved run against the baselines (no run)
@@ -35,7 +35,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 BASELINES = HERE / "baselines.json"
-MODULES = ("control", "network", "sim", "startup", "campaign", "verdicts")
+MODULES = ("control", "network", "sim", "startup", "campaign", "verdicts", "estimate")
 
 #: Targets: figure -> (comparison, bound). The quick mode's 1-/2-worker ratio (200 runs of
 #: 2 s, a few seconds each) is printed without one: its fixed start-up cost dominates; the
@@ -59,6 +59,16 @@ TARGETS: dict[str, tuple[str, float]] = {
     "verdicts:sprt_wrong_decision_ci_covers_exact_at_p0": (">=", 1.0),
     "verdicts:sprt_wrong_decision_ci_covers_exact_at_4p0": (">=", 1.0),
     "verdicts:sprt_wrong_decision_ci_covers_exact_at_p0_over_4": (">=", 1.0),
+    # Rare events: at p = 1e-6 (closed form) a CoV of 0.3 within 2×10^4 simulations, where crude
+    # Monte Carlo needs ~1.1×10^7 runs; the reported 95 % intervals cover the true p.
+    "estimate:p1e-6_ce_exponential_empirical_cov": ("<=", 0.3),
+    "estimate:p1e-6_ce_exponential_simulations": ("<=", 20_000),
+    "estimate:p1e-6_ce_normal_empirical_cov": ("<=", 0.3),
+    "estimate:p1e-6_subset_empirical_cov": ("<=", 0.3),
+    "estimate:p1e-6_subset_simulations": ("<=", 20_000),
+    "estimate:p1e-6_ce_exponential_coverage_95": (">=", 0.85),
+    "estimate:p1e-6_ce_normal_coverage_95": (">=", 0.85),
+    "estimate:p1e-6_subset_coverage_95": (">=", 0.85),
 }
 
 _LOWER_IS_BETTER_UNITS = ("s", "ms", "us", "MB")
