@@ -142,7 +142,7 @@ class _CampaignLimitState:
         return margins + self.tolerance
 
     def _simulate(self, runs: list[Any]) -> list[dict[str, Any]]:
-        from ncsverify.runner import _execute, _lost_rows, _work, simulate_runs
+        from ncsverify.runner import execute, simulate_chunk, simulate_runs
 
         if self.jobs == 1 or len(runs) < 2 * self.jobs:
             return simulate_runs(runs, self.options)
@@ -153,12 +153,26 @@ class _CampaignLimitState:
         ]
         rows = [
             row
-            for part in _execute(
-                _work, tasks, n_jobs=self.jobs, backend="loky", scheduler=None, on_lost=_lost_rows
+            for part in execute(
+                simulate_chunk,
+                tasks,
+                n_jobs=self.jobs,
+                backend="loky",
+                scheduler=None,
+                on_lost=_lost_rows,
             )
             for row in part
         ]
         return sorted(rows, key=lambda row: int(row["run_index"]))
+
+
+def _lost_rows(task: tuple, cause: str) -> list[dict[str, Any]]:
+    """Error rows for the runs of a chunk whose worker died twice (``on_lost`` of execute)."""
+    from ncsverify.campaign.expand import RunSpec
+    from ncsverify.results import make_row
+
+    error = f"the worker simulating this run's chunk died: {cause}"
+    return [make_row(RunSpec.from_dict(d), {}, error=error) for d in task[0]]
 
 
 def check_estimable(spec: CampaignSpec, invariant: str) -> None:
@@ -240,7 +254,7 @@ def estimate_campaign(
             )
     finally:
         if settings.jobs > 1:
-            from ncsverify.runner import stop_workers
+            from ncsverify._pool import stop_workers
 
             stop_workers()
     evaluations = evaluation_table(est)

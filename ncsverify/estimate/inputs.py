@@ -204,7 +204,7 @@ class InputModel:
 
     @classmethod
     def from_campaign(cls, spec: CampaignSpec, *, segments: int = 8) -> InputModel:
-        from ncsverify.runner import _n_steps
+        from ncsverify.runner import n_steps
 
         check_int("segments", segments, minimum=1)
         slots = []
@@ -230,7 +230,7 @@ class InputModel:
             u = np.full(len(design), 0.5)
             for (i, _), v in zip(choices, combo, strict=True):
                 u[i] = v
-            steps = max(steps, _n_steps(model.base_run(u, 0)))
+            steps = max(steps, n_steps(model.base_run(u, 0)))
         return cls(
             spec=spec,
             design=design,
@@ -284,7 +284,7 @@ class InputModel:
 
     def runs(self, u: np.ndarray, first_index: int) -> list[RunSpec]:
         """The runs of the points ``u`` (n, dim), indexed ``first_index, first_index + 1, …``."""
-        from ncsverify.runner import _n_steps
+        from ncsverify.runner import n_steps
 
         u = np.asarray(u, dtype=float)
         if u.ndim != 2 or u.shape[1] != self.dim:
@@ -293,7 +293,7 @@ class InputModel:
         out = []
         for r in range(u.shape[0]):
             base = self.base_run(u[r, : self.n_design], first_index + r)
-            n = _n_steps(base)
+            n = n_steps(base)
             network = copy.deepcopy(base.network)
             for c, name in enumerate(CHANNELS):
                 process = delay_process_from_config(
