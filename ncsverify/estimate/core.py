@@ -509,7 +509,27 @@ def subset_simulation(
         order = np.argsort(g, kind="stable")
         g_sorted = g[order]
         b = 0.5 * (g_sorted[n_seeds - 1] + g_sorted[n_seeds])
-        final = b <= 0.0
+        # At least p0·N samples fail: the last level.
+        final = bool(g_sorted[n_seeds - 1] < 0.0)
+        tied = g == g_sorted[n_seeds - 1]
+        # A plateau of g at the level (distinct points with one value; a chain's repeated
+        # state is not one): P(g ≤ b) is then more than p0 however large N is, and counting it
+        # as p0 would bias the estimate low. A discrete or saturating margin needs cross-entropy.
+        if (
+            not final
+            and g_sorted[n_seeds] == g_sorted[n_seeds - 1]
+            and (np.unique(z[tied], axis=0).shape[0] > 1)
+        ):
+            return _refused(
+                "subset",
+                f"the margin is flat at level {len(levels) + 1}: {int(tied.sum())} of "
+                f"{n} samples have g = {b:.6g} exactly, so the level's probability is not p0 "
+                "(a discrete or saturating margin; try --method cross-entropy)",
+                stages,
+                used,
+                confidence,
+                levels,
+            )
         indicator = g < 0 if final else g <= b
         p_cond = float(indicator.mean()) if final else p0
         gamma = _chain_correlation(indicator, chains, chain_length)

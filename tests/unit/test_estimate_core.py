@@ -180,6 +180,22 @@ def test_refusals_when_the_failure_region_is_out_of_reach() -> None:
     assert e.n_evaluations <= 2000
 
 
+def test_a_flat_margin_is_refused_not_turned_into_a_biased_level() -> None:
+    # g = 1 on 99 % of the cube, then a ramp through 0 at u0 = 0.995: the 10 % quantile sits on
+    # the plateau, whose P(g ≤ b) is 0.99, not p0. Neither method can see past it; both refuse.
+    def plateau(u: np.ndarray) -> np.ndarray:
+        return np.where(u[:, 0] < 0.99, 1.0, 1.0 - 200.0 * (u[:, 0] - 0.99))
+
+    e = subset_simulation(plateau, 3, np.random.default_rng(0), budget=5000, n_per_level=500)
+    assert not e.reported and "flat" in (e.refused or "")
+    ce = cross_entropy(plateau, 3, np.random.default_rng(0), budget=5000, n_per_stage=500)
+    assert not ce.reported and "did not reach" in (ce.refused or "")
+    # Repeated states of a chain are not a plateau: a continuous margin is estimated.
+    ramp = DelaySum.with_probability(1e-4, k=3, dim=3)
+    e = subset_simulation(ramp, 3, np.random.default_rng(0), budget=5000, n_per_level=500)
+    assert e.reported
+
+
 def test_a_nan_margin_is_refused_not_counted() -> None:
     def broken(u: np.ndarray) -> np.ndarray:
         g = 1.0 - u[:, 0]
