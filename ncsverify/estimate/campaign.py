@@ -46,6 +46,7 @@ EXIT_REFUSED = 3
 EXIT_ERRORED = 4
 EVALUATIONS_FILE = "evaluations.parquet"
 ESTIMATE_FILE = "estimate.json"
+TRACES_DIR = "traces"
 # Failing runs listed in estimate.json and the page, the most likely first.
 _LISTED_FAILURES = 20
 
@@ -275,6 +276,8 @@ def estimate_campaign(
     )
     from ncsverify.estimate.page import write_page
 
+    if summary["most_likely_failure"] is not None:
+        keep_trace(out, int(summary["most_likely_failure"]))
     write_page(out, summary)
     if limit.n_errored:
         code = EXIT_ERRORED
@@ -285,6 +288,22 @@ def estimate_campaign(
     return EstimateOutcome(
         estimate=est, out_dir=out, exit_code=code, n_errored=limit.n_errored, summary=summary
     )
+
+
+def keep_trace(out: Path, run_index: int) -> Path:
+    """The full trace of one written run, re-simulated from its stored spec, as
+    ``OUT/traces/run_NNNNNN.parquet`` (the most likely failing run is kept this way)."""
+    from ncsverify.campaign.expand import RunSpec
+    from ncsverify.results import read_results
+    from ncsverify.runner import trace_runs
+
+    table = read_results(out)
+    stored = table.loc[table["run_index"] == run_index, "run_spec_json"].iloc[0]
+    ((_, frame),) = trace_runs([RunSpec.from_dict(json.loads(stored))])
+    path = out / TRACES_DIR / f"run_{run_index:06d}.parquet"
+    path.parent.mkdir(exist_ok=True)
+    frame.to_parquet(path, index=False)
+    return path
 
 
 def evaluation_table(est: Estimate) -> pd.DataFrame:

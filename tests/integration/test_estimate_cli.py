@@ -81,6 +81,11 @@ def test_subset_estimate_of_a_frequent_violation_is_its_monte_carlo_fraction_and
     assert "p̂ =" in (out / "estimate.html").read_text(encoding="utf-8")
     run = summary["most_likely_failure"]
     assert f"replay {out} --run {run}" in res.stdout
+    # The most likely failing run is the failing one nearest the nominal point, and is kept.
+    failing = evaluations[evaluations["failed"]]
+    assert run == int(failing.loc[failing["z_norm"].idxmin(), "run_index"])
+    kept = pd.read_parquet(out / "traces" / f"run_{run:06d}.parquet")
+    assert len(kept) > 0
     replay = _cli("replay", str(out), "--run", str(run), "--out", str(tmp_path / "replay"))
     assert replay.returncode == 0, replay.stdout + replay.stderr
     assert "DIFFERS" not in replay.stdout and "replayed fail" in replay.stdout
