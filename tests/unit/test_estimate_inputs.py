@@ -143,3 +143,23 @@ def test_a_recorded_trace_is_refused_naming_the_channel() -> None:
     )  # fmt: skip
     with pytest.raises(ConfigError, match=r"network\.sensor_to_controller.*TraceReplay"):
         InputModel.from_campaign(spec)
+
+
+def test_every_shipped_campaign_has_a_cube_whose_runs_are_valid_runs() -> None:
+    from pathlib import Path
+
+    from ncsverify.campaign import load_campaign
+    from ncsverify.runner import n_steps
+
+    root = Path(__file__).resolve().parents[2] / "campaigns"
+    for path in sorted(root.glob("*.toml")):
+        spec = load_campaign(path)
+        model = InputModel.from_campaign(spec)
+        u = np.random.default_rng(0).random((4, model.dim))
+        u[0] = 1.0 - 1e-12  # every delay at its largest, every loss uniform above its rate
+        for run in model.runs(u, 0):
+            for name in ("sensor_to_controller", "controller_to_actuator"):
+                table = run.network[name]
+                # The trace process checks every delivered delay against the declared support.
+                delay_process_from_config(table)
+                assert len(table["delays_s"]) == n_steps(run), (path.name, name)
