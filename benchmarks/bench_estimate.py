@@ -133,12 +133,18 @@ def _simulator(quick: bool) -> list[dict]:
     out: list[dict] = []
     crude_runs = 4000 if quick else spec.runs
     with tempfile.TemporaryDirectory() as tmp:
+        # Subset simulation from three seeds (its spread against its reported CoV), and
+        # cross-entropy once: its per-segment tilts do not capture this failure, which depends
+        # on the pattern of the delays rather than on their level, and it refuses.
         runs = [
-            ("subset", EstimateSettings(invariant="I6_tracking", method="subset",
-                                        budget=6000, per_stage=1000, jobs=2)),
-            ("ce_normal", EstimateSettings(invariant="I6_tracking", budget=8000,
-                                           per_stage=1000, jobs=2)),
+            (f"subset_seed{seed}", EstimateSettings(invariant="I6_tracking", method="subset",
+                                                    budget=6000, per_stage=1000, seed=seed,
+                                                    jobs=2))
+            for seed in (1, 2, 3)
         ]  # fmt: skip
+        runs.append(
+            ("ce_normal", EstimateSettings(invariant="I6_tracking", budget=8000, jobs=2))
+        )
         for name, settings in runs[:1] if quick else runs:
             t0 = time.perf_counter()
             result = estimate_campaign(spec, settings, out_dir=Path(tmp) / name).summary
@@ -150,6 +156,8 @@ def _simulator(quick: bool) -> list[dict]:
                 {"name": f"servo_{name}_interval_low", "value": lo or math.nan, "unit": "prob"},
                 {"name": f"servo_{name}_interval_high", "value": hi or math.nan, "unit": "prob"},
                 {"name": f"servo_{name}_cov", "value": result["cov"] or math.nan, "unit": "cov"},
+                {"name": f"servo_{name}_refused", "value": float(not result["reported"]),
+                 "unit": "bool"},
                 {"name": f"servo_{name}_simulations", "value": result["evaluations"],
                  "unit": "runs"},
                 {"name": f"servo_{name}_wall", "value": wall, "unit": "s"},
