@@ -4,8 +4,8 @@ A run of a campaign is a function of independent uniforms ``u`` in ``[0, 1]^d``:
 
 * one coordinate per sampled design dimension (plant parameters, the reference choice, the
   fidelity, the choice of a delay process, …), mapped through the dimension's inverse CDF
-  (``Distribution.ppf``, as the campaign's designs do, docs/method.md §9) — a design (LHS, Sobol,
-  grid) changes how a campaign covers the cube, never the marginals, so the estimand is the
+  (``Distribution.ppf``, as the campaign's designs do, ``campaign/design.py``) — a design (LHS,
+  Sobol) changes how a campaign covers the cube, not the marginals, so the estimand is the
   probability under the marginals, i.e. under Monte Carlo sampling;
 * per channel and message, the uniforms the channel's delay process consumes
   (:func:`uniforms_per_message`): the delay through the inverse CDF of the delivered delays
