@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy.special import ndtri
 
 from ncsverify._validation import check_choice, check_in_range, check_int, check_positive
 from ncsverify.campaign.schema import CampaignSpec
@@ -47,6 +46,7 @@ EXIT_ERRORED = 4
 EVALUATIONS_FILE = "evaluations.parquet"
 ESTIMATE_FILE = "estimate.json"
 TRACES_DIR = "traces"
+_MAX_BATCH_MESSAGES = 250_000
 # Failing runs listed in estimate.json and the page, the most likely first.
 _LISTED_FAILURES = 20
 
@@ -118,12 +118,20 @@ class _CampaignLimitState:
         self.sampled_paths = list(sampled_paths)
         self.tolerance = float(resolve_options(options)[invariant]["tolerance"])
         self.jobs = jobs
+        # Runs built, simulated and written at a time: bounds the memory their explicit delay
+        # tables and traces take (a batch of the estimator may be thousands of runs).
+        self.max_batch = max(_MAX_BATCH_MESSAGES // max(1, model.n_messages), 2 * jobs)
         self.count = 0
         self.n_errored = 0
         self.errors: list[str] = []
         self.chunk = 0
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
+        return np.concatenate(
+            [self._batch(u[i : i + self.max_batch]) for i in range(0, u.shape[0], self.max_batch)]
+        )
+
+    def _batch(self, u: np.ndarray) -> np.ndarray:
         from ncsverify.results import results_frame, write_chunk
 
         runs = self.model.runs(u, self.count)
@@ -242,6 +250,7 @@ def estimate_campaign(
                 family=settings.tilt,
                 target_cov=settings.target_cov,
                 confidence=settings.confidence,
+                keep_points=False,
             )
         else:
             est = subset_simulation(
@@ -252,6 +261,7 @@ def estimate_campaign(
                 n_per_level=settings.per_stage,
                 p0=settings.p0,
                 confidence=settings.confidence,
+                keep_points=False,
             )
     finally:
         if settings.jobs > 1:
@@ -312,7 +322,6 @@ def evaluation_table(est: Estimate) -> pd.DataFrame:
     start = 0
     for stage in est.stages:
         n = stage.margins.size
-        z = ndtri(np.clip(stage.u, 1e-300, 1.0 - 2**-53))
         parts.append(
             pd.DataFrame(
                 {
@@ -328,7 +337,7 @@ def evaluation_table(est: Estimate) -> pd.DataFrame:
                     # The nominal density is N(0, I) in z = Φ⁻¹(u): ‖z‖ ranks the failing runs by
                     # how likely they are under the campaign's distributions (the design point is
                     # the most likely one, structural reliability's sense).
-                    "z_norm": np.sqrt(np.sum(z**2, axis=1)),
+                    "z_norm": stage.z_norm,
                     "tilt_json": json.dumps([round(float(t), 12) for t in stage.theta]),
                 }
             )

@@ -70,7 +70,8 @@ class Stage:
     index : int
         Stage or level number, from 0.
     u : numpy.ndarray, shape (n, d)
-        The evaluated points in the unit cube (every one of them a simulation).
+        The evaluated points in the unit cube (every one of them a simulation); shape (n, 0)
+        when the estimator was asked not to keep them (``keep_points=False``).
     margins : numpy.ndarray, shape (n,)
         ``g(u)``.
     log_weights : numpy.ndarray, shape (n,)
@@ -86,6 +87,9 @@ class Stage:
         proposals, every one simulated); True elsewhere.
     chain : numpy.ndarray of int, shape (n,)
         Subset levels ≥ 1: the chain of each proposal (−1 for level 0 and for cross-entropy).
+    z_norm : numpy.ndarray, shape (n,)
+        ``‖Φ⁻¹(u)‖`` of each point: the nominal density is N(0, I) in z, so it ranks points by
+        how likely the campaign's distributions make them (the smallest is the most likely).
     acceptance : float
         Subset: the fraction of accepted moves at this level (NaN otherwise).
     """
@@ -99,6 +103,7 @@ class Stage:
     threshold: float
     accepted: np.ndarray
     chain: np.ndarray
+    z_norm: np.ndarray
     acceptance: float = math.nan
 
 
@@ -209,6 +214,7 @@ def cross_entropy(
     confidence: float = 0.95,
     min_ess: float = 30.0,
     max_weight_share: float = 0.2,
+    keep_points: bool = True,
 ) -> Estimate:
     """Cross-entropy importance sampling of ``P(g(U) < 0)``.
 
@@ -238,6 +244,9 @@ def cross_entropy(
     min_ess, max_weight_share : float
         Refuse when the failing samples' effective sample size is below ``min_ess`` or one of
         their weights is more than ``max_weight_share`` of their sum.
+    keep_points : bool
+        Keep every evaluated point in the stages (``Stage.u``); False keeps only their norms,
+        for limit states with many inputs whose points are recorded elsewhere.
     """
     _check_common(dim, budget, confidence)
     n_per_stage = check_int("n_per_stage", n_per_stage, minimum=10)
@@ -275,7 +284,11 @@ def cross_entropy(
             )
         order = np.sort(g)
         gamma = max(float(order[n_keep - 1]), 0.0)
-        stages.append(_ce_stage("ce-stage", index, u, g, lw, theta, gamma))
+        stages.append(
+            _ce_stage(
+                "ce-stage", index, u if keep_points else u[:, :0], g, lw, theta, gamma, _norm_z(u)
+            )
+        )
         levels.append(gamma)
         elite = g <= gamma
         w = np.exp(lw[elite] - lw[elite].max())
@@ -304,10 +317,12 @@ def cross_entropy(
     us: list[np.ndarray] = []
     gs: list[np.ndarray] = []
     lws: list[np.ndarray] = []
+    zns: list[np.ndarray] = []
     while used + n_per_stage <= budget or not gs:
         u, g, lw, _ = _draw(limit_state, rng, family, theta, group, n_per_stage)
         used += n_per_stage
-        us.append(u)
+        zns.append(_norm_z(u))
+        us.append(u if keep_points else u[:, :0])
         gs.append(g)
         lws.append(lw)
         if target_cov is not None:
@@ -315,7 +330,7 @@ def cross_entropy(
             if cov <= target_cov:
                 break
     u, g, lw = np.concatenate(us), np.concatenate(gs), np.concatenate(lws)
-    stages.append(_ce_stage("ce-final", len(stages), u, g, lw, theta, 0.0))
+    stages.append(_ce_stage("ce-final", len(stages), u, g, lw, theta, 0.0, np.concatenate(zns)))
     if np.any(np.isnan(g)):
         return _refused(
             "cross-entropy",
@@ -409,8 +424,9 @@ def _ce_stage(
     lw: np.ndarray,
     theta: np.ndarray,
     threshold: float,
+    z_norm: np.ndarray,
 ) -> Stage:
-    n = u.shape[0]
+    n = g.shape[0]
     return Stage(
         kind=kind,
         index=index,
@@ -421,6 +437,7 @@ def _ce_stage(
         threshold=threshold,
         accepted=np.ones(n, dtype=bool),
         chain=np.full(n, -1),
+        z_norm=z_norm,
     )
 
 
@@ -454,6 +471,7 @@ def subset_simulation(
     spread: float = 0.8,
     confidence: float = 0.95,
     min_ess: float = 30.0,
+    keep_points: bool = True,
 ) -> Estimate:
     """Subset simulation of ``P(g(U) < 0)`` (Au & Beck 2001; conditional sampling moves).
 
@@ -469,6 +487,8 @@ def subset_simulation(
         finished level, so each level's chains are a fixed Markov kernel.
     min_ess : float
         Refuse when a level's effective sample size ``N/(1 + γ_j)`` is below it.
+    keep_points : bool
+        As for :func:`cross_entropy`.
     """
     _check_common(dim, budget, confidence)
     n = check_int("n_per_level", n_per_level, minimum=10)
@@ -487,13 +507,14 @@ def subset_simulation(
         Stage(
             kind="subset-level",
             index=0,
-            u=u,
+            u=u if keep_points else u[:, :0],
             margins=g,
             log_weights=np.zeros(n),
             theta=np.zeros(0),
             threshold=math.inf,
             accepted=np.ones(n, dtype=bool),
             chain=np.full(n, -1),
+            z_norm=np.sqrt(np.sum(z**2, axis=1)),
         )
     ]
     chains = np.full(n, -1)
@@ -561,13 +582,14 @@ def subset_simulation(
             Stage(
                 kind="subset-level",
                 index=len(stages),
-                u=_to_cube(proposals[0]),
+                u=_to_cube(proposals[0]) if keep_points else proposals[0][:, :0],
                 margins=proposals[1],
                 log_weights=np.zeros(n - n_seeds),
                 theta=np.zeros(0),
                 threshold=float(b),
                 accepted=proposals[2],
                 chain=proposals[3],
+                z_norm=np.sqrt(np.sum(proposals[0] ** 2, axis=1)),
                 acceptance=acceptance,
             )
         )
@@ -608,6 +630,11 @@ def subset_simulation(
         stages=tuple(stages),
         levels=tuple(levels),
     )
+
+
+def _norm_z(u: np.ndarray) -> np.ndarray:
+    """``‖Φ⁻¹(u)‖`` per row."""
+    return np.sqrt(np.sum(ndtri(np.clip(u, _EPS, 1.0 - 2**-53)) ** 2, axis=1))
 
 
 def _to_cube(z: np.ndarray) -> np.ndarray:
