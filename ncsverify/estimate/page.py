@@ -46,10 +46,10 @@ on.</p>
 {% if s.method == "cross-entropy" %}
 <tr><th class="l">largest weight share</th><td>{{ fmt(s.max_weight_share) }}</td></tr>
 <tr><th class="l">Pareto k̂ of the weights</th><td>{{ fmt(s.pareto_k) }}</td></tr>
+<tr><th class="l">tilt groups</th><td>{{ s.inputs.tilt_groups }}</td></tr>
 {% endif %}
 <tr><th class="l">errored runs</th><td>{{ s.errored_runs }}</td></tr>
 <tr><th class="l">inputs (uniforms)</th><td>{{ s.inputs.dimension }}</td></tr>
-<tr><th class="l">tilt groups</th><td>{{ s.inputs.tilt_groups }}</td></tr>
 </table>
 {% for e in s.errors %}<p class="refused">error: {{ e }}</p>{% endfor %}
 <h2>{{ "Stages" if s.method == "cross-entropy" else "Levels" }}</h2>
