@@ -56,6 +56,7 @@ FAMILIES = ("exponential", "normal")
 # the effective sample size says.
 MAX_PARETO_K = 0.7
 
+NAN_REASON = "a margin is NaN (a run errored, or the invariant did not apply to it)"
 # Interior clip of the cube: Φ⁻¹ and the inverse CDFs stay finite on [_EPS, 1 − _EPS].
 _EPS = 1e-300
 
@@ -273,22 +274,15 @@ def cross_entropy(
             break
         u, g, lw, stat = _draw(limit_state, rng, family, theta, group, n_per_stage)
         used += n_per_stage
-        if np.any(np.isnan(g)):
-            return _refused(
-                "cross-entropy",
-                "a margin is NaN (an evaluation failed)",
-                stages,
-                used,
-                confidence,
-                levels,
-            )
-        order = np.sort(g)
+        order = np.sort(g)  # NaN sorts last
         gamma = max(float(order[n_keep - 1]), 0.0)
         stages.append(
             _ce_stage(
                 "ce-stage", index, u if keep_points else u[:, :0], g, lw, theta, gamma, _norm_z(u)
             )
         )
+        if np.any(np.isnan(g)):
+            return _refused("cross-entropy", NAN_REASON, stages, used, confidence, levels)
         levels.append(gamma)
         elite = g <= gamma
         w = np.exp(lw[elite] - lw[elite].max())
@@ -334,7 +328,7 @@ def cross_entropy(
     if np.any(np.isnan(g)):
         return _refused(
             "cross-entropy",
-            "a margin is NaN (an evaluation failed)",
+            NAN_REASON,
             stages,
             used,
             confidence,
@@ -524,9 +518,7 @@ def subset_simulation(
     p_level = 1.0
     while True:
         if np.any(np.isnan(g)) or np.any(np.isnan(stages[-1].margins)):
-            return _refused(
-                "subset", "a margin is NaN (an evaluation failed)", stages, used, confidence, levels
-            )
+            return _refused("subset", NAN_REASON, stages, used, confidence, levels)
         order = np.argsort(g, kind="stable")
         g_sorted = g[order]
         b = 0.5 * (g_sorted[n_seeds - 1] + g_sorted[n_seeds])

@@ -197,15 +197,20 @@ def test_a_flat_margin_is_refused_not_turned_into_a_biased_level() -> None:
 
 
 def test_a_nan_margin_is_refused_not_counted() -> None:
+    calls = []
+
     def broken(u: np.ndarray) -> np.ndarray:
+        calls.append(u.shape[0])
         g = 1.0 - u[:, 0]
         g[0] = np.nan
         return g
 
-    assert "NaN" in (cross_entropy(broken, 2, np.random.default_rng(0), budget=3000).refused or "")
-    assert "NaN" in (
-        subset_simulation(broken, 2, np.random.default_rng(0), budget=3000).refused or ""
-    )
+    for method in (cross_entropy, subset_simulation):
+        calls.clear()
+        e = method(broken, 2, np.random.default_rng(0), budget=3000)
+        assert not e.reported and "NaN" in (e.refused or "")
+        # Every evaluated point is in a stage (the campaign writes one run per point).
+        assert sum(s.margins.size for s in e.stages) == sum(calls) == e.n_evaluations
 
 
 def test_bad_arguments_name_the_field() -> None:
