@@ -41,7 +41,8 @@ of the campaign violating the invariant (margin below −tolerance), assumptions
 on.</p>
 <table>
 <tr><th class="l">simulations</th><td>{{ s.evaluations }}</td></tr>
-<tr><th class="l">failing samples (final stage / last level, chain states counted)</th><td>{{ s.failures }}</td></tr>
+<tr><th class="l">failing samples (final stage / last level, chain states counted)</th>
+<td>{{ s.failures }}</td></tr>
 <tr><th class="l">effective sample size</th><td>{{ fmt(s.ess) }}</td></tr>
 {% if s.method == "cross-entropy" %}
 <tr><th class="l">largest weight share</th><td>{{ fmt(s.max_weight_share) }}</td></tr>
