@@ -52,14 +52,10 @@ from ncsverify.network.delays import (
     UniformDelay,
 )
 
-SUPPORTED_KINDS = (
-    "constant",
-    "uniform",
-    "truncated_exponential",
-    "truncated_gamma",
-    "bernoulli_loss",
-    "gilbert_elliott_loss",
-    "markov_modulated",
+#: The delay processes that are distributions over per-message uniforms (what estimate tilts).
+SUPPORTED_PROCESSES: tuple[type, ...] = (
+    ConstantDelay, UniformDelay, TruncatedExponentialDelay, TruncatedGammaDelay, BernoulliLoss,
+    GilbertElliottLoss, MarkovModulatedDelay,
 )
 # At most this many combinations of choice values are tried to find the longest run.
 _MAX_CHOICE_CORNERS = 256
@@ -82,7 +78,8 @@ def uniforms_per_message(process: DelayProcess, where: str = "delay process") ->
         )
     raise ConfigError(
         f"{where}: estimate needs a delay process that is a distribution over per-message "
-        f"uniforms ({', '.join(SUPPORTED_KINDS)}), got {type(process).__name__}"
+        f"uniforms ({', '.join(c.__name__ for c in SUPPORTED_PROCESSES)}), got "
+        f"{type(process).__name__}"
     )
 
 
