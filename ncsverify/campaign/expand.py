@@ -140,7 +140,22 @@ def expand_one(spec: CampaignSpec, index: int) -> RunSpec:
     return _build(spec, sample_design(spec), index, spec.campaign_hash())
 
 
-def _build(spec: CampaignSpec, table: DesignTable, index: int, digest: str) -> RunSpec:
+def run_from_sampled(spec: CampaignSpec, sampled: Mapping[str, float | str], index: int) -> RunSpec:
+    """Run ``index`` of ``spec`` with the sampled dimensions set to ``sampled`` (path -> value)
+    instead of the design's row, e.g. a point chosen by a search (``ncsverify.falsify``)."""
+    check_int("index", index, minimum=0)
+    return _build(spec, _FixedRow(dict(sampled)), index, spec.campaign_hash())
+
+
+@dataclass(frozen=True, slots=True)
+class _FixedRow:
+    values: dict[str, float | str]
+
+    def row(self, index: int) -> dict[str, float | str]:
+        return dict(self.values)
+
+
+def _build(spec: CampaignSpec, table: DesignTable | _FixedRow, index: int, digest: str) -> RunSpec:
     sampled = table.row(index)
 
     def value_of(path: str, leaf: Leaf) -> Any:

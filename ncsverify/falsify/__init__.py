@@ -1,0 +1,2 @@
+"""Adversarial search for counterexamples inside a campaign's declared support, and their
+shrinking to minimal ones (``python -m ncsverify falsify``)."""
