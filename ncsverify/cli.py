@@ -523,6 +523,54 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_falsify(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "falsify",
+        help="search the campaign's declared support for a counterexample and shrink it",
+        description="Minimise an invariant's margin (or the smallest over the gated ones) over "
+        "everything the campaign samples, within its declared support (per-message delays and "
+        "losses of both channels, plant parameters, the reference, the fidelity), then shrink a "
+        "counterexample toward nominal while it stays one. Every run is stored with its delay "
+        "sequences and replays exactly.",
+        epilog="exit codes: 0 no counterexample found (not a proof); 1 a counterexample found; "
+        "2 bad campaign, flag or environment; 4 internal error",
+    )
+    p.add_argument("file", help="campaign TOML file")
+    p.add_argument("--invariant", default="gated", help="I1..I10, I6_tracking, or gated")
+    p.add_argument("--budget", type=int, default=1500, help="simulations per trial")
+    p.add_argument(
+        "--optimizer", default="cma", choices=_Choices("ncsverify.falsify.optimize", "OPTIMIZERS")
+    )
+    p.add_argument(
+        "--encoding", default="segments",
+        choices=_Choices("ncsverify.falsify.encoding", "ENCODINGS"),
+        help="segments: piecewise-constant 4 -> 64 segments; bursts: (start, length, level)",
+    )  # fmt: skip
+    p.add_argument("--trials", type=int, default=10, help="independent trials")
+    p.add_argument("--seed", type=int, default=None, help="trial seed (default: the campaign's)")
+    p.add_argument("--population", type=int, default=16, help="simulations per generation")
+    p.add_argument("--shrink-budget", type=int, default=400, help="simulations for shrinking")
+    p.add_argument("--out", help="results folder (default reports/<campaign>-falsify-<inv>)")
+    p.add_argument("--junit", help="also write JUnit XML here")
+
+    def run(args: argparse.Namespace) -> int:
+        from ncsverify.campaign import load_campaign
+        from ncsverify.falsify.command import Settings, default_out, main
+
+        settings = Settings(
+            invariant=args.invariant, budget=args.budget, optimizer=args.optimizer,
+            encoding=args.encoding, trials=args.trials, seed=args.seed,
+            population=args.population, shrink_budget=args.shrink_budget,
+        )  # fmt: skip
+        spec = load_campaign(args.file)
+        out = Path(args.out) if args.out else default_out(spec, settings)
+        args.results_dir = out
+        command = [_python(), "-m", "ncsverify", *args.argv]
+        return main(spec, settings, out=out, junit=args.junit, command_line=command)
+
+    p.set_defaults(func=run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ncsverify import __version__
 
@@ -543,6 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_replay(sub)
     _add_simulate(sub)
     _add_report(sub)
+    _add_falsify(sub)
     return parser
 
 
