@@ -153,7 +153,10 @@ def shrink(
         return problem.evaluate(list(cands), next_index(len(cands)))
 
     start = normalised(problem, found.candidate, n_steps)
-    if start is not found.candidate:
+    if not (
+        np.array_equal(start.delay_u, found.candidate.delay_u)
+        and np.array_equal(start.lost, found.candidate.lost)
+    ):
         (check,) = problem.evaluate([start], next_index(1))
         spent += 1
         if check.falsified:
