@@ -12,7 +12,9 @@ from hypothesis import strategies as st
 __all__ = [
     "bad_campaign_mutations",
     "campaign_specs",
+    "campaign_runs",
     "can_message_sets",
+    "check_run",
     "dc_servo_discrete",
     "delay_sequences",
     "distributions",
@@ -312,3 +314,7 @@ from ncsverify.plant.strategies import (  # noqa: E402
     drivetrain_states,
     finite_states,
 )
+
+# --- falsification: runs inside a campaign's support, margins reported to hypothesis.target ----
+# Implemented in ncsverify.falsify.strategies (a documented example is in its docstring).
+from ncsverify.falsify.strategies import campaign_runs, check_run  # noqa: E402

@@ -120,3 +120,37 @@ def test_existing_results_are_never_overwritten(campaign, tmp_path, capsys):
     code = main(["falsify", str(campaign), "--out", str(tmp_path / "full")])
     err = capsys.readouterr().err
     assert code == 2 and "exists and is not empty" in err
+
+
+class _Violation(Exception):
+    pass
+
+
+def test_hypothesis_strategies_target_margins_and_find_a_violation(campaign, monkeypatch):
+    import hypothesis
+    from hypothesis import given, settings
+
+    from ncsverify.campaign import load_campaign
+    from ncsverify.testing import campaign_runs, check_run
+
+    spec = load_campaign(campaign)
+    reported = []
+    real_target = hypothesis.target
+
+    def spy(observation, *, label=""):
+        reported.append((label, observation))
+        return real_target(observation, label=label)
+
+    monkeypatch.setattr(hypothesis, "target", spy)
+
+    @settings(max_examples=6, deadline=None, database=None, phases=["generate", "target"])
+    @given(run=campaign_runs(spec, segments=4))
+    def user_test(run):
+        row = check_run(spec, run, ["I4"])
+        assert reported[-1] == ("-I4 margin", -row["I4_margin"])
+        if row["I4_pass"] is False:
+            raise _Violation(row["I4_margin"])
+
+    with pytest.raises(_Violation):
+        user_test()
+    assert reported and all(label == "-I4 margin" for label, _ in reported)
