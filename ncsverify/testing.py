@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 
 __all__ = [
     "bad_campaign_mutations",
-    "campaign_specs",
     "campaign_runs",
+    "campaign_specs",
     "can_message_sets",
     "check_run",
     "dc_servo_discrete",
@@ -307,6 +307,10 @@ from ncsverify.campaign.strategies import (  # noqa: E402
     distributions,
 )
 
+# --- falsification: runs inside a campaign's support, margins reported to hypothesis.target ----
+# Implemented in ncsverify.falsify.strategies (a documented example is in its docstring).
+from ncsverify.falsify.strategies import campaign_runs, check_run  # noqa: E402
+
 # --- plants: drivetrain parameter overrides and states (docs/method.md §2) ----------------------
 # Implemented in ncsverify.plant.strategies.
 from ncsverify.plant.strategies import (  # noqa: E402
@@ -314,7 +318,3 @@ from ncsverify.plant.strategies import (  # noqa: E402
     drivetrain_states,
     finite_states,
 )
-
-# --- falsification: runs inside a campaign's support, margins reported to hypothesis.target ----
-# Implemented in ncsverify.falsify.strategies (a documented example is in its docstring).
-from ncsverify.falsify.strategies import campaign_runs, check_run  # noqa: E402

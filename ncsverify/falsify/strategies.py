@@ -33,7 +33,6 @@ from ncsverify.campaign import CampaignSpec, RunSpec
 from ncsverify.falsify.encoding import Segments
 from ncsverify.falsify.space import SearchSpace
 
-
 _SPACES: dict[str, SearchSpace] = {}
 
 
