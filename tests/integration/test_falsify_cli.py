@@ -154,3 +154,20 @@ def test_hypothesis_strategies_target_margins_and_find_a_violation(campaign, mon
     with pytest.raises(_Violation):
         user_test()
     assert reported and all(label == "-I4 margin" for label, _ in reported)
+
+
+def test_known_answer_constant_delay_limit_from_phase_margin(tmp_path):
+    """The DC servo loop's delay margin d* = PM/ω_c (scipy frequency response) agrees with the
+    spectral radius of the delayed loop, and falsify's verdict agrees with both: no
+    counterexample at the limit ⌊d*⌋ Ts, one at 1.1 × the limit."""
+    from benchmarks.bench_falsify import CASES_DIR, servo_analysis
+
+    a = servo_analysis()
+    d_star, rho = a["delay_margin_samples"], a["spectral_radius_by_delay"]
+    assert 1.0 < d_star < 2.0 and a["limit_s"] == 0.005
+    assert rho[0] < 1 and rho[1] < 1 and all(r > 1 for r in rho[2:])
+    for name, expected in (("inside", 0), ("beyond", 1)):
+        code = main(["falsify", str(CASES_DIR / f"servo-known-{name}.toml"), "--invariant",
+                     "I6_tracking", "--budget", "8", "--trials", "1", "--population", "4",
+                     "--shrink-budget", "8", "--out", str(tmp_path / name)])  # fmt: skip
+        assert code == expected, name
