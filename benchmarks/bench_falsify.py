@@ -177,8 +177,8 @@ def table(rows: list[dict[str, Any]]) -> str:
             "median sims", "gen wall (s)", "off-nominal before→after")  # fmt: skip
     lines = [" | ".join(head), " | ".join("---" for _ in head)]
     for r in rows:
-        shrink = ", ".join(f"{a}→{b}" for a, b in zip(r["off_nominal_before"],
-                                                      r["off_nominal_after"], strict=True))  # fmt: skip
+        pairs = zip(r["off_nominal_before"], r["off_nominal_after"], strict=True)
+        shrink = ", ".join(f"{a}→{b}" for a, b in pairs)
         lines.append(" | ".join([
             r["campaign"], r["invariant"], r["optimizer"], str(r["trials"]), str(r["budget"]),
             f"{r['falsified']}/{r['trials']}", _fmt(r["mean_sims"]), _fmt(r["median_sims"]),
