@@ -3,13 +3,13 @@
 A candidate is a point of the unit cube: one coordinate per sampled design dimension (plant
 parameters, the reference choice, the fidelity, controller settings, each channel's choice of
 delay process), mapped through the dimension's own inverse CDF (``Distribution.ppf``, as the
-campaign's designs do, docs/method.md §9), and, per channel and message, a delay coordinate and a
-loss flag. A delay coordinate maps onto the channel's declared support of delivered delays, a
-union of intervals read off the delay process (docs/method.md §4: every process declares
-``[tau_min_s, tau_max_s]``; a Markov-modulated one has its two states' supports); a message may
-be lost only where the process can lose one. Every candidate is therefore a run the campaign
-itself could have drawn (a point of positive probability density), so a counterexample found
-here is valid under the campaign's own assumptions.
+campaign's designs do in ``ncsverify.campaign.design``), and, per channel and message, a delay
+coordinate and a loss flag. A delay coordinate maps onto the channel's declared support of
+delivered delays, a union of intervals read off the delay process (docs/method.md §4: every
+process declares ``[tau_min_s, tau_max_s]``; a Markov-modulated one has its two states'
+supports); a message may be lost only where the process can lose one. Every candidate is
+therefore a run the campaign itself could have drawn (a point of positive probability density),
+so a counterexample found here is valid under the campaign's own assumptions.
 
 "Nominal", the point a counterexample is shrunk toward, is the smallest delay of the support
 (zero delay whenever the support contains it), no loss, and for a plant parameter its model
