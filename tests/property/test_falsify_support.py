@@ -34,6 +34,25 @@ def _encodings(space: SearchSpace):
             iid(space)]  # fmt: skip
 
 
+def _largest_bound(config) -> float:
+    """The largest number under a ``tau_max_s`` or ``delay_s`` key (or its distribution's top)."""
+    best = 0.0
+    if isinstance(config, dict):
+        for key, value in config.items():
+            if key in ("tau_max_s", "delay_s"):
+                if isinstance(value, dict):
+                    best = max(best, *(float(v) for k, v in value.items() if k in ("high",
+                               "value")), *(float(v) for v in value.get("values", [])))  # fmt: skip
+                else:
+                    best = max(best, float(value))
+            else:
+                best = max(best, _largest_bound(value))
+    elif isinstance(config, list):
+        for item in config:
+            best = max(best, _largest_bound(item))
+    return best
+
+
 def _check_inside(space: SearchSpace, cand) -> None:
     assert space.contains(cand)
     run = space.to_run(cand, 0)
@@ -57,6 +76,13 @@ def _check_inside(space: SearchSpace, cand) -> None:
         finite = delays[np.isfinite(delays)]
         assert np.all(finite >= support.nominal_s) and np.all(finite <= support.tau_max_s)
         assert support.can_lose or np.all(np.isfinite(delays))
+        # Independently of the support model: no delay above the largest bound the campaign
+        # file declares for the channel, and losses only under a loss process.
+        config = spec_channel.to_config()
+        assert np.all(finite <= _largest_bound(config) + 1e-15)
+        if not np.all(np.isfinite(delays)):
+            label = run.sampled.get(f"network.{channel}", spec_channel.kind)
+            assert "loss" in str(label), label
 
 
 @pytest.mark.parametrize("name", CAMPAIGNS)
