@@ -87,11 +87,15 @@ def test_junit_has_one_failure_per_falsified_invariant_and_html_page(falsified):
     assert "valid under the campaign" in page
 
 
-def test_no_counterexample_is_exit_0_and_says_so(campaign, tmp_path, capsys):
+@pytest.mark.parametrize(
+    ("optimizer", "encoding"), [("random", "segments"), ("cross-entropy", "bursts")]
+)
+def test_no_counterexample_is_exit_0_and_says_so(campaign, tmp_path, capsys, optimizer, encoding):
     # I1 holds by construction of Problem 2 (the box and the rate bound), whatever the network.
     out = tmp_path / "i1"
     code = main(["falsify", str(campaign), "--invariant", "I1", "--budget", "8", "--trials", "1",
-                 "--population", "8", "--optimizer", "random", "--out", str(out)])  # fmt: skip
+                 "--population", "8", "--optimizer", optimizer, "--encoding", encoding,
+                 "--out", str(out)])  # fmt: skip
     assert code == 0
     assert "no counterexample found in 8 simulations" in capsys.readouterr().out
     table = read_results(out)
