@@ -57,7 +57,7 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         nothing = action.default is None or action.default is False or action.default == []
         if "default" in text or nothing or action.default is argparse.SUPPRESS:
             return text
-        return super()._get_help_string(action)
+        return super()._get_help_string(action) or ""
 
 
 class _Choices:

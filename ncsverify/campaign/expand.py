@@ -174,9 +174,11 @@ def _build(spec: CampaignSpec, table: DesignTable | _FixedRow, index: int, diges
     except ConfigError as exc:
         raise ConfigError(f"run {index}: {exc}") from exc
     ss = run_seed_sequence(spec.seed, index)
+    entropy = ss.entropy
+    assert isinstance(entropy, int)  # SeedSequence(seed) with an int seed keeps it
     return RunSpec(
         index=index,
-        seed_entropy=int(ss.entropy),
+        seed_entropy=entropy,
         seed_spawn_key=tuple(ss.spawn_key),
         sampled=sampled,
         plant=plant,
@@ -189,7 +191,8 @@ def _build(spec: CampaignSpec, table: DesignTable | _FixedRow, index: int, diges
 
 
 def _plant(spec: CampaignSpec, value_of: Any) -> dict[str, Any]:
-    overrides, relative = {}, {}
+    overrides: dict[str, float] = {}
+    relative: dict[str, float] = {}
     for name, dist in spec.plant.parameters:
         value = float(value_of(f"plant.parameters.{name}", dist))
         (relative if isinstance(dist, UniformRelative) else overrides)[name] = value
