@@ -231,10 +231,10 @@ def junit_text(
 # ------------------------------------------------------------------------------- the HTML page
 def step_margins(runs: Sequence[RunSpec], invariants: Mapping[str, Any], name: str) -> np.ndarray:
     """Per-step margins (R, K) of invariant ``name`` on ``runs`` (one compatible group)."""
-    from ncsverify.runner import _check, _simulate_group
+    from ncsverify.runner import check_group, simulate_group
 
-    trace, design, plants = _simulate_group(list(runs))
-    results, _ = _check(trace, design, plants, list(runs), invariants)
+    trace, design, plants = simulate_group(list(runs))
+    results, _ = check_group(trace, design, plants, list(runs), invariants)
     return np.asarray(results[name].step_margin)
 
 
@@ -250,7 +250,7 @@ def _plots(problem: Problem, trial: TrialResult) -> list[tuple[str, str]]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ncsverify.runner import _n_steps
+    from ncsverify.runner import n_steps
 
     s = trial.shrunk
     assert s is not None
@@ -261,7 +261,7 @@ def _plots(problem: Problem, trial: TrialResult) -> list[tuple[str, str]]:
     for ax, channel, title in zip(axes, range(2), ("sensor → controller", "controller → "
                                                   "actuator"), strict=True):  # fmt: skip
         for label, ev in pair:
-            n = _n_steps(ev.run)
+            n = n_steps(ev.run)
             d = problem.space.delays(ev.candidate, n)[channel]
             Ts = float(ev.run.simulation["Ts_s"])
             t = np.arange(n) * Ts

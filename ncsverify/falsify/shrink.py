@@ -136,9 +136,9 @@ def shrink(
 ) -> ShrinkResult:
     """Shrink ``found`` (a counterexample). ``next_index(n)`` reserves n run indices and returns
     the first."""
-    from ncsverify.runner import _n_steps
+    from ncsverify.runner import n_steps as run_steps
 
-    n_steps = _n_steps(found.run)
+    n_steps = run_steps(found.run)
     space = problem.space
     spent = 0
     current = found

@@ -315,7 +315,7 @@ class SearchSpace:
 
     @classmethod
     def from_campaign(cls, spec: CampaignSpec) -> SearchSpace:
-        from ncsverify.runner import _n_steps
+        from ncsverify.runner import n_steps
 
         supports: list[tuple[ChannelSupport, ...]] = []
         labels: list[tuple[str, ...]] = []
@@ -342,7 +342,7 @@ class SearchSpace:
         steps = 1
         for u in (0.0, 0.5, 1.0 - 1e-12):
             for choice_u in _choice_corners(dims, u):
-                steps = max(steps, _n_steps(space._base_run(choice_u, 0)))
+                steps = max(steps, n_steps(space._base_run(choice_u, 0)))
         return cls(
             spec=spec, dims=dims, supports=space.supports, labels=space.labels,
             n_messages=steps, process_paths=space.process_paths,
@@ -407,10 +407,10 @@ class SearchSpace:
 
     def to_run(self, candidate: Candidate, index: int) -> RunSpec:
         """The run of ``candidate`` with its delay sequences stored explicitly."""
-        from ncsverify.runner import _n_steps
+        from ncsverify.runner import n_steps
 
         base = self._base_run(candidate.design_u, index)
-        n = _n_steps(base)
+        n = n_steps(base)
         delays = self.delays(candidate, n)
         network = copy.deepcopy(base.network)
         for c, name in enumerate(CHANNELS):

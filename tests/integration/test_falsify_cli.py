@@ -15,7 +15,7 @@ from _smoke import short_smoke_text
 from ncsverify.campaign import RunSpec
 from ncsverify.cli import main
 from ncsverify.results import read_results
-from ncsverify.runner import _delays, _n_steps, replay
+from ncsverify.runner import n_steps, replay, run_delays
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def test_counterexample_replays_bit_for_bit_and_the_shrunk_one_still_violates(fa
             assert row["I4_margin"] < 0
             # The stored sequences are what the run simulates (explicit, not from a seed).
             spec = json.loads(stored["run_spec_json"])
-            tau_sc, _ = _delays(RunSpec.from_dict(spec), _n_steps(run))
+            tau_sc, _ = run_delays(RunSpec.from_dict(spec), n_steps(run))
             stored_sc = [math.inf if v == "lost" else v
                          for v in spec["network"]["sensor_to_controller"]["delays_s"]]  # fmt: skip
             assert np.array_equal(tau_sc, np.array(stored_sc)[: tau_sc.size])
