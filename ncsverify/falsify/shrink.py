@@ -7,7 +7,8 @@ its assumptions held), so the result is a simulated counterexample, not an extra
 1. **Delta debugging** (Zeller's ddmin) over the *events*: each channel's maximal runs of equal
    off-nominal messages (delay coordinate or loss), and each plant parameter off its nominal
    value. A subset of events is kept, the others reset to nominal; at granularity n the n chunks
-   and their complements are tried in one batch.
+   and their complements are tried in one batch. When no smaller subset violates, every kept
+   event of several messages is cut in halves and ddmin runs again, down to single messages.
 2. **Bisection toward nominal** of the kept values: first all together (the delays scaled by α on
    a grid of 7 points, twice: resolution 1/64), then each event alone (its value halved toward
    nominal, every event in one batch; the accepted halvings applied together if that still
@@ -162,12 +163,14 @@ def shrink(
         if check.falsified:
             current = check
     before = events(problem, current.candidate)
+    best = _Best(ev=current)
     try:
-        current = _ddmin(problem, current, test)
-        current = _bisect(problem, current, test)
-        current = _merge(problem, current, test)
+        _ddmin(problem, best, test)
+        _bisect(problem, best, test)
+        _merge(problem, best, test)
     except _Budget:
-        pass
+        pass  # best holds the last accepted counterexample
+    current = best.ev
     return ShrinkResult(
         original=found, shrunk=current, simulations=spent,
         off_nominal_before=space.off_nominal(found.candidate, n_steps),
@@ -176,14 +179,45 @@ def shrink(
     )  # fmt: skip
 
 
-def _ddmin(problem: Problem, current: Evaluation, test) -> Evaluation:
-    cand = current.candidate
-    all_events = events(problem, cand)
-    items = list(all_events)
+@dataclass(slots=True)
+class _Best:
+    """The last accepted (simulated) counterexample."""
+
+    ev: Evaluation
+
+
+def _split(items: Sequence[Event]) -> list[Event]:
+    """Every message event of more than one message cut in two halves."""
+    out = []
+    for e in items:
+        if e.channel >= 0 and e.stop - e.start > 1:
+            mid = (e.start + e.stop) // 2
+            out += [Event(channel=e.channel, start=e.start, stop=mid),
+                    Event(channel=e.channel, start=mid, stop=e.stop)]  # fmt: skip
+        else:
+            out.append(e)
+    return out
+
+
+def _ddmin(problem: Problem, best: _Best, test) -> None:
+    """ddmin over the events; when no subset of them still violates, over their halves (a
+    burst shrinks to the messages that matter), down to single messages."""
+    items = events(problem, best.ev.candidate)
     # Nothing kept: the nominal run itself may already violate.
-    (nominal,) = test([_keep_only(problem, cand, [], all_events)])
+    (nominal,) = test([_keep_only(problem, best.ev.candidate, [], items)])
     if nominal.falsified:
-        return nominal
+        best.ev = nominal
+        return
+    while items:
+        items = _ddmin_level(problem, best, items, test)
+        finer = _split(items)
+        if len(finer) == len(items):
+            return
+        items = finer
+
+
+def _ddmin_level(problem: Problem, best: _Best, items: list[Event], test) -> list[Event]:
+    cand, all_items = best.ev.candidate, list(items)
     n = 2
     while len(items) >= 2:
         size = len(items)
@@ -192,16 +226,16 @@ def _ddmin(problem: Problem, current: Evaluation, test) -> Evaluation:
         subsets = list(chunks)
         if n > 2:
             subsets += [[e for j, ch in enumerate(chunks) if j != i for e in ch] for i in range(n)]
-        evals = test([_keep_only(problem, cand, s, all_events) for s in subsets])
+        evals = test([_keep_only(problem, cand, s, all_items) for s in subsets])
         hit = next((i for i, ev in enumerate(evals) if ev.falsified), None)
         if hit is not None:
-            items, current = subsets[hit], evals[hit]
+            items, best.ev = subsets[hit], evals[hit]
             n = 2 if hit < n else max(n - 1, 2)
             continue
         if n >= size:
             break
         n = min(2 * n, size)
-    return current
+    return items
 
 
 def _accept_batch(problem: Problem, current: Evaluation, proposals, test) -> Evaluation | None:
@@ -222,19 +256,20 @@ def _accept_batch(problem: Problem, current: Evaluation, proposals, test) -> Eva
     return min((ev for ev, _ in good), key=lambda e: e.score)
 
 
-def _bisect(problem: Problem, current: Evaluation, test) -> Evaluation:
+def _bisect(problem: Problem, best: _Best, test) -> None:
     # All values together: α on a grid of 7 points, then 7 points between the grid point
     # below the smallest violating α and it.
-    evals = test([_scaled(problem, current.candidate, a) for a in _ALPHAS])
+    evals = test([_scaled(problem, best.ev.candidate, a) for a in _ALPHAS])
     hit = next((i for i, ev in enumerate(evals) if ev.falsified), None)
     if hit is not None:
-        current, a1 = evals[hit], float(_ALPHAS[hit])
+        best.ev, a1 = evals[hit], float(_ALPHAS[hit])
         finer = (a1 - 1 / 8 + _ALPHAS / 8) / a1
-        evals = test([_scaled(problem, current.candidate, r) for r in finer])
+        evals = test([_scaled(problem, best.ev.candidate, r) for r in finer])
         hit = next((i for i, ev in enumerate(evals) if ev.falsified), None)
         if hit is not None:
-            current = evals[hit]
+            best.ev = evals[hit]
     for _ in range(BISECTION_ROUNDS):
+        current = best.ev
         evs = events(problem, current.candidate)
         proposals = []
         for e in evs:
@@ -248,12 +283,12 @@ def _bisect(problem: Problem, current: Evaluation, test) -> Evaluation:
         accepted = _accept_batch(problem, current, proposals, test)
         if accepted is None:
             break
-        current = accepted
-    return current
+        best.ev = accepted
 
 
-def _merge(problem: Problem, current: Evaluation, test) -> Evaluation:
+def _merge(problem: Problem, best: _Best, test) -> None:
     for _ in range(MERGE_ROUNDS):
+        current = best.ev
         evs = [e for e in events(problem, current.candidate) if e.channel >= 0]
         proposals = []
         for a, b in itertools.pairwise(evs):
@@ -270,5 +305,4 @@ def _merge(problem: Problem, current: Evaluation, test) -> Evaluation:
         accepted = _accept_batch(problem, current, proposals, test)
         if accepted is None:
             break
-        current = accepted
-    return current
+        best.ev = accepted
