@@ -164,6 +164,35 @@ def run_case(
     }  # fmt: skip
 
 
+def generation_wall(populations: tuple[int, ...] = (16, 32), repeats: int = 3) -> dict[str, Any]:
+    """Wall time of one generation (a batch of candidates, paper-acceleration: 2000 steps) per
+    population, median of ``repeats`` after a warm-up, with the load average at the start."""
+    import os
+
+    from ncsverify.campaign import load_campaign
+    from ncsverify.falsify.encoding import Segments
+    from ncsverify.falsify.objective import Problem
+    from ncsverify.falsify.space import SearchSpace
+    from ncsverify.runner import invariant_options
+
+    spec = load_campaign(ROOT / "campaigns" / "paper-acceleration.toml")
+    space = SearchSpace.from_campaign(spec)
+    problem = Problem(space=space, invariants=invariant_options(spec), targets=("I4",))
+    enc = Segments(space=space, segments=16)
+    rng = np.random.default_rng(0)
+    problem.evaluate([enc.decode(rng.random(enc.dim))], 0)  # warm-up (compiled kernels)
+    out: dict[str, Any] = {"load_average": os.getloadavg(), "steps": space.n_messages}
+    for pop in populations:
+        walls = []
+        for _ in range(repeats):
+            cands = [enc.decode(z) for z in rng.random((pop, enc.dim))]
+            t0 = time.perf_counter()
+            problem.evaluate(cands, 0)
+            walls.append(time.perf_counter() - t0)
+        out[f"population_{pop}_s"] = statistics.median(walls)
+    return out
+
+
 def _fmt(x: Any) -> str:
     if x is None:
         return "–"
@@ -189,12 +218,13 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", default="known,hard,paper")
+    p.add_argument("--only", default="speed,known,hard,paper")
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--budget", type=int, default=1500)
     p.add_argument("--paper-trials", type=int, default=3)
     p.add_argument("--paper-budget", type=int, default=160)
     p.add_argument("--optimizers", default=",".join(OPTIMIZERS))
+    p.add_argument("--shrink-budget", type=int, default=400)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--measure-hard", type=int, default=0, help="random runs for the hard case")
     p.add_argument("--json", help="also write the figures here")
@@ -210,25 +240,30 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=2))
 
+    if "speed" in only:
+        out["generation_wall"] = generation_wall()
+        print(json.dumps(out["generation_wall"]), flush=True)
     if "known" in only:
         out["servo_analysis"] = servo_analysis()
         print(json.dumps(out["servo_analysis"]), flush=True)
         for name in ("servo-known-inside.toml", "servo-known-beyond.toml"):
             for opt in optimizers:
                 emit(run_case(CASES_DIR / name, "I6_tracking", opt, trials=args.trials,
-                              budget=args.budget, seed=args.seed))  # fmt: skip
+                              budget=args.budget, seed=args.seed,
+                              shrink_budget=args.shrink_budget))  # fmt: skip
     if "hard" in only:
         if args.measure_hard:
             out["hard_random_rate"] = measure_hard(args.measure_hard, seed=10_000 + args.seed)
             print(json.dumps(out["hard_random_rate"]), flush=True)
         for opt in optimizers:
             emit(run_case(CASES_DIR / "servo-hard.toml", "I6_tracking", opt, trials=args.trials,
-                          budget=args.budget, seed=args.seed))  # fmt: skip
+                          budget=args.budget, seed=args.seed,
+                          shrink_budget=args.shrink_budget))  # fmt: skip
     if "paper" in only:
         paper = ROOT / "campaigns" / "paper-acceleration.toml"
         for opt in optimizers:
             emit(run_case(paper, "I4", opt, trials=args.paper_trials, budget=args.paper_budget,
-                          seed=args.seed))  # fmt: skip
+                          seed=args.seed, shrink_budget=args.shrink_budget))  # fmt: skip
         for inv in ("I3", "I6"):
             emit(run_case(paper, inv, "cma", trials=args.paper_trials, budget=args.paper_budget,
                           seed=args.seed))  # fmt: skip
