@@ -549,7 +549,8 @@ def _add_falsify(sub: argparse._SubParsersAction) -> None:
         "counterexample toward nominal while it stays one. Every run is stored with its delay "
         "sequences and replays exactly.",
         epilog="exit codes: 0 no counterexample found (not a proof); 1 a counterexample found; "
-        "2 bad campaign, flag or environment; 4 internal error",
+        "2 bad campaign, flag or environment; 4 runs raised and nothing was found, or an internal "
+        "error",
     )
     p.add_argument("file", help="campaign TOML file")
     p.add_argument("--invariant", default="gated", help="I1..I10, I6_tracking, or gated")

@@ -1,6 +1,7 @@
 """``python -m ncsverify falsify``: run the trials, write the folder, print the outcome.
 
-Exit codes: 0 no counterexample found (not a proof), 1 a counterexample found, 2 bad input.
+Exit codes: 0 no counterexample found (not a proof), 1 a counterexample found, 2 bad input,
+4 no counterexample found but some simulated runs raised (the search is incomplete).
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ from ncsverify.falsify.output import (
 )
 from ncsverify.falsify.search import (
     DEFAULT_POPULATION,
+    RunIndices,
     TrialResult,
-    _Indices,
     run_trial,
     summarise,
 )
@@ -101,7 +102,7 @@ def falsify(
     targets = resolve_targets(spec, invariants, settings.invariant)
     problem = Problem(space=SearchSpace.from_campaign(spec), invariants=invariants, targets=targets)
     seed = spec.seed if settings.seed is None else settings.seed
-    indices = _Indices()
+    indices = RunIndices()
     results = []
     for trial in range(settings.trials):
         r = run_trial(
@@ -149,4 +150,13 @@ def main(
     if junit:
         write_text_atomic(Path(junit), junit_text(problem, results, summary, out))
     print(terminal_text(problem, results, summary, out))
-    return 1 if summary.falsified else 0
+    if summary.falsified:
+        return 1
+    errored = [r for r in results if r.errored]
+    if errored:
+        total = sum(r.errored for r in errored)
+        first = errored[0].first_error
+        print(f"ncsverify falsify: {total} simulated runs raised (first: {first}); the search "
+              "is incomplete", file=sys.stderr)  # fmt: skip
+        return 4
+    return 0

@@ -73,6 +73,8 @@ def _trial_record(problem: Problem, r: TrialResult) -> dict[str, Any]:
         "best_score": None if r.best is None else _finite(r.best.score),
         "violated": [] if r.best is None else list(r.best.violated),
         "wall_per_generation_s": r.wall_per_generation_s,
+        "errored": r.errored,
+        "first_error": r.first_error,
     }
     if r.shrunk is not None:
         s = r.shrunk

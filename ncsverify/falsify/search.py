@@ -39,6 +39,9 @@ class TrialResult:
     falsified_at: int | None = None
     shrunk: ShrinkResult | None = None
     wall_per_generation_s: list[float] = field(default_factory=list)
+    #: Simulations of the search that raised (evidence of nothing), and the first message.
+    errored: int = 0
+    first_error: str | None = None
 
     @property
     def falsified(self) -> bool:
@@ -46,7 +49,7 @@ class TrialResult:
 
 
 @dataclass(slots=True, kw_only=True)
-class _Indices:
+class RunIndices:
     """Run indices, unique over a whole falsification (every simulation is a numbered run)."""
 
     next: int = 0
@@ -75,7 +78,7 @@ def run_trial(
     encoding: str,
     budget: int,
     population: int = DEFAULT_POPULATION,
-    indices: _Indices,
+    indices: RunIndices,
     shrink_budget: int = DEFAULT_SHRINK_BUDGET,
     progress: Callable[[str], None] | None = None,
 ) -> TrialResult:
@@ -114,6 +117,12 @@ def run_trial(
             evals = problem.evaluate([enc.decode(x) for x in z], indices.take(len(z)))
             result.wall_per_generation_s.append(time.perf_counter() - t0)
             scores = np.array([e.score for e in evals])
+            for e in evals:
+                if e.row.get("outcome") == "error":
+                    result.errored += 1
+                    if result.first_error is None:
+                        lines = str(e.row.get("error") or "").strip().splitlines()
+                        result.first_error = lines[-1] if lines else "unknown error"
             if len(z) == population:
                 opt.tell(z, scores)
             spent += len(z)

@@ -192,3 +192,20 @@ def test_shrinker_finds_the_minimal_counterexample_of_an_oracle():
     # Plant parameter k_s went back to nominal (δ = 0).
     k = [d.path for d in space.dims].index("plant.parameters.k_s")
     assert shrunk.design_u[k] == space.dims[k].nominal_u
+
+
+def test_a_guarantee_violated_without_its_assumption_is_no_counterexample():
+    from ncsverify.falsify.objective import ASSUMPTION_PENALTY, ERROR_SCORE, score_row
+
+    held = {"outcome": "fail", "I4_margin": -0.2, "I4_pass": False, "I9_margin": 0.001,
+            "I9_pass": True}  # fmt: skip
+    broken = {**held, "I9_margin": -0.004, "I9_pass": False}
+    assert score_row(held, ("I4",)) == (-0.2, ("I4",))
+    score, violated = score_row(broken, ("I4",))
+    assert violated == () and score >= ASSUMPTION_PENALTY
+    # The assumption itself as the target: its violation is a counterexample.
+    assert score_row(broken, ("I9",)) == (-0.004, ("I9",))
+    assert score_row({"outcome": "error"}, ("I4",)) == (ERROR_SCORE, ())
+    # Not applicable (NaN) is no evidence either way.
+    assert score_row({"outcome": "pass", "I5_margin": math.nan, "I5_pass": None}, ("I5",)) == (
+        ERROR_SCORE, ())  # fmt: skip
