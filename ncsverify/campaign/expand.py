@@ -174,11 +174,9 @@ def _build(spec: CampaignSpec, table: DesignTable | _FixedRow, index: int, diges
     except ConfigError as exc:
         raise ConfigError(f"run {index}: {exc}") from exc
     ss = run_seed_sequence(spec.seed, index)
-    entropy = ss.entropy
-    assert isinstance(entropy, int)  # SeedSequence(seed) with an int seed keeps it
     return RunSpec(
         index=index,
-        seed_entropy=entropy,
+        seed_entropy=int(spec.seed),  # the stream's entropy (run_seed_sequence)
         seed_spawn_key=tuple(ss.spawn_key),
         sampled=sampled,
         plant=plant,

@@ -24,11 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ncsverify._validation import check_array, check_choice, check_positive
+from ncsverify.control.base import StepInput
 from ncsverify.errors import ConfigError
 from ncsverify.plant.propagate import Propagator
 from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.timing import arrival_sample, intra_sample_switches, newest_index
-from ncsverify.sim.trace import BatchTrace
+from ncsverify.sim.trace import BatchTrace, TraceRecorder
 from ncsverify.sim.verification import add_verification
 
 __all__ = ["FIDELITIES", "LoopSettings", "simulate", "simulate_loop"]
@@ -142,9 +143,9 @@ def simulate_loop(
     changed = np.zeros((R, K), dtype=bool)
     changed[:, 1:] = ref[:, 1:] != ref[:, :-1]
 
-    trace = BatchTrace.allocate(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
+    recorder = TraceRecorder(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
     c = design.model.constraints
-    u_bounds = (c.u_min, c.u_max, design.du_max)
+    du_max = design.du_max
     # (11) needs x and u back to index k − a − b; the window may reach the pre-start slot 0
     # (index −1: x0 and u0, which the controller knows), so a control computed from the
     # pre-start state still has its realised pair inside the box.
@@ -161,19 +162,20 @@ def simulate_loop(
             known = np.concatenate([np.ones((R, 1), dtype=bool), known], axis=1)
         x_win = X[:, lo : k + 1]
         u_win = U[:, lo : k + 1]
-        inputs = design.prediction_inputs(
+        pred = design.prediction_inputs(
             x_hat=X[rows, m + 1],
             x_known=np.where(known[:, :, None], x_win, np.nan),
             u_known=u_win,
             k_local=k - lo + 1,
             x_ss=x_ss[:, k],
         )
-        state, decision = design.controller.step(
-            state,
-            x_hat=inputs["x_hat"], Ad=inputs["Ad"], Bd=inputs["Bd"], fd=inputs["fd"],
-            x_ss=x_ss[:, k], u_ss=u_ss[:, k], u_bounds=u_bounds, x_min=c.x_min, x_max=c.x_max,
-            reference_changed=changed[:, k], w_support=inputs["w_support"],
+        step_input = StepInput(
+            k=k, x_hat=pred.x_hat, meas_index=m, reference=ref[:, k],
+            reference_changed=changed[:, k], x_ss=x_ss[:, k], u_ss=u_ss[:, k],
+            Ad=pred.Ad, Bd=pred.Bd, fd=pred.fd, u_min=c.u_min, u_max=c.u_max,
+            du_max=du_max, x_min=c.x_min, x_max=c.x_max, w_support=pred.w_support,
         )  # fmt: skip
+        state, decision = design.controller.step(state, step_input)
         U[:, k + 1] = decision.u
 
         # --- actuator and plant over [t_k, t_{k+1}) ---------------------------------------
@@ -195,15 +197,14 @@ def simulate_loop(
         j = ctrl[:, k]
         m_of_j = np.where(j >= 0, meas[rows, np.maximum(j, 0)], -1)
         xd = X[rows, m_of_j + 1] - X[rows, j + 1]
-        trace.record(
+        recorder.record(
             k,
             x_hat=X[rows, m + 1], meas_index=m, ctrl_index=j, meas_of_ctrl=m_of_j,
             u=decision.u, u_applied=U[rows, ctrl[:, k] + 1], ud_lo=ud_lo, ud_hi=ud_hi, xd=xd,
-            wxc_lo=inputs["wx_lo"], wxc_hi=inputs["wx_hi"], frozen=inputs["frozen"],
-            piece_hat=inputs["piece"], Bd_hat=inputs["Bd"],
+            wxc_lo=pred.wx_lo, wxc_hi=pred.wx_hi, frozen=pred.frozen,
+            piece_hat=pred.piece, Bd_hat=pred.Bd,
             piece=piece, decision=decision, x_ss=x_ss[:, k], u_ss=u_ss[:, k],
         )  # fmt: skip
-    trace.finish(
+    return recorder.finish(
         X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, u0=u_init, wu=design.wu
     )
-    return trace
