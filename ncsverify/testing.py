@@ -16,8 +16,10 @@ from ncsverify.control.problem2 import Problem2Data, Problem2Weights, build_prob
 
 __all__ = [
     "bad_campaign_mutations",
+    "campaign_runs",
     "campaign_specs",
     "can_message_sets",
+    "check_run",
     "dc_servo_discrete",
     "delay_sequences",
     "distributions",
@@ -334,6 +336,10 @@ from ncsverify.campaign.strategies import (  # noqa: E402
     campaign_specs,
     distributions,
 )
+
+# --- falsification: runs inside a campaign's support, margins reported to hypothesis.target ----
+# Implemented in ncsverify.falsify.strategies (a documented example is in its docstring).
+from ncsverify.falsify.strategies import campaign_runs, check_run  # noqa: E402
 
 # --- plants: drivetrain parameter overrides and states (docs/method.md §2) ----------------------
 # Implemented in ncsverify.plant.strategies.

@@ -71,6 +71,7 @@ from ncsverify.campaign.distributions import (
     Choice,
     Constant,
     Distribution,
+    Normal,
     is_distribution_table,
     parse_distribution,
 )
@@ -214,6 +215,20 @@ def _check_support(where: str, dist: Distribution, check: Check) -> None:
         return
     for name, value in bounds:
         check(f"{where}.{name}", value)
+
+
+def leaf_extent(leaf: Leaf) -> tuple[float, float]:
+    """Smallest and largest value a numeric leaf can take."""
+    if isinstance(leaf, Normal):
+        return (-math.inf, math.inf)
+    if isinstance(leaf, Choice):
+        values = [float(v) for v in leaf.values]  # a numeric choice
+        return (min(values), max(values))
+    if isinstance(leaf, Constant):
+        return (float(leaf.value), float(leaf.value))
+    if hasattr(leaf, "low"):
+        return (float(leaf.low), float(leaf.high))
+    return (float(leaf), float(leaf))
 
 
 def leaf_median(leaf: Leaf) -> Any:

@@ -37,7 +37,7 @@ from scipy import special
 
 from ncsverify._validation import check_int
 from ncsverify.campaign.distributions import Choice, Distribution
-from ncsverify.campaign.expand import RunSpec, _build
+from ncsverify.campaign.expand import RunSpec, run_from_sampled
 from ncsverify.campaign.schema import CHANNELS, CampaignSpec, DelaySpec
 from ncsverify.errors import ConfigError
 from ncsverify.network import delay_process_from_config
@@ -150,16 +150,6 @@ def chain_from_uniforms(u: np.ndarray, *, p_gb: float, p_bg: float, initial: str
     for k in range(1, u.shape[1]):
         states[:, k] = u[:, k] < np.where(states[:, k - 1], 1.0 - p_bg, p_gb)
     return states
-
-
-@dataclass(frozen=True, slots=True)
-class _Row:
-    """A design table of one fixed row (what ``expand._build`` reads a run's samples from)."""
-
-    values: dict[str, float | str]
-
-    def row(self, index: int) -> dict[str, float | str]:
-        return dict(self.values)
 
 
 def _median_leaf(path: str, leaf: Any) -> Any:
@@ -277,7 +267,7 @@ class InputModel:
         for (path, dist), x in zip(self.design, design_u, strict=True):
             value = dist.ppf(np.array([float(x)]))[0]
             sampled[path] = value if isinstance(value, str) else float(value)
-        return _build(self.spec, _Row(sampled), index, self.spec.campaign_hash())  # type: ignore[arg-type]
+        return run_from_sampled(self.spec, sampled, index)
 
     def runs(self, u: np.ndarray, first_index: int) -> list[RunSpec]:
         """The runs of the points ``u`` (n, dim), indexed ``first_index, first_index + 1, …``."""
