@@ -626,6 +626,8 @@ def _add_estimate(sub: argparse._SubParsersAction) -> None:
         print(f"report: {out / 'estimate.html'}")
         return outcome.exit_code
 
+    p.set_defaults(func=run)
+
 
 def _add_falsify(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
