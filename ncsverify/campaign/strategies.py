@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from ncsverify.campaign.designs import DESIGNS
 from ncsverify.campaign.distributions import Constant
+from ncsverify.errors import ConfigError
 from ncsverify.sim.engine import FIDELITIES
 
 
@@ -138,9 +139,30 @@ def campaign_specs(draw: Any) -> dict[str, Any]:
         m["design"]["default_levels"] = draw(st.integers(1, 3))
         if not _has_dimension(m):
             m["simulation"]["fidelity"] = every_fidelity
+    elif DESIGNS[kind].check_runs is not None:
+        # A design with its own rule for runs (Saltelli: N·(d + 2), N a power of 2): the runs
+        # that rule accepts for the dimensions drawn, found by asking it.
+        if not _has_dimension(m):
+            m["simulation"]["fidelity"] = every_fidelity
+        from ncsverify.campaign.schema import parse_campaign
+
+        plain = {**m, "design": {"kind": DESIGNS.default}, "runs": 1}
+        d = len(parse_campaign(plain, source="strategy").dimensions())
+        accepted = [r for r in range(1, 8 * (d + 2) + 1) if _accepts(kind, r, d)]
+        m["runs"] = draw(st.sampled_from(accepted))
     else:
         m["runs"] = draw(st.integers(1, 12))
     return m
+
+
+def _accepts(kind: str, runs: int, d: int) -> bool:
+    check = DESIGNS[kind].check_runs
+    try:
+        if check is not None:
+            check(runs, d)
+    except ConfigError:
+        return False
+    return True
 
 
 def _has_dimension(m: dict[str, Any]) -> bool:
