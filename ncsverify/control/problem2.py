@@ -37,7 +37,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -45,6 +45,7 @@ from ncsverify import _kernels
 from ncsverify._linalg import rows_dot_in_order, rows_times
 from ncsverify._validation import check_choice, check_int, check_nonnegative
 from ncsverify.errors import ConfigError
+from ncsverify.registry import Entry, Registry
 
 __all__ = [
     "SOLVERS",
@@ -862,7 +863,7 @@ def _map_cvxpy_status(status: str) -> Status:
 
 @dataclass(slots=True)
 class _CvxpyLp:
-    problem: object
+    problem: Any  # a cvxpy.Problem
     params: dict
     vars: dict
 
@@ -991,7 +992,11 @@ class CvxpySolver:
 
         lo_mask = np.isfinite(data.x_min[i])
         hi_mask = np.isfinite(data.x_max[i])
-        n_vert = 0 if self.form == "support" else data.w_vertices.shape[1]
+        n_vert = 0
+        if self.form != "support":
+            if data.w_vertices is None:
+                raise ConfigError("CvxpySolver(form='vertices') needs Problem2Data.w_vertices")
+            n_vert = data.w_vertices.shape[1]
         lp = self.build(
             data.z0.shape[1],
             data.P.shape[0],
@@ -1020,7 +1025,7 @@ class CvxpySolver:
         if self.form == "support":
             pr["hp"].value = data.h_plus[i]
             pr["hm"].value = data.h_minus[i]
-        else:
+        elif data.w_vertices is not None:
             pr["pw"].value = data.P @ data.w_vertices[i].T
         if hi_mask.any():
             pr["xp_hi"].value = data.x_pred0[i][hi_mask]
@@ -1084,12 +1089,18 @@ class CvxpySolver:
         )
 
 
-SOLVERS = ("exact", "cvxpy")
+#: Problem 2 solvers: what ``controller.solver`` accepts (``factory(**options)``).
+SOLVERS: Registry[Entry] = Registry(
+    "Problem 2 solver",
+    (
+        Entry(name="exact", label="exact one-step solver (sorted breakpoints)",
+              factory=ExactSolver),
+        Entry(name="cvxpy", label="cvxpy LP (reference)", factory=CvxpySolver),
+    ),
+    default="exact",
+)  # fmt: skip
 
 
 def get_solver(name: str, **options) -> Problem2Solver:
-    """The Problem 2 solver called ``name`` (``"exact"`` or ``"cvxpy"``), with its options."""
-    check_choice("solver", name, SOLVERS)
-    if name == "exact":
-        return ExactSolver(**options)
-    return CvxpySolver(**options)
+    """The Problem 2 solver called ``name`` (a name in :data:`SOLVERS`), with its options."""
+    return SOLVERS.get("solver", name).factory(**options)

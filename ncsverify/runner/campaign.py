@@ -253,7 +253,7 @@ def _run_in_folder(
     done = open_results_folder(out, spec, resume=resume)
     t_start, started_utc = time.perf_counter(), utc_now()
     invariants = invariant_options(spec)
-    sampled = [path for path, _ in spec.dimensions()]
+    sampled = list(spec.sampled_paths())
     pool: dict[str, Any] = dict(n_jobs=n_jobs, backend=backend, scheduler=scheduler)
     sequential = spec.statistics.stopping == "sequential"
     step = spec.statistics.batch_runs if sequential else spec.runs

@@ -24,6 +24,7 @@ from ncsverify._preflight import (
 from ncsverify._validation import check_choice
 from ncsverify.campaign import CampaignSpec, expand
 from ncsverify.errors import ConfigError, Param
+from ncsverify.plant.registry import PLANTS
 from ncsverify.results import (
     MANIFEST,
     chunk_files,
@@ -117,7 +118,7 @@ def _trace_bytes_per_run(spec: CampaignSpec) -> int:
             if spec.runs > _EXPAND_FOR_ESTIMATE_MAX_RUNS:
                 return 0
             first = expand(spec)[0]
-        n_x = 5 if first.plant.get("kind") == "drivetrain" else 2
+        n_x = PLANTS[first.plant["kind"]].n_x
         return trace_bytes(n_steps(first), n_x)
     except Exception:  # an estimate only
         return 0
