@@ -189,12 +189,15 @@ def _plant(spec: CampaignSpec, value_of: Any) -> dict[str, Any]:
     for name, dist in spec.plant.parameters:
         value = float(value_of(f"plant.parameters.{name}", dist))
         (relative if isinstance(dist, UniformRelative) else overrides)[name] = value
-    return {
+    out: dict[str, Any] = {
         "kind": spec.plant.kind,
         "gear": spec.plant.gear,
         "overrides": overrides,
         "relative": relative,
     }
+    if spec.plant.model:
+        out["model"] = spec.plant.model_table
+    return out
 
 
 def _network(spec: CampaignSpec, value_of: Any) -> dict[str, Any]:

@@ -63,7 +63,7 @@ from ncsverify.campaign.schema import (
     realise_reference_table,
 )
 from ncsverify.errors import ConfigError
-from ncsverify.plant.registry import PLANTS
+from ncsverify.plant.registry import PLANTS, make_plant, nominal_parameters, state_count
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 
 MIN_SAMPLES_PER_PERIOD = 4
@@ -104,11 +104,13 @@ class Mode:
 def _plants(spec: CampaignSpec) -> Iterator[Any]:
     """The campaign's plant at the nominal parameters and at each corner of the sampled ones."""
     entry = PLANTS[spec.plant.kind]
-    yield entry.factory(spec.plant.gear, {})
-    if spec.plant.parameters and entry.nominal is not None:
-        nominal = entry.nominal(spec.plant.gear)
+    model = spec.plant.model_table
+    yield make_plant(entry, spec.plant.gear, model, {})
+    nominal = nominal_parameters(entry, spec.plant.gear, model)
+    if spec.plant.parameters and nominal is not None:
         for u in CORNERS:
-            yield entry.factory(spec.plant.gear, corner_overrides(spec.plant, nominal, u))
+            overrides = corner_overrides(spec.plant, nominal, u)
+            yield make_plant(entry, spec.plant.gear, model, overrides)
 
 
 def plant_modes(spec: CampaignSpec) -> list[Mode]:
@@ -272,7 +274,7 @@ def machine_memory_bytes() -> int | None:
 
 def run_trace_bytes(spec: CampaignSpec, steps: int) -> int:
     """Trace memory of one run of ``steps`` samples (the runner's chunk-sizing figures)."""
-    return trace_bytes(steps, PLANTS[spec.plant.kind].n_x)
+    return trace_bytes(steps, state_count(PLANTS[spec.plant.kind], spec.plant.model_table))
 
 
 def memory_estimate_bytes(spec: CampaignSpec, steps: int) -> tuple[int, int]:

@@ -78,7 +78,7 @@ from ncsverify.control.problem2 import SOLVERS
 from ncsverify.errors import ConfigError
 from ncsverify.invariants import INVARIANTS, invariant_defaults, option_keys
 from ncsverify.network.delays import delay_process_from_config, setting_check
-from ncsverify.plant.registry import PLANTS, parameter_names
+from ncsverify.plant.registry import PLANTS, make_plant, nominal_parameters, parameter_names
 from ncsverify.registry import Setting, check_bool
 from ncsverify.sim.controller_node import CONTROLLERS
 from ncsverify.sim.engine import FIDELITIES
@@ -280,9 +280,17 @@ class PlantSpec:
     kind: str = PLANTS.default or ""
     gear: int | None = 1
     parameters: tuple[tuple[str, Distribution], ...] = ()
+    #: The normalised ``[plant.model]`` table of a model kind (``lti``, ``pwa``) as canonical
+    #: JSON (frozen and hashable); empty for the other kinds.
+    model: str = ""
 
     def __post_init__(self) -> None:
         entry = PLANTS.get("plant.kind", self.kind)
+        if entry.takes_model != bool(self.model):
+            raise ConfigError(
+                f"plant.model is {'required' if entry.takes_model else 'not accepted'} for "
+                f"plant.kind = {self.kind!r}"
+            )
         if entry.takes_gear:
             check_int("plant.gear", self.gear, minimum=1)
         elif self.gear is not None:
@@ -294,12 +302,20 @@ class PlantSpec:
         for name, dist in self.parameters:
             yield f"plant.parameters.{name}", dist
 
+    @property
+    def model_table(self) -> dict[str, Any] | None:
+        """The ``[plant.model]`` table (None for a kind without one)."""
+        return json.loads(self.model) if self.model else None
+
     def to_config(self) -> dict[str, Any]:
-        return {
+        out = {
             "kind": self.kind,
             "gear": self.gear,
             "parameters": {k: d.to_config() for k, d in self.parameters},
         }
+        if self.model:
+            out["model"] = json.loads(self.model)
+        return out
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -1024,9 +1040,16 @@ def _resolve_runs(
 
 def _parse_plant(value: Any) -> PlantSpec:
     table = _table("plant", value)
-    check_known_keys("plant", table, ("kind", "gear", "parameters"))
+    check_known_keys("plant", table, ("kind", "gear", "parameters", "model"))
     entry = PLANTS.get("plant.kind", table.get("kind", PLANTS.default))
     kind = entry.name
+    model = ""
+    if entry.check_model is not None:
+        if "model" not in table:
+            raise ConfigError(f"plant.model is required for plant.kind = {kind!r} (a table)")
+        model = json.dumps(entry.check_model("plant.model", table["model"]), sort_keys=True)
+    elif "model" in table:
+        raise ConfigError(f"plant.model does not apply to kind = {kind!r}")
     settings = {s.key: s for s in entry.settings}
     if "gear" in settings:
         gear = settings["gear"].check("plant.gear", table.get("gear", settings["gear"].default))
@@ -1040,7 +1063,7 @@ def _parse_plant(value: Any) -> PlantSpec:
         where = f"plant.parameters.{pname}"
         d = parse_distribution(where, dist, allow_relative=True)
         parsed.append((pname, d))
-    return PlantSpec(kind=kind, gear=gear, parameters=tuple(parsed))
+    return PlantSpec(kind=kind, gear=gear, parameters=tuple(parsed), model=model)
 
 
 def _parse_delay_table(where: str, value: Any) -> FrozenTable:
@@ -1100,7 +1123,8 @@ def corner_overrides(plant: PlantSpec, nominal: Any, u: float) -> dict[str, floa
     for name, dist in plant.parameters:
         value = float(corner_value(dist, u))
         relative = dist.kind == "uniform-relative"
-        overrides[name] = getattr(nominal, name) * (1 + value) if relative else value
+        base = nominal[name] if isinstance(nominal, Mapping) else getattr(nominal, name)
+        overrides[name] = base * (1 + value) if relative else value
     return overrides
 
 
@@ -1373,7 +1397,8 @@ def _check_plant_parameters(spec: CampaignSpec) -> None:
     """The parameter names exist for the plant kind, and the values at the corners of the
     sampled ranges make a valid plant (the plant's own checks)."""
     entry = PLANTS[spec.plant.kind]
-    if entry.nominal is None:
+    model = spec.plant.model_table
+    if entry.nominal is None and entry.model_nominal is None:
         if spec.plant.parameters:
             raise ConfigError(
                 f"plant.parameters are not supported for plant.kind = {entry.name!r}, got "
@@ -1381,15 +1406,15 @@ def _check_plant_parameters(spec: CampaignSpec) -> None:
             )
         return
     try:
-        nominal = entry.nominal(spec.plant.gear)
+        nominal = nominal_parameters(entry, spec.plant.gear, model)
     except ConfigError as exc:
         raise ConfigError(f"plant.gear: {exc}") from exc
-    names = parameter_names(entry, spec.plant.gear)
+    names = parameter_names(entry, spec.plant.gear, model)
     check_known_keys("plant.parameters", dict(spec.plant.parameters), names)
     for u in CORNERS:
         overrides = corner_overrides(spec.plant, nominal, u)
         try:
-            entry.factory(spec.plant.gear, overrides)
+            make_plant(entry, spec.plant.gear, model, overrides)
         except ConfigError as exc:
             raise ConfigError(
                 f"plant.parameters: {exc} (at the sampled values {overrides})"

@@ -34,6 +34,12 @@ class LinearPlant:
     state_names : tuple of str
     input_name : str
     constraints : Constraints
+    output_name : str
+        What the output is, for plots and tables (the reference is in the same unit).
+    output_unit, input_unit : str
+        Units of the output (and reference) and of the input, for labels ("" when none).
+    label : str
+        What the plant is, for reports.
     """
 
     piece: AffinePiece
@@ -41,6 +47,10 @@ class LinearPlant:
     state_names: tuple[str, ...]
     input_name: str
     constraints: Constraints
+    output_name: str = "position"
+    output_unit: str = ""
+    input_unit: str = ""
+    label: str = "linear plant"
     n_x: int = field(init=False)
     n_u: int = field(init=False)
     pieces: tuple[AffinePiece, ...] = field(init=False)

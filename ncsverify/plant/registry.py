@@ -4,6 +4,13 @@ An entry's factory builds the plant from its gear (``None`` for a plant without 
 *absolute* values of its perturbed parameters; ``nominal(gear)`` gives the parameter set the
 perturbations apply to (its dataclass fields are the names ``plant.parameters`` accepts), or
 ``None`` for a plant that takes no parameters.
+
+A *model* kind (``lti``, ``pwa``: the user's own plant) is built from a ``[plant.model]`` table
+instead: ``check_model`` normalises the table when the campaign is parsed (a python-control
+reference becomes its matrices there, so runs need no user code), ``from_model(model,
+overrides)`` builds the plant and ``model_nominal(model)`` names its perturbable parameters.
+Code outside this module builds plants through :func:`make_plant`, :func:`nominal_parameters`
+and :func:`state_count`, which serve both forms.
 """
 
 from __future__ import annotations
@@ -18,10 +25,14 @@ from ncsverify.errors import ConfigError
 from ncsverify.plant.base import Plant
 from ncsverify.plant.drivetrain import Drivetrain
 from ncsverify.plant.linear import dc_servo, double_integrator
+from ncsverify.plant.lti import lti_from_config, lti_nominal, resolve_statespace
 from ncsverify.plant.params import load_drivetrain_params
+from ncsverify.plant.pwa import pwa_from_config
 from ncsverify.registry import Registry, Setting
 
-__all__ = ["PLANTS", "PlantEntry", "parameter_names"]
+__all__ = [
+    "PLANTS", "PlantEntry", "make_plant", "nominal_parameters", "parameter_names", "state_count",
+]  # fmt: skip
 
 
 def _check_gear(name: str, value: Any) -> int:
@@ -45,7 +56,15 @@ class PlantEntry:
     nominal : callable, optional
         ``nominal(gear)`` -> the nominal parameter set (a dataclass); None: no parameters.
     n_x : int
-        State dimension (trace memory is sized from it before any plant is built).
+        State dimension (trace memory is sized from it before any plant is built); a model
+        kind's is its model's (:func:`state_count`).
+    check_model : callable, optional
+        ``check_model(where, table)`` -> the normalised JSON-able model table; set for the kinds
+        built from ``[plant.model]`` (then ``from_model`` is set too).
+    from_model : callable, optional
+        ``from_model(model, overrides)`` -> the plant.
+    model_nominal : callable, optional
+        ``model_nominal(model)`` -> the perturbable parameters by name (None: none).
     """
 
     name: str
@@ -55,6 +74,14 @@ class PlantEntry:
     settings: tuple[Setting, ...] = ()
     nominal: Callable[[int | None], Any] | None = None
     n_x: int = 2
+    check_model: Callable[[str, Any], dict[str, Any]] | None = None
+    from_model: Callable[[Mapping[str, Any], Mapping[str, float]], Plant] | None = None
+    model_nominal: Callable[[Mapping[str, Any]], Mapping[str, float]] | None = None
+
+    @property
+    def takes_model(self) -> bool:
+        """Whether the kind is built from a ``[plant.model]`` table."""
+        return self.check_model is not None
 
     @property
     def takes_gear(self) -> bool:
@@ -100,8 +127,92 @@ PLANTS: Registry[PlantEntry] = Registry(
 )  # fmt: skip
 
 
-def parameter_names(entry: PlantEntry, gear: int | None) -> list[str]:
+def parameter_names(
+    entry: PlantEntry, gear: int | None, model: Mapping[str, Any] | None = None
+) -> list[str]:
     """The names ``plant.parameters`` accepts for ``entry`` (empty without parameters)."""
-    if entry.nominal is None:
+    nominal = nominal_parameters(entry, gear, model)
+    if nominal is None:
         return []
-    return [f.name for f in dataclasses.fields(entry.nominal(gear)) if f.name != "gear"]
+    if isinstance(nominal, Mapping):
+        return list(nominal)
+    return [f.name for f in dataclasses.fields(nominal) if f.name != "gear"]
+
+
+def nominal_parameters(
+    entry: PlantEntry, gear: int | None, model: Mapping[str, Any] | None = None
+) -> Any:
+    """The nominal parameter set the perturbations of ``plant.parameters`` apply to (a
+    dataclass or a mapping by name), or None when the kind takes no parameters."""
+    if entry.takes_model:
+        if entry.model_nominal is None:
+            return None
+        return entry.model_nominal(_model(entry, model))
+    return None if entry.nominal is None else entry.nominal(gear)
+
+
+def make_plant(
+    entry: PlantEntry,
+    gear: int | None,
+    model: Mapping[str, Any] | None,
+    overrides: Mapping[str, float],
+) -> Plant:
+    """The plant of ``entry`` with absolute parameter values ``overrides``."""
+    if entry.takes_model:
+        assert entry.from_model is not None
+        return entry.from_model(_model(entry, model), overrides)
+    return entry.factory(gear, overrides)
+
+
+def state_count(entry: PlantEntry, model: Mapping[str, Any] | None = None) -> int:
+    """The state dimension of ``entry``'s plants (a model kind: its model's)."""
+    if entry.takes_model:
+        return make_plant(entry, None, model, {}).n_x
+    return entry.n_x
+
+
+def _model(entry: PlantEntry, model: Mapping[str, Any] | None) -> Mapping[str, Any]:
+    if model is None:
+        raise ConfigError(f"plant.model is required for plant.kind = {entry.name!r}")
+    return model
+
+
+def _check_table(where: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{where} must be a table, got {type(value).__name__}")
+    return dict(value)
+
+
+def _check_lti(where: str, value: Any) -> dict[str, Any]:
+    model = resolve_statespace(_check_table(where, value), where=where)
+    lti_from_config(model, where=where)  # every check the plant makes, at parse time
+    return model
+
+
+def _check_pwa(where: str, value: Any) -> dict[str, Any]:
+    model = _check_table(where, value)
+    pwa_from_config(model, where=where)
+    return model
+
+
+def _lti(model: Mapping[str, Any], overrides: Mapping[str, float]) -> Plant:
+    return cast(Plant, lti_from_config(model, overrides))
+
+
+def _pwa(model: Mapping[str, Any], overrides: Mapping[str, float]) -> Plant:
+    return cast(Plant, pwa_from_config(model, overrides))
+
+
+def _no_factory(gear: int | None, overrides: Mapping[str, float]) -> Plant:
+    raise ConfigError("plant.model is required for this plant kind")
+
+
+PLANTS.register(PlantEntry(
+    name="lti", label="user LTI plant (plant.model: matrices or a python-control StateSpace)",
+    unit="output units", factory=_no_factory, check_model=_check_lti, from_model=_lti,
+    model_nominal=lti_nominal,
+))  # fmt: skip
+PLANTS.register(PlantEntry(
+    name="pwa", label="user PWA plant (plant.model: pieces and guards)", unit="output units",
+    factory=_no_factory, check_model=_check_pwa, from_model=_pwa,
+))  # fmt: skip

@@ -25,7 +25,7 @@ from ncsverify._pool import StopRequest, deferred_interrupts, local_pool
 from ncsverify._preflight import SCHEDULER_TIMEOUT_S, check_scheduler
 from ncsverify.campaign import RunSpec
 from ncsverify.errors import EnvironmentProblem, Param
-from ncsverify.plant.registry import PLANTS
+from ncsverify.plant.registry import PLANTS, state_count
 from ncsverify.runner.batch import compatible_groups, simulate_runs, trace_runs
 from ncsverify.runner.build import n_steps
 from ncsverify.runner.process import process_settings
@@ -55,7 +55,7 @@ def auto_chunk_runs(group: Sequence[RunSpec], n_jobs: int) -> int:
     """
     try:
         steps = n_steps(group[0])
-        n_x = PLANTS[group[0].plant["kind"]].n_x
+        n_x = state_count(PLANTS[group[0].plant["kind"]], group[0].plant.get("model"))
     except Exception:
         return 1
     per_run = trace_bytes(steps, n_x)

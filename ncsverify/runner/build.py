@@ -19,7 +19,7 @@ from ncsverify.campaign.expand import absolute_overrides
 from ncsverify.errors import ConfigError
 from ncsverify.network import delay_process_from_config
 from ncsverify.plant.base import Plant
-from ncsverify.plant.registry import PLANTS
+from ncsverify.plant.registry import PLANTS, make_plant, nominal_parameters
 from ncsverify.sim.controller_node import ControllerDesign, design_controller
 from ncsverify.sim.engine import DEFAULT_SUBSTEP_S
 from ncsverify.sim.references import ReferenceProfile, profile_from_config
@@ -54,12 +54,14 @@ def _build_plant_cached(key: str, nominal: bool) -> Plant:
 def _build_plant(plant: Mapping[str, Any], *, nominal: bool = False) -> Plant:
     entry = PLANTS.get("plant.kind", plant["kind"])
     gear = None if plant.get("gear") is None else int(plant["gear"])
+    model = plant.get("model")
     overrides: dict[str, float] = {}
     if not nominal and (plant.get("overrides") or plant.get("relative")):
-        if entry.nominal is None:
+        values = nominal_parameters(entry, gear, model)
+        if values is None:
             raise ConfigError(f"plant.parameters are not supported for plant.kind={entry.name!r}")
-        overrides = absolute_overrides(plant, entry.nominal(gear))
-    return entry.factory(gear, overrides)
+        overrides = absolute_overrides(plant, values)
+    return make_plant(entry, gear, model, overrides)
 
 
 def reference_profile(run: RunSpec) -> ReferenceProfile:
@@ -85,7 +87,7 @@ def design_key(run: RunSpec) -> str:
     design_tau = run.network["design_tau_max_s"]
     return json.dumps(
         {
-            "plant": {"kind": run.plant["kind"], "gear": run.plant.get("gear")},
+            "plant": _design_plant(run.plant),
             "controller": run.controller,
             "tau": [design_tau["sensor_to_controller"], design_tau["controller_to_actuator"]],
             "Ts_s": run.simulation["Ts_s"],
@@ -93,6 +95,14 @@ def design_key(run: RunSpec) -> str:
         },
         sort_keys=True,
     )
+
+
+def _design_plant(plant: Mapping[str, Any]) -> dict[str, Any]:
+    """What the design depends on of a run's plant: kind, gear and a model kind's table."""
+    out = {"kind": plant["kind"], "gear": plant.get("gear")}
+    if plant.get("model") is not None:
+        out["model"] = plant["model"]
+    return out
 
 
 def controller_design(run: RunSpec) -> ControllerDesign:
@@ -106,7 +116,7 @@ def design_for_key(key: str) -> ControllerDesign:
     spec = json.loads(key)
     tau_sc, tau_ca = spec["tau"]
     return design_controller(
-        build_plant({"kind": spec["plant"]["kind"], "gear": spec["plant"]["gear"]}, nominal=True),
+        build_plant(spec["plant"], nominal=True),
         Ts_s=spec["Ts_s"],
         design_reference=spec["design_reference"],
         tau_max_sc_s=tau_sc,
