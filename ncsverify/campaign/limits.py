@@ -322,3 +322,39 @@ def check_not_degenerate(spec: CampaignSpec) -> None:
     _check_design_tau(spec)
     steps = _check_durations(spec, windows)
     check_memory(spec, steps)
+    _check_method(spec)
+
+
+#: Runs whose design references a user plant's campaign is checked at (the design is built for
+#: each distinct one; a choice of profiles rarely has more).
+_METHOD_CHECK_RUNS = 16
+
+
+def _check_method(spec: CampaignSpec) -> None:
+    """For a user plant (a model kind), design the controller now, so a plant the method does
+    not apply to is refused when the campaign is read (exit 2, with the reason:
+    ``ncsverify.sim.controller_node.check_method_assumptions``), not by every run. The shipped
+    plants are designed for by construction and skip this."""
+    entry = PLANTS[spec.plant.kind]
+    if not entry.takes_model:
+        return
+    from ncsverify.campaign.expand import expand
+    from ncsverify.sim.controller_node import design_controller
+    from ncsverify.sim.references import profile_from_config
+
+    plant = make_plant(entry, spec.plant.gear, spec.plant.model_table, {})
+    seen: set[float] = set()
+    for run in expand(spec, range(min(spec.runs, _METHOD_CHECK_RUNS))):
+        reference = float(max(profile_from_config(dict(run.reference)).values))
+        if reference in seen:
+            continue
+        seen.add(reference)
+        tau = run.network["design_tau_max_s"]
+        for kind in spec.controller.kinds:
+            design_controller(
+                plant, Ts_s=float(run.simulation["Ts_s"]), design_reference=reference,
+                tau_max_sc_s=tau["sensor_to_controller"],
+                tau_max_ca_s=tau["controller_to_actuator"],
+                kind=kind, solver=spec.controller.solver,
+                settings=dict(run.controller.get("settings") or {}),
+            )  # fmt: skip

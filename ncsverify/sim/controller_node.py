@@ -59,6 +59,7 @@ __all__ = [
     "ControllerDesign",
     "ControllerEntry",
     "bryson_scales",
+    "check_method_assumptions",
     "controller_defaults",
     "design_controller",
 ]
@@ -412,14 +413,26 @@ def design_controller(
     options = check_settings("controller.settings", dict(settings or {}), entry.settings)
     cfg = {**settings_defaults(entry.settings), **options}
     Ad, Bd, fd = _discretize_pieces(model, Ts_s)
-    design_piece = model.steady_state(design_reference).piece
+    steady = model.steady_state(design_reference)
+    design_piece = steady.piece
+    check_method_assumptions(model, Ad[design_piece], Bd[design_piece], steady)
     lqr_q, lqr_r = _lqr_weights(model, cfg)
     # P's scale matters only to a controller with the CLF constraint; the others keep the
     # campaign default (the same K either way: the scale multiplies P, not the LQR).
     p_scale = cfg.get("P_scale", settings_defaults(_MPC_SETTINGS)["P_scale"])
-    clf = synthesize_clf(
-        Ad[design_piece], Bd[design_piece], Q=lqr_q, R=lqr_r, max_entry=float(p_scale)
-    )
+    try:
+        clf = synthesize_clf(
+            Ad[design_piece], Bd[design_piece], Q=lqr_q, R=lqr_r, max_entry=float(p_scale)
+        )
+    except (np.linalg.LinAlgError, ValueError) as exc:  # the Riccati equation has no solution
+        raise ConfigError(
+            f"controller: the local LQR of the design piece has no solution ({exc}); the "
+            f"method needs a stabilising local feedback (docs/method.md §6.1)"
+        ) from exc
+    except ConfigError as exc:
+        raise ConfigError(
+            f"controller: no CLF certificate rho_V < 1 found for the design piece ({exc})"
+        ) from exc
     a_max = delay_steps(tau_max_ca_s, Ts_s)
     b_max = delay_steps(tau_max_sc_s, Ts_s)
     c = model.constraints
@@ -432,6 +445,55 @@ def design_controller(
     )  # fmt: skip
     _warm_up(design, design_reference)
     return design
+
+
+def check_method_assumptions(
+    model: Plant, Ad: np.ndarray, Bd: np.ndarray, steady: SteadyState
+) -> None:
+    """Refuse, with the reason, a plant the paper's method cannot be designed for
+    (docs/method.md §6.1, "Where the method applies").
+
+    ``Ad`` (n, n), ``Bd`` (n,) are the design piece's ZOH model, ``steady`` the design
+    reference's steady state. The method needs one input (Wu (4)/(6) and Problem 2 are
+    scalar-input), a stabilisable design piece (the local LQR and the CLF ``V = ||P x||_∞``
+    with ``ρ_V < 1`` exist only then: every mode with ``|λ| ≥ 1`` must be reachable from the
+    input, the PBH test), and a steady state inside the input box and the state bounds (else
+    Problem 2 tracks an unreachable target and λ* cannot converge, I6).
+    """
+    if model.n_u != 1:
+        raise ConfigError(
+            f"plant: {model.n_u} inputs; the method is designed for one input (Wu (4)/(6), "
+            f"Problem 2 and its exact solver are scalar-input)"
+        )
+    n = Ad.shape[0]
+    b = np.asarray(Bd, dtype=float).reshape(n, 1)
+    scale = max(1.0, float(np.abs(Ad).max()), float(np.abs(b).max()))
+    for lam in np.linalg.eigvals(Ad):
+        if abs(lam) < 1.0 - 1e-12:
+            continue
+        pbh = np.hstack([lam * np.eye(n) - Ad, b])
+        sv = np.linalg.svd(pbh, compute_uv=False)
+        if sv.min() <= 1e-9 * scale:
+            raise ConfigError(
+                f"plant: the design piece's mode λ = {lam:.6g} (|λ| = {abs(lam):.6g} ≥ 1 at Ts) is "
+                f"not reachable from the input, so no feedback stabilises it and no CLF "
+                f"certificate rho_V < 1 exists (the method's local controller, "
+                f"docs/method.md §6.1)"
+            )
+    c = model.constraints
+    if not c.u_min <= steady.u_ss <= c.u_max:
+        raise ConfigError(
+            f"reference {steady.reference:g}: its steady state needs the input u_ss = "
+            f"{steady.u_ss:.6g}, outside the input box [{c.u_min:g}, {c.u_max:g}]; the method "
+            f"tracks a steady state the input can hold (docs/method.md §6.3)"
+        )
+    outside = np.flatnonzero((steady.x_ss < c.x_min) | (steady.x_ss > c.x_max))
+    if outside.size:
+        i = int(outside[0])
+        raise ConfigError(
+            f"reference {steady.reference:g}: its steady state has {model.state_names[i]} = "
+            f"{steady.x_ss[i]:.6g}, outside the state bounds [{c.x_min[i]:g}, {c.x_max[i]:g}]"
+        )
 
 
 def _warm_up(design: ControllerDesign, reference: float) -> None:

@@ -1,0 +1,170 @@
+"""User plants in campaigns: matrices, a python-control object and a PWA table run with the
+paper's MPC designed for them; the method's assumptions are checked when the campaign is read."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from ncsverify.campaign import expand, parse_campaign
+from ncsverify.errors import ConfigError
+from ncsverify.invariants import INVARIANTS
+from ncsverify.runner import simulate_runs
+
+MOTOR = {
+    "A": [[-2.0, 4.0], [-0.5, -10.0]],  # speed (rad/s), current (A)
+    "B": [0.0, 5.0],
+    "C": [1.0, 0.0],
+    "u_min": -12.0,
+    "u_max": 12.0,
+    "du_max_per_s": 400.0,
+    "state_names": ["speed", "current"],
+    "input_name": "voltage",
+    "input_unit": "V",
+    "output_name": "speed",
+    "output_unit": "rad/s",
+}
+
+
+def _campaign(model: dict, *, kind: str = "lti", runs: int = 2, **plant) -> dict:
+    return {
+        "name": "user-plant",
+        "seed": 3,
+        "runs": runs,
+        "plant": {"kind": kind, "model": copy.deepcopy(model), **plant},
+        "network": {
+            "design_tau_max_s": 0.009,
+            "sensor_to_controller": {"kind": "uniform", "tau_max_s": 0.009},
+            "controller_to_actuator": {"kind": "uniform", "tau_max_s": 0.009},
+        },
+        "reference": {"kind": "step", "name": "s", "start": 0.0, "end": 2.0, "at_s": 0.05,
+                      "duration_s": 0.3},
+        "controller": {"kind": "mpc", "solver": "exact"},
+        "simulation": {"Ts_s": 0.005},
+    }
+
+
+def _rows(mapping: dict) -> list[dict]:
+    runs = expand(parse_campaign(mapping, source="user-plant test"))
+    rows = simulate_runs(list(runs), {name: {} for name in INVARIANTS})
+    for row in rows:
+        assert row["error"] is None, row["error"]
+    return rows
+
+
+def test_a_matrix_plant_runs_with_the_mpc_designed_for_it():
+    mapping = _campaign(MOTOR, parameters={"A[1,1]": {"dist": "uniform-relative",
+                                                      "low": -0.05, "high": 0.05}})  # fmt: skip
+    rows = _rows(mapping)
+    assert len(rows) == 2
+    assert all(row["I1_margin"] >= 0 for row in rows)  # the box holds by construction
+    assert all(row["solver_work_max"] > 0 for row in rows)  # Problem 2 was solved
+
+
+def test_python_control_object_gives_the_matrix_plants_bits(tmp_path, monkeypatch):
+    pytest.importorskip("control")
+    (tmp_path / "user_motor.py").write_text(textwrap.dedent(f"""
+        import control
+        SYS = control.ss({MOTOR["A"]}, [[0.0], [5.0]], [[1.0, 0.0]], 0.0,
+                         states=["speed", "current"], inputs=["voltage"], outputs=["speed"])
+    """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    model = {k: v for k, v in MOTOR.items() if k not in ("A", "B", "C")}
+    model["statespace"] = "user_motor:SYS"
+    from_object = _rows(_campaign(model))
+    from_matrices = _rows(_campaign(MOTOR))
+    for a, b in zip(from_object, from_matrices, strict=True):
+        for key in a:
+            if key.endswith("_margin") and a[key] is not None and a[key] == a[key]:
+                assert a[key] == b[key], key
+
+
+@pytest.mark.parametrize(
+    ("reference", "words"),
+    [
+        ("no_such_module_xyz:SYS", "module 'no_such_module_xyz' not found"),
+        ("user_broken:SYS", "importing 'user_broken' failed (ZeroDivisionError"),
+        ("user_motor_ok:NOPE", "has no attribute 'NOPE'"),
+        ("not a reference", "must be a reference 'package.module:attribute'"),
+    ],
+)
+def test_a_bad_statespace_reference_names_the_key(tmp_path, monkeypatch, reference, words):
+    (tmp_path / "user_broken.py").write_text("1 / 0\n")
+    (tmp_path / "user_motor_ok.py").write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    model = {k: v for k, v in MOTOR.items() if k not in ("A", "B", "C")}
+    model["statespace"] = reference
+    with pytest.raises(ConfigError, match=r"plant\.model\.statespace") as info:
+        parse_campaign(_campaign(model))
+    assert words in str(info.value)
+
+
+def test_a_pwa_table_runs_with_the_mpc():
+    table = {
+        "C": [1.0, 0.0], "u_min": -12.0, "u_max": 12.0, "du_max_per_s": 400.0,
+        "pieces": [
+            {"A": MOTOR["A"], "B": MOTOR["B"], "G": [[1.0, 0.0]], "h": [1.0]},
+            {"A": [[-2.5, 4.0], [-0.5, -10.0]], "B": MOTOR["B"], "f": [0.5, 0.0],
+             "G": [[-1.0, 0.0]], "h": [-1.0]},
+        ],
+    }  # fmt: skip
+    rows = _rows(_campaign(table, kind="pwa"))
+    assert all(row["I1_margin"] >= 0 for row in rows)
+
+
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        ({"end": 50.0}, "outside the input box"),
+        ({"A": [[1e-2, 0.0], [0.0, -10.0]], "B": [0.0, 5.0], "C": [0.0, 1.0]},
+         "not reachable from the input"),
+    ],
+)  # fmt: skip
+def test_the_method_is_refused_where_its_assumptions_fail(change, words):
+    mapping = _campaign({**MOTOR, **{k: v for k, v in change.items() if k != "end"}})
+    if "end" in change:
+        mapping["reference"]["end"] = change["end"]
+    with pytest.raises(ConfigError, match=words):
+        parse_campaign(mapping)
+
+
+def test_cli_refuses_an_unknown_model_key_with_exit_2(tmp_path):
+    text = textwrap.dedent("""
+        name = "bad-model"
+        seed = 1
+        runs = 1
+        [plant]
+        kind = "lti"
+        [plant.model]
+        A = [[-1.0]]
+        B = [1.0]
+        C = [1.0]
+        u_min = -1.0
+        u_max = 1.0
+        u_maxx = 2.0
+        [network]
+        design_tau_max_s = 0.005
+        sensor_to_controller = { kind = "uniform", tau_max_s = 0.005 }
+        controller_to_actuator = { kind = "uniform", tau_max_s = 0.005 }
+        [reference]
+        kind = "step"
+        name = "s"
+        start = 0.0
+        end = 0.5
+        at_s = 0.1
+        duration_s = 0.5
+    """)
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ncsverify", "validate", str(path)],
+        capture_output=True, text=True, cwd=Path(__file__).parents[2],
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert "plant.model.u_maxx" in proc.stderr and "u_max" in proc.stderr
+    assert "Traceback" not in proc.stderr
