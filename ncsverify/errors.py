@@ -66,3 +66,8 @@ class ConfigError(NcsVerifyError, ValueError):
 
 class EnvironmentProblem(NcsVerifyError, RuntimeError):
     """A required optional dependency, file or service is missing."""
+
+
+class ConformanceError(NcsVerifyError, AssertionError):
+    """A user's plant, controller, delay process or invariant breaks its protocol
+    (``ncsverify.testing.check_*``); the message says what, with the shapes or values seen."""

@@ -1,7 +1,9 @@
 """Reusable hypothesis strategies and fixtures for testing ncsverify and code built on it.
 
 Public module: users can draw the same random delay patterns, input sequences and Problem 2
-instances the project's own tests use. Each contributor adds strategies here with targeted edits.
+instances the project's own tests use, and check their own extensions with the conformance
+checkers (``check_plant``, ``check_delay_process``, ...: :mod:`ncsverify.conformance`).
+Each contributor adds strategies here with targeted edits.
 """
 
 from __future__ import annotations
@@ -9,10 +11,14 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import strategies as st
 
+from ncsverify.conformance import check_delay_process, check_plant
+
 __all__ = [
     "bad_campaign_mutations",
     "campaign_specs",
     "can_message_sets",
+    "check_delay_process",
+    "check_plant",
     "dc_servo_discrete",
     "delay_sequences",
     "distributions",

@@ -1,0 +1,214 @@
+"""Conformance checkers for user extensions, re-exported by :mod:`ncsverify.testing`.
+
+A user calls them in their own tests (Gymnasium's ``check_env`` is the model): each runs the
+extension on seeded samples and raises :class:`~ncsverify.errors.ConformanceError` (an
+``AssertionError``, so pytest shows it as a failed assertion) with one precise message — what
+was expected, what was seen (shapes, values, the sample) — for the first broken rule:
+
+* :func:`check_plant`: the :class:`~ncsverify.plant.base.Plant` protocol (dimensions, pieces,
+  modes, constraints), ``piece_of``/``mode_of``/``output``/``reset`` shapes and types, the same
+  bits for a state alone and inside a batch (docs/develop.md rule 6: a run's results never
+  depend on its batch), the same result twice, and ``steady_state`` consistent with the pieces
+  (an equilibrium, inside its piece, with the requested output, inside the input box).
+* :func:`check_delay_process`: shape (n_runs, n_messages), float, no NaN, delivered delays
+  within the declared ``[tau_min_s, tau_max_s]`` (``inf`` = lost), the same delays for the same
+  seed, randomness only from the Generator passed in (the global numpy state does not matter).
+* :func:`check_controller` and :func:`check_invariant` (in :mod:`ncsverify.usercontrol` and
+  :mod:`ncsverify.userinvariants`, re-exported by :mod:`ncsverify.testing`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ncsverify.errors import ConformanceError
+from ncsverify.plant.affine import AffinePiece
+from ncsverify.plant.base import Constraints, SteadyState
+
+__all__ = ["check_delay_process", "check_plant", "sample_states"]
+
+
+def _fail(what: str, message: str) -> None:
+    raise ConformanceError(f"{what}: {message}")
+
+
+def sample_states(plant: Any, n: int, seed: int = 0, *, scale: float = 10.0) -> np.ndarray:
+    """``n`` states drawn uniformly in the plant's state box (±``scale`` where unbounded)."""
+    c = plant.constraints
+    lo = np.where(np.isfinite(c.x_min), c.x_min, -scale)
+    hi = np.where(np.isfinite(c.x_max), c.x_max, scale)
+    return lo + (hi - lo) * np.random.default_rng(seed).random((n, plant.n_x))
+
+
+def _int_vector(what: str, name: str, value: Any, n: int) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.shape != (n,):
+        _fail(what, f"{name} of {n} states must have shape ({n},), got {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.integer):
+        _fail(what, f"{name} must return integers, got dtype {arr.dtype}")
+    return arr
+
+
+def check_plant(
+    plant: Any,
+    *,
+    references: tuple[float, ...] = (),
+    n_samples: int = 64,
+    seed: int = 0,
+    scale: float = 10.0,
+) -> None:
+    """Raise ConformanceError unless ``plant`` keeps the Plant protocol (module docstring).
+
+    Parameters
+    ----------
+    plant : a Plant
+    references : floats
+        References whose steady states are checked (the campaign's reference values).
+    n_samples : int
+        States sampled in the state box (±``scale`` along unbounded states).
+    seed : int
+        Seed of the sampled states.
+    """
+    what = f"check_plant({type(plant).__name__})"
+    for name in ("n_x", "n_u", "state_names", "input_name", "pieces", "mode_of_piece",
+                 "constraints"):  # fmt: skip
+        if not hasattr(plant, name):
+            _fail(what, f"missing the Plant member {name!r}")
+    n = plant.n_x
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        _fail(what, f"n_x must be an int >= 1, got {n!r}")
+    if plant.n_u != 1:
+        _fail(what, f"n_u must be 1 (the simulator and Problem 2 are scalar-input), got "
+                    f"{plant.n_u!r}")  # fmt: skip
+    if len(plant.state_names) != n:
+        _fail(what, f"state_names must have n_x = {n} names, got {tuple(plant.state_names)}")
+    pieces = plant.pieces
+    if not isinstance(pieces, tuple) or not pieces:
+        _fail(what, f"pieces must be a non-empty tuple, got {type(pieces).__name__}")
+    for i, p in enumerate(pieces):
+        if not isinstance(p, AffinePiece):
+            _fail(what, f"pieces[{i}] must be an AffinePiece, got {type(p).__name__}")
+        if p.A.shape != (n, n) or p.B.shape != (n, 1) or p.f.shape != (n,):
+            _fail(what, f"pieces[{i}] must have A ({n}, {n}), B ({n}, 1), f ({n},), got "
+                        f"{p.A.shape}, {p.B.shape}, {p.f.shape}")  # fmt: skip
+    modes = np.asarray(plant.mode_of_piece)
+    if modes.shape != (len(pieces),) or not np.issubdtype(modes.dtype, np.integer):
+        _fail(what, f"mode_of_piece must be {len(pieces)} integers, got {modes!r}")
+    if (modes < 1).any():
+        _fail(what, f"mode numbers start at 1, got {modes.tolist()}")
+    c = plant.constraints
+    if not isinstance(c, Constraints):
+        _fail(what, f"constraints must be a Constraints, got {type(c).__name__}")
+    if c.x_min.shape != (n,):
+        _fail(what, f"constraints must bound n_x = {n} states, got x_min {c.x_min.shape}")
+
+    x = sample_states(plant, n_samples, seed, scale=scale)
+    piece = _int_vector(what, "piece_of", plant.piece_of(x), n_samples)
+    if (piece < 0).any() or (piece >= len(pieces)).any():
+        bad = int(np.flatnonzero((piece < 0) | (piece >= len(pieces)))[0])
+        _fail(what, f"piece_of({x[bad].tolist()}) = {int(piece[bad])}, not an index into "
+                    f"{len(pieces)} pieces")  # fmt: skip
+    mode = _int_vector(what, "mode_of", plant.mode_of(x), n_samples)
+    if not np.array_equal(mode, modes[piece]):
+        bad = int(np.flatnonzero(mode != modes[piece])[0])
+        _fail(what, f"mode_of({x[bad].tolist()}) = {int(mode[bad])}, but its piece "
+                    f"{int(piece[bad])} has mode {int(modes[piece[bad]])}")  # fmt: skip
+    y = np.asarray(plant.output(x))
+    if y.shape != (n_samples,) or not np.issubdtype(y.dtype, np.floating):
+        _fail(what, f"output of {n_samples} states must be ({n_samples},) floats, got "
+                    f"{y.shape} {y.dtype}")  # fmt: skip
+    if not np.isfinite(y).all():
+        bad = int(np.flatnonzero(~np.isfinite(y))[0])
+        _fail(what, f"output({x[bad].tolist()}) = {y[bad]} is not finite")
+    for name, fn in (("piece_of", plant.piece_of), ("output", plant.output)):
+        again = np.asarray(fn(x.copy()))
+        if not np.array_equal(again, piece if name == "piece_of" else y):
+            _fail(what, f"{name} gave different values for the same states twice "
+                        f"(nondeterministic)")  # fmt: skip
+        for r in (0, n_samples // 2, n_samples - 1):
+            alone = np.asarray(fn(x[r : r + 1]))
+            batch = piece if name == "piece_of" else y
+            if alone.shape != (1,) or alone[0] != batch[r]:
+                _fail(
+                    what,
+                    f"{name} of state {r} alone is {alone.tolist()}, in a batch of {n_samples} "
+                    f"{batch[r]!r}: results must not depend on the batch (sum each row in "
+                    f"order, avoid BLAS products across rows)",
+                )
+    to = np.roll(piece, 1)
+    reset = np.asarray(plant.reset(x.copy(), piece, to))
+    if reset.shape != x.shape or not np.isfinite(reset).all():
+        _fail(what, f"reset must return finite states of shape {x.shape}, got {reset.shape}")
+    same = np.asarray(plant.reset(x.copy(), piece, piece))
+    if same.shape != x.shape:
+        _fail(what, f"reset must return shape {x.shape}, got {same.shape}")
+    for ref in references:
+        _check_steady_state(what, plant, float(ref))
+
+
+def _check_steady_state(what: str, plant: Any, ref: float) -> None:
+    ss = plant.steady_state(ref)
+    if not isinstance(ss, SteadyState):
+        _fail(what, f"steady_state({ref}) must return a SteadyState, got {type(ss).__name__}")
+    n = plant.n_x
+    if ss.x_ss.shape != (n,):
+        _fail(what, f"steady_state({ref}).x_ss must have shape ({n},), got {ss.x_ss.shape}")
+    piece = int(np.asarray(plant.piece_of(ss.x_ss[None, :]))[0])
+    if piece != ss.piece:
+        _fail(what, f"steady_state({ref}) says piece {ss.piece}, but piece_of(x_ss) = {piece}")
+    p = plant.pieces[ss.piece]
+    dx = p.A @ ss.x_ss + p.B[:, 0] * ss.u_ss + p.f
+    dx[list(ss.drifting_states)] = 0.0
+    tol = 1e-8 * max(1.0, float(np.abs(ss.x_ss).max()), abs(ss.u_ss))
+    if np.abs(dx).max() > tol * max(1.0, float(np.abs(p.A).max())):
+        _fail(what, f"steady_state({ref}) is not an equilibrium of its piece: ẋ = {dx.tolist()}")
+    y = float(np.asarray(plant.output(ss.x_ss[None, :]))[0])
+    if abs(y - ref) > 1e-8 * max(1.0, abs(ref)):
+        _fail(what, f"steady_state({ref}) has output {y}, not the reference")
+    c = plant.constraints
+    if not c.u_min <= ss.u_ss <= c.u_max:
+        _fail(what, f"steady_state({ref}).u_ss = {ss.u_ss} is outside the input box "
+                    f"[{c.u_min}, {c.u_max}]")  # fmt: skip
+
+
+def check_delay_process(
+    process: Any, *, n_runs: int = 8, n_messages: int = 200, seed: int = 0
+) -> None:
+    """Raise ConformanceError unless ``process`` keeps the DelayProcess protocol (module
+    docstring)."""
+    what = f"check_delay_process({type(process).__name__})"
+    for name in ("tau_min_s", "tau_max_s", "sample"):
+        if not hasattr(process, name):
+            _fail(what, f"missing the DelayProcess member {name!r}")
+    lo, hi = float(process.tau_min_s), float(process.tau_max_s)
+    if not (0.0 <= lo <= hi < np.inf):
+        _fail(what, f"needs 0 <= tau_min_s <= tau_max_s < inf, got {lo}, {hi}")
+    d = np.asarray(process.sample(np.random.default_rng(seed), n_runs, n_messages))
+    if d.shape != (n_runs, n_messages):
+        _fail(what, f"sample(rng, {n_runs}, {n_messages}) must have shape "
+                    f"({n_runs}, {n_messages}), got {d.shape}")  # fmt: skip
+    if not np.issubdtype(d.dtype, np.floating):
+        _fail(what, f"delays must be floats (seconds; inf = lost), got dtype {d.dtype}")
+    if np.isnan(d).any():
+        _fail(what, "delays contain NaN (use inf for a lost message)")
+    delivered = d[np.isfinite(d)]
+    if (d == -np.inf).any() or (delivered < lo).any() or (delivered > hi).any():
+        bad = d[(d == -np.inf) | (np.isfinite(d) & ((d < lo) | (d > hi)))][0]
+        _fail(what, f"the delay {bad} s is outside the declared [tau_min_s, tau_max_s] = "
+                    f"[{lo}, {hi}]")  # fmt: skip
+    # The legacy global state is moved on purpose: a process that draws from it (instead of
+    # the Generator passed in) then gives other delays for the same seed.
+    state = np.random.get_state()  # noqa: NPY002
+    try:
+        np.random.seed(seed + 1)  # noqa: NPY002
+        again = np.asarray(process.sample(np.random.default_rng(seed), n_runs, n_messages))
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
+    if not np.array_equal(again, d):
+        _fail(what, f"sample gave other delays for the same seed {seed}: draw only from the "
+                    f"Generator passed in")  # fmt: skip
+    empty = np.asarray(process.sample(np.random.default_rng(seed), n_runs, 0))
+    if empty.shape != (n_runs, 0):
+        _fail(what, f"sample(rng, {n_runs}, 0) must have shape ({n_runs}, 0), got {empty.shape}")
