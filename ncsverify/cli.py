@@ -378,17 +378,21 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
         print(f"outcome: stored {stored['outcome']}, replayed {row['outcome']}")
         print(f"trace: {trace_path}")
         if args.plot:
-            _plot(frame, args.plot, title=f"run {args.run} of {args.results}")
+            _plot(frame, args.plot, title=f"run {args.run} of {args.results}",
+                  plant=run_spec.plant)  # fmt: skip
             print(f"plot: {args.plot}")
         return 0 if same else 1
 
     p.set_defaults(func=run)
 
 
-def _plot(frame, path: str, *, title: str) -> None:
+def _plot(frame, path: str, *, title: str, plant=None) -> None:
+    from ncsverify.plant.base import signals_of
     from ncsverify.report.figures import plot_run_panels
+    from ncsverify.runner import build_plant
 
-    figure = plot_run_panels(frame, title=title)
+    signals = None if plant is None else signals_of(build_plant(plant))
+    figure = plot_run_panels(frame, title=title, signals=signals)
     figure.savefig(path, dpi=110)
 
 

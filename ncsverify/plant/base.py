@@ -17,7 +17,7 @@ from ncsverify._validation import check_array, check_finite, check_int
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
 
-__all__ = ["Constraints", "Plant", "SteadyState"]
+__all__ = ["Constraints", "Plant", "Signals", "SteadyState", "signals_of"]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -150,3 +150,44 @@ class Plant(Protocol):
     def steady_state(self, reference: float) -> SteadyState:
         """The equilibrium consistent with ``reference`` (docs/method.md §6.3)."""
         ...
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Signals:
+    """How a plant's signals are named in plots and tables (docs/method.md §2 for the
+    drivetrain's).
+
+    Attributes
+    ----------
+    output, output_unit : str
+        The tracked output (and reference) and its unit ("" when none).
+    input, input_unit : str
+        The input and its unit.
+    mode_names : tuple of (mode number, name)
+        The modes a "mode" panel shows; empty (or one mode) draws no mode panel.
+    mode_title : str
+        The mode panel's title.
+    """
+
+    output: str
+    output_unit: str = ""
+    input: str = "input"
+    input_unit: str = ""
+    mode_names: tuple[tuple[int, str], ...] = ()
+    mode_title: str = "mode"
+
+    def label(self, what: str) -> str:
+        """``"name (unit)"`` of ``what`` ("output" or "input")."""
+        name, unit = (self.output, self.output_unit) if what == "output" else (
+            self.input, self.input_unit)  # fmt: skip
+        return f"{name} ({unit})" if unit else name
+
+
+def signals_of(plant: object) -> Signals:
+    """The plant's :class:`Signals`: its ``signals`` member when it declares one (every
+    shipped and table plant does), else names from ``state_names``/``input_name`` (a user
+    plant class that declares none)."""
+    declared = getattr(plant, "signals", None)
+    if isinstance(declared, Signals):
+        return declared
+    return Signals(output="output", input=str(getattr(plant, "input_name", "input")))

@@ -51,7 +51,7 @@ import numpy as np
 from ncsverify._validation import check_finite
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
-from ncsverify.plant.base import Constraints, SteadyState
+from ncsverify.plant.base import Constraints, Signals, SteadyState
 from ncsverify.plant.params import RPM_TO_RAD_S, DrivetrainParams, load_drivetrain_params
 
 __all__ = ["CLUTCH_PIECES", "WHEEL_PIECES", "Drivetrain", "drivetrain"]
@@ -70,6 +70,14 @@ _CLUTCH_OF_CODE = np.array([_CLOSING, _CLOSED_N, _LOCKED_N, _CLOSED_P, -1, -1, _
 
 # State indices (26).
 X1, X2, WE, WT, WW = range(5)
+
+
+#: The drivetrain's signals in plots: the clutch modes of (27)–(28), docs/method.md §2.
+DRIVETRAIN_SIGNALS = Signals(
+    output="vehicle speed", output_unit="km/h", input="engine torque", input_unit="Nm",
+    mode_names=((1, "open"), (2, "closing"), (3, "closed"), (4, "locked")),
+    mode_title="clutch mode (27)–(28)",
+)  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -273,6 +281,11 @@ class Drivetrain:
         stop = (w_to != _MOVING) & (w_from != w_to)
         x[stop, WW] = 0.0
         return x
+
+    @property
+    def signals(self) -> Signals:
+        """Vehicle speed (km/h), engine torque (Nm) and the clutch modes (27)–(28)."""
+        return DRIVETRAIN_SIGNALS
 
     def output(self, x: np.ndarray) -> np.ndarray:
         """(R, 5) -> (R,) vehicle speed in km/h (the tracked quantity)."""

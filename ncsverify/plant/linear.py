@@ -16,7 +16,7 @@ from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import check_array, check_finite
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
-from ncsverify.plant.base import Constraints, SteadyState
+from ncsverify.plant.base import Constraints, Signals, SteadyState
 
 __all__ = ["LinearPlant", "dc_servo", "double_integrator"]
 
@@ -76,6 +76,12 @@ class LinearPlant:
         object.__setattr__(self, "n_u", 1)
         object.__setattr__(self, "pieces", (self.piece,))
         object.__setattr__(self, "mode_of_piece", modes)
+
+    @property
+    def signals(self) -> Signals:
+        """Output and input names and units for plots (one mode: no mode panel)."""
+        return Signals(output=self.output_name, output_unit=self.output_unit,
+                       input=self.input_name, input_unit=self.input_unit)  # fmt: skip
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, n) -> (R,) zeros: one piece covers the whole state space."""

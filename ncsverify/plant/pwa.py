@@ -32,7 +32,7 @@ from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import _fmt, check_array, check_finite, check_int, check_known_keys
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
-from ncsverify.plant.base import Constraints, SteadyState
+from ncsverify.plant.base import Constraints, Signals, SteadyState
 from ncsverify.plant.lti import COMMON_KEYS, _names, _one_input, _one_output, model_bounds
 
 __all__ = ["PIECE_KEYS", "PwaPlant", "pwa_from_config"]
@@ -149,6 +149,16 @@ class PwaPlant:
                 f"plant.model.pieces: the guards of pieces {both} overlap: the state "
                 f"{_fmt(x[row].tolist())} lies strictly inside both"
             )
+
+    @property
+    def signals(self) -> Signals:
+        """Output and input names and units; the modes named after their first piece."""
+        names: dict[int, str] = {}
+        for p, mode in zip(self.pieces, self.mode_of_piece.tolist(), strict=True):
+            names.setdefault(int(mode), p.name)
+        return Signals(output=self.output_name, output_unit=self.output_unit,
+                       input=self.input_name, input_unit=self.input_unit,
+                       mode_names=tuple(sorted(names.items())))  # fmt: skip
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, n) -> (R,) the first piece whose guard holds (module docstring).

@@ -29,6 +29,8 @@ from matplotlib.ticker import FuncFormatter
 from matplotlib.typing import RcKeyType
 
 from ncsverify.errors import ConfigError
+from ncsverify.plant.base import Signals
+from ncsverify.plant.drivetrain import DRIVETRAIN_SIGNALS
 
 __all__ = [
     "MODE_NAMES",
@@ -53,7 +55,7 @@ __all__ = [
 ]
 
 #: Clutch modes of (27)–(28), docs/method.md §2.
-MODE_NAMES = {1: "open", 2: "closing", 3: "closed", 4: "locked"}
+MODE_NAMES = dict(DRIVETRAIN_SIGNALS.mode_names)
 
 _RC: dict[RcKeyType, Any] = {
     "svg.fonttype": "none",  # text as <text>, not paths: far smaller files
@@ -174,13 +176,22 @@ def _col(frame: pd.DataFrame, name: str) -> np.ndarray | None:
 
 
 @_styled
-def plot_run_panels(frame: pd.DataFrame, *, title: str, max_points: int = 2000) -> Figure:
-    """The paper's Fig. 7/9 panels for one run, sharing the time axis.
+def plot_run_panels(
+    frame: pd.DataFrame,
+    *,
+    title: str,
+    max_points: int = 2000,
+    signals: Signals | None = None,
+) -> Figure:
+    """The paper's Fig. 7/9 panels for one run, sharing the time axis, in the plant's terms.
 
-    Panels: (a) vehicle speed against the reference (km/h), (b) engine torque computed by the
-    controller and applied at the plant (Nm), (c) axle wrap ωe/(g_t g_f) − ωw (rad/s), (d) λ*_k of
-    Problem 2 with its ramp bound (18) (symmetric-log scale: λ* is often 0), (e) the clutch mode
-    (27)–(28). Panels whose columns are absent (e.g. a linear plant has no mode) are left out.
+    Panels: (a) the output against the reference, (b) the input computed by the controller and
+    applied at the plant, (c) axle wrap ωe/(g_t g_f) − ωw (rad/s, the drivetrain's), (d) λ*_k
+    of Problem 2 with its ramp bound (18) (symmetric-log scale: λ* is often 0), (e) the mode.
+    Names and units come from ``signals`` (default: the drivetrain's, vehicle speed in km/h,
+    engine torque in Nm, the clutch modes (27)–(28)). Panels without data are left out: absent
+    columns, a λ* that is NaN throughout (a controller without the CLF relaxation) and a mode
+    panel for a plant with fewer than two named modes.
 
     Parameters
     ----------
@@ -188,6 +199,8 @@ def plot_run_panels(frame: pd.DataFrame, *, title: str, max_points: int = 2000) 
         One run's trace, ``ncsverify.sim.trace.BatchTrace.run_frame`` columns (``t_s`` required).
     title : str
         Figure title (shown as text; matplotlib escapes it in SVG).
+    signals : Signals, optional
+        The plant's names and units (``ncsverify.plant.base.signals_of(plant)``).
     max_points : int
         Longer series are drawn as a min/max envelope of about this many points (:func:`decimate`),
         which keeps the extremes and the file small.
@@ -199,6 +212,7 @@ def plot_run_panels(frame: pd.DataFrame, *, title: str, max_points: int = 2000) 
     """
     if "t_s" not in frame.columns:
         raise ConfigError("plot_run_panels needs a 't_s' column (a BatchTrace.run_frame table)")
+    sig = DRIVETRAIN_SIGNALS if signals is None else signals
     t = frame["t_s"].to_numpy(dtype=float)
     panels = []
     if "reference" in frame.columns or "output" in frame.columns:
@@ -207,9 +221,9 @@ def plot_run_panels(frame: pd.DataFrame, *, title: str, max_points: int = 2000) 
         panels.append("torque")
     if "axle_wrap" in frame.columns:
         panels.append("wrap")
-    if "lam" in frame.columns:
+    if "lam" in frame.columns and np.isfinite(frame["lam"].to_numpy(dtype=float)).any():
         panels.append("lambda")
-    if "mode" in frame.columns:
+    if "mode" in frame.columns and len(sig.mode_names) > 1:
         panels.append("mode")
     if not panels:
         raise ConfigError("plot_run_panels: the frame has none of the plotted columns")
@@ -226,14 +240,14 @@ def plot_run_panels(frame: pd.DataFrame, *, title: str, max_points: int = 2000) 
     for ax, panel in zip(axes, panels, strict=True):
         if panel == "speed":
             line(ax, "reference", color=_REF, ls="--", lw=1.0, label="reference")
-            line(ax, "output", color=_PASS, lw=1.2, label="vehicle speed")
-            ax.set_ylabel("speed (km/h)")
-            ax.set_title("(a) vehicle speed and reference")
+            line(ax, "output", color=_PASS, lw=1.2, label=sig.output)
+            ax.set_ylabel(sig.label("output"))
+            ax.set_title(f"(a) {sig.output} and reference")
         elif panel == "torque":
             line(ax, "u", color=_BOUND, lw=1.0, drawstyle="steps-post", label="computed u_k")
             line(ax, "u_applied", color=_PASS, lw=1.0, drawstyle="steps-post", label="applied")
-            ax.set_ylabel("engine torque (Nm)")
-            ax.set_title("(b) engine torque: computed and applied")
+            ax.set_ylabel(sig.label("input"))
+            ax.set_title(f"(b) {sig.input}: computed and applied")
         elif panel == "wrap":
             line(ax, "axle_wrap", color=_PASS, lw=1.0)
             ax.set_ylabel("axle wrap (rad/s)")
@@ -246,10 +260,11 @@ def plot_run_panels(frame: pd.DataFrame, *, title: str, max_points: int = 2000) 
             ax.set_title("(d) relaxation λ*_k of Problem 2 and its ramp (18)")
         elif panel == "mode":
             line(ax, "mode", color=_PASS, lw=1.2, drawstyle="steps-post")
-            ax.set_yticks(list(MODE_NAMES), [f"{k} {v}" for k, v in MODE_NAMES.items()])
-            ax.set_ylim(0.5, 4.5)
-            ax.set_ylabel("clutch mode")
-            ax.set_title("(e) clutch mode (27)–(28)")
+            modes = dict(sig.mode_names)
+            ax.set_yticks(list(modes), [f"{k} {v}" for k, v in modes.items()])
+            ax.set_ylim(min(modes) - 0.5, max(modes) + 0.5)
+            ax.set_ylabel(sig.mode_title.split(" (")[0])
+            ax.set_title(f"(e) {sig.mode_title}")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="best")
     axes[-1].set_xlabel("time (s)")

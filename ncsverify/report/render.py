@@ -37,9 +37,10 @@ from ncsverify.campaign import CampaignSpec, parse_campaign
 from ncsverify.campaign.designs import DESIGNS
 from ncsverify.campaign.distributions import UniformRelative
 from ncsverify.ci_report import campaign_summary, replay_command, worst_runs
-from ncsverify.errors import ConfigError
+from ncsverify.errors import ConfigError, NcsVerifyError
 from ncsverify.invariants import LABELS, MEANINGS, resolve_options, shown_margin, shown_unit
-from ncsverify.plant.registry import PLANTS
+from ncsverify.plant.base import Signals, signals_of
+from ncsverify.plant.registry import PLANTS, make_plant
 from ncsverify.registry import Registry
 from ncsverify.report import figures as F
 from ncsverify.results import (
@@ -94,6 +95,20 @@ def _plant_kind(rs: ResultsSet) -> str | None:
     if rs.spec is not None:
         return rs.spec.plant.kind
     return next((str(r["plant"].get("kind")) for r in rs.run_specs if r.get("plant")), None)
+
+
+def _signals(rs: ResultsSet) -> Signals | None:
+    """The names and units of the campaign's plant for the run panels (from its first run's
+    plant table; None, the drivetrain's, when that plant cannot be built here)."""
+    plant = next((r["plant"] for r in rs.run_specs if r.get("plant")), None)
+    if plant is None:
+        return None
+    try:
+        entry = PLANTS.get("plant.kind", plant.get("kind"))
+        gear = None if plant.get("gear") is None else int(plant["gear"])
+        return signals_of(make_plant(entry, gear, plant.get("model"), {}))
+    except NcsVerifyError:
+        return None
 
 
 # ------------------------------------------------------------------------------------------
@@ -855,6 +870,7 @@ def _drilldown(rs: ResultsSet, frames, replay_dir: str) -> list[dict[str, Any]]:
             chosen.setdefault(run, []).append(tag)
     df = rs.table.set_index("run_index")
     sampled = _sampled_columns(rs)
+    signals = _signals(rs)
     out = []
     for run, tags in chosen.items():
         row = df.loc[run]
@@ -876,7 +892,8 @@ def _drilldown(rs: ResultsSet, frames, replay_dir: str) -> list[dict[str, Any]]:
         fig = None
         if run in frames:
             fig = F.embed(
-                F.plot_run_panels(frames[run], title=f"Run {run}", max_points=800),
+                F.plot_run_panels(frames[run], title=f"Run {run}", max_points=800,
+                                  signals=signals),
                 key=f"run-{run}", title=f"Run {run}: trajectories",
                 alt=f"Run {run}: vehicle speed against the reference, engine torque computed "
                 "and applied, axle wrap, lambda-star with its ramp bound, and the clutch mode "

@@ -22,6 +22,9 @@ import pytest
 from ncsverify.campaign import expand, load_campaign, parse_campaign
 from ncsverify.campaign.strategies import minimal_campaign
 from ncsverify.ci_report import campaign_summary, replay_command, write_summary_json
+from ncsverify.plant import dc_servo
+from ncsverify.plant.base import signals_of
+from ncsverify.plant.lti import lti_plant
 from ncsverify.report import figures as F
 from ncsverify.report import plot_run_panels, render_comparison, render_report
 from ncsverify.results import (
@@ -331,14 +334,32 @@ def test_plot_run_panels_has_the_paper_panels():
     axes = fig.get_axes()
     assert len(axes) == 5
     labels = [ax.get_ylabel() for ax in axes]
-    assert labels == ["speed (km/h)", "engine torque (Nm)", "axle wrap (rad/s)", "λ (V units)",
-                      "clutch mode"]  # fmt: skip
+    assert labels == ["vehicle speed (km/h)", "engine torque (Nm)", "axle wrap (rad/s)",
+                      "λ (V units)", "clutch mode"]  # fmt: skip
     assert axes[-1].get_xlabel() == "time (s)"
     assert all(ax.get_title() for ax in axes)
     assert fig.get_suptitle() == "run 0"
     # Without the optional columns the panels are left out rather than failing.
     fig2 = plot_run_panels(frame[["t_s", "reference", "u", "u_applied"]], title="linear")
     assert len(fig2.get_axes()) == 2
+
+
+def test_plot_run_panels_speak_the_plants_terms():
+    frame = synthetic_trace(np.random.default_rng(0), 500).drop(columns=["axle_wrap"],
+                                                                 errors="ignore")  # fmt: skip
+    servo = signals_of(dc_servo())
+    fig = plot_run_panels(frame, title="servo", signals=servo)
+    labels = [ax.get_ylabel() for ax in fig.get_axes()]
+    titles = " ".join(ax.get_title() for ax in fig.get_axes())
+    assert labels == ["position", "voltage", "λ (V units)"]  # one mode: no mode panel
+    assert "km/h" not in titles + " ".join(labels) and "torque" not in titles
+    # a controller without λ* (NaN throughout) gets no λ panel
+    fig = plot_run_panels(frame.assign(lam=np.nan, ramp=np.nan), title="lqr", signals=servo)
+    assert [ax.get_ylabel() for ax in fig.get_axes()] == ["position", "voltage"]
+    motor = lti_plant([[-1.0]], [1.0], [1.0], u_min=-12.0, u_max=12.0, output_name="speed",
+                      output_unit="rad/s", input_name="voltage", input_unit="V")  # fmt: skip
+    fig = plot_run_panels(frame, title="motor", signals=signals_of(motor))
+    assert [ax.get_ylabel() for ax in fig.get_axes()][:2] == ["speed (rad/s)", "voltage (V)"]
 
 
 def test_decimate_keeps_every_bin_extreme():
