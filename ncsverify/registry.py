@@ -114,10 +114,24 @@ class Registry(Generic[E]):
     entries : iterable of entries
     default : str, optional
         The name used when a campaign does not give one.
+    resolve : callable, optional
+        ``resolve(where, name)`` -> an entry for a name that is not registered (a user's
+        ``"package.module:attribute"`` reference or an installed entry point,
+        ``ncsverify.usercode``), or None when ``name`` is neither; a resolved entry is
+        registered under ``name`` for the rest of the process. Without it an unknown name is an
+        error.
     """
 
-    def __init__(self, point: str, entries: tuple[E, ...] = (), *, default: str | None = None):
+    def __init__(
+        self,
+        point: str,
+        entries: tuple[E, ...] = (),
+        *,
+        default: str | None = None,
+        resolve: Callable[[str, str], E | None] | None = None,
+    ):
         self.point = point
+        self.resolve = resolve
         self._entries: dict[str, E] = {}
         for entry in entries:
             self.register(entry)
@@ -167,7 +181,16 @@ class Registry(Generic[E]):
         return self.get(self.point, name)
 
     def get(self, where: str, name: Any) -> E:
-        """The entry ``name``; a ConfigError naming ``where`` (a key path) if there is none."""
+        """The entry ``name``; a ConfigError naming ``where`` (a key path) if there is none
+        (after trying ``resolve`` on a name that is not registered)."""
+        if name not in self._entries and self.resolve is not None and isinstance(name, str):
+            entry = self.resolve(where, name)
+            if entry is not None:
+                if entry.name != name:
+                    raise ConfigError(
+                        f"{where} = {name!r}: the user entry it names is called {entry.name!r}"
+                    )
+                return self.register(entry)
         return self._entries[check_choice(where, name, self._entries)]
 
     def entries(self) -> tuple[E, ...]:

@@ -23,7 +23,7 @@ from typing import Any
 from ncsverify._validation import _fmt
 from ncsverify.errors import ConfigError
 
-__all__ = ["GROUPS", "is_reference", "load_entry_point", "load_object"]
+__all__ = ["GROUPS", "has_entry_point", "is_reference", "load_entry_point", "load_object"]
 
 #: Entry-point groups a user package may declare its extensions in.
 GROUPS = ("ncsverify.plants", "ncsverify.controllers", "ncsverify.invariants", "ncsverify.delays")
@@ -71,6 +71,11 @@ def load_object(where: str, reference: Any) -> Any:
                 f"{where} = {reference!r}: {module_name!r} has no attribute {attr!r}"
             ) from exc
     return obj
+
+
+def has_entry_point(group: str, name: str) -> bool:
+    """Whether an installed distribution declares the entry point ``name`` in ``group``."""
+    return any(ep.name == name for ep in entry_points(group=group))
 
 
 def load_entry_point(where: str, group: str, name: str) -> Any:

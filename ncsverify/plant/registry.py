@@ -16,22 +16,25 @@ and :func:`state_count`, which serve both forms.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, cast
 
 from ncsverify._validation import check_int
 from ncsverify.errors import ConfigError
-from ncsverify.plant.base import Plant
+from ncsverify.plant.base import Plant, signals_of
 from ncsverify.plant.drivetrain import Drivetrain
 from ncsverify.plant.linear import dc_servo, double_integrator
 from ncsverify.plant.lti import lti_from_config, lti_nominal, resolve_statespace
 from ncsverify.plant.params import load_drivetrain_params
 from ncsverify.plant.pwa import pwa_from_config
 from ncsverify.registry import Registry, Setting
+from ncsverify.usercode import has_entry_point, is_reference, load_entry_point, load_object
 
 __all__ = [
-    "PLANTS", "PlantEntry", "make_plant", "nominal_parameters", "parameter_names", "state_count",
+    "PLANTS", "PlantEntry", "make_plant", "nominal_parameters", "parameter_names",
+    "plant_entry_of", "state_count",
 ]  # fmt: skip
 
 
@@ -109,6 +112,65 @@ def _fixed(
     return factory
 
 
+def _user_plant(where: str, name: str) -> PlantEntry | None:
+    """The entry of a user plant named by a campaign (``ncsverify.usercode``): a
+    ``"package.module:attribute"`` reference or an installed ``ncsverify.plants`` entry point;
+    None when ``name`` is neither (then it is an unknown kind)."""
+    if is_reference(name):
+        obj = load_object(where, name)
+    elif has_entry_point("ncsverify.plants", name):
+        obj = load_entry_point(where, "ncsverify.plants", name)
+    else:
+        return None
+    return plant_entry_of(where, name, obj)
+
+
+def plant_entry_of(where: str, name: str, obj: Any) -> PlantEntry:
+    """A :class:`PlantEntry` named ``name`` for a user object: a PlantEntry as it is, or a
+    plant class (or factory) whose keyword arguments are its parameters — ``obj()`` is the
+    nominal plant and ``obj(**values)`` a perturbed one; the parameters ``plant.parameters``
+    may sample are the numeric fields of a dataclass plant class, or else the keyword
+    parameters with numeric defaults of the factory."""
+    if isinstance(obj, PlantEntry):
+        return dataclasses.replace(obj, name=name)
+    if not callable(obj):
+        raise ConfigError(
+            f"{where} = {name!r}: expected a PlantEntry or a plant class, got "
+            f"{type(obj).__name__}"
+        )
+    try:
+        plant = obj()
+    except ConfigError as exc:
+        raise ConfigError(f"{where} = {name!r}: building the nominal plant failed: {exc}") from exc
+    except Exception as exc:
+        raise ConfigError(
+            f"{where} = {name!r}: building the nominal plant raised {type(exc).__name__}: {exc}"
+        ) from exc
+    for member in ("n_x", "n_u", "pieces", "piece_of", "steady_state", "constraints"):
+        if not hasattr(plant, member):
+            raise ConfigError(f"{where} = {name!r}: {type(plant).__name__} has no Plant "
+                              f"member {member!r} (see ncsverify.testing.check_plant)")  # fmt: skip
+    nominal: dict[str, float] = {}
+    if dataclasses.is_dataclass(plant) and isinstance(obj, type):
+        values = {f.name: getattr(plant, f.name) for f in dataclasses.fields(plant) if f.init}
+    else:
+        try:
+            values = {p.name: p.default for p in inspect.signature(obj).parameters.values()}
+        except (TypeError, ValueError):  # no signature to read: no parameters
+            values = {}
+    for key, value in values.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            nominal[key] = float(value)
+
+    def factory(gear: int | None, overrides: Mapping[str, float]) -> Plant:
+        return cast(Plant, obj(**overrides)) if overrides else cast(Plant, plant)
+
+    return PlantEntry(
+        name=name, label=f"user plant {name}", unit=signals_of(plant).output_unit,
+        factory=factory, nominal=(lambda gear: nominal) if nominal else None, n_x=int(plant.n_x),
+    )  # fmt: skip
+
+
 #: Plant kinds, the default first.
 PLANTS: Registry[PlantEntry] = Registry(
     "plant kind",
@@ -124,6 +186,7 @@ PLANTS: Registry[PlantEntry] = Registry(
                    factory=_fixed(double_integrator, "double-integrator")),
     ),
     default="drivetrain",
+    resolve=_user_plant,
 )  # fmt: skip
 
 

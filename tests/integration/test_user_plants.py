@@ -168,3 +168,50 @@ def test_cli_refuses_an_unknown_model_key_with_exit_2(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert "plant.model.u_maxx" in proc.stderr and "u_max" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+MOTOR_MODULE = '''
+from ncsverify.plant.lti import lti_plant
+
+
+def motor(k: float = 5.0, tau: float = 0.5):
+    """A DC motor speed loop: speed (rad/s), current (A); input voltage (V)."""
+    return lti_plant([[-1.0 / tau, 4.0], [-0.5, -10.0]], [0.0, k], [1.0, 0.0],
+                     u_min=-12.0, u_max=12.0, du_max_per_s=400.0, output_name="speed",
+                     output_unit="rad/s", input_name="voltage", input_unit="V")
+'''
+
+
+def test_a_user_plant_factory_named_by_reference_runs_with_sampled_parameters(
+    tmp_path, monkeypatch
+):
+    (tmp_path / "user_plants_mod.py").write_text(MOTOR_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    mapping = _campaign(MOTOR)
+    mapping["plant"] = {"kind": "user_plants_mod:motor",
+                        "parameters": {"k": {"dist": "uniform-relative", "low": -0.1,
+                                             "high": 0.1}}}  # fmt: skip
+    rows = _rows(mapping)
+    assert all(row["I1_margin"] >= 0 for row in rows)
+    # the parameters are the factory's numeric keywords
+    mapping["plant"]["parameters"] = {"kk": {"dist": "uniform", "low": 1.0, "high": 2.0}}
+    with pytest.raises(ConfigError, match=r"plant\.parameters\.kk.*did you mean 'k'"):
+        parse_campaign(mapping)
+
+
+@pytest.mark.parametrize(
+    ("kind", "words"),
+    [
+        ("missing_user_mod:motor", "plant.kind = 'missing_user_mod:motor': module "),
+        ("user_plants_mod:nope", "has no attribute 'nope'"),
+        ("no-such-entry-point", "plant.kind must be one of"),
+    ],
+)
+def test_a_missing_user_plant_names_the_key(tmp_path, monkeypatch, kind, words):
+    (tmp_path / "user_plants_mod.py").write_text(MOTOR_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    mapping = _campaign(MOTOR)
+    mapping["plant"] = {"kind": kind}
+    with pytest.raises(ConfigError) as info:
+        parse_campaign(mapping)
+    assert words in str(info.value)
