@@ -1,0 +1,28 @@
+"""The project's own tests of its plant, with ncsverify's conformance checker.
+
+Run from the project folder: ``python -m pytest tests`` (ncsverify installed, this folder on
+``PYTHONPATH`` or the project installed).
+"""
+
+from __future__ import annotations
+
+from dcmotor.plant import motor
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ncsverify.testing import check_plant
+
+
+def test_the_nominal_motor_keeps_the_plant_protocol():
+    check_plant(motor(), references=(0.0, 20.0))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    J=st.floats(0.005, 0.02),
+    R=st.floats(0.5, 2.0),
+    speed=st.floats(-30.0, 30.0),
+)
+def test_every_motor_in_the_campaigns_range_keeps_the_protocol(J, R, speed):
+    # the campaign samples J and R within ±10 %; the property holds well beyond
+    check_plant(motor(J=J, R=R), references=(speed,), n_samples=16)
