@@ -27,7 +27,7 @@ from ncsverify.errors import ConformanceError
 from ncsverify.plant.affine import AffinePiece
 from ncsverify.plant.base import Constraints, SteadyState
 
-__all__ = ["check_delay_process", "check_plant", "sample_states"]
+__all__ = ["check_controller", "check_delay_process", "check_plant", "sample_states"]
 
 
 def _fail(what: str, message: str) -> None:
@@ -212,3 +212,129 @@ def check_delay_process(
     empty = np.asarray(process.sample(np.random.default_rng(seed), n_runs, 0))
     if empty.shape != (n_runs, 0):
         _fail(what, f"sample(rng, {n_runs}, 0) must have shape ({n_runs}, 0), got {empty.shape}")
+
+
+def _step_inputs(plant: Any, n_runs: int, n_steps: int, seed: int, ts_s: float) -> tuple:
+    """Seeded StepInputs of ``plant`` around its steady state at reference 0.5 (one per
+    sample), with the design they were made by."""
+    from ncsverify.control.base import StepInput
+    from ncsverify.sim.controller_node import design_controller
+
+    design = design_controller(plant, Ts_s=ts_s, design_reference=0.5, tau_max_sc_s=ts_s,
+                               tau_max_ca_s=ts_s, kind="baseline")  # fmt: skip
+    rng = np.random.default_rng(seed)
+    n = plant.n_x
+    refs = rng.uniform(-1.0, 1.0, size=n_runs)
+    x_ss, u_ss = design.steady_table(refs[:, None])
+    x_ss, u_ss = x_ss[:, 0], u_ss[:, 0]
+    c = plant.constraints
+    out = []
+    for k in range(n_steps):
+        x_hat = x_ss + rng.normal(scale=0.1, size=(n_runs, n))
+        pred = design.prediction_inputs(
+            x_hat=x_hat, x_known=np.full((n_runs, 0, n), np.nan),
+            u_known=np.zeros((n_runs, 0)), k_local=0, x_ss=x_ss,
+        )  # fmt: skip
+        out.append(StepInput(
+            k=k, x_hat=pred.x_hat, meas_index=np.full(n_runs, k - 1), reference=refs,
+            reference_changed=np.full(n_runs, k == 0), x_ss=x_ss, u_ss=u_ss, Ad=pred.Ad,
+            Bd=pred.Bd, fd=pred.fd, u_min=c.u_min, u_max=c.u_max, du_max=design.du_max,
+            x_min=c.x_min, x_max=c.x_max, w_support=pred.w_support,
+        ))  # fmt: skip
+    return design, u_ss, out
+
+
+def _one_run(inputs: Any, r: int) -> Any:
+    """Run ``r``'s part of a StepInput (arrays over runs sliced to one row)."""
+    from dataclasses import fields, replace
+
+    sliced = {}
+    for f in fields(inputs):
+        value = getattr(inputs, f.name)
+        if f.name not in ("x_min", "x_max") and isinstance(value, np.ndarray) and value.ndim:
+            sliced[f.name] = value[r : r + 1]
+    return replace(inputs, **sliced)
+
+
+_RECORD_FIELDS = ("u", "lam", "ramp", "lam_w", "cost", "status", "fallback", "solve_time_s",
+                  "work", "k")  # fmt: skip
+
+
+def _rollout(controller: Any, u0: np.ndarray, inputs: list, what: str) -> np.ndarray:
+    from ncsverify.control.base import DecisionRecord
+
+    r = u0.shape[0]
+    state = controller.initial_state(r, u0)
+    us = []
+    for step_input in inputs:
+        out = controller.step(state, step_input)
+        if not isinstance(out, tuple) or len(out) != 2:
+            _fail(what, f"step must return (state, DecisionRecord), got {type(out).__name__}")
+        state, record = out
+        if not isinstance(record, DecisionRecord):
+            _fail(what, f"step's record must be a DecisionRecord, got {type(record).__name__}")
+        for name in _RECORD_FIELDS:
+            value = np.asarray(getattr(record, name))
+            if value.shape != (r,):
+                _fail(what, f"DecisionRecord.{name} of {r} runs must have shape ({r},), got "
+                            f"{value.shape}")  # fmt: skip
+        if not np.issubdtype(np.asarray(record.u).dtype, np.floating):
+            _fail(what, f"DecisionRecord.u must be floats, got {np.asarray(record.u).dtype}")
+        if not np.isfinite(record.u).all():
+            _fail(what, f"the control u = {np.asarray(record.u).tolist()} is not finite")
+        us.append(np.array(record.u, dtype=float))
+    return np.stack(us, axis=1)
+
+
+def check_controller(
+    controller: Any,
+    *,
+    plant: Any = None,
+    n_runs: int = 6,
+    n_steps: int = 6,
+    seed: int = 0,
+    ts_s: float = 0.005,
+    bounds: bool = True,
+) -> None:
+    """Raise ConformanceError unless ``controller`` keeps the Controller protocol: step
+    returns (state, DecisionRecord) with (R,) fields, finite float controls, the same bits
+    twice for the same inputs (deterministic), the same bits for a run alone and inside the
+    batch (batch-independent), and (``bounds``) controls inside the input box and the rate
+    bound (else I1 fails on every run).
+
+    The inputs are seeded StepInputs of ``plant`` (default: the DC servo) around its steady
+    states, as the simulator builds them.
+    """
+    from ncsverify.plant.linear import dc_servo
+
+    what = f"check_controller({type(controller).__name__})"
+    for name in ("initial_state", "step"):
+        if not callable(getattr(controller, name, None)):
+            _fail(what, f"missing the Controller method {name!r}")
+    plant = dc_servo() if plant is None else plant
+    design, u_ss, inputs = _step_inputs(plant, n_runs, n_steps, seed, ts_s)
+    u = _rollout(controller, u_ss, inputs, what)
+    again = _rollout(controller, u_ss, inputs, what)
+    if not np.array_equal(u, again, equal_nan=True):
+        _fail(what, "step gave other controls for the same state and inputs (nondeterministic: "
+                    "keep all memory in the returned state, draw no random numbers)")  # fmt: skip
+    for r in range(n_runs):
+        alone = _rollout(controller, u_ss[r : r + 1], [_one_run(s, r) for s in inputs], what)
+        if not np.array_equal(alone[0], u[r], equal_nan=True):
+            step = int(np.flatnonzero(alone[0] != u[r])[0])
+            _fail(what, f"run {r} alone got u = {alone[0][step]!r} at step {step}, in a batch of "
+                        f"{n_runs} {u[r][step]!r}: a run's control must not depend on the other "
+                        f"runs (sum rows in order, avoid BLAS products across runs)")  # fmt: skip
+    if bounds:
+        c = plant.constraints
+        prev = np.concatenate([u_ss[:, None], u[:, :-1]], axis=1)
+        out_box = (u < c.u_min - 1e-9) | (u > c.u_max + 1e-9)
+        if out_box.any():
+            r, k = map(int, np.argwhere(out_box)[0])
+            _fail(what, f"u = {u[r, k]} at run {r}, step {k} is outside the input box "
+                        f"[{c.u_min}, {c.u_max}] (I1 would fail)")  # fmt: skip
+        rate = np.abs(u - prev) > design.du_max + 1e-9
+        if rate.any():
+            r, k = map(int, np.argwhere(rate)[0])
+            _fail(what, f"u moves by {abs(u[r, k] - prev[r, k])} at run {r}, step {k}, beyond "
+                        f"the rate bound {design.du_max} per sample (I1 would fail)")  # fmt: skip
