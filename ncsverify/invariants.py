@@ -101,6 +101,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from ncsverify.control.problem2 import Status
 from ncsverify.disturbance import delay_steps
@@ -385,7 +386,7 @@ def _result(step: np.ndarray, Ts: float, tolerance: float, *, lag: int = 0) -> I
     )  # fmt: skip
 
 
-def _masked(raw: np.ndarray, applies: np.ndarray | None = None) -> np.ndarray:
+def _masked(raw: np.ndarray, applies: npt.ArrayLike | None = None) -> np.ndarray:
     """Step margins with the NaN decision (module docstring): NaN data -> −inf, then NaN where
     the invariant does not apply (``applies`` False)."""
     out = np.where(np.isnan(raw), -np.inf, raw)
@@ -449,8 +450,9 @@ def _i3(tr: BatchTrace) -> np.ndarray:
 
 
 def _i4(tr: BatchTrace) -> np.ndarray:
+    wx_lo, wx_hi, _ = tr.verification_vectors()
     return _masked(
-        _box_margin(tr.xd, tr.wx_lo, tr.wx_hi, _frozen_coordinates(tr), state=_state_magnitude(tr))
+        _box_margin(tr.xd, wx_lo, wx_hi, _frozen_coordinates(tr), state=_state_magnitude(tr))
     )
 
 
@@ -529,7 +531,7 @@ def _i8(tr: BatchTrace) -> np.ndarray:
     where two lines cross. Evaluating the envelope at those candidates is exact (no bisection
     tolerance), in blocks of steps to bound memory.
     """
-    e, lo, hi = tr.pred_error, tr.wxc_lo, tr.wxc_hi
+    e, lo, hi = tr.verification_vectors()[2], tr.wxc_lo, tr.wxc_hi
     Bd = tr.Bd_hat
     w = tr.wu
     frozen = _frozen_coordinates(tr)

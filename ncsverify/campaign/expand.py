@@ -171,7 +171,7 @@ def _build(spec: CampaignSpec, table: DesignTable, index: int, digest: str) -> R
     ss = run_seed_sequence(spec.seed, scenario)
     return RunSpec(
         index=index,
-        seed_entropy=int(ss.entropy),  # type: ignore[arg-type]  # an int: given as one
+        seed_entropy=int(spec.seed),  # the stream's entropy (run_seed_sequence)
         seed_spawn_key=tuple(ss.spawn_key),
         sampled=sampled,
         plant=plant,

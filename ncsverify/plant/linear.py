@@ -55,6 +55,7 @@ class LinearPlant:
     n_u: int = field(init=False)
     pieces: tuple[AffinePiece, ...] = field(init=False)
     mode_of_piece: np.ndarray = field(init=False)
+    reset_on_exit: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         n = self.piece.n_x
@@ -76,6 +77,22 @@ class LinearPlant:
         object.__setattr__(self, "n_u", 1)
         object.__setattr__(self, "pieces", (self.piece,))
         object.__setattr__(self, "mode_of_piece", modes)
+        no_reset = np.zeros(1, dtype=bool)
+        no_reset.setflags(write=False)
+        object.__setattr__(self, "reset_on_exit", no_reset)
+
+    def physical_scales(self, output_tolerance: float) -> None:
+        """``None``: a linear plant knows no physical scales (give the controller explicit
+        ``lqr_x_scale``/``lqr_u_scale`` instead)."""
+        return None
+
+    def kernel_regions(self) -> None:
+        """``None``: the numpy loop propagates a linear plant."""
+        return None
+
+    def trace_columns(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """None besides the states and the output."""
+        return {}
 
     @property
     def signals(self) -> Signals:

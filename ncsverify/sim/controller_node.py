@@ -37,6 +37,7 @@ from ncsverify._validation import (
     check_nonnegative,
     check_positive,
 )
+from ncsverify.control.base import Controller, StepInput
 from ncsverify.control.baseline import SaturatedLqr
 from ncsverify.control.clf import ClfDesign, bryson_weights, certify_pieces, synthesize_clf
 from ncsverify.control.mpc import OneStepMpc, freeze_state_in_prediction
@@ -51,13 +52,13 @@ from ncsverify.disturbance import (
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import discretize_zoh
 from ncsverify.plant.base import Plant, SteadyState
-from ncsverify.plant.drivetrain import Drivetrain
 from ncsverify.registry import Registry, Setting, check_bool, check_settings, settings_defaults
 
 __all__ = [
     "CONTROLLERS",
     "ControllerDesign",
     "ControllerEntry",
+    "PredictionInputs",
     "bryson_scales",
     "check_method_assumptions",
     "controller_defaults",
@@ -152,7 +153,7 @@ class ControllerEntry:
 
     name: str
     label: str
-    factory: Callable[[ClfDesign, Mapping[str, Any], str], OneStepMpc | SaturatedLqr]
+    factory: Callable[[ClfDesign, Mapping[str, Any], str], Controller]
     unit: str = ""
     settings: tuple[Setting, ...] = ()
     clf: bool = False
@@ -178,6 +179,39 @@ def controller_defaults(kind: str) -> dict[str, Any]:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class PredictionInputs:
+    """Problem 2's per-sample model and disturbance arrays for the measured state, R runs.
+
+    Built by :meth:`ControllerDesign.prediction_inputs` each sample (no checks: inner loop).
+
+    Attributes
+    ----------
+    x_hat : (R, n)
+        The measurement as the controller predicts from it (open-mode reading applied).
+    Ad, Bd, fd : (R, n, n), (R, n), (R, n)
+        The prediction model of the measured piece, open-mode reading applied.
+    piece : (R,) int
+        The measured piece in the nominal model.
+    frozen : (R,) bool
+        Where the open-mode reading (docs/method.md §6.5) is used.
+    wx_lo, wx_hi : (R, n)
+        The controller's box ``Wx_k`` (11) from the history it holds.
+    w_support : (R, 2p)
+        Support of ``W`` (12) in the ±P rows (:func:`ncsverify.disturbance.w_support_pm`).
+    """
+
+    x_hat: np.ndarray
+    Ad: np.ndarray
+    Bd: np.ndarray
+    fd: np.ndarray
+    piece: np.ndarray
+    frozen: np.ndarray
+    wx_lo: np.ndarray
+    wx_hi: np.ndarray
+    w_support: np.ndarray
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class ControllerDesign:
     """Everything the controller node fixes offline.
 
@@ -191,7 +225,9 @@ class ControllerDesign:
         ZOH model of every piece of ``model`` at ``Ts_s``.
     clf : ClfDesign
         Local feedback ``K``, CLF matrix ``P`` and its certificate.
-    controller : OneStepMpc | SaturatedLqr
+    controller : Controller
+        :class:`~ncsverify.control.mpc.OneStepMpc` or
+        :class:`~ncsverify.control.baseline.SaturatedLqr`.
     a_max, b_max : int
         Design delay bounds in samples, ``⌈τmax/Ts⌉`` per channel.
     wu : float
@@ -206,7 +242,7 @@ class ControllerDesign:
     Bd: np.ndarray
     fd: np.ndarray
     clf: ClfDesign
-    controller: OneStepMpc | SaturatedLqr
+    controller: Controller
     a_max: int
     b_max: int
     wu: float
@@ -215,6 +251,7 @@ class ControllerDesign:
     _steady: dict[float, SteadyState] = field(default_factory=dict, repr=False, compare=False)
     _models: tuple[np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
     _gains: FeedbackGains = field(init=False, repr=False)
+    _resets: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         # Every prediction model the controller can use, fixed offline: each piece as is and
@@ -226,6 +263,7 @@ class ControllerDesign:
                   np.concatenate([self.fd, f_f]))  # fmt: skip
         object.__setattr__(self, "_models", models)
         object.__setattr__(self, "_gains", feedback_gains(*models, self.b_max))
+        object.__setattr__(self, "_resets", bool(np.any(self.model.reset_on_exit)))
 
     @property
     def rho_v_pieces(self) -> np.ndarray:
@@ -263,7 +301,7 @@ class ControllerDesign:
         u_known: np.ndarray,
         k_local: int,
         x_ss: np.ndarray,
-    ) -> dict[str, np.ndarray]:
+    ) -> PredictionInputs:
         """Problem 2's per-sample model and disturbance arrays for the measured state.
 
         Parameters
@@ -278,24 +316,23 @@ class ControllerDesign:
 
         Returns
         -------
-        dict with ``x_hat, Ad, Bd, fd`` (the prediction model, open-mode reading applied),
-        ``piece`` (R,), ``frozen`` (R,) bool, ``wx_lo, wx_hi`` (R, n), ``w_support`` (R, 2p).
+        PredictionInputs
         """
         piece = self.model.piece_of(x_hat)
         frozen = np.zeros(len(piece), dtype=bool)
-        if self.open_mode_reset and isinstance(self.model, Drivetrain):
-            # Only the drivetrain's mode 1 is the open clutch whose x1 the reset (29) discards.
-            frozen = self.model.mode_of_piece[piece] == 1
+        if self.open_mode_reset and self._resets:
+            # The pieces whose x1 the reset discards (drivetrain: the open clutch, (29)).
+            frozen = self.model.reset_on_exit[piece]
             x_hat = self.prediction_state(x_hat, frozen)
         Ad, Bd, fd, gains = self.prediction_model(piece, frozen)
         lo, hi = feedback_box(
             Ad, Bd, fd, x_known, u_known, k_local, self.a_max, self.b_max, self.wu, gains=gains
         )
         support = w_support_pm(self.clf.P, Bd, self.wu, lo, hi)
-        return {
-            "x_hat": x_hat, "Ad": Ad, "Bd": Bd, "fd": fd, "piece": piece, "frozen": frozen,
-            "wx_lo": lo, "wx_hi": hi, "w_support": support,
-        }  # fmt: skip
+        return PredictionInputs(
+            x_hat=x_hat, Ad=Ad, Bd=Bd, fd=fd, piece=piece, frozen=frozen, wx_lo=lo, wx_hi=hi,
+            w_support=support,
+        )  # fmt: skip
 
     def prediction_model(
         self, piece: np.ndarray, frozen: np.ndarray
@@ -316,14 +353,10 @@ class ControllerDesign:
 
 
 def bryson_scales(model: Plant, *, output_tolerance: float) -> tuple[np.ndarray, float] | None:
-    """Physical scales of the states and the input for Bryson's-rule LQR weights.
-
-    Drivetrain (docs/method.md §2): x1 the clutch's stage-2 travel ``θ2 − θ1`` (drive side, the
-    range the closed mode spans before the stop); x2 the shaft torsion that carries the peak engine
-    torque in this gear, ``Te_max g_t g_f / k_s``; ωw the speed tolerance
-    ``output_tolerance/(3.6 r_w)`` and ωt, ωe the same tolerance through ``g_f`` and ``g_t g_f``
-    (rigid driveline); the input ``Te_max − Te_min``. Other plants have no physical scales known
-    here: ``None`` (``Q = I``, ``R = 1``; pass ``lqr_x_scale``/``lqr_u_scale`` instead).
+    """Physical scales of the states and the input for Bryson's-rule LQR weights: the plant's
+    own (:meth:`~ncsverify.plant.base.Plant.physical_scales`; drivetrain: docs/method.md §2),
+    ``None`` when it knows none (``Q = I``, ``R = 1``; pass ``lqr_x_scale``/``lqr_u_scale``
+    instead).
 
     Parameters
     ----------
@@ -336,18 +369,7 @@ def bryson_scales(model: Plant, *, output_tolerance: float) -> tuple[np.ndarray,
     (x_scale (n,), u_scale) or None
     """
     check_positive("controller.settings.lqr_output_tolerance", output_tolerance)
-    if not isinstance(model, Drivetrain):
-        return None
-    p = model.params
-    ww = output_tolerance / 3.6 / p.r_w_m
-    x_scale = np.array([
-        p.theta2_drive_rad - p.theta1_drive_rad,
-        p.te_max_nm * p.g_t * p.g_f / p.k_s,
-        ww * p.g_t * p.g_f,
-        ww * p.g_f,
-        ww,
-    ])  # fmt: skip
-    return x_scale, float(p.te_max_nm - p.te_min_nm)
+    return model.physical_scales(output_tolerance)
 
 
 def _lqr_weights(model: Plant, cfg: dict[str, Any]) -> tuple[np.ndarray | None, float]:
@@ -437,7 +459,8 @@ def design_controller(
     b_max = delay_steps(tau_max_sc_s, Ts_s)
     c = model.constraints
     wu = float(forward_set(c.u_min, c.u_max, c.du_max(Ts_s), a_max))
-    controller = entry.factory(clf, cfg, solver)
+    # A user controller's factory also gets the sampling period (ncsverify.usercontrol).
+    controller: Controller = entry.factory(clf, {**cfg, "Ts_s": float(Ts_s)}, solver)
     design = ControllerDesign(
         model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf,
         controller=controller, a_max=a_max, b_max=b_max, wu=wu,
@@ -506,9 +529,10 @@ def _warm_up(design: ControllerDesign, reference: float) -> None:
         k_local=0, x_ss=x,
     )  # fmt: skip
     c = design.model.constraints
-    design.controller.step(
-        design.controller.initial_state(1, ss.u_ss),
-        x_hat=inputs["x_hat"], Ad=inputs["Ad"], Bd=inputs["Bd"], fd=inputs["fd"], x_ss=x,
-        u_ss=np.array([ss.u_ss]), u_bounds=(c.u_min, c.u_max, design.du_max), x_min=c.x_min,
-        x_max=c.x_max, reference_changed=np.array([True]), w_support=inputs["w_support"],
+    step_input = StepInput(
+        k=0, x_hat=inputs.x_hat, meas_index=np.array([-1]), reference=np.array([reference]),
+        reference_changed=np.array([True]), x_ss=x, u_ss=np.array([ss.u_ss]), Ad=inputs.Ad,
+        Bd=inputs.Bd, fd=inputs.fd, u_min=c.u_min, u_max=c.u_max, du_max=design.du_max,
+        x_min=c.x_min, x_max=c.x_max, w_support=inputs.w_support,
     )  # fmt: skip
+    design.controller.step(design.controller.initial_state(1, ss.u_ss), step_input)
