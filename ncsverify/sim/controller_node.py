@@ -32,6 +32,7 @@ import numpy as np
 
 from ncsverify._validation import (
     check_array,
+    check_finite,
     check_in_range,
     check_int,
     check_nonnegative,
@@ -53,6 +54,8 @@ from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import discretize_zoh
 from ncsverify.plant.base import Plant, SteadyState
 from ncsverify.registry import Registry, Setting, check_bool, check_settings, settings_defaults
+from ncsverify.usercode import has_entry_point, is_reference, load_entry_point, load_object
+from ncsverify.usercontrol import DesignInfo, build_user_controller, settings_of, with_name
 
 __all__ = [
     "CONTROLLERS",
@@ -160,6 +163,36 @@ class ControllerEntry:
     solver: bool = False
 
 
+def _user_controller(where: str, name: str) -> ControllerEntry | None:
+    """The entry of a user controller named by a campaign (``ncsverify.usercontrol``): a
+    ``"package.module:attribute"`` reference or an installed ``ncsverify.controllers`` entry
+    point; None when ``name`` is neither."""
+    if is_reference(name):
+        obj = load_object(where, name)
+    elif has_entry_point("ncsverify.controllers", name):
+        obj = load_entry_point(where, "ncsverify.controllers", name)
+    else:
+        return None
+    if isinstance(obj, ControllerEntry):
+        return with_name(obj, name)
+    if not callable(obj):
+        raise ConfigError(f"{where} = {name!r}: expected a ControllerEntry or a controller "
+                          f"factory, got {type(obj).__name__}")  # fmt: skip
+    node = {s.key for s in _MPC_SETTINGS}
+    own = tuple(Setting(key=key, check=check_finite, default=value, doc="the controller's own")
+                for key, value in settings_of(obj).items() if key not in node)  # fmt: skip
+
+    def factory(clf: ClfDesign, cfg: Mapping[str, Any], solver: str) -> Controller:
+        info = DesignInfo(Ts_s=float(cfg["Ts_s"]), K=clf.K, P=clf.P)
+        controller: Controller = build_user_controller(where, name, obj, info, cfg)
+        return controller
+
+    # The node's settings (the MPC's and the local LQR's) are accepted and not used, so a user
+    # controller can be compared with the MPC in one campaign under the MPC's settings.
+    return ControllerEntry(name=name, label=f"user controller {name}", factory=factory,
+                           settings=(*_MPC_SETTINGS, *own))  # fmt: skip
+
+
 #: Controller kinds: what ``controller.kind`` accepts, in the CLI's and the report's order.
 CONTROLLERS: Registry[ControllerEntry] = Registry(
     "controller kind",
@@ -170,6 +203,7 @@ CONTROLLERS: Registry[ControllerEntry] = Registry(
                         settings=_LQR_SETTINGS),
     ),
     default="mpc",
+    resolve=_user_controller,
 )  # fmt: skip
 
 
