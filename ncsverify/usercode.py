@@ -23,7 +23,9 @@ from typing import Any
 from ncsverify._validation import _fmt
 from ncsverify.errors import ConfigError
 
-__all__ = ["GROUPS", "has_entry_point", "is_reference", "load_entry_point", "load_object"]
+__all__ = [
+    "GROUPS", "has_entry_point", "is_reference", "is_user_kind", "load_entry_point", "load_object",
+]  # fmt: skip
 
 #: Entry-point groups a user package may declare its extensions in.
 GROUPS = ("ncsverify.plants", "ncsverify.controllers", "ncsverify.invariants", "ncsverify.delays")
@@ -71,6 +73,11 @@ def load_object(where: str, reference: Any) -> Any:
                 f"{where} = {reference!r}: {module_name!r} has no attribute {attr!r}"
             ) from exc
     return obj
+
+
+def is_user_kind(name: str) -> bool:
+    """Whether a kind names user code: a reference, or an installed entry point of any group."""
+    return is_reference(name) or any(has_entry_point(group, name) for group in GROUPS)
 
 
 def has_entry_point(group: str, name: str) -> bool:

@@ -65,6 +65,7 @@ from ncsverify.campaign.schema import (
 from ncsverify.errors import ConfigError
 from ncsverify.plant.registry import PLANTS, make_plant, nominal_parameters, state_count
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
+from ncsverify.usercode import is_user_kind
 
 MIN_SAMPLES_PER_PERIOD = 4
 STIFF_DAMPING_RATIO = 0.1
@@ -331,12 +332,13 @@ _METHOD_CHECK_RUNS = 16
 
 
 def _check_method(spec: CampaignSpec) -> None:
-    """For a user plant (a model kind), design the controller now, so a plant the method does
-    not apply to is refused when the campaign is read (exit 2, with the reason:
-    ``ncsverify.sim.controller_node.check_method_assumptions``), not by every run. The shipped
-    plants are designed for by construction and skip this."""
+    """For a user plant (a model kind) or a user controller, design the controller now, so a
+    plant the method does not apply to (exit 2, with the reason:
+    ``ncsverify.sim.controller_node.check_method_assumptions``) or a user controller that
+    cannot be built is refused when the campaign is read, not by every run. The shipped
+    plants with the shipped controllers are designed for by construction and skip this."""
     entry = PLANTS[spec.plant.kind]
-    if not entry.takes_model:
+    if not entry.takes_model and not any(is_user_kind(k) for k in spec.controller.kinds):
         return
     from ncsverify.campaign.expand import expand
     from ncsverify.sim.controller_node import design_controller

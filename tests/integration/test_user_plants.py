@@ -9,6 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from ncsverify.campaign import expand, parse_campaign
@@ -212,6 +213,94 @@ def test_a_missing_user_plant_names_the_key(tmp_path, monkeypatch, kind, words):
     monkeypatch.syspath_prepend(str(tmp_path))
     mapping = _campaign(MOTOR)
     mapping["plant"] = {"kind": kind}
+    with pytest.raises(ConfigError) as info:
+        parse_campaign(mapping)
+    assert words in str(info.value)
+
+
+CONTROLLER_MODULE = '''
+import numpy as np
+from ncsverify.control.base import ControllerState
+from ncsverify.usercontrol import CallableController, decision_record
+
+
+def hold_step(view, memory):
+    """Per-run: u_ss plus a proportional term, within the box."""
+    e = view.reference - float(view.x_hat[0])
+    return min(max(view.u_ss + 0.5 * e, view.u_min), view.u_max), memory + 1
+
+
+def callable_p(gain: float = 0.5):
+    return CallableController(fn=hold_step, init=lambda: 0)
+
+
+class BatchedP:
+    """Batched: u = u_ss + gain (r - y), clipped to the box."""
+
+    def __init__(self, gain: float = 0.5, design=None):
+        self.gain = gain
+        self.ts = design.Ts_s
+
+    def initial_state(self, n_runs, u0):
+        r = n_runs
+        return ControllerState(u_prev=np.broadcast_to(np.asarray(u0, float), (r,)).copy(),
+                               lam_prev=np.full(r, np.nan), k=np.ones(r, dtype=np.int64))
+
+    def step(self, state, inputs):
+        u = inputs.u_ss + self.gain * (inputs.reference - inputs.x_hat[:, 0])
+        u = np.clip(u, inputs.u_min, inputs.u_max)
+        k = np.where(inputs.reference_changed, 1, state.k)
+        return (ControllerState(u_prev=u, lam_prev=state.lam_prev, k=k + 1),
+                decision_record(u, k))
+
+
+def broken(gain: float = 1.0):
+    raise RuntimeError("no licence")
+
+
+def not_a_controller():
+    return 42
+'''
+
+
+@pytest.mark.parametrize("kind", ["user_ctrl_mod:callable_p", "user_ctrl_mod:BatchedP"])
+def test_a_user_controller_runs_beside_the_mpc(tmp_path, monkeypatch, kind):
+    (tmp_path / "user_ctrl_mod.py").write_text(CONTROLLER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    mapping = _campaign(MOTOR, runs=4)
+    mapping["controller"] = {"kind": {"dist": "choice", "values": ["mpc", kind]},
+                             "settings": {"P_scale": 100.0}}  # fmt: skip
+    runs = list(expand(parse_campaign(mapping, source="user controller test")))
+    assert [r.controller["kind"] for r in runs] == ["mpc", kind] * 2
+    rows = simulate_runs(runs, {name: {} for name in INVARIANTS})
+    for run, row in zip(runs, rows, strict=True):
+        assert row["error"] is None, row["error"]
+        (alone,) = simulate_runs([run], {name: {} for name in INVARIANTS})
+        for key, value in row.items():  # the same bits alone and in the batch
+            if key.endswith("_margin") and value is not pd.NA:
+                assert value == alone[key] or (value != value and alone[key] != alone[key]), key
+        if run.controller["kind"] == kind:
+            assert row["I5_margin"] is pd.NA or row["I5_margin"] != row["I5_margin"]
+            assert row["solver_work_max"] == 0
+        else:
+            assert row["solver_work_max"] > 0
+
+
+@pytest.mark.parametrize(
+    ("kind", "words"),
+    [
+        ("user_ctrl_mod:nothing", "controller.kind = 'user_ctrl_mod:nothing': 'user_ctrl_mod' "
+                                  "has no attribute 'nothing'"),
+        ("user_ctrl_mod:broken", "building the controller raised RuntimeError: no licence"),
+        ("user_ctrl_mod:not_a_controller", "int has no method 'initial_state'"),
+        ("user_ctrl_mod:np", "expected a ControllerEntry or a controller factory, got module"),
+    ],
+)
+def test_a_bad_user_controller_names_the_key(tmp_path, monkeypatch, kind, words):
+    (tmp_path / "user_ctrl_mod.py").write_text(CONTROLLER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    mapping = _campaign(MOTOR)
+    mapping["controller"] = {"kind": kind}
     with pytest.raises(ConfigError) as info:
         parse_campaign(mapping)
     assert words in str(info.value)

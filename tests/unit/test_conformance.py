@@ -11,7 +11,7 @@ from ncsverify.errors import ConformanceError
 from ncsverify.network.delays import BernoulliLoss, UniformDelay
 from ncsverify.plant import dc_servo, double_integrator, drivetrain
 from ncsverify.plant.pwa import pwa_from_config
-from ncsverify.testing import check_delay_process, check_plant
+from ncsverify.testing import check_controller, check_delay_process, check_plant
 
 
 class Wrapped:
@@ -138,3 +138,82 @@ def test_check_delay_process_catches_a_broken_process(flaw, words):
     with pytest.raises(ConformanceError, match="check_delay_process") as info:
         check_delay_process(_Broken(flaw))
     assert words in str(info.value)
+
+
+# --------------------------------------------------------------------------- controllers
+def _lqr():
+    from ncsverify.control.baseline import SaturatedLqr
+
+    return SaturatedLqr(K=np.array([-0.5, -0.02]))
+
+
+def test_shipped_and_callable_controllers_conform():
+    from ncsverify.control.mpc import OneStepMpc
+    from ncsverify.sim.controller_node import design_controller
+    from ncsverify.usercontrol import CallableController
+
+    check_controller(_lqr())
+    design = design_controller(dc_servo(), Ts_s=0.005, design_reference=0.5, tau_max_sc_s=0.005,
+                               tau_max_ca_s=0.005)  # fmt: skip
+    assert isinstance(design.controller, OneStepMpc)
+    check_controller(design.controller)
+    hold = CallableController(fn=lambda view, mem: (view.u_prev, mem))
+    check_controller(hold)
+
+
+class _BrokenController:
+    """The saturated LQR with one rule broken at a time."""
+
+    def __init__(self, flaw):
+        self.flaw = flaw
+        self.inner = _lqr()
+        self.calls = 0
+
+    def initial_state(self, n_runs, u0):
+        return self.inner.initial_state(n_runs, u0)
+
+    def step(self, state, inputs):
+        self.calls += 1
+        new, record = self.inner.step(state, inputs)
+        u = np.array(record.u)
+        if self.flaw == "shape":
+            return new, dataclasses.replace(record, u=u[:1])
+        if self.flaw == "nan":
+            u[0] = np.nan
+        elif self.flaw == "hidden state":
+            u = u + 1e-9 * self.calls  # memory kept outside the returned state
+        elif self.flaw == "batch":
+            u = u + 1e-9 * u.shape[0]  # depends on the other runs of the batch
+        elif self.flaw == "box":
+            u = u + 5.0
+        elif self.flaw == "tuple":
+            return record
+        return new, dataclasses.replace(record, u=u)
+
+
+@pytest.mark.parametrize(
+    ("flaw", "words"),
+    [
+        ("shape", "DecisionRecord.u of 6 runs must have shape (6,), got (1,)"),
+        ("nan", "is not finite"),
+        ("hidden state", "nondeterministic"),
+        ("batch", "must not depend on the other runs"),
+        ("box", "outside the input box"),
+        ("tuple", "step must return (state, DecisionRecord)"),
+    ],
+)
+def test_check_controller_catches_a_broken_controller(flaw, words):
+    with pytest.raises(ConformanceError, match="check_controller") as info:
+        check_controller(_BrokenController(flaw))
+    assert words in str(info.value)
+
+
+def test_check_controller_catches_a_rate_violation():
+    from ncsverify.usercontrol import CallableController
+
+    jump = CallableController(fn=lambda view, mem: (view.u_max if view.k % 2 else view.u_min,
+                                                    mem))  # fmt: skip
+    plant = dc_servo(du_max_per_s=10.0)
+    with pytest.raises(ConformanceError, match="beyond the rate bound"):
+        check_controller(jump, plant=plant)
+    check_controller(jump, plant=plant, bounds=False)  # the rest of the protocol holds
