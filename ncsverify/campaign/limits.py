@@ -341,7 +341,7 @@ def _check_method(spec: CampaignSpec) -> None:
     if not entry.takes_model and not any(is_user_kind(k) for k in spec.controller.kinds):
         return
     from ncsverify.campaign.expand import expand
-    from ncsverify.sim.controller_node import design_controller
+    from ncsverify.sim.controller_node import check_method_assumptions, design_controller
     from ncsverify.sim.references import profile_from_config
 
     plant = make_plant(entry, spec.plant.gear, spec.plant.model_table, {})
@@ -353,10 +353,13 @@ def _check_method(spec: CampaignSpec) -> None:
         seen.add(reference)
         tau = run.network["design_tau_max_s"]
         for kind in spec.controller.kinds:
-            design_controller(
+            design = design_controller(
                 plant, Ts_s=float(run.simulation["Ts_s"]), design_reference=reference,
                 tau_max_sc_s=tau["sensor_to_controller"],
                 tau_max_ca_s=tau["controller_to_actuator"],
                 kind=kind, solver=spec.controller.solver,
                 settings=dict(run.controller.get("settings") or {}),
             )  # fmt: skip
+            steady = design.steady_state(reference)
+            check_method_assumptions(plant, design.Ad[steady.piece], design.Bd[steady.piece],
+                                     steady)  # fmt: skip

@@ -471,7 +471,7 @@ def design_controller(
     Ad, Bd, fd = _discretize_pieces(model, Ts_s)
     steady = model.steady_state(design_reference)
     design_piece = steady.piece
-    check_method_assumptions(model, Ad[design_piece], Bd[design_piece], steady)
+    check_method_assumptions(model, Ad[design_piece], Bd[design_piece])
     lqr_q, lqr_r = _lqr_weights(model, cfg)
     # P's scale matters only to a controller with the CLF constraint; the others keep the
     # campaign default (the same K either way: the scale multiplies P, not the LQR).
@@ -505,7 +505,7 @@ def design_controller(
 
 
 def check_method_assumptions(
-    model: Plant, Ad: np.ndarray, Bd: np.ndarray, steady: SteadyState
+    model: Plant, Ad: np.ndarray, Bd: np.ndarray, steady: SteadyState | None = None
 ) -> None:
     """Refuse, with the reason, a plant the paper's method cannot be designed for
     (docs/method.md §6.1, "Where the method applies").
@@ -514,8 +514,11 @@ def check_method_assumptions(
     reference's steady state. The method needs one input (Wu (4)/(6) and Problem 2 are
     scalar-input), a stabilisable design piece (the local LQR and the CLF ``V = ||P x||_∞``
     with ``ρ_V < 1`` exist only then: every mode with ``|λ| ≥ 1`` must be reachable from the
-    input, the PBH test), and a steady state inside the input box and the state bounds (else
-    Problem 2 tracks an unreachable target and λ* cannot converge, I6).
+    input, the PBH test), and (when ``steady`` is given) a steady state inside the input box
+    and the state bounds (else Problem 2 tracks an unreachable target and λ* cannot converge,
+    I6). :func:`design_controller` checks the first two; a campaign with a user plant is
+    checked for the third when it is read (a shipped campaign may aim outside the bounds on
+    purpose, to see I2 fail).
     """
     if model.n_u != 1:
         raise ConfigError(
@@ -537,6 +540,8 @@ def check_method_assumptions(
                 f"certificate rho_V < 1 exists (the method's local controller, "
                 f"docs/method.md §6.1)"
             )
+    if steady is None:
+        return
     c = model.constraints
     if not c.u_min <= steady.u_ss <= c.u_max:
         raise ConfigError(
