@@ -27,7 +27,10 @@ from ncsverify.errors import ConformanceError
 from ncsverify.plant.affine import AffinePiece
 from ncsverify.plant.base import Constraints, SteadyState
 
-__all__ = ["check_controller", "check_delay_process", "check_plant", "sample_states"]
+__all__ = [
+    "check_controller", "check_delay_process", "check_invariant", "check_plant", "sample_states",
+    "sample_traces",
+]  # fmt: skip
 
 
 def _fail(what: str, message: str) -> None:
@@ -338,3 +341,60 @@ def check_controller(
             r, k = map(int, np.argwhere(rate)[0])
             _fail(what, f"u moves by {abs(u[r, k] - prev[r, k])} at run {r}, step {k}, beyond "
                         f"the rate bound {design.du_max} per sample (I1 would fail)")  # fmt: skip
+
+
+def sample_traces(campaign: Any = None, *, runs: int = 4) -> tuple[Any, Any, list]:
+    """Simulated traces to check an invariant on: the runs of ``campaign`` (a campaign
+    mapping or file; default a short DC-servo step with delays up to one sample), simulated in
+    one batch. Returns ``(trace, context, run_specs)``."""
+    from ncsverify.campaign import expand, load_campaign, parse_campaign
+    from ncsverify.runner import invariant_context, simulate_group
+
+    if campaign is None:
+        campaign = {
+            "name": "conformance", "seed": 1, "runs": runs,
+            "plant": {"kind": "dc-servo"},
+            "network": {"design_tau_max_s": 0.005,
+                        "sensor_to_controller": {"kind": "uniform", "tau_max_s": 0.005},
+                        "controller_to_actuator": {"kind": "uniform", "tau_max_s": 0.005}},
+            "reference": {"kind": "step", "name": "s", "start": 0.0, "end": 0.5, "at_s": 0.06,
+                          "duration_s": 0.2},
+        }  # fmt: skip
+    spec = (parse_campaign(campaign, source="check_invariant") if isinstance(campaign, dict)
+            else load_campaign(campaign))  # fmt: skip
+    specs = list(expand(spec))
+    trace, design, plants = simulate_group(specs)
+    return trace, invariant_context(trace, design, plants, specs, reach=False), specs
+
+
+def check_invariant(invariant: Any, *, campaign: Any = None, runs: int = 4) -> None:
+    """Raise ConformanceError unless ``invariant`` (a ``ncsverify.userinvariants``
+    declaration) gives (R, K) float margins with a unit, the same bits twice and the same
+    margins for a run alone as inside the batch, on simulated traces (:func:`sample_traces`)."""
+    from ncsverify.errors import ConfigError
+    from ncsverify.runner import invariant_context, simulate_group
+    from ncsverify.userinvariants import UserInvariant, evaluate
+
+    what = f"check_invariant({getattr(invariant, 'name', type(invariant).__name__)})"
+    if not isinstance(invariant, UserInvariant):
+        _fail(what, f"expected a UserInvariant (@user_invariant), got {type(invariant).__name__}")
+    trace, context, specs = sample_traces(campaign, runs=runs)
+    try:
+        result = evaluate(invariant, trace, context)
+    except ConfigError as exc:
+        _fail(what, str(exc))
+    again = np.asarray(invariant.margins(trace, context))
+    if not np.array_equal(again, result.step_margin, equal_nan=True):
+        _fail(what, "margins gave other values for the same trace twice (nondeterministic)")
+    if np.isnan(result.step_margin).all():
+        _fail(what, "margins are NaN (not applicable) everywhere on the sample traces")
+    for r, spec in enumerate(specs):
+        alone, design, plants = simulate_group([spec])
+        ctx = invariant_context(alone, design, plants, [spec], reach=False)
+        one = np.asarray(invariant.margins(alone, ctx))
+        if not np.array_equal(one[0], result.step_margin[r], equal_nan=True):
+            k = int(np.flatnonzero(~((one[0] == result.step_margin[r])
+                                     | (np.isnan(one[0]) & np.isnan(result.step_margin[r]))))[0])
+            _fail(what, f"run {r} alone has margin {one[0][k]!r} at sample {k}, in a batch of "
+                        f"{len(specs)} {result.step_margin[r][k]!r}: margins must not depend on "
+                        f"the other runs")  # fmt: skip

@@ -244,6 +244,21 @@ MEANINGS: dict[str, str] = {d.name: d.meaning for d in REGISTRY}
 _BY_NAME: dict[str, InvariantDeclaration] = {d.name: d for d in REGISTRY}
 
 
+def register_user(name: str, *, role: str, label: str, unit: str) -> None:
+    """Declare a user invariant in this process's tables (:data:`ROLES`, :data:`LABELS`,
+    :data:`UNITS`, ...), so everything that reads a declaration by name reads it
+    (``ncsverify.userinvariants.load_user_invariant``). It depends on no assumption, gates by
+    default and is not hard; :data:`INVARIANTS` (the built-in names) does not change."""
+    if name in INVARIANTS:
+        raise ValueError(f"user invariant {name!r} would shadow a built-in one")
+    d = InvariantDeclaration(name=name, role=role, label=label, unit=unit,
+                             meaning=f"the user invariant {name} holds")  # fmt: skip
+    _BY_NAME[name] = d
+    ROLES[name], LABELS[name], UNITS[name] = role, label, unit
+    DEPENDS_ON[name], MEANINGS[name] = (), d.meaning
+    DEFAULTS.setdefault(name, {"tolerance": 0.0})
+
+
 def shown_unit(name: str, plant: str | None = None) -> str:
     """The unit a margin of ``name`` is shown in (on ``plant``, a plant kind, if known)."""
     d = _BY_NAME[name]

@@ -145,7 +145,8 @@ def make_row(
         **run.sampled,
     }
     for name, record in records.items():
-        check_choice("invariant", name, INVARIANT_NAMES)
+        if not name.isidentifier():  # a built-in or a user invariant's name
+            check_choice("invariant", name, INVARIANT_NAMES)
         m, t, p = invariant_columns(name)
         if record is None or error is not None:
             row[m], row[t], row[p] = math.nan, math.nan, pd.NA

@@ -13,7 +13,12 @@ from typing import Any
 import numpy as np
 from hypothesis import strategies as st
 
-from ncsverify.conformance import check_controller, check_delay_process, check_plant
+from ncsverify.conformance import (
+    check_controller,
+    check_delay_process,
+    check_invariant,
+    check_plant,
+)
 from ncsverify.control.base import StepInput
 from ncsverify.control.problem2 import Problem2Data, Problem2Weights, build_problem2
 
@@ -23,6 +28,7 @@ __all__ = [
     "can_message_sets",
     "check_controller",
     "check_delay_process",
+    "check_invariant",
     "check_plant",
     "dc_servo_discrete",
     "delay_sequences",

@@ -83,6 +83,7 @@ from ncsverify.registry import Setting, check_bool
 from ncsverify.sim.controller_node import CONTROLLERS
 from ncsverify.sim.engine import FIDELITIES
 from ncsverify.sim.references import REFERENCES, profile_from_config
+from ncsverify.userinvariants import load_user_invariant
 
 # The accepted kinds are the registries' (``ncsverify.registry``): DESIGNS, PLANTS, CONTROLLERS,
 # SOLVERS, FIDELITIES, REFERENCES, the delay processes of ``ncsverify.network`` and the
@@ -645,10 +646,16 @@ class InvariantSpec:
     lambda_tolerance: float | None = None
     tracking_tolerance: float | None = None
     horizon_s: float | None = None
+    #: A user invariant's reference (``"package.module:attribute"``, a ``UserInvariant``,
+    #: ``ncsverify.userinvariants``); empty for the built-in ones.
+    check: str = ""
 
     def __post_init__(self) -> None:
         where = f"invariants.{self.name}"
-        check_choice("invariant name", self.name, INVARIANT_NAMES)
+        if self.check:
+            load_user_invariant(f"{where}.check", self.name, self.check)
+        else:
+            check_choice("invariant name", self.name, INVARIANT_NAMES)
         _check_bool(f"{where}.enabled", self.enabled)
         _check_bool(f"{where}.gate", self.gate)
         _check_bool(f"{where}.hard", self.hard)
@@ -666,7 +673,13 @@ class InvariantSpec:
         return self.enabled and self.gate
 
     def to_config(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "name"}
+        # ``check`` only for a user invariant: the built-ins' options (and campaign hashes)
+        # stay as they were.
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name != "name" and (f.name != "check" or self.check)
+        }
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -777,7 +790,10 @@ class CampaignSpec:
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     simulation: SimulationSpec = field(default_factory=SimulationSpec)
     invariants: tuple[InvariantSpec, ...] = tuple(
-        InvariantSpec(name=n, **invariant_defaults(n)) for n in INVARIANT_NAMES
+        InvariantSpec(
+            name=n, gate=invariant_defaults(n)["gate"], hard=invariant_defaults(n)["hard"]
+        )
+        for n in INVARIANT_NAMES
     )
     latency: LatencySpec = field(default_factory=LatencySpec)
     keep: KeepSpec = field(default_factory=KeepSpec)
@@ -804,7 +820,7 @@ class CampaignSpec:
                 f"{list(self.controller.kinds)} (each scenario runs under every one), got "
                 f"{self.runs}"
             )
-        names = tuple(i.name for i in self.invariants)
+        names = tuple(i.name for i in self.invariants if not i.check)
         if names != INVARIANT_NAMES:
             raise ConfigError(
                 f"invariants must be {list(INVARIANT_NAMES)} in order, got {list(names)}"
@@ -1366,7 +1382,10 @@ def _parse_simulation(value: Any) -> SimulationSpec:
 
 def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpec]:
     table = _table("invariants", value)
-    check_known_keys("invariants", table, (*INVARIANT_NAMES, LATENCY_KEY))
+    # A key with a ``check`` reference is a user invariant (ncsverify.userinvariants).
+    users = [k for k, v in table.items() if isinstance(v, dict) and "check" in v
+             and k not in INVARIANT_NAMES]  # fmt: skip
+    check_known_keys("invariants", table, (*INVARIANT_NAMES, LATENCY_KEY, *users))
     out = []
     for name in INVARIANT_NAMES:
         where = f"invariants.{name}"
@@ -1388,6 +1407,13 @@ def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpe
             if kwargs.get(key) is not None:
                 check_finite(f"{where}.{key}", kwargs[key])
         out.append(InvariantSpec(name=name, **kwargs))
+    for name in users:
+        where = f"invariants.{name}"
+        opts = _table(where, table[name])
+        check_known_keys(where, opts, (*_INVARIANT_COMMON, "check"))
+        if not isinstance(opts["check"], str):
+            raise ConfigError(f"{where}.check must be a 'package.module:attribute' string")
+        out.append(InvariantSpec(name=name, **opts))
     latency = _parse_simple(LatencySpec, f"invariants.{LATENCY_KEY}", table.get(LATENCY_KEY, {}))
     return tuple(out), latency
 

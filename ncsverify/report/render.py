@@ -287,7 +287,10 @@ def _invariant_options(rs: ResultsSet, name: str) -> dict[str, Any]:
     """The invariant's effective options: the campaign's ``[invariants]`` values over the
     invariants' defaults (``ncsverify.invariants.resolve_options``)."""
     stored = (rs.manifest.get("invariants") or {}).get(name) or {}
-    return resolve_options({name: stored})[name] if name in INVARIANT_NAMES else dict(stored)
+    if name in INVARIANT_NAMES:
+        return resolve_options({name: stored})[name]
+    # A user invariant (ncsverify.userinvariants): its tolerance defaults to 0.
+    return {**stored, "tolerance": stored.get("tolerance") or 0.0}
 
 
 # ------------------------------------------------------------------------------------------

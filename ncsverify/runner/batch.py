@@ -43,6 +43,7 @@ from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.engine import LoopSettings, simulate
 from ncsverify.sim.reachability import segment_reach_times
 from ncsverify.sim.trace import BatchTrace
+from ncsverify.userinvariants import evaluate, load_user_invariant
 
 __all__ = [
     "check_group",
@@ -145,7 +146,15 @@ def check_group(
     # the segments it finds unreachable).
     reach = any(name in enabled for name in ("I10", *SEGMENT_ASSUMPTION))
     context = invariant_context(trace, design, plants, runs, reach=reach, options=invariants)
-    results = check_invariants(trace, context, options=invariants, enabled=enabled)
+    # User invariants (a ``check`` reference, ncsverify.userinvariants) after the built-ins.
+    users = {name: opts for name, opts in invariants.items() if opts.get("check")}
+    builtin = {name: opts for name, opts in invariants.items() if name not in users}
+    results = check_invariants(trace, context, options=builtin,
+                               enabled=tuple(n for n in enabled if n not in users))  # fmt: skip
+    for name in (n for n in enabled if n in users):
+        opts = users[name]
+        inv = load_user_invariant(f"invariants.{name}.check", name, str(opts["check"]))
+        results[name] = evaluate(inv, trace, context, tolerance=opts.get("tolerance") or 0.0)
     return results, enabled
 
 

@@ -274,7 +274,9 @@ def _run_in_folder(
             next_id = 1 + max((chunk_id(p) for p in chunk_files(out)), default=-1)
             worker = backends.simulate_chunk  # looked up now: the seam tests replace
             for rows in execute(worker, tasks, on_lost=_lost_rows, tick=bar.tick, **pool):
-                write_chunk(out, next_id, results_frame(rows, sampled_paths=sampled))
+                write_chunk(out, next_id, results_frame(
+                    rows, sampled_paths=sampled,
+                    invariants=tuple(inv.name for inv in spec.invariants)))  # fmt: skip
                 next_id += 1
                 bar.update(len(rows))
             done = done | {run.index for run in pending}

@@ -3,6 +3,7 @@ report in the motor's own terms, its own tests pass, and its entry point names i
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -30,6 +31,9 @@ def test_the_example_campaign_runs_and_reports_in_the_motors_terms(tmp_path):
     proc = _ncsverify("run", str(PROJECT / "campaign.toml"), "--runs", "2", "--out", str(out),
                       env=_env(PROJECT))  # fmt: skip
     assert proc.returncode in (0, 1, 3), proc.stderr  # a verdict, not an error
+    summary = json.loads((out / "summary.json").read_text())
+    own = summary["invariants"]["overshoot"]  # the project's invariant, gated like I1..I10
+    assert own["gated"] and own["role"] == "requirement" and own["checked"] == 2
     html = (out / "index.html").read_text()
     assert "rad/s" in html and "km/h" not in html  # the run panels speak the motor's terms
     replay = _ncsverify("replay", str(out), "--run", "0", "--plot", str(tmp_path / "r.svg"),

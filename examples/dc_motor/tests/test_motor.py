@@ -26,3 +26,13 @@ def test_the_nominal_motor_keeps_the_plant_protocol():
 def test_every_motor_in_the_campaigns_range_keeps_the_protocol(J, R, speed):
     # the campaign samples J and R within ±10 %; the property holds well beyond
     check_plant(motor(J=J, R=R), references=(speed,), n_samples=16)
+
+
+def test_the_controller_and_the_invariant_keep_their_protocols():
+    from dcmotor.control import pi
+    from dcmotor.invariants import overshoot
+
+    from ncsverify.testing import check_controller, check_invariant
+
+    check_controller(pi(), plant=motor())
+    check_invariant(overshoot)
