@@ -13,8 +13,11 @@ was expected, what was seen (shapes, values, the sample) — for the first broke
 * :func:`check_delay_process`: shape (n_runs, n_messages), float, no NaN, delivered delays
   within the declared ``[tau_min_s, tau_max_s]`` (``inf`` = lost), the same delays for the same
   seed, randomness only from the Generator passed in (the global numpy state does not matter).
-* :func:`check_controller` and :func:`check_invariant` (in :mod:`ncsverify.usercontrol` and
-  :mod:`ncsverify.userinvariants`, re-exported by :mod:`ncsverify.testing`).
+* :func:`check_controller`: the Controller protocol (``ncsverify.control.base``) on seeded
+  StepInputs: (R,) record fields, finite controls, determinism, batch independence, the box
+  and the rate bound.
+* :func:`check_invariant`: a ``ncsverify.userinvariants.UserInvariant`` on simulated traces:
+  (R, K) float margins with a unit, determinism, batch independence.
 """
 
 from __future__ import annotations
