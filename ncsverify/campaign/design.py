@@ -9,6 +9,8 @@ marginals:
   column holds exactly one point);
 * ``sobol``: scrambled ``scipy.stats.qmc.Sobol`` with n = 2^m points (``random_base2``), which keeps
   its balance properties (the schema rejects other n);
+* ``saltelli``: SALib's Saltelli cross-sampling of a Sobol' sequence, for Sobol' indices
+  (``saltelli.py``);
 * ``grid``: the Cartesian product of per-dimension levels (last dimension varies fastest);
   a continuous dimension with L levels sits at the midpoints (j + 1/2)/L of L equal-probability
   strata, a ``choice`` takes each of its values once.

@@ -40,6 +40,10 @@ class DesignEntry:
     levels: bool = False
     power_of_two: bool = False
     sequential: bool = False
+    #: Checks the number of runs against the number of sampled dimensions (ConfigError).
+    check_runs: Callable[[int, int], object] | None = None
+    #: Its points are Saltelli's cross-sampling, from which Sobol' indices can be estimated.
+    variance_based: bool = False
 
 
 def _levels_table(name: str, value: Any) -> dict[str, int]:
@@ -76,6 +80,18 @@ def _sobol(rng: np.random.Generator, n: int, dims: Dims, design: Any) -> np.ndar
     return qmc.Sobol(len(dims), scramble=design.scramble, rng=rng).random_base2(m)
 
 
+def _saltelli(rng: np.random.Generator, n: int, dims: Dims, design: Any) -> np.ndarray:
+    from ncsverify.campaign.saltelli import saltelli_unit_cube
+
+    return saltelli_unit_cube(len(dims), n, rng, scramble=design.scramble)
+
+
+def _saltelli_runs(runs: int, d: int) -> object:
+    from ncsverify.campaign.saltelli import saltelli_base_samples
+
+    return saltelli_base_samples(runs, d)
+
+
 def _grid(rng: np.random.Generator, n: int, dims: Dims, design: Any) -> np.ndarray:
     counts = grid_levels(design, dims)
     if math.prod(counts) != n:
@@ -100,6 +116,9 @@ DESIGNS: Registry[DesignEntry] = Registry(
                               Setting(key="default_levels", check=_optional_levels,
                                       sampled=False,
                                       doc="levels of a continuous dimension not listed"))),
+        DesignEntry(name="saltelli", label="Saltelli's Sobol' cross-sampling (SALib)",
+                    factory=_saltelli, settings=(_SCRAMBLE,), check_runs=_saltelli_runs,
+                    variance_based=True),
     ),
     default="monte-carlo",
 )  # fmt: skip

@@ -243,8 +243,9 @@ class DesignSpec:
     ``levels`` (grid only): number of levels per sampled dimension path; a continuous dimension
     with L levels is placed at the L midpoints ``(j + 1/2)/L`` of equal-probability strata mapped
     through its inverse CDF; a ``choice`` takes each of its values once. ``default_levels`` applies
-    to continuous dimensions not listed. ``scramble`` (latin-hypercube/sobol): randomise the
-    points with the design stream (always on by default).
+    to continuous dimensions not listed. ``scramble`` (latin-hypercube/sobol/saltelli): randomise
+    the points with the design stream (always on by default). ``saltelli``: SALib's cross-sampled
+    Sobol' points for Sobol' indices, ``runs = N·(d + 2)`` (``campaign/saltelli.py``).
     """
 
     kind: str = DESIGNS.default or ""
@@ -1031,6 +1032,8 @@ def _resolve_runs(
         if runs % compared:
             raise ConfigError(f"runs must be a multiple of {compared}{per}, got {runs}")
         scenarios = runs // compared
+        if entry.check_runs is not None:
+            entry.check_runs(scenarios, len(dims))
         if entry.power_of_two and scenarios & (scenarios - 1):
             lower = (1 << (scenarios.bit_length() - 1)) * compared
             raise ConfigError(

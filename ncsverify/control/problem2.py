@@ -1142,5 +1142,4 @@ SOLVERS: Registry[Entry] = Registry(
 
 def get_solver(name: str, **options: Any) -> Problem2Solver:
     """The Problem 2 solver called ``name`` (a name in :data:`SOLVERS`), with its options."""
-    solver: Problem2Solver = SOLVERS.get("solver", name).factory(**options)
-    return solver
+    return SOLVERS.get("solver", name).factory(**options)

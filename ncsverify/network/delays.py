@@ -683,8 +683,8 @@ def _trace_from_config(config: Mapping[str, Any], where: str, base_dir: Path | N
     try:
         if "delays_s" in keys:
             values = [math.inf if v in ("inf", "lost") else v for v in keys["delays_s"]]
-            trace = check_array("delays_s", values, shape=(None,), finite=False)
-            return TraceReplay(delays_s=trace, **kwargs)
+            # A list: TraceReplay's own check converts it and names a bad entry.
+            return TraceReplay(delays_s=values, **kwargs)  # type: ignore[arg-type]
         path = Path(keys["csv"])
         if base_dir is not None and not path.is_absolute():
             path = base_dir / path
