@@ -1,7 +1,9 @@
 """Reusable hypothesis strategies and fixtures for testing ncsverify and code built on it.
 
 Public module: users can draw the same random delay patterns, input sequences and Problem 2
-instances the project's own tests use. Each contributor adds strategies here with targeted edits.
+instances the project's own tests use, and check their own extensions with the conformance
+checkers (``check_plant``, ``check_delay_process``, ...: :mod:`ncsverify.conformance`).
+Each contributor adds strategies here with targeted edits.
 """
 
 from __future__ import annotations
@@ -11,6 +13,12 @@ from typing import Any
 import numpy as np
 from hypothesis import strategies as st
 
+from ncsverify.conformance import (
+    check_controller,
+    check_delay_process,
+    check_invariant,
+    check_plant,
+)
 from ncsverify.control.base import StepInput
 from ncsverify.control.problem2 import Problem2Data, Problem2Weights, build_problem2
 
@@ -19,6 +27,10 @@ __all__ = [
     "campaign_runs",
     "campaign_specs",
     "can_message_sets",
+    "check_controller",
+    "check_delay_process",
+    "check_invariant",
+    "check_plant",
     "check_run",
     "dc_servo_discrete",
     "delay_sequences",

@@ -63,8 +63,9 @@ from ncsverify.campaign.schema import (
     realise_reference_table,
 )
 from ncsverify.errors import ConfigError
-from ncsverify.plant.registry import PLANTS
+from ncsverify.plant.registry import PLANTS, make_plant, nominal_parameters, state_count
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
+from ncsverify.usercode import is_user_kind
 
 MIN_SAMPLES_PER_PERIOD = 4
 STIFF_DAMPING_RATIO = 0.1
@@ -104,11 +105,13 @@ class Mode:
 def _plants(spec: CampaignSpec) -> Iterator[Any]:
     """The campaign's plant at the nominal parameters and at each corner of the sampled ones."""
     entry = PLANTS[spec.plant.kind]
-    yield entry.factory(spec.plant.gear, {})
-    if spec.plant.parameters and entry.nominal is not None:
-        nominal = entry.nominal(spec.plant.gear)
+    model = spec.plant.model_table
+    yield make_plant(entry, spec.plant.gear, model, {})
+    nominal = nominal_parameters(entry, spec.plant.gear, model)
+    if spec.plant.parameters and nominal is not None:
         for u in CORNERS:
-            yield entry.factory(spec.plant.gear, corner_overrides(spec.plant, nominal, u))
+            overrides = corner_overrides(spec.plant, nominal, u)
+            yield make_plant(entry, spec.plant.gear, model, overrides)
 
 
 def plant_modes(spec: CampaignSpec) -> list[Mode]:
@@ -272,7 +275,7 @@ def machine_memory_bytes() -> int | None:
 
 def run_trace_bytes(spec: CampaignSpec, steps: int) -> int:
     """Trace memory of one run of ``steps`` samples (the runner's chunk-sizing figures)."""
-    return trace_bytes(steps, PLANTS[spec.plant.kind].n_x)
+    return trace_bytes(steps, state_count(PLANTS[spec.plant.kind], spec.plant.model_table))
 
 
 def memory_estimate_bytes(spec: CampaignSpec, steps: int) -> tuple[int, int]:
@@ -320,3 +323,43 @@ def check_not_degenerate(spec: CampaignSpec) -> None:
     _check_design_tau(spec)
     steps = _check_durations(spec, windows)
     check_memory(spec, steps)
+    _check_method(spec)
+
+
+#: Runs whose design references a user plant's campaign is checked at (the design is built for
+#: each distinct one; a choice of profiles rarely has more).
+_METHOD_CHECK_RUNS = 16
+
+
+def _check_method(spec: CampaignSpec) -> None:
+    """For a user plant (a model kind) or a user controller, design the controller now, so a
+    plant the method does not apply to (exit 2, with the reason:
+    ``ncsverify.sim.controller_node.check_method_assumptions``) or a user controller that
+    cannot be built is refused when the campaign is read, not by every run. The shipped
+    plants with the shipped controllers are designed for by construction and skip this."""
+    entry = PLANTS[spec.plant.kind]
+    if not entry.takes_model and not any(is_user_kind(k) for k in spec.controller.kinds):
+        return
+    from ncsverify.campaign.expand import expand
+    from ncsverify.sim.controller_node import check_method_assumptions, design_controller
+    from ncsverify.sim.references import profile_from_config
+
+    plant = make_plant(entry, spec.plant.gear, spec.plant.model_table, {})
+    seen: set[float] = set()
+    for run in expand(spec, range(min(spec.runs, _METHOD_CHECK_RUNS))):
+        reference = float(max(profile_from_config(dict(run.reference)).values))
+        if reference in seen:
+            continue
+        seen.add(reference)
+        tau = run.network["design_tau_max_s"]
+        for kind in spec.controller.kinds:
+            design = design_controller(
+                plant, Ts_s=float(run.simulation["Ts_s"]), design_reference=reference,
+                tau_max_sc_s=tau["sensor_to_controller"],
+                tau_max_ca_s=tau["controller_to_actuator"],
+                kind=kind, solver=spec.controller.solver,
+                settings=dict(run.controller.get("settings") or {}),
+            )  # fmt: skip
+            steady = design.steady_state(reference)
+            check_method_assumptions(plant, design.Ad[steady.piece], design.Bd[steady.piece],
+                                     steady)  # fmt: skip

@@ -79,11 +79,12 @@ from ncsverify.control.problem2 import SOLVERS
 from ncsverify.errors import ConfigError
 from ncsverify.invariants import INVARIANTS, invariant_defaults, option_keys
 from ncsverify.network.delays import delay_process_from_config, setting_check
-from ncsverify.plant.registry import PLANTS, parameter_names
+from ncsverify.plant.registry import PLANTS, make_plant, nominal_parameters, parameter_names
 from ncsverify.registry import Setting, check_bool
 from ncsverify.sim.controller_node import CONTROLLERS
 from ncsverify.sim.engine import FIDELITIES
 from ncsverify.sim.references import REFERENCES, profile_from_config
+from ncsverify.userinvariants import load_user_invariant
 
 # The accepted kinds are the registries' (``ncsverify.registry``): DESIGNS, PLANTS, CONTROLLERS,
 # SOLVERS, FIDELITIES, REFERENCES, the delay processes of ``ncsverify.network`` and the
@@ -296,9 +297,17 @@ class PlantSpec:
     kind: str = PLANTS.default or ""
     gear: int | None = 1
     parameters: tuple[tuple[str, Distribution], ...] = ()
+    #: The normalised ``[plant.model]`` table of a model kind (``lti``, ``pwa``) as canonical
+    #: JSON (frozen and hashable); empty for the other kinds.
+    model: str = ""
 
     def __post_init__(self) -> None:
         entry = PLANTS.get("plant.kind", self.kind)
+        if entry.takes_model != bool(self.model):
+            raise ConfigError(
+                f"plant.model is {'required' if entry.takes_model else 'not accepted'} for "
+                f"plant.kind = {self.kind!r}"
+            )
         if entry.takes_gear:
             check_int("plant.gear", self.gear, minimum=1)
         elif self.gear is not None:
@@ -310,12 +319,20 @@ class PlantSpec:
         for name, dist in self.parameters:
             yield f"plant.parameters.{name}", dist
 
+    @property
+    def model_table(self) -> dict[str, Any] | None:
+        """The ``[plant.model]`` table (None for a kind without one)."""
+        return json.loads(self.model) if self.model else None
+
     def to_config(self) -> dict[str, Any]:
-        return {
+        out = {
             "kind": self.kind,
             "gear": self.gear,
             "parameters": {k: d.to_config() for k, d in self.parameters},
         }
+        if self.model:
+            out["model"] = json.loads(self.model)
+        return out
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -645,10 +662,16 @@ class InvariantSpec:
     lambda_tolerance: float | None = None
     tracking_tolerance: float | None = None
     horizon_s: float | None = None
+    #: A user invariant's reference (``"package.module:attribute"``, a ``UserInvariant``,
+    #: ``ncsverify.userinvariants``); empty for the built-in ones.
+    check: str = ""
 
     def __post_init__(self) -> None:
         where = f"invariants.{self.name}"
-        check_choice("invariant name", self.name, INVARIANT_NAMES)
+        if self.check:
+            load_user_invariant(f"{where}.check", self.name, self.check)
+        else:
+            check_choice("invariant name", self.name, INVARIANT_NAMES)
         _check_bool(f"{where}.enabled", self.enabled)
         _check_bool(f"{where}.gate", self.gate)
         _check_bool(f"{where}.hard", self.hard)
@@ -666,7 +689,13 @@ class InvariantSpec:
         return self.enabled and self.gate
 
     def to_config(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "name"}
+        # ``check`` only for a user invariant: the built-ins' options (and campaign hashes)
+        # stay as they were.
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name != "name" and (f.name != "check" or self.check)
+        }
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -777,7 +806,10 @@ class CampaignSpec:
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     simulation: SimulationSpec = field(default_factory=SimulationSpec)
     invariants: tuple[InvariantSpec, ...] = tuple(
-        InvariantSpec(name=n, **invariant_defaults(n)) for n in INVARIANT_NAMES
+        InvariantSpec(
+            name=n, gate=invariant_defaults(n)["gate"], hard=invariant_defaults(n)["hard"]
+        )
+        for n in INVARIANT_NAMES
     )
     latency: LatencySpec = field(default_factory=LatencySpec)
     keep: KeepSpec = field(default_factory=KeepSpec)
@@ -804,7 +836,7 @@ class CampaignSpec:
                 f"{list(self.controller.kinds)} (each scenario runs under every one), got "
                 f"{self.runs}"
             )
-        names = tuple(i.name for i in self.invariants)
+        names = tuple(i.name for i in self.invariants if not i.check)
         if names != INVARIANT_NAMES:
             raise ConfigError(
                 f"invariants must be {list(INVARIANT_NAMES)} in order, got {list(names)}"
@@ -1042,9 +1074,16 @@ def _resolve_runs(
 
 def _parse_plant(value: Any) -> PlantSpec:
     table = _table("plant", value)
-    check_known_keys("plant", table, ("kind", "gear", "parameters"))
+    check_known_keys("plant", table, ("kind", "gear", "parameters", "model"))
     entry = PLANTS.get("plant.kind", table.get("kind", PLANTS.default))
     kind = entry.name
+    model = ""
+    if entry.check_model is not None:
+        if "model" not in table:
+            raise ConfigError(f"plant.model is required for plant.kind = {kind!r} (a table)")
+        model = json.dumps(entry.check_model("plant.model", table["model"]), sort_keys=True)
+    elif "model" in table:
+        raise ConfigError(f"plant.model does not apply to kind = {kind!r}")
     settings = {s.key: s for s in entry.settings}
     if "gear" in settings:
         gear = settings["gear"].check("plant.gear", table.get("gear", settings["gear"].default))
@@ -1058,7 +1097,7 @@ def _parse_plant(value: Any) -> PlantSpec:
         where = f"plant.parameters.{pname}"
         d = parse_distribution(where, dist, allow_relative=True)
         parsed.append((pname, d))
-    return PlantSpec(kind=kind, gear=gear, parameters=tuple(parsed))
+    return PlantSpec(kind=kind, gear=gear, parameters=tuple(parsed), model=model)
 
 
 def _parse_delay_table(where: str, value: Any) -> FrozenTable:
@@ -1118,7 +1157,8 @@ def corner_overrides(plant: PlantSpec, nominal: Any, u: float) -> dict[str, floa
     for name, dist in plant.parameters:
         value = float(corner_value(dist, u))
         relative = dist.kind == "uniform-relative"
-        overrides[name] = getattr(nominal, name) * (1 + value) if relative else value
+        base = nominal[name] if isinstance(nominal, Mapping) else getattr(nominal, name)
+        overrides[name] = base * (1 + value) if relative else value
     return overrides
 
 
@@ -1360,7 +1400,10 @@ def _parse_simulation(value: Any) -> SimulationSpec:
 
 def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpec]:
     table = _table("invariants", value)
-    check_known_keys("invariants", table, (*INVARIANT_NAMES, LATENCY_KEY))
+    # A key with a ``check`` reference is a user invariant (ncsverify.userinvariants).
+    users = [k for k, v in table.items() if isinstance(v, dict) and "check" in v
+             and k not in INVARIANT_NAMES]  # fmt: skip
+    check_known_keys("invariants", table, (*INVARIANT_NAMES, LATENCY_KEY, *users))
     out = []
     for name in INVARIANT_NAMES:
         where = f"invariants.{name}"
@@ -1382,6 +1425,13 @@ def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpe
             if kwargs.get(key) is not None:
                 check_finite(f"{where}.{key}", kwargs[key])
         out.append(InvariantSpec(name=name, **kwargs))
+    for name in users:
+        where = f"invariants.{name}"
+        opts = _table(where, table[name])
+        check_known_keys(where, opts, (*_INVARIANT_COMMON, "check"))
+        if not isinstance(opts["check"], str):
+            raise ConfigError(f"{where}.check must be a 'package.module:attribute' string")
+        out.append(InvariantSpec(name=name, **opts))
     latency = _parse_simple(LatencySpec, f"invariants.{LATENCY_KEY}", table.get(LATENCY_KEY, {}))
     return tuple(out), latency
 
@@ -1391,7 +1441,8 @@ def _check_plant_parameters(spec: CampaignSpec) -> None:
     """The parameter names exist for the plant kind, and the values at the corners of the
     sampled ranges make a valid plant (the plant's own checks)."""
     entry = PLANTS[spec.plant.kind]
-    if entry.nominal is None:
+    model = spec.plant.model_table
+    if entry.nominal is None and entry.model_nominal is None:
         if spec.plant.parameters:
             raise ConfigError(
                 f"plant.parameters are not supported for plant.kind = {entry.name!r}, got "
@@ -1399,15 +1450,15 @@ def _check_plant_parameters(spec: CampaignSpec) -> None:
             )
         return
     try:
-        nominal = entry.nominal(spec.plant.gear)
+        nominal = nominal_parameters(entry, spec.plant.gear, model)
     except ConfigError as exc:
         raise ConfigError(f"plant.gear: {exc}") from exc
-    names = parameter_names(entry, spec.plant.gear)
+    names = parameter_names(entry, spec.plant.gear, model)
     check_known_keys("plant.parameters", dict(spec.plant.parameters), names)
     for u in CORNERS:
         overrides = corner_overrides(spec.plant, nominal, u)
         try:
-            entry.factory(spec.plant.gear, overrides)
+            make_plant(entry, spec.plant.gear, model, overrides)
         except ConfigError as exc:
             raise ConfigError(
                 f"plant.parameters: {exc} (at the sampled values {overrides})"

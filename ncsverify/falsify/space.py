@@ -43,10 +43,21 @@ from ncsverify.campaign.expand import RunSpec, run_from_sampled
 from ncsverify.campaign.schema import CHANNELS, CampaignSpec, DelaySpec, FrozenTable, leaf_extent
 from ncsverify.errors import ConfigError
 from ncsverify.network import delay_process_from_config
+from ncsverify.network.delays import (
+    BernoulliLoss,
+    ConstantDelay,
+    GilbertElliottLoss,
+    MarkovModulatedDelay,
+    TruncatedExponentialDelay,
+    TruncatedGammaDelay,
+    UniformDelay,
+)
+from ncsverify.plant.registry import PLANTS, nominal_parameters
 
-#: Delay processes whose support is a set of intervals falsify can search.
-INTERVAL_KINDS = ("constant", "uniform", "truncated_exponential", "truncated_gamma")
-SEARCHABLE_KINDS = (*INTERVAL_KINDS, "markov_modulated", "bernoulli_loss", "gilbert_elliott_loss")
+#: Delay processes whose support is one interval [tau_min_s, tau_max_s] falsify can search.
+INTERVAL_PROCESSES: tuple[type, ...] = (
+    ConstantDelay, UniformDelay, TruncatedExponentialDelay, TruncatedGammaDelay,
+)
 #: At most this many sampled numbers inside one delay-process table (2^n corners are tried).
 MAX_PROCESS_LEAVES = 8
 
@@ -71,11 +82,10 @@ def process_support(config: Mapping[str, Any], where: str) -> tuple[Intervals, f
     (0: it never loses one). Raises ConfigError for a process whose support is not of this form
     (a recorded trace, the CAN bus simulation) or whose state chain constrains the sequence.
     """
-    kind = config.get("kind")
-    if kind in INTERVAL_KINDS:
-        p = delay_process_from_config(config, where=where)
+    p = delay_process_from_config(config, where=where)
+    if isinstance(p, INTERVAL_PROCESSES):
         return ((float(p.tau_min_s), float(p.tau_max_s)),), 0.0
-    if kind == "markov_modulated":
+    if isinstance(p, MarkovModulatedDelay):
         if config.get("initial", "stationary") != "stationary" or not all(
             0.0 < float(config[k]) < 1.0 for k in ("p_gb", "p_bg")
         ):
@@ -86,7 +96,7 @@ def process_support(config: Mapping[str, Any], where: str) -> tuple[Intervals, f
         good, loss_g = process_support(config["good"], f"{where}.good")
         bad, loss_b = process_support(config["bad"], f"{where}.bad")
         return _merge([*good, *bad]), max(loss_g, loss_b)
-    if kind == "bernoulli_loss":
+    if isinstance(p, BernoulliLoss):
         inner, _ = process_support(config["inner"], f"{where}.inner")
         p_loss = float(config["p_loss"])
         if p_loss >= 1.0:
@@ -94,7 +104,7 @@ def process_support(config: Mapping[str, Any], where: str) -> tuple[Intervals, f
                 f"{where}.p_loss = {p_loss}: every message is lost, nothing to search"
             )
         return inner, p_loss
-    if kind == "gilbert_elliott_loss":
+    if isinstance(p, GilbertElliottLoss):
         inner, _ = process_support(config["inner"], f"{where}.inner")
         lg, lb = float(config.get("loss_good", 0.0)), float(config.get("loss_bad", 1.0))
         if min(lg, lb) >= 1.0:
@@ -111,8 +121,9 @@ def process_support(config: Mapping[str, Any], where: str) -> tuple[Intervals, f
         pi_b = float(config["p_gb"]) / (float(config["p_gb"]) + float(config["p_bg"]))
         return inner, (1 - pi_b) * lg + pi_b * lb
     raise ConfigError(
-        f"{where}.kind = {kind!r}: falsify searches only delay processes whose support is a set "
-        f"of intervals ({', '.join(SEARCHABLE_KINDS)})"
+        f"{where}.kind = {config.get('kind')!r}: falsify searches only delay processes whose "
+        "support is a set of intervals (one interval, a Markov-modulated pair of them, or either "
+        "with Bernoulli or Gilbert–Elliott losses)"
     )
 
 
@@ -233,13 +244,16 @@ def _nominal_u(path: str, dist: Distribution, spec: CampaignSpec) -> float | Non
         return None
     if isinstance(dist, UniformRelative):
         target = 0.0
-    elif spec.plant.kind == "drivetrain":
-        from ncsverify.plant import load_drivetrain_params
-
-        params = load_drivetrain_params(gear=int(spec.plant.gear or 1))
-        target = float(getattr(params, path.rsplit(".", 1)[1]))
     else:
-        return None
+        entry = PLANTS.get("plant.kind", spec.plant.kind)
+        params = nominal_parameters(entry, spec.plant.gear, spec.plant.model_table)
+        name = path.rsplit(".", 1)[1]
+        if params is None:
+            return None
+        value = params.get(name) if isinstance(params, Mapping) else getattr(params, name, None)
+        if value is None:
+            return None
+        target = float(value)
     lo, hi = float(dist.low), float(dist.high)
     if dist.kind == "loguniform":
         if target <= 0:

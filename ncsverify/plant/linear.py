@@ -16,7 +16,7 @@ from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import check_array, check_finite
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
-from ncsverify.plant.base import Constraints, SteadyState
+from ncsverify.plant.base import Constraints, Signals, SteadyState
 
 __all__ = ["LinearPlant", "dc_servo", "double_integrator"]
 
@@ -34,6 +34,12 @@ class LinearPlant:
     state_names : tuple of str
     input_name : str
     constraints : Constraints
+    output_name : str
+        What the output is, for plots and tables (the reference is in the same unit).
+    output_unit, input_unit : str
+        Units of the output (and reference) and of the input, for labels ("" when none).
+    label : str
+        What the plant is, for reports.
     """
 
     piece: AffinePiece
@@ -41,6 +47,10 @@ class LinearPlant:
     state_names: tuple[str, ...]
     input_name: str
     constraints: Constraints
+    output_name: str = "position"
+    output_unit: str = ""
+    input_unit: str = ""
+    label: str = "linear plant"
     n_x: int = field(init=False)
     n_u: int = field(init=False)
     pieces: tuple[AffinePiece, ...] = field(init=False)
@@ -83,6 +93,12 @@ class LinearPlant:
     def trace_columns(self, x: np.ndarray) -> dict[str, np.ndarray]:
         """None besides the states and the output."""
         return {}
+
+    @property
+    def signals(self) -> Signals:
+        """Output and input names and units for plots (one mode: no mode panel)."""
+        return Signals(output=self.output_name, output_unit=self.output_unit,
+                       input=self.input_name, input_unit=self.input_unit)  # fmt: skip
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, n) -> (R,) zeros: one piece covers the whole state space."""

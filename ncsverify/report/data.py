@@ -22,8 +22,10 @@ import numpy as np
 import pandas as pd
 
 from ncsverify.ci_report import CampaignSummary, InvariantSummary
-from ncsverify.errors import ConfigError
+from ncsverify.errors import ConfigError, NcsVerifyError
 from ncsverify.invariants import LABELS, MEANINGS, resolve_options, shown_margin, shown_unit
+from ncsverify.plant.base import Signals, signals_of
+from ncsverify.plant.registry import PLANTS, make_plant
 from ncsverify.report import figures as F
 from ncsverify.results import DESIGN_FILE, INVARIANT_NAMES, invariant_columns, read_manifest
 from ncsverify.results import read_results as _read_results
@@ -133,6 +135,20 @@ class ResultsSet:
         return tuple(int(i) for i in self.manifest.get("kept_traces") or ())
 
     @property
+    def signals(self) -> Signals | None:
+        """The names and units of the campaign's plant for the run panels (from its first
+        run's plant table; None, the drivetrain's, when that plant cannot be built here)."""
+        plant = next((r["plant"] for r in self.run_specs if r.get("plant")), None)
+        if plant is None:
+            return None
+        try:
+            entry = PLANTS.get("plant.kind", plant.get("kind"))
+            gear = None if plant.get("gear") is None else int(plant["gear"])
+            return signals_of(make_plant(entry, gear, plant.get("model"), {}))
+        except NcsVerifyError:
+            return None
+
+    @property
     def plant_kind(self) -> str | None:
         """The campaign's plant kind (it names I2's unit)."""
         if self.summary.plant:
@@ -174,7 +190,10 @@ class ResultsSet:
         """The invariant's effective options: the campaign's ``[invariants]`` values over the
         invariants' defaults (``ncsverify.invariants.resolve_options``)."""
         stored = (self.manifest.get("invariants") or {}).get(name) or {}
-        return resolve_options({name: stored})[name] if name in INVARIANT_NAMES else dict(stored)
+        if name in INVARIANT_NAMES:
+            return resolve_options({name: stored})[name]
+        # A user invariant (ncsverify.userinvariants): its tolerance defaults to 0.
+        return {**stored, "tolerance": stored.get("tolerance") or 0.0}
 
     def tolerance(self, name: str) -> float:
         return float(self.options(name).get("tolerance", 0.0))

@@ -611,6 +611,7 @@ def drilldown(rs: ResultsSet, frames: Frames, replay_dir: str) -> list[dict[str,
     invariant: every invariant's run is shown (one per invariant, so no cap). Each heading
     names the invariants the run violates, then those it is the worst run of."""
     chosen: dict[int, list[str]] = {}
+    signals = rs.signals
     for name in ordered(rs):
         s = rs.invariant(name)
         if not s.enabled:
@@ -644,7 +645,8 @@ def drilldown(rs: ResultsSet, frames: Frames, replay_dir: str) -> list[dict[str,
         fig = None
         if run in frames:
             fig = F.embed(
-                F.plot_run_panels(frames[run], title=f"Run {run}", max_points=800),
+                F.plot_run_panels(frames[run], title=f"Run {run}", max_points=800,
+                                  signals=signals),
                 key=f"run-{run}", title=f"Run {run}: trajectories",
                 alt=f"Run {run}: vehicle speed against the reference, engine torque computed "
                 "and applied, axle wrap, lambda-star with its ramp bound, and the clutch mode "
