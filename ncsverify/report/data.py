@@ -22,10 +22,9 @@ import numpy as np
 import pandas as pd
 
 from ncsverify.ci_report import CampaignSummary, InvariantSummary
-from ncsverify.errors import ConfigError, NcsVerifyError
+from ncsverify.errors import ConfigError
 from ncsverify.invariants import LABELS, MEANINGS, resolve_options, shown_margin, shown_unit
-from ncsverify.plant.base import Signals, signals_of
-from ncsverify.plant.registry import PLANTS, make_plant
+from ncsverify.plant.base import Signals
 from ncsverify.report import figures as F
 from ncsverify.results import DESIGN_FILE, INVARIANT_NAMES, invariant_columns, read_manifest
 from ncsverify.results import read_results as _read_results
@@ -136,17 +135,13 @@ class ResultsSet:
 
     @property
     def signals(self) -> Signals | None:
-        """The names and units of the campaign's plant for the run panels (from its first
-        run's plant table; None, the drivetrain's, when that plant cannot be built here)."""
-        plant = next((r["plant"] for r in self.run_specs if r.get("plant")), None)
-        if plant is None:
+        """The names and units of the campaign's plant for the run panels, as recorded at
+        campaign time (``design.json``; None, the drivetrain's, when not recorded)."""
+        recorded = (self.design or {}).get("signals")
+        if not isinstance(recorded, Mapping):
             return None
-        try:
-            entry = PLANTS.get("plant.kind", plant.get("kind"))
-            gear = None if plant.get("gear") is None else int(plant["gear"])
-            return signals_of(make_plant(entry, gear, plant.get("model"), {}))
-        except NcsVerifyError:
-            return None
+        return Signals(**{**recorded, "mode_names": tuple(
+            (int(m), str(n)) for m, n in recorded.get("mode_names") or ())})  # fmt: skip
 
     @property
     def plant_kind(self) -> str | None:

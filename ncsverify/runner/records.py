@@ -3,6 +3,7 @@ results (``DESIGN_FILE``), so a report reads them instead of rebuilding them."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -12,7 +13,8 @@ import pandas as pd
 
 from ncsverify.campaign import CampaignSpec, RunSpec
 from ncsverify.network import delay_process_from_config
-from ncsverify.runner.build import design_for_key, design_key
+from ncsverify.plant.base import signals_of
+from ncsverify.runner.build import build_plant, design_for_key, design_key
 from ncsverify.sim.controller_node import ControllerDesign
 
 __all__ = ["design_record", "recorded_runs"]
@@ -47,7 +49,9 @@ def design_record(
     (docs/method.md §6.1; below 1 the piece is certified), or ``error`` when the design cannot
     be built (its runs are error rows). ``declared_tau_max_s``: per channel, aligned with
     ``run_index``, the ``tau_max_s`` of the run's delay process (null when it cannot be built,
-    e.g. a moved trace file). Each design and each distinct process is built once. With
+    e.g. a moved trace file). ``signals``: the plant's names and units for plots
+    (:class:`~ncsverify.plant.base.Signals` of the first run whose plant builds; null if none
+    does). Each design and each distinct process is built once. With
     ``spec``, ``campaign``: the validated campaign (``config``, its canonical plain data, and
     ``dimensions``, the sampled inputs with their distributions), so the report never
     re-validates the campaign text with today's schema.
@@ -93,10 +97,19 @@ def design_record(
         "dimensions": [{"path": path, "distribution": dist.to_config()}
                        for path, dist in spec.dimensions()],
     }}  # fmt: skip
+    signals = None
+    for data in run_specs:
+        try:
+            plant = build_plant(RunSpec.from_dict(data).plant, nominal=True)
+        except Exception:  # an unbuildable plant is an error row already
+            continue
+        signals = dataclasses.asdict(signals_of(plant))
+        break
     return {
         **record,
         "format": 1,
         "designs": designs,
+        "signals": signals,
         "declared_tau_max_s": {"run_index": [int(d["index"]) for d in run_specs], **declared},
     }
 
