@@ -6,11 +6,8 @@ Everything here reads the results table alone; nothing is simulated again.
 columns of the table; a ``choice`` is a categorical factor) and, per channel, features of the
 delay sequence the run saw: its mean delay, the share of messages delivered at or above
 ``NEAR_TAU_MAX`` × the design τmax, the longest burst (consecutive messages that were lost or
-that high) and the number of lost messages. A run's delays are a function of its RunSpec and
-seed alone (docs/method.md §4: one stream per run), so they are drawn again here with the
-runner's own function, which is cheap next to simulating; the draws are checked against the
-kept traces' delays (a test compares them with a simulated run's trace too), and the features
-are left out, with the reason, when they differ.
+that high) and the number of lost messages. The runner records them at campaign time from the
+very delays the simulation drew (``ncsverify.runner.DELAY_FEATURES_FILE``); here they are read.
 
 **Regional sensitivity analysis** (Monte Carlo filtering; Hornberger & Spear 1981, Saltelli et
 al. 2008, *Global Sensitivity Analysis: The Primer*, ch. 5): the checked runs are split into two
@@ -45,7 +42,6 @@ with SALib's estimator (Saltelli et al. 2010) and its bootstrap intervals.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -54,13 +50,11 @@ import numpy as np
 import pandas as pd
 
 from ncsverify.campaign.designs import DESIGNS
-from ncsverify.campaign.expand import RunSpec
-from ncsverify.campaign.schema import CHANNELS, CampaignSpec
-from ncsverify.errors import ConfigError, NcsVerifyError
+from ncsverify.campaign.schema import CampaignSpec
+from ncsverify.errors import ConfigError
 from ncsverify.results import invariant_columns
+from ncsverify.runner.records import delay_feature_columns
 
-#: A delivered delay at or above this fraction of the channel's design τmax counts as "near τmax".
-NEAR_TAU_MAX = 0.9
 #: Share of the checked runs (smallest margins) that forms the margin split's worst group.
 WORST_SHARE = 0.1
 #: Fewest checked runs, and fewest runs in each group, for which anything is ranked.
@@ -72,48 +66,6 @@ MIN_SOBOL_BASE = 32
 #: Bootstrap and permutation replicates, and the level of intervals and noise levels.
 RESAMPLES = 200
 CONFIDENCE = 0.95
-
-_SHORT = {"sensor_to_controller": "sc", "controller_to_actuator": "ca"}
-_TRACE_COLUMNS = {"sensor_to_controller": "tau_sc_s", "controller_to_actuator": "tau_ca_s"}
-#: Derived delay features per channel: key suffix -> label (with unit).
-FEATURES = {
-    "mean_delay_ms": "mean delay (ms)",
-    "share_near_tau_max": f"share ≥ {NEAR_TAU_MAX:g} τmax",
-    "longest_burst": "longest burst",
-    "losses": "lost messages",
-}
-
-
-# ------------------------------------------------------------------------------------------
-# Factors.
-def delay_features(delays_s: np.ndarray, design_tau_max_s: float) -> dict[str, float]:
-    """The derived features (:data:`FEATURES`) of one channel's delay sequence.
-
-    ``delays_s``: per message, seconds, ``inf`` = lost. A burst is a run of consecutive
-    messages each lost or delivered at ≥ ``NEAR_TAU_MAX``·τmax (none near when τmax = 0).
-    """
-    d = np.asarray(delays_s, dtype=float)
-    lost = np.isinf(d)
-    finite = d[~lost]
-    near_level = NEAR_TAU_MAX * float(design_tau_max_s)
-    near = ~lost & (d >= near_level) if design_tau_max_s > 0 else np.zeros(d.shape, dtype=bool)
-    high = np.concatenate([[False], lost | near, [False]])
-    edges = np.flatnonzero(np.diff(high.astype(np.int8)))
-    runs = edges[1::2] - edges[::2]
-    return {
-        "mean_delay_ms": float(finite.mean() * 1e3) if finite.size else math.nan,
-        "share_near_tau_max": float(near.sum() / d.size) if d.size else math.nan,
-        "longest_burst": float(runs.max()) if runs.size else 0.0,
-        "losses": float(lost.sum()),
-    }
-
-
-def delays_of(run: RunSpec) -> dict[str, np.ndarray]:
-    """The delays run ``run`` saw, per channel, drawn again from its own stream."""
-    from ncsverify.runner import n_steps, run_delays  # the very draws the simulation made
-
-    sc, ca = run_delays(run, n_steps(run))
-    return {"sensor_to_controller": sc, "controller_to_actuator": ca}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -144,15 +96,12 @@ def _is_text(series: pd.Series) -> bool:
 
 
 def campaign_factors(
-    table: pd.DataFrame, dimensions: Sequence[str],
-    traces: Mapping[int, pd.DataFrame] | None = None,
+    table: pd.DataFrame, dimensions: Sequence[str], features: pd.DataFrame | None = None,
 ) -> Factors:
     """Every sampled dimension in ``dimensions`` (columns of ``table``) and the delay features of
-    every row's run (drawn again from ``run_spec_json``).
-
-    ``traces`` (run index -> kept trace with ``tau_sc_s``/``tau_ca_s``): the delays drawn again
-    for those runs must equal the trace's, or the features are left out with the reason (the
-    delay code changed since the campaign ran, so the draws are no longer the runs' delays).
+    every row's run, as recorded at campaign time (``features``: the
+    :data:`~ncsverify.runner.DELAY_FEATURES_FILE` table, by ``run_index``; None when the
+    results hold none, and the features are left out with the reason).
     """  # fmt: skip
     keys: list[str] = []
     labels: list[str] = []
@@ -172,38 +121,21 @@ def campaign_factors(
         else:
             values.append(col.to_numpy(dtype=float))
             cats.append(None)
-    rows: list[dict[str, float]] = []
     problem = None
-    try:
-        for text in table["run_spec_json"]:
-            run = RunSpec.from_dict(json.loads(text))
-            tau = run.network["design_tau_max_s"]
-            row = {}
-            drawn = delays_of(run)
-            trace = (traces or {}).get(run.index)
-            if trace is not None and not all(
-                np.array_equal(trace[column].to_numpy(dtype=float), drawn[channel])
-                for channel, column in _TRACE_COLUMNS.items() if column in trace.columns
-            ):  # fmt: skip
-                raise ConfigError(
-                    f"run {run.index}'s delays drawn again differ from its kept trace (the delay "
-                    "code changed since the campaign ran)"
-                )
-            for channel, d in drawn.items():
-                for k, v in delay_features(d, float(tau[channel])).items():
-                    row[f"delay.{_SHORT[channel]}.{k}"] = v
-            rows.append(row)
-    except (NcsVerifyError, KeyError, TypeError, ValueError, OSError) as exc:
-        problem = f"the delays could not be drawn again ({exc})"
-        rows = []
-    if rows:
-        for channel in CHANNELS:
-            for k, label in FEATURES.items():
-                key = f"delay.{_SHORT[channel]}.{k}"
-                keys.append(key)
-                labels.append(f"{_SHORT[channel]} {label}")
-                values.append(np.array([r[key] for r in rows], dtype=float))
-                cats.append(None)
+    columns = delay_feature_columns()
+    if features is None:
+        problem = "the results hold no delay features (a campaign run by an older version)"
+    elif not set(columns) <= set(features.columns) or not set(table["run_index"]) <= set(
+        features["run_index"]
+    ):
+        problem = "the recorded delay features do not cover every run of the table"
+    else:
+        by_run = features.set_index("run_index").loc[table["run_index"]]
+        for key, label in columns.items():
+            keys.append(key)
+            labels.append(label)
+            values.append(by_run[key].to_numpy(dtype=float))
+            cats.append(None)
     return Factors(keys=tuple(keys), labels=tuple(labels), values=tuple(values),
                    categories=tuple(cats), problem=problem)  # fmt: skip
 
@@ -404,13 +336,13 @@ def analyse_invariant(
 
 def sensitivity(
     table: pd.DataFrame, dimensions: Sequence[str], names: Sequence[str], *, seed: int = 0,
-    resamples: int = RESAMPLES, traces: Mapping[int, pd.DataFrame] | None = None,
+    resamples: int = RESAMPLES, features: pd.DataFrame | None = None,
 ) -> tuple[Factors, list[tuple[RsaAnalysis, RsaAnalysis]]]:
-    """The factors (``traces``: see :func:`campaign_factors`) and, per invariant in ``names``,
+    """The factors (``features``: see :func:`campaign_factors`) and, per invariant in ``names``,
     its two analyses (deterministic in ``seed``; the table is read in run order)."""  # fmt: skip
     if "run_index" in table.columns:
         table = table.sort_values("run_index", kind="stable").reset_index(drop=True)
-    factors = campaign_factors(table, dimensions, traces)
+    factors = campaign_factors(table, dimensions, features)
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
     return factors, [analyse_invariant(table, factors, n, rng=rng, resamples=resamples)
                      for n in names]  # fmt: skip

@@ -16,16 +16,16 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from ncsverify.campaign.designs import DESIGNS
 from ncsverify.invariants import ROLES
 from ncsverify.report import figures as F
+from ncsverify.runner.records import DELAY_FEATURES, DELAY_FEATURES_FILE, NEAR_TAU_MAX
 from ncsverify.sensitivity import (
     CONFIDENCE,
-    FEATURES,
     MIN_GROUP,
     MIN_RUNS,
-    NEAR_TAU_MAX,
     RESAMPLES,
     WORST_SHARE,
     RsaAnalysis,
@@ -35,8 +35,6 @@ from ncsverify.sensitivity import (
     sobol_indices,
 )
 
-#: Kept traces whose delays are compared with the ones drawn again.
-TRACES_CHECKED = 8
 #: Bars shown per panel: every factor above its noise level, and at least this many.
 MIN_SHOWN = 6
 _CHANNEL = {"sensor_to_controller": "sc", "controller_to_actuator": "ca"}
@@ -183,9 +181,9 @@ def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
     if rec is not None and kind in DESIGNS and DESIGNS[kind].variance_based:
         design = SampledDesign(kind=kind, paths=tuple(dims), runs=int(rec.config["runs"]),
                                seed=seed)  # fmt: skip
-    # A few kept traces check that the delays drawn again are the runs' own.
-    traces = {i: t for i in rs.kept[:TRACES_CHECKED] if (t := rs.trace(i)) is not None}
-    factors, results = sensitivity(rs.table, dims, names, seed=seed, traces=traces)
+    path = rs.results_dir / DELAY_FEATURES_FILE
+    features = pd.read_parquet(path) if path.is_file() else None
+    factors, results = sensitivity(rs.table, dims, names, seed=seed, features=features)
     blocks, few = [], []
     for name, (pf, mg) in zip(names, results, strict=True):
         reasons = [f"{a.split}: {a.reason}" for a in (pf, mg) if a.reason]
@@ -228,6 +226,6 @@ def sensitivity_section(rs: Any, enabled: Sequence[str]) -> dict[str, Any]:
         "variance_based": design is not None,
         "n": n_checked, "min_runs": MIN_RUNS, "min_group": MIN_GROUP,
         "n_factors": len(factors.keys), "n_dims": len(dims), "near": f"{NEAR_TAU_MAX:g}",
-        "features": list(FEATURES.values()), "delay_problem": factors.problem,
+        "features": list(DELAY_FEATURES.values()), "delay_problem": factors.problem,
         "confidence": f"{CONFIDENCE:.0%}", "resamples": RESAMPLES, "worst": f"{WORST_SHARE:.0%}",
     }  # fmt: skip

@@ -70,14 +70,26 @@ from ncsverify.runner.folder import (
 from ncsverify.runner.latency import LATENCY_FILE, measure_latency
 from ncsverify.runner.process import ProcessSettings, configure_process, process_settings
 from ncsverify.runner.progress import Progress, say
-from ncsverify.runner.records import design_record, recorded_runs
+from ncsverify.runner.records import (
+    DELAY_FEATURES,
+    DELAY_FEATURES_FILE,
+    NEAR_TAU_MAX,
+    delay_feature_columns,
+    delay_feature_table,
+    delay_features,
+    design_record,
+    recorded_runs,
+)
 from ncsverify.runner.replay import replay
 
 __all__ = [
     "BACKENDS",
     "DEFAULT_CHUNK_RUNS",
     "DEFAULT_SUBSTEP_S",
+    "DELAY_FEATURES",
+    "DELAY_FEATURES_FILE",
     "LATENCY_FILE",
+    "NEAR_TAU_MAX",
     "CampaignOutcome",
     "ProcessSettings",
     "Progress",
@@ -90,6 +102,9 @@ __all__ = [
     "configure_process",
     "controller_design",
     "default_results_dir",
+    "delay_feature_columns",
+    "delay_feature_table",
+    "delay_features",
     "design_for_key",
     "design_key",
     "design_record",

@@ -60,7 +60,12 @@ from ncsverify.runner.folder import (
 )
 from ncsverify.runner.latency import LATENCY_FILE, measure_latency
 from ncsverify.runner.progress import Progress, say
-from ncsverify.runner.records import design_record, recorded_runs
+from ncsverify.runner.records import (
+    DELAY_FEATURES_FILE,
+    delay_feature_table,
+    design_record,
+    recorded_runs,
+)
 from ncsverify.stats import campaign_stats
 
 __all__ = ["CampaignOutcome", "keep_traces", "reuse_complete_results", "run_campaign"]
@@ -295,7 +300,9 @@ def _run_in_folder(
         kept = keep_traces(spec, table, out, pool)
     finally:
         stop_workers()  # every chunk is on disk by now, or the campaign is being interrupted
-    write_summary_json(out / DESIGN_FILE, design_record(recorded_runs(table), spec))
+    runs_recorded = recorded_runs(table)
+    write_summary_json(out / DESIGN_FILE, design_record(runs_recorded, spec))
+    delay_feature_table(runs_recorded).to_parquet(out / DELAY_FEATURES_FILE, index=False)
     t_latency = time.perf_counter()
     say("measuring the controller's latency (wall time, reported beside the verdict)")
     latency = measure_latency(spec, table)

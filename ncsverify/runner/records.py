@@ -9,15 +9,19 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from ncsverify.campaign import CampaignSpec, RunSpec
 from ncsverify.network import delay_process_from_config
 from ncsverify.plant.base import signals_of
-from ncsverify.runner.build import build_plant, design_for_key, design_key
+from ncsverify.runner.build import build_plant, design_for_key, design_key, n_steps, run_delays
 from ncsverify.sim.controller_node import ControllerDesign
 
-__all__ = ["design_record", "recorded_runs"]
+__all__ = [
+    "DELAY_FEATURES", "DELAY_FEATURES_FILE", "NEAR_TAU_MAX", "delay_feature_columns",
+    "delay_feature_table", "delay_features", "design_record", "recorded_runs",
+]
 
 _CHANNELS = ("sensor_to_controller", "controller_to_actuator")
 
@@ -112,4 +116,70 @@ def design_record(
         "signals": signals,
         "declared_tau_max_s": {"run_index": [int(d["index"]) for d in run_specs], **declared},
     }
+
+
+# ------------------------------------------------------------------------------------------
+# The delays each run saw, summarised (read by the report's sensitivity analysis).
+#: Per run and channel, the features of its delay sequence (``run_index`` and
+#: :func:`delay_feature_columns`), beside the results.
+DELAY_FEATURES_FILE = "delay_features.parquet"
+#: A delivered delay at or above this fraction of the channel's design τmax counts as "near τmax".
+NEAR_TAU_MAX = 0.9
+#: Derived delay features per channel: key suffix -> label (with unit).
+DELAY_FEATURES = {
+    "mean_delay_ms": "mean delay (ms)",
+    "share_near_tau_max": f"share ≥ {NEAR_TAU_MAX:g} τmax",
+    "longest_burst": "longest burst",
+    "losses": "lost messages",
+}
+_SHORT = {"sensor_to_controller": "sc", "controller_to_actuator": "ca"}
+
+
+def delay_feature_columns() -> dict[str, str]:
+    """Column -> label of the features table, e.g. ``delay.sc.losses`` -> ``sc lost messages``."""
+    return {f"delay.{_SHORT[ch]}.{k}": f"{_SHORT[ch]} {label}"
+            for ch in _CHANNELS for k, label in DELAY_FEATURES.items()}  # fmt: skip
+
+
+def delay_features(delays_s: np.ndarray, design_tau_max_s: float) -> dict[str, float]:
+    """The derived features (:data:`DELAY_FEATURES`) of one channel's delay sequence.
+
+    ``delays_s``: per message, seconds, ``inf`` = lost. A burst is a run of consecutive
+    messages each lost or delivered at ≥ ``NEAR_TAU_MAX``·τmax (none near when τmax = 0).
+    """
+    d = np.asarray(delays_s, dtype=float)
+    lost = np.isinf(d)
+    finite = d[~lost]
+    near_level = NEAR_TAU_MAX * float(design_tau_max_s)
+    near = ~lost & (d >= near_level) if design_tau_max_s > 0 else np.zeros(d.shape, dtype=bool)
+    high = np.concatenate([[False], lost | near, [False]])
+    edges = np.flatnonzero(np.diff(high.astype(np.int8)))
+    runs = edges[1::2] - edges[::2]
+    return {
+        "mean_delay_ms": float(finite.mean() * 1e3) if finite.size else math.nan,
+        "share_near_tau_max": float(near.sum() / d.size) if d.size else math.nan,
+        "longest_burst": float(runs.max()) if runs.size else 0.0,
+        "losses": float(lost.sum()),
+    }
+
+
+def delay_feature_table(run_specs: Sequence[Mapping[str, Any]]) -> pd.DataFrame:
+    """The delay features of every run (:data:`DELAY_FEATURES_FILE`), from the very delays the
+    simulation drew (:func:`run_delays`, one stream per run, docs/method.md §4); NaN for a run
+    whose delays cannot be drawn (an error row already)."""
+    columns = delay_feature_columns()
+    rows = []
+    for data in run_specs:
+        row: dict[str, float] = dict.fromkeys(columns, math.nan)
+        try:
+            run = RunSpec.from_dict(data)
+            sc, ca = run_delays(run, n_steps(run))
+            tau = run.network["design_tau_max_s"]
+            for ch, d in (("sensor_to_controller", sc), ("controller_to_actuator", ca)):
+                for k, v in delay_features(d, float(tau[ch])).items():
+                    row[f"delay.{_SHORT[ch]}.{k}"] = v
+        except Exception:  # its run is an error row already
+            pass
+        rows.append({"run_index": int(data["index"]), **row})
+    return pd.DataFrame(rows, columns=["run_index", *columns])
 

@@ -1,9 +1,9 @@
-"""What drives failures on real campaigns: the delays drawn again equal the simulated ones, and
-the report's section renders in headless Chromium.
+"""What drives failures on real campaigns: the delay features recorded at campaign time are those
+of the simulated delays, and the report's section renders in headless Chromium.
 
-* a short smoke campaign: every kept trace's delays are exactly the ones
-  ``ncsverify.sensitivity.delays_of`` draws again from the run's RunSpec; its report (4 runs)
-  says why nothing is ranked and draws no sensitivity figure;
+* a short smoke campaign: the recorded features of every kept run equal the ones computed by
+  hand from its trace's delays; its report (4 runs) says why nothing is ranked and draws no
+  sensitivity figure;
 * a Saltelli campaign (N = 32 base points over k_s and the sensor channel's τmax, 128 runs): the
   report ranks factors and shows Sobol' indices, and the page loads in Chromium with no console
   message.
@@ -22,10 +22,9 @@ from _smoke import short_smoke_text
 from test_report_browser import load_in_browser
 
 from ncsverify.campaign import parse_campaign
-from ncsverify.campaign.expand import RunSpec
 from ncsverify.cli import main
-from ncsverify.runner import run_campaign
-from ncsverify.sensitivity import MIN_RUNS, MIN_SOBOL_BASE, campaign_factors, delays_of
+from ncsverify.runner import DELAY_FEATURES_FILE, NEAR_TAU_MAX, run_campaign
+from ncsverify.sensitivity import MIN_RUNS, MIN_SOBOL_BASE, campaign_factors
 
 
 def _run(tmp_path_factory, name: str, text: str) -> tuple[Path, Path]:
@@ -71,40 +70,47 @@ def saltelli(tmp_path_factory):
     return _run(tmp_path_factory, "sens-saltelli", text)
 
 
-def test_delays_drawn_again_are_the_simulated_ones(smoke):
+def test_recorded_delay_features_are_those_of_the_simulated_delays(smoke):
+    # Oracle: the kept traces' own delay columns (what the simulation applied), summarised here
+    # by hand, not by the runner's code.
     results, _ = smoke
-    table = pd.read_parquet(results / "chunks")
+    features = pd.read_parquet(results / DELAY_FEATURES_FILE).set_index("run_index")
+    table = pd.read_parquet(results / "chunks").set_index("run_index")
     kept = sorted((results / "traces").glob("run_*.parquet"))
     assert len(kept) == 4
     lost = 0
     for path in kept:
         trace = pd.read_parquet(path)
         index = int(path.stem.split("_")[1])
-        run = RunSpec.from_dict(json.loads(table.set_index("run_index").loc[index,
-                                                                             "run_spec_json"]))
-        again = delays_of(run)
-        for channel, column in (("sensor_to_controller", "tau_sc_s"),
-                                ("controller_to_actuator", "tau_ca_s")):  # fmt: skip
+        tau = json.loads(table.loc[index, "run_spec_json"])["network"]["design_tau_max_s"]
+        for channel, short, column in (("sensor_to_controller", "sc", "tau_sc_s"),
+                                       ("controller_to_actuator", "ca", "tau_ca_s")):  # fmt: skip
             seen = trace[column].to_numpy(dtype=float)
-            assert seen.size == again[channel].size
-            assert np.array_equal(seen, again[channel]), (index, channel)  # inf == inf here
-        lost += int(np.isinf(again["controller_to_actuator"]).sum())
+            delivered = seen[np.isfinite(seen)]
+            near = np.isfinite(seen) & (seen >= NEAR_TAU_MAX * tau[channel])
+            burst = longest = 0
+            for high in np.isinf(seen) | near:
+                burst = burst + 1 if high else 0
+                longest = max(longest, burst)
+            row = features.loc[index]
+            assert row[f"delay.{short}.losses"] == np.isinf(seen).sum(), (index, channel)
+            assert row[f"delay.{short}.mean_delay_ms"] == pytest.approx(delivered.mean() * 1e3)
+            assert row[f"delay.{short}.share_near_tau_max"] == pytest.approx(near.mean())
+            assert row[f"delay.{short}.longest_burst"] == longest, (index, channel)
+            lost += int(np.isinf(seen).sum())
     assert lost > 0  # the loss process did drop messages, so "losses" was compared too
 
 
-def test_delay_features_are_left_out_when_the_draws_differ_from_a_kept_trace(smoke):
+def test_delay_features_missing_from_the_results_are_said_so(smoke):
     results, _ = smoke
     table = pd.read_parquet(results / "chunks").sort_values("run_index")
-    path = sorted((results / "traces").glob("run_*.parquet"))[0]
-    index = int(path.stem.split("_")[1])
-    trace = pd.read_parquet(path)
-    same = campaign_factors(table, ["plant.parameters.k_s"], {index: trace})
+    features = pd.read_parquet(results / DELAY_FEATURES_FILE)
+    same = campaign_factors(table, ["plant.parameters.k_s"], features)
     assert same.problem is None and "delay.ca.losses" in same.keys
-    changed = trace.copy()
-    changed.loc[changed.index[5], "tau_sc_s"] += 1e-9
-    other = campaign_factors(table, ["plant.parameters.k_s"], {index: changed})
-    assert other.keys == ("plant.parameters.k_s",)
-    assert f"run {index}'s delays drawn again differ from its kept trace" in other.problem
+    none = campaign_factors(table, ["plant.parameters.k_s"], None)
+    assert none.keys == ("plant.parameters.k_s",) and "no delay features" in none.problem
+    partial = campaign_factors(table, ["plant.parameters.k_s"], features.iloc[1:])
+    assert partial.keys == ("plant.parameters.k_s",) and "every run" in partial.problem
 
 
 def test_too_few_runs_give_a_sentence_and_no_figure(smoke):

@@ -486,17 +486,9 @@ def test_report_reads_the_design_record_and_rebuilds_nothing(
         return build(*args, **kwargs)
 
     monkeypatch.setattr(ncsverify.network, "delay_process_from_config", recording)
-    # The sensitivity section's delay features are drawn again by design (checked against the
-    # kept traces); here they are refused too, and the page says they are missing.
-    import ncsverify.sensitivity
-    from ncsverify.errors import ConfigError
-
-    def no_delays(run):
-        raise ConfigError("refused in this test")
-
-    monkeypatch.setattr(ncsverify.sensitivity, "delays_of", no_delays)
+    # The synthetic folder records no delay features: the page says so instead of drawing them.
     html = render_report(failing_set, tmp_path / "index.html").read_text(encoding="utf-8")
-    assert "The delay features are missing: the delays could not be drawn again" in html
+    assert "The delay features are missing: the results hold no delay features" in html
     assert callers == []
     before = _recorded_sections(failing_report[1])
     assert len(before) == 3 and _recorded_sections(html) == before

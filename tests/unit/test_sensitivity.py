@@ -21,6 +21,7 @@ from scipy import stats
 from ncsverify.campaign import parse_campaign, sample_design, unit_cube
 from ncsverify.campaign.strategies import minimal_campaign
 from ncsverify.errors import ConfigError
+from ncsverify.runner import delay_features
 from ncsverify.sensitivity import (
     MIN_GROUP,
     MIN_RUNS,
@@ -28,7 +29,6 @@ from ncsverify.sensitivity import (
     Factors,
     SampledDesign,
     analyse_invariant,
-    delay_features,
     rsa,
     sobol_indices,
 )
