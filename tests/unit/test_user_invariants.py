@@ -108,8 +108,8 @@ def test_a_campaigns_user_invariant_gets_columns_and_a_gate(tmp_path, monkeypatc
     assert all(row["error"] is None and row["room_margin"] >= 0 for row in rows)
     df = results_frame(rows, sampled_paths=(), invariants=[i.name for i in spec.invariants])
     summary = campaign_summary(df, spec, results_dir=tmp_path)
-    room = summary["invariants"]["room"]
-    assert room["gated"] and room["role"] == "requirement" and room["violations"] == 0
+    room = summary.invariants["room"]
+    assert room.gated and room.role == "requirement" and room.violations == 0
 
 
 @pytest.mark.parametrize(
