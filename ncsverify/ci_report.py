@@ -30,7 +30,8 @@ from typing import Any
 
 import pandas as pd
 
-from ncsverify.invariants import CLF_ONLY, DEPENDS_ON, LABELS, ROLES, margin_text
+from ncsverify.invariants import CLF_ONLY, DEPENDS_ON, LABELS, ROLES, margin_text, shown_unit
+from ncsverify.plant.base import Signals, signals_of
 from ncsverify.results import invariant_columns, write_text_atomic
 from ncsverify.sim.controller_node import CONTROLLERS
 from ncsverify.stats import (
@@ -126,7 +127,8 @@ class Procedure:
 class InvariantSummary:
     """One invariant's evidence (:class:`ncsverify.stats.InvariantStats`), its worst and its
     worst violating runs (up to ``keep.worst_per_invariant`` each), its role, assumptions,
-    label and how a reviewer reads it."""
+    label, how a reviewer reads it and the unit its margins are shown in on the campaign's
+    plant (``ncsverify.invariants.shown_unit``; "" in a summary written without it)."""
 
     name: str
     enabled: bool
@@ -156,6 +158,7 @@ class InvariantSummary:
     depends_on: tuple[str, ...]
     label: str
     reading: str
+    unit: str = ""
 
     @property
     def worst(self) -> WorstRun | None:
@@ -185,6 +188,7 @@ class InvariantSummary:
         kwargs: dict[str, Any] = {
             name: data[name] for name in _field_names(cls)
             if name not in ("worst_runs", "violating_runs", "depends_on", "p_hat")
+            and (name != "unit" or name in data)
         }  # fmt: skip
         for name in ("lower", "upper", "target_p", "confidence"):
             kwargs[name] = _float(kwargs[name])
@@ -310,6 +314,19 @@ def not_applicable(spec: Any) -> frozenset[str]:
     return CLF_ONLY
 
 
+def campaign_signals(spec: Any) -> Signals | None:
+    """The names and units of the campaign's nominal plant (they name the units of the
+    margins, ``ncsverify.invariants.shown_unit``); None when the plant cannot be built (its
+    runs are errors then)."""
+    from ncsverify.plant.registry import PLANTS, make_plant
+
+    try:
+        entry = PLANTS.get("plant.kind", spec.plant.kind)
+        return signals_of(make_plant(entry, spec.plant.gear, spec.plant.model_table, {}))
+    except Exception:  # an unbuildable plant is reported by its runs, not here
+        return None
+
+
 def campaign_summary(
     df: pd.DataFrame, spec: Any, *, results_dir: str | Path, runs_planned: int | None = None
 ) -> CampaignSummary:
@@ -330,6 +347,7 @@ def campaign_summary(
         df, spec.invariants, statistics=st, not_applicable=not_applicable(spec),
         depends_on=DEPENDS_ON,
     )  # fmt: skip
+    signals = campaign_signals(spec)
     planned = spec.runs if runs_planned is None else int(runs_planned)
     k = max(1, spec.keep.worst_per_invariant)
     outcome = df["outcome"] if "outcome" in df.columns else pd.Series([], dtype=object)
@@ -343,7 +361,7 @@ def campaign_summary(
             worst_runs=tuple(worst_runs(df, s.name, k, violating_only=False)),
             violating_runs=tuple(worst_runs(df, s.name, k, violating_only=True)),
             role=ROLES[s.name], depends_on=tuple(DEPENDS_ON[s.name]), label=LABELS[s.name],
-            reading=_reading(s),
+            reading=_reading(s), unit=shown_unit(s.name, signals),
         )  # fmt: skip
     n_errors = len(errored)
     # Evidence must be complete: exactly the planned runs 0..planned-1, each once.
@@ -355,7 +373,7 @@ def campaign_summary(
         campaign=spec.name,
         campaign_hash=spec.campaign_hash(),
         seed=spec.seed,
-        plant=spec.plant.kind,  # names the unit of I2's margin (ncsverify.invariants)
+        plant=spec.plant.kind,
         runs_planned=planned,
         runs_max=spec.runs,
         runs_done=len(df),
@@ -557,7 +575,7 @@ def junit_xml(
             failure.text = (
                 "\n".join(
                     f"run {w.run}: margin "
-                    f"{margin_text(name, w.margin, plant=summary.plant, digits=6)} "
+                    f"{margin_text(name, w.margin, unit=s.unit, digits=6)} "
                     f"at t = {w.t_worst_s} s; "
                     f"replay: {replay_command(results_dir, w.run)}"
                     for w in worst

@@ -316,7 +316,7 @@ def _verdict_text(summary: CampaignSummary, out: Path) -> str:
         }[decision]  # fmt: skip
         lines.append(
             f"  {name} ({inv.role}): {inv.violations}/{inv.checked} runs violated, "
-            f"worst margin {margin_text(name, worst, plant=summary.plant)}, "
+            f"worst margin {margin_text(name, worst, unit=inv.unit)}, "
             f"p in [{inv.lower:.3g}, "
             f"{inv.upper:.3g}] ({inv.confidence:.0%}), {target}: {text}"
         )
@@ -364,7 +364,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
         if args.plot:
             check_writable_file(args.plot, "--plot")
         run_spec, row, frame = replay(args.results, args.run)
-        plant = run_spec.plant.get("kind")
+        signals = _signals(run_spec.plant)
         out.mkdir(parents=True, exist_ok=True)
         trace_path = out / f"run_{args.run:06d}.parquet"
         frame.to_parquet(trace_path, index=False)
@@ -377,7 +377,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
             match = new == old or (new != new and old != old)  # every margin, exactly
             same &= bool(match)
             print(f"{name}: stored {shown_margin(name, old):.6g}  replayed "
-                  f"{shown_margin(name, new):.6g} {shown_unit(name, plant)}"
+                  f"{shown_margin(name, new):.6g} {shown_unit(name, signals)}"
                   f"{'' if match else '  DIFFERS'}")  # fmt: skip
         print(f"outcome: stored {stored['outcome']}, replayed {row['outcome']}")
         print(f"trace: {trace_path}")
@@ -390,13 +390,18 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _plot(frame, path: str, *, title: str, plant=None) -> None:
+def _signals(plant):
+    """The names and units of a run's plant (``RunSpec.plant``)."""
     from ncsverify.plant.base import signals_of
-    from ncsverify.report.figures import plot_run_panels
     from ncsverify.runner import build_plant
 
-    signals = None if plant is None else signals_of(build_plant(plant))
-    figure = plot_run_panels(frame, title=title, signals=signals)
+    return signals_of(build_plant(plant))
+
+
+def _plot(frame, path: str, *, title: str, plant=None) -> None:
+    from ncsverify.report.figures import plot_run_panels
+
+    figure = plot_run_panels(frame, title=title, signals=None if plant is None else _signals(plant))
     figure.savefig(path, dpi=110)
 
 
@@ -431,7 +436,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
         from ncsverify._validation import check_choice
         from ncsverify.campaign import expand, parse_campaign
-        from ncsverify.invariants import INVARIANTS, LABELS, ROLES, margin_text
+        from ncsverify.invariants import INVARIANTS, LABELS, ROLES, margin_text, shown_unit
         from ncsverify.runner import invariant_options, simulate_runs, trace_runs
 
         tau = args.tau_max_ms / 1e3
@@ -462,7 +467,8 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         for name in INVARIANTS:
             passed = row[f"{name}_pass"]
             verdict = "not checked" if passed is pd.NA else "holds" if passed else "VIOLATED"
-            margin = margin_text(name, row[f"{name}_margin"], plant=spec.plant.kind)
+            margin = margin_text(name, row[f"{name}_margin"],
+                                 unit=shown_unit(name, _signals(run_spec.plant)))
             print(f"  {name}: margin {margin}  {verdict}  "
                   f"({ROLES[name]}: {LABELS[name]})")  # fmt: skip
         if row["I10_pass"] is False:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ncsverify.errors import ConformanceError
+from ncsverify.network.delays import check_delay_process
 from ncsverify.plant.affine import AffinePiece
 from ncsverify.plant.base import Constraints, SteadyState
 
@@ -177,47 +178,6 @@ def _check_steady_state(what: str, plant: Any, ref: float) -> None:
     if not c.u_min <= ss.u_ss <= c.u_max:
         _fail(what, f"steady_state({ref}).u_ss = {ss.u_ss} is outside the input box "
                     f"[{c.u_min}, {c.u_max}]")  # fmt: skip
-
-
-def check_delay_process(
-    process: Any, *, n_runs: int = 8, n_messages: int = 200, seed: int = 0
-) -> None:
-    """Raise ConformanceError unless ``process`` keeps the DelayProcess protocol (module
-    docstring)."""
-    what = f"check_delay_process({type(process).__name__})"
-    for name in ("tau_min_s", "tau_max_s", "sample"):
-        if not hasattr(process, name):
-            _fail(what, f"missing the DelayProcess member {name!r}")
-    lo, hi = float(process.tau_min_s), float(process.tau_max_s)
-    if not (0.0 <= lo <= hi < np.inf):
-        _fail(what, f"needs 0 <= tau_min_s <= tau_max_s < inf, got {lo}, {hi}")
-    d = np.asarray(process.sample(np.random.default_rng(seed), n_runs, n_messages))
-    if d.shape != (n_runs, n_messages):
-        _fail(what, f"sample(rng, {n_runs}, {n_messages}) must have shape "
-                    f"({n_runs}, {n_messages}), got {d.shape}")  # fmt: skip
-    if not np.issubdtype(d.dtype, np.floating):
-        _fail(what, f"delays must be floats (seconds; inf = lost), got dtype {d.dtype}")
-    if np.isnan(d).any():
-        _fail(what, "delays contain NaN (use inf for a lost message)")
-    delivered = d[np.isfinite(d)]
-    if (d == -np.inf).any() or (delivered < lo).any() or (delivered > hi).any():
-        bad = d[(d == -np.inf) | (np.isfinite(d) & ((d < lo) | (d > hi)))][0]
-        _fail(what, f"the delay {bad} s is outside the declared [tau_min_s, tau_max_s] = "
-                    f"[{lo}, {hi}]")  # fmt: skip
-    # The legacy global state is moved on purpose: a process that draws from it (instead of
-    # the Generator passed in) then gives other delays for the same seed.
-    state = np.random.get_state()  # noqa: NPY002
-    try:
-        np.random.seed(seed + 1)  # noqa: NPY002
-        again = np.asarray(process.sample(np.random.default_rng(seed), n_runs, n_messages))
-    finally:
-        np.random.set_state(state)  # noqa: NPY002
-    if not np.array_equal(again, d):
-        _fail(what, f"sample gave other delays for the same seed {seed}: draw only from the "
-                    f"Generator passed in")  # fmt: skip
-    empty = np.asarray(process.sample(np.random.default_rng(seed), n_runs, 0))
-    if empty.shape != (n_runs, 0):
-        _fail(what, f"sample(rng, {n_runs}, 0) must have shape ({n_runs}, 0), got {empty.shape}")
 
 
 def _step_inputs(plant: Any, n_runs: int, n_steps: int, seed: int, ts_s: float) -> tuple:

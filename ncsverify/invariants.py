@@ -7,9 +7,9 @@ label and the unit of its margin (the CLI, the results table and the report read
 Margins:
 
 ===========  ===================================================================  ============
-I1           input within (30) and rate (5): min(u − u_min, u_max − u, uΔ − |Δu|)   input (Nm)
-I2           bounded states within (31)–(32): min over the finite bounds of x       state units
-I3           realised u^d (2) in Wu (4)/(6): w − |u^d| over every applied value     input (Nm)
+I1           input within (30) and rate (5): min(u − u_min, u_max − u, uΔ − |Δu|)   input unit
+I2           bounded states within (31)–(32): min over the finite bounds of x       state unit
+I3           realised u^d (2) in Wu (4)/(6): w − |u^d| over every applied value     input unit
 I4           realised x^d (7) in the box Wx_k (11) from the true history            box widths
 I5           0 ≤ λ*_k ≤ ramp (18): min(λ*, ramp − λ*)                               λ units
 I6           λ*_k below ``lambda_tolerance`` in the last ``window_s`` of every
@@ -105,6 +105,7 @@ import numpy.typing as npt
 
 from ncsverify.control.problem2 import Status
 from ncsverify.disturbance import delay_steps
+from ncsverify.plant.base import Signals
 from ncsverify.sim.references import segment_bounds
 
 if TYPE_CHECKING:
@@ -155,8 +156,10 @@ class InvariantDeclaration:
     shown_unit, shown_scale : str, float
         How people read the margin: ``margin * shown_scale`` in ``shown_unit`` (default: as
         stored), the same in the CLI, JUnit and the report.
-    plant_units : tuple of (plant kind, unit)
-        The stored unit on plants where the generic ``unit`` has a name (I2's bounded states).
+    signal_unit : str
+        The field of the plant's :class:`~ncsverify.plant.base.Signals` that names the unit of
+        the margin on that plant (``input_unit`` for I1 and I3, ``bound_unit`` for I2); the
+        generic ``unit`` is shown where the plant declares none.
     meaning : str
         The invariant as a clause of a sentence ("On all n runs <meaning>"), for the report.
     gate, hard : bool
@@ -182,7 +185,7 @@ class InvariantDeclaration:
     depends_on: tuple[str, ...] = ()
     shown_unit: str = ""
     shown_scale: float = 1.0
-    plant_units: tuple[tuple[str, str], ...] = ()
+    signal_unit: str = ""
     meaning: str = ""
     gate: bool = True
     hard: bool = False
@@ -196,17 +199,18 @@ REGISTRY: tuple[InvariantDeclaration, ...] = (
     # I1 holds by construction of Problem 2 whatever the network does (the input box and rate
     # bound are constraints of every LP and every fallback keeps the box, docs/method.md §6):
     # any violation is a bug, so one counterexample fails it.
-    InvariantDeclaration(name="I1", role="guarantee", unit="Nm", hard=True,
+    InvariantDeclaration(name="I1", role="guarantee", unit="input units", hard=True,
+                         signal_unit="input_unit",
                          label="input within the box (30) and rate bound (5)",
                          meaning="the engine torque stays within its bounds (30) and its rate "
                          "within (5)"),
-    # The drivetrain's bounded states (31)–(32) are the engine and wheel speeds.
+    # The drivetrain's bounded states (31)–(32) are the engine and wheel speeds (rad/s).
     InvariantDeclaration(name="I2", role="guarantee", unit="state units", depends_on=("I9",),
-                         worst_row_lag=1,
+                         worst_row_lag=1, signal_unit="bound_unit",
                          label="bounded states within (31)–(32)",
-                         meaning="the bounded states stay within (31)–(32)",
-                         plant_units=(("drivetrain", "rad/s"),)),
-    InvariantDeclaration(name="I3", role="guarantee", unit="Nm", depends_on=("I9",),
+                         meaning="the bounded states stay within (31)–(32)"),
+    InvariantDeclaration(name="I3", role="guarantee", unit="input units", depends_on=("I9",),
+                         signal_unit="input_unit",
                          label="realised forward disturbance u^d (2) inside Wu (4)/(6)",
                          meaning="the realised input disturbance u^d (2) stays in Wu (4)/(6)"),
     InvariantDeclaration(name="I4", role="guarantee", unit="box widths", depends_on=("I9",),
@@ -277,10 +281,12 @@ def register_user(name: str, *, role: str, label: str, unit: str) -> None:
     DEFAULTS.setdefault(name, {"tolerance": 0.0})
 
 
-def shown_unit(name: str, plant: str | None = None) -> str:
-    """The unit a margin of ``name`` is shown in (on ``plant``, a plant kind, if known)."""
+def shown_unit(name: str, signals: Signals | None = None) -> str:
+    """The unit a margin of ``name`` is shown in, on the plant whose :class:`Signals` are
+    ``signals`` if known (the declaration's ``signal_unit``, else its generic unit)."""
     d = DECLARATIONS[name]
-    return d.shown_unit or dict(d.plant_units).get(plant or "", d.unit)
+    declared = str(getattr(signals, d.signal_unit, "") or "") if d.signal_unit else ""
+    return d.shown_unit or declared or d.unit
 
 
 def shown_margin(name: str, value: float) -> float:
@@ -289,12 +295,14 @@ def shown_margin(name: str, value: float) -> float:
 
 
 def margin_text(
-    name: str, value: float | None, *, plant: str | None = None, digits: int = 4
+    name: str, value: float | None, *, unit: str | None = None, digits: int = 4
 ) -> str:
-    """``"<margin> <unit>"`` as the CLI, JUnit and the report print it (``n/a`` for None/NaN)."""
+    """``"<margin> <unit>"`` as the CLI, JUnit and the report print it (``n/a`` for None/NaN);
+    ``unit`` as :func:`shown_unit` gives it on the campaign's plant (default: the generic
+    one)."""
     if value is None or value != value:
         return "n/a"
-    return f"{shown_margin(name, value):.{digits}g} {shown_unit(name, plant)}"
+    return f"{shown_margin(name, value):.{digits}g} {unit or shown_unit(name)}"
 #: Invariants judged per reference segment only where this assumption holds for the segment.
 SEGMENT_ASSUMPTION: dict[str, str] = {"I6": "I10", "I6_tracking": "I10"}
 

@@ -92,22 +92,33 @@ def evaluate(
 
 
 _LOADED: dict[str, UserInvariant] = {}
+#: The entry-point group a user package declares its invariants in.
+GROUP = "ncsverify.invariants"
 
 
 def load_user_invariant(where: str, name: str, reference: str) -> UserInvariant:
-    """The UserInvariant ``reference`` names, as invariant ``name`` of the campaign (cached per
-    process), registered with the invariants' tables (role, label, unit:
-    ``ncsverify.invariants.register_user``) so statistics, JUnit and the CLI read it like a
-    built-in one. Raises ConfigError naming ``where``."""
+    """The UserInvariant ``reference`` names — a ``"package.module:attribute"`` reference or
+    the name of an installed ``ncsverify.invariants`` entry point — as invariant ``name`` of
+    the campaign (cached per process), registered with the invariants' tables (role, label,
+    unit: ``ncsverify.invariants.register_user``) so statistics, JUnit and the CLI read it like
+    a built-in one. Raises ConfigError naming ``where``."""
     from ncsverify.invariants import register_user
-    from ncsverify.usercode import load_object
+    from ncsverify.usercode import has_entry_point, is_reference, load_entry_point, load_object
 
     key = f"{name}={reference}"
     if key not in _LOADED:
         if not name.isidentifier():
             raise ConfigError(f"{where}: a user invariant's name must be an identifier, got "
                               f"{name!r}")  # fmt: skip
-        obj = load_object(where, reference)
+        if is_reference(reference):
+            obj = load_object(where, reference)
+        elif isinstance(reference, str) and has_entry_point(GROUP, reference):
+            obj = load_entry_point(where, GROUP, reference)
+        else:
+            raise ConfigError(
+                f"{where} = {reference!r}: expected a 'package.module:attribute' reference or "
+                f"the name of an installed entry point in group {GROUP!r}"
+            )
         if not isinstance(obj, UserInvariant):
             raise ConfigError(f"{where} = {reference!r}: expected a UserInvariant "
                               f"(@user_invariant), got {type(obj).__name__}")  # fmt: skip

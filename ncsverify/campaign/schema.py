@@ -1430,7 +1430,8 @@ def _parse_invariants(value: Any) -> tuple[tuple[InvariantSpec, ...], LatencySpe
         opts = _table(where, table[name])
         check_known_keys(where, opts, (*_INVARIANT_COMMON, "check"))
         if not isinstance(opts["check"], str):
-            raise ConfigError(f"{where}.check must be a 'package.module:attribute' string")
+            raise ConfigError(f"{where}.check must be a 'package.module:attribute' string or an "
+                              f"entry point's name, got {_fmt(opts['check'])}")  # fmt: skip
         out.append(InvariantSpec(name=name, **opts))
     latency = _parse_simple(LatencySpec, f"invariants.{LATENCY_KEY}", table.get(LATENCY_KEY, {}))
     return tuple(out), latency

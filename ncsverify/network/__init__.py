@@ -44,6 +44,8 @@ from ncsverify.network.delays import (
     TruncatedGammaDelay,
     UniformDelay,
     channel_delays_from_config,
+    check_delay_process,
+    delay_entry_of,
     delay_process_from_config,
     two_state_chain,
 )
@@ -73,6 +75,8 @@ __all__ = [
     "bus_channel_delays",
     "chain_bound",
     "channel_delays_from_config",
+    "check_delay_process",
+    "delay_entry_of",
     "delay_process_from_config",
     "end_to_end_tau_max",
     "frame_bits",

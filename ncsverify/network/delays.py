@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import inspect
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -36,8 +37,9 @@ from ncsverify._validation import (
     check_nonnegative,
     check_positive,
 )
-from ncsverify.errors import ConfigError
+from ncsverify.errors import ConfigError, ConformanceError
 from ncsverify.registry import Entry, Registry, Setting
+from ncsverify.usercode import has_entry_point, is_reference, load_entry_point, load_object
 
 _INITIAL_STATES = ("stationary", "good", "bad")
 # A trace of 10**6 messages is ~20 MiB of CSV; the bound only stops a wrong file from being read.
@@ -63,6 +65,59 @@ class DelayProcess(Protocol):
     def sample(self, rng: np.random.Generator, n_runs: int, n_messages: int) -> np.ndarray:
         """Delays, seconds, shape (n_runs, n_messages); ``np.inf`` marks a lost message."""
         ...
+
+
+def _fail(what: str, message: str) -> None:
+    raise ConformanceError(f"{what}: {message}")
+
+
+def check_delay_process(
+    process: Any, *, n_runs: int = 8, n_messages: int = 200, seed: int = 0
+) -> None:
+    """Raise :class:`~ncsverify.errors.ConformanceError` unless ``process`` keeps the
+    :class:`DelayProcess` protocol: the members, a finite declared support ``0 <= tau_min_s <=
+    tau_max_s``, ``sample`` of shape ``(n_runs, n_messages)`` (also for 0 messages), floats
+    without NaN, every delivered delay inside the declared support (``inf`` = lost), and the
+    same delays for the same seed whatever numpy's global state (randomness only from the
+    Generator passed in, docs/develop.md rule 6).
+
+    Re-exported by ``ncsverify.testing``; a user delay process named by a campaign is checked
+    with it when it is first built (:func:`delay_entry_of`).
+    """
+    what = f"check_delay_process({type(process).__name__})"
+    for name in ("tau_min_s", "tau_max_s", "sample"):
+        if not hasattr(process, name):
+            _fail(what, f"missing the DelayProcess member {name!r}")
+    lo, hi = float(process.tau_min_s), float(process.tau_max_s)
+    if not (0.0 <= lo <= hi < np.inf):
+        _fail(what, f"needs 0 <= tau_min_s <= tau_max_s < inf, got {lo}, {hi}")
+    d = np.asarray(process.sample(np.random.default_rng(seed), n_runs, n_messages))
+    if d.shape != (n_runs, n_messages):
+        _fail(what, f"sample(rng, {n_runs}, {n_messages}) must have shape "
+                    f"({n_runs}, {n_messages}), got {d.shape}")  # fmt: skip
+    if not np.issubdtype(d.dtype, np.floating):
+        _fail(what, f"delays must be floats (seconds; inf = lost), got dtype {d.dtype}")
+    if np.isnan(d).any():
+        _fail(what, "delays contain NaN (use inf for a lost message)")
+    delivered = d[np.isfinite(d)]
+    if (d == -np.inf).any() or (delivered < lo).any() or (delivered > hi).any():
+        bad = d[(d == -np.inf) | (np.isfinite(d) & ((d < lo) | (d > hi)))][0]
+        _fail(what, f"the delay {bad} s is outside the declared [tau_min_s, tau_max_s] = "
+                    f"[{lo}, {hi}]")  # fmt: skip
+    # The legacy global state is moved on purpose: a process that draws from it (instead of
+    # the Generator passed in) then gives other delays for the same seed.
+    state = np.random.get_state()  # noqa: NPY002
+    try:
+        np.random.seed(seed + 1)  # noqa: NPY002
+        again = np.asarray(process.sample(np.random.default_rng(seed), n_runs, n_messages))
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
+    if not np.array_equal(again, d):
+        _fail(what, f"sample gave other delays for the same seed {seed}: draw only from the "
+                    f"Generator passed in")  # fmt: skip
+    empty = np.asarray(process.sample(np.random.default_rng(seed), n_runs, 0))
+    if empty.shape != (n_runs, 0):
+        _fail(what, f"sample(rng, {n_runs}, 0) must have shape ({n_runs}, 0), got {empty.shape}")
 
 
 def _check_process(name: str, value: Any) -> None:
@@ -816,6 +871,100 @@ _CAN_SETTINGS = (
             doc="release jitter of the senders"),
 )  # fmt: skip
 
+# Processes built and checked (check_delay_process) in this process, by kind and table, so a
+# campaign's many runs pay for the check once.
+_CHECKED: set[tuple[str, str]] = set()
+
+
+def _signature_settings(where: str, name: str, obj: Any) -> tuple[Setting, ...]:
+    """The settings of a process factory that is not a dataclass: its keyword parameters
+    (required where they have no default), each checked by its key's name
+    (:func:`setting_check`)."""
+    try:
+        params = inspect.signature(obj).parameters.values()
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(
+            f"{where} = {name!r}: cannot read the factory's parameters ({exc})"
+        ) from exc
+    out = []
+    for p in params:
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD, p.POSITIONAL_ONLY):
+            continue
+        required = p.default is inspect.Parameter.empty
+        out.append(Setting(key=p.name, check=setting_check(p.name), required=required,
+                           default=None if required else p.default))  # fmt: skip
+    return tuple(out)
+
+
+def delay_entry_of(where: str, name: str, obj: Any) -> Entry:
+    """The :data:`DELAY_PROCESSES` entry named ``name`` for a user object: an :class:`Entry`
+    (its factory as given), or a process class or factory whose keyword arguments are the
+    channel table's keys besides ``kind`` (the fields of a dataclass class, else the keyword
+    parameters). Either way the process it builds is checked with
+    :func:`check_delay_process` the first time a table builds it (a failure is a ConfigError
+    naming the key); its numbers are checked by their keys' names (:func:`setting_check`)."""
+    if isinstance(obj, Entry):
+        inner = obj.factory
+        settings = obj.settings
+        label = obj.label
+    elif callable(obj):
+        settings = (_field_settings(obj) if isinstance(obj, type) and dataclasses.is_dataclass(obj)
+                    else _signature_settings(where, name, obj))  # fmt: skip
+        label = f"user delay process {name}"
+        keys = [s.key for s in settings]
+        required = [s.key for s in settings if s.required]
+
+        def inner(config: Mapping[str, Any], at: str, base: Path | None) -> Any:
+            values = {k: v for k, v in config.items() if k != "kind"}
+            check_known_keys(at, values, keys)
+            for key in required:
+                if key not in values:
+                    raise ConfigError(f"{at}.{key} is required (kind {name!r})")
+            try:
+                return obj(**values)
+            except ConfigError as exc:
+                raise ConfigError(f"{at}: {exc}") from None
+            except Exception as exc:  # the user's constructor raised
+                raise ConfigError(
+                    f"{at}.kind = {name!r}: building the delay process raised "
+                    f"{type(exc).__name__}: {exc}"
+                ) from exc
+    else:
+        raise ConfigError(f"{where} = {name!r}: expected a delay process class, a factory or an "
+                          f"Entry, got {type(obj).__name__}")  # fmt: skip
+
+    def factory(config: Mapping[str, Any], at: str, base: Path | None) -> DelayProcess:
+        process = inner(config, at, base)
+        key = (name, repr(sorted(config.items(), key=lambda kv: str(kv[0]))))
+        if key not in _CHECKED:
+            try:
+                check_delay_process(process)
+            except ConformanceError as exc:
+                raise ConfigError(f"{at}.kind = {name!r}: {exc}") from None
+            except Exception as exc:  # its sample raised
+                raise ConfigError(
+                    f"{at}.kind = {name!r}: sampling the delay process raised "
+                    f"{type(exc).__name__}: {exc}"
+                ) from exc
+            _CHECKED.add(key)
+        return process
+
+    return Entry(name=name, label=label, unit="s", factory=factory, settings=settings)
+
+
+def _user_delay(where: str, name: str) -> Entry | None:
+    """The entry of a user delay process a campaign names (``ncsverify.usercode``, the trust
+    boundary): a ``"package.module:attribute"`` reference or an installed ``ncsverify.delays``
+    entry point; None when ``name`` is neither (then it is an unknown kind)."""
+    if is_reference(name):
+        obj = load_object(where, name)
+    elif has_entry_point("ncsverify.delays", name):
+        obj = load_entry_point(where, "ncsverify.delays", name)
+    else:
+        return None
+    return delay_entry_of(where, name, obj)
+
+
 #: Delay process kinds: what ``network.<channel>.kind`` accepts (seconds throughout);
 #: ``factory(config, where, base_dir)`` -> the process.
 DELAY_PROCESSES: Registry[Entry] = Registry(
@@ -845,6 +994,7 @@ DELAY_PROCESSES: Registry[Entry] = Registry(
         Entry(name="can_bus", label="CAN bus simulation", unit="s",
               factory=_can_bus_from_config, settings=_CAN_SETTINGS),
     ),
+    resolve=_user_delay,
 )  # fmt: skip
 
 

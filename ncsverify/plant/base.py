@@ -17,7 +17,7 @@ from ncsverify._validation import check_array, check_finite, check_int
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
 
-__all__ = ["Constraints", "Plant", "Signals", "SteadyState", "signals_of"]
+__all__ = ["Constraints", "Plant", "Signals", "SteadyState", "bound_unit", "signals_of"]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -212,6 +212,9 @@ class Signals:
         The modes a "mode" panel shows; empty (or one mode) draws no mode panel.
     mode_title : str
         The mode panel's title.
+    bound_unit : str
+        The unit of the bounded states (31)–(32), in which the margin of the state bounds
+        (I2) is measured; "" when they have none in common (:func:`bound_unit`).
     """
 
     output: str
@@ -220,12 +223,24 @@ class Signals:
     input_unit: str = ""
     mode_names: tuple[tuple[int, str], ...] = ()
     mode_title: str = "mode"
+    bound_unit: str = ""
 
     def label(self, what: str) -> str:
         """``"name (unit)"`` of ``what`` ("output" or "input")."""
         name, unit = (self.output, self.output_unit) if what == "output" else (
             self.input, self.input_unit)  # fmt: skip
         return f"{name} ({unit})" if unit else name
+
+
+def bound_unit(state_units: tuple[str, ...], constraints: Constraints) -> str:
+    """The unit the states with a finite bound share ("" when they have none in common, or
+    no unit is declared): the unit of the state-bound margin (I2), the smallest distance of a
+    bounded state to its bound."""
+    if not state_units:
+        return ""
+    bounded = np.isfinite(constraints.x_min) | np.isfinite(constraints.x_max)
+    units = {state_units[i] for i in np.flatnonzero(bounded)}
+    return units.pop() if len(units) == 1 else ""
 
 
 def signals_of(plant: object) -> Signals:

@@ -76,7 +76,7 @@ X1, X2, WE, WT, WW = range(5)
 DRIVETRAIN_SIGNALS = Signals(
     output="vehicle speed", output_unit="km/h", input="engine torque", input_unit="Nm",
     mode_names=((1, "open"), (2, "closing"), (3, "closed"), (4, "locked")),
-    mode_title="clutch mode (27)–(28)",
+    mode_title="clutch mode (27)–(28)", bound_unit="rad/s",
 )  # fmt: skip
 
 

@@ -16,7 +16,7 @@ from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import check_array, check_finite
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
-from ncsverify.plant.base import Constraints, Signals, SteadyState
+from ncsverify.plant.base import Constraints, Signals, SteadyState, bound_unit
 
 __all__ = ["LinearPlant", "dc_servo", "double_integrator"]
 
@@ -40,6 +40,9 @@ class LinearPlant:
         Units of the output (and reference) and of the input, for labels ("" when none).
     label : str
         What the plant is, for reports.
+    state_units : tuple of str
+        The unit of each state ("" each when not declared); the state-bound margin (I2) is
+        shown in the unit the bounded states share.
     """
 
     piece: AffinePiece
@@ -51,6 +54,7 @@ class LinearPlant:
     output_unit: str = ""
     input_unit: str = ""
     label: str = "linear plant"
+    state_units: tuple[str, ...] = ()
     n_x: int = field(init=False)
     n_u: int = field(init=False)
     pieces: tuple[AffinePiece, ...] = field(init=False)
@@ -69,6 +73,10 @@ class LinearPlant:
             )
         if self.constraints.x_min.shape != (n,):
             raise ConfigError(f"LinearPlant.constraints must bound {n} states")
+        if self.state_units and len(self.state_units) != n:
+            raise ConfigError(f"LinearPlant.state_units must have {n} units, got "
+                              f"{self.state_units}")  # fmt: skip
+        object.__setattr__(self, "state_units", tuple(str(u) for u in self.state_units))
         modes = np.ones(1, dtype=int)
         modes.setflags(write=False)
         object.__setattr__(self, "C", C)
@@ -98,7 +106,8 @@ class LinearPlant:
     def signals(self) -> Signals:
         """Output and input names and units for plots (one mode: no mode panel)."""
         return Signals(output=self.output_name, output_unit=self.output_unit,
-                       input=self.input_name, input_unit=self.input_unit)  # fmt: skip
+                       input=self.input_name, input_unit=self.input_unit,
+                       bound_unit=bound_unit(self.state_units, self.constraints))  # fmt: skip
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, n) -> (R,) zeros: one piece covers the whole state space."""

@@ -15,7 +15,9 @@ The conversion is checked by re-discretising (``expm``) to 1e-9 of the largest e
 **Campaign tables** (``[plant.model]``, :func:`lti_from_config`): ``A``, ``B`` (a column, the
 one input), ``C`` (one row) or ``statespace = "module:attribute"`` (a python-control object,
 read once when the campaign is parsed and stored as its matrices), optional ``dt_s``, the input
-box ``u_min``/``u_max``, ``du_max_per_s``, state bounds ``x_min``/``x_max`` and names/units.
+box ``u_min``/``u_max``, ``du_max_per_s``, state bounds ``x_min``/``x_max`` and names/units
+(``state_units``: the margin of the state bounds, I2, is shown in the unit the bounded states
+share).
 ``plant.parameters`` may perturb the entries of the given ``A`` and ``B``, named ``"A[i,j]"``
 and ``"B[i]"`` (0-based, in the matrices as given, i.e. of ``Ad``/``Bd`` for a discrete model).
 """
@@ -51,7 +53,7 @@ __all__ = [
 #: Keys of the model table shared by the LTI and the PWA table plants (bounds, names, units).
 COMMON_KEYS = (
     "C", "u_min", "u_max", "du_max_per_s", "x_min", "x_max", "state_names", "input_name",
-    "output_name", "output_unit", "input_unit", "label",
+    "output_name", "output_unit", "input_unit", "label", "state_units",
 )  # fmt: skip
 MODEL_KEYS = ("A", "B", "dt_s", "statespace", *COMMON_KEYS)
 
@@ -153,6 +155,12 @@ def _names(where: str, model: Mapping[str, Any], n: int) -> dict[str, Any]:
     if not isinstance(names, (list, tuple)) or len(names) != n:
         raise ConfigError(f"{where}.state_names must list {n} names, got {_fmt(names)}")
     out: dict[str, Any] = {"state_names": tuple(str(s) for s in names)}
+    units = model.get("state_units", [])
+    if not isinstance(units, (list, tuple)) or (units and len(units) != n) or not all(
+        isinstance(u, str) for u in units
+    ):
+        raise ConfigError(f"{where}.state_units must list {n} unit strings, got {_fmt(units)}")
+    out["state_units"] = tuple(units)
     for key, default in (("input_name", "u"), ("output_name", "y"), ("output_unit", ""),
                          ("input_unit", ""), ("label", "user LTI plant")):  # fmt: skip
         value = model.get(key, default)
@@ -183,8 +191,8 @@ def lti_plant(
         controller's, the model is resampled at it).
     options
         ``u_min``, ``u_max`` (required), ``du_max_per_s``, ``x_min``, ``x_max``,
-        ``state_names``, ``input_name``, ``output_name``, ``output_unit``, ``input_unit``,
-        ``label``.
+        ``state_names``, ``state_units``, ``input_name``, ``output_name``, ``output_unit``,
+        ``input_unit``, ``label``.
     """
     check_known_keys(where, options, COMMON_KEYS)
     A_arr = check_array(f"{where}.A", A, shape=(None, None))

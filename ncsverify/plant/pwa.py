@@ -32,7 +32,7 @@ from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import _fmt, check_array, check_finite, check_int, check_known_keys
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
-from ncsverify.plant.base import Constraints, Signals, SteadyState
+from ncsverify.plant.base import Constraints, Signals, SteadyState, bound_unit
 from ncsverify.plant.lti import COMMON_KEYS, _names, _one_input, _one_output, model_bounds
 
 __all__ = ["PIECE_KEYS", "PwaPlant", "pwa_from_config"]
@@ -54,7 +54,7 @@ class PwaPlant:
         The mode number of each piece (several pieces may share one).
     C : (n,) output row
     constraints : Constraints
-    state_names, input_name, output_name, output_unit, input_unit, label
+    state_names, input_name, output_name, output_unit, input_unit, label, state_units
         As :class:`~ncsverify.plant.linear.LinearPlant`.
     n_check : int
         Sample points for the totality/uniqueness check.
@@ -73,6 +73,7 @@ class PwaPlant:
     output_unit: str = ""
     input_unit: str = ""
     label: str = "user PWA plant"
+    state_units: tuple[str, ...] = ()
     n_check: int = 20000
     check_scale: float = 100.0
     n_x: int = field(init=False)
@@ -107,6 +108,10 @@ class PwaPlant:
         no_reset.setflags(write=False)
         if len(self.state_names) != n or self.constraints.x_min.shape != (n,):
             raise ConfigError(f"plant.model: state_names and state bounds must have {n} entries")
+        if self.state_units and len(self.state_units) != n:
+            raise ConfigError(f"plant.model.state_units must have {n} units, got "
+                              f"{self.state_units}")  # fmt: skip
+        object.__setattr__(self, "state_units", tuple(str(u) for u in self.state_units))
         for name, value in (("guards", tuple(guards)), ("C", C), ("n_x", n), ("n_u", 1),
                             ("mode_of_piece", modes), ("reset_on_exit", no_reset),
                             ("state_names", tuple(self.state_names))):  # fmt: skip
@@ -158,7 +163,8 @@ class PwaPlant:
             names.setdefault(int(mode), p.name)
         return Signals(output=self.output_name, output_unit=self.output_unit,
                        input=self.input_name, input_unit=self.input_unit,
-                       mode_names=tuple(sorted(names.items())))  # fmt: skip
+                       mode_names=tuple(sorted(names.items())),
+                       bound_unit=bound_unit(self.state_units, self.constraints))  # fmt: skip
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
         """(R, n) -> (R,) the first piece whose guard holds (module docstring).

@@ -59,10 +59,11 @@ class InvariantInfo:
     scale: float = 1.0
 
 
-def invariant_info(name: str, plant: str | None = None) -> InvariantInfo:
-    """The registry's label and shown unit of ``name`` on ``plant`` (a plant kind, if known)."""
+def invariant_info(name: str, signals: Signals | None = None) -> InvariantInfo:
+    """The registry's label and shown unit of ``name`` on the plant whose names and units are
+    ``signals`` (if known)."""
     return InvariantInfo(
-        label=LABELS[name], meaning=MEANINGS[name], unit=shown_unit(name, plant),
+        label=LABELS[name], meaning=MEANINGS[name], unit=shown_unit(name, signals),
         scale=shown_margin(name, 1.0),
     )  # fmt: skip
 
@@ -144,17 +145,16 @@ class ResultsSet:
             (int(m), str(n)) for m, n in recorded.get("mode_names") or ())})  # fmt: skip
 
     @property
-    def plant_kind(self) -> str | None:
-        """The campaign's plant kind (it names I2's unit)."""
-        if self.summary.plant:
-            return self.summary.plant
-        return next((str(r["plant"].get("kind")) for r in self.run_specs if r.get("plant")), None)
+    def invariant_names(self) -> tuple[str, ...]:
+        """Every invariant of the campaign in the results table's order: the built-in ones,
+        then the user's (``ncsverify.userinvariants``)."""
+        return tuple(self.summary.invariants)
 
     def invariant(self, name: str) -> InvariantSummary:
         return self.summary.invariants[name]
 
     def info(self, name: str) -> InvariantInfo:
-        return invariant_info(name, self.plant_kind)
+        return invariant_info(name, self.signals)
 
     def trace_path(self, run: int) -> Path:
         return self.results_dir / "traces" / f"run_{int(run):06d}.parquet"

@@ -31,7 +31,7 @@ import pandas as pd
 
 from ncsverify.ci_report import replay_command
 from ncsverify.disturbance import delay_steps
-from ncsverify.invariants import DECLARATIONS
+from ncsverify.invariants import DECLARATIONS, INVARIANTS
 from ncsverify.report import figures as F
 from ncsverify.report.data import ResultsSet, fmt
 from ncsverify.report.sections import (
@@ -40,7 +40,7 @@ from ncsverify.report.sections import (
     ordered,
     sampled_columns,
 )
-from ncsverify.results import INVARIANT_NAMES, invariant_columns
+from ncsverify.results import invariant_columns
 
 __all__ = ["SETTLED_S", "Diagnosis", "diagnoses", "drilldown"]
 
@@ -379,16 +379,45 @@ def _signal_of(name: str) -> Callable[[_Draw], _Draw]:
 
 def quantity(rs: ResultsSet, name: str, frame: pd.DataFrame, run: int, k: int) -> Quantity | None:
     """The signal ``name`` checks and its bound, from the trace's columns (None when the
-    trace does not hold them, or no drawing is registered for the invariant)."""
+    trace does not hold them). An invariant without a drawing of its own (a user's,
+    ``ncsverify.userinvariants``, declares margins but no signal) is drawn by its margin
+    (:func:`_margin_itself`)."""
     draw = _SIGNALS.get(name)
-    return None if draw is None else draw(rs, frame, run, k)
+    if draw is None:
+        return None if name in INVARIANTS else _margin_itself(rs, name, frame, run, k)
+    return draw(rs, frame, run, k)
+
+
+def _margin_itself(rs: ResultsSet, name: str, frame: pd.DataFrame, run: int,
+                   k: int) -> Quantity | None:  # fmt: skip
+    """The invariant's own per-step margin against −tolerance (its violated set), or, in a
+    trace kept without it, the run's worst margin from the results table at its worst time."""
+    info = rs.info(name)
+    n = len(frame)
+    tol = np.full(n, -rs.tolerance(name) * info.scale)
+    column = f"margin_{name}"
+    if column in frame.columns:
+        value = frame[column].to_numpy(float) * info.scale
+        note = (f"{name} declares margins, not a signal of its own: its per-step margin is "
+                "drawn against minus its tolerance (holds above).")  # fmt: skip
+    else:
+        mcol, _, _ = invariant_columns(name)
+        row = rs.table.loc[rs.table["run_index"] == run]
+        if row.empty or k >= n:
+            return None
+        value = np.full(n, np.nan)
+        value[k] = float(row[mcol].iloc[0]) * info.scale
+        note = (f"This trace holds no per-step margin of {name}: the run's worst margin from "
+                "the results table is drawn at its worst time.")  # fmt: skip
+    return Quantity(label=f"{name} margin ({info.unit})", value=value, lo=tol,
+                    hi=np.full(n, np.nan), note=note)  # fmt: skip
 
 
 @_signal_of("I1")
 def _input_in_its_box(rs: ResultsSet, frame: pd.DataFrame, run: int, k: int) -> Quantity | None:
     if not _cols(frame, "u", "u_min", "u_max"):
         return None
-    return Quantity(label="u_k (Nm)", value=frame["u"].to_numpy(float),
+    return Quantity(label=f"u_k ({rs.info('I1').unit})", value=frame["u"].to_numpy(float),
                     lo=frame["u_min"].to_numpy(float), hi=frame["u_max"].to_numpy(float))
 
 
@@ -412,7 +441,8 @@ def _input_disturbance(rs: ResultsSet, frame: pd.DataFrame, run: int, k: int) ->
     if not _cols(frame, "ud_lo", "ud_hi", "wu"):
         return None
     w = frame["wu"].to_numpy(float)
-    return Quantity(label="u^d over the interval (Nm)", value=frame["ud_lo"].to_numpy(float),
+    return Quantity(label=f"u^d over the interval ({rs.info('I3').unit})",
+                    value=frame["ud_lo"].to_numpy(float),
                     value_hi=frame["ud_hi"].to_numpy(float), lo=-w, hi=w)
 
 
@@ -625,7 +655,7 @@ def drilldown(rs: ResultsSet, frames: Frames, replay_dir: str) -> list[dict[str,
     for run, worst_of in chosen.items():
         row = df.loc[run]
         margins, violated = [], []
-        for name in INVARIANT_NAMES:
+        for name in rs.invariant_names:
             mcol, tcol, pcol = invariant_columns(name)
             if mcol not in df.columns:
                 continue

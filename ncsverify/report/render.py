@@ -39,7 +39,7 @@ from ncsverify.report.data import ResultsSet, load_results_set
 from ncsverify.report.diagnosis import diagnoses, drilldown
 from ncsverify.report.page import environment, json_for_script, write_page
 from ncsverify.report.sensitivity_section import sensitivity_section
-from ncsverify.results import DESIGN_FILE, INVARIANT_NAMES
+from ncsverify.results import DESIGN_FILE
 
 __all__ = [
     "GENERIC_TEMPLATE",
@@ -156,8 +156,7 @@ def render_report(results_dir: str | Path, out_path: str | Path) -> Path:
     """
     rs = load_results_set(results_dir)
     replay_dir = str(results_dir)
-    names = [n for n in INVARIANT_NAMES if n in rs.summary.invariants]
-    enabled = [n for n in names if rs.summary.invariants[n].enabled]
+    enabled = [n for n in rs.invariant_names if rs.summary.invariants[n].enabled]
     frames = rs.kept_frames()
     declared = rs.declared_tau()
     failures = S.failures(rs, replay_dir)

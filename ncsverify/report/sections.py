@@ -18,6 +18,7 @@ import pandas as pd
 
 from ncsverify.campaign.designs import DESIGNS
 from ncsverify.ci_report import InvariantSummary, replay_command, worst_runs
+from ncsverify.plant.base import Signals
 from ncsverify.plant.registry import PLANTS
 from ncsverify.registry import Registry
 from ncsverify.report import figures as F
@@ -37,9 +38,10 @@ from ncsverify.stats import GateRule, evidence_path, judged_violations
 Frames = Mapping[int, pd.DataFrame]
 
 
-def sentence(name: str, s: InvariantSummary, plant: str | None = None) -> str:
-    """The plain-language reading of one invariant's evidence."""
-    info = invariant_info(name, plant)
+def sentence(name: str, s: InvariantSummary, signals: Signals | None = None) -> str:
+    """The plain-language reading of one invariant's evidence (margins in the units of the
+    plant whose names and units are ``signals``)."""
+    info = invariant_info(name, signals)
     if not s.enabled:
         return f"{name} is disabled in this campaign: nothing is claimed about it."
     conf = f"{s.confidence:.0%}"
@@ -136,7 +138,7 @@ def verdict_rows(rs: ResultsSet) -> list[dict[str, Any]]:
                 "worst_margin_text": "n/a" if worst is None else fmt(worst.margin * info.scale),
                 "worst_run": None if worst is None else worst.run,
                 "tolerance_text": tolerance_text(rs, name, info),
-                "sentence": sentence(name, s, rs.plant_kind),
+                "sentence": sentence(name, s, rs.signals),
             }
         )  # fmt: skip
     return rows
@@ -219,7 +221,7 @@ def sampled_columns(rs: ResultsSet) -> list[str]:
         return [p for p, _ in rs.campaign.dimensions if p in rs.table.columns]
     fixed = {"run_index", "seed_entropy", "seed_spawn_key", "outcome", "error",
              "run_spec_json", *SOLVER_WORK_COLUMNS}  # fmt: skip
-    inv = {c for n in INVARIANT_NAMES for c in invariant_columns(n)}
+    inv = {c for n in (*INVARIANT_NAMES, *rs.invariant_names) for c in invariant_columns(n)}
     return [c for c in rs.table.columns if c not in fixed and c not in inv]
 
 

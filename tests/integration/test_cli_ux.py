@@ -17,6 +17,7 @@ from _smoke import short_smoke_text
 from ncsverify import __version__
 from ncsverify.cli import build_parser, main
 from ncsverify.invariants import INVARIANTS, margin_text, shown_unit
+from ncsverify.plant.drivetrain import DRIVETRAIN_SIGNALS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -95,7 +96,7 @@ def test_simulate_the_baseline_controller(capsys):
     assert "not checked" in lines["I5"] and "not checked" in lines["I6"]
     assert "margin n/a" in lines["I5"] and "final λ* n/a" in out
     for name in set(INVARIANTS) - {"I5", "I6"}:
-        assert shown_unit(name, "drivetrain") in lines[name]
+        assert shown_unit(name, DRIVETRAIN_SIGNALS) in lines[name]
 
 
 def test_run_prints_margins_in_the_registrys_units(ran):
@@ -105,7 +106,8 @@ def test_run_prints_margins_in_the_registrys_units(ran):
     for name, inv in summary["invariants"].items():
         if inv["decision"] in ("disabled", "not-applicable") or not inv["worst_runs"]:
             continue
-        want = margin_text(name, inv["worst_runs"][0]["margin"], plant="drivetrain")
+        want = margin_text(name, inv["worst_runs"][0]["margin"],
+                           unit=shown_unit(name, DRIVETRAIN_SIGNALS))
         assert f"  {name} ({inv['role']}): " in out and f"worst margin {want}," in out
     assert "rad/s" in out and " ms," in out and "λ units" not in out
     # JUnit: every failure's margins carry their unit too.
@@ -113,8 +115,9 @@ def test_run_prints_margins_in_the_registrys_units(ran):
     assert len(failures) == len(summary["failed_gates"]) > 0
     for failure in failures:
         name = failure.get("message").split(":")[0]
+        unit = re.escape(shown_unit(name, DRIVETRAIN_SIGNALS))
         for line in failure.text.splitlines():
-            assert re.search(rf"margin \S+ {re.escape(shown_unit(name, 'drivetrain'))} at", line)
+            assert re.search(rf"margin \S+ {unit} at", line)
 
 
 def test_report_dir_without_o_writes_into_dir_with_the_provenance(ran, capsys, monkeypatch,

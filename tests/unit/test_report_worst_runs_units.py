@@ -10,6 +10,7 @@ import numpy as np
 from test_report_render import small_spec, write_synthetic
 
 from ncsverify.invariants import INVARIANTS, LABELS, resolve_options, shown_margin, shown_unit
+from ncsverify.plant.drivetrain import DRIVETRAIN_SIGNALS
 from ncsverify.report import data as R
 from ncsverify.report import render_report
 
@@ -48,12 +49,12 @@ def test_every_invariants_worst_run_is_shown(tmp_path):
 
 def test_units_labels_and_tolerances_come_from_the_registry(tmp_path):
     assert not hasattr(R, "INVARIANT_INFO")
-    spec, folder, doc, html = _report(tmp_path, invariants={"I3": {"tolerance": 0.001}})
+    _, folder, doc, html = _report(tmp_path, invariants={"I3": {"tolerance": 0.001}})
     summary = json.loads((folder / "summary.json").read_text())
     opts = resolve_options({"I3": {"tolerance": 0.001}})
     for tr in doc.xpath('//table[@id="verdict-table"]//tr[@data-invariant]'):
         name = tr.get("data-invariant")
-        unit = shown_unit(name, spec.plant.kind)
+        unit = shown_unit(name, DRIVETRAIN_SIGNALS)
         cell = tr.xpath('td[@data-field="worst_margin"]')[0]
         assert cell.get("data-unit") == unit
         assert LABELS[name] in tr.xpath("td")[0].text_content()
@@ -62,5 +63,5 @@ def test_units_labels_and_tolerances_come_from_the_registry(tmp_path):
         tol = cell.xpath('.//span[@data-field="tolerance"]')[0].text_content()
         assert tol == f"tolerance {R.fmt(shown_margin(name, opts[name]['tolerance']), 3)} {unit}"
     assert "tolerance 0.001 Nm" in html  # the campaign's value, not the default 1e-9
-    assert shown_unit("I2", "drivetrain") == "rad/s" and shown_unit("I9") == "ms"
+    assert shown_unit("I2", DRIVETRAIN_SIGNALS) == "rad/s" and shown_unit("I9") == "ms"
     assert "λ units" not in html and "state units" not in html

@@ -27,6 +27,7 @@ def motor(
         A, B, [1.0, 0.0],
         u_min=-12.0, u_max=12.0, du_max_per_s=2400.0,
         x_min=[-float("inf"), -10.0], x_max=[float("inf"), 10.0],
-        state_names=["speed", "current"], input_name="voltage", input_unit="V",
+        state_names=["speed", "current"], state_units=["rad/s", "A"], input_name="voltage",
+        input_unit="V",
         output_name="speed", output_unit="rad/s", label="DC motor",
     )  # fmt: skip

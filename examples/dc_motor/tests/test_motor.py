@@ -1,4 +1,5 @@
-"""The project's own tests of its plant, with ncsverify's conformance checker.
+"""The project's own tests of its plant, controller, delay process and invariant, with
+ncsverify's conformance checkers.
 
 Run from the project folder: ``python -m pytest tests`` (ncsverify installed, this folder on
 ``PYTHONPATH`` or the project installed).
@@ -36,3 +37,19 @@ def test_the_controller_and_the_invariant_keep_their_protocols():
 
     check_controller(pi(), plant=motor())
     check_invariant(overshoot)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    frame_s=st.floats(1e-5, 1e-3),
+    max_queued=st.integers(0, 40),
+    p_busy=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_the_can_link_keeps_the_delay_process_protocol(frame_s, max_queued, p_busy, seed):
+    from dcmotor.network import CanLink
+
+    from ncsverify.testing import check_delay_process
+
+    check_delay_process(CanLink(frame_s=frame_s, max_queued=max_queued, p_busy=p_busy),
+                        seed=seed)  # fmt: skip
