@@ -43,6 +43,7 @@ from ncsverify.errors import ConfigError
 __all__ = [
     "ClfDesign",
     "bryson_weights",
+    "certified_matrix",
     "certify_pieces",
     "contraction_factor",
     "lqr_gain",
@@ -252,6 +253,19 @@ def synthesize_clf(
     check_int("max_sides", max_sides, minimum=2)
     K = lqr_gain(Ad, Bd, Q, R)
     a_cl = Ad + np.outer(Bd, K)
+    P, rho, sides, radius = certified_matrix(a_cl, rho_target=rho_target, max_entry=max_entry,
+                                             max_sides=max_sides)  # fmt: skip
+    return ClfDesign(K=K, P=P, rho_v=rho, a_cl=a_cl, sides=sides, spectral_radius=radius)
+
+
+def certified_matrix(
+    a_cl: np.ndarray, *, rho_target: float | None = None, max_entry: float = 1e4,
+    max_sides: int = 4096,
+) -> tuple[np.ndarray, float, tuple[int, ...], float]:  # fmt: skip
+    """The ∞-norm Lyapunov matrix ``P`` of a closed loop ``a_cl`` (module docstring) with its
+    LP certificate: ``(P scaled to max |P_ij| = max_entry, ρ_V, polygon rows per complex pair,
+    spectral radius)``. Raises ConfigError when ``ρ_V ≤ rho_target`` (default ``(1 +
+    spectral radius)/2``) cannot be certified with ``max_sides`` rows per pair."""
     radius = float(np.abs(np.linalg.eigvals(a_cl)).max())
     target = (1.0 + radius) / 2.0 if rho_target is None else float(rho_target)
     if target <= radius:
@@ -277,7 +291,7 @@ def synthesize_clf(
             )
         sides = [s * 2 for s in sides]
     P = P * (max_entry / np.abs(P).max())
-    return ClfDesign(K=K, P=P, rho_v=rho, a_cl=a_cl, sides=tuple(sides), spectral_radius=radius)
+    return P, rho, tuple(sides), radius
 
 
 def certify_pieces(P, K, models: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
