@@ -105,9 +105,10 @@ def _one_input(where: str, B: Any, n: int) -> np.ndarray:
     arr = check_array(f"{where}.B", B)
     if arr.ndim == 2 and arr.shape[0] == n and arr.shape[1] != 1:
         raise ConfigError(
-            f"{where}.B has {arr.shape[1]} input columns; one input is supported: the simulator, "
-            f"the forward disturbance set Wu (4)/(6) and Problem 2 are scalar-input "
-            f"(docs/method.md §5–§6)"
+            f"{where}.B has {arr.shape[1]} input columns; a campaign simulates one input (its "
+            f"actuator model, traces and the input invariants I1, I3, I8 are scalar-input, "
+            f"docs/method.md §6.1.1); Problem 2 for several inputs is "
+            f"ncsverify.control.multi_input (docs/method.md §6.1.2)"
         )
     if arr.shape not in ((n,), (n, 1)):
         raise ConfigError(f"{where}.B must have shape ({n},) or ({n}, 1), got {arr.shape}")

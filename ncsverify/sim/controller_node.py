@@ -522,8 +522,10 @@ def check_method_assumptions(
     """
     if model.n_u != 1:
         raise ConfigError(
-            f"plant: {model.n_u} inputs; the method is designed for one input (Wu (4)/(6), "
-            f"Problem 2 and its exact solver are scalar-input)"
+            f"plant: {model.n_u} inputs; a campaign simulates one input (its actuator model, "
+            f"traces and the input invariants I1, I3, I8 are scalar-input, docs/method.md "
+            f"§6.1.1); Problem 2 for several inputs is ncsverify.control.multi_input (cvxpy/"
+            f"Clarabel, docs/method.md §6.1.2)"
         )
     n = Ad.shape[0]
     b = np.asarray(Bd, dtype=float).reshape(n, 1)

@@ -260,3 +260,30 @@ def test_a_two_input_closed_loop_tracks_with_its_constraints_holding():
     assert abs(C @ x - 2.0) < 1e-2  # tracks the step
     assert lams[-1] < 1e-6  # λ* -> 0 (the relaxation vanishes at the end of the segment)
     assert np.allclose(us[-1], [1.6, 0.8], atol=1e-2)  # the least-norm steady input
+
+
+def test_a_campaign_refuses_a_two_input_plant_naming_the_library_path():
+    from types import SimpleNamespace
+
+    from ncsverify.campaign import parse_campaign
+    from ncsverify.sim.controller_node import check_method_assumptions
+
+    campaign = {
+        "name": "two-inputs", "seed": 1, "runs": 1,
+        "plant": {"kind": "lti", "model": {"A": A.tolist(), "B": B.tolist(), "C": C.tolist(),
+                                           "u_min": -4.0, "u_max": 4.0}},
+        "network": {"design_tau_max_s": 0.005,
+                    "sensor_to_controller": {"kind": "uniform", "tau_max_s": 0.005},
+                    "controller_to_actuator": {"kind": "uniform", "tau_max_s": 0.005}},
+        "reference": {"kind": "step", "start": 0.0, "end": 1.0, "at_s": 0.05, "duration_s": 0.3},
+    }  # fmt: skip
+    with pytest.raises(ConfigError) as info:
+        parse_campaign(campaign)
+    text = str(info.value)
+    assert text.startswith("plant.model.B has 2 input columns; a campaign simulates one input")
+    assert "ncsverify.control.multi_input" in text
+    # a user plant class declaring two inputs is refused by the method check
+    d = discretize_zoh(A, B, np.zeros(2), TS)
+    with pytest.raises(ConfigError, match=r"plant: 2 inputs; a campaign simulates one input.*"
+                                          r"ncsverify\.control\.multi_input"):
+        check_method_assumptions(SimpleNamespace(n_u=2), d.Ad, d.Bd)

@@ -83,7 +83,7 @@ def test_python_control_statespace_gives_the_same_plant():
     assert np.allclose(back.piece.A, A, atol=1e-9) and np.allclose(back.piece.B[:, 0], B)
     with pytest.raises(ConfigError, match="D must be zero"):
         from_statespace(control.ss(A, B[:, None], C[None, :], 1.0), **BOX)
-    with pytest.raises(ConfigError, match="one input is supported"):
+    with pytest.raises(ConfigError, match="2 input columns; a campaign simulates one input"):
         from_statespace(control.ss(A, np.ones((2, 2)), C[None, :], np.zeros((1, 2))), **BOX)
 
 
