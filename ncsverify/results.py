@@ -156,7 +156,7 @@ def make_row(
     row["error"] = error
     if solver_work is not None and error is None:
         row.update(solver_work_columns(solver_work))
-    row["run_spec_json"] = json.dumps(run.to_dict(), sort_keys=True, allow_nan=False)
+    row["run_spec_json"] = run.to_json()
     return row
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -100,6 +101,12 @@ class RunSpec:
         out = {f.name: copy.deepcopy(getattr(self, f.name)) for f in dataclasses.fields(self)}
         out["seed_spawn_key"] = list(self.seed_spawn_key)
         return out
+
+    def to_json(self) -> str:
+        """:meth:`to_dict` as canonical JSON (sorted keys, no NaN), without the deep copy."""
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        data["seed_spawn_key"] = list(self.seed_spawn_key)
+        return json.dumps(data, sort_keys=True, allow_nan=False)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> RunSpec:
