@@ -28,7 +28,8 @@ import numpy as np
 from ncsverify.campaign import CampaignSpec, RunSpec
 from ncsverify.falsify.objective import Evaluation, Problem
 from ncsverify.falsify.search import Summary, TrialResult
-from ncsverify.invariants import LABELS, UNITS
+from ncsverify.invariants import LABELS, shown_unit
+from ncsverify.plant.base import signals_of
 from ncsverify.results import (
     results_frame,
     write_chunk,
@@ -43,6 +44,13 @@ VALIDITY = (
     "channel's bounds, losses only where the process loses messages, parameters within their "
     "ranges), so a counterexample is valid under the campaign's own assumptions."
 )
+
+
+def _unit(name: str, run: RunSpec) -> str:
+    """The unit of ``name``'s margin on the run's plant (``ncsverify.invariants.shown_unit``)."""
+    from ncsverify.runner import build_plant
+
+    return shown_unit(name, signals_of(build_plant(run.plant)))
 
 
 def no_counterexample_text(simulations: int) -> str:
@@ -215,7 +223,7 @@ def junit_text(
                 f"counterexample: run {s.shrunk.run.index} of {out}",
             ).text = (
                 f"{LABELS[name]}\nrun {s.original.run.index}: margin "
-                f"{s.original.row[f'{name}_margin']:.6g} {UNITS[name]}\nshrunk run "
+                f"{s.original.row[f'{name}_margin']:.6g} {_unit(name, s.original.run)}\nshrunk run "
                 f"{s.shrunk.run.index} ({s.off_nominal_after} off-nominal messages, was "
                 f"{s.off_nominal_before})\nreplay: python -m ncsverify replay {out} --run "
                 f"{s.shrunk.run.index}\n{VALIDITY}"
@@ -286,7 +294,7 @@ def _plots(problem: Problem, trial: TrialResult) -> list[tuple[str, str]]:
         ax.plot(np.arange(m.size) * Ts, m, lw=0.8, label=label)
     ax.axhline(0.0, color="k", lw=0.6)
     ax.set_xlabel("t (s)")
-    ax.set_ylabel(f"{name} margin ({UNITS[name]})")
+    ax.set_ylabel(f"{name} margin ({_unit(name, pair[0][1].run)})")
     ax.legend(fontsize=7)
     out.append((f"{name} per-step margin (< 0: violated): {LABELS[name]}", _png(fig)))
     plt.close(fig)

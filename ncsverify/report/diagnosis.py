@@ -356,7 +356,8 @@ def _n_states(frame: pd.DataFrame) -> int:
 def _binding(value: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int) -> int:
     """The coordinate nearest to (or furthest beyond) a face at row ``k``, each measured in
     its largest box width over the run."""
-    width = np.nanmax(np.where(np.isfinite(hi - lo), hi - lo, np.nan), axis=0)
+    # An unbounded coordinate (a user plant's free state) has no finite width in any row.
+    width = np.where(np.isfinite(hi - lo), hi - lo, -np.inf).max(axis=0)
     width = np.where(np.isfinite(width) & (width > 0), width, 1.0)
     dist = np.minimum(value[k] - lo[k], hi[k] - value[k]) / width
     dist = np.where(np.isnan(dist), np.inf, dist)

@@ -57,6 +57,8 @@ def test_a_discrete_model_becomes_the_continuous_plant_whose_zoh_it_is():
         ({"A": A, "B": B, "C": np.eye(2)}, "2 rows"),
         ({"A": np.ones((2, 3)), "B": B}, "square"),
         ({"A": A, "B": B, "u_min": 13.0}, "u_max must exceed"),
+        ({"A": A, "B": B, "state_units": ["rad/s"]}, "state_units must list 2 unit strings"),
+        ({"A": A, "B": B, "state_units": ["rad/s", 3]}, "state_units must list 2 unit strings"),
     ],
 )
 def test_models_outside_what_the_simulator_takes_are_refused(kwargs, words):
@@ -145,3 +147,16 @@ def test_pwa_with_equal_pieces_propagates_like_the_linear_plant():
     )
     assert np.allclose(x_pwa, x_lin, rtol=0, atol=1e-12)
     assert piece.tolist() == pwa.piece_of(x_pwa).tolist()
+
+
+def test_the_bounded_states_name_the_unit_of_the_state_bound_margin():
+    from ncsverify.invariants import shown_unit
+
+    units = {"state_units": ["rad/s", "A"]}
+    current = lti_plant(A, B, C, **BOX, x_min=[-np.inf, -10.0], x_max=[np.inf, 10.0], **units)
+    assert current.signals.bound_unit == "A" and shown_unit("I2", current.signals) == "A"
+    both = lti_plant(A, B, C, **BOX, x_min=[-5.0, -10.0], x_max=[5.0, 10.0], **units)
+    assert both.signals.bound_unit == "" and shown_unit("I2", both.signals) == "state units"
+    bare = lti_plant(A, B, C, **BOX, input_unit="V")
+    assert shown_unit("I2", bare.signals) == "state units" and shown_unit("I1", bare.signals) == "V"
+    assert shown_unit("I1") == "input units"  # no plant known: the generic unit

@@ -104,3 +104,13 @@ def test_the_drilldown_and_diagnosis_show_the_user_invariant(folder):
     assert int(np.isfinite(old.value).sum()) == 1
     # a built-in invariant without a drawing of its own is still not drawn by its margin
     assert quantity(rs, "I10", frame, worst, k) is None
+
+
+def test_a_free_state_of_a_user_plant_is_no_binding_coordinate_and_no_warning():
+    from ncsverify.report.diagnosis import _binding
+
+    # a speed without bounds (NaN bounds in every row) beside a bounded current
+    value = np.array([[5.0, 9.0], [6.0, 9.5]])
+    lo = np.array([[np.nan, -10.0], [np.nan, -10.0]])
+    hi = np.array([[np.nan, 10.0], [np.nan, 10.0]])
+    assert _binding(value, lo, hi, 1) == 1  # filterwarnings = error: no All-NaN warning

@@ -118,6 +118,9 @@ def test_a_campaigns_user_invariant_gets_columns_and_a_gate(tmp_path, monkeypatc
         ("user_inv_mod:NOT_ONE", "expected a UserInvariant (@user_invariant), got int"),
         ("user_inv_missing:x", "invariants.room.check = 'user_inv_missing:x': module"),
         (3, "invariants.room.check must be a 'package.module:attribute' string"),
+        ("no-such-entry-point", "invariants.room.check = 'no-such-entry-point': expected a "
+         "'package.module:attribute' reference or the name of an installed entry point in "
+         "group 'ncsverify.invariants'"),
     ],
 )
 def test_a_bad_user_invariant_names_the_key(tmp_path, monkeypatch, check, words):
