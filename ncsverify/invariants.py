@@ -202,8 +202,8 @@ REGISTRY: tuple[InvariantDeclaration, ...] = (
     InvariantDeclaration(name="I1", role="guarantee", unit="input units", hard=True,
                          signal_unit="input_unit",
                          label="input within the box (30) and rate bound (5)",
-                         meaning="the engine torque stays within its bounds (30) and its rate "
-                         "within (5)"),
+                         meaning="the input stays within its bounds (30) and its rate within "
+                         "(5)"),
     # The drivetrain's bounded states (31)–(32) are the engine and wheel speeds (rad/s).
     InvariantDeclaration(name="I2", role="guarantee", unit="state units", depends_on=("I9",),
                          worst_row_lag=1, signal_unit="bound_unit",

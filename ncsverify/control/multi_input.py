@@ -6,6 +6,10 @@ What generalises from one input to ``m`` (the reasons are in docs/method.md §6.
 * **Wu (4)/(6), per input.** Each input's delayed value differs from the computed one by at
   most its own span and its own rate bound times ``a``, so Wu is the box
   ``Π_i [−w_i, w_i]``, ``w_i = min(u_max,i − u_min,i, a·uΔ_i)`` (:func:`forward_box`).
+* **Wx (11)** from the known history: for every admissible pair ``(a', b')`` the feedback
+  disturbance is ``(I − A_d^{b'}) x_{k−a'−b'} − Σ_{i<b'} A_d^i (B_d (u_{k−a'−i−1} + u^d) +
+  f_d)`` with ``u^d`` in the box Wu, whose interval radius is ``Σ_{i<b'} |A_d^i B_d| w``
+  (:func:`feedback_box_inputs`, the hull over the pairs as for one input, §5).
 * **W (12) = B_d Wu ⊕ Wx.** Its support is ``h_W(c) = Σ_i |c·B_d,i| w_i + Σ_l max(c_l lo_l,
   c_l hi_l)``: the support of a Minkowski sum is the sum of the supports, and the image of a
   box under ``B_d`` is a sum of segments (:func:`support_w`).
@@ -57,6 +61,7 @@ __all__ = [
     "VectorSolution",
     "build_vector_problem2",
     "evaluate_vector",
+    "feedback_box_inputs",
     "forward_box",
     "hold_input_vector",
     "lqr_gain_inputs",
@@ -94,6 +99,58 @@ def support_w(
     w = np.asarray(wu, dtype=float)
     lo, hi = np.asarray(box_lo, dtype=float), np.asarray(box_hi, dtype=float)
     return np.abs(c @ B) @ w + np.maximum(c * lo, c * hi).sum(axis=1)
+
+
+def feedback_box_inputs(
+    Ad: Any, Bd: Any, fd: Any, x_hist: Any, u_hist: Any, k: int, a_max: int, b_max: int,
+    wu: Any,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The box ``Wx_k`` (11) of one run with ``m`` inputs: the interval hull of the feedback
+    disturbance over every pair ``(a', b') ∈ {0..a} × {0..b}`` (module docstring), with the
+    pairs whose state or controls are unknown (NaN, or before index 0) skipped as for one input
+    (``ncsverify.disturbance.feedback_box``, docs/method.md §5).
+
+    Parameters
+    ----------
+    Ad : (n, n); Bd : (n, m); fd : (n,)
+    x_hist : (N, n), ``x_hist[j] = x_j`` (NaN where unknown); N ≥ k
+    u_hist : (N, m), the computed controls ``u_j`` (NaN where unknown)
+    k : int, the current step; a_max, b_max : int, ``a`` and ``b`` in samples
+    wu : (m,) half-widths of the box Wu
+
+    Returns
+    -------
+    lo, hi : (n,) the corners of ``Wx_k`` (0 is always inside: pairs with ``b' = 0``).
+    """
+    A = np.asarray(Ad, dtype=float)
+    n = A.shape[0]
+    B = np.asarray(Bd, dtype=float).reshape(n, -1)
+    f = np.asarray(fd, dtype=float)
+    x = np.asarray(x_hist, dtype=float)
+    u = np.asarray(u_hist, dtype=float)
+    u = u.reshape(-1, 1) if u.ndim == 1 else u
+    w = np.asarray(wu, dtype=float)
+    lo, hi = np.zeros(n), np.zeros(n)
+    power = np.eye(n)
+    powers = [power]  # A_d^i, i = 0..b
+    for _ in range(b_max):
+        power = power @ A
+        powers.append(power)
+    for bp in range(1, b_max + 1):
+        for ap in range(a_max + 1):
+            j = k - ap - bp
+            steps = [k - ap - i - 1 for i in range(bp)]
+            if j < 0 or min(steps) < 0:
+                continue
+            if not (np.all(np.isfinite(x[j])) and all(np.all(np.isfinite(u[s])) for s in steps)):
+                continue
+            center = (np.eye(n) - powers[bp]) @ x[j]
+            radius = np.zeros(n)
+            for i, s in enumerate(steps):
+                center = center - powers[i] @ (B @ u[s] + f)
+                radius = radius + np.abs(powers[i] @ B) @ w
+            lo, hi = np.minimum(lo, center - radius), np.maximum(hi, center + radius)
+    return lo, hi
 
 
 def lqr_gain_inputs(Ad: Any, Bd: Any, Q: Any = None, R: Any = 1.0) -> np.ndarray:

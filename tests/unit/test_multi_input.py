@@ -18,6 +18,7 @@ from ncsverify.control.multi_input import (
     VectorOneStepMpc,
     build_vector_problem2,
     evaluate_vector,
+    feedback_box_inputs,
     forward_box,
     hold_input_vector,
     lqr_gain_inputs,
@@ -228,38 +229,88 @@ def test_the_fallbacks_of_section_6_4():
 
 def test_a_two_input_closed_loop_tracks_with_its_constraints_holding():
     """The plant above under the MPC with the actuator one sample late (a = 1: the input
-    applied over [t_k, t_k+1) is u_{k−1}), measured at once (b = 0, Wx = {0})."""
+    applied over [t_k, t_k+1) is u_{k−1}) and the measurement one sample old (b = 1: the
+    controller predicts from x_{k−1}, with the box (11) from its history in W)."""
     d = discretize_zoh(A, B, np.zeros(2), TS)
     clf = synthesize_clf_inputs(d.Ad, d.Bd, max_entry=100.0)
     u_min, u_max, du = np.array([-4.0, -4.0]), np.array([4.0, 4.0]), np.array([0.5, 0.5])
     wu = forward_box(u_min, u_max, du, 1)
     mpc = VectorOneStepMpc(weights=_weights(clf.P), delta=150.0)
-    x = np.zeros(2)
+    X, U = [np.zeros(2)], []
     applied = np.zeros(2)
     state = VectorMpcState(u_prev=np.zeros(2))
     refs = np.r_[np.zeros(5), np.full(195, 2.0)]
-    lams, us = [], []
+    lams = []
     for k, r in enumerate(refs):
         x_ss, u_ss = steady_state_inputs(A, B, np.zeros(2), C, r)
+        x_hat = X[max(k - 1, 0)]
+        lo, hi = feedback_box_inputs(d.Ad, d.Bd, d.fd, np.array(X[:k]).reshape(k, 2),
+                                     np.array(U).reshape(k, 2), k, 1, 1, wu)  # fmt: skip
         state, sol, _ = mpc.step(
-            state, reference_changed=k > 0 and r != refs[k - 1], x_hat=x, Ad=d.Ad, Bd=d.Bd,
-            fd=d.fd, x_ss=x_ss, u_ss=u_ss, u_min=u_min, u_max=u_max, du_max=du,
-            x_min=np.full(2, -np.inf), x_max=np.full(2, np.inf), wu=wu, wx_lo=np.zeros(2),
-            wx_hi=np.zeros(2),
+            state, reference_changed=k > 0 and r != refs[k - 1], x_hat=x_hat, Ad=d.Ad,
+            Bd=d.Bd, fd=d.fd, x_ss=x_ss, u_ss=u_ss, u_min=u_min, u_max=u_max, du_max=du,
+            x_min=np.full(2, -np.inf), x_max=np.full(2, np.inf), wu=wu, wx_lo=lo, wx_hi=hi,
         )  # fmt: skip
         assert sol.status == Status.OPTIMAL and sol.fallback == Fallback.NONE
-        prev = us[-1] if us else np.zeros(2)
-        us.append(sol.u)
+        prev = U[-1] if U else np.zeros(2)
         lams.append(sol.lam)
         # the realised forward disturbance (2) lies in the box Wu (4)/(6), per input
         assert np.all(np.abs(applied - sol.u) <= wu + 1e-9)
         assert np.all(sol.u >= u_min - 1e-9) and np.all(sol.u <= u_max + 1e-9)
         assert np.all(np.abs(sol.u - prev) <= du + 1e-9)
-        x = d.Ad @ x + d.Bd @ applied + d.fd
+        U.append(sol.u)
+        X.append(d.Ad @ X[-1] + d.Bd @ applied + d.fd)
         applied = sol.u
-    assert abs(C @ x - 2.0) < 1e-2  # tracks the step
+        if k >= 1:  # the realised feedback disturbance (7) x_{k−1} − x_k lies in the box (11)
+            xd = X[k - 1] - X[k]
+            assert np.all(xd >= lo - 1e-9) and np.all(xd <= hi + 1e-9)
+    assert abs(C @ X[-1] - 2.0) < 1e-2  # tracks the step
     assert lams[-1] < 1e-6  # λ* -> 0 (the relaxation vanishes at the end of the segment)
-    assert np.allclose(us[-1], [1.6, 0.8], atol=1e-2)  # the least-norm steady input
+    assert np.allclose(U[-1], [1.6, 0.8], atol=1e-2)  # the least-norm steady input
+
+
+def _pairs_brute_force(Ad, Bd, fd, X, U, k, a, b, wu):
+    """The box (11) by enumerating, for every pair, every vertex of the u^d boxes of its b'
+    steps (the hull of a zonotope is attained at its vertices)."""
+    n = Bd.shape[0]
+    lo, hi = np.zeros(n), np.zeros(n)
+    for bp in range(1, b + 1):
+        for ap in range(a + 1):
+            j = k - ap - bp
+            steps = [k - ap - i - 1 for i in range(bp)]
+            if j < 0 or min(steps) < 0:
+                continue
+            for corner in itertools.product(*[_vertices(-wu, wu)] * bp):
+                x = X[j]
+                for i in reversed(range(bp)):  # propagate from x_j through b' steps
+                    x = Ad @ x + Bd @ (U[steps[i]] + corner[i]) + fd
+                xd = X[j] - x
+                lo, hi = np.minimum(lo, xd), np.maximum(hi, xd)
+    return lo, hi
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_box_11_equals_its_brute_force_and_the_scalar_box(seed):
+    from ncsverify.disturbance import feedback_box
+
+    rng = np.random.default_rng(seed)
+    n, m, a, b, k = 3, 2, int(rng.integers(0, 3)), int(rng.integers(1, 3)), 6
+    Ad = np.eye(n) + 0.2 * rng.normal(size=(n, n))
+    Bd, fd = rng.normal(size=(n, m)), 0.1 * rng.normal(size=n)
+    X, U = rng.normal(size=(k, n)), rng.normal(size=(k, m))
+    wu = rng.uniform(0, 0.5, size=m)
+    lo, hi = feedback_box_inputs(Ad, Bd, fd, X, U, k, a, b, wu)
+    blo, bhi = _pairs_brute_force(Ad, Bd, fd, X, U, k, a, b, wu)
+    assert np.allclose(lo, blo, atol=1e-12) and np.allclose(hi, bhi, atol=1e-12)
+    # one input: the same box as the scalar (11) of ncsverify.disturbance
+    slo, shi = feedback_box(Ad, Bd[:, 0], fd, X, U[:, 0], k, a, b, wu[0])
+    one = feedback_box_inputs(Ad, Bd[:, :1], fd, X, U[:, :1], k, a, b, wu[:1])
+    assert np.allclose(one[0], slo, atol=1e-12) and np.allclose(one[1], shi, atol=1e-12)
+    # an unknown state drops the pairs that need it, as for one input
+    X[k - 1 - a] = np.nan
+    slo, shi = feedback_box(Ad, Bd[:, 0], fd, X, U[:, 0], k, a, b, wu[0])
+    one = feedback_box_inputs(Ad, Bd[:, :1], fd, X, U[:, :1], k, a, b, wu[:1])
+    assert np.allclose(one[0], slo, atol=1e-12) and np.allclose(one[1], shi, atol=1e-12)
 
 
 def test_a_campaign_refuses_a_two_input_plant_naming_the_library_path():
