@@ -161,3 +161,16 @@ def test_a_broken_user_process_is_one_config_error_naming_the_key(user_delays, t
         parse_campaign(_campaign(table))
     text = str(info.value)
     assert words in text and "\n" not in text
+
+
+def test_estimate_and_falsify_refuse_a_user_process_naming_the_key(user_delays):
+    from ncsverify.estimate.inputs import uniforms_per_message
+    from ncsverify.falsify.space import process_support
+
+    table = {"kind": "user_delays_mod:Jitter", "jitter_s": 0.004}
+    process = delay_process_from_config(table, where="network.sensor_to_controller")
+    with pytest.raises(ConfigError, match=r"network\.sensor_to_controller: estimate needs"):
+        uniforms_per_message(process, "network.sensor_to_controller")
+    with pytest.raises(ConfigError, match=r"network\.sensor_to_controller.kind = "
+                                          r"'user_delays_mod:Jitter': falsify searches only"):
+        process_support(table, "network.sensor_to_controller")
