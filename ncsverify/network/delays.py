@@ -871,9 +871,11 @@ _CAN_SETTINGS = (
             doc="release jitter of the senders"),
 )  # fmt: skip
 
-# Processes built and checked (check_delay_process) in this process, by kind and table, so a
-# campaign's many runs pay for the check once.
-_CHECKED: set[tuple[str, str]] = set()
+# Tables whose process was built and checked (check_delay_process) in this process, by kind and
+# table, so the runs sharing a table pay for the check once; the oldest are forgotten beyond
+# _CHECKED_MAX (runs with sampled delay parameters each have a table of their own).
+_CHECKED: dict[tuple[str, str], None] = {}
+_CHECKED_MAX = 4096
 
 
 def _signature_settings(where: str, name: str, obj: Any) -> tuple[Setting, ...]:
@@ -946,7 +948,9 @@ def delay_entry_of(where: str, name: str, obj: Any) -> Entry:
                     f"{at}.kind = {name!r}: sampling the delay process raised "
                     f"{type(exc).__name__}: {exc}"
                 ) from exc
-            _CHECKED.add(key)
+            if len(_CHECKED) >= _CHECKED_MAX:
+                del _CHECKED[next(iter(_CHECKED))]
+            _CHECKED[key] = None
         return process
 
     return Entry(name=name, label=label, unit="s", factory=factory, settings=settings)
