@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
@@ -49,6 +50,7 @@ __all__ = [
     "lqr_gain",
     "polygonal_lyapunov",
     "synthesize_clf",
+    "unreachable_modes",
 ]
 
 
@@ -292,6 +294,24 @@ def certified_matrix(
         sides = [s * 2 for s in sides]
     P = P * (max_entry / np.abs(P).max())
     return P, rho, tuple(sides), radius
+
+
+def unreachable_modes(Ad: Any, Bd: Any) -> list[complex]:
+    """The modes ``λ`` of ``A_d`` with ``|λ| ≥ 1`` that no input reaches (PBH rank test on
+    ``[λI − A_d, B_d]``): no feedback stabilises them, so no CLF certificate exists
+    (docs/method.md §6.1.1). ``B_d`` is (n,) or (n, m)."""
+    A = np.asarray(Ad, dtype=float)
+    n = A.shape[0]
+    B = np.asarray(Bd, dtype=float).reshape(n, -1)
+    scale = max(1.0, float(np.abs(A).max()), float(np.abs(B).max()))
+    out = []
+    for lam in np.linalg.eigvals(A):
+        if abs(lam) < 1.0 - 1e-12:
+            continue
+        sv = np.linalg.svd(np.hstack([lam * np.eye(n) - A, B]), compute_uv=False)
+        if sv.min() <= 1e-9 * scale:
+            out.append(complex(lam))
+    return out
 
 
 def certify_pieces(P, K, models: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:

@@ -42,7 +42,7 @@ import numpy as np
 from scipy.linalg import null_space, solve_discrete_are
 
 from ncsverify._validation import check_array, check_nonnegative, check_positive
-from ncsverify.control.clf import ClfDesign, certified_matrix
+from ncsverify.control.clf import ClfDesign, certified_matrix, unreachable_modes
 from ncsverify.control.problem2 import (
     Fallback,
     Problem2Weights,
@@ -68,7 +68,6 @@ __all__ = [
     "steady_state_inputs",
     "support_w",
     "synthesize_clf_inputs",
-    "unreachable_modes",
 ]
 
 
@@ -170,24 +169,6 @@ def lqr_gain_inputs(Ad: Any, Bd: Any, Q: Any = None, R: Any = 1.0) -> np.ndarray
     X = solve_discrete_are(A, B, Qm, Rm)
     gain: np.ndarray = -np.linalg.solve(Rm + B.T @ X @ B, B.T @ X @ A)
     return gain
-
-
-def unreachable_modes(Ad: Any, Bd: Any) -> list[complex]:
-    """The modes ``λ`` of ``A_d`` with ``|λ| ≥ 1`` that no input reaches (PBH rank test on
-    ``[λI − A_d, B_d]``): no feedback stabilises them, so no CLF certificate exists
-    (docs/method.md §6.1.1)."""
-    A = np.asarray(Ad, dtype=float)
-    n = A.shape[0]
-    B = np.asarray(Bd, dtype=float).reshape(n, -1)
-    scale = max(1.0, float(np.abs(A).max()), float(np.abs(B).max()))
-    out = []
-    for lam in np.linalg.eigvals(A):
-        if abs(lam) < 1.0 - 1e-12:
-            continue
-        sv = np.linalg.svd(np.hstack([lam * np.eye(n) - A, B]), compute_uv=False)
-        if sv.min() <= 1e-9 * scale:
-            out.append(complex(lam))
-    return out
 
 
 def synthesize_clf_inputs(

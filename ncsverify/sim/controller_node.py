@@ -40,7 +40,13 @@ from ncsverify._validation import (
 )
 from ncsverify.control.base import Controller, StepInput
 from ncsverify.control.baseline import SaturatedLqr
-from ncsverify.control.clf import ClfDesign, bryson_weights, certify_pieces, synthesize_clf
+from ncsverify.control.clf import (
+    ClfDesign,
+    bryson_weights,
+    certify_pieces,
+    synthesize_clf,
+    unreachable_modes,
+)
 from ncsverify.control.mpc import OneStepMpc, freeze_state_in_prediction
 from ncsverify.disturbance import (
     FeedbackGains,
@@ -527,21 +533,15 @@ def check_method_assumptions(
             f"§6.1.1); Problem 2 for several inputs is ncsverify.control.multi_input (cvxpy/"
             f"Clarabel, docs/method.md §6.1.2)"
         )
-    n = Ad.shape[0]
-    b = np.asarray(Bd, dtype=float).reshape(n, 1)
-    scale = max(1.0, float(np.abs(Ad).max()), float(np.abs(b).max()))
-    for lam in np.linalg.eigvals(Ad):
-        if abs(lam) < 1.0 - 1e-12:
-            continue
-        pbh = np.hstack([lam * np.eye(n) - Ad, b])
-        sv = np.linalg.svd(pbh, compute_uv=False)
-        if sv.min() <= 1e-9 * scale:
-            raise ConfigError(
-                f"plant: the design piece's mode λ = {lam:.6g} (|λ| = {abs(lam):.6g} ≥ 1 at Ts) is "
-                f"not reachable from the input, so no feedback stabilises it and no CLF "
-                f"certificate rho_V < 1 exists (the method's local controller, "
-                f"docs/method.md §6.1)"
-            )
+    unreachable = unreachable_modes(Ad, Bd)
+    if unreachable:
+        lam = unreachable[0]
+        raise ConfigError(
+            f"plant: the design piece's mode λ = {lam:.6g} (|λ| = {abs(lam):.6g} ≥ 1 at Ts) is "
+            f"not reachable from the input, so no feedback stabilises it and no CLF "
+            f"certificate rho_V < 1 exists (the method's local controller, "
+            f"docs/method.md §6.1)"
+        )
     if steady is None:
         return
     c = model.constraints
