@@ -16,6 +16,48 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def feedback_box_run(x, u, k, a, b, w, imp, g, f_cum, rad_cum, lo, hi, center):
+    """:func:`feedback_box_batch` for one run: ``x`` (N, n), ``u`` (N,), ``w`` a float, the
+    gains of its model (b, n, n), (b, n), (b, n), (b, n); fills ``lo``, ``hi`` (n,) (zeroed
+    here); ``center`` (n,) is scratch."""
+    n = x.shape[1]
+    for q in range(n):
+        lo[q] = 0.0
+        hi[q] = 0.0
+    for bp in range(1, b + 1):
+        for ap in range(a + 1):
+            m = k - ap - bp
+            if m < 0:
+                continue  # an index before 0 (its controls are then before 0 too)
+            valid = True
+            for q in range(n):
+                if not np.isfinite(x[m, q]):
+                    valid = False
+            for lag in range(bp):
+                if not np.isfinite(u[k - ap - lag - 1]):
+                    valid = False
+            if not valid:
+                continue
+            for q in range(n):
+                s = imp[bp - 1, q, 0] * x[m, 0]
+                for j in range(1, n):
+                    s = s + imp[bp - 1, q, j] * x[m, j]
+                t = g[0, q] * u[k - ap - 1]
+                for lag in range(1, b):
+                    uu = u[k - ap - lag - 1] if lag < bp else 0.0
+                    t = t + g[lag, q] * uu
+                center[q] = s - t - f_cum[bp - 1, q]
+            for q in range(n):
+                rad = rad_cum[bp - 1, q] * w
+                v = center[q] - rad
+                if v < lo[q]:
+                    lo[q] = v
+                v = center[q] + rad
+                if v > hi[q]:
+                    hi[q] = v
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def feedback_box_batch(x, u, k, a, b, w, imp, g, f_cum, rad_cum):
     """Hull of the feedback disturbance boxes over all delay pairs, per run.
 
@@ -40,38 +82,27 @@ def feedback_box_batch(x, u, k, a, b, w, imp, g, f_cum, rad_cum):
     hi = np.zeros((r, n))
     center = np.empty(n)
     for i in range(r):
-        for bp in range(1, b + 1):
-            for ap in range(a + 1):
-                m = k - ap - bp
-                if m < 0:
-                    continue  # an index before 0 (its controls are then before 0 too)
-                valid = True
-                for q in range(n):
-                    if not np.isfinite(x[i, m, q]):
-                        valid = False
-                for lag in range(bp):
-                    if not np.isfinite(u[i, k - ap - lag - 1]):
-                        valid = False
-                if not valid:
-                    continue
-                for q in range(n):
-                    s = imp[i, bp - 1, q, 0] * x[i, m, 0]
-                    for j in range(1, n):
-                        s = s + imp[i, bp - 1, q, j] * x[i, m, j]
-                    t = g[i, 0, q] * u[i, k - ap - 1]
-                    for lag in range(1, b):
-                        uu = u[i, k - ap - lag - 1] if lag < bp else 0.0
-                        t = t + g[i, lag, q] * uu
-                    center[q] = s - t - f_cum[i, bp - 1, q]
-                for q in range(n):
-                    rad = rad_cum[i, bp - 1, q] * w[i]
-                    v = center[q] - rad
-                    if v < lo[i, q]:
-                        lo[i, q] = v
-                    v = center[q] + rad
-                    if v > hi[i, q]:
-                        hi[i, q] = v
+        feedback_box_run(x[i], u[i], k, a, b, w[i], imp[i], g[i], f_cum[i], rad_cum[i], lo[i],
+                         hi[i], center)  # fmt: skip
     return lo, hi
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def support_pm_run(P, bd, w, lo, hi, out):
+    """:func:`support_pm_batch` for one run: ``bd``, ``lo``, ``hi`` (n,), ``w`` a float;
+    fills ``out`` (2p,)."""
+    n = lo.shape[0]
+    p = P.shape[0]
+    for sgn in range(2):
+        for j in range(p):
+            c = P[j, 0] if sgn == 0 else -P[j, 0]
+            seg = c * bd[0]
+            box = max(c * lo[0], c * hi[0])
+            for q in range(1, n):
+                c = P[j, q] if sgn == 0 else -P[j, q]
+                seg = seg + c * bd[q]
+                box = box + max(c * lo[q], c * hi[q])
+            out[sgn * p + j] = abs(seg) * w + box
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -80,18 +111,8 @@ def support_pm_batch(P, bd, w, lo, hi):
 
     Shapes: P (p, n); bd, lo, hi (R, n); w (R,) -> (R, 2p).
     """
-    r, n = lo.shape
-    p = P.shape[0]
-    out = np.empty((r, 2 * p))
+    r = lo.shape[0]
+    out = np.empty((r, 2 * P.shape[0]))
     for i in range(r):
-        for sgn in range(2):
-            for j in range(p):
-                c = P[j, 0] if sgn == 0 else -P[j, 0]
-                seg = c * bd[i, 0]
-                box = max(c * lo[i, 0], c * hi[i, 0])
-                for q in range(1, n):
-                    c = P[j, q] if sgn == 0 else -P[j, q]
-                    seg = seg + c * bd[i, q]
-                    box = box + max(c * lo[i, q], c * hi[i, q])
-                out[i, sgn * p + j] = abs(seg) * w[i] + box
+        support_pm_run(P, bd[i], w[i], lo[i], hi[i], out[i])
     return out

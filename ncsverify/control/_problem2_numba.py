@@ -192,14 +192,165 @@ def _tighten(c, d, s, lo, hi):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _row_products(vectors, i, k, m, out):
-    """out[q] = Σ_j vectors[i, k, j] m[q, j], summed in index order with separate multiply and
-    add: the bits of :func:`ncsverify._linalg.rows_dot_in_order`, which the reference uses."""
+def _row_products(vec, k, m, out):
+    """out[q] = Σ_j vec[k, j] m[q, j], summed in index order with separate multiply and add:
+    the bits of :func:`ncsverify._linalg.rows_dot_in_order`, which the reference uses."""
     for q in range(m.shape[0]):
-        acc = vectors[i, k, 0] * m[q, 0]
+        acc = vec[k, 0] * m[q, 0]
         for j in range(1, m.shape[1]):
-            acc = acc + vectors[i, k, j] * m[q, j]
+            acc = acc + vec[k, j] * m[q, j]
         out[q] = acc
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def scratch(p, nx, g1):
+    """The work arrays of :func:`solve_run` for ``p`` CLF rows, ``nx`` rows of ``Px`` and
+    ``g1`` grid points: one allocation cut into views (at R = 1 each allocation is a visible
+    cost), reused for every run and step."""
+    width = max(2 * nx, 2 * p + 1, 2)
+    cnt = np.empty(4, dtype=np.int64)
+    cnt[0] = 2 * nx
+    cnt[1] = 2
+    cnt[2] = 2 * p + 1
+    cnt[3] = 2 * p + 1
+    work = np.empty(8 * width + 6 * g1 + 2 * p + 2 * nx + 24)
+    S = work[: 4 * width].reshape((4, width))
+    C = work[4 * width : 8 * width].reshape((4, width))
+    at = 8 * width
+    f, dp, dm = work[at : at + g1], work[at + g1 : at + 2 * g1], work[at + 2 * g1 : at + 3 * g1]
+    cp, cm = work[at + 3 * g1 : at + 4 * g1], work[at + 4 * g1 : at + 5 * g1]
+    pts = work[at + 5 * g1 : at + 6 * g1]
+    at += 6 * g1
+    pz, pb, pxz, pxb = work[at : at + p], work[at + p : at + 2 * p], \
+        work[at + 2 * p : at + 2 * p + nx], work[at + 2 * p + nx : at + 2 * p + 2 * nx]  # fmt: skip
+    at += 2 * p + 2 * nx
+    terms, abc = work[at : at + 4], work[at + 4 :]
+    return cnt, S, C, f, dp, dm, cp, cm, pts, pz, pb, pxz, pxb, terms, abc
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def solve_run(vec, pr, ws, P, px, rw, lw, lb, frac, max_rounds, buf):
+    """Exact Problem 2 for one run: ``vec`` (5, n), ``pr`` (9,) and ``ws`` (2p,) are that
+    run's rows of the packed tables (see :func:`solve_batch`), ``buf`` is :func:`scratch`.
+
+    Returns ``(u, cost, lam, lam_w, status, fallback, work)``.
+    """
+    cnt, S, C, f, dp, dm, cp, cm, pts, pz, pb, pxz, pxb, terms, abc = buf
+    n = vec.shape[1]
+    p = P.shape[0]
+    nx = px.shape[0]
+    g1 = frac.shape[0]
+    n_rows = 2 * n + 2 * p
+    n_lines = cnt[0] + cnt[1] + cnt[2] + cnt[3]
+    # --- pwl_terms: the four ε's as maxima of lines in u -----------------------------------
+    _row_products(vec, 0, P, pz)
+    _row_products(vec, 1, P, pb)
+    _row_products(vec, 0, px, pxz)
+    _row_products(vec, 1, px, pxb)
+    qx_norm, v_now, alpha3 = pr[0], pr[1], pr[2]
+    u_ss, u_min, u_max = pr[3], pr[4], pr[5]
+    du_max, u_prev, ramp = pr[6], pr[7], pr[8]
+    q = qx_norm
+    for j in range(nx):
+        sz = pxz[j]
+        sb = pxb[j]
+        S[0, j] = sb  # (25a)
+        C[0, j] = sz + q
+        S[0, nx + j] = -sb
+        C[0, nx + j] = q - sz
+    S[1, 0] = rw  # (25b)
+    C[1, 0] = -rw * u_ss
+    S[1, 1] = -rw
+    C[1, 1] = rw * u_ss
+    c0 = alpha3 - v_now
+    S[3, 0] = 0.0  # (22) + (25d), and (23) + (25c) in the support form
+    C[3, 0] = 0.0
+    S[2, 0] = 0.0
+    C[2, 0] = 0.0
+    for j in range(p):
+        S[3, 1 + j] = pb[j] * lb
+        S[3, 1 + p + j] = -pb[j] * lb
+        C[3, 1 + j] = (pz[j] + c0) * lb
+        C[3, 1 + p + j] = (c0 - pz[j]) * lb
+        S[2, 1 + j] = pb[j] * lw
+        S[2, 1 + p + j] = -pb[j] * lw
+        C[2, 1 + j] = ((pz[j] + c0) + ws[j]) * lw
+        C[2, 1 + p + j] = ((c0 - pz[j]) + ws[p + j]) * lw
+    # --- the feasible interval: box, rate, states (20); with the ramp rows (22)+(18) -------
+    lo_br = max(u_min, u_prev - du_max)
+    hi_br = min(u_max, u_prev + du_max)
+    lo = lo_br
+    hi = hi_br
+    bad = False
+    for pass_ in range(2):
+        for m in range(n):
+            if pass_ == 0:
+                c = vec[2, m]
+                d = vec[1, m]
+                s = vec[4, m]
+            else:
+                c = -vec[2, m]
+                d = -vec[1, m]
+                s = -vec[3, m]
+            lo, hi, empty = _tighten(c, d, s, lo, hi)
+            bad = bad or empty
+    if bad:
+        hi = -_INF
+    slack = ramp + v_now - alpha3
+    lo_r = lo
+    hi_r = hi
+    bad_r = ramp < 0
+    for sgn in range(2):
+        for j in range(p):
+            c = pz[j] if sgn == 0 else -pz[j]
+            d = pb[j] if sgn == 0 else -pb[j]
+            lo_r, hi_r, empty = _tighten(c, d, slack, lo_r, hi_r)
+            bad_r = bad_r or empty
+    if bad_r:
+        hi_r = -_INF
+    lo, hi = _touching(lo, hi, lo_br, hi_br)
+    lo_r, hi_r = _touching(lo_r, hi_r, lo_br, hi_br)
+    ok_ramp = lo_r <= hi_r
+    ok_n = lo <= hi
+    # --- solve, or fall back (docs/method.md §6.4) ---------------------------------------------
+    conv = True
+    rounds = 0
+    if ok_ramp:
+        fb = _NONE
+        u, cost, conv, rounds = _minimize(
+            S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
+        )
+    elif ok_n:
+        fb = _NO_RAMP
+        u, cost, conv, rounds = _minimize(
+            S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
+        )
+    else:
+        fb = _HOLD_SS
+        u = min(max(u_ss, u_prev - du_max), u_prev + du_max)
+        u = min(max(u, u_min), u_max)
+        cost = 0.0
+    _terms_at(S, C, cnt, u, terms)
+    if fb == _HOLD_SS:
+        cost = _sum4(terms[0], terms[1], terms[2], terms[3])
+    # With a zero weight λ is not a term of the cost: the caller computes it (reference).
+    lam = terms[3] / lb if lb > 0 else np.nan
+    lam_w = terms[2] / lw if lw > 0 else np.nan
+    # λ where (18) binds: report the ramp, not ramp + a few ulp (as the reference does).
+    over = lam - ramp
+    if fb == _NONE and over > 0:
+        mz = abs(pz[0])
+        mb = abs(pb[0])
+        for j in range(1, p):
+            mz = max(mz, abs(pz[j]))
+            mb = max(mb, abs(pb[j]))
+        if over <= 16.0 * _EPS * (mz + mb * abs(u) + v_now):
+            lam = ramp
+    if ok_ramp:
+        status = _OPTIMAL if conv else _INACCURATE
+    else:
+        status = _INFEASIBLE
+    return u, cost, lam, lam_w, status, fb, n_rows + rounds * (g1 + 1) * n_lines
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -220,147 +371,20 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
     work : (R,) int64
         The work measure of ``Problem2Solution.work``.
     """
-    r, _, n = vectors.shape
-    p = P.shape[0]
-    nx = px.shape[0]
-    width = max(2 * nx, 2 * p + 1, 2)
-    cnt = np.empty(4, dtype=np.int64)
-    cnt[0] = 2 * nx
-    cnt[1] = 2
-    cnt[2] = 2 * p + 1
-    cnt[3] = 2 * p + 1
-    g1 = frac.shape[0]
-    # One scratch allocation cut into views: at R = 1 each allocation is a visible cost.
-    work = np.empty(8 * width + 6 * g1 + 2 * p + 2 * nx + 24)
-    S = work[: 4 * width].reshape((4, width))
-    C = work[4 * width : 8 * width].reshape((4, width))
-    at = 8 * width
-    f, dp, dm = work[at : at + g1], work[at + g1 : at + 2 * g1], work[at + 2 * g1 : at + 3 * g1]
-    cp, cm = work[at + 3 * g1 : at + 4 * g1], work[at + 4 * g1 : at + 5 * g1]
-    pts = work[at + 5 * g1 : at + 6 * g1]
-    at += 6 * g1
-    pz, pb, pxz, pxb = work[at : at + p], work[at + p : at + 2 * p], \
-        work[at + 2 * p : at + 2 * p + nx], work[at + 2 * p + nx : at + 2 * p + 2 * nx]  # fmt: skip
-    at += 2 * p + 2 * nx
-    terms, abc = work[at : at + 4], work[at + 4 :]
+    r = vectors.shape[0]
+    buf = scratch(P.shape[0], px.shape[0], frac.shape[0])
     out = np.empty((5, r))
     codes = np.empty((2, r), dtype=np.int8)
     work = np.empty(r, dtype=np.int64)
-    n_rows = 2 * n + 2 * p
-    n_lines = cnt[0] + cnt[1] + cnt[2] + cnt[3]
     for i in range(r):
-        # --- pwl_terms: the four ε's as maxima of lines in u -------------------------------
-        _row_products(vectors, i, 0, P, pz)
-        _row_products(vectors, i, 1, P, pb)
-        _row_products(vectors, i, 0, px, pxz)
-        _row_products(vectors, i, 1, px, pxb)
-        qx_norm, v_now, alpha3 = per_run[i, 0], per_run[i, 1], per_run[i, 2]
-        u_ss, u_min, u_max = per_run[i, 3], per_run[i, 4], per_run[i, 5]
-        du_max, u_prev, ramp = per_run[i, 6], per_run[i, 7], per_run[i, 8]
-        q = qx_norm
-        for j in range(nx):
-            sz = pxz[j]
-            sb = pxb[j]
-            S[0, j] = sb  # (25a)
-            C[0, j] = sz + q
-            S[0, nx + j] = -sb
-            C[0, nx + j] = q - sz
-        S[1, 0] = rw  # (25b)
-        C[1, 0] = -rw * u_ss
-        S[1, 1] = -rw
-        C[1, 1] = rw * u_ss
-        c0 = alpha3 - v_now
-        S[3, 0] = 0.0  # (22) + (25d), and (23) + (25c) in the support form
-        C[3, 0] = 0.0
-        S[2, 0] = 0.0
-        C[2, 0] = 0.0
-        for j in range(p):
-            S[3, 1 + j] = pb[j] * lb
-            S[3, 1 + p + j] = -pb[j] * lb
-            C[3, 1 + j] = (pz[j] + c0) * lb
-            C[3, 1 + p + j] = (c0 - pz[j]) * lb
-            S[2, 1 + j] = pb[j] * lw
-            S[2, 1 + p + j] = -pb[j] * lw
-            C[2, 1 + j] = ((pz[j] + c0) + w_support[i, j]) * lw
-            C[2, 1 + p + j] = ((c0 - pz[j]) + w_support[i, p + j]) * lw
-        # --- the feasible interval: box, rate, states (20); with the ramp rows (22)+(18) ---
-        lo_br = max(u_min, u_prev - du_max)
-        hi_br = min(u_max, u_prev + du_max)
-        lo = lo_br
-        hi = hi_br
-        bad = False
-        for pass_ in range(2):
-            for m in range(n):
-                if pass_ == 0:
-                    c = vectors[i, 2, m]
-                    d = vectors[i, 1, m]
-                    s = vectors[i, 4, m]
-                else:
-                    c = -vectors[i, 2, m]
-                    d = -vectors[i, 1, m]
-                    s = -vectors[i, 3, m]
-                lo, hi, empty = _tighten(c, d, s, lo, hi)
-                bad = bad or empty
-        if bad:
-            hi = -_INF
-        slack = ramp + v_now - alpha3
-        lo_r = lo
-        hi_r = hi
-        bad_r = ramp < 0
-        for sgn in range(2):
-            for j in range(p):
-                c = pz[j] if sgn == 0 else -pz[j]
-                d = pb[j] if sgn == 0 else -pb[j]
-                lo_r, hi_r, empty = _tighten(c, d, slack, lo_r, hi_r)
-                bad_r = bad_r or empty
-        if bad_r:
-            hi_r = -_INF
-        lo, hi = _touching(lo, hi, lo_br, hi_br)
-        lo_r, hi_r = _touching(lo_r, hi_r, lo_br, hi_br)
-        ok_ramp = lo_r <= hi_r
-        ok_n = lo <= hi
-        # --- solve, or fall back (docs/method.md §6.4) -------------------------------------------
-        conv = True
-        rounds = 0
-        if ok_ramp:
-            fb = _NONE
-            u, cost, conv, rounds = _minimize(
-                S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
-            )
-        elif ok_n:
-            fb = _NO_RAMP
-            u, cost, conv, rounds = _minimize(
-                S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
-            )
-        else:
-            fb = _HOLD_SS
-            u = min(max(u_ss, u_prev - du_max), u_prev + du_max)
-            u = min(max(u, u_min), u_max)
-            cost = 0.0
-        _terms_at(S, C, cnt, u, terms)
-        if fb == _HOLD_SS:
-            cost = _sum4(terms[0], terms[1], terms[2], terms[3])
-        # With a zero weight λ is not a term of the cost: the caller computes it (reference).
-        lam = terms[3] / lb if lb > 0 else np.nan
-        lam_w = terms[2] / lw if lw > 0 else np.nan
-        # λ where (18) binds: report the ramp, not ramp + a few ulp (as the reference does).
-        over = lam - ramp
-        if fb == _NONE and over > 0:
-            mz = abs(pz[0])
-            mb = abs(pb[0])
-            for j in range(1, p):
-                mz = max(mz, abs(pz[j]))
-                mb = max(mb, abs(pb[j]))
-            if over <= 16.0 * _EPS * (mz + mb * abs(u) + v_now):
-                lam = ramp
+        u, cost, lam, lam_w, status, fb, wk = solve_run(
+            vectors[i], per_run[i], w_support[i], P, px, rw, lw, lb, frac, max_rounds, buf
+        )
         out[0, i] = u
         out[1, i] = cost
         out[2, i] = lam
         out[3, i] = lam_w
+        codes[0, i] = status
         codes[1, i] = fb
-        work[i] = n_rows + rounds * (g1 + 1) * n_lines
-        if ok_ramp:
-            codes[0, i] = _OPTIMAL if conv else _INACCURATE
-        else:
-            codes[0, i] = _INFEASIBLE
+        work[i] = wk
     return out, codes, work

@@ -54,6 +54,38 @@ def _piece(x, reg):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg, y):
+    """Advance one run's state ``x`` (5,) in place by ``n_sub`` whole sub-steps from piece
+    ``p``, with that run's maps ``Ad, Bd, fd`` (P, 5, 5), (P, 5), (P, 5) and region row
+    ``reg`` (9,); ``y`` (5,) is scratch. Returns the piece at the end."""
+    n = x.shape[0]
+    for _ in range(n_sub):
+        for a in range(n):
+            acc = Ad[p, a, 0] * x[0]
+            for j in range(1, n):
+                acc = acc + Ad[p, a, j] * x[j]
+            y[a] = acc + Bd[p, a] * u + fd[p, a]
+        for a in range(n):
+            x[a] = y[a]
+        old = p
+        new = _piece(x, reg)
+        for _chain in range(_MAX_RESET_CHAIN):
+            if new == old:
+                break
+            # Drivetrain.reset: engaging from open zeroes x1 (29); stopping zeroes ωw.
+            c_from, c_to = old // _N_WHEEL, new // _N_WHEEL
+            w_from, w_to = old % _N_WHEEL, new % _N_WHEEL
+            if c_from == _OPEN and c_to != _OPEN:
+                x[0] = 0.0
+            if w_to != _MOVING and w_from != w_to:
+                x[4] = 0.0
+            old = new
+            new = _piece(x, reg)
+        p = new
+    return p
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def substeps(x, u, piece, n_sub, Ad, Bd, fd, table_row, regions, region_row):
     """Advance every run ``n_sub[i]`` whole sub-steps in place.
 
@@ -70,29 +102,6 @@ def substeps(x, u, piece, n_sub, Ad, Bd, fd, table_row, regions, region_row):
     y = np.empty(n)
     for i in range(r):
         t = table_row[i]
-        reg = regions[region_row[i]]
-        p = piece[i]
-        for _ in range(n_sub[i]):
-            for a in range(n):
-                acc = Ad[t, p, a, 0] * x[i, 0]
-                for j in range(1, n):
-                    acc = acc + Ad[t, p, a, j] * x[i, j]
-                y[a] = acc + Bd[t, p, a] * u[i] + fd[t, p, a]
-            for a in range(n):
-                x[i, a] = y[a]
-            old = p
-            new = _piece(x[i], reg)
-            for _chain in range(_MAX_RESET_CHAIN):
-                if new == old:
-                    break
-                # Drivetrain.reset: engaging from open zeroes x1 (29); stopping zeroes ωw.
-                c_from, c_to = old // _N_WHEEL, new // _N_WHEEL
-                w_from, w_to = old % _N_WHEEL, new % _N_WHEEL
-                if c_from == _OPEN and c_to != _OPEN:
-                    x[i, 0] = 0.0
-                if w_to != _MOVING and w_from != w_to:
-                    x[i, 4] = 0.0
-                old = new
-                new = _piece(x[i], reg)
-            p = new
-        piece[i] = p
+        piece[i] = substeps_run(
+            x[i], u[i], piece[i], n_sub[i], Ad[t], Bd[t], fd[t], regions[region_row[i]], y
+        )
