@@ -15,6 +15,7 @@ that a new steady state causes), so a segment's ramp depends only on that segmen
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -112,6 +113,28 @@ class OneStepMpc:
     @property
     def n_x(self) -> int:
         return self.P.shape[1]
+
+    def kernel_problem(self) -> dict[str, Any] | None:
+        """What the compiled closed loop (``ncsverify.sim._loop_numba``) needs to take this
+        controller's steps itself, or ``None`` where it cannot reproduce :meth:`step` bit for
+        bit: a solver without a compiled per-run kernel (``kernel_settings``), or a zero
+        weight of λ or λ_W (the exact solver then completes λ in numpy).
+
+        Keys: ``P``, ``px``, ``qx``, ``q_alpha`` (α3 = q V_now), ``rw``, ``lw``, ``lb`` (the
+        weights of (25b)–(25d)), ``root`` (ρ^{1/M} of (18), as :func:`ramp_bound` computes
+        it), ``delta``, ``frac`` and ``max_rounds`` (the solver's grid).
+        """
+        settings = getattr(self._solver, "kernel_settings", None)
+        w = self._weights
+        if settings is None or not (w.lam_weight > 0 and w.lam_bar_weight > 0):
+            return None
+        frac, max_rounds = settings()
+        return {
+            "P": w.P, "px": w.px, "qx": w.qx, "q_alpha": float(self.q),
+            "rw": float(w.r_weight), "lw": float(w.lam_weight), "lb": float(w.lam_bar_weight),
+            "root": self.rho ** (1.0 / self.m_horizon), "delta": float(self.delta),
+            "frac": frac, "max_rounds": int(max_rounds),
+        }  # fmt: skip
 
     def initial_state(self, n_runs: int, u0: float | np.ndarray) -> ControllerState:
         """State before the first step: ramp re-initialised (``k = 1``, ``λ*_0 = 0``)."""

@@ -775,6 +775,12 @@ class ExactSolver:
             return self._solve_numba(data)
         return self._solve_numpy(data)
 
+    def kernel_settings(self) -> tuple[np.ndarray, int]:
+        """The compiled solve's grid fractions and round limit (what :meth:`solve` passes
+        to :func:`ncsverify.control._problem2_numba.solve_batch`), for a caller that runs the
+        per-run kernel itself (the compiled closed loop, ``ncsverify.sim._loop_numba``)."""
+        return _grid_fractions(max(2, self.grid)), _MAX_ROUNDS
+
     def _solve_numba(self, data: Problem2Data) -> Problem2Solution:
         # Lean on purpose: at R = 1 each numpy call here costs as much as the compiled solve.
         t0 = time.perf_counter()

@@ -277,6 +277,39 @@ class Propagator:
             piece[todo] = p_new
         return x, piece
 
+    def kernel_maps(
+        self, dt_s: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, bool, int] | None:
+        """The compiled closed loop's view (``ncsverify.sim._loop_numba``) of :meth:`advance`
+        over ``dt_s`` for every run, or ``None`` where it would not reproduce it: event
+        location, a duration that is not a whole number of sub-steps (its remainder needs
+        :func:`expm_batch`), or a plant of several pieces without kernel regions.
+
+        Returns ``(Ad, Bd, fd, regions, batched, single, n_sub)``: the sub-step maps
+        (T, pieces, ...) and region rows (T, ·) (T = 1, or R for a
+        :class:`~ncsverify.plant.batch.PlantBatch`: ``batched``, run ``i`` uses table ``i``),
+        whether the plant has one piece (no region test), and the sub-steps per ``dt_s``.
+        """
+        if self.locate_events:
+            return None
+        h = self.substep_s
+        dt = np.array([float(dt_s)])
+        # advance's split of a duration into whole sub-steps and a remainder.
+        n_full = np.floor(dt / h + 1e-9).astype(int)
+        rest = np.maximum(dt - n_full * h, 0.0)
+        rest[rest < 1e-12 * h] = 0.0
+        if n_full[0] < 1 or rest[0] > 0:
+            return None
+        if self._fast is not None:
+            Ad, Bd, fd, regions = self._fast
+            return Ad, Bd, fd, regions, self._batched, False, int(n_full[0])
+        if len(self.plant.pieces) != 1:
+            return None
+        Ad, Bd, fd = self._maps(h)
+        if not self._batched:
+            Ad, Bd, fd = Ad[None], Bd[None], fd[None]
+        return Ad, Bd, fd, np.zeros((len(Ad), 1)), self._batched, True, int(n_full[0])
+
     # ---------------------------------------------------------------------------------------
     def advance(
         self,

@@ -379,6 +379,13 @@ class ControllerDesign:
         Ad, Bd, fd = self._models[0][model], self._models[1][model], self._models[2][model]
         return Ad, Bd, fd, self._gains.take(model)
 
+    def prediction_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, FeedbackGains]:
+        """Every prediction model :meth:`prediction_model` picks from, by model index (piece,
+        then ``P + piece`` for the open-mode reading): ``Ad, Bd, fd`` (2P, n, n), (2P, n),
+        (2P, n) and their :class:`~ncsverify.disturbance.FeedbackGains` (for compiled loops
+        that index them per run themselves)."""
+        return (*self._models, self._gains)
+
     @staticmethod
     def prediction_state(x_hat: np.ndarray, frozen: np.ndarray) -> np.ndarray:
         """The measurement ``x_hat`` (R, n) as the controller predicts from it: ``x1 := 0``

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ncsverify import _kernels
 from ncsverify._validation import check_array, check_choice, check_positive
 from ncsverify.control.base import StepInput
 from ncsverify.errors import ConfigError
@@ -171,6 +172,15 @@ def simulate_loop(
     changed[:, 1:] = ref[:, 1:] != ref[:, :-1]
 
     recorder = TraceRecorder(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
+    compiled = _compiled_loop(
+        design, propagator, recorder, X=X, U=U, meas=meas, ctrl=ctrl, sc_arrival=sc_arrival,
+        seg_index=seg_index, seg_len=seg_len, changed=changed, x_ss=x_ss, u_ss=u_ss,
+    )  # fmt: skip
+    if compiled:
+        return recorder.finish(
+            X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, u0=u_init,
+            wu=design.wu,
+        )  # fmt: skip
     c = design.model.constraints
     du_max = design.du_max
     # (11) needs x and u back to index k − a − b; the window may reach the pre-start slot 0
@@ -235,3 +245,100 @@ def simulate_loop(
     return recorder.finish(
         X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, u0=u_init, wu=design.wu
     )
+
+
+def _compiled_loop(
+    design: ControllerDesign,
+    propagator: Propagator,
+    recorder: TraceRecorder,
+    *,
+    X: np.ndarray,
+    U: np.ndarray,
+    meas: np.ndarray,
+    ctrl: np.ndarray,
+    sc_arrival: np.ndarray,
+    seg_index: np.ndarray,
+    seg_len: np.ndarray,
+    changed: np.ndarray,
+    x_ss: np.ndarray,
+    u_ss: np.ndarray,
+) -> bool:
+    """Run the whole loop as one compiled call (:func:`ncsverify.sim._loop_numba.run_loop`),
+    filling ``X``, ``U`` and ``recorder``'s arrays, where it gives the numpy loop's bits;
+    False (nothing done) elsewhere.
+
+    It applies when the kernels are compiled (:mod:`ncsverify._kernels`) and every piece has
+    a compiled form: the actuator holds one control over each whole sample (``sampled``, or
+    ``on-arrival`` with no arrival inside a sample), the controller says how to take its step
+    (:meth:`~ncsverify.control.mpc.OneStepMpc.kernel_problem`), the nominal model's pieces are
+    the drivetrain's regions or a single piece, the propagator advances a sample in whole
+    sub-steps (:meth:`~ncsverify.plant.propagate.Propagator.kernel_maps`), and numpy's
+    summation order for the model's products is the kernel's
+    (:func:`~ncsverify.sim._loop_numba.einsum_order_holds`).
+    """
+    if not _kernels.use_numba():
+        return False
+    Ts = design.Ts_s
+    R, K = meas.shape
+    n = design.model.n_x
+    if seg_index.shape[2] != 1 or not (
+        np.array_equal(seg_index[:, :, 0], ctrl) and np.all(seg_len == Ts)
+    ):
+        return False
+    kernel_problem = getattr(design.controller, "kernel_problem", None)
+    mpc = kernel_problem() if kernel_problem is not None else None
+    if mpc is None:
+        return False
+    model = design.model
+    model_regions = model.kernel_regions()
+    model_single = len(model.pieces) == 1
+    if model_regions is None and not model_single:
+        return False
+    maps = propagator.kernel_maps(Ts)
+    if maps is None:
+        return False
+    loop = _kernels.load("ncsverify.sim._loop_numba")
+    if not loop.einsum_order_holds(n):
+        return False
+    pA, pB, pf, plant_regions, batched, plant_single, n_sub = maps
+    rows = np.arange(R) if batched else np.zeros(R, dtype=np.int64)
+    mA, mB, mf, gains = design.prediction_tables()
+    c = model.constraints
+    # docs/method.md §6.5: the pieces read open-mode, as prediction_inputs decides them.
+    freeze = np.asarray(model.reset_on_exit, dtype=bool) & design.open_mode_reset
+    # (18)'s ρ^{(k−1)/M} for every k, by numpy's power as ramp_bound computes it.
+    root_pow = mpc["root"] ** (np.arange(K + 2) - 1.0)
+    piece0 = np.asarray(propagator.plant.piece_of(X[:, 1]), dtype=np.int64)
+    a = recorder.arrays
+    contiguous = np.ascontiguousarray
+    loop.run_loop(
+        X, U, meas, ctrl, sc_arrival, changed, contiguous(x_ss), contiguous(u_ss),
+        contiguous(model_regions if model_regions is not None else np.zeros(1), dtype=float),
+        model_single, freeze, len(design.Ad), contiguous(mA), contiguous(mB), contiguous(mf),
+        contiguous(gains.i_minus_power), contiguous(gains.g), contiguous(gains.f_cum),
+        contiguous(gains.rad_cum), design.a_max, design.b_max, float(design.wu),
+        contiguous(mpc["P"]), contiguous(mpc["px"]), contiguous(mpc["qx"]), mpc["q_alpha"],
+        mpc["rw"], mpc["lw"], mpc["lb"], mpc["root"], root_pow, mpc["delta"], float(c.u_min),
+        float(c.u_max), float(design.du_max), contiguous(c.x_min, dtype=float),
+        contiguous(c.x_max, dtype=float), mpc["frac"], mpc["max_rounds"],
+        contiguous(pA), contiguous(pB), contiguous(pf), rows, contiguous(plant_regions), rows,
+        plant_single, n_sub, piece0,
+        a["lam"], a["ramp"], a["lam_w"], a["cost"], a["status"], a["fallback"], a["ramp_k"],
+        a["solver_work"], a["piece_hat"], a["piece"], a["frozen"], a["wxc_lo"], a["wxc_hi"],
+        a["Bd_hat"],
+    )  # fmt: skip
+    # What the numpy loop records by indexing, gathered for all samples at once (copies and
+    # the same subtractions, so the same bits).
+    run = np.arange(R)[:, None]
+    m_of_j = np.where(ctrl >= 0, np.take_along_axis(meas, np.maximum(ctrl, 0), axis=1), -1)
+    u = U[:, 1:]
+    u_applied = U[run, ctrl + 1]
+    ud = u_applied - u
+    values = {
+        "x_hat": X[run, meas + 1], "meas_index": meas, "ctrl_index": ctrl,
+        "meas_of_ctrl": m_of_j, "u": u, "u_applied": u_applied, "ud_lo": ud, "ud_hi": ud,
+        "xd": X[run, m_of_j + 1] - X[run, ctrl + 1], "x_ss": x_ss, "u_ss": u_ss,
+    }  # fmt: skip
+    for name, value in values.items():
+        a[name][...] = value
+    return True

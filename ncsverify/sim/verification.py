@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ncsverify import _kernels
 from ncsverify.disturbance import feedback_box
 from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.trace import BatchTrace
@@ -48,6 +49,20 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
     U[:, 1:] = trace.u
     reach = design.a_max + design.b_max
     wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
+    if _kernels.use_numba():
+        loop = _kernels.load("ncsverify.sim._loop_numba")
+        if loop.einsum_order_holds(n):
+            # The same operations per run and sample, compiled (ncsverify.sim._loop_numba).
+            A, B, f, gains = design.prediction_tables()
+            c = np.ascontiguousarray
+            loop.verify(
+                X, U, c(trace.x_hat, dtype=float), c(trace.piece_hat, dtype=np.int64),
+                c(trace.frozen, dtype=bool), len(design.Ad), c(A), c(B), c(f),
+                c(gains.i_minus_power), c(gains.g), c(gains.f_cum), c(gains.rad_cum),
+                design.a_max, design.b_max, float(design.wu), wx_lo, wx_hi, pred_error,
+            )  # fmt: skip
+            trace.wx_lo, trace.wx_hi, trace.pred_error = wx_lo, wx_hi, pred_error
+            return trace
     for k in range(K):
         frozen = trace.frozen[:, k]
         Ad, Bd, fd, gains = design.prediction_model(trace.piece_hat[:, k], frozen)

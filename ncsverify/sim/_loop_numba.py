@@ -1,0 +1,285 @@
+"""The compiled closed loop (numba): :func:`ncsverify.sim.engine.simulate_loop` and
+:func:`ncsverify.sim.verification.add_verification` for one run at a time, every step.
+
+The engine's numpy loop runs over samples and pays its Python (~40 numpy calls, three frozen
+records) once per sample, whatever the batch: at R = 1 that is ~0.3 ms per sample around a few
+microseconds of arithmetic. :func:`run_loop` does the common case as one call per batch: per run
+and sample, the controller node (newest measurement, the nominal model's piece and the open-mode
+reading of docs/method.md §6.5, the box (11) over the history the controller holds, the support
+of W (12)), Problem 2 (the ramp (18), its data as ``build_problem2`` packs it, the exact solve of
+:mod:`ncsverify.control._problem2_numba`) and the plant's sub-steps (the drivetrain's regions and
+resets (28)–(29), or a single affine piece), writing into the trace's preallocated arrays.
+:func:`verify` derives the verifier's box (11) from the true history and the one-step
+prediction error (I4, I8) from the recorded loop, as a separate pass (docs/develop.md rule 12).
+
+**Bit identity.** The pieces are the compiled kernels the numpy path calls (same functions, per
+run), and what the numpy path does with numpy calls is done here in the order numpy does it.
+The one order that is not left to right is ``np.einsum``'s for a reduction of fewer than eight
+terms (``A_d x̂`` and the rows of ``P (x̂ − x_ss)``, ``Q_x (x̂ − x_ss)``): numpy's baseline SIMD
+loop keeps two partial sums, of the even and of the odd terms, and adds them at the end
+(:func:`dot_einsum_order`). That order belongs to the numpy build, so the engine checks it on
+the running numpy before it takes this path (:func:`einsum_order_holds`) and keeps the numpy
+loop otherwise. Each run is computed alone: its bits do not depend on the batch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ncsverify._disturbance_numba import feedback_box_run, support_pm_run
+from ncsverify.control._problem2_numba import scratch, solve_run
+from ncsverify.plant._drivetrain_numba import _piece, substeps_run
+
+__all__ = ["dot_einsum_order", "einsum_order_holds", "run_loop", "verify"]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def dot_einsum_order(a, b):
+    """``Σ_j a[j] b[j]`` (fewer than 8 terms) summed as ``np.einsum`` sums it on this numpy:
+    two lanes of partial sums (even and odd terms) from zero, added at the end."""
+    n = a.shape[0]
+    even = 0.0 + a[0] * b[0]
+    odd = 0.0
+    if n > 1:
+        odd = 0.0 + a[1] * b[1]
+    for j in range(2, n):
+        if j % 2 == 0:
+            even = even + a[j] * b[j]
+        else:
+            odd = odd + a[j] * b[j]
+    return 0.0 + (even + odd)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _dot_rows(a, x):
+    """(m, n), (m, n) -> (m,) :func:`dot_einsum_order` of each row pair (the self-check)."""
+    out = np.empty(a.shape[0])
+    for i in range(a.shape[0]):
+        out[i] = dot_einsum_order(a[i], x[i])
+    return out
+
+
+_ORDER_HOLDS: dict[int, bool] = {}
+
+
+def einsum_order_holds(n: int) -> bool:
+    """Whether :func:`dot_einsum_order` gives ``np.einsum``'s bits for ``n``-term products on
+    this numpy build (``"rij,rj->ri"`` and ``"rn,qn->rq"``, the two forms the numpy path uses),
+    on random data over a wide range of magnitudes; cached per ``n``."""
+    held = _ORDER_HOLDS.get(n)
+    if held is None:
+        held = False
+        if 1 <= n < 8:
+            rng = np.random.default_rng(n)
+            m = 64
+            scale = 10.0 ** rng.integers(-12, 12, (2, m, n, n))
+            A = rng.standard_normal((m, n, n)) * scale[0]
+            x = rng.standard_normal((m, n)) * scale[1, :, 0]
+            ok_a = np.array_equal(
+                np.einsum("rij,rj->ri", A, x),
+                _dot_rows(A.reshape(m * n, n), np.repeat(x, n, axis=0)).reshape(m, n),
+            )
+            P = A[0]
+            ok_p = np.array_equal(
+                np.einsum("rn,qn->rq", x, P),
+                _dot_rows(np.tile(P, (m, 1)), np.repeat(x, n, axis=0)).reshape(m, n),
+            )
+            held = bool(ok_a and ok_p)
+        _ORDER_HOLDS[n] = held
+    return held
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _abs_max_rows(d, M):
+    """``max_j |Σ_q M[j, q] d[q]|`` as ``np.abs(np.einsum("rn,qn->rq", d, M)).max(1)``
+    gives it for one run (NaN if any row is NaN, as ``ndarray.max``)."""
+    m = abs(dot_einsum_order(M[0], d))
+    nan = np.isnan(m)
+    for j in range(1, M.shape[0]):
+        v = abs(dot_einsum_order(M[j], d))
+        if v > m:
+            m = v
+        if np.isnan(v):
+            nan = True
+    return np.nan if nan else m
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _model_piece(x, regions, single):
+    """The nominal model's piece of ``x``: the drivetrain regions (28), or 0 for one piece."""
+    if single:
+        return 0
+    return _piece(x, regions)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def run_loop(
+    X, U, meas, ctrl, sc_arrival, changed, x_ss, u_ss,
+    model_regions, model_single, freeze, n_model_pieces, mA, mB, mf, imp, g, f_cum, rad_cum,
+    a_max, b_max, wu, P, px, qx, q_alpha, rw, lw, lb, root, root_pow, delta,
+    u_min, u_max, du_max, x_min, x_max, frac, max_rounds,
+    pA, pB, pf, table_row, plant_regions, region_row, plant_single, n_sub, piece0,
+    lam, ramp, lam_w, cost, status, fallback, ramp_k, work, piece_hat, piece, frozen,
+    wxc_lo, wxc_hi, bd_hat,
+):  # fmt: skip
+    """The closed loop of every run, every sample (the numpy loop of ``simulate_loop`` with
+    one control held over each whole sample).
+
+    Inputs: ``X`` (R, K+2, n) with slots 0 and 1 set to x0 (slot j+1 = x(t_j), filled here),
+    ``U`` (R, K+1) with slot 0 = u0 (slot j+1 = u_j, filled here); ``meas``, ``ctrl``,
+    ``sc_arrival`` (R, K) the precomputed timing (m_k, j_k, the sensor messages' arrival
+    samples); ``changed`` (R, K) where the reference changes; ``x_ss``, ``u_ss`` its steady
+    states. The controller node: the nominal model's ``model_regions`` (or ``model_single``),
+    ``freeze`` (pieces read open-mode), its prediction models ``mA, mB, mf`` and their gains
+    (11) (models ``0..n_model_pieces-1`` as is, the next as frozen), ``a_max``, ``b_max``,
+    ``wu``. Problem 2: ``P``, ``px``, ``qx``, ``q_alpha`` (α3 = q V), the weights, the ramp's
+    ``root`` = ρ^{1/M} and ``root_pow[k]`` = root^{k−1} (numpy's power), ``delta``, the bounds,
+    the solver's grid ``frac`` and ``max_rounds``. The plant: sub-step maps ``pA, pB, pf``
+    (T, pieces, ...) of table ``table_row[i]``, region rows, ``n_sub`` sub-steps per sample, the
+    initial pieces. Outputs: the trace's (R, K) and (R, K, n) arrays named as in ``BatchTrace``.
+    """
+    R = X.shape[0]
+    K = meas.shape[1]
+    n = X.shape[2]
+    p = P.shape[0]
+    reach = a_max + b_max
+    xw = np.empty((reach + 1, n))
+    uw = np.empty(reach + 1)
+    xh = np.empty(n)
+    dev = np.empty(n)
+    xs = np.empty(n)
+    y = np.empty(n)
+    center = np.empty(n)
+    vec = np.empty((5, n))
+    pr = np.empty(9)
+    ws = np.empty(2 * p)
+    buf = scratch(p, px.shape[0], frac.shape[0])
+    for i in range(R):
+        u_prev = U[i, 0]
+        lam_prev = 0.0
+        k_next = 1
+        pc = piece0[i]
+        t = table_row[i]
+        reg = plant_regions[region_row[i]]
+        for q in range(n):
+            xs[q] = X[i, 1, q]
+        for k in range(K):
+            # --- controller node at t_k (prediction_inputs) --------------------------------
+            m = meas[i, k]
+            for q in range(n):
+                xh[q] = X[i, m + 1, q]
+            mp = _model_piece(xh, model_regions, model_single)
+            fz = freeze[mp]
+            if fz:
+                xh[0] = 0.0  # the open-mode reading (docs/method.md §6.5)
+            mdl = mp + n_model_pieces if fz else mp
+            lo = max(0, k - reach)  # history slots lo..k hold indices lo−1..k−1
+            nw = k - lo + 1
+            for s in range(nw):
+                slot = lo + s
+                known = True
+                if slot > 0:  # slot 0 (index −1, x0) is known
+                    arrived = sc_arrival[i, slot - 1]
+                    known = arrived >= 0 and arrived <= k
+                for q in range(n):
+                    xw[s, q] = X[i, slot, q] if known else np.nan
+                uw[s] = U[i, slot]
+            feedback_box_run(xw[:nw], uw[:nw], nw, a_max, b_max, wu, imp[mdl], g[mdl],
+                             f_cum[mdl], rad_cum[mdl], wxc_lo[i, k], wxc_hi[i, k],
+                             center)  # fmt: skip
+            support_pm_run(P, mB[mdl], wu, wxc_lo[i, k], wxc_hi[i, k], ws)
+            # --- Problem 2 (OneStepMpc.problem, build_problem2) -----------------------------
+            if changed[i, k]:
+                kk = 1
+                lp = 0.0
+            else:
+                kk = k_next
+                lp = lam_prev
+            rmp = root * (lp + root_pow[kk] * delta)  # (18)
+            for q in range(n):
+                dev[q] = xh[q] - x_ss[i, k, q]
+            v_now = _abs_max_rows(dev, P)
+            for a in range(n):
+                x_pred = mf[mdl, a] + dot_einsum_order(mA[mdl, a], xh)
+                vec[0, a] = x_pred - x_ss[i, k, a]
+                vec[1, a] = mB[mdl, a]
+                vec[2, a] = x_pred
+                vec[3, a] = x_min[a]
+                vec[4, a] = x_max[a]
+            pr[0] = _abs_max_rows(dev, qx)
+            pr[1] = v_now
+            pr[2] = q_alpha * v_now
+            pr[3] = u_ss[i, k]
+            pr[4] = u_min
+            pr[5] = u_max
+            pr[6] = du_max
+            pr[7] = u_prev
+            pr[8] = rmp
+            u, c, lm, lmw, st, fb, wk = solve_run(vec, pr, ws, P, px, rw, lw, lb, frac,
+                                                  max_rounds, buf)  # fmt: skip
+            U[i, k + 1] = u
+            u_prev = u
+            lam_prev = lm
+            k_next = kk + 1
+            lam[i, k] = lm
+            ramp[i, k] = rmp
+            lam_w[i, k] = lmw
+            cost[i, k] = c
+            status[i, k] = st
+            fallback[i, k] = fb
+            ramp_k[i, k] = kk
+            work[i, k] = wk
+            piece_hat[i, k] = mp
+            frozen[i, k] = fz
+            for q in range(n):
+                bd_hat[i, k, q] = mB[mdl, q]
+            # --- actuator and plant over [t_k, t_{k+1}) -------------------------------------
+            ua = U[i, ctrl[i, k] + 1]
+            if plant_single:
+                for _ in range(n_sub):
+                    for a in range(n):
+                        acc = pA[t, 0, a, 0] * xs[0]
+                        for j in range(1, n):
+                            acc = acc + pA[t, 0, a, j] * xs[j]
+                        y[a] = acc + pB[t, 0, a] * ua + pf[t, 0, a]
+                    for a in range(n):
+                        xs[a] = y[a]
+            else:
+                pc = substeps_run(xs, ua, pc, n_sub, pA[t], pB[t], pf[t], reg, y)
+            for q in range(n):
+                X[i, k + 2, q] = xs[q]
+            piece[i, k] = pc
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def verify(X, U, x_hat, piece_hat, frozen, n_model_pieces, mA, mB, mf, imp, g, f_cum,
+           rad_cum, a_max, b_max, wu, wx_lo, wx_hi, pred_error):  # fmt: skip
+    """``add_verification`` for every run and sample: the box (11) from the true history and
+    the one-step prediction error, into ``wx_lo``, ``wx_hi``, ``pred_error`` (R, K, n).
+
+    ``X`` (R, K+2, n), ``U`` (R, K+1): the histories shifted by one (slot 0 = index −1);
+    ``x_hat``, ``piece_hat``, ``frozen``: the record; the models and gains as in
+    :func:`run_loop`.
+    """
+    R, K = piece_hat.shape
+    n = X.shape[2]
+    reach = a_max + b_max
+    xh = np.empty(n)
+    center = np.empty(n)
+    for i in range(R):
+        for k in range(K):
+            fz = frozen[i, k]
+            mdl = piece_hat[i, k] + n_model_pieces if fz else piece_hat[i, k]
+            lo = max(0, k - reach)
+            feedback_box_run(X[i, lo : k + 1], U[i, lo : k + 1], k - lo + 1, a_max, b_max, wu,
+                             imp[mdl], g[mdl], f_cum[mdl], rad_cum[mdl], wx_lo[i, k],
+                             wx_hi[i, k], center)  # fmt: skip
+            for q in range(n):
+                xh[q] = x_hat[i, k, q]
+            if fz:
+                xh[0] = 0.0
+            u = U[i, k + 1]
+            for a in range(n):
+                pred = (dot_einsum_order(mA[mdl, a], xh) + mB[mdl, a] * u) + mf[mdl, a]
+                pred_error[i, k, a] = X[i, k + 2, a] - pred
