@@ -21,6 +21,8 @@ measured by ``python -m benchmarks``), later processes load the cached machine c
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -51,13 +53,78 @@ def _terms_at(S, C, cnt, u, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _update_active(s, c, smax, smin, cmax, cmin):
+    """One active line ``(s, c)`` into the support state: the largest / smallest slope, ties
+    to the largest intercept (the reference's order of comparisons)."""
+    if s > smax:
+        smax = s
+        cmax = c
+    elif s == smax and c > cmax:
+        cmax = c
+    if s < smin:
+        smin = s
+        cmin = c
+    elif s == smin and c > cmin:
+        cmin = c
+    return smax, smin, cmax, cmin
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _evaluate_at(S, C, cnt, x, abc):
+    """``(f, f'(x+), f'(x−), c+, c−)`` at ``x``: the four terms' maxima summed, and the slopes
+    and intercepts of their supporting lines (per term over the lines attaining the maximum).
+
+    One pass per term: the state restarts (as from no line) whenever a line exceeds the
+    maximum so far, and takes every line equal to it, in index order; that is the reference's
+    second pass over the lines equal to the final maximum, without recomputing them. A NaN
+    first line is a NaN maximum that no line equals (no active line), as in the reference."""
+    a4, b4, c4, d4, e4 = abc[:4], abc[4:8], abc[8:12], abc[12:16], abc[16:20]
+    for t in range(4):
+        m = S[t, 0] * x + C[t, 0]
+        smax = -_INF
+        smin = _INF
+        cmax = -_INF
+        cmin = -_INF
+        if m == m:
+            smax, smin, cmax, cmin = _update_active(S[t, 0], C[t, 0], smax, smin, cmax, cmin)
+        for j in range(1, cnt[t]):
+            v = S[t, j] * x + C[t, j]
+            if v > m:
+                m = v
+                smax, smin, cmax, cmin = _update_active(S[t, j], C[t, j], -_INF, _INF, -_INF,
+                                                        -_INF)  # fmt: skip
+            elif v == m:
+                smax, smin, cmax, cmin = _update_active(S[t, j], C[t, j], smax, smin, cmax,
+                                                        cmin)  # fmt: skip
+        a4[t] = m
+        b4[t] = smax
+        c4[t] = smin
+        d4[t] = cmax
+        e4[t] = cmin
+    return (_sum4(a4[0], a4[1], a4[2], a4[3]), _sum4(b4[0], b4[1], b4[2], b4[3]),
+            _sum4(c4[0], c4[1], c4[2], c4[3]), _sum4(d4[0], d4[1], d4[2], d4[3]),
+            _sum4(e4[0], e4[1], e4[2], e4[3]))  # fmt: skip
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _same_bits(x, y):
+    """``x`` and ``y`` are the same float, signed zeros told apart (NaN never)."""
+    return x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
     """Scalar version of minimize_pwl_sum for one run: (u, f, converged, rounds). ``f, dp, dm,
     cp, cm, pts`` (grid + 1) and ``abc`` (20) are scratch. ``cp``, ``cm``: intercept sums of the
     supporting lines (per term the active line of largest / smallest slope, ties to the largest
-    intercept), gathered in the same pass as the slopes."""
+    intercept), gathered in the same pass as the slopes.
+
+    A round uses the points up to the first with ``f'(+) ≥ 0`` and that point's predecessor
+    only, so the points after it are not evaluated; the next round's bracket ends are this
+    round's two points, so their values are carried over (when the new end is the same float:
+    the values are a function of the point). Same answers as evaluating every point."""
     grid = frac.shape[0] - 1
-    a4, b4, c4, d4, e4 = abc[:4], abc[4:8], abc[8:12], abc[12:16], abc[16:20]
+    a4, b4 = abc[:4], abc[4:8]
     for t in range(4):
         ms = abs(S[t, 0])
         mc = abs(C[t, 0])
@@ -75,47 +142,24 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
     b = hi
     u_best = a
     f_best = 0.0
+    # The previous round's evaluations at the new bracket's ends (x, f, f'+, f'−, c+, c−).
+    lo_x = hi_x = np.nan
+    lo_v = hi_v = (0.0, 0.0, 0.0, 0.0, 0.0)
     for rnd in range(max_rounds):
         for g in range(grid + 1):
             pts[g] = a + (b - a) * frac[g]
         pts[grid] = b
-        for g in range(grid + 1):
-            x = pts[g]
-            for t in range(4):
-                m = S[t, 0] * x + C[t, 0]
-                for j in range(1, cnt[t]):
-                    v = S[t, j] * x + C[t, j]
-                    if v > m:
-                        m = v
-                smax = -_INF
-                smin = _INF
-                cmax = -_INF
-                cmin = -_INF
-                for j in range(cnt[t]):
-                    if S[t, j] * x + C[t, j] == m:
-                        if S[t, j] > smax:
-                            smax = S[t, j]
-                            cmax = C[t, j]
-                        elif S[t, j] == smax and C[t, j] > cmax:
-                            cmax = C[t, j]
-                        if S[t, j] < smin:
-                            smin = S[t, j]
-                            cmin = C[t, j]
-                        elif S[t, j] == smin and C[t, j] > cmin:
-                            cmin = C[t, j]
-                a4[t] = m
-                b4[t] = smax
-                c4[t] = smin
-                d4[t] = cmax
-                e4[t] = cmin
-            f[g] = _sum4(a4[0], a4[1], a4[2], a4[3])
-            dp[g] = _sum4(b4[0], b4[1], b4[2], b4[3])
-            dm[g] = _sum4(c4[0], c4[1], c4[2], c4[3])
-            cp[g] = _sum4(d4[0], d4[1], d4[2], d4[3])
-            cm[g] = _sum4(e4[0], e4[1], e4[2], e4[3])
         ir = grid
         found = False
         for g in range(grid + 1):
+            x = pts[g]
+            if g == 0 and _same_bits(x, lo_x):
+                v = lo_v
+            elif g == grid and _same_bits(x, hi_x):
+                v = hi_v
+            else:
+                v = _evaluate_at(S, C, cnt, x, abc)
+            f[g], dp[g], dm[g], cp[g], cm[g] = v
             if dp[g] >= 0:
                 ir = g
                 found = True
@@ -157,6 +201,9 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
             u_best = ua if fa <= fb else ub
         if done:
             return u_best, f_best, True, rnd + 1
+        lo_x, hi_x = ua, ub
+        lo_v = (f[il], dp[il], dm[il], cp[il], cm[il])
+        hi_v = (f[ir], dp[ir], dm[ir], cp[ir], cm[ir])
         a = ua
         b = ub
     return u_best, f_best, False, max_rounds
