@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ncsverify._disturbance_numba import feedback_box_run, support_pm_run
+from ncsverify._disturbance_numba import support_pm_run
 from ncsverify.control._problem2_numba import scratch, solve_run
 from ncsverify.plant._drivetrain_numba import _piece, substeps_run
 
@@ -114,6 +114,79 @@ def _model_piece(x, regions, single):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _box(X, U, k, a, b, w, arrival, check_known, imp, g, f_cum, rad_cum, key0, lo, hi, center,
+         pre, ckey, cval):  # fmt: skip
+    """The box (11) at step ``k`` of one run: :func:`ncsverify._disturbance_numba.feedback_box_run`
+    on the window of history slots ``max(0, k − a − b) .. k`` of ``X`` (K+2, n), ``U`` (K+1),
+    with the same value for every pair, computed with less work across the steps of a run.
+
+    Slot ``h`` holds ``x_{h−1}`` and ``u_{h−1}``; pair ``(a', b')`` uses the state of slot
+    ``h = k + 1 − a' − b'`` and the controls of slots ``h .. k − a'``. ``check_known``: the
+    state of slot ``h ≥ 1`` counts only if its message arrived by ``k`` (``arrival`` (K,), the
+    controller's history; else every slot counts, the verifier's true history). The input sum
+    of (11) is formed per ``a'`` as the reference's running sum over ``b'`` (the same terms in
+    the same order, its zero controls beyond ``b'`` included), and ``(I − A_d^{b'}) x`` is kept
+    per ``(b', h)`` while the model (``key0``, the model index, and ``h``) is the same
+    (``ckey`` (b, a+1), ``cval`` (b, a+1, n); ``-1`` keys at the start of a run). The hull
+    starts at 0 and takes strict minima and maxima, so its bits do not depend on the order of
+    the pairs. ``pre`` (n,) and ``center`` (n,) are scratch.
+    """
+    n = X.shape[1]
+    for q in range(n):
+        lo[q] = 0.0
+        hi[q] = 0.0
+    for ap in range(a + 1):
+        u_valid = True
+        for bp in range(1, b + 1):
+            h = k + 1 - ap - bp
+            if h < 0:
+                break  # an index before the pre-start slot (its controls are before it too)
+            u_h = U[h]
+            if not np.isfinite(u_h):
+                u_valid = False
+            if bp == 1:
+                for q in range(n):
+                    pre[q] = g[0, q] * u_h
+            else:
+                for q in range(n):
+                    pre[q] = pre[q] + g[bp - 1, q] * u_h
+            if not u_valid:
+                continue
+            if check_known and h > 0:
+                arrived = arrival[h - 1]
+                if not (arrived >= 0 and arrived <= k):
+                    continue
+            valid = True
+            for q in range(n):
+                if not np.isfinite(X[h, q]):
+                    valid = False
+            if not valid:
+                continue
+            ring = h % (a + 1)
+            key = h * 1000003 + key0
+            if ckey[bp - 1, ring] != key:
+                for q in range(n):
+                    s = imp[bp - 1, q, 0] * X[h, 0]
+                    for j in range(1, n):
+                        s = s + imp[bp - 1, q, j] * X[h, j]
+                    cval[bp - 1, ring, q] = s
+                ckey[bp - 1, ring] = key
+            for q in range(n):
+                t = pre[q]
+                for lag in range(bp, b):
+                    t = t + g[lag, q] * 0.0
+                center[q] = cval[bp - 1, ring, q] - t - f_cum[bp - 1, q]
+            for q in range(n):
+                rad = rad_cum[bp - 1, q] * w
+                v = center[q] - rad
+                if v < lo[q]:
+                    lo[q] = v
+                v = center[q] + rad
+                if v > hi[q]:
+                    hi[q] = v
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def run_loop(
     X, U, meas, ctrl, sc_arrival, changed, x_ss, u_ss,
     model_regions, model_single, freeze, n_model_pieces, mA, mB, mf, imp, g, f_cum, rad_cum,
@@ -143,10 +216,10 @@ def run_loop(
     K = meas.shape[1]
     n = X.shape[2]
     p = P.shape[0]
-    reach = a_max + b_max
-    xw = np.empty((reach + 1, n))
-    uw = np.empty(reach + 1)
     xh = np.empty(n)
+    pre = np.empty(n)
+    ckey = np.empty((max(b_max, 1), a_max + 1), dtype=np.int64)
+    cval = np.empty((max(b_max, 1), a_max + 1, n))
     dev = np.empty(n)
     xs = np.empty(n)
     y = np.empty(n)
@@ -156,6 +229,7 @@ def run_loop(
     ws = np.empty(2 * p)
     buf = scratch(p, px.shape[0], frac.shape[0])
     for i in range(R):
+        ckey[:] = -1
         u_prev = U[i, 0]
         lam_prev = 0.0
         k_next = 1
@@ -174,20 +248,10 @@ def run_loop(
             if fz:
                 xh[0] = 0.0  # the open-mode reading (docs/method.md §6.5)
             mdl = mp + n_model_pieces if fz else mp
-            lo = max(0, k - reach)  # history slots lo..k hold indices lo−1..k−1
-            nw = k - lo + 1
-            for s in range(nw):
-                slot = lo + s
-                known = True
-                if slot > 0:  # slot 0 (index −1, x0) is known
-                    arrived = sc_arrival[i, slot - 1]
-                    known = arrived >= 0 and arrived <= k
-                for q in range(n):
-                    xw[s, q] = X[i, slot, q] if known else np.nan
-                uw[s] = U[i, slot]
-            feedback_box_run(xw[:nw], uw[:nw], nw, a_max, b_max, wu, imp[mdl], g[mdl],
-                             f_cum[mdl], rad_cum[mdl], wxc_lo[i, k], wxc_hi[i, k],
-                             center)  # fmt: skip
+            # The box (11) from the history the controller holds (received measurements).
+            _box(X[i], U[i], k, a_max, b_max, wu, sc_arrival[i], True, imp[mdl], g[mdl],
+                 f_cum[mdl], rad_cum[mdl], mdl, wxc_lo[i, k], wxc_hi[i, k], center, pre, ckey,
+                 cval)  # fmt: skip
             support_pm_run(P, mB[mdl], wu, wxc_lo[i, k], wxc_hi[i, k], ws)
             # --- Problem 2 (OneStepMpc.problem, build_problem2) -----------------------------
             if changed[i, k]:
@@ -264,17 +328,20 @@ def verify(X, U, x_hat, piece_hat, frozen, n_model_pieces, mA, mB, mf, imp, g, f
     """
     R, K = piece_hat.shape
     n = X.shape[2]
-    reach = a_max + b_max
     xh = np.empty(n)
     center = np.empty(n)
+    pre = np.empty(n)
+    ckey = np.empty((max(b_max, 1), a_max + 1), dtype=np.int64)
+    cval = np.empty((max(b_max, 1), a_max + 1, n))
+    none = np.empty(0, dtype=np.int64)
     for i in range(R):
+        ckey[:] = -1
         for k in range(K):
             fz = frozen[i, k]
             mdl = piece_hat[i, k] + n_model_pieces if fz else piece_hat[i, k]
-            lo = max(0, k - reach)
-            feedback_box_run(X[i, lo : k + 1], U[i, lo : k + 1], k - lo + 1, a_max, b_max, wu,
-                             imp[mdl], g[mdl], f_cum[mdl], rad_cum[mdl], wx_lo[i, k],
-                             wx_hi[i, k], center)  # fmt: skip
+            _box(X[i], U[i], k, a_max, b_max, wu, none, False, imp[mdl], g[mdl], f_cum[mdl],
+                 rad_cum[mdl], mdl, wx_lo[i, k], wx_hi[i, k], center, pre, ckey,
+                 cval)  # fmt: skip
             for q in range(n):
                 xh[q] = x_hat[i, k, q]
             if fz:

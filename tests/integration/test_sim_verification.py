@@ -4,8 +4,8 @@ The loop records what the controller, actuator and plant did; the box (11) from 
 (I4) and the one-step prediction error (I8) are derived from that record by
 :func:`ncsverify.sim.verification.add_verification`. Checked here: the loop computes neither (it
 runs with the post-pass's kernel disabled and calls the box kernel once per step, for the
-controller's own box), it records the same bits as the full simulation, and the derived box
-equals a brute-force enumeration of (11) over the true history.
+controller's own box, or runs as the compiled closed loop), it records the same bits as the full
+simulation, and the derived box equals a brute-force enumeration of (11) over the true history.
 """
 
 import numpy as np
@@ -14,8 +14,10 @@ import pytest
 import ncsverify.disturbance
 import ncsverify.sim.controller_node
 import ncsverify.sim.verification
+from ncsverify._kernels import kernels
 from ncsverify.errors import ConfigError
 from ncsverify.plant import Propagator, double_integrator
+from ncsverify.sim import _loop_numba
 from ncsverify.sim.controller_node import design_controller
 from ncsverify.sim.engine import LoopSettings, simulate, simulate_loop
 from ncsverify.sim.trace import VERIFICATION_VECTORS
@@ -40,8 +42,9 @@ def _loop(function, fidelity):
     )  # fmt: skip
 
 
+@pytest.mark.parametrize("choice", ["numpy", "numba"])
 @pytest.mark.parametrize("fidelity", ["sampled", "on-arrival"])
-def test_the_loop_computes_no_verification_quantity(monkeypatch, fidelity):
+def test_the_loop_computes_no_verification_quantity(monkeypatch, fidelity, choice):
     full = _loop(simulate, fidelity)
     calls = []
     box = ncsverify.sim.controller_node.feedback_box
@@ -56,8 +59,19 @@ def test_the_loop_computes_no_verification_quantity(monkeypatch, fidelity):
     monkeypatch.setattr(ncsverify.sim.controller_node, "feedback_box", controller_box)
     monkeypatch.setattr(ncsverify.sim.verification, "feedback_box", disabled)
     monkeypatch.setattr(ncsverify.disturbance, "feedback_box", disabled)
-    loop = _loop(simulate_loop, fidelity)
-    assert len(calls) == K  # the controller's own box (12), nothing else
+    # The compiled closed loop (sampled, numba) computes the controller's box itself, and the
+    # verifier's pass is not called either.
+    monkeypatch.setattr(_loop_numba, "verify", disabled)
+    compiled = []
+    run_loop = _loop_numba.run_loop
+    monkeypatch.setattr(_loop_numba, "run_loop", lambda *a: (compiled.append(1), run_loop(*a)))
+    with kernels(choice):
+        loop = _loop(simulate_loop, fidelity)
+    if choice == "numba" and fidelity == "sampled":
+        assert compiled == [1] and calls == []
+    else:
+        assert compiled == []
+        assert len(calls) == K  # the controller's own box (12), nothing else
     assert not set(VERIFICATION_VECTORS) & set(loop.arrays)  # not left as uninitialised memory
     assert set(full.arrays) == set(loop.arrays) | set(VERIFICATION_VECTORS)
     assert np.abs(loop.u).max() > 0  # the loop really acts
