@@ -260,3 +260,24 @@ def test_compiled_loop_is_off_with_numpy_kernels():
         simulate_loop(DT_DESIGNS[15000.0], Propagator(DT, substep_s=5e-4),
                       settings=LoopSettings(), **_launch(1, 10, 0))  # fmt: skip
     assert calls == []
+
+
+@pytest.mark.parametrize("kind", ["mpc", "baseline"])
+def test_compiled_verification_of_a_numpy_loop_is_the_numpy_bits(kind):
+    # On-arrival switches (and the baseline controller) keep the numpy loop; the verifier's
+    # pass (the box (11) from the true history, the prediction error) is compiled for any
+    # trace and gives the reference's bits.
+    design = DT_DESIGNS[15000.0]
+    if kind == "baseline":
+        design = design_controller(DT, Ts_s=TS, design_reference=30.0, tau_max_sc_s=TAU,
+                                   tau_max_ca_s=TAU, kind="baseline")  # fmt: skip
+    verified = []
+    with pytest.MonkeyPatch.context() as mp:
+        verify = _loop_numba.verify
+        mp.setattr(_loop_numba, "verify", lambda *a: (verified.append(1), verify(*a)))
+        with counting_compiled_calls() as calls:
+            got, want = _both(design, Propagator(DT, substep_s=5e-4),
+                              settings=LoopSettings(fidelity="on-arrival"),
+                              **_launch(3, 150, 5))  # fmt: skip
+    assert calls == [] and verified == [1]
+    _assert_same_traces(got, want)
