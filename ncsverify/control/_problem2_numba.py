@@ -184,8 +184,10 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
                 uc = ua
             uc = min(max(uc, ua), ub)
             lower = min(sa * uc + ca, sb * uc + cb)
-        _terms_at(S, C, cnt, uc, a4)
-        f_c = _sum4(a4[0], a4[1], a4[2], a4[3])
+        f_c = fb  # a kink needs no f(u_c) (it is f(u_b)): done, and f_best = f_b
+        if not kink:
+            _terms_at(S, C, cnt, uc, a4)
+            f_c = _sum4(a4[0], a4[1], a4[2], a4[3])
         tol = 16.0 * _EPS * (s_mag * abs(uc) + c_mag)
         done = (
             kink
