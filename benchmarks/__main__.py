@@ -5,7 +5,7 @@ Usage::
     python -m benchmarks                 # everything (the campaign figures take several minutes)
     python -m benchmarks --quick         # a subset: solver, engine, small campaigns (~2 min)
     python -m benchmarks --only control  # some modules only (control, network, sim, startup,
-                                         # campaign, verdicts, estimate)
+                                         # campaign, verdicts, estimate, loop)
     python -m benchmarks --record        # also write this run as the baselines (baselines.json)
     python -m benchmarks --json out.json # also write the figures as JSON
     python -m benchmarks --show out.json # print a saved run against the baselines (no run)
@@ -35,7 +35,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 BASELINES = HERE / "baselines.json"
-MODULES = ("control", "network", "sim", "startup", "campaign", "verdicts", "estimate")
+MODULES = ("control", "network", "sim", "startup", "campaign", "verdicts", "estimate", "loop")
 
 #: Targets: figure -> (comparison, bound). The quick mode's 1-/2-worker ratio (200 runs of
 #: 2 s, a few seconds each) is printed without one: its fixed start-up cost dominates; the
@@ -51,6 +51,15 @@ TARGETS: dict[str, tuple[str, float]] = {
     "campaign:campaign_10000x2s_peak_rss": ("<=", 2048.0),
     "campaign:quick_on_arrival_over_sampled": ("<=", 3.0),
     "startup:numba_cold_compile": ("<=", 60.0),
+    # The whole loop against its solver and the baseline (bench_loop: both trees in one run).
+    "loop:paper_1000_loop_over_exact_solve": ("<=", 3.0),
+    "loop:paper_1000_speedup_over_base_jobs2": (">=", 3.0),
+    "loop:paper_1000_speedup_jobs2_over_jobs1": (">=", 1.8),
+    "loop:batch32x2000_total": ("<=", 0.25),
+    "loop:batch32x2000_simulate": ("<=", 0.25),
+    "loop:single2000_total": ("<=", 0.1),
+    "loop:single2000_simulate": ("<=", 0.1),
+    "loop:peak_rss_10000x2s": ("<=", 2048.0),
     # The sequential gate's error rates must stay within the declared α = β = 0.05 (exactly, by
     # dynamic programming; the simulated rates' intervals must cover the exact ones).
     "verdicts:exact_wrong_decision_at_p0": ("<=", 0.05),

@@ -47,9 +47,12 @@ CAMPAIGN = ROOT / "campaigns" / "paper-acceleration.toml"
 PAIRS = 5  # alternating 1-worker / 2-worker runs of the 1,000-run campaign
 
 
-def campaign_text(*, runs: int, fidelity: str = "sampled", duration_s: float | None = None) -> str:
-    """The paper-acceleration campaign with ``runs``, ``fidelity`` and optionally a duration."""
-    text = CAMPAIGN.read_text()
+def campaign_text(
+    *, runs: int, fidelity: str = "sampled", duration_s: float | None = None, root: Path = ROOT
+) -> str:
+    """The paper-acceleration campaign of the tree ``root`` with ``runs``, ``fidelity`` and
+    optionally a duration."""
+    text = (root / CAMPAIGN.relative_to(ROOT)).read_text()
     text, n1 = re.subn(r"(?m)^runs = \d+", f"runs = {int(runs)}", text)
     text, n2 = re.subn(r'(?m)^fidelity = "[^"]*"', f'fidelity = "{fidelity}"', text)
     if n1 != 1 or n2 != 1:
@@ -89,16 +92,21 @@ def _tree_rss_bytes(pid: int) -> int:
     return total
 
 
-def run_cli(text: str, *, jobs: int) -> dict:
-    """Run one campaign through the CLI; wall time (s), peak tree RSS (bytes), exit code."""
+def run_cli(text: str, *, jobs: int, root: Path = ROOT) -> dict:
+    """Run one campaign through the CLI; wall time (s), peak tree RSS (bytes), exit code.
+
+    ``root``: the source tree whose ncsverify runs (another one, e.g. a baseline's checkout, is
+    put first on ``PYTHONPATH`` and made the working directory; this interpreter's packages)."""
     with tempfile.TemporaryDirectory(prefix="ncsv-bench-") as tmp:
         path = Path(tmp) / "campaign.toml"
         path.write_text(text)
         cmd = [sys.executable, "-m", "ncsverify", "run", str(path), "--jobs", str(jobs),
                "--out", str(Path(tmp) / "out"), "--no-report"]  # fmt: skip
         env = {**os.environ, "CI": "1"}  # no progress bar
+        if root != ROOT:
+            env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+        proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE)  # fmt: skip
         peak = 0
         while proc.poll() is None:
