@@ -103,6 +103,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from ncsverify import _kernels
 from ncsverify.control.problem2 import Status
 from ncsverify.disturbance import delay_steps
 from ncsverify.sim.references import segment_bounds
@@ -426,16 +427,47 @@ def _masked(raw: np.ndarray, applies: npt.ArrayLike | None = None) -> np.ndarray
     return out if applies is None else np.where(applies, out, np.nan)
 
 
-def _frozen_coordinates(tr: BatchTrace) -> np.ndarray:
-    """(R, K, n) mask of coordinates the open-mode prediction does not model.
+_KERNEL_MODULE = "ncsverify._invariants_numba"
 
-    See docs/method.md §6.5."""
+
+def _frozen_coordinates(tr: BatchTrace) -> np.ndarray:
+    """(R, K, n) mask of coordinates the open-mode prediction does not model: x1 where the
+    open-mode reading was used (docs/method.md §6.5; the compiled kernels skip the same)."""
     return tr.frozen[..., None] & (np.arange(tr.xd.shape[2]) == 0)
 
 
 def _state_magnitude(tr: BatchTrace) -> np.ndarray:
     """(R, 1, n): each state coordinate's largest finite magnitude over the run."""
+    if _kernels.use_numba():
+        return _kernels.load(_KERNEL_MODULE).state_magnitude(tr.X)[:, None, :]
     return np.abs(np.where(np.isfinite(tr.X), tr.X, 0.0)).max(axis=1, keepdims=True)
+
+
+class _Shared:
+    """What several invariants of one :func:`check_invariants` call read, computed once: the
+    state magnitudes (I4, I8), each sample's reference segment (I6, I6_tracking, I10) and the
+    segments I10 finds unreachable (I6, I6_tracking)."""
+
+    def __init__(self, tr: BatchTrace) -> None:
+        self.tr = tr
+        self._state: np.ndarray | None = None
+        self._segments: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._unreachable: dict[float, np.ndarray] = {}
+
+    def unreachable(self, ctx: InvariantContext, tolerance: float) -> np.ndarray:
+        if tolerance not in self._unreachable:
+            self._unreachable[tolerance] = _unreachable(self.tr, ctx, tolerance, self)
+        return self._unreachable[tolerance]
+
+    def state(self) -> np.ndarray:
+        if self._state is None:
+            self._state = _state_magnitude(self.tr)
+        return self._state
+
+    def segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._segments is None:
+            self._segments = _segment_duration_s(self.tr)
+        return self._segments
 
 
 def _box_margin(value, lo, hi, skip, width=None, state=None) -> np.ndarray:
@@ -450,7 +482,8 @@ def _box_margin(value, lo, hi, skip, width=None, state=None) -> np.ndarray:
     """
     scale = _coordinate_scale(value, hi - lo if width is None else width, skip, state)
     per = np.where(skip, np.inf, np.minimum(value - lo, hi - value) / scale)
-    return per.min(axis=-1)
+    # + 0.0: a zero margin is +0 whatever order the reduction took (the kernels do the same).
+    return per.min(axis=-1) + 0.0
 
 
 def _coordinate_scale(value, width, skip, state=None) -> np.ndarray:
@@ -482,10 +515,16 @@ def _i3(tr: BatchTrace) -> np.ndarray:
     return _masked(tr.wu - np.maximum(np.abs(tr.ud_lo), np.abs(tr.ud_hi)))
 
 
-def _i4(tr: BatchTrace) -> np.ndarray:
+def _i4(tr: BatchTrace, shared: _Shared) -> np.ndarray:
     wx_lo, wx_hi, _ = tr.verification_vectors()
+    if _kernels.use_numba():
+        kernel = _kernels.load(_KERNEL_MODULE)
+        state = shared.state()[:, 0, :]
+        scale = kernel.coordinate_scale(tr.xd, wx_lo, wx_hi, wx_lo, 0.0, False, tr.frozen, state,
+                                        _WIDTH_FLOOR, _STATE_FLOOR)  # fmt: skip
+        return _masked(kernel.box_margin(tr.xd, wx_lo, wx_hi, tr.frozen, scale))
     return _masked(
-        _box_margin(tr.xd, wx_lo, wx_hi, _frozen_coordinates(tr), state=_state_magnitude(tr))
+        _box_margin(tr.xd, wx_lo, wx_hi, _frozen_coordinates(tr), state=shared.state())
     )
 
 
@@ -506,18 +545,21 @@ def _segment_duration_s(tr: BatchTrace) -> tuple[np.ndarray, np.ndarray, np.ndar
     return start, end, (end - start + 1) * tr.Ts_s
 
 
-def _unreachable(tr: BatchTrace, ctx: InvariantContext, tolerance: float) -> np.ndarray:
+def _unreachable(
+    tr: BatchTrace, ctx: InvariantContext, tolerance: float, shared: _Shared
+) -> np.ndarray:
     """(R, K) bool: the sample's segment is one I10 finds unreachable (margin < −tolerance)."""
     if ctx.reach_time_s is None:
         return np.zeros(tr.reference.shape, dtype=bool)
-    start, _, duration = _segment_duration_s(tr)
+    start, _, duration = shared.segments()
     need = np.take_along_axis(np.asarray(ctx.reach_time_s, dtype=float), start, axis=1)
     with np.errstate(invalid="ignore"):
         return ~np.isnan(need) & ~(duration - need >= -tolerance)
 
 
 def _settled_window(
-    tr: BatchTrace, ctx: InvariantContext, window_s: float, reach_tolerance: float
+    tr: BatchTrace, ctx: InvariantContext, window_s: float, reach_tolerance: float,
+    shared: _Shared,
 ) -> np.ndarray:
     """(R, K) bool: the last ``window_s`` of every reachable segment at least that long.
 
@@ -525,26 +567,29 @@ def _settled_window(
     is out of the actuator's authority (module docstring).
     """
     window = max(1, round(window_s / tr.Ts_s))
-    start, end, _ = _segment_duration_s(tr)
+    start, end, _ = shared.segments()
     idx = np.arange(tr.reference.shape[1])
     in_window = ((end - idx) < window) & ((end - start + 1) >= window)
-    return in_window & ~_unreachable(tr, ctx, reach_tolerance)
+    return in_window & ~shared.unreachable(ctx, reach_tolerance)
 
 
-def _i6(tr: BatchTrace, ctx: InvariantContext, opts, reach_tolerance: float) -> np.ndarray:
+def _i6(
+    tr: BatchTrace, ctx: InvariantContext, opts, reach_tolerance: float, shared: _Shared
+) -> np.ndarray:
     tol = opts["lambda_tolerance"]
     lam_margin = (tol - tr.lam) / max(tol, _TINY)
     # The baseline has no λ* (no ramp): I6 does not apply to it.
-    applies = _settled_window(tr, ctx, opts["window_s"], reach_tolerance) & _has_ramp(tr)
+    applies = _settled_window(tr, ctx, opts["window_s"], reach_tolerance, shared) & _has_ramp(tr)
     return _masked(lam_margin, applies)
 
 
 def _i6_tracking(
-    tr: BatchTrace, ctx: InvariantContext, opts, reach_tolerance: float
+    tr: BatchTrace, ctx: InvariantContext, opts, reach_tolerance: float, shared: _Shared
 ) -> np.ndarray:
     tol = opts["tracking_tolerance"]
     track_margin = (tol - np.abs(ctx.output[:, 1:] - tr.reference)) / max(tol, _TINY)
-    return _masked(track_margin, _settled_window(tr, ctx, opts["window_s"], reach_tolerance))
+    window = _settled_window(tr, ctx, opts["window_s"], reach_tolerance, shared)
+    return _masked(track_margin, window)
 
 
 def _i7(tr: BatchTrace) -> np.ndarray:
@@ -556,20 +601,27 @@ def _i7(tr: BatchTrace) -> np.ndarray:
 _I8_BLOCK_ELEMENTS = 2_000_000
 
 
-def _i8(tr: BatchTrace) -> np.ndarray:
+def _i8(tr: BatchTrace, shared: _Shared) -> np.ndarray:
     """Max over s ∈ [−w, w] of the box margin of e − B_d s: e ∈ W iff it is ≥ 0.
 
     Per coordinate the distances to the two faces are lines in s, so the margin is the lower
     envelope of 2n lines, a concave function; its maximum over the interval lies at an end or
     where two lines cross. Evaluating the envelope at those candidates is exact (no bisection
-    tolerance), in blocks of steps to bound memory.
+    tolerance). The numpy reference below works in blocks of steps to bound memory; the
+    compiled kernel (:mod:`ncsverify._invariants_numba`) step by step per run, the same bits.
     """
     e, lo, hi = tr.verification_vectors()[2], tr.wxc_lo, tr.wxc_hi
     Bd = tr.Bd_hat
     w = tr.wu
+    if _kernels.use_numba():
+        kernel = _kernels.load(_KERNEL_MODULE)
+        scale = kernel.coordinate_scale(e, lo, hi, Bd, float(w), True, tr.frozen,
+                                        shared.state()[:, 0, :], _WIDTH_FLOOR, _STATE_FLOOR)
+        best = kernel.i8_maximin(e, lo, hi, Bd, float(w), tr.frozen, scale)  # fmt: skip
+        return _masked(best, None if e.shape[2] > 1 else ~tr.frozen)
     frozen = _frozen_coordinates(tr)
     # W = B_d Wu ⊕ box: its extent per coordinate, for the scale of _box_margin.
-    scale = _coordinate_scale(e, hi - lo + 2 * w * np.abs(Bd), frozen, _state_magnitude(tr))
+    scale = _coordinate_scale(e, hi - lo + 2 * w * np.abs(Bd), frozen, shared.state())
     R, K, n = e.shape
     L = 2 * n
     i, j = np.triu_indices(L, 1)
@@ -593,7 +645,7 @@ def _i8(tr: BatchTrace) -> np.ndarray:
         cand = np.concatenate([ends, cross], axis=-1)  # (R, k, C)
         with np.errstate(invalid="ignore"):
             envelope = (ak[..., None, :] + bk[..., None, :] * cand[..., :, None]).min(axis=-1)
-        best[:, ks] = envelope.max(axis=-1)
+        best[:, ks] = envelope.max(axis=-1) + 0.0  # a zero margin is +0 (as in _box_margin)
     return _masked(best, np.asarray(~frozen.all(axis=-1)))
 
 
@@ -606,11 +658,11 @@ def _i9(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
     return _masked(np.minimum(ca, sc))
 
 
-def _i10(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
+def _i10(tr: BatchTrace, ctx: InvariantContext, shared: _Shared) -> np.ndarray:
     if ctx.reach_time_s is None:
         return np.full(tr.reference.shape, np.nan)
     need = np.asarray(ctx.reach_time_s, dtype=float)
-    _, _, duration = _segment_duration_s(tr)
+    _, _, duration = shared.segments()
     # Margin at each evaluated segment's first sample; a segment never reached reads −inf.
     return np.where(np.isnan(need), np.nan, duration - need)
 
@@ -645,18 +697,21 @@ def check_invariants(
     """
     opts = resolve_options(options)
     reach_tol = opts["I10"]["tolerance"]
+    shared = _Shared(trace)
     compute = {
         "I1": lambda: _i1(trace, context),
         "I2": lambda: _i2(trace, context),
         "I3": lambda: _i3(trace),
-        "I4": lambda: _i4(trace),
+        "I4": lambda: _i4(trace, shared),
         "I5": lambda: _i5(trace),
-        "I6": lambda: _i6(trace, context, opts["I6"], reach_tol),
-        "I6_tracking": lambda: _i6_tracking(trace, context, opts["I6_tracking"], reach_tol),
+        "I6": lambda: _i6(trace, context, opts["I6"], reach_tol, shared),
+        "I6_tracking": lambda: _i6_tracking(
+            trace, context, opts["I6_tracking"], reach_tol, shared
+        ),
         "I7": lambda: _i7(trace),
-        "I8": lambda: _i8(trace),
+        "I8": lambda: _i8(trace, shared),
         "I9": lambda: _i9(trace, context),
-        "I10": lambda: _i10(trace, context),
+        "I10": lambda: _i10(trace, context, shared),
     }
     return {
         name: _result(compute[name](), trace.Ts_s, opts[name]["tolerance"], lag=_LAG.get(name, 0))
