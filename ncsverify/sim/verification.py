@@ -11,13 +11,18 @@ and the states. From that record this pass computes, per sample ``k``,
   ``x_{k+1} − (A_d x̂_k + B_d u_k + f_d)`` with the model and reading the controller used (I8).
 
 It calls the same kernels on the same arrays (layout included) as a computation inside the loop
-would, so the results are the same bits (docs/develop.md "Bit identity").
+would, so the results are the same bits (docs/develop.md "Bit identity"). With the compiled
+kernels (:mod:`ncsverify._kernels`) the boxes are formed in one compiled pass over every run and
+step (:func:`ncsverify._invariants_numba.verification_boxes`, the loop's own box kernel on the
+same windows) and the prediction error in blocks of steps (one ``einsum`` per block, whose
+per-element sums are those of the per-step ``einsum``), the same bits (tested).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ncsverify import _kernels
 from ncsverify.disturbance import feedback_box
 from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.trace import BatchTrace
@@ -46,6 +51,21 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
     U = np.empty((R, K + 1))
     U[:, 0] = trace.u0
     U[:, 1:] = trace.u
+    pieces = trace.piece_hat
+    # The kernel reads its tables unchecked: a piece outside the design takes the reference
+    # loop, which raises.
+    known = pieces.size == 0 or 0 <= pieces.min() <= pieces.max() < len(design.Ad)
+    derive = _compiled if _kernels.use_numba() and known else _reference
+    trace.wx_lo, trace.wx_hi, trace.pred_error = derive(trace, design, X, U)
+    return trace
+
+
+def _reference(
+    trace: BatchTrace, design: ControllerDesign, X: np.ndarray, U: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``add_verification``'s three arrays, step by step with the loop's own calls."""
+    R, K = trace.u.shape
+    n = X.shape[2]
     reach = design.a_max + design.b_max
     wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
     for k in range(K):
@@ -59,5 +79,40 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
         x_hat = design.prediction_state(trace.x_hat[:, k], frozen)
         prediction = np.einsum("rij,rj->ri", Ad, x_hat) + Bd * U[:, k + 1, None] + fd
         pred_error[:, k] = X[:, k + 2] - prediction
-    trace.wx_lo, trace.wx_hi, trace.pred_error = wx_lo, wx_hi, pred_error
-    return trace
+    return wx_lo, wx_hi, pred_error
+
+
+_BLOCK_STEPS = 256  # steps per einsum of the compiled path: (R, 256, n, n) gathered models
+
+
+def _compiled(
+    trace: BatchTrace, design: ControllerDesign, X: np.ndarray, U: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``add_verification``'s three arrays with the compiled box kernel: the bits of
+    :func:`_reference` with the compiled box of the loop (``feedback_box``'s kernel)."""
+    R, K = trace.u.shape
+    n = X.shape[2]
+    # Every prediction model, in the order prediction_model indexes them: the pieces, then the
+    # same pieces with the open-mode reading.
+    P = len(design.Ad)
+    Ad, Bd, fd, gains = design.prediction_model(
+        np.concatenate([np.arange(P), np.arange(P)]), np.repeat([False, True], P)
+    )
+    models = np.ascontiguousarray(trace.piece_hat + P * trace.frozen, dtype=np.int64)
+    if design.b_max == 0:  # every delay pair has b' = 0: x^d = 0 (feedback_box)
+        wx_lo, wx_hi = np.zeros((R, K, n)), np.zeros((R, K, n))
+    else:
+        wx_lo, wx_hi = _kernels.load("ncsverify._invariants_numba").verification_boxes(
+            X, U, models, design.a_max, design.b_max, float(design.wu),
+            gains.i_minus_power, gains.g, gains.f_cum, gains.rad_cum,
+        )  # fmt: skip
+    x_hat = np.where(trace.frozen[..., None] & (np.arange(n) == 0), 0.0, trace.x_hat)
+    pred_error = np.empty((R, K, n))
+    for k0 in range(0, K, _BLOCK_STEPS):
+        ks = slice(k0, k0 + _BLOCK_STEPS)
+        m = models[:, ks]
+        # The per-step reference's operations: A_d x̂ (einsum), + B_d u_k, + f_d, x_{k+1} − that.
+        prediction = np.einsum("rkij,rkj->rki", Ad[m], x_hat[:, ks]) + Bd[m] * U[:, 1:][:, ks, None]
+        prediction = prediction + fd[m]
+        pred_error[:, ks] = X[:, 2:][:, ks] - prediction
+    return wx_lo, wx_hi, pred_error
