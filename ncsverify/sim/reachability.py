@@ -91,13 +91,49 @@ def segment_reach_times(
     items = [plants[r] for r in rows.tolist()]
     x = np.array(X[rows, ks], dtype=float)
     target = reference[rows, ks]
+    u = np.asarray(u_before, dtype=float)[rows, ks]
+    # A segment's time is a function of its plant, start state, reference and input alone (each
+    # row is propagated on its own, whatever the batch): equal segments (every run of a campaign
+    # starting at rest, within a group and across the groups a process simulates) are computed
+    # once and remembered.
+    setting = (Ts_s, u_min, u_max, du_max, substep_s, horizon_s)
+    keys = [(id(p), x[i].tobytes(), float(target[i]), float(u[i]), setting)
+            for i, p in enumerate(items)]  # fmt: skip
+    value = {key: _KNOWN[key][1] for key in keys if key in _KNOWN}
+    todo: dict[tuple, int] = {}
+    for i, key in enumerate(keys):
+        if key not in value and key not in todo:
+            todo[key] = i
+    if todo:
+        pick = list(todo.values())
+        need = _need([items[i] for i in pick], x[pick], target[pick], u[pick], Ts_s=Ts_s,
+                     u_min=u_min, u_max=u_max, du_max=du_max, substep_s=substep_s,
+                     horizon_s=horizon_s)  # fmt: skip
+        for j, (key, i) in enumerate(todo.items()):
+            value[key] = float(need[j])
+            if len(_KNOWN) >= _KNOWN_MAX:
+                _KNOWN.pop(next(iter(_KNOWN)))
+            _KNOWN[key] = (items[i], value[key])  # the plant is held: its id stays its own
+    out[rows, ks] = [value[key] for key in keys]
+    return out
+
+
+# Reach times already computed in this process: key -> (plant, seconds), oldest first.
+_KNOWN: dict[tuple, tuple[Plant, float]] = {}
+_KNOWN_MAX = 4096
+
+
+def _need(
+    items: Sequence[Plant], x: np.ndarray, target: np.ndarray, u: np.ndarray, *, Ts_s: float,
+    u_min: float, u_max: float, du_max: float, substep_s: float, horizon_s: float,
+) -> np.ndarray:
+    """Seconds each start state ``x`` (Q, n) needs to reach ``target`` (Q,) at the bounds."""
     y0 = np.array([p.output(x[i : i + 1])[0] for i, p in enumerate(items)])
     gap = target - y0
     there = np.abs(gap) <= _AT_REFERENCE * (1.0 + np.abs(target))
     direction = np.where(there, 0.0, np.sign(gap))  # NaN output: sign NaN, never reached
     need = np.where(there, 0.0, np.inf)
     active = ~there & np.isfinite(direction)
-    u = np.asarray(u_before, dtype=float)[rows, ks]
     same = all(p is items[0] for p in items)
     propagator = Propagator(items[0] if same else PlantBatch(items), substep_s=substep_s)
     piece = propagator.plant.piece_of(x)
@@ -119,5 +155,4 @@ def segment_reach_times(
                 need[i] = (done + hit[0] + 1) * Ts_s
                 active[i] = False
         done += m
-    out[rows, ks] = need
-    return out
+    return need
