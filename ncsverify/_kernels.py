@@ -1,7 +1,8 @@
 """The one switch between the compiled (numba) kernels and their numpy references.
 
 Every per-step hot path with a compiled kernel (the exact Problem 2 solver, the box (11) and the
-support of ``W`` (12), the drivetrain's sub-stepping and piece lookup) asks :func:`use_numba`
+support of ``W`` (12), the drivetrain's sub-stepping and piece lookup, the verifier's boxes (11)
+and invariants I4 and I8) asks :func:`use_numba`
 at call time. Each kernel performs the same floating-point operations in the same order as its
 numpy reference, so the choice changes speed only, never a bit of a results table (tests run a
 campaign both ways).
