@@ -13,9 +13,10 @@ and the states. From that record this pass computes, per sample ``k``,
 It calls the same kernels on the same arrays (layout included) as a computation inside the loop
 would, so the results are the same bits (docs/develop.md "Bit identity"). With the compiled
 kernels (:mod:`ncsverify._kernels`) the boxes are formed in one compiled pass over every run and
-step (:func:`ncsverify._invariants_numba.verification_boxes`, the loop's own box kernel on the
-same windows) and the prediction error in blocks of steps (one ``einsum`` per block, whose
-per-element sums are those of the per-step ``einsum``), the same bits (tested).
+step (:func:`ncsverify._invariants_numba.verification_boxes`: the operations of the loop's box
+kernel, each delay pair's centre formed once per model) and the prediction error in blocks of
+steps (one ``einsum`` per block, whose per-element sums are those of the per-step ``einsum``),
+the same bits (tested).
 """
 
 from __future__ import annotations
@@ -82,7 +83,8 @@ def _reference(
     return wx_lo, wx_hi, pred_error
 
 
-_BLOCK_STEPS = 256  # steps per einsum of the compiled path: (R, 256, n, n) gathered models
+# Elements of the gathered (R, steps, n, n) models per einsum of the compiled path (~16 MB).
+_BLOCK_ELEMENTS = 2_000_000
 
 
 def _compiled(
@@ -108,8 +110,9 @@ def _compiled(
         )  # fmt: skip
     x_hat = np.where(trace.frozen[..., None] & (np.arange(n) == 0), 0.0, trace.x_hat)
     pred_error = np.empty((R, K, n))
-    for k0 in range(0, K, _BLOCK_STEPS):
-        ks = slice(k0, k0 + _BLOCK_STEPS)
+    block = max(1, _BLOCK_ELEMENTS // max(1, R * n * n))
+    for k0 in range(0, K, block):
+        ks = slice(k0, k0 + block)
         m = models[:, ks]
         # The per-step reference's operations: A_d x̂ (einsum), + B_d u_k, + f_d, x_{k+1} − that.
         prediction = np.einsum("rkij,rkj->rki", Ad[m], x_hat[:, ks]) + Bd[m] * U[:, 1:][:, ks, None]

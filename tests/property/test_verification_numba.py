@@ -4,8 +4,8 @@ The compiled path forms the true-history box (11) of every step in one kernel th
 delay pair's centre across the steps needing it, and the one-step prediction error (12) in blocks
 of steps; the reference loops over the steps with ``feedback_box``. Both must give the same bits
 for any pieces, open-mode readings, delay bounds (b = 0 included) and missing history (NaN,
-±inf: such pairs are skipped). The box's values are checked against a brute-force enumeration of
-(11) in tests/integration/test_sim_verification.py (default, compiled path).
+±inf: such pairs are skipped; a NaN's sign aside). The box's values are checked against a
+brute-force enumeration of (11) in tests/integration/test_sim_verification.py (default path).
 """
 
 from __future__ import annotations
@@ -51,7 +51,9 @@ class _Trace:
 
 
 def _bits(a):
-    return np.ascontiguousarray(a).tobytes()
+    """The bits of ``a`` with every NaN as one NaN: a NaN's sign from ``inf − inf`` in missing
+    history depends on numpy's inner loop (SIMD or not), and every NaN reads −inf as a margin."""
+    return np.where(np.isnan(a), np.nan, a).tobytes()
 
 
 @settings(max_examples=60, deadline=None)
@@ -82,6 +84,11 @@ def test_compiled_verification_pass_is_the_reference_bits(
     with kernels("numba"), np.errstate(invalid="ignore"):  # inf·0 in missing data: NaN
         add_verification(tr, d)  # type: ignore[arg-type]
         fast = (tr.wx_lo, tr.wx_hi, tr.pred_error)
+        # One step per einsum block: the blocks do not change the bits.
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr("ncsverify.sim.verification._BLOCK_ELEMENTS", 1)
+            add_verification(tr, d)  # type: ignore[arg-type]
+        assert _bits(tr.pred_error) == _bits(fast[2])
     # The reference loop with the loop's compiled box (what the compiled path replaces): the
     # same bits; with the numpy box: equal values (the numpy box's hull may keep a −0 where the
     # compiled one keeps its +0 start, as in the loop itself).
