@@ -1,4 +1,4 @@
-"""Compiled verifier (numba): I4, I8 and the true-history boxes (11), one pass per run.
+"""Compiled verifier (numba): I4 and I8, one pass per run.
 
 The numpy reference (``invariants._box_margin``, ``_coordinate_scale``, ``_i8``) builds
 (R, K, n) and, for I8's exact maximin, (R, steps, candidates, lines) arrays. These kernels loop
@@ -13,100 +13,12 @@ batch, since each run is computed alone.
 
 Only coordinate 0 of a step whose open-mode prediction was used is skipped
 (``invariants._frozen_coordinates``, docs/method.md §6.5).
-
-:func:`verification_boxes` is the box loop of :func:`ncsverify.sim.verification.
-add_verification`: the box (11) of ``_disturbance_numba.feedback_box_batch`` on the true history,
-every centre formed by the same operations, each once per model and delay pair's index.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def verification_boxes(X, U, models, a, b, w, imp, g, f_cum, rad_cum):
-    """(R, K, n) corners of the box ``Wx_k`` (11) from the true history, per run and step.
-
-    The hull over the delay pairs of ``_disturbance_numba.feedback_box_batch`` with each pair's
-    centre formed by the same operations in the same order. A pair's centre depends on the
-    model, ``b'`` and the index ``m = k − a' − b'`` only, so each is formed once and reused by
-    the ``a + 1`` steps that need it while the model stays (a ring per ``b'``); the hull takes a
-    value only when strictly beyond the current corner (from 0), so its result does not depend
-    on the order either.
-
-    Parameters
-    ----------
-    X : (R, K + 2, n); U : (R, K + 1)
-        The shifted histories of ``add_verification`` (slot 0 is index −1).
-    models : (R, K) int
-        The prediction model of each step (the row of the gains tables).
-    a, b : int
-        Design delay bounds in samples (``b`` ≥ 1).
-    w : float
-        Half-width of ``Wu``.
-    imp, g, f_cum, rad_cum : tables over the models
-        :class:`~ncsverify.disturbance.FeedbackGains` of every prediction model.
-    """
-    R, K = models.shape
-    n = X.shape[2]
-    ring = a + 1
-    lo_out = np.empty((R, K, n))
-    hi_out = np.empty((R, K, n))
-    center = np.empty((b, ring, n))
-    valid = np.zeros((b, ring), dtype=np.bool_)
-    held = np.full((b, ring), -1)  # the slot each ring entry holds (−1: none)
-    for r in range(R):
-        held[:] = -1
-        model = -1
-        for k in range(K):
-            mdl = models[r, k]
-            if mdl != model:
-                held[:] = -1
-                model = mdl
-            for q in range(n):
-                lo_out[r, k, q] = 0.0
-                hi_out[r, k, q] = 0.0
-            for bp in range(1, b + 1):
-                for ap in range(a + 1):
-                    # History slot of x_m (slot = index + 1); the window of (11) may reach
-                    # before the first sample only through index −1 (slot 0, x0 and u0).
-                    slot = k + 1 - ap - bp
-                    if slot < 0:
-                        continue
-                    e = slot % ring
-                    if held[bp - 1, e] != slot:
-                        held[bp - 1, e] = slot
-                        ok = True
-                        for q in range(n):
-                            if not np.isfinite(X[r, slot, q]):
-                                ok = False
-                        for lag in range(bp):
-                            if not np.isfinite(U[r, slot + bp - lag - 1]):
-                                ok = False
-                        valid[bp - 1, e] = ok
-                        if ok:
-                            for q in range(n):
-                                s = imp[model, bp - 1, q, 0] * X[r, slot, 0]
-                                for j in range(1, n):
-                                    s = s + imp[model, bp - 1, q, j] * X[r, slot, j]
-                                t = g[model, 0, q] * U[r, slot + bp - 1]
-                                for lag in range(1, b):
-                                    uu = U[r, slot + bp - lag - 1] if lag < bp else 0.0
-                                    t = t + g[model, lag, q] * uu
-                                center[bp - 1, e, q] = s - t - f_cum[model, bp - 1, q]
-                    if not valid[bp - 1, e]:
-                        continue
-                    for q in range(n):
-                        rad = rad_cum[model, bp - 1, q] * w
-                        v = center[bp - 1, e, q] - rad
-                        if v < lo_out[r, k, q]:
-                            lo_out[r, k, q] = v
-                        v = center[bp - 1, e, q] + rad
-                        if v > hi_out[r, k, q]:
-                            hi_out[r, k, q] = v
-    return lo_out, hi_out
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -10,13 +10,10 @@ and the states. From that record this pass computes, per sample ``k``,
 * ``pred_error``: the realised error of the one-step prediction (12),
   ``x_{k+1} − (A_d x̂_k + B_d u_k + f_d)`` with the model and reading the controller used (I8).
 
-It calls the same kernels on the same arrays (layout included) as a computation inside the loop
-would, so the results are the same bits (docs/develop.md "Bit identity"). With the compiled
-kernels (:mod:`ncsverify._kernels`) the boxes are formed in one compiled pass over every run and
-step (:func:`ncsverify._invariants_numba.verification_boxes`: the operations of the loop's box
-kernel, each delay pair's centre formed once per model) and the prediction error in blocks of
-steps (one ``einsum`` per block, whose per-element sums are those of the per-step ``einsum``),
-the same bits (tested).
+The numpy pass (``_reference``) calls the same functions on the same arrays as a computation
+inside the loop would; with the compiled kernels (:mod:`ncsverify._kernels`) one compiled pass
+over every run and step (:func:`ncsverify.sim._loop_numba.verify`, the loop kernel's own box)
+performs the same operations; both give the same values (tested).
 """
 
 from __future__ import annotations
@@ -56,9 +53,33 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
     # The kernel reads its tables unchecked: a piece outside the design takes the reference
     # loop, which raises.
     known = pieces.size == 0 or 0 <= pieces.min() <= pieces.max() < len(design.Ad)
-    derive = _compiled if _kernels.use_numba() and known else _reference
-    trace.wx_lo, trace.wx_hi, trace.pred_error = derive(trace, design, X, U)
+    if _kernels.use_numba() and known:
+        loop = _kernels.load("ncsverify.sim._loop_numba")
+        if loop.einsum_order_holds(n):
+            # The reference's operations per run and sample, compiled with the loop's own box
+            # (ncsverify.sim._loop_numba.verify).
+            trace.wx_lo, trace.wx_hi, trace.pred_error = _compiled(loop, trace, design, X, U)
+            return trace
+    trace.wx_lo, trace.wx_hi, trace.pred_error = _reference(trace, design, X, U)
     return trace
+
+
+def _compiled(
+    loop, trace: BatchTrace, design: ControllerDesign, X: np.ndarray, U: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``add_verification``'s three arrays in one compiled pass over every run and step."""
+    R, K = trace.u.shape
+    n = X.shape[2]
+    wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
+    A, B, f, gains = design.prediction_tables()
+    c = np.ascontiguousarray
+    loop.verify(
+        X, U, c(trace.x_hat, dtype=float), c(trace.piece_hat, dtype=np.int64),
+        c(trace.frozen, dtype=bool), len(design.Ad), c(A), c(B), c(f),
+        c(gains.i_minus_power), c(gains.g), c(gains.f_cum), c(gains.rad_cum),
+        design.a_max, design.b_max, float(design.wu), wx_lo, wx_hi, pred_error,
+    )  # fmt: skip
+    return wx_lo, wx_hi, pred_error
 
 
 def _reference(
@@ -69,20 +90,6 @@ def _reference(
     n = X.shape[2]
     reach = design.a_max + design.b_max
     wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
-    if _kernels.use_numba():
-        loop = _kernels.load("ncsverify.sim._loop_numba")
-        if loop.einsum_order_holds(n):
-            # The same operations per run and sample, compiled (ncsverify.sim._loop_numba).
-            A, B, f, gains = design.prediction_tables()
-            c = np.ascontiguousarray
-            loop.verify(
-                X, U, c(trace.x_hat, dtype=float), c(trace.piece_hat, dtype=np.int64),
-                c(trace.frozen, dtype=bool), len(design.Ad), c(A), c(B), c(f),
-                c(gains.i_minus_power), c(gains.g), c(gains.f_cum), c(gains.rad_cum),
-                design.a_max, design.b_max, float(design.wu), wx_lo, wx_hi, pred_error,
-            )  # fmt: skip
-            trace.wx_lo, trace.wx_hi, trace.pred_error = wx_lo, wx_hi, pred_error
-            return trace
     for k in range(K):
         frozen = trace.frozen[:, k]
         Ad, Bd, fd, gains = design.prediction_model(trace.piece_hat[:, k], frozen)
@@ -94,42 +101,4 @@ def _reference(
         x_hat = design.prediction_state(trace.x_hat[:, k], frozen)
         prediction = np.einsum("rij,rj->ri", Ad, x_hat) + Bd * U[:, k + 1, None] + fd
         pred_error[:, k] = X[:, k + 2] - prediction
-    return wx_lo, wx_hi, pred_error
-
-
-# Elements of the gathered (R, steps, n, n) models per einsum of the compiled path (~16 MB).
-_BLOCK_ELEMENTS = 2_000_000
-
-
-def _compiled(
-    trace: BatchTrace, design: ControllerDesign, X: np.ndarray, U: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``add_verification``'s three arrays with the compiled box kernel: the bits of
-    :func:`_reference` with the compiled box of the loop (``feedback_box``'s kernel)."""
-    R, K = trace.u.shape
-    n = X.shape[2]
-    # Every prediction model, in the order prediction_model indexes them: the pieces, then the
-    # same pieces with the open-mode reading.
-    P = len(design.Ad)
-    Ad, Bd, fd, gains = design.prediction_model(
-        np.concatenate([np.arange(P), np.arange(P)]), np.repeat([False, True], P)
-    )
-    models = np.ascontiguousarray(trace.piece_hat + P * trace.frozen, dtype=np.int64)
-    if design.b_max == 0:  # every delay pair has b' = 0: x^d = 0 (feedback_box)
-        wx_lo, wx_hi = np.zeros((R, K, n)), np.zeros((R, K, n))
-    else:
-        wx_lo, wx_hi = _kernels.load("ncsverify._invariants_numba").verification_boxes(
-            X, U, models, design.a_max, design.b_max, float(design.wu),
-            gains.i_minus_power, gains.g, gains.f_cum, gains.rad_cum,
-        )  # fmt: skip
-    x_hat = np.where(trace.frozen[..., None] & (np.arange(n) == 0), 0.0, trace.x_hat)
-    pred_error = np.empty((R, K, n))
-    block = max(1, _BLOCK_ELEMENTS // max(1, R * n * n))
-    for k0 in range(0, K, block):
-        ks = slice(k0, k0 + block)
-        m = models[:, ks]
-        # The per-step reference's operations: A_d x̂ (einsum), + B_d u_k, + f_d, x_{k+1} − that.
-        prediction = np.einsum("rkij,rkj->rki", Ad[m], x_hat[:, ks]) + Bd[m] * U[:, 1:][:, ks, None]
-        prediction = prediction + fd[m]
-        pred_error[:, ks] = X[:, 2:][:, ks] - prediction
     return wx_lo, wx_hi, pred_error

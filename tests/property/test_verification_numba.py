@@ -1,10 +1,10 @@
-"""The verifier's pass (``add_verification``) compiled against its numpy reference: the same bits.
+"""The verifier's pass (``add_verification``) compiled against its numpy reference.
 
-The compiled path forms the true-history box (11) of every step in one kernel that reuses each
-delay pair's centre across the steps needing it, and the one-step prediction error (12) in blocks
-of steps; the reference loops over the steps with ``feedback_box``. Both must give the same bits
-for any pieces, open-mode readings, delay bounds (b = 0 included) and missing history (NaN,
-±inf: such pairs are skipped; a NaN's sign aside). The box's values are checked against a
+The compiled path (``ncsverify.sim._loop_numba.verify``) forms the true-history box (11) and the
+one-step prediction error (12) of every run and step in one kernel with the loop kernel's box;
+the reference loops over the steps with ``feedback_box``. Both must give the same values (zeros'
+and NaNs' signs aside) for any pieces, open-mode readings, delay bounds (b = 0 included) and
+missing history (NaN, ±inf: such pairs are skipped). The box's values are checked against a
 brute-force enumeration of (11) in tests/integration/test_sim_verification.py (default path).
 """
 
@@ -83,21 +83,13 @@ def test_compiled_verification_pass_is_the_reference_bits(
                 piece_hat=piece, frozen=rng.random((R, K)) < frozen_p)  # fmt: skip
     with kernels("numba"), np.errstate(invalid="ignore"):  # inf·0 in missing data: NaN
         add_verification(tr, d)  # type: ignore[arg-type]
-        fast = (tr.wx_lo, tr.wx_hi, tr.pred_error)
-        # One step per einsum block: the blocks do not change the bits.
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr("ncsverify.sim.verification._BLOCK_ELEMENTS", 1)
-            add_verification(tr, d)  # type: ignore[arg-type]
-        assert _bits(tr.pred_error) == _bits(fast[2])
-    # The reference loop with the loop's compiled box (what the compiled path replaces): the
-    # same bits; with the numpy box: equal values (the numpy box's hull may keep a −0 where the
+    fast = (tr.wx_lo, tr.wx_hi, tr.pred_error)
+    # The numpy reference loop: equal values (the numpy box's hull may keep a −0 where the
     # compiled one keeps its +0 start, as in the loop itself).
     Xs = np.concatenate([X[:, :1], X], axis=1)
     Us = np.concatenate([u[:, :1], u], axis=1)
-    for choice in ("numba", "numpy"):
-        with kernels(choice), np.errstate(invalid="ignore"):
-            ref = _reference(tr, d, Xs, Us)  # type: ignore[arg-type]
-        for name, a, b in zip(("wx_lo", "wx_hi", "pred_error"), ref, fast, strict=True):
-            np.testing.assert_array_equal(b, a, err_msg=f"{name} vs {choice} reference")
-            if choice == "numba":
-                assert _bits(b) == _bits(a), name
+    with kernels("numpy"), np.errstate(invalid="ignore"):
+        ref = _reference(tr, d, Xs, Us)  # type: ignore[arg-type]
+    for name, a, b in zip(("wx_lo", "wx_hi", "pred_error"), ref, fast, strict=True):
+        np.testing.assert_array_equal(b, a, err_msg=f"{name} vs the numpy reference")
+        assert _bits(np.where(b == 0, 0.0, b)) == _bits(np.where(a == 0, 0.0, a)), name
