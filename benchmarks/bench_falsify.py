@@ -221,8 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default="speed,known,hard,paper")
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--budget", type=int, default=1500)
-    p.add_argument("--paper-trials", type=int, default=3)
-    p.add_argument("--paper-budget", type=int, default=160)
+    p.add_argument("--paper-trials", type=int, default=10)
+    p.add_argument("--paper-budget", type=int, default=1500)
     p.add_argument("--optimizers", default=",".join(OPTIMIZERS))
     p.add_argument("--shrink-budget", type=int, default=400)
     p.add_argument("--seed", type=int, default=1)
@@ -265,8 +265,10 @@ def main(argv: list[str] | None = None) -> int:
             emit(run_case(paper, "I4", opt, trials=args.paper_trials, budget=args.paper_budget,
                           seed=args.seed, shrink_budget=args.shrink_budget))  # fmt: skip
         for inv in ("I3", "I6"):
-            emit(run_case(paper, inv, "cma", trials=args.paper_trials, budget=args.paper_budget,
-                          seed=args.seed))  # fmt: skip
+            for opt in optimizers:
+                emit(run_case(paper, inv, opt, trials=args.paper_trials,
+                              budget=args.paper_budget, seed=args.seed,
+                              shrink_budget=args.shrink_budget))  # fmt: skip
     print()
     print(table(rows))
     return 0
