@@ -23,7 +23,7 @@ What generalises from one input to ``m`` (the reasons are in docs/method.md §6.
 * **The steady state (§6.3).** With ``m`` inputs and one tracked output the equilibria with
   ``C x = r`` form an affine set; the one with the least-norm input ``||u_ss||_2`` is tracked
   (:func:`steady_state_inputs`; unique when ``[A B; C 0]`` has full row rank, refused
-  otherwise).
+  otherwise). :func:`design_inputs` refuses, with the reason, the assumptions that fail.
 
 What does not: the exact solver (its interval of the scalar ``u``, §6.2) — several inputs are
 solved by cvxpy/Clarabel only (:class:`VectorCvxpySolver`); and campaigns, whose actuator,
@@ -50,16 +50,18 @@ from ncsverify.control.problem2 import (
     _map_cvxpy_status,
     ramp_bound,
 )
-from ncsverify.disturbance import forward_set
+from ncsverify.disturbance import delay_steps, forward_set
 from ncsverify.errors import ConfigError
 
 __all__ = [
     "VectorCvxpySolver",
+    "VectorDesign",
     "VectorMpcState",
     "VectorOneStepMpc",
     "VectorProblem2",
     "VectorSolution",
     "build_vector_problem2",
+    "design_inputs",
     "evaluate_vector",
     "feedback_box_inputs",
     "forward_box",
@@ -570,3 +572,75 @@ class VectorOneStepMpc:
                                      **problem)  # fmt: skip
         sol = self.solver.solve(data)
         return VectorMpcState(u_prev=sol.u, lam_prev=sol.lam, k=k + 1), sol, data
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class VectorDesign:
+    """The offline design of the method for a plant with ``m`` inputs (:func:`design_inputs`).
+
+    Attributes
+    ----------
+    clf : ClfDesign
+        ``K`` (m, n), ``P`` and ``ρ_V`` (docs/method.md §6.1).
+    wu : (m,)
+        Half-widths of the box Wu (4)/(6).
+    a_max, b_max : int
+        ``⌈τmax/Ts⌉`` of the actuator and the sensor channel.
+    """
+
+    clf: ClfDesign
+    wu: np.ndarray
+    a_max: int
+    b_max: int
+
+
+def design_inputs(
+    Ad: Any, Bd: Any, *, Ts_s: float, x_ss: Any, u_ss: Any, u_min: Any, u_max: Any,
+    du_max_per_s: Any = math.inf, x_min: Any = -math.inf, x_max: Any = math.inf,
+    tau_max_sc_s: float, tau_max_ca_s: float, Q: Any = None, R: Any = 1.0,
+    max_entry: float = 1e4,
+) -> VectorDesign:  # fmt: skip
+    """Design the method offline for the ZOH model ``Ad`` (n, n), ``Bd`` (n, m) at ``Ts_s``
+    (``ncsverify.plant.affine.discretize_zoh``) and the design reference's steady state
+    (:func:`steady_state_inputs`), refusing with the reason where an assumption fails
+    (docs/method.md §6.1.2): an unstable mode no input reaches (no CLF certificate), and a
+    steady state outside the input box or the state bounds (Problem 2 tracks it; one the input
+    cannot hold can never be reached, docs/method.md §6.3).
+
+    ``u_min``, ``u_max``, ``du_max_per_s`` are scalars or (m,) (the rate in input units per
+    second); ``x_min``, ``x_max`` scalars or (n,); the delay bounds in seconds.
+    """
+    A = check_array("Ad", Ad, shape=(None, None))
+    n = A.shape[0]
+    B = check_array("Bd", np.asarray(Bd, dtype=float).reshape(n, -1), shape=(n, None))
+    m = B.shape[1]
+    ts = check_positive("Ts_s", Ts_s)
+    box = {name: np.broadcast_to(np.asarray(v, dtype=float), (m,)).copy()
+           for name, v in (("u_min", u_min), ("u_max", u_max), ("du_max_per_s", du_max_per_s))}
+    bounds = {name: np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy()
+              for name, v in (("x_min", x_min), ("x_max", x_max))}  # fmt: skip
+    if not (np.all(np.isfinite(box["u_min"])) and np.all(box["u_min"] < box["u_max"])):
+        raise ConfigError(f"u_min must be finite and below u_max per input, got "
+                          f"{box['u_min']}, {box['u_max']}")  # fmt: skip
+    clf = synthesize_clf_inputs(A, B, Q=Q, R=R, max_entry=max_entry)
+    xs = check_array("x_ss", x_ss, shape=(n,))
+    us = check_array("u_ss", u_ss, shape=(m,))
+    outside = np.flatnonzero((us < box["u_min"]) | (us > box["u_max"]))
+    if outside.size:
+        i = int(outside[0])
+        raise ConfigError(
+            f"the steady state needs input {i} at u_ss = {us[i]:.6g}, outside its box "
+            f"[{box['u_min'][i]:g}, {box['u_max'][i]:g}]; the method tracks a steady state the "
+            f"input can hold (docs/method.md §6.3)"
+        )
+    outside = np.flatnonzero((xs < bounds["x_min"]) | (xs > bounds["x_max"]))
+    if outside.size:
+        i = int(outside[0])
+        raise ConfigError(
+            f"the steady state has state {i} = {xs[i]:.6g}, outside the state bounds "
+            f"[{bounds['x_min'][i]:g}, {bounds['x_max'][i]:g}]"
+        )
+    a_max = delay_steps(tau_max_ca_s, ts)
+    b_max = delay_steps(tau_max_sc_s, ts)
+    wu = forward_box(box["u_min"], box["u_max"], box["du_max_per_s"] * ts, a_max)
+    return VectorDesign(clf=clf, wu=wu, a_max=a_max, b_max=b_max)

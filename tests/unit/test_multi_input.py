@@ -231,11 +231,18 @@ def test_a_two_input_closed_loop_tracks_with_its_constraints_holding():
     """The plant above under the MPC with the actuator one sample late (a = 1: the input
     applied over [t_k, t_k+1) is u_{k−1}) and the measurement one sample old (b = 1: the
     controller predicts from x_{k−1}, with the box (11) from its history in W)."""
+    from ncsverify.control.multi_input import design_inputs
+
     d = discretize_zoh(A, B, np.zeros(2), TS)
-    clf = synthesize_clf_inputs(d.Ad, d.Bd, max_entry=100.0)
     u_min, u_max, du = np.array([-4.0, -4.0]), np.array([4.0, 4.0]), np.array([0.5, 0.5])
-    wu = forward_box(u_min, u_max, du, 1)
-    mpc = VectorOneStepMpc(weights=_weights(clf.P), delta=150.0)
+    x_end, u_end = steady_state_inputs(A, B, np.zeros(2), C, 2.0)
+    design = design_inputs(d.Ad, d.Bd, Ts_s=TS, x_ss=x_end, u_ss=u_end, u_min=u_min,
+                           u_max=u_max, du_max_per_s=du / TS, tau_max_sc_s=TS, tau_max_ca_s=TS,
+                           max_entry=100.0)  # fmt: skip
+    assert (design.a_max, design.b_max) == (1, 1)
+    wu = design.wu
+    assert np.allclose(wu, forward_box(u_min, u_max, du, 1))
+    mpc = VectorOneStepMpc(weights=_weights(design.clf.P), delta=150.0)
     X, U = [np.zeros(2)], []
     applied = np.zeros(2)
     state = VectorMpcState(u_prev=np.zeros(2))
@@ -338,3 +345,25 @@ def test_a_campaign_refuses_a_two_input_plant_naming_the_library_path():
     with pytest.raises(ConfigError, match=r"plant: 2 inputs; a campaign simulates one input.*"
                                           r"ncsverify\.control\.multi_input"):
         check_method_assumptions(SimpleNamespace(n_u=2), d.Ad, d.Bd)
+
+
+def test_the_design_refuses_where_an_assumption_fails():
+    from ncsverify.control.multi_input import design_inputs
+
+    d = discretize_zoh(A, B, np.zeros(2), TS)
+    x_ss, u_ss = steady_state_inputs(A, B, np.zeros(2), C, 2.0)  # u_ss = (1.6, 0.8)
+    common = dict(Ts_s=TS, x_ss=x_ss, u_ss=u_ss, tau_max_sc_s=TS, tau_max_ca_s=2 * TS,
+                  max_entry=100.0)  # fmt: skip
+    design = design_inputs(d.Ad, d.Bd, u_min=-4.0, u_max=4.0, du_max_per_s=[10.0, 1.0],
+                           **common)  # fmt: skip
+    assert (design.a_max, design.b_max) == (2, 1) and design.clf.rho_v < 1
+    assert np.allclose(design.wu, [min(8.0, 2 * 10.0 * TS), min(8.0, 2 * 1.0 * TS)])
+    with pytest.raises(ConfigError, match=r"needs input 0 at u_ss = 1\.6, outside its box"):
+        design_inputs(d.Ad, d.Bd, u_min=-1.0, u_max=1.0, **common)
+    with pytest.raises(ConfigError, match=r"state 1 = 0\.4, outside the state bounds"):
+        design_inputs(d.Ad, d.Bd, u_min=-4.0, u_max=4.0, x_max=[10.0, 0.3], **common)
+    with pytest.raises(ConfigError, match="below u_max per input"):
+        design_inputs(d.Ad, d.Bd, u_min=[-4.0, 5.0], u_max=4.0, **common)
+    with pytest.raises(ConfigError, match="not reachable from any input"):
+        design_inputs(np.diag([1.2, 0.5]), np.array([[0.0, 0.0], [1.0, 2.0]]), u_min=-4.0,
+                      u_max=4.0, **common)  # fmt: skip
