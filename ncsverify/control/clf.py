@@ -30,24 +30,27 @@ max row sum): ``V(x) ≥ ||P x||_2/√p ≥ σ_min ||x||_2/√p`` and
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
 from scipy.optimize import linprog
 
-from ncsverify._validation import check_int, check_positive
+from ncsverify._validation import check_in_range, check_int, check_positive
 from ncsverify.errors import ConfigError
 
 __all__ = [
     "ClfDesign",
     "bryson_weights",
     "certify_pieces",
+    "common_quadratic_gains",
     "contraction_factor",
     "lqr_gain",
     "polygonal_lyapunov",
+    "polyhedral_common_lyapunov",
     "synthesize_clf",
+    "synthesize_switching_clf",
 ]
 
 
@@ -198,6 +201,9 @@ class ClfDesign:
         Polygon rows per complex pair.
     spectral_radius : float
         ``max |eig(A_cl)|`` (lower bound for any ``ρ_V``).
+    piece_gains : dict of int -> ndarray (n,)
+        The feedback that witnesses the certificate of each piece it names (the switching
+        design, docs/method.md §6.1.2); the pieces it does not name are certified with ``K``.
     """
 
     K: np.ndarray
@@ -206,6 +212,7 @@ class ClfDesign:
     a_cl: np.ndarray
     sides: tuple[int, ...]
     spectral_radius: float
+    piece_gains: dict[int, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if np.linalg.matrix_rank(self.P) < self.P.shape[1]:
@@ -280,21 +287,190 @@ def synthesize_clf(
     return ClfDesign(K=K, P=P, rho_v=rho, a_cl=a_cl, sides=tuple(sides), spectral_radius=radius)
 
 
-def certify_pieces(P, K, models: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """``ρ_V`` of the same ``P`` for each PWA piece in closed loop with the same ``K``.
+def certify_pieces(
+    P,
+    K,
+    models: Sequence[tuple[np.ndarray, np.ndarray]],
+    gains: Mapping[int, np.ndarray] | None = None,
+) -> np.ndarray:
+    """``ρ_V`` of the same ``P`` for each PWA piece in closed loop with ``K``, or with the
+    piece's own gain where ``gains`` names one (the switching design's witnesses).
 
     Parameters
     ----------
     P : array (p, n); K : array (n,)
     models : sequence of (Ad (n, n), Bd (n,))
         Discrete pieces (affine terms do not affect the contraction of the linear part).
+    gains : mapping piece index -> array (n,), optional
 
     Returns
     -------
     ndarray (len(models),)
         ``ρ_V`` per piece; the piece is certified by this ``P`` iff ``ρ_V < 1``.
     """
-    K = np.asarray(K, dtype=float)
-    return np.array(
-        [contraction_factor(P, np.asarray(a) + np.outer(np.asarray(b), K))[0] for a, b in models]
-    )
+    gains = gains or {}
+    out = []
+    for i, (a, b) in enumerate(models):
+        k = np.asarray(gains.get(i, K), dtype=float)
+        out.append(contraction_factor(P, np.asarray(a) + np.outer(np.asarray(b), k))[0])
+    return np.array(out)
+
+
+def common_quadratic_gains(
+    models: Sequence[tuple[np.ndarray, np.ndarray]], *, rate: float, x_scale=None
+) -> list[np.ndarray]:
+    """Per-piece gains ``K_i`` with a common quadratic Lyapunov function contracting at ``rate``.
+
+    The LMI of the switched linear system (docs/method.md §6.1.2): find ``X ≻ 0`` and ``Y_i``
+    with ``[[rate² X, (A_i X + B_i Y_i)ᵀ], [A_i X + B_i Y_i, X]] ⪰ 0`` for every piece
+    (Schur complement of ``(A_i + B_i K_i)ᵀ X⁻¹ (A_i + B_i K_i) ⪯ rate² X⁻¹``, ``K_i =
+    Y_i X⁻¹``), written in the coordinates ``x = diag(x_scale) z`` for conditioning and solved
+    with Clarabel, maximising ``λ_min(X)`` under ``trace X ≤ n`` (a round ellipsoid).
+
+    Returns
+    -------
+    list of ndarray (n,), one gain per model
+    """
+    import cvxpy as cp  # only the switching design needs an SDP solver
+
+    n = np.asarray(models[0][0]).shape[0]
+    scale = np.ones(n) if x_scale is None else np.asarray(x_scale, dtype=float)
+    s_inv = 1.0 / scale
+    X = cp.Variable((n, n), symmetric=True)
+    Ys = [cp.Variable((1, n)) for _ in models]
+    cons = [X >> 1e-9 * np.eye(n), cp.trace(X) <= n]
+    for (a, b), Y in zip(models, Ys, strict=True):
+        A = s_inv[:, None] * np.asarray(a, dtype=float) * scale[None, :]
+        B = (s_inv * np.asarray(b, dtype=float)).reshape(n, 1)
+        M = cp.bmat([[rate**2 * X, (A @ X + B @ Y).T], [A @ X + B @ Y, X]])
+        cons.append((M + M.T) / 2 >> 0)
+    problem = cp.Problem(cp.Maximize(cp.lambda_min(X)), cons)
+    problem.solve(solver="CLARABEL")
+    if problem.status != "optimal" or X.value is None or problem.value <= 0:
+        raise ConfigError(
+            f"no common quadratic Lyapunov function contracting at rate {rate:g} for the "
+            f"{len(models)} switching pieces (SDP status {problem.status})"
+        )
+    x_inv = np.linalg.inv(X.value)
+    gains = [(np.asarray(Y.value) @ x_inv).ravel() * s_inv for Y in Ys]
+    # A posteriori, in numpy: the solver's tolerance must not pass a piece that cannot contract
+    # (an uncontrollable mode at |λ| ≥ rate gives a nearly singular X and a "solution").
+    for i, ((a, b), k) in enumerate(zip(models, gains, strict=True)):
+        radius = float(np.abs(np.linalg.eigvals(np.asarray(a) + np.outer(b, k))).max())
+        if not radius <= rate * (1.0 + 1e-6):
+            raise ConfigError(
+                f"no common quadratic Lyapunov function contracting at rate {rate:g} for the "
+                f"{len(models)} switching pieces (piece {i} of them: spectral radius "
+                f"{radius:.6g} with its gain)"
+            )
+    return gains
+
+
+def _support(rows: np.ndarray, c: np.ndarray) -> float:
+    """``max c·x`` over ``||rows x||_∞ ≤ 1`` (HiGHS); ``+inf`` when unbounded."""
+    res = linprog(-c, A_ub=np.vstack([rows, -rows]), b_ub=np.ones(2 * len(rows)),
+                  bounds=(None, None), method="highs")  # fmt: skip
+    return -float(res.fun) if res.status == 0 else math.inf
+
+
+def _prune(rows: np.ndarray, tol: float) -> np.ndarray:
+    """The rows of ``rows`` that are not implied by the others (each one LP)."""
+    keep = np.ones(len(rows), dtype=bool)
+    for j in range(len(rows)):
+        keep[j] = False
+        if _support(rows[keep], rows[j]) > 1.0 + tol:
+            keep[j] = True
+    return rows[keep]
+
+
+def polyhedral_common_lyapunov(
+    P0, closed_loops: Sequence[np.ndarray], *, rho: float, max_rows: int = 2000, tol: float = 1e-9
+) -> np.ndarray:
+    """A ``P`` whose ball ``||P x||_∞ ≤ 1`` every ``A_i`` maps into ``rho`` times itself.
+
+    The largest such set inside ``||P0 x||_∞ ≤ 1`` is the limit of ``S ∩ ⋂_i A_i⁻¹(rho S)``
+    (Blanchini's contractive-set iteration for a switched linear system): every row ``r`` of
+    the current ``P`` yields the candidate rows ``r A_i / rho``, a candidate implied by the
+    current rows (its maximum over the set ≤ 1, one LP) is dropped, and the iteration ends
+    when no candidate is new. The result then satisfies ``||P A_i x||_∞ ≤ rho ||P x||_∞`` for
+    every ``i``; it ends in finitely many rows when ``rho`` exceeds the joint spectral radius of
+    the ``A_i`` (e.g. under :func:`common_quadratic_gains` at a smaller rate).
+
+    Returns
+    -------
+    P : ndarray (p, n), redundant rows removed
+    """
+    rows = [np.asarray(r, dtype=float) for r in np.asarray(P0, dtype=float)]
+    queue = list(range(len(rows)))
+    while queue:
+        r = rows[queue.pop(0)]
+        for a in closed_loops:
+            new = r @ a / rho
+            if _support(np.array(rows), new) > 1.0 + tol:
+                rows.append(new)
+                queue.append(len(rows) - 1)
+        if len(rows) > max_rows:
+            raise ConfigError(
+                f"the contractive-set iteration did not end within {max_rows} rows at rho = "
+                f"{rho:g}: raise rho or clf_neighbourhood's pieces fewer"
+            )
+    return _prune(np.array(rows), tol)
+
+
+def synthesize_switching_clf(
+    Ad,
+    Bd,
+    *,
+    design_piece: int,
+    pieces: Sequence[int],
+    Q=None,
+    R: float = 1.0,
+    x_scale=None,
+    rate: float = 0.95,
+    rho_target: float = 0.98,
+    max_entry: float = 1e4,
+    max_rows: int = 2000,
+) -> ClfDesign:
+    """One ``P`` that is a CLF on every piece in ``pieces`` (docs/method.md §6.1.2).
+
+    The design piece's LQR ``K`` and the paper's ``P`` (:func:`synthesize_clf`) start it;
+    :func:`common_quadratic_gains` gives each piece a gain ``K_i`` under which the pieces
+    share a quadratic Lyapunov function at ``rate``, and :func:`polyhedral_common_lyapunov`
+    grows the paper's ``P`` into a common ∞-norm one at ``rho_target`` for the closed loops
+    ``A_i + B_i K_i``. Certificate: ``ρ_V`` of each piece with its ``K_i`` (LP,
+    :func:`contraction_factor`), all ≤ ``rho_target``. ``K`` stays the design piece's LQR (the
+    baseline's feedback); the witnesses are in ``piece_gains``.
+
+    Parameters
+    ----------
+    Ad, Bd : arrays (P, n, n), (P, n)
+        Every piece's discrete model.
+    design_piece : int
+    pieces : sequence of int
+        The pieces to certify (the design piece is added).
+    """
+    check_in_range("rate", rate, 0.0, 1.0, closed=False)
+    check_in_range("rho_target", rho_target, rate, 1.0, closed=False)
+    Ad = np.asarray(Ad, dtype=float)
+    Bd = np.asarray(Bd, dtype=float)
+    paper = synthesize_clf(Ad[design_piece], Bd[design_piece], Q=Q, R=R, max_entry=1.0)
+    family = [design_piece, *sorted({int(p) for p in pieces} - {int(design_piece)})]
+    # Pieces with the same linear part (the drivetrain's moving and breakaway) share a gain.
+    distinct: list[int] = []
+    for p in family:
+        if not any(np.array_equal(Ad[p], Ad[q]) and np.array_equal(Bd[p], Bd[q]) for q in distinct):
+            distinct.append(p)
+    gains_d = common_quadratic_gains([(Ad[p], Bd[p]) for p in distinct], rate=rate, x_scale=x_scale)
+    gains: dict[int, np.ndarray] = {}
+    for p in range(len(Ad)):  # every piece with a certified linear part gets its witness
+        for q, k in zip(distinct, gains_d, strict=True):
+            if np.array_equal(Ad[p], Ad[q]) and np.array_equal(Bd[p], Bd[q]):
+                gains[p] = k
+    loops = [Ad[p] + np.outer(Bd[p], gains[p]) for p in distinct]
+    P = polyhedral_common_lyapunov(paper.P, loops, rho=rho_target, max_rows=max_rows)
+    rho = max(contraction_factor(P, a)[0] for a in loops)
+    P = P * (max_entry / np.abs(P).max())
+    return ClfDesign(
+        K=paper.K, P=P, rho_v=rho, a_cl=paper.a_cl, sides=paper.sides,
+        spectral_radius=paper.spectral_radius, piece_gains=gains,
+    )  # fmt: skip

@@ -292,6 +292,26 @@ class Drivetrain:
         """(R, 5) -> (R,) the paper's mode 1..4 (open, closing, closed, locked)."""
         return self.mode_of_piece[self.piece_of(x)]
 
+    def widen_piece(self, x: np.ndarray, piece: np.ndarray, target: int, band: float) -> np.ndarray:
+        """``piece`` (R,) with the closing states within ``band`` rad of ``target``'s clutch
+        boundary given to ``target`` (same wheel region): the prediction piece of the
+        dead-zone band (docs/method.md §6.6). ``target`` must be a closed piece (closed+:
+        the band is ``θ1d − band ≤ x1 ≤ θ1d``; closed−: ``−θ1c ≤ x1 ≤ −θ1c + band``); other
+        targets leave ``piece`` unchanged."""
+        piece = np.asarray(piece)
+        clutch = self.clutch_of_piece(piece)
+        target_clutch = int(self.clutch_of_piece(np.array([target]))[0])
+        x1 = np.asarray(x, dtype=float)[:, X1]
+        p = self.params
+        if target_clutch == _CLOSED_P:
+            near = x1 >= p.theta1_drive_rad - band
+        elif target_clutch == _CLOSED_N:
+            near = x1 <= -p.theta1_coast_rad + band
+        else:
+            return piece
+        moved = (clutch == _CLOSING) & near
+        return np.where(moved, piece + (target_clutch - _CLOSING) * _N_WHEEL, piece)
+
     def reset(self, x: np.ndarray, piece_from: np.ndarray, piece_to: np.ndarray) -> np.ndarray:
         """Reset maps on a piece switch, batched: ``x`` (R, 5), pieces (R,) -> new ``x``.
 

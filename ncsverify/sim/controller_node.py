@@ -40,7 +40,13 @@ from ncsverify._validation import (
 )
 from ncsverify.control.base import Controller, StepInput
 from ncsverify.control.baseline import SaturatedLqr
-from ncsverify.control.clf import ClfDesign, bryson_weights, certify_pieces, synthesize_clf
+from ncsverify.control.clf import (
+    ClfDesign,
+    bryson_weights,
+    certify_pieces,
+    synthesize_clf,
+    synthesize_switching_clf,
+)
 from ncsverify.control.mpc import OneStepMpc, freeze_state_in_prediction
 from ncsverify.disturbance import (
     FeedbackGains,
@@ -58,6 +64,7 @@ from ncsverify.usercode import has_entry_point, is_reference, load_entry_point, 
 from ncsverify.usercontrol import DesignInfo, build_user_controller, settings_of, with_name
 
 __all__ = [
+    "CLF_DESIGNS",
     "CONTROLLERS",
     "ControllerDesign",
     "ControllerEntry",
@@ -66,6 +73,7 @@ __all__ = [
     "check_method_assumptions",
     "controller_defaults",
     "design_controller",
+    "switching_pieces",
 ]
 
 def _check_open_unit(name: str, value: Any) -> float:
@@ -80,6 +88,10 @@ def _check_int_ge1(name: str, value: Any) -> int:
 
 def _check_optional_positive(name: str, value: Any) -> float | None:
     return None if value is None else check_positive(name, value)
+
+
+def _check_clf_design(name: str, value: Any) -> str:
+    return CLF_DESIGNS.get(name, value).name
 
 
 def _check_optional_scales(name: str, value: Any) -> tuple[float, ...] | None:
@@ -119,6 +131,15 @@ _MPC_SETTINGS = (
             doc="q of α3 = ||q P (x − x_ss)||_inf"),
     Setting(key="P_scale", check=check_positive, default=1e4,
             doc="max |P_ij| (docs/method.md §6 \"Decision scale\")"),
+    Setting(key="clf", check=_check_clf_design, default="paper", sampled=False,
+            doc="CLF synthesis: the design piece's (paper) or common to the switching pieces "
+                "(switching), docs/method.md §6.1.2"),
+    Setting(key="clf_neighbourhood", check=check_positive, default=0.25, sampled=False,
+            doc="clf = switching: certify the pieces within this many Bryson scales of the "
+                "design steady state, per state"),
+    Setting(key="dead_zone_band", check=check_nonnegative, default=0.0, sampled=False,
+            doc="predict with the design piece in this band below its boundary with the "
+                "spring's dead zone (drivetrain: rad of x1; 0: off), docs/method.md §6.6"),
     *_LQR_SETTINGS,
 )  # fmt: skip
 
@@ -207,6 +228,60 @@ CONTROLLERS: Registry[ControllerEntry] = Registry(
 )  # fmt: skip
 
 
+def _paper_clf(model: Plant, Ad: np.ndarray, Bd: np.ndarray, steady: SteadyState,
+               Q: np.ndarray | None, R: float, cfg: Mapping[str, Any]) -> ClfDesign:
+    """docs/method.md §6.1: LQR and polygonal P of the design piece."""
+    return synthesize_clf(Ad[steady.piece], Bd[steady.piece], Q=Q, R=R,
+                          max_entry=float(cfg["P_scale"]))  # fmt: skip
+
+
+def switching_pieces(model: Plant, steady: SteadyState, x_scale: np.ndarray,
+                     reach: float) -> list[int]:
+    """The pieces of the states ``x_ss ± t·reach·x_scale_j e_j`` (t = 1/2, 1, each state j):
+    the operating region around the design steady state that the switching CLF certifies
+    (docs/method.md §6.1.2)."""
+    x_ss = np.asarray(steady.x_ss, dtype=float)
+    n = x_ss.size
+    steps = np.array([-1.0, -0.5, 0.5, 1.0]) * reach
+    probes = [x_ss]
+    for j in range(n):
+        for t in steps:
+            probes.append(x_ss + t * x_scale[j] * np.eye(n)[j])
+    return sorted({int(p) for p in model.piece_of(np.array(probes))})
+
+
+def _switching_clf(model: Plant, Ad: np.ndarray, Bd: np.ndarray, steady: SteadyState,
+                   Q: np.ndarray | None, R: float, cfg: Mapping[str, Any]) -> ClfDesign:
+    """docs/method.md §6.1.2: one P certified on every piece of the operating region."""
+    x_scale = np.ones(model.n_x) if Q is None else 1.0 / np.sqrt(np.diag(Q))
+    pieces = switching_pieces(model, steady, x_scale, float(cfg["clf_neighbourhood"]))
+    return synthesize_switching_clf(Ad, Bd, design_piece=steady.piece, pieces=pieces, Q=Q, R=R,
+                                    x_scale=x_scale, max_entry=float(cfg["P_scale"]))  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ClfEntry:
+    """A CLF synthesis (``controller.settings.clf``): ``factory(model, Ad, Bd, steady, Q, R,
+    settings)`` -> :class:`~ncsverify.control.clf.ClfDesign`."""
+
+    name: str
+    label: str
+    factory: Callable[..., ClfDesign]
+
+
+#: CLF syntheses: what ``controller.settings.clf`` accepts.
+CLF_DESIGNS: Registry[ClfEntry] = Registry(
+    "CLF design",
+    (
+        ClfEntry(name="paper", label="the design piece's P (docs/method.md §6.1)",
+                 factory=_paper_clf),
+        ClfEntry(name="switching", label="one P for the operating region's pieces "
+                 "(docs/method.md §6.1.2)", factory=_switching_clf),
+    ),
+    default="paper",
+)  # fmt: skip
+
+
 def controller_defaults(kind: str) -> dict[str, Any]:
     """The settings controller ``kind`` is designed with when a campaign gives none."""
     return settings_defaults(CONTROLLERS.get("controller.kind", kind).settings)
@@ -268,6 +343,13 @@ class ControllerDesign:
         Half-width of ``Wu`` (4)/(6), input units.
     open_mode_reset : bool
         docs/method.md §6.5: predict from ``x1 := 0`` (frozen) while the measured mode is open.
+    kind : str
+        The controller kind (:data:`CONTROLLERS`).
+    design_piece : int
+        The piece of the design reference's steady state (-1: not given).
+    dead_zone_band : float
+        docs/method.md §6.6: measured states in the spring's dead zone within this band of the
+        design piece's boundary are predicted with the design piece (0: off).
     """
 
     model: Plant
@@ -282,6 +364,8 @@ class ControllerDesign:
     wu: float
     open_mode_reset: bool
     kind: str
+    design_piece: int = -1
+    dead_zone_band: float = 0.0
     _steady: dict[float, SteadyState] = field(default_factory=dict, repr=False, compare=False)
     _models: tuple[np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
     _gains: FeedbackGains = field(init=False, repr=False)
@@ -304,7 +388,8 @@ class ControllerDesign:
         """(P,) contraction factor of ``V`` for each piece in closed loop with the same ``K``
         (< 1: certified by this ``P``). One LP per row of ``P`` and piece (~0.6 s on the
         drivetrain), so computed when asked for, not by every campaign worker."""
-        return certify_pieces(self.clf.P, self.clf.K, list(zip(self.Ad, self.Bd, strict=True)))
+        return certify_pieces(self.clf.P, self.clf.K, list(zip(self.Ad, self.Bd, strict=True)),
+                              self.clf.piece_gains)  # fmt: skip
 
     @property
     def du_max(self) -> float:
@@ -358,7 +443,13 @@ class ControllerDesign:
             # The pieces whose x1 the reset discards (drivetrain: the open clutch, (29)).
             frozen = self.model.reset_on_exit[piece]
             x_hat = self.prediction_state(x_hat, frozen)
-        Ad, Bd, fd, gains = self.prediction_model(piece, frozen)
+        model_piece = piece
+        if self.dead_zone_band > 0.0:
+            # docs/method.md §6.6: the dead-zone edge is predicted with the certified piece.
+            model_piece = self.model.widen_piece(  # type: ignore[attr-defined]
+                x_hat, piece, self.design_piece, self.dead_zone_band
+            )
+        Ad, Bd, fd, gains = self.prediction_model(model_piece, frozen)
         lo, hi = feedback_box(
             Ad, Bd, fd, x_known, u_known, k_local, self.a_max, self.b_max, self.wu, gains=gains
         )
@@ -476,10 +567,10 @@ def design_controller(
     # P's scale matters only to a controller with the CLF constraint; the others keep the
     # campaign default (the same K either way: the scale multiplies P, not the LQR).
     p_scale = cfg.get("P_scale", settings_defaults(_MPC_SETTINGS)["P_scale"])
+    clf_entry = CLF_DESIGNS.get("controller.settings.clf", cfg.get("clf", CLF_DESIGNS.default))
     try:
-        clf = synthesize_clf(
-            Ad[design_piece], Bd[design_piece], Q=lqr_q, R=lqr_r, max_entry=float(p_scale)
-        )
+        clf = clf_entry.factory(model, Ad, Bd, steady, lqr_q, lqr_r,
+                                {**cfg, "P_scale": float(p_scale)})  # fmt: skip
     except (np.linalg.LinAlgError, ValueError) as exc:  # the Riccati equation has no solution
         raise ConfigError(
             f"controller: the local LQR of the design piece has no solution ({exc}); the "
@@ -489,6 +580,12 @@ def design_controller(
         raise ConfigError(
             f"controller: no CLF certificate rho_V < 1 found for the design piece ({exc})"
         ) from exc
+    band = float(cfg.get("dead_zone_band", 0.0))
+    if band > 0.0 and not hasattr(model, "widen_piece"):
+        raise ConfigError(
+            f"controller.settings.dead_zone_band = {band:g}: the plant has no spring dead zone "
+            f"(docs/method.md §6.6 applies to the drivetrain); remove the setting"
+        )
     a_max = delay_steps(tau_max_ca_s, Ts_s)
     b_max = delay_steps(tau_max_sc_s, Ts_s)
     c = model.constraints
@@ -498,7 +595,8 @@ def design_controller(
     design = ControllerDesign(
         model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf,
         controller=controller, a_max=a_max, b_max=b_max, wu=wu,
-        open_mode_reset=bool(cfg["open_mode_reset"]), kind=kind,
+        open_mode_reset=bool(cfg["open_mode_reset"]), kind=kind, design_piece=design_piece,
+        dead_zone_band=band,
     )  # fmt: skip
     _warm_up(design, design_reference)
     return design

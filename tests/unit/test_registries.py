@@ -33,7 +33,12 @@ from ncsverify.network.delays import DELAY_PROCESSES, UniformDelay
 from ncsverify.plant import dc_servo
 from ncsverify.plant.registry import PLANTS, PlantEntry
 from ncsverify.registry import Entry, Registry, Setting
-from ncsverify.sim.controller_node import CONTROLLERS, ControllerEntry, design_controller
+from ncsverify.sim.controller_node import (
+    CLF_DESIGNS,
+    CONTROLLERS,
+    ControllerEntry,
+    design_controller,
+)
 from ncsverify.sim.engine import FIDELITIES
 from ncsverify.sim.references import REFERENCES
 
@@ -60,6 +65,7 @@ def points() -> tuple[Point, ...]:
         Point("fidelity", frozenset(FIDELITIES), "sim/engine.py"),
         Point("design", frozenset(DESIGNS), "campaign/designs.py"),
         Point("invariant", frozenset(INVARIANTS), "invariants.py"),
+        Point("CLF design", frozenset(CLF_DESIGNS), "sim/controller_node.py"),
         # The distribution tags ({dist = ...}) are syntax, not an extension point, but their
         # names overlap the delay kinds ("constant", "uniform"): their own table is no delay
         # list. They are not scanned for.
