@@ -274,9 +274,10 @@ def _compiled_loop(
     the drivetrain's regions or a single piece, the propagator advances a sample in whole
     sub-steps (:meth:`~ncsverify.plant.propagate.Propagator.kernel_maps`), and numpy's
     summation order for the model's products is the kernel's
-    (:func:`~ncsverify.sim._loop_numba.einsum_order_holds`).
+    (:func:`~ncsverify.sim._loop_numba.einsum_order_holds`), and the dead-zone band
+    (docs/method.md §6.6, applied by ``prediction_inputs`` only) is off.
     """
-    if not _kernels.use_numba():
+    if not _kernels.use_numba() or design.dead_zone_band > 0.0:
         return False
     Ts = design.Ts_s
     R, K = meas.shape
