@@ -385,8 +385,9 @@ class ControllerDesign:
 
     @property
     def rho_v_pieces(self) -> np.ndarray:
-        """(P,) contraction factor of ``V`` for each piece in closed loop with the same ``K``
-        (< 1: certified by this ``P``). One LP per row of ``P`` and piece (~0.6 s on the
+        """(P,) contraction factor of ``V`` for each piece in closed loop with the same ``K``,
+        or with the piece's witness gain of the switching CLF (docs/method.md §6.1.2) (< 1:
+        certified by this ``P``). One LP per row of ``P`` and piece (~0.6 s on the
         drivetrain), so computed when asked for, not by every campaign worker."""
         return certify_pieces(self.clf.P, self.clf.K, list(zip(self.Ad, self.Bd, strict=True)),
                               self.clf.piece_gains)  # fmt: skip
