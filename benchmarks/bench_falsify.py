@@ -224,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--paper-trials", type=int, default=10)
     p.add_argument("--paper-budget", type=int, default=1500)
     p.add_argument("--optimizers", default=",".join(OPTIMIZERS))
+    p.add_argument("--paper-invariants", default="I4,I3,I6", help="of the paper scenario")
     p.add_argument("--shrink-budget", type=int, default=400)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--measure-hard", type=int, default=0, help="random runs for the hard case")
@@ -261,10 +262,7 @@ def main(argv: list[str] | None = None) -> int:
                           shrink_budget=args.shrink_budget))  # fmt: skip
     if "paper" in only:
         paper = ROOT / "campaigns" / "paper-acceleration.toml"
-        for opt in optimizers:
-            emit(run_case(paper, "I4", opt, trials=args.paper_trials, budget=args.paper_budget,
-                          seed=args.seed, shrink_budget=args.shrink_budget))  # fmt: skip
-        for inv in ("I3", "I6"):
+        for inv in args.paper_invariants.split(","):
             for opt in optimizers:
                 emit(run_case(paper, inv, opt, trials=args.paper_trials,
                               budget=args.paper_budget, seed=args.seed,
