@@ -90,19 +90,30 @@ def feedback_box_batch(x, u, k, a, b, w, imp, g, f_cum, rad_cum):
 @njit(cache=True, nogil=True, error_model="numpy")
 def support_pm_run(P, bd, w, lo, hi, out):
     """:func:`support_pm_batch` for one run: ``bd``, ``lo``, ``hi`` (n,), ``w`` a float;
-    fills ``out`` (2p,)."""
+    fills ``out`` (2p,).
+
+    Both directions in one pass: with ``c = −P_j`` every product is the negated product of
+    ``+P_j`` (negation is exact), so ``max(c lo, c hi) = −min(P_j lo, P_j hi)`` (``min``
+    keeping the first on a tie, as ``max`` does) and the segment's dot product is the negated
+    one: the same values as computing ``−P_j`` on its own."""
     n = lo.shape[0]
     p = P.shape[0]
-    for sgn in range(2):
-        for j in range(p):
-            c = P[j, 0] if sgn == 0 else -P[j, 0]
-            seg = c * bd[0]
-            box = max(c * lo[0], c * hi[0])
-            for q in range(1, n):
-                c = P[j, q] if sgn == 0 else -P[j, q]
-                seg = seg + c * bd[q]
-                box = box + max(c * lo[q], c * hi[q])
-            out[sgn * p + j] = abs(seg) * w + box
+    for j in range(p):
+        c = P[j, 0]
+        a = c * lo[0]
+        b = c * hi[0]
+        seg = c * bd[0]
+        box = max(a, b)
+        box_neg = -min(a, b)
+        for q in range(1, n):
+            c = P[j, q]
+            a = c * lo[q]
+            b = c * hi[q]
+            seg = seg + c * bd[q]
+            box = box + max(a, b)
+            box_neg = box_neg + -min(a, b)
+        out[j] = abs(seg) * w + box
+        out[p + j] = abs(seg) * w + box_neg
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
