@@ -15,6 +15,11 @@ what the controller, the actuator and the plant did as arrays with a leading run
 (:class:`~ncsverify.sim.trace.BatchTrace`, :func:`simulate_loop`); what only the verifier needs
 (the box (11) from the true history, the one-step prediction error) is derived from that record
 afterwards (:mod:`ncsverify.sim.verification`); :func:`simulate` does both.
+
+Where every piece of a step has a compiled form (:func:`_compiled_loop` says which), the same
+loop runs as one compiled call per batch instead (:mod:`ncsverify.sim._loop_numba`: per run,
+every sample), with the numpy loop's bits; the numpy loop stays the reference and the path for
+everything else.
 """
 
 from __future__ import annotations
