@@ -190,7 +190,7 @@ def _box(X, U, k, a, b, w, arrival, check_known, imp, g, f_cum, rad_cum, key0, l
 def run_loop(
     X, U, meas, ctrl, sc_arrival, changed, x_ss, u_ss,
     model_regions, model_single, freeze, n_model_pieces, mA, mB, mf, imp, g, f_cum, rad_cum,
-    a_max, b_max, wu, P, px, qx, q_alpha, rw, lw, lb, root, root_pow, delta,
+    a_max, b_max, wu, P_w, P, px, qx, q_alpha, rw, lw, lb, root, root_pow, delta,
     u_min, u_max, du_max, x_min, x_max, frac, max_rounds,
     pA, pB, pf, table_row, plant_regions, region_row, plant_single, n_sub, piece0,
     lam, ramp, lam_w, cost, status, fallback, ramp_k, work, piece_hat, piece, frozen,
@@ -206,9 +206,10 @@ def run_loop(
     states. The controller node: the nominal model's ``model_regions`` (or ``model_single``),
     ``freeze`` (pieces read open-mode), its prediction models ``mA, mB, mf`` and their gains
     (11) (models ``0..n_model_pieces-1`` as is, the next as frozen), ``a_max``, ``b_max``,
-    ``wu``. Problem 2: ``P``, ``px``, ``qx``, ``q_alpha`` (α3 = q V), the weights, the ramp's
-    ``root`` = ρ^{1/M} and ``root_pow[k]`` = root^{k−1} (numpy's power), ``delta``, the bounds,
-    the solver's grid ``frac`` and ``max_rounds``. The plant: sub-step maps ``pA, pB, pf``
+    ``wu``, the CLF matrix ``P_w`` of the support of W (12). Problem 2: ``P``, ``px``, ``qx``,
+    ``q_alpha`` (α3 = q V), the weights, the ramp's ``root`` = ρ^{1/M} and ``root_pow[k]`` =
+    root^{k−1} (numpy's power), ``delta``, the bounds, the solver's grid ``frac`` and
+    ``max_rounds``. The plant: sub-step maps ``pA, pB, pf``
     (T, pieces, ...) of table ``table_row[i]``, region rows, ``n_sub`` sub-steps per sample, the
     initial pieces. Outputs: the trace's (R, K) and (R, K, n) arrays named as in ``BatchTrace``.
     """
@@ -252,7 +253,7 @@ def run_loop(
             _box(X[i], U[i], k, a_max, b_max, wu, sc_arrival[i], True, imp[mdl], g[mdl],
                  f_cum[mdl], rad_cum[mdl], mdl, wxc_lo[i, k], wxc_hi[i, k], center, pre, ckey,
                  cval)  # fmt: skip
-            support_pm_run(P, mB[mdl], wu, wxc_lo[i, k], wxc_hi[i, k], ws)
+            support_pm_run(P_w, mB[mdl], wu, wxc_lo[i, k], wxc_hi[i, k], ws)
             # --- Problem 2 (OneStepMpc.problem, build_problem2) -----------------------------
             if changed[i, k]:
                 kk = 1
