@@ -114,74 +114,67 @@ def _model_piece(x, regions, single):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _box(X, U, k, a, b, w, arrival, check_known, imp, g, f_cum, rad_cum, key0, lo, hi, center,
-         pre, ckey, cval):  # fmt: skip
+def _box(X, U, k, a, b, w, arrival, check_known, imp, g, f_cum, rad_cum, mdl, n_models, lo, hi,
+         ckey, clo, chi):  # fmt: skip
     """The box (11) at step ``k`` of one run: :func:`ncsverify._disturbance_numba.feedback_box_run`
     on the window of history slots ``max(0, k − a − b) .. k`` of ``X`` (K+2, n), ``U`` (K+1),
-    with the same value for every pair, computed with less work across the steps of a run.
+    with the same value for every pair, each pair's computed once per run.
 
     Slot ``h`` holds ``x_{h−1}`` and ``u_{h−1}``; pair ``(a', b')`` uses the state of slot
-    ``h = k + 1 − a' − b'`` and the controls of slots ``h .. k − a'``. ``check_known``: the
-    state of slot ``h ≥ 1`` counts only if its message arrived by ``k`` (``arrival`` (K,), the
-    controller's history; else every slot counts, the verifier's true history). The input sum
-    of (11) is formed per ``a'`` as the reference's running sum over ``b'`` (the same terms in
-    the same order, its zero controls beyond ``b'`` included), and ``(I − A_d^{b'}) x`` is kept
-    per ``(b', h)`` while the model (``key0``, the model index, and ``h``) is the same
-    (``ckey`` (b, a+1), ``cval`` (b, a+1, n); ``-1`` keys at the start of a run). The hull
+    ``h = k + 1 − a' − b'`` and the controls of slots ``h .. h + b' − 1``, so its box
+    ``center ± radius`` is a function of ``(b', h)`` and the model (``mdl`` of ``n_models``)
+    only: it is kept in ``ckey`` (b, a+1) (``h · n_models + mdl``, ``-1`` at the start of a
+    run), ``clo``, ``chi`` (b, a+1, n) and reused at the later steps that need it (the pair
+    ``(a' + 1, b')`` of the next step). ``check_known``: the state of slot ``h ≥ 1`` counts
+    only if its message arrived by ``k`` (``arrival`` (K,), the controller's history; else every
+    slot counts, the verifier's true history); a pair not counted now is not kept. The hull
     starts at 0 and takes strict minima and maxima, so its bits do not depend on the order of
-    the pairs. ``pre`` (n,) and ``center`` (n,) are scratch.
+    the pairs.
     """
     n = X.shape[1]
     for q in range(n):
         lo[q] = 0.0
         hi[q] = 0.0
-    for ap in range(a + 1):
-        u_valid = True
-        for bp in range(1, b + 1):
+    for bp in range(1, b + 1):
+        for ap in range(a + 1):
             h = k + 1 - ap - bp
             if h < 0:
                 break  # an index before the pre-start slot (its controls are before it too)
-            u_h = U[h]
-            if not np.isfinite(u_h):
-                u_valid = False
-            if bp == 1:
-                for q in range(n):
-                    pre[q] = g[0, q] * u_h
-            else:
-                for q in range(n):
-                    pre[q] = pre[q] + g[bp - 1, q] * u_h
-            if not u_valid:
-                continue
             if check_known and h > 0:
                 arrived = arrival[h - 1]
                 if not (arrived >= 0 and arrived <= k):
                     continue
-            valid = True
-            for q in range(n):
-                if not np.isfinite(X[h, q]):
-                    valid = False
-            if not valid:
-                continue
             ring = h % (a + 1)
-            key = h * 1000003 + key0
+            key = h * n_models + mdl
             if ckey[bp - 1, ring] != key:
+                last = h + bp - 1  # the slot of u_{k−a'−1}
+                valid = True
+                for q in range(n):
+                    if not np.isfinite(X[h, q]):
+                        valid = False
+                for lag in range(bp):
+                    if not np.isfinite(U[last - lag]):
+                        valid = False
+                if not valid:
+                    continue
                 for q in range(n):
                     s = imp[bp - 1, q, 0] * X[h, 0]
                     for j in range(1, n):
                         s = s + imp[bp - 1, q, j] * X[h, j]
-                    cval[bp - 1, ring, q] = s
+                    t = g[0, q] * U[last]
+                    for lag in range(1, b):
+                        uu = U[last - lag] if lag < bp else 0.0
+                        t = t + g[lag, q] * uu
+                    center = s - t - f_cum[bp - 1, q]
+                    rad = rad_cum[bp - 1, q] * w
+                    clo[bp - 1, ring, q] = center - rad
+                    chi[bp - 1, ring, q] = center + rad
                 ckey[bp - 1, ring] = key
             for q in range(n):
-                t = pre[q]
-                for lag in range(bp, b):
-                    t = t + g[lag, q] * 0.0
-                center[q] = cval[bp - 1, ring, q] - t - f_cum[bp - 1, q]
-            for q in range(n):
-                rad = rad_cum[bp - 1, q] * w
-                v = center[q] - rad
+                v = clo[bp - 1, ring, q]
                 if v < lo[q]:
                     lo[q] = v
-                v = center[q] + rad
+                v = chi[bp - 1, ring, q]
                 if v > hi[q]:
                     hi[q] = v
 
@@ -218,13 +211,13 @@ def run_loop(
     n = X.shape[2]
     p = P.shape[0]
     xh = np.empty(n)
-    pre = np.empty(n)
+    n_models = mA.shape[0]
     ckey = np.empty((max(b_max, 1), a_max + 1), dtype=np.int64)
-    cval = np.empty((max(b_max, 1), a_max + 1, n))
+    clo = np.empty((max(b_max, 1), a_max + 1, n))
+    chi = np.empty((max(b_max, 1), a_max + 1, n))
     dev = np.empty(n)
     xs = np.empty(n)
     y = np.empty(n)
-    center = np.empty(n)
     vec = np.empty((5, n))
     pr = np.empty(9)
     ws = np.empty(2 * p)
@@ -251,8 +244,8 @@ def run_loop(
             mdl = mp + n_model_pieces if fz else mp
             # The box (11) from the history the controller holds (received measurements).
             _box(X[i], U[i], k, a_max, b_max, wu, sc_arrival[i], True, imp[mdl], g[mdl],
-                 f_cum[mdl], rad_cum[mdl], mdl, wxc_lo[i, k], wxc_hi[i, k], center, pre, ckey,
-                 cval)  # fmt: skip
+                 f_cum[mdl], rad_cum[mdl], mdl, n_models, wxc_lo[i, k], wxc_hi[i, k], ckey, clo,
+                 chi)  # fmt: skip
             support_pm_run(P_w, mB[mdl], wu, wxc_lo[i, k], wxc_hi[i, k], ws)
             # --- Problem 2 (OneStepMpc.problem, build_problem2) -----------------------------
             if changed[i, k]:
@@ -330,10 +323,10 @@ def verify(X, U, x_hat, piece_hat, frozen, n_model_pieces, mA, mB, mf, imp, g, f
     R, K = piece_hat.shape
     n = X.shape[2]
     xh = np.empty(n)
-    center = np.empty(n)
-    pre = np.empty(n)
+    n_models = mA.shape[0]
     ckey = np.empty((max(b_max, 1), a_max + 1), dtype=np.int64)
-    cval = np.empty((max(b_max, 1), a_max + 1, n))
+    clo = np.empty((max(b_max, 1), a_max + 1, n))
+    chi = np.empty((max(b_max, 1), a_max + 1, n))
     none = np.empty(0, dtype=np.int64)
     for i in range(R):
         ckey[:] = -1
@@ -341,8 +334,8 @@ def verify(X, U, x_hat, piece_hat, frozen, n_model_pieces, mA, mB, mf, imp, g, f
             fz = frozen[i, k]
             mdl = piece_hat[i, k] + n_model_pieces if fz else piece_hat[i, k]
             _box(X[i], U[i], k, a_max, b_max, wu, none, False, imp[mdl], g[mdl], f_cum[mdl],
-                 rad_cum[mdl], mdl, wx_lo[i, k], wx_hi[i, k], center, pre, ckey,
-                 cval)  # fmt: skip
+                 rad_cum[mdl], mdl, n_models, wx_lo[i, k], wx_hi[i, k], ckey, clo,
+                 chi)  # fmt: skip
             for q in range(n):
                 xh[q] = x_hat[i, k, q]
             if fz:
