@@ -10,8 +10,10 @@ and the states. From that record this pass computes, per sample ``k``,
 * ``pred_error``: the realised error of the one-step prediction (12),
   ``x_{k+1} − (A_d x̂_k + B_d u_k + f_d)`` with the model and reading the controller used (I8).
 
-It calls the same kernels on the same arrays (layout included) as a computation inside the loop
-would, so the results are the same bits (docs/develop.md "Bit identity").
+The numpy pass (``_reference``) calls the same functions on the same arrays as a computation
+inside the loop would; with the compiled kernels (:mod:`ncsverify._kernels`) one compiled pass
+over every run and step (:func:`ncsverify.sim._loop_numba.verify`, the loop kernel's own box)
+performs the same operations; both give the same values (tested).
 """
 
 from __future__ import annotations
@@ -47,22 +49,47 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
     U = np.empty((R, K + 1))
     U[:, 0] = trace.u0
     U[:, 1:] = trace.u
-    reach = design.a_max + design.b_max
-    wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
-    if _kernels.use_numba():
+    pieces = trace.piece_hat
+    # The kernel reads its tables unchecked: a piece outside the design takes the reference
+    # loop, which raises.
+    known = pieces.size == 0 or 0 <= pieces.min() <= pieces.max() < len(design.Ad)
+    if _kernels.use_numba() and known:
         loop = _kernels.load("ncsverify.sim._loop_numba")
         if loop.einsum_order_holds(n):
-            # The same operations per run and sample, compiled (ncsverify.sim._loop_numba).
-            A, B, f, gains = design.prediction_tables()
-            c = np.ascontiguousarray
-            loop.verify(
-                X, U, c(trace.x_hat, dtype=float), c(trace.piece_hat, dtype=np.int64),
-                c(trace.frozen, dtype=bool), len(design.Ad), c(A), c(B), c(f),
-                c(gains.i_minus_power), c(gains.g), c(gains.f_cum), c(gains.rad_cum),
-                design.a_max, design.b_max, float(design.wu), wx_lo, wx_hi, pred_error,
-            )  # fmt: skip
-            trace.wx_lo, trace.wx_hi, trace.pred_error = wx_lo, wx_hi, pred_error
+            # The reference's operations per run and sample, compiled with the loop's own box
+            # (ncsverify.sim._loop_numba.verify).
+            trace.wx_lo, trace.wx_hi, trace.pred_error = _compiled(loop, trace, design, X, U)
             return trace
+    trace.wx_lo, trace.wx_hi, trace.pred_error = _reference(trace, design, X, U)
+    return trace
+
+
+def _compiled(
+    loop, trace: BatchTrace, design: ControllerDesign, X: np.ndarray, U: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``add_verification``'s three arrays in one compiled pass over every run and step."""
+    R, K = trace.u.shape
+    n = X.shape[2]
+    wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
+    A, B, f, gains = design.prediction_tables()
+    c = np.ascontiguousarray
+    loop.verify(
+        X, U, c(trace.x_hat, dtype=float), c(trace.piece_hat, dtype=np.int64),
+        c(trace.frozen, dtype=bool), len(design.Ad), c(A), c(B), c(f),
+        c(gains.i_minus_power), c(gains.g), c(gains.f_cum), c(gains.rad_cum),
+        design.a_max, design.b_max, float(design.wu), wx_lo, wx_hi, pred_error,
+    )  # fmt: skip
+    return wx_lo, wx_hi, pred_error
+
+
+def _reference(
+    trace: BatchTrace, design: ControllerDesign, X: np.ndarray, U: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``add_verification``'s three arrays, step by step with the loop's own calls."""
+    R, K = trace.u.shape
+    n = X.shape[2]
+    reach = design.a_max + design.b_max
+    wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
     for k in range(K):
         frozen = trace.frozen[:, k]
         Ad, Bd, fd, gains = design.prediction_model(trace.piece_hat[:, k], frozen)
@@ -74,5 +101,4 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
         x_hat = design.prediction_state(trace.x_hat[:, k], frozen)
         prediction = np.einsum("rij,rj->ri", Ad, x_hat) + Bd * U[:, k + 1, None] + fd
         pred_error[:, k] = X[:, k + 2] - prediction
-    trace.wx_lo, trace.wx_hi, trace.pred_error = wx_lo, wx_hi, pred_error
-    return trace
+    return wx_lo, wx_hi, pred_error
