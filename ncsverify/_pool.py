@@ -82,7 +82,15 @@ def _worker_main(conn: Any, parent_pid: int, forked: bool, threads: str) -> None
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _exit_with_parent(parent_pid)
-    if not forked:  # before numpy is imported by the first task's function
+    if forked:
+        # The BLAS pools were sized in the parent (one thread per core), and the variables
+        # below are read only at their start: with one worker per core, resize them here, or
+        # each small product (the expm of the plant maps) spins threads against the other
+        # workers.
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(int(threads))
+    else:  # before numpy is imported by the first task's function
         for name in _THREAD_VARIABLES:
             os.environ.setdefault(name, threads)
     while True:
