@@ -60,6 +60,11 @@ TARGETS: dict[str, tuple[str, float]] = {
     "loop:single2000_total": ("<=", 0.1),
     "loop:single2000_simulate": ("<=", 0.1),
     "loop:peak_rss_10000x2s": ("<=", 2048.0),
+    # The same targets from CPU time, what a shared machine can measure (bench_loop docstring).
+    "loop:paper_1000_cpu_over_exact_solve": ("<=", 3.0),
+    "loop:paper_1000_cpu_speedup_over_base_jobs2": (">=", 3.0),
+    "loop:batch32x2000_total_cpu": ("<=", 0.25),
+    "loop:single2000_total_cpu": ("<=", 0.1),
     # The sequential gate's error rates must stay within the declared α = β = 0.05 (exactly, by
     # dynamic programming; the simulated rates' intervals must cover the exact ones).
     "verdicts:exact_wrong_decision_at_p0": ("<=", 0.05),

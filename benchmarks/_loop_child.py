@@ -12,7 +12,8 @@ Modes:
   2,000 steps) simulated and checked as one group in this process (one core), timed ``repeats``
   times after a warm-up group of 2 runs (design, kernel loads); medians of the simulation
   (``simulate_group``: plants, delays, the loop and its verification vectors), of the check
-  (``check_group``: reachability and invariants) and of ``check_invariants`` alone.
+  (``check_group``: reachability and invariants) and of ``check_invariants`` alone, and the
+  process's CPU time of the whole (what a shared machine's load does not inflate).
 * ``solve``: ``{"R": runs, "repeats": n}``: the exact Problem 2 solve per run-step on ``R``
   Problem 2 instances taken from a closed-loop trajectory (``bench_control``'s), median.
 * ``profile``: ``{"R": runs, "groups": g}``: cProfile of ``g`` groups of ``R`` runs (simulate
@@ -66,20 +67,21 @@ def batch(R: int, repeats: int) -> dict:
     tr, design, plants = simulate_group(warm)
     _check_parts(tr, design, plants, warm, invariants)
     runs, _ = _runs(R)
-    sim, ctx, inv = [], [], []
+    sim, ctx, inv, cpu = [], [], [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         trace, design, plants = simulate_group(runs)
         sim.append(time.perf_counter() - t0)
         c, i = _check_parts(trace, design, plants, runs, invariants)
         ctx.append(c)
         inv.append(i)
+        cpu.append(time.process_time() - c0)
     K = trace.u.shape[1]
     total = [a + b + c for a, b, c in zip(sim, ctx, inv, strict=True)]
     return {
         "R": R, "K": K, "simulate_s": statistics.median(sim),
         "context_s": statistics.median(ctx), "invariants_s": statistics.median(inv),
-        "total_s": statistics.median(total),
+        "total_s": statistics.median(total), "total_cpu_s": statistics.median(cpu),
     }  # fmt: skip
 
 

@@ -35,6 +35,7 @@ import argparse
 import math
 import os
 import re
+import resource
 import statistics
 import subprocess
 import sys
@@ -93,7 +94,8 @@ def _tree_rss_bytes(pid: int) -> int:
 
 
 def run_cli(text: str, *, jobs: int, root: Path = ROOT) -> dict:
-    """Run one campaign through the CLI; wall time (s), peak tree RSS (bytes), exit code.
+    """Run one campaign through the CLI; wall time (s), peak tree RSS (bytes), exit code, and
+    the CPU time (s, user + system) of the command and the workers it waited for.
 
     ``root``: the source tree whose ncsverify runs (another one, e.g. a baseline's checkout, is
     put first on ``PYTHONPATH`` and made the working directory; this interpreter's packages)."""
@@ -106,6 +108,7 @@ def run_cli(text: str, *, jobs: int, root: Path = ROOT) -> dict:
         if root != ROOT:
             env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
         t0 = time.perf_counter()
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE)  # fmt: skip
         peak = 0
@@ -114,9 +117,12 @@ def run_cli(text: str, *, jobs: int, root: Path = ROOT) -> dict:
             time.sleep(0.05)
         wall = time.perf_counter() - t0
         _, err = proc.communicate()
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
         if proc.returncode not in (0, 1):  # 1 = a gated invariant failed: a verdict
             raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{err.decode()}")
-        return {"wall_s": wall, "peak_rss_bytes": peak, "exit_code": proc.returncode}
+        return {"wall_s": wall, "peak_rss_bytes": peak, "exit_code": proc.returncode,
+                "cpu_s": cpu}  # fmt: skip
 
 
 def _fit_exponent(xs, ys) -> float:

@@ -30,6 +30,9 @@ Figures (``--quick``: campaigns of 200 runs instead of 1,000, one pair, one repe
   ``single2000_*`` the same for one run (target ≤ 0.1 s); ``invariants_per_run_step_R32``.
 * ``peak_rss_10000x2s``: peak memory of the process tree of 10,000 runs x 2 s, ``--jobs 2``
   (target ≤ 2 GB).
+* ``*_cpu*``: the same from CPU time (the command and its workers, user + system; one process's
+  for the batches): on a machine other jobs share, wall time x cores counts their time too, so
+  these are the figures that compare there (the 2-worker speed-up needs an idle machine).
 """
 
 from __future__ import annotations
@@ -122,7 +125,7 @@ def run(*, quick: bool = False) -> list[dict]:
         bb, bh = _alternate(1, lambda R=R: child(base_root, "batch", R=R, repeats=repeats),
                             lambda R=R: child(ROOT, "batch", R=R, repeats=repeats))  # fmt: skip
         for prefix, res in (("", bh[0]), ("base_", bb[0])):
-            for part in ("total", "simulate", "context", "invariants"):
+            for part in ("total", "simulate", "context", "invariants", "total_cpu"):
                 add(f"{prefix}{tag}_{part}", res[f"{part}_s"], "s")
         add(f"{tag}_speedup_over_base", bb[0]["total_s"] / bh[0]["total_s"], "x")
         if R == 32:
@@ -135,11 +138,13 @@ def run(*, quick: bool = False) -> list[dict]:
     tag = f"quick_paper_{runs}" if quick else f"paper_{runs}"
     pairs = 1 if quick else PAIRS
     walls: dict[str, list[float]] = {"base2": [], "head2": [], "head1": []}
+    cpus: dict[str, list[float]] = {"base2": [], "head2": [], "head1": []}
 
     def campaign(tree: Path, key: str, jobs: int) -> float:
-        wall = run_cli(campaign_text(runs=runs, root=tree), jobs=jobs, root=tree)["wall_s"]
-        walls[key].append(wall)
-        return wall
+        res = run_cli(campaign_text(runs=runs, root=tree), jobs=jobs, root=tree)
+        walls[key].append(res["wall_s"])
+        cpus[key].append(res["cpu_s"])
+        return res["wall_s"]
 
     for i in range(pairs):
         order = [(base_root, "base2", 2), (ROOT, "head2", 2), (ROOT, "head1", 1)]
@@ -156,7 +161,18 @@ def run(*, quick: bool = False) -> list[dict]:
     add(f"base_{tag}_loop_per_run_step", loop_base * 1e6, "us")
     add(f"{tag}_loop_over_exact_solve", loop_head / solve_head, "x", "lower")
     add(f"base_{tag}_loop_over_exact_solve", loop_base / solve_base, "x", "lower")
+    # The same from the CPU time of the command and its workers: what the run-steps cost on
+    # cores the campaign had to itself, which wall x cores overstates on a loaded machine.
+    c_base, c_head = med(cpus["base2"]), med(cpus["head2"])
+    add(f"{tag}_jobs2_cpu", c_head, "s")
+    add(f"base_{tag}_jobs2_cpu", c_base, "s")
+    add(f"{tag}_cpu_speedup_over_base_jobs2", c_base / c_head, "x")
+    add(f"{tag}_cpu_per_run_step", c_head / run_steps * 1e6, "us")
+    add(f"base_{tag}_cpu_per_run_step", c_base / run_steps * 1e6, "us")
+    add(f"{tag}_cpu_over_exact_solve", c_head / run_steps / solve_head, "x", "lower")
+    add(f"base_{tag}_cpu_over_exact_solve", c_base / run_steps / solve_base, "x", "lower")
     add(f"{tag}_jobs1_wall", w_one, "s")
+    add(f"{tag}_jobs1_cpu", med(cpus["head1"]), "s")
     add(f"{tag}_speedup_jobs2_over_jobs1", w_one / w_head, "x")
     if pairs > 1:
         worst = min(a / b for a, b in zip(walls["head1"], walls["head2"], strict=True))
