@@ -1,15 +1,15 @@
-"""Compiled verifier (numba): I4 and I8, one pass per run.
+"""Compiled verifier (numba): I2, I4 and I8, one pass per run.
 
-The numpy reference (``invariants._box_margin``, ``_coordinate_scale``, ``_i8``) builds
-(R, K, n) and, for I8's exact maximin, (R, steps, candidates, lines) arrays. These kernels loop
-over one run's steps with the lines in a scratch vector and perform the reference's
-floating-point operations on the same operands: every value is a single subtraction, division,
-multiplication or addition of the same inputs (no reassociation, no fused multiply-add), the
-NaN decisions are the same (``np.max``/``np.min`` propagate a NaN; a NaN line offset is
-``−inf``; a non-finite crossing is 0), and maxima and minima are exact. Only the order of a
-reduction may differ, which can change nothing but the sign of a zero; both paths return +0
-for a zero margin. So the two paths give the same bits (tested with hypothesis), whatever the
-batch, since each run is computed alone.
+The numpy reference (``invariants._i2``, ``_box_margin``, ``_coordinate_scale``, ``_i8``)
+builds (R, K, n) temporaries and, for I8's exact maximin, (R, steps, candidates, lines) arrays.
+These kernels loop over one run's steps with the lines in a scratch vector and perform the
+reference's floating-point operations on the same operands: every value is a single
+subtraction, division, multiplication or addition of the same inputs (no reassociation, no fused
+multiply-add), the NaN decisions are the same (``np.max``/``np.min`` propagate a NaN; a NaN line
+offset is ``−inf``; a non-finite crossing is 0), and maxima and minima are exact. Only the order
+of a reduction may differ, which can change nothing but the sign of a zero; both paths return
++0 for a zero margin. So the two paths give the same bits (tested with hypothesis), whatever
+the batch, since each run is computed alone.
 
 Only coordinate 0 of a step whose open-mode prediction was used is skipped
 (``invariants._frozen_coordinates``, docs/method.md §6.5).
@@ -168,4 +168,27 @@ def i8_maximin(e, lo, hi, Bd, w, frozen, scale):
                 if env > best:
                     best = env
             out[r, k] = np.nan if nan else best + 0.0
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def state_bounds_margin(X, x_min, x_max):
+    """(R, K) I2 before the NaN decision: min over the finite bounds of ``x − x_min`` and
+    ``x_max − x`` at the states ``X`` (R, K, n) (``invariants._i2``); a zero margin is +0."""
+    R, K, n = X.shape
+    out = np.empty((R, K))
+    for r in range(R):
+        for k in range(K):
+            m = np.inf
+            nan = False
+            for q in range(n):
+                lower = X[r, k, q] - x_min[q] if np.isfinite(x_min[q]) else np.inf
+                upper = x_max[q] - X[r, k, q] if np.isfinite(x_max[q]) else np.inf
+                if lower != lower or upper != upper:
+                    nan = True
+                    continue
+                v = lower if lower < upper else upper
+                if v < m:
+                    m = v
+            out[r, k] = np.nan if nan else m + 0.0
     return out

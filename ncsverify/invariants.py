@@ -506,9 +506,14 @@ def _i1(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
 
 def _i2(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
     X = tr.X[:, 1:]  # states at t_1..t_K, reached over each interval
-    lower = np.where(np.isfinite(ctx.x_min), X - ctx.x_min, np.inf)
-    upper = np.where(np.isfinite(ctx.x_max), ctx.x_max - X, np.inf)
-    return _masked(np.minimum(lower, upper).min(axis=2))
+    if _kernels.use_numba():
+        x_min, x_max = (np.asarray(b, dtype=float) for b in (ctx.x_min, ctx.x_max))
+        return _masked(_kernels.load(_KERNEL_MODULE).state_bounds_margin(X, x_min, x_max))
+    with np.errstate(invalid="ignore"):  # x − (−inf) at x = −inf: an unbounded side, inf below
+        lower = np.where(np.isfinite(ctx.x_min), X - ctx.x_min, np.inf)
+        upper = np.where(np.isfinite(ctx.x_max), ctx.x_max - X, np.inf)
+    # + 0.0: a zero margin is +0 whatever order the reduction took (as the kernel).
+    return _masked(np.minimum(lower, upper).min(axis=2) + 0.0)
 
 
 def _i3(tr: BatchTrace) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The compiled I4 and I8 (numba) against the numpy reference: the same bits.
+"""The compiled I2, I4 and I8 (numba) against the numpy reference: the same bits.
 
 Both perform the same floating-point operations on the same operands (the docstring of
 ncsverify/_invariants_numba.py), so every step margin, worst margin and time must be
@@ -41,6 +41,14 @@ class _Trace:
 
     def verification_vectors(self):
         return self.wx_lo, self.wx_hi, self.pred_error
+
+
+@dataclass
+class _Bounds:
+    """The context fields I2 reads."""
+
+    x_min: np.ndarray
+    x_max: np.ndarray
 
 
 _SPECIAL = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0])
@@ -89,12 +97,20 @@ def test_compiled_i4_i8_are_the_reference_bits(
 ):
     tr = _trace(np.random.default_rng(seed), R, K, n, wu, frozen_p, special_p, degenerate_p,
                 on_face_p)  # fmt: skip
+    rng = np.random.default_rng(seed + 1)
+    n_x = tr.X.shape[2]
+    # I2's bounds: some sides unbounded, some states exactly on a bound or a signed zero.
+    x_min = np.where(rng.random(n_x) < 0.3, -np.inf, rng.choice([-50.0, 0.0, -0.0], n_x))
+    x_max = np.where(rng.random(n_x) < 0.3, np.inf, rng.choice([50.0, 0.0, 120.0], n_x))
+    on = rng.random(tr.X.shape) < on_face_p
+    tr.X[on] = np.where(rng.random(int(on.sum())) < 0.5, -0.0, 0.0)
+    ctx = _Bounds(x_min=x_min, x_max=x_max)
     out = {}
     for choice in ("numpy", "numba"):
         # inf/inf and inf − inf in the reference's arrays (infinite data) warn; they are NaN.
         with kernels(choice), np.errstate(invalid="ignore"):
-            out[choice] = check_invariants(tr, None, enabled=("I4", "I8"))  # type: ignore[arg-type]
-    for name in ("I4", "I8"):
+            out[choice] = check_invariants(tr, ctx, enabled=("I2", "I4", "I8"))  # type: ignore[arg-type]
+    for name in ("I2", "I4", "I8"):
         ref, fast = out["numpy"][name], out["numba"][name]
         # The looser check first, so that a failure shows its size.
         np.testing.assert_array_equal(fast.step_margin, ref.step_margin)
