@@ -15,6 +15,11 @@ what the controller, the actuator and the plant did as arrays with a leading run
 (:class:`~ncsverify.sim.trace.BatchTrace`, :func:`simulate_loop`); what only the verifier needs
 (the box (11) from the true history, the one-step prediction error) is derived from that record
 afterwards (:mod:`ncsverify.sim.verification`); :func:`simulate` does both.
+
+Where every piece of a step has a compiled form (:func:`_compiled_loop` says which), the same
+loop runs as one compiled call per batch instead (:mod:`ncsverify.sim._loop_numba`: per run,
+every sample), with the numpy loop's bits; the numpy loop stays the reference and the path for
+everything else.
 """
 
 from __future__ import annotations
@@ -318,10 +323,11 @@ def _compiled_loop(
         model_single, freeze, len(design.Ad), contiguous(mA), contiguous(mB), contiguous(mf),
         contiguous(gains.i_minus_power), contiguous(gains.g), contiguous(gains.f_cum),
         contiguous(gains.rad_cum), design.a_max, design.b_max, float(design.wu),
-        contiguous(mpc["P"]), contiguous(mpc["px"]), contiguous(mpc["qx"]), mpc["q_alpha"],
-        mpc["rw"], mpc["lw"], mpc["lb"], mpc["root"], root_pow, mpc["delta"], float(c.u_min),
-        float(c.u_max), float(design.du_max), contiguous(c.x_min, dtype=float),
-        contiguous(c.x_max, dtype=float), mpc["frac"], mpc["max_rounds"],
+        contiguous(design.clf.P, dtype=float), contiguous(mpc["P"]), contiguous(mpc["px"]),
+        contiguous(mpc["qx"]), mpc["q_alpha"], mpc["rw"], mpc["lw"], mpc["lb"], mpc["root"],
+        root_pow, mpc["delta"], float(c.u_min), float(c.u_max), float(design.du_max),
+        contiguous(c.x_min, dtype=float), contiguous(c.x_max, dtype=float), mpc["frac"],
+        mpc["max_rounds"],
         contiguous(pA), contiguous(pB), contiguous(pf), rows, contiguous(plant_regions), rows,
         plant_single, n_sub, piece0,
         a["lam"], a["ramp"], a["lam_w"], a["cost"], a["status"], a["fallback"], a["ramp_k"],
