@@ -32,6 +32,7 @@ from ncsverify.campaign.schema import (
     _check_fidelity,
     realise_reference_table,
 )
+from ncsverify.disturbance_pwa import FEEDBACK_SETS
 from ncsverify.errors import ConfigError
 from ncsverify.sim.controller_node import CONTROLLERS
 
@@ -239,7 +240,12 @@ def _controller(spec: CampaignSpec, kind: str, value_of: Any) -> dict[str, Any]:
     for key, leaf in spec.controller.settings:
         path = f"controller.settings.{key}"
         settings[key] = checks[key](path, value_of(path, leaf))
-    return {"kind": kind, "solver": spec.controller.solver, "settings": settings}
+    out = {"kind": kind, "solver": spec.controller.solver, "settings": settings}
+    # Written only when chosen, so a run of a campaign that does not choose one (and its design
+    # key) stays what it was.
+    if spec.controller.feedback_set != FEEDBACK_SETS.default:
+        out["feedback_set"] = spec.controller.feedback_set
+    return out
 
 
 def _simulation(spec: CampaignSpec, reference: dict[str, Any], value_of: Any) -> dict[str, Any]:

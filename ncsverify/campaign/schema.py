@@ -76,6 +76,7 @@ from ncsverify.campaign.distributions import (
     parse_distribution,
 )
 from ncsverify.control.problem2 import SOLVERS
+from ncsverify.disturbance_pwa import FEEDBACK_SETS
 from ncsverify.errors import ConfigError
 from ncsverify.invariants import INVARIANTS, invariant_defaults, option_keys
 from ncsverify.network.delays import delay_process_from_config, setting_check
@@ -570,6 +571,7 @@ class ControllerSpec:
     kind: str | Choice = CONTROLLERS.default or ""
     solver: str = SOLVERS.default or ""
     settings: tuple[tuple[str, Leaf], ...] = ()
+    feedback_set: str = FEEDBACK_SETS.default or ""
 
     def __post_init__(self) -> None:
         if isinstance(self.kind, Choice):
@@ -585,6 +587,7 @@ class ControllerSpec:
         for kind in self.kinds:
             CONTROLLERS.get("controller.kind", kind)
         SOLVERS.get("controller.solver", self.solver)
+        FEEDBACK_SETS.get("controller.feedback_set", self.feedback_set)
 
     @property
     def kinds(self) -> tuple[str, ...]:
@@ -598,11 +601,16 @@ class ControllerSpec:
             yield f"controller.settings.{name}", leaf
 
     def to_config(self) -> dict[str, Any]:
-        return {
+        out = {
             "kind": _leaf_config(self.kind),
             "solver": self.solver,
             "settings": {k: _leaf_config(v) for k, v in self.settings},
         }
+        # Only a set other than the default is written, so the configuration (and the hash) of
+        # a campaign that does not choose one stays what it was.
+        if self.feedback_set != FEEDBACK_SETS.default:
+            out["feedback_set"] = self.feedback_set
+        return out
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -1323,7 +1331,7 @@ def realise_reference_table(
 
 def _parse_controller(value: Any) -> ControllerSpec:
     table = _table("controller", value)
-    check_known_keys("controller", table, ("kind", "solver", "settings"))
+    check_known_keys("controller", table, ("kind", "solver", "settings", "feedback_set"))
     raw = table.get("kind", CONTROLLERS.default)
     kind: str | Choice
     if is_distribution_table(raw):
@@ -1366,7 +1374,10 @@ def _parse_controller(value: Any) -> ControllerSpec:
             parsed.append((key, _parse_leaf(where, raw_value, setting.check)))
         else:
             parsed.append((key, setting.check(where, raw_value)))
-    return ControllerSpec(kind=kind, solver=solver, settings=tuple(parsed))
+    feedback = FEEDBACK_SETS.get(
+        "controller.feedback_set", table.get("feedback_set", FEEDBACK_SETS.default)
+    ).name
+    return ControllerSpec(kind=kind, solver=solver, settings=tuple(parsed), feedback_set=feedback)
 
 
 def _check_fidelity(name: str, value: Any) -> str:

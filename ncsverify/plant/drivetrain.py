@@ -288,6 +288,14 @@ class Drivetrain:
         """
         return piece_of_regions(np.asarray(x, dtype=float), self.params)
 
+    def pieces_meeting(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """(Q, 5) box corners -> (Q, 18) bool: the pieces whose region meets the box ``[lo, hi]``
+        (exact: the clutch regions are intervals of x1 and ωe, the wheel's of ωw and the shaft
+        torque, linear in x2, ωt, ωw; used by the feedback set across switches,
+        docs/method.md §5.1)."""
+        return pieces_meeting_regions(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float),
+                                      self.params)  # fmt: skip
+
     def mode_of(self, x: np.ndarray) -> np.ndarray:
         """(R, 5) -> (R,) the paper's mode 1..4 (open, closing, closed, locked)."""
         return self.mode_of_piece[self.piece_of(x)]
@@ -420,6 +428,36 @@ def piece_of_regions(x: np.ndarray, p) -> np.ndarray:
         breakaway = _shaft_torque(x, p) > p.rolling_torque_nm
     wheel = np.where(x[:, WW] > 0.0, _MOVING, np.where(breakaway, _BREAKAWAY, _STUCK))
     return clutch * _N_WHEEL + wheel
+
+
+def pieces_meeting_regions(lo: np.ndarray, hi: np.ndarray, p) -> np.ndarray:
+    """Which pieces' regions (:func:`piece_of_regions`) meet the boxes ``[lo, hi]`` (Q, 5).
+
+    The clutch piece depends on (x1, ωe) and the wheel region on (x2, ωt, ωw), disjoint
+    coordinates, so a box meets a piece exactly when it meets both of its regions.
+    """
+    x1_lo, x1_hi = lo[:, X1], hi[:, X1]
+    engaged = hi[:, WE] > p.closing_speed_rad_s
+    clutch = np.stack([
+        lo[:, WE] <= p.closing_speed_rad_s,  # open
+        engaged & (x1_hi >= -p.theta1_coast_rad) & (x1_lo <= p.theta1_drive_rad),  # closing
+        engaged & (x1_hi > p.theta1_drive_rad) & (x1_lo <= p.theta2_drive_rad),  # closed+
+        engaged & (x1_lo < -p.theta1_coast_rad) & (x1_hi >= -p.theta2_coast_rad),  # closed−
+        engaged & (x1_hi > p.theta2_drive_rad),  # locked+
+        engaged & (x1_lo < -p.theta2_coast_rad),  # locked−
+    ], axis=1)  # fmt: skip
+    # The shaft torque k_s x2 + c_s (ωt/g_f − ωw) over the box: a linear function's range.
+    centre = _shaft_torque((lo + hi) / 2, p)
+    spread = p.k_s * (hi[:, X2] - lo[:, X2]) / 2 + p.c_s * (
+        (hi[:, WT] - lo[:, WT]) / (2 * p.g_f) + (hi[:, WW] - lo[:, WW]) / 2
+    )
+    at_rest = lo[:, WW] <= 0.0
+    wheel = np.stack([
+        at_rest & (centre - spread <= p.rolling_torque_nm),  # stuck
+        at_rest & (centre + spread > p.rolling_torque_nm),  # breakaway
+        hi[:, WW] > 0.0,  # moving
+    ], axis=1)  # fmt: skip
+    return (clutch[:, :, None] & wheel[:, None, :]).reshape(len(lo), -1)
 
 
 def drivetrain(*, gear: int = 1, overrides: Mapping[str, float] | None = None) -> Drivetrain:

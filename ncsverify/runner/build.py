@@ -16,6 +16,7 @@ import numpy as np
 
 from ncsverify.campaign import RunSpec
 from ncsverify.campaign.expand import absolute_overrides
+from ncsverify.disturbance_pwa import FEEDBACK_SETS
 from ncsverify.errors import ConfigError
 from ncsverify.network import delay_process_from_config
 from ncsverify.plant.base import Plant
@@ -124,6 +125,7 @@ def design_for_key(key: str) -> ControllerDesign:
         kind=spec["controller"]["kind"],
         solver=spec["controller"]["solver"],
         settings=spec["controller"].get("settings") or None,
+        feedback_set=spec["controller"].get("feedback_set", FEEDBACK_SETS.default),
     )
 
 

@@ -50,6 +50,7 @@ from ncsverify.disturbance import (
     forward_set,
     w_support_pm,
 )
+from ncsverify.disturbance_pwa import FEEDBACK_SETS, SwitchingModels, reset_masks
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import discretize_zoh
 from ncsverify.plant.base import Plant, SteadyState
@@ -268,6 +269,12 @@ class ControllerDesign:
         Half-width of ``Wu`` (4)/(6), input units.
     open_mode_reset : bool
         docs/method.md §6.5: predict from ``x1 := 0`` (frozen) while the measured mode is open.
+    feedback_set : str
+        The definition of ``Wx_k`` (a name in
+        :data:`~ncsverify.disturbance_pwa.FEEDBACK_SETS`): the controller designs for it and the
+        I4 check (:mod:`ncsverify.sim.verification`) checks it.
+    switching : SwitchingModels or None
+        The plant's discrete PWA model the ``pwa`` set needs (docs/method.md §5.1).
     """
 
     model: Plant
@@ -282,6 +289,8 @@ class ControllerDesign:
     wu: float
     open_mode_reset: bool
     kind: str
+    feedback_set: str = "paper"
+    switching: SwitchingModels | None = None
     _steady: dict[float, SteadyState] = field(default_factory=dict, repr=False, compare=False)
     _models: tuple[np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
     _gains: FeedbackGains = field(init=False, repr=False)
@@ -359,14 +368,39 @@ class ControllerDesign:
             frozen = self.model.reset_on_exit[piece]
             x_hat = self.prediction_state(x_hat, frozen)
         Ad, Bd, fd, gains = self.prediction_model(piece, frozen)
-        lo, hi = feedback_box(
-            Ad, Bd, fd, x_known, u_known, k_local, self.a_max, self.b_max, self.wu, gains=gains
-        )
+        lo, hi = self.feedback_box(piece, frozen, Ad, Bd, fd, gains, x_known, u_known, k_local)
         support = w_support_pm(self.clf.P, Bd, self.wu, lo, hi)
         return PredictionInputs(
             x_hat=x_hat, Ad=Ad, Bd=Bd, fd=fd, piece=piece, frozen=frozen, wx_lo=lo, wx_hi=hi,
             w_support=support,
         )  # fmt: skip
+
+    def feedback_box(
+        self,
+        piece: np.ndarray,
+        frozen: np.ndarray,
+        Ad: np.ndarray,
+        Bd: np.ndarray,
+        fd: np.ndarray,
+        gains: FeedbackGains,
+        x_hist: np.ndarray,
+        u_hist: np.ndarray,
+        k_local: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The box ``Wx_k`` of :attr:`feedback_set` for R runs: (11) from the history
+        (:func:`~ncsverify.disturbance.feedback_box`, the prediction model ``Ad, Bd, fd`` of
+        :meth:`prediction_model` with its ``gains``), widened as the set defines. The controller
+        (its received history) and the I4 check (the true history) both call this."""
+        lo, hi = feedback_box(
+            Ad, Bd, fd, x_hist, u_hist, k_local, self.a_max, self.b_max, self.wu, gains=gains
+        )
+        entry = FEEDBACK_SETS[self.feedback_set]
+        if not entry.switching:
+            return lo, hi
+        model = piece + len(self.Ad) * frozen
+        coords = frozen[:, None] & (np.arange(lo.shape[1]) == 0)
+        return entry.factory(self.switching, model, lo, hi, x_hist, u_hist, k_local,
+                             self.a_max, self.b_max, self.wu, coords)  # fmt: skip
 
     def prediction_model(
         self, piece: np.ndarray, frozen: np.ndarray
@@ -439,6 +473,7 @@ def design_controller(
     kind: str = "mpc",
     solver: str = "exact",
     settings: dict[str, Any] | None = None,
+    feedback_set: str = "paper",
 ) -> ControllerDesign:
     """Design the controller node offline (docs/method.md §5, §6.1).
 
@@ -461,6 +496,8 @@ def design_controller(
     settings : dict, optional
         Overrides of the kind's settings (:func:`controller_defaults`; unknown keys are errors
         with a did-you-mean).
+    feedback_set : str
+        The definition of ``Wx_k``, a name in :data:`~ncsverify.disturbance_pwa.FEEDBACK_SETS`.
     """
     check_positive("Ts_s", Ts_s)
     check_nonnegative("tau_max_sc_s", tau_max_sc_s)
@@ -495,13 +532,35 @@ def design_controller(
     wu = float(forward_set(c.u_min, c.u_max, c.du_max(Ts_s), a_max))
     # A user controller's factory also gets the sampling period (ncsverify.usercontrol).
     controller: Controller = entry.factory(clf, {**cfg, "Ts_s": float(Ts_s)}, solver)
+    entry_set = FEEDBACK_SETS.get("controller.feedback_set", feedback_set)
+    switching = None
+    if entry_set.switching:
+        switching = _switching_models(model, Ad, Bd, fd)
     design = ControllerDesign(
         model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf,
         controller=controller, a_max=a_max, b_max=b_max, wu=wu,
         open_mode_reset=bool(cfg["open_mode_reset"]), kind=kind,
+        feedback_set=entry_set.name, switching=switching,
     )  # fmt: skip
     _warm_up(design, design_reference)
     return design
+
+
+def _switching_models(model: Plant, Ad: np.ndarray, Bd: np.ndarray, fd: np.ndarray
+                      ) -> SwitchingModels:
+    """The discrete PWA model the ``pwa`` feedback set enumerates (docs/method.md §5.1)."""
+    n_pieces = len(Ad)
+    meets = getattr(model, "pieces_meeting", None)
+    if meets is None:
+        # No region test: every piece may be met (sound, and exact for one piece).
+        def meets(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+            return np.ones((len(lo), n_pieces), dtype=bool)
+    pieces = np.arange(n_pieces)
+    return SwitchingModels(
+        Ad=Ad, Bd=Bd, fd=fd, zeroed=reset_masks(model.reset, n_pieces, Ad.shape[1]),
+        meets=meets, model_piece=np.concatenate([pieces, pieces]),
+        model_exact=np.concatenate([np.ones(n_pieces, bool), np.zeros(n_pieces, bool)]),
+    )  # fmt: skip
 
 
 def check_method_assumptions(

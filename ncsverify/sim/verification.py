@@ -4,7 +4,8 @@ The loop (:func:`ncsverify.sim.engine.simulate_loop`) records what the controlle
 measurement ``x̂_k``, the piece of the prediction model and its open-mode reading, the controls
 and the states. From that record this pass computes, per sample ``k``,
 
-* ``wx_lo``/``wx_hi``: the box ``Wx_k`` (11) from the *true* history ``x_{k−a−b} .. x_{k−1}``,
+* ``wx_lo``/``wx_hi``: the box ``Wx_k`` (11), as the controller's ``feedback_set`` defines it
+  (docs/method.md §5.1), from the *true* history ``x_{k−a−b} .. x_{k−1}``,
   ``u_{k−a−b−1} .. u_{k−1}`` with the controller's prediction model of step ``k`` (I4 checks the
   realised ``x^d_k`` (7) against it; docs/method.md §5);
 * ``pred_error``: the realised error of the one-step prediction (12),
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ncsverify.disturbance import feedback_box
 from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.trace import BatchTrace
 
@@ -52,9 +52,9 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
         frozen = trace.frozen[:, k]
         Ad, Bd, fd, gains = design.prediction_model(trace.piece_hat[:, k], frozen)
         lo = max(0, k - reach)  # history slots lo..k hold indices lo−1..k−1
-        wx_lo[:, k], wx_hi[:, k] = feedback_box(
-            Ad, Bd, fd, X[:, lo : k + 1], U[:, lo : k + 1], k - lo + 1,
-            design.a_max, design.b_max, design.wu, gains=gains,
+        wx_lo[:, k], wx_hi[:, k] = design.feedback_box(
+            trace.piece_hat[:, k], frozen, Ad, Bd, fd, gains, X[:, lo : k + 1],
+            U[:, lo : k + 1], k - lo + 1,
         )  # fmt: skip
         x_hat = design.prediction_state(trace.x_hat[:, k], frozen)
         prediction = np.einsum("rij,rj->ri", Ad, x_hat) + Bd * U[:, k + 1, None] + fd
