@@ -2,10 +2,11 @@
 §5.1), by brute force on a small switching plant.
 
 A reference loop written here, independent of ncsverify: a two-state PWA plant with three
-pieces split by x1 and a reset (entering the middle piece from the right sets x2 := 0), the piece of the state at a
-sample giving that sample's map and the reset applied at the sample's end (the discrete PWA
-model the set is derived in); sensor message ``i`` arrives after ``d^sc_i ≤ b`` samples, control ``i``
-after ``d^ca_i ≤ a``; both sides use the newest message received. Every delay pattern on a
+pieces split by x1 and a reset (entering the middle piece from the right sets x2 := 0), the
+piece of the state at a sample giving that sample's map and the reset applied at the sample's
+end (the discrete PWA model the set is derived in); sensor message ``i`` arrives after
+``d^sc_i ≤ b`` samples, control ``i`` after ``d^ca_i ≤ a``; both sides use the newest message
+received. Every delay pattern on a
 7-sample horizon is enumerated: the realised ``x^d`` (7) lies in the "pwa" box at every step of
 every pattern (the simulator's view, the true history), and the paper's box (11) is violated on
 this plant. Also: "pwa" is (11) to the bit where no switch can occur, and the drivetrain's region

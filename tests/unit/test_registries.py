@@ -27,6 +27,7 @@ from ncsverify.campaign.design import sample_design
 from ncsverify.campaign.designs import DESIGNS, DesignEntry
 from ncsverify.campaign.distributions import DIST_KINDS
 from ncsverify.control.problem2 import SOLVERS
+from ncsverify.disturbance_pwa import FEEDBACK_SETS
 from ncsverify.errors import ConfigError
 from ncsverify.invariants import INVARIANTS
 from ncsverify.network.delays import DELAY_PROCESSES, UniformDelay
@@ -60,6 +61,7 @@ def points() -> tuple[Point, ...]:
         Point("fidelity", frozenset(FIDELITIES), "sim/engine.py"),
         Point("design", frozenset(DESIGNS), "campaign/designs.py"),
         Point("invariant", frozenset(INVARIANTS), "invariants.py"),
+        Point("feedback set", frozenset(FEEDBACK_SETS), "disturbance_pwa.py"),
         # The distribution tags ({dist = ...}) are syntax, not an extension point, but their
         # names overlap the delay kinds ("constant", "uniform"): their own table is no delay
         # list. They are not scanned for.
