@@ -38,6 +38,7 @@ from ncsverify.report.compare import render_comparison
 from ncsverify.report.data import ResultsSet, load_results_set
 from ncsverify.report.diagnosis import diagnoses, drilldown
 from ncsverify.report.page import environment, json_for_script, write_page
+from ncsverify.report.paper_section import paper_section
 from ncsverify.report.sensitivity_section import sensitivity_section
 from ncsverify.results import DESIGN_FILE, INVARIANT_NAMES
 
@@ -76,7 +77,7 @@ SectionBuilder = Callable[[ResultsSet, Mapping[int, pd.DataFrame]], OptionalSect
 #: each returns an :class:`OptionalSection`, or None to leave it out of this report. A module
 #: that adds a section lists its builder here (imported above); the section reads only the
 #: results set, like every other.
-OPTIONAL_SECTIONS: tuple[SectionBuilder, ...] = ()
+OPTIONAL_SECTIONS: tuple[SectionBuilder, ...] = (paper_section,)
 
 
 def _data_block(rs: ResultsSet, failures: Sequence[Mapping[str, Any]],

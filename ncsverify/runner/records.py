@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 
 from ncsverify.campaign import CampaignSpec, RunSpec
+from ncsverify.disturbance_pwa import FEEDBACK_SETS
 from ncsverify.network import delay_process_from_config
 from ncsverify.plant.base import signals_of
 from ncsverify.runner.build import build_plant, design_for_key, design_key, n_steps, run_delays
@@ -34,6 +35,9 @@ def recorded_runs(table: pd.DataFrame) -> list[dict[str, Any]]:
 def _piece_certificates(design: ControllerDesign, design_reference: float) -> dict[str, Any]:
     rho = design.rho_v_pieces
     return {
+        # The box Wx_k the controller designed for and I4 checks (docs/method.md §5.1).
+        "feedback_set": design.feedback_set,
+        "feedback_label": FEEDBACK_SETS[design.feedback_set].label,
         "design_piece": int(design.model.steady_state(design_reference).piece),
         "pieces": [
             {"index": p, "name": piece.name, "rho_v": float(rho[p])}
