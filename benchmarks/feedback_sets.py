@@ -26,6 +26,7 @@ import numpy as np
 
 from ncsverify.campaign import expand, load_campaign
 from ncsverify.control.problem2 import Fallback, Status
+from ncsverify.disturbance_pwa import FEEDBACK_SETS
 from ncsverify.runner import invariant_options
 from ncsverify.runner.batch import check_group, simulate_group
 from ncsverify.sim.verification import add_verification
@@ -77,9 +78,9 @@ def _widths(trace, design) -> dict[str, float]:
     return out
 
 
-def measure(name: str, runs: int, chunk: int) -> dict:
+def measure(name: str, runs: int, chunk: int, sets: tuple[str, ...] = ("paper", "pwa")) -> dict:
     out = {}
-    for feedback in ("paper", "pwa"):
+    for feedback in sets:
         campaign = name if feedback == "paper" else f"{name}-pwa"
         spec = load_campaign(ROOT / "campaigns" / f"{campaign}.toml")
         options = invariant_options(spec)
@@ -129,9 +130,11 @@ def main() -> None:
     parser.add_argument("campaign", help="paper-acceleration or paper-tip-in-out")
     parser.add_argument("--runs", type=int, default=1000)
     parser.add_argument("--chunk", type=int, default=250)
+    parser.add_argument("--sets", nargs="+", default=["paper", "pwa"], choices=list(FEEDBACK_SETS))
     args = parser.parse_args()
-    result = measure(args.campaign, args.runs, args.chunk)
-    path = ROOT / "benchmarks" / "results" / f"feedback_sets_{args.campaign}.json"
+    result = measure(args.campaign, args.runs, args.chunk, tuple(args.sets))
+    tag = "" if len(args.sets) == 2 else "_" + "_".join(args.sets)
+    path = ROOT / "benchmarks" / "results" / f"feedback_sets_{args.campaign}_{args.runs}{tag}.json"
     path.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {path}")
 
