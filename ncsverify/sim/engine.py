@@ -274,11 +274,12 @@ def _compiled_loop(
     the drivetrain's regions or a single piece, the propagator advances a sample in whole
     sub-steps (:meth:`~ncsverify.plant.propagate.Propagator.kernel_maps`), and numpy's
     summation order for the model's products is the kernel's
-    (:func:`~ncsverify.sim._loop_numba.einsum_order_holds`), and the feedback box is (11)'s
-    (``feedback_set = "paper"``; docs/method.md §5.1).
+    (:func:`~ncsverify.sim._loop_numba.einsum_order_holds`), the dead-zone band
+    (docs/method.md §6.6, applied by ``prediction_inputs`` only) is off, and the feedback box is
+    (11)'s (``feedback_set = "paper"``; docs/method.md §5.1).
     """
     # The compiled loop builds (11)'s box; a feedback set that widens it takes the numpy loop.
-    if not _kernels.use_numba() or design.switching is not None:
+    if not _kernels.use_numba() or design.dead_zone_band > 0.0 or design.switching is not None:
         return False
     Ts = design.Ts_s
     R, K = meas.shape
