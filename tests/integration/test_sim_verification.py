@@ -57,7 +57,8 @@ def test_the_loop_computes_no_verification_quantity(monkeypatch, fidelity, choic
         raise AssertionError("the loop computed the verifier's box")
 
     monkeypatch.setattr(ncsverify.sim.controller_node, "feedback_box", controller_box)
-    monkeypatch.setattr(ncsverify.sim.verification, "feedback_box", disabled)
+    # The verifier's numpy pass (its box goes through the design's feedback_box, counted above).
+    monkeypatch.setattr(ncsverify.sim.verification, "_reference", disabled)
     monkeypatch.setattr(ncsverify.disturbance, "feedback_box", disabled)
     # The compiled closed loop (sampled, numba) computes the controller's box itself, and the
     # verifier's pass is not called either.
