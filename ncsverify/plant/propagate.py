@@ -26,6 +26,7 @@ Both modes are batched over the run axis: the loop runs over sub-steps, never ov
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Sequence
 
 import numpy as np
 import scipy.linalg
@@ -38,7 +39,7 @@ from ncsverify.plant.affine import augmented_matrix
 from ncsverify.plant.base import Plant
 from ncsverify.plant.batch import PlantBatch
 
-__all__ = ["Propagator", "expm_batch"]
+__all__ = ["Propagator", "expm_batch", "shared_propagator"]
 
 _MAX_RESET_CHAIN = 4  # a reset may move the state into a third piece (e.g. stop then stuck)
 
@@ -382,3 +383,34 @@ class Propagator:
                 x[tail], u[tail], piece[tail], rest[tail], rows[tail]
             )
         return x, piece
+
+
+#: Propagators built by :func:`shared_propagator`, by sub-step and the plants' identities, with
+#: the plants themselves (held, so an identity is not reused while its entry lives).
+_SHARED: OrderedDict[tuple, tuple[tuple[Plant, ...], Propagator]] = OrderedDict()
+_SHARED_ENTRIES = 16
+
+
+def shared_propagator(plants: Sequence[Plant], *, substep_s: float) -> Propagator:
+    """A plain-mode :class:`Propagator` for runs with these plants (one object for every run,
+    or one per run), the same object again while the same plant objects come with the same
+    sub-step.
+
+    Building one computes every piece's sub-step map (``expm``), which at a few runs costs more
+    than simulating them; the runner builds each distinct plant once per process
+    (:func:`ncsverify.runner.build.build_plant`), so later groups with the same plants (chunks
+    of a campaign, a search's generations, the reachability check of I10) reuse the maps. A
+    Propagator holds no state of a simulation, only maps derived from the plants, so reusing
+    one changes no result."""
+    first = plants[0]
+    same = all(p is first for p in plants)
+    key = (float(substep_s), id(first)) if same else (float(substep_s), *map(id, plants))
+    hit = _SHARED.get(key)
+    if hit is not None:
+        _SHARED.move_to_end(key)
+        return hit[1]
+    propagator = Propagator(first if same else PlantBatch(list(plants)), substep_s=substep_s)
+    _SHARED[key] = (tuple(plants), propagator)
+    if len(_SHARED) > _SHARED_ENTRIES:
+        _SHARED.popitem(last=False)
+    return propagator

@@ -25,9 +25,8 @@ from ncsverify.invariants import (
     reach_segment_s,
     resolve_options,
 )
-from ncsverify.plant import Propagator
 from ncsverify.plant.base import Plant
-from ncsverify.plant.batch import PlantBatch
+from ncsverify.plant.propagate import shared_propagator
 from ncsverify.results import InvariantRecord, make_row
 from ncsverify.runner.build import (
     batch_key,
@@ -80,8 +79,7 @@ def simulate_group(
     K = n_steps(first)
     sim = first.simulation
     plants = [build_plant(run.plant) for run in runs]
-    target = plants[0] if all(r.plant == first.plant for r in runs) else PlantBatch(plants)
-    propagator = Propagator(target, substep_s=substep_s(first))
+    propagator = shared_propagator(plants, substep_s=substep_s(first))
     profiles = [reference_profile(run) for run in runs]
     reference = np.stack([p.sample(design.Ts_s, K) for p in profiles])
     starts = [plant.steady_state(p.start_value) for plant, p in zip(plants, profiles, strict=True)]

@@ -26,8 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ncsverify.plant.base import Plant
-from ncsverify.plant.batch import PlantBatch
-from ncsverify.plant.propagate import Propagator
+from ncsverify.plant.propagate import shared_propagator
 from ncsverify.sim.references import segment_bounds
 
 __all__ = ["segment_reach_times"]
@@ -134,8 +133,7 @@ def _need(
     direction = np.where(there, 0.0, np.sign(gap))  # NaN output: sign NaN, never reached
     need = np.where(there, 0.0, np.inf)
     active = ~there & np.isfinite(direction)
-    same = all(p is items[0] for p in items)
-    propagator = Propagator(items[0] if same else PlantBatch(items), substep_s=substep_s)
+    propagator = shared_propagator(items, substep_s=substep_s)
     piece = propagator.plant.piece_of(x)
     n_max = int(np.ceil(horizon_s / Ts_s - 1e-9))
     done = 0
