@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ncsverify.campaign import limits
 from ncsverify.campaign.schema import CampaignSpec, load_campaign
+from ncsverify.disturbance_pwa import FEEDBACK_SETS
 from ncsverify.sim.controller_node import CONTROLLERS
 
 
@@ -24,6 +25,7 @@ def _controllers(spec: CampaignSpec) -> str:
 def describe(spec: CampaignSpec) -> str:
     """Name, runs, design, sampled dimensions, channels, reference and gates of ``spec``."""
     dims = spec.dimensions()
+    feedback_set = spec.controller.feedback_set
     lines = [
         f"campaign   {spec.name}  (hash {spec.campaign_hash()[:16]})",
         f"source     {spec.source}",
@@ -32,6 +34,7 @@ def describe(spec: CampaignSpec) -> str:
         f"seed       {spec.seed}",
         f"plant      {spec.plant.kind}" + (f", gear {spec.plant.gear}" if spec.plant.gear else ""),
         f"controller {_controllers(spec)}",
+        f"wx box     {feedback_set}: {FEEDBACK_SETS.label(feedback_set)}",
         f"Ts         {spec.simulation.Ts_s} s",
     ]
     for ch in ("sensor_to_controller", "controller_to_actuator"):

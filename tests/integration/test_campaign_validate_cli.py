@@ -81,6 +81,9 @@ def test_every_shipped_campaign_and_every_bad_file(tmp_path):
     for path, res in zip(CAMPAIGNS, shipped, strict=True):
         assert res["code"] == 0, res
         assert f"campaign   {path.stem}" in res["stdout"] and "sampled" in res["stdout"]
+        # The feedback box the controller designs for and I4 checks (docs/method.md §5.1).
+        expected = "pwa" if path.stem.endswith("-pwa") else "paper"
+        assert f"wx box     {expected}: " in res["stdout"], res["stdout"]
     for (label, _m, key), res in zip(BAD_CAMPAIGN_MUTATIONS, bad, strict=True):
         assert res["code"] == 2, (label, res)
         assert key in res["stderr"], (label, res["stderr"])
