@@ -91,7 +91,14 @@ every value applied in an interval, I4 the control held at t_k.
 
 I8 may fail where I3 and I4 hold: the controller predicts from the stale x̂_k, so its true error
 is A_d (x_k − x̂_k) + B_d u^d_k, not B_d u^d_k + x^d_k (docs/method.md §8).
-This module imports no solver.
+This module imports no Problem 2 solver (I8 with several inputs solves one small LP per step
+with scipy's HiGHS).
+
+**Several inputs** (docs/method.md §6.1.2). I1 and I3 are checked per input and a run's margin
+is the worst input's; when every input has the same unit the margins are in that unit, otherwise
+each input's margin is divided by its own range u_max,i − u_min,i ("fraction of input range",
+:func:`ncsverify.plant.base.input_margin_scale`). I8 checks the prediction error against
+W = B_d Wu ⊕ Wx_k with the box Wu of every input (:func:`_i8_inputs`).
 """
 
 from __future__ import annotations
@@ -108,6 +115,7 @@ from ncsverify.control.problem2 import Status
 from ncsverify.disturbance import delay_steps
 from ncsverify.plant.base import Signals
 from ncsverify.sim.references import segment_bounds
+from ncsverify.sim.trace import worst_input
 
 if TYPE_CHECKING:
     from ncsverify.sim.trace import BatchTrace
@@ -365,7 +373,7 @@ class InvariantContext:
 
     Attributes
     ----------
-    u_min, u_max, du_max : float
+    u_min, u_max, du_max : float, or (m,) for m > 1 inputs
         Input box (30) and rate bound per sample uΔ (5).
     x_min, x_max : (n,) arrays
         State bounds (31)–(32), ±inf where unbounded.
@@ -378,17 +386,22 @@ class InvariantContext:
         segment's reference at the input bounds (:func:`ncsverify.sim.reachability.
         segment_reach_times`), NaN elsewhere and for segments not evaluated (I10; I6 and
         I6_tracking skip unreachable segments). ``None``: not computed, I10 does not apply.
+    input_scale : (m,) array, optional
+        With m > 1 inputs, what each input's I1/I3 margin is divided by before the worst input
+        is taken (:func:`ncsverify.plant.base.input_margin_scale`: ones when every input has
+        the same unit, else each input's range); ``None`` for one input.
     """
 
-    u_min: float
-    u_max: float
-    du_max: float
+    u_min: Any
+    u_max: Any
+    du_max: Any
     x_min: np.ndarray
     x_max: np.ndarray
     tau_max_sc_s: float
     tau_max_ca_s: float
     output: np.ndarray
     reach_time_s: np.ndarray | None = None
+    input_scale: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -504,12 +517,24 @@ def _coordinate_scale(value, width, skip, state=None) -> np.ndarray:
     return np.maximum(scale, floor)
 
 
+def _worst_input(tr: BatchTrace, ctx: InvariantContext, per_input: np.ndarray) -> np.ndarray:
+    """(R, K) margins from per-input ones: unchanged for one input; for m > 1 each input's
+    margin over ``ctx.input_scale`` and the worst input (docs/method.md §6.1.2). A NaN of any
+    input stays NaN (a violation of unknown size, :func:`_masked`)."""
+    if tr.n_u == 1:
+        return per_input
+    scale = np.ones(tr.n_u) if ctx.input_scale is None else ctx.input_scale
+    scaled = per_input / scale
+    return np.where(np.isnan(scaled).any(axis=-1), np.nan, worst_input(scaled, tr.n_u))
+
+
 def _i1(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
     u = tr.u
     # The rate bound (5) of the first step is measured from the pre-start input u_{-1} = u0.
     u_prev = np.concatenate([tr.u0[:, None], u[:, :-1]], axis=1)
     rate = ctx.du_max - np.abs(u - u_prev)
-    return _masked(np.minimum(np.minimum(u - ctx.u_min, ctx.u_max - u), rate))
+    return _masked(_worst_input(tr, ctx, np.minimum(np.minimum(u - ctx.u_min, ctx.u_max - u),
+                                                    rate)))  # fmt: skip
 
 
 def _i2(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
@@ -524,8 +549,8 @@ def _i2(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
     return _masked(np.minimum(lower, upper).min(axis=2) + 0.0)
 
 
-def _i3(tr: BatchTrace) -> np.ndarray:
-    return _masked(tr.wu - np.maximum(np.abs(tr.ud_lo), np.abs(tr.ud_hi)))
+def _i3(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
+    return _masked(_worst_input(tr, ctx, tr.wu - np.maximum(np.abs(tr.ud_lo), np.abs(tr.ud_hi))))
 
 
 def _i4(tr: BatchTrace, shared: _Shared) -> np.ndarray:
@@ -626,6 +651,8 @@ def _i8(tr: BatchTrace, shared: _Shared) -> np.ndarray:
     e, lo, hi = tr.verification_vectors()[2], tr.wxc_lo, tr.wxc_hi
     Bd = tr.Bd_hat
     w = tr.wu
+    if tr.n_u > 1:
+        return _i8_inputs(tr, shared)
     if _kernels.use_numba():
         kernel = _kernels.load(_KERNEL_MODULE)
         scale = kernel.coordinate_scale(e, lo, hi, Bd, float(w), True, tr.frozen,
@@ -660,6 +687,40 @@ def _i8(tr: BatchTrace, shared: _Shared) -> np.ndarray:
             envelope = (ak[..., None, :] + bk[..., None, :] * cand[..., :, None]).min(axis=-1)
         best[:, ks] = envelope.max(axis=-1) + 0.0  # a zero margin is +0 (as in _box_margin)
     return _masked(best, np.asarray(~frozen.all(axis=-1)))
+
+
+def _i8_inputs(tr: BatchTrace, shared: _Shared) -> np.ndarray:
+    """I8 with m > 1 inputs: ``max_{s ∈ Wu} min_l`` of the box margins of ``e − B_d s`` (each
+    face's distance over the coordinate's scale), the LP ``max t`` s.t. ``t ≤ (e_l − lo_l −
+    B_d,l s)/c_l``, ``t ≤ (hi_l − e_l + B_d,l s)/c_l``, ``−w ≤ s ≤ w``, solved by HiGHS per
+    step: ≥ 0 iff e ∈ W (12). The same scale as for one input, with W's extent per
+    coordinate ``hi − lo + 2 |B_d| w``."""
+    from scipy.optimize import linprog
+
+    e, lo, hi = tr.verification_vectors()[2], tr.wxc_lo, tr.wxc_hi
+    Bd, w = tr.Bd_hat, np.asarray(tr.wu, dtype=float)
+    R, K, n = e.shape
+    m = w.size
+    skip = np.zeros((R, K, n), dtype=bool)  # no open-mode reading for an LTI plant
+    scale = _coordinate_scale(e, hi - lo + 2 * np.abs(Bd) @ w, skip, shared.state())
+    best = np.empty((R, K))
+    cost = np.zeros(m + 1)
+    cost[-1] = -1.0  # maximise t
+    bounds = [(-wi, wi) for wi in w] + [(None, None)]
+    for r in range(R):
+        c = scale[r, 0]
+        for k in range(K):
+            a_lo, a_hi = (e[r, k] - lo[r, k]) / c, (hi[r, k] - e[r, k]) / c
+            if not (np.all(np.isfinite(a_lo)) and np.all(np.isfinite(a_hi))):
+                best[r, k] = np.nan  # NaN data: a violation of unknown size (_masked)
+                continue
+            b = Bd[r, k] / c[:, None]  # (n, m)
+            # t + (B s)_l/c_l ≤ a_lo_l and t − (B s)_l/c_l ≤ a_hi_l.
+            lhs = np.block([[b, np.ones((n, 1))], [-b, np.ones((n, 1))]])
+            res = linprog(cost, A_ub=lhs, b_ub=np.concatenate([a_lo, a_hi]), bounds=bounds,
+                          method="highs")  # fmt: skip
+            best[r, k] = -res.fun + 0.0 if res.status == 0 else np.nan
+    return _masked(best)
 
 
 def _i9(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
@@ -714,7 +775,7 @@ def check_invariants(
     compute = {
         "I1": lambda: _i1(trace, context),
         "I2": lambda: _i2(trace, context),
-        "I3": lambda: _i3(trace),
+        "I3": lambda: _i3(trace, context),
         "I4": lambda: _i4(trace, shared),
         "I5": lambda: _i5(trace),
         "I6": lambda: _i6(trace, context, opts["I6"], reach_tol, shared),

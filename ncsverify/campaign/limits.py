@@ -359,6 +359,7 @@ def _check_method(spec: CampaignSpec) -> None:
                 tau_max_ca_s=tau["controller_to_actuator"],
                 kind=kind, solver=spec.controller.solver,
                 settings=dict(run.controller.get("settings") or {}),
+                feedback_set=spec.controller.feedback_set,
             )  # fmt: skip
             steady = design.steady_state(reference)
             check_method_assumptions(plant, design.Ad[steady.piece], design.Bd[steady.piece],

@@ -26,14 +26,14 @@ What generalises from one input to ``m`` (the reasons are in docs/method.md §6.
   otherwise). :func:`design_inputs` refuses, with the reason, the assumptions that fail.
 
 What does not: the exact solver (its interval of the scalar ``u``, §6.2) — several inputs are
-solved by cvxpy/Clarabel only (:class:`VectorCvxpySolver`); and campaigns, whose actuator,
-traces and invariants are scalar-input, refuse such plants
-(``ncsverify.sim.controller_node.check_method_assumptions``).
+solved by cvxpy/Clarabel only (:class:`VectorCvxpySolver`). Campaigns run such plants through
+:class:`VectorMpcController` (``ncsverify.sim.vector_node``, which refuses what is not derived).
 """
 
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,6 +42,7 @@ import numpy as np
 from scipy.linalg import null_space, solve_discrete_are
 
 from ncsverify._validation import check_array, check_nonnegative, check_positive
+from ncsverify.control.base import ControllerState, DecisionRecord, StepInput
 from ncsverify.control.clf import ClfDesign, certified_matrix, unreachable_modes
 from ncsverify.control.problem2 import (
     Fallback,
@@ -56,6 +57,7 @@ from ncsverify.errors import ConfigError
 __all__ = [
     "VectorCvxpySolver",
     "VectorDesign",
+    "VectorMpcController",
     "VectorMpcState",
     "VectorOneStepMpc",
     "VectorProblem2",
@@ -319,18 +321,20 @@ def build_vector_problem2(
     du_max: Any,
     x_min: Any,
     x_max: Any,
-    wu: Any,
-    wx_lo: Any,
-    wx_hi: Any,
+    wu: Any = None,
+    wx_lo: Any = None,
+    wx_hi: Any = None,
     u_prev: Any,
     q: float,
     ramp: float = math.inf,
+    support: Any = None,
 ) -> VectorProblem2:
     """One step's Problem 2 for one run with ``m`` inputs: the measurement ``x_hat`` (n,), the
     prediction model ``Ad`` (n, n), ``Bd`` (n, m), ``fd`` (n,), the steady state (``x_ss`` (n,),
     ``u_ss`` (m,)), the box (3), the rate per sample (5) (each a scalar or (m,)), the state
     bounds (20) ((n,), ``±inf`` allowed), ``W`` as the half-widths ``wu`` (m,) of Wu and the box
-    ``[wx_lo, wx_hi]`` (n,) of Wx (11), the previous control ``u_prev`` (m,), ``q`` of
+    ``[wx_lo, wx_hi]`` (n,) of Wx (11) — or directly as its ``support`` (2p,) in the rows +P
+    then −P (:func:`support_w`) —, the previous control ``u_prev`` (m,), ``q`` of
     ``α3 = q·||P (x̂ − x_ss)||_∞`` and the ramp (18)."""
     P = weights.P
     x = np.asarray(x_hat, dtype=float)
@@ -350,8 +354,9 @@ def build_vector_problem2(
     x_pred0 = A @ x + np.asarray(fd, dtype=float)
     dev = x - xs
     v_now = float(np.abs(P @ dev).max())
-    w = inputs("wu", wu)
-    support = support_w(np.vstack([P, -P]), B, w, wx_lo, wx_hi)
+    if support is None:
+        support = support_w(np.vstack([P, -P]), B, inputs("wu", wu), wx_lo, wx_hi)
+    support = np.asarray(support, dtype=float)
     p = P.shape[0]
     return VectorProblem2(
         P=P, px=weights.px, z0=x_pred0 - xs, Bd=B, x_pred0=x_pred0,
@@ -572,6 +577,66 @@ class VectorOneStepMpc:
                                      **problem)  # fmt: skip
         sol = self.solver.solve(data)
         return VectorMpcState(u_prev=sol.u, lam_prev=sol.lam, k=k + 1), sol, data
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class VectorMpcController:
+    """:class:`VectorOneStepMpc` as a batched :class:`~ncsverify.control.base.Controller`
+    (what the closed-loop simulator calls): per sample, Problem 2 of every run from the
+    :class:`~ncsverify.control.base.StepInput` with an input axis (``Bd`` (R, n, m),
+    ``u_ss`` (R, m), the box and rate (m,), the support of W (R, 2p)), solved run by run (a
+    fresh Clarabel solve each: an answer is a function of its run's data, whatever the batch).
+    Its memory is :class:`~ncsverify.control.base.ControllerState` with ``u_prev`` (R, m)."""
+
+    weights: Problem2Weights
+    rho: float = 0.99
+    delta: float = 15000.0
+    m_horizon: int = 5
+    q: float = 0.02
+    solver: VectorCvxpySolver = field(default_factory=VectorCvxpySolver)
+
+    def initial_state(self, n_runs: int, u0: Any) -> ControllerState:
+        """``u_prev`` = ``u0`` (R, m), the ramp re-initialised (``k = 1``, ``λ*_0 = 0``)."""
+        u = np.atleast_2d(np.asarray(u0, dtype=float))
+        return ControllerState(
+            u_prev=np.broadcast_to(u, (n_runs, u.shape[-1])).copy(), lam_prev=np.zeros(n_runs),
+            k=np.ones(n_runs, dtype=np.int64),
+        )  # fmt: skip
+
+    def step(
+        self, state: ControllerState, inputs: StepInput
+    ) -> tuple[ControllerState, DecisionRecord]:
+        """One sample for every run: the ramp (18) re-initialised where the reference
+        changed, Problem 2 built and solved per run (:class:`VectorOneStepMpc`'s steps)."""
+        R = inputs.x_hat.shape[0]
+        changed = np.broadcast_to(np.asarray(inputs.reference_changed, dtype=bool), (R,))
+        k = np.where(changed, 1, state.k)
+        lam_prev = np.where(changed, 0.0, state.lam_prev)
+        ramp = ramp_bound(lam_prev, k, rho=self.rho, m=self.m_horizon, delta=self.delta)
+        if inputs.w_support is None:
+            raise ConfigError("VectorMpcController needs the support of W (StepInput.w_support)")
+        m = state.u_prev.shape[1]
+        u = np.empty((R, m))
+        lam, lam_w, cost = np.empty(R), np.empty(R), np.empty(R)
+        status, fallback = np.empty(R, dtype=np.int8), np.empty(R, dtype=np.int8)
+        work, seconds = np.zeros(R, dtype=np.int64), np.zeros(R)
+        for r in range(R):
+            t0 = time.perf_counter()
+            data = build_vector_problem2(
+                self.weights, x_hat=inputs.x_hat[r], Ad=inputs.Ad[r], Bd=inputs.Bd[r],
+                fd=inputs.fd[r], x_ss=inputs.x_ss[r], u_ss=inputs.u_ss[r], u_min=inputs.u_min,
+                u_max=inputs.u_max, du_max=inputs.du_max, x_min=inputs.x_min,
+                x_max=inputs.x_max, u_prev=state.u_prev[r], q=self.q, ramp=float(ramp[r]),
+                support=inputs.w_support[r],
+            )  # fmt: skip
+            sol = self.solver.solve(data)
+            seconds[r] = time.perf_counter() - t0
+            u[r], lam[r], lam_w[r], cost[r] = sol.u, sol.lam, sol.lam_w, sol.cost
+            status[r], fallback[r], work[r] = int(sol.status), int(sol.fallback), sol.work
+        record = DecisionRecord(u=u, lam=lam, ramp=ramp, lam_w=lam_w, cost=cost,
+                                status=status, fallback=fallback, solve_time_s=seconds,
+                                work=work, k=k)  # fmt: skip
+        return ControllerState(u_prev=u, lam_prev=lam, k=k + 1), record
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -9,7 +9,7 @@ every finite state to one piece. The paper's clutch *modes* (27)–(28) are coar
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -17,7 +17,26 @@ from ncsverify._validation import check_array, check_finite, check_int
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
 
-__all__ = ["Constraints", "Plant", "Signals", "SteadyState", "bound_unit", "signals_of"]
+__all__ = [
+    "INPUT_RANGE_UNIT",
+    "Constraints",
+    "Plant",
+    "Signals",
+    "SteadyState",
+    "bound_unit",
+    "input_margin_scale",
+    "input_shape",
+    "input_unit_of",
+    "signals_of",
+]
+
+
+def input_shape(n_u: int) -> tuple[int, ...]:
+    """The shape of one run's input at one instant: ``()`` for one input (every scalar-input
+    array keeps its shape, (R,), (R, K)), ``(m,)`` for m > 1 inputs (a trailing input axis:
+    (R, m), (R, K, m)), numpy's convention for a scalar and a vector space, so shared code
+    broadcasts with ``...`` (docs/method.md §6.1.2)."""
+    return () if n_u == 1 else (int(n_u),)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -26,43 +45,78 @@ class Constraints:
 
     Parameters
     ----------
-    u_min, u_max : float
+    u_min, u_max : float, or (m,) arrays for a plant with several inputs
         Input bounds (30), in input units (drivetrain: Nm).
-    du_max_per_s : float
+    du_max_per_s : float or (m,)
         Input rate bound (input units per second, may be ``inf``); the discrete bound of (5)
-        is ``uΔ = du_max_per_s · Ts`` (:meth:`du_max`).
+        is ``uΔ = du_max_per_s · Ts`` (:meth:`du_max`). With several inputs every bound is an
+        (m,) array (scalars broadcast), one input keeps floats (docs/method.md §6.1.2).
     x_min, x_max : (n,) arrays
         State bounds (31)–(32), ``±inf`` where unbounded.
     """
 
-    u_min: float
-    u_max: float
-    du_max_per_s: float
+    u_min: Any
+    u_max: Any
+    du_max_per_s: Any
     x_min: np.ndarray
     x_max: np.ndarray
 
     def __post_init__(self) -> None:
-        u_min = check_finite("Constraints.u_min", self.u_min)
-        u_max = check_finite("Constraints.u_max", self.u_max)
-        if not u_min < u_max:
-            raise ConfigError(f"Constraints.u_max must exceed u_min={u_min}, got {u_max}")
-        rate = float(self.du_max_per_s)
-        if not rate > 0 or np.isnan(rate):
-            raise ConfigError(f"Constraints.du_max_per_s must be > 0 (inf allowed), got {rate}")
+        if any(np.ndim(v) for v in (self.u_min, self.u_max, self.du_max_per_s)):
+            self._input_arrays()
+        else:
+            u_min = check_finite("Constraints.u_min", self.u_min)
+            u_max = check_finite("Constraints.u_max", self.u_max)
+            if not u_min < u_max:
+                raise ConfigError(f"Constraints.u_max must exceed u_min={u_min}, got {u_max}")
+            rate = float(self.du_max_per_s)
+            if not rate > 0 or np.isnan(rate):
+                raise ConfigError(
+                    f"Constraints.du_max_per_s must be > 0 (inf allowed), got {rate}"
+                )
+            object.__setattr__(self, "u_min", u_min)
+            object.__setattr__(self, "u_max", u_max)
+            object.__setattr__(self, "du_max_per_s", rate)
         x_min = check_array("Constraints.x_min", self.x_min, shape=(None,), finite=False)
         x_max = check_array("Constraints.x_max", self.x_max, shape=x_min.shape, finite=False)
         if np.any(np.isnan(x_min)) or np.any(np.isnan(x_max)) or np.any(x_min >= x_max):
             raise ConfigError(f"Constraints need x_min < x_max elementwise, got {x_min}, {x_max}")
-        object.__setattr__(self, "u_min", u_min)
-        object.__setattr__(self, "u_max", u_max)
-        object.__setattr__(self, "du_max_per_s", rate)
         for name, value in (("x_min", x_min), ("x_max", x_max)):
             value = value.copy()
             value.setflags(write=False)
             object.__setattr__(self, name, value)
 
-    def du_max(self, ts_s: float) -> float:
-        """The discrete rate bound ``uΔ`` of (5) for sample period ``ts_s`` seconds."""
+    def _input_arrays(self) -> None:
+        """Several inputs: each bound an (m,) read-only array (a scalar is broadcast)."""
+        try:
+            u_min, u_max, rate = (np.array(v, dtype=float) for v in np.broadcast_arrays(
+                self.u_min, self.u_max, self.du_max_per_s))  # fmt: skip
+        except ValueError as exc:
+            raise ConfigError(
+                f"Constraints.u_min, u_max and du_max_per_s must have one entry per input, got "
+                f"{np.shape(self.u_min)}, {np.shape(self.u_max)}, {np.shape(self.du_max_per_s)}"
+            ) from exc
+        if u_min.ndim != 1:
+            raise ConfigError(f"Constraints.u_min must be a number or (m,), got {u_min.shape}")
+        if not (np.all(np.isfinite(u_min)) and np.all(np.isfinite(u_max))):
+            raise ConfigError(f"Constraints.u_min and u_max must be finite, got {u_min}, {u_max}")
+        if not np.all(u_min < u_max):
+            raise ConfigError(f"Constraints.u_max must exceed u_min per input, got {u_min}, "
+                              f"{u_max}")  # fmt: skip
+        if not np.all(rate > 0):
+            raise ConfigError(f"Constraints.du_max_per_s must be > 0 (inf allowed), got {rate}")
+        for name, value in (("u_min", u_min), ("u_max", u_max), ("du_max_per_s", rate)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def n_u(self) -> int:
+        """Number of inputs (1 when the bounds are scalars)."""
+        return int(np.size(self.u_min)) if np.ndim(self.u_min) else 1
+
+    def du_max(self, ts_s: float) -> Any:
+        """The discrete rate bound ``uΔ`` of (5) for sample period ``ts_s`` seconds (a float,
+        or (m,) for several inputs)."""
         return self.du_max_per_s * float(ts_s)
 
 
@@ -73,7 +127,7 @@ class SteadyState:
     Parameters
     ----------
     x_ss : (n,) array
-    u_ss : float
+    u_ss : float, or (m,) for a plant with several inputs
     piece : int
         Index into ``plant.pieces``; ``plant.piece_of(x_ss) == piece``.
     mode : int
@@ -88,7 +142,7 @@ class SteadyState:
     """
 
     x_ss: np.ndarray
-    u_ss: float
+    u_ss: Any
     piece: int
     mode: int
     reference: float
@@ -99,7 +153,12 @@ class SteadyState:
         x = x.copy()
         x.setflags(write=False)
         object.__setattr__(self, "x_ss", x)
-        object.__setattr__(self, "u_ss", check_finite("SteadyState.u_ss", self.u_ss))
+        if np.ndim(self.u_ss):  # several inputs: (m,)
+            u_ss = check_array("SteadyState.u_ss", self.u_ss, shape=(None,)).copy()
+            u_ss.setflags(write=False)
+            object.__setattr__(self, "u_ss", u_ss)
+        else:
+            object.__setattr__(self, "u_ss", check_finite("SteadyState.u_ss", self.u_ss))
         object.__setattr__(self, "piece", check_int("SteadyState.piece", self.piece, minimum=0))
         object.__setattr__(self, "mode", check_int("SteadyState.mode", self.mode, minimum=1))
         object.__setattr__(self, "reference", check_finite("SteadyState.reference", self.reference))
@@ -126,7 +185,8 @@ class Plant(Protocol):
 
     @property
     def n_u(self) -> int:
-        """Input dimension (1 for every shipped plant; the propagator needs 1)."""
+        """Input dimension (1 for every shipped plant; user LTI plants may have several,
+        docs/method.md §6.1.2)."""
         ...
 
     @property
@@ -208,6 +268,9 @@ class Signals:
         The tracked output (and reference) and its unit ("" when none).
     input, input_unit : str
         The input and its unit.
+    input_names, input_units : tuple of str
+        Per input, for a plant with several inputs (empty for one input: ``input``,
+        ``input_unit``).
     mode_names : tuple of (mode number, name)
         The modes a "mode" panel shows; empty (or one mode) draws no mode panel.
     mode_title : str
@@ -221,6 +284,8 @@ class Signals:
     output_unit: str = ""
     input: str = "input"
     input_unit: str = ""
+    input_names: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ()
     mode_names: tuple[tuple[int, str], ...] = ()
     mode_title: str = "mode"
     bound_unit: str = ""
@@ -230,6 +295,13 @@ class Signals:
         name, unit = (self.output, self.output_unit) if what == "output" else (
             self.input, self.input_unit)  # fmt: skip
         return f"{name} ({unit})" if unit else name
+
+    def input_labels(self) -> list[str]:
+        """``"name (unit)"`` of every input (one for a one-input plant)."""
+        if not self.input_names:
+            return [self.label("input")]
+        units = self.input_units or ("",) * len(self.input_names)
+        return [f"{n} ({u})" if u else n for n, u in zip(self.input_names, units, strict=True)]
 
 
 def bound_unit(state_units: tuple[str, ...], constraints: Constraints) -> str:
@@ -241,6 +313,28 @@ def bound_unit(state_units: tuple[str, ...], constraints: Constraints) -> str:
     bounded = np.isfinite(constraints.x_min) | np.isfinite(constraints.x_max)
     units = {state_units[i] for i in np.flatnonzero(bounded)}
     return units.pop() if len(units) == 1 else ""
+
+
+#: The unit of the I1/I3 margins of a plant whose inputs have different units.
+INPUT_RANGE_UNIT = "fraction of input range"
+
+
+def input_unit_of(units: tuple[str, ...]) -> str:
+    """The unit the input margins (I1, I3) of a plant with several inputs are in: the inputs'
+    common unit, else :data:`INPUT_RANGE_UNIT` (docs/method.md §6.1.2)."""
+    return units[0] if len(set(units)) == 1 else INPUT_RANGE_UNIT
+
+
+def input_margin_scale(signals: Signals, constraints: Constraints) -> np.ndarray | None:
+    """What each input's I1/I3 margin is divided by (:func:`input_unit_of`): ``None`` for one
+    input, ones when every input has the same unit, else each input's range
+    ``u_max,i − u_min,i``."""
+    if constraints.n_u == 1:
+        return None
+    units = signals.input_units or ("",) * constraints.n_u
+    if len(set(units)) == 1:
+        return np.ones(constraints.n_u)
+    return np.asarray(constraints.u_max, dtype=float) - np.asarray(constraints.u_min, dtype=float)
 
 
 def signals_of(plant: object) -> Signals:

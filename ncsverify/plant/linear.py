@@ -16,7 +16,7 @@ from ncsverify._linalg import rows_dot_in_order
 from ncsverify._validation import check_array, check_finite
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import AffinePiece
-from ncsverify.plant.base import Constraints, Signals, SteadyState, bound_unit
+from ncsverify.plant.base import Constraints, Signals, SteadyState, bound_unit, input_unit_of
 
 __all__ = ["LinearPlant", "dc_servo", "double_integrator"]
 
@@ -28,7 +28,7 @@ class LinearPlant:
     Parameters
     ----------
     piece : AffinePiece
-        The single piece; ``B`` must have one column.
+        The single piece; ``B`` has one column per input.
     C : (n,) array
         Output row (``output(x) = x @ C``).
     state_names : tuple of str
@@ -43,6 +43,9 @@ class LinearPlant:
     state_units : tuple of str
         The unit of each state ("" each when not declared); the state-bound margin (I2) is
         shown in the unit the bounded states share.
+    input_names, input_units : tuple of str
+        Per input, for a plant with several inputs (docs/method.md §6.1.2); empty for one
+        input (``input_name``, ``input_unit``).
     """
 
     piece: AffinePiece
@@ -55,6 +58,8 @@ class LinearPlant:
     input_unit: str = ""
     label: str = "linear plant"
     state_units: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ()
     n_x: int = field(init=False)
     n_u: int = field(init=False)
     pieces: tuple[AffinePiece, ...] = field(init=False)
@@ -63,8 +68,16 @@ class LinearPlant:
 
     def __post_init__(self) -> None:
         n = self.piece.n_x
-        if self.piece.n_u != 1:
-            raise ConfigError(f"LinearPlant.piece must have one input, got n_u={self.piece.n_u}")
+        m = self.piece.n_u
+        if m != self.constraints.n_u:
+            raise ConfigError(f"LinearPlant.constraints must bound {m} inputs, got "
+                              f"{self.constraints.n_u}")  # fmt: skip
+        for name in ("input_names", "input_units"):
+            value = tuple(str(v) for v in getattr(self, name))
+            if value and (m == 1 or len(value) != m):
+                raise ConfigError(f"LinearPlant.{name} must list {m} entries for {m} inputs "
+                                  f"(none for one input), got {value}")  # fmt: skip
+            object.__setattr__(self, name, value)
         C = check_array("LinearPlant.C", self.C, shape=(n,)).copy()
         C.setflags(write=False)
         if len(self.state_names) != n:
@@ -82,7 +95,7 @@ class LinearPlant:
         object.__setattr__(self, "C", C)
         object.__setattr__(self, "state_names", tuple(self.state_names))
         object.__setattr__(self, "n_x", n)
-        object.__setattr__(self, "n_u", 1)
+        object.__setattr__(self, "n_u", m)
         object.__setattr__(self, "pieces", (self.piece,))
         object.__setattr__(self, "mode_of_piece", modes)
         no_reset = np.zeros(1, dtype=bool)
@@ -105,8 +118,12 @@ class LinearPlant:
     @property
     def signals(self) -> Signals:
         """Output and input names and units for plots (one mode: no mode panel)."""
+        # Several inputs: the unit of the input margins (I1, I3) is their common unit, else a
+        # fraction of each input's range (docs/method.md §6.1.2).
+        input_unit = input_unit_of(self.input_units) if self.input_names else self.input_unit
         return Signals(output=self.output_name, output_unit=self.output_unit,
-                       input=self.input_name, input_unit=self.input_unit,
+                       input=self.input_name, input_unit=input_unit,
+                       input_names=self.input_names, input_units=self.input_units,
                        bound_unit=bound_unit(self.state_units, self.constraints))  # fmt: skip
 
     def piece_of(self, x: np.ndarray) -> np.ndarray:
@@ -127,12 +144,19 @@ class LinearPlant:
         return rows_dot_in_order(np.asarray(x, dtype=float), self.C[None, :])[:, 0]
 
     def steady_state(self, reference: float) -> SteadyState:
-        """Equilibrium with ``C x_ss = reference``: solve ``[A B; C 0] [x; u] = [-f; r]``.
+        """Equilibrium with ``C x_ss = reference``: solve ``[A B; C 0] [x; u] = [-f; r]``
+        (several inputs: the one with the least-norm input, docs/method.md §6.1.2).
 
         Raises ConfigError when that square system is singular (no unique equilibrium).
         """
         r = check_finite("reference", reference)
         A, B, f = self.piece.A, self.piece.B, self.piece.f
+        if self.n_u > 1:
+            # Several inputs: the least-norm input of the affine set of equilibria.
+            from ncsverify.control.multi_input import steady_state_inputs
+
+            x_ss, u_ss = steady_state_inputs(A, B, f, self.C, r)
+            return SteadyState(x_ss=x_ss, u_ss=u_ss, piece=0, mode=1, reference=r)
         n = self.n_x
         M = np.zeros((n + 1, n + 1))
         M[:n, :n] = A

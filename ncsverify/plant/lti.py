@@ -1,8 +1,9 @@
 """User LTI plants: from matrices (continuous or discrete) or a python-control ``StateSpace``.
 
 Every plant here is a :class:`~ncsverify.plant.linear.LinearPlant` (one affine piece, one
-input, one tracked output row), so it is simulated, discretised and designed for exactly like
-the shipped DC servo (docs/method.md §3, §6.1).
+tracked output row), so it is simulated, discretised and designed for exactly like the shipped
+DC servo (docs/method.md §3, §6.1); a plant with several inputs (``B`` with m > 1 columns) is
+designed for with the several-input method (docs/method.md §6.1.2).
 
 **Discrete models.** The simulator propagates the plant in continuous time, because the
 actuator applies a delayed input *inside* a sample (docs/method.md §4); a discrete model
@@ -12,14 +13,18 @@ and is unique when no eigenvalue of ``Ad`` lies on the closed negative real axis
 negative real eigenvalue has no real continuous-time equivalent: such a plant is refused).
 The conversion is checked by re-discretising (``expm``) to 1e-9 of the largest entry.
 
-**Campaign tables** (``[plant.model]``, :func:`lti_from_config`): ``A``, ``B`` (a column, the
-one input), ``C`` (one row) or ``statespace = "module:attribute"`` (a python-control object,
-read once when the campaign is parsed and stored as its matrices), optional ``dt_s``, the input
+**Campaign tables** (``[plant.model]``, :func:`lti_from_config`): ``A``, ``B`` (a flat list:
+one input; a list of n rows of m entries: m inputs), ``C`` (one row) or ``statespace =
+"module:attribute"`` (a python-control object, read once when the campaign is parsed and stored
+as its matrices), optional ``dt_s``, the input
 box ``u_min``/``u_max``, ``du_max_per_s``, state bounds ``x_min``/``x_max`` and names/units
 (``state_units``: the margin of the state bounds, I2, is shown in the unit the bounded states
 share).
 ``plant.parameters`` may perturb the entries of the given ``A`` and ``B``, named ``"A[i,j]"``
-and ``"B[i]"`` (0-based, in the matrices as given, i.e. of ``Ad``/``Bd`` for a discrete model).
+and ``"B[i]"`` (``"B[i,j]"`` with several inputs; 0-based, in the matrices as given, i.e. of
+``Ad``/``Bd`` for a discrete model). With several inputs ``u_min``, ``u_max`` and
+``du_max_per_s`` are numbers (every input) or lists of m, and ``input_names``/``input_units``
+list one entry per input.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from ncsverify.plant.linear import LinearPlant
 
 __all__ = [
     "COMMON_KEYS",
+    "INPUT_KEYS",
     "MODEL_KEYS",
     "continuous_from_discrete",
     "from_statespace",
@@ -55,15 +61,18 @@ COMMON_KEYS = (
     "C", "u_min", "u_max", "du_max_per_s", "x_min", "x_max", "state_names", "input_name",
     "output_name", "output_unit", "input_unit", "label", "state_units",
 )  # fmt: skip
-MODEL_KEYS = ("A", "B", "dt_s", "statespace", *COMMON_KEYS)
+#: Per-input names and units of an LTI plant with several inputs (docs/method.md §6.1.2).
+INPUT_KEYS = ("input_names", "input_units")
+MODEL_KEYS = ("A", "B", "dt_s", "statespace", *COMMON_KEYS, *INPUT_KEYS)
 
-_ENTRY = re.compile(r"^(A)\[(\d+),(\d+)\]$|^(B)\[(\d+)\]$")
+_ENTRY = re.compile(r"^(A)\[(\d+),(\d+)\]$|^(B)\[(\d+)\]$|^(B)\[(\d+),(\d+)\]$")
 
 
 def continuous_from_discrete(
     Ad: np.ndarray, Bd: np.ndarray, dt_s: float, *, where: str = "plant.model"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(A, B)`` whose exact ZOH at ``dt_s`` is ``(Ad, Bd)`` (module docstring).
+    """``(A, B)`` whose exact ZOH at ``dt_s`` is ``(Ad, Bd)`` (module docstring); ``Bd``
+    (n,) or (n, m), ``B`` of the same shape: the logarithm of ``[[Ad, Bd], [0, I]]``.
 
     Raises ConfigError naming ``where`` when ``Ad`` has an eigenvalue on the closed negative
     real axis (no real logarithm) or the round trip does not reproduce the model.
@@ -78,10 +87,12 @@ def continuous_from_discrete(
             f"negative real axis, so no continuous-time plant has it as its ZOH; the simulator "
             f"needs one (delayed inputs act inside a sample): give the continuous model instead"
         )
-    M = np.zeros((n + 1, n + 1))
+    Bm = np.asarray(Bd, dtype=float).reshape(n, -1)
+    m = Bm.shape[1]
+    M = np.zeros((n + m, n + m))
     M[:n, :n] = Ad
-    M[:n, n] = Bd
-    M[n, n] = 1.0
+    M[:n, n:] = Bm
+    M[n:, n:] = np.eye(m)
     with warnings.catch_warnings():
         # scipy warns when its error estimate is loose; the round trip below is the check.
         warnings.simplefilter("ignore")
@@ -98,17 +109,26 @@ def continuous_from_discrete(
             f"{where}: the continuous-time equivalent of the discrete model is inaccurate "
             f"(ZOH round trip off by {float(np.abs(back - M).max()):.3g})"
         )
-    return L[:n, :n] / dt, L[:n, n] / dt
+    B = L[:n, n:] / dt
+    return L[:n, :n] / dt, B[:, 0] if np.ndim(Bd) == 1 else B
+
+
+def _inputs(where: str, B: Any, n: int) -> np.ndarray:
+    """``B`` as (n,) for one input (a flat list or one column) or (n, m), m > 1, for several
+    (a list of rows)."""
+    arr = check_array(f"{where}.B", B)
+    if arr.ndim == 2 and arr.shape[0] == n and arr.shape[1] > 1:
+        return arr
+    return _one_input(where, B, n)
 
 
 def _one_input(where: str, B: Any, n: int) -> np.ndarray:
     arr = check_array(f"{where}.B", B)
     if arr.ndim == 2 and arr.shape[0] == n and arr.shape[1] != 1:
         raise ConfigError(
-            f"{where}.B has {arr.shape[1]} input columns; a campaign simulates one input (its "
-            f"actuator model, traces and the input invariants I1, I3, I8 are scalar-input, "
-            f"docs/method.md §6.1.1); Problem 2 for several inputs is "
-            f"ncsverify.control.multi_input (docs/method.md §6.1.2)"
+            f"{where}.B has {arr.shape[1]} input columns; a PWA table plant has one input "
+            f"(the method for several inputs is derived for one affine piece, an LTI plant, "
+            f"docs/method.md §6.1.2)"
         )
     if arr.shape not in ((n,), (n, 1)):
         raise ConfigError(f"{where}.B must have shape ({n},) or ({n}, 1), got {arr.shape}")
@@ -127,12 +147,28 @@ def _one_output(where: str, C: Any, n: int) -> np.ndarray:
     return arr.reshape(n)
 
 
-def model_bounds(where: str, n: int, model: Mapping[str, Any]) -> Constraints:
+def _input_bound(where: str, key: str, value: Any, m: int) -> Any:
+    """An input bound as given: a number for one input (or a one-entry list), a number
+    (broadcast) or a list of ``m`` numbers for several."""
+    if np.ndim(value) == 0:
+        # Several inputs: a number bounds every input (checked by Constraints).
+        return value if m == 1 else np.full(m, check_array(f"{where}.{key}", value, finite=False))
+    arr = check_array(f"{where}.{key}", value, shape=(None,), finite=False)
+    if arr.shape != (m,):
+        raise ConfigError(f"{where}.{key} must be a number or a list of {m} entries (one per "
+                          f"input), got {_fmt(value)}")  # fmt: skip
+    return float(arr[0]) if m == 1 else arr
+
+
+def model_bounds(where: str, n: int, model: Mapping[str, Any], *, m: int = 1) -> Constraints:
     """The input box, rate bound and state bounds of a model table (states unbounded where
-    ``x_min``/``x_max`` are not given)."""
+    ``x_min``/``x_max`` are not given); with ``m`` > 1 inputs each input bound is a number
+    (broadcast) or a list of ``m``."""
     for key in ("u_min", "u_max"):
         if key not in model:
             raise ConfigError(f"{where}.{key} is required (the input box (30) of Problem 2)")
+    inputs = {key: _input_bound(where, key, model.get(key, np.inf), m)
+              for key in ("u_min", "u_max", "du_max_per_s")}  # fmt: skip
     bounds = {}
     for key, default in (("x_min", -np.inf), ("x_max", np.inf)):
         value = model.get(key, default)
@@ -143,10 +179,7 @@ def model_bounds(where: str, n: int, model: Mapping[str, Any]) -> Constraints:
             raise ConfigError(f"{where}.{key} must have {n} entries, got {_fmt(value)}")
         bounds[key] = arr
     try:
-        return Constraints(
-            u_min=model["u_min"], u_max=model["u_max"],
-            du_max_per_s=model.get("du_max_per_s", np.inf), **bounds,
-        )  # fmt: skip
+        return Constraints(**inputs, **bounds)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from exc
 
@@ -171,6 +204,29 @@ def _names(where: str, model: Mapping[str, Any], n: int) -> dict[str, Any]:
     return out
 
 
+def _input_names(where: str, model: Mapping[str, Any], m: int) -> dict[str, Any]:
+    """``input_names``/``input_units`` of a plant with ``m`` > 1 inputs (defaults: ``u1..um``
+    and ``input_unit`` for each); refused for one input (``input_name``, ``input_unit``)."""
+    if m == 1:
+        for key in INPUT_KEYS:
+            if key in model:
+                raise ConfigError(f"{where}.{key} is for several inputs; B has one column (use "
+                                  f"{key[:-1]})")  # fmt: skip
+        return {}
+    out = {}
+    defaults = {"input_names": [f"u{i + 1}" for i in range(m)],
+                "input_units": [str(model.get("input_unit", ""))] * m}  # fmt: skip
+    for key in INPUT_KEYS:
+        value = model.get(key, defaults[key])
+        if not isinstance(value, (list, tuple)) or len(value) != m or not all(
+            isinstance(v, str) for v in value
+        ):
+            raise ConfigError(f"{where}.{key} must list {m} strings (one per column of B), got "
+                              f"{_fmt(value)}")  # fmt: skip
+        out[key] = tuple(value)
+    return out
+
+
 def lti_plant(
     A: Any,
     B: Any,
@@ -184,7 +240,7 @@ def lti_plant(
 
     Parameters
     ----------
-    A : (n, n); B : (n,) or (n, 1); C : (n,) or (1, n)
+    A : (n, n); B : (n,) or (n, 1), or (n, m) for m inputs; C : (n,) or (1, n)
         Continuous-time ``ẋ = A x + B u``, or discrete ``x⁺ = A x + B u`` when ``dt_s`` is
         given (converted, module docstring); output ``y = C x``.
     dt_s : float, optional
@@ -195,26 +251,28 @@ def lti_plant(
         ``state_names``, ``state_units``, ``input_name``, ``output_name``, ``output_unit``,
         ``input_unit``, ``label``.
     """
-    check_known_keys(where, options, COMMON_KEYS)
+    check_known_keys(where, options, (*COMMON_KEYS, *INPUT_KEYS))
     A_arr = check_array(f"{where}.A", A, shape=(None, None))
     n = A_arr.shape[0]
     if A_arr.shape != (n, n) or n == 0:
         raise ConfigError(f"{where}.A must be square, got shape {A_arr.shape}")
-    B_vec = _one_input(where, B, n)
+    B_arr = _inputs(where, B, n)
     C_vec = _one_output(where, C, n)
     if dt_s is not None:
-        A_arr, B_vec = continuous_from_discrete(A_arr, B_vec, dt_s, where=where)
-    names = _names(where, options, n)
-    piece = AffinePiece(A=A_arr, B=B_vec.reshape(n, 1), f=np.zeros(n), name=names["label"])
-    return LinearPlant(piece=piece, C=C_vec, constraints=model_bounds(where, n, options), **names)
+        A_arr, B_arr = continuous_from_discrete(A_arr, B_arr, dt_s, where=where)
+    m = 1 if B_arr.ndim == 1 else B_arr.shape[1]
+    names = {**_names(where, options, n), **_input_names(where, options, m)}
+    piece = AffinePiece(A=A_arr, B=B_arr.reshape(n, m), f=np.zeros(n), name=names["label"])
+    return LinearPlant(piece=piece, C=C_vec, constraints=model_bounds(where, n, options, m=m),
+                       **names)  # fmt: skip
 
 
 def from_statespace(sys: Any, *, where: str = "plant.model", **options: Any) -> LinearPlant:
     """A :class:`LinearPlant` from a python-control ``StateSpace`` (or anything with ``A``,
     ``B``, ``C``, ``D`` and ``dt``: 0 continuous, a number of seconds discrete).
 
-    ``D`` must be zero (no feedthrough: the controller's measurement is the state) and the
-    system must have one input; its state, input and output labels are the default names.
+    ``D`` must be zero (no feedthrough: the controller's measurement is the state); its
+    state, input and output labels are the default names (several inputs: ``input_names``).
     """
     try:
         A, B, C, D = (np.asarray(getattr(sys, k), dtype=float) for k in ("A", "B", "C", "D"))
@@ -231,11 +289,13 @@ def from_statespace(sys: Any, *, where: str = "plant.model", **options: Any) -> 
     if dt is True or dt is None:
         raise ConfigError(f"{where}: the StateSpace has an unspecified sampling time (dt={dt})")
     labels: dict[str, Any] = {}
-    for attr, key in (("state_labels", "state_names"), ("input_labels", "input_name"),
+    several = B.ndim == 2 and B.shape[1] > 1
+    for attr, key in (("state_labels", "state_names"),
+                      ("input_labels", "input_names" if several else "input_name"),
                       ("output_labels", "output_name")):  # fmt: skip
         value = getattr(sys, attr, None)
         if value is not None and key not in options:
-            labels[key] = list(value) if key == "state_names" else str(value[0])
+            labels[key] = list(value) if key in ("state_names", "input_names") else str(value[0])
     dt_s = None if float(dt) == 0.0 else float(dt)
     return lti_plant(A, B, C, dt_s=dt_s, where=where, **{**labels, **options})
 
@@ -244,14 +304,19 @@ def _matrices(where: str, model: Mapping[str, Any]) -> tuple[np.ndarray, np.ndar
     if "A" not in model or "B" not in model or "C" not in model:
         raise ConfigError(f"{where} needs A, B and C (or statespace = 'module:attribute')")
     A = check_array(f"{where}.A", model["A"], shape=(None, None))
-    return A, _one_input(where, model["B"], A.shape[0])
+    return A, _inputs(where, model["B"], A.shape[0])
 
 
 def lti_nominal(model: Mapping[str, Any], *, where: str = "plant.model") -> dict[str, float]:
-    """The entries ``plant.parameters`` may perturb: ``"A[i,j]"`` and ``"B[i]"`` -> value."""
+    """The entries ``plant.parameters`` may perturb: ``"A[i,j]"`` and ``"B[i]"`` (one input)
+    or ``"B[i,j]"`` (several) -> value."""
     A, B = _matrices(where, model)
     out = {f"A[{i},{j}]": float(A[i, j]) for i in range(A.shape[0]) for j in range(A.shape[1])}
-    out.update({f"B[{i}]": float(B[i]) for i in range(B.shape[0])})
+    if B.ndim == 2:
+        out.update({f"B[{i},{j}]": float(B[i, j]) for i in range(B.shape[0])
+                    for j in range(B.shape[1])})  # fmt: skip
+    else:
+        out.update({f"B[{i}]": float(B[i]) for i in range(B.shape[0])})
     return out
 
 
@@ -269,20 +334,26 @@ def lti_from_config(
     A, B = A.copy(), B.copy()
     for name, value in (overrides or {}).items():
         m = _ENTRY.match(name)
-        if m is None:
-            raise ConfigError(f"plant.parameters.{name}: expected 'A[i,j]' or 'B[i]'")
+        if m is None or bool(m.group(4)) == (B.ndim == 2):
+            want = "'B[i,j]'" if B.ndim == 2 else "'B[i]'"
+            raise ConfigError(f"plant.parameters.{name}: expected 'A[i,j]' or {want}")
         v = check_finite(f"plant.parameters.{name}", value)
         if m.group(1):
             i, j = int(m.group(2)), int(m.group(3))
             if i >= A.shape[0] or j >= A.shape[1]:
                 raise ConfigError(f"plant.parameters.{name}: A is {A.shape[0]}x{A.shape[1]}")
             A[i, j] = v
+        elif m.group(6):
+            i, j = int(m.group(7)), int(m.group(8))
+            if i >= B.shape[0] or j >= B.shape[1]:
+                raise ConfigError(f"plant.parameters.{name}: B is {B.shape[0]}x{B.shape[1]}")
+            B[i, j] = v
         else:
             i = int(m.group(5))
             if i >= B.shape[0]:
                 raise ConfigError(f"plant.parameters.{name}: B has {B.shape[0]} entries")
             B[i] = v
-    options = {k: v for k, v in model.items() if k in COMMON_KEYS and k != "C"}
+    options = {k: v for k, v in model.items() if k in (*COMMON_KEYS, *INPUT_KEYS) and k != "C"}
     dt = model.get("dt_s")
     return lti_plant(A, B, model["C"], dt_s=None if dt is None else float(dt), where=where,
                      **options)  # fmt: skip
@@ -304,11 +375,15 @@ def resolve_statespace(model: Mapping[str, Any], *, where: str = "plant.model") 
         obj = obj()
     rest = {k: v for k, v in model.items() if k != "statespace"}
     plant = from_statespace(obj, where=f"{where}.statespace", **rest)
-    A, B = np.asarray(obj.A, dtype=float), np.asarray(obj.B, dtype=float).reshape(-1)
+    A, B = np.asarray(obj.A, dtype=float), np.asarray(obj.B, dtype=float)
+    B = B.reshape(-1) if plant.n_u == 1 else B
     out: dict[str, Any] = {"A": A.tolist(), "B": B.tolist(), "C": plant.C.tolist(), **rest}
     if float(obj.dt) != 0.0:
         out["dt_s"] = float(obj.dt)
     out.setdefault("state_names", list(plant.state_names))
-    out.setdefault("input_name", plant.input_name)
+    if plant.n_u == 1:
+        out.setdefault("input_name", plant.input_name)
+    else:
+        out.setdefault("input_names", list(plant.input_names))
     out.setdefault("output_name", plant.output_name)
     return out

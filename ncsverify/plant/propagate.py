@@ -36,7 +36,7 @@ from ncsverify._linalg import matvec_in_order
 from ncsverify._validation import check_int, check_positive
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import augmented_matrix
-from ncsverify.plant.base import Plant
+from ncsverify.plant.base import Plant, input_shape
 from ncsverify.plant.batch import PlantBatch
 
 __all__ = ["Propagator", "expm_batch", "shared_propagator"]
@@ -86,7 +86,7 @@ class Propagator:
     Parameters
     ----------
     plant : Plant or PlantBatch
-        Any PWA plant with ``n_u == 1``, or a :class:`~ncsverify.plant.batch.PlantBatch` of R
+        Any PWA plant (``n_u`` inputs), or a :class:`~ncsverify.plant.batch.PlantBatch` of R
         plants with per-run parameters (then ``advance`` takes exactly those R runs).
     substep_s : float
         Longest sub-step in seconds; the piece is checked (and resets applied) after each.
@@ -115,9 +115,10 @@ class Propagator:
         max_events_per_substep: int = 8,
         cache_size: int = 64,
     ) -> None:
-        if plant.n_u != 1:
-            raise ConfigError(f"Propagator needs a plant with n_u == 1, got {plant.n_u}")
         self.plant = plant
+        # One input keeps the scalar arrays (u (R,), Bd (…, n)); m > 1 inputs give u (R, m)
+        # and Bd (…, n, m) (docs/method.md §6.1.2).
+        self._m = int(plant.n_u)
         # A PlantBatch carries per-run pieces (R, P, ...); every internal call then also passes
         # the run indices (rows) so matrices and region boundaries are each run's own.
         self._batch = plant if isinstance(plant, PlantBatch) else None
@@ -159,9 +160,10 @@ class Propagator:
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        n = self._n
+        n, m = self._n, self._m
         E = scipy.linalg.expm(self._M * key)
-        maps = (E[..., :n, :n].copy(), E[..., :n, n].copy(), E[..., :n, n + 1].copy())
+        Bd = E[..., :n, n] if m == 1 else E[..., :n, n : n + m]
+        maps = (E[..., :n, :n].copy(), Bd.copy(), E[..., :n, n + m].copy())
         self._cache[key] = maps
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
@@ -191,17 +193,20 @@ class Propagator:
         if full.any():
             maps = self._maps(self.substep_s)
             Ad, Bd, fd = (self._select(m, piece[full], rows[full]) for m in maps)
-            out[full] = matvec_in_order(Ad, x[full]) + Bd * u[full, None] + fd
+            if self._m == 1:
+                out[full] = matvec_in_order(Ad, x[full]) + Bd * u[full, None] + fd
+            else:
+                out[full] = matvec_in_order(Ad, x[full]) + matvec_in_order(Bd, u[full]) + fd
         other = ~full
         if other.any():
-            n = self._n
+            n, m = self._n, self._m
             M = self._select(self._M, piece[other], rows[other])
             E = expm_batch(M * tau[other, None, None])
-            out[other] = (
-                matvec_in_order(E[:, :n, :n], x[other])
-                + E[:, :n, n] * u[other, None]
-                + E[:, :n, n + 1]
-            )
+            if m == 1:
+                forced = E[:, :n, n] * u[other, None]
+            else:
+                forced = matvec_in_order(E[:, :n, n : n + m], u[other])
+            out[other] = matvec_in_order(E[:, :n, :n], x[other]) + forced + E[:, :n, n + m]
         return out
 
     def _settle(
@@ -291,7 +296,7 @@ class Propagator:
         :class:`~ncsverify.plant.batch.PlantBatch`: ``batched``, run ``i`` uses table ``i``),
         whether the plant has one piece (no region test), and the sub-steps per ``dt_s``.
         """
-        if self.locate_events:
+        if self.locate_events or self._m != 1:
             return None
         h = self.substep_s
         dt = np.array([float(dt_s)])
@@ -325,7 +330,7 @@ class Propagator:
         ----------
         x : (R, n) array
             States at the start.
-        u : (R,) array
+        u : (R,) array, or (R, m) for a plant with m > 1 inputs
             Input, constant over the interval.
         dt_s : float or (R,) array
             Duration per run in seconds, >= 0 (0 leaves that run unchanged).
@@ -346,7 +351,7 @@ class Propagator:
         if self._batch is not None and R != self._batch.n_runs:
             raise ConfigError(f"x must hold the batch's {self._batch.n_runs} runs, got {R}")
         rows = np.arange(R)
-        u = np.broadcast_to(np.asarray(u, dtype=float), (R,)).copy()
+        u = np.broadcast_to(np.asarray(u, dtype=float), (R, *input_shape(self._m))).copy()
         dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (R,)).copy()
         if not (np.all(np.isfinite(dt)) and np.all(dt >= 0)):
             raise ConfigError(f"dt_s must be finite and >= 0, got {dt_s!r}")

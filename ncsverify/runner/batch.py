@@ -25,7 +25,7 @@ from ncsverify.invariants import (
     reach_segment_s,
     resolve_options,
 )
-from ncsverify.plant.base import Plant
+from ncsverify.plant.base import Plant, input_margin_scale, signals_of
 from ncsverify.plant.propagate import shared_propagator
 from ncsverify.results import InvariantRecord, make_row
 from ncsverify.runner.build import (
@@ -112,7 +112,9 @@ def invariant_context(
     tau = runs[0].network["design_tau_max_s"]
     output = np.stack([plant.output(trace.X[r]) for r, plant in enumerate(plants)])
     reach_time = None
-    if reach:
+    # I10 drives the plant open loop at an input bound; which corner of the box of several
+    # inputs moves the output fastest is not derived (docs/method.md §6.1.2): not checked.
+    if reach and design.model.n_u == 1:
         opts = resolve_options(options)
         reach_time = segment_reach_times(
             plants, trace.X, trace.reference,
@@ -127,6 +129,7 @@ def invariant_context(
         tau_max_sc_s=float(tau["sensor_to_controller"]),
         tau_max_ca_s=float(tau["controller_to_actuator"]), output=output,
         reach_time_s=reach_time,
+        input_scale=input_margin_scale(signals_of(design.model), c),
     )  # fmt: skip
 
 
@@ -238,12 +241,22 @@ def verification_columns(
         f"margin_{name}": np.asarray(res.step_margin[r], dtype=float)
         for name, res in results.items()
     }
-    data["u_min"], data["u_max"] = np.full(K, float(c.u_min)), np.full(K, float(c.u_max))
-    data["wu"] = np.full(K, float(trace.wu))
+    if trace.n_u == 1:
+        data["u_min"], data["u_max"] = np.full(K, float(c.u_min)), np.full(K, float(c.u_max))
+        data["wu"] = np.full(K, float(trace.wu))
+    else:  # one column per input j: u_min<j>, u_max<j>, wu<j>, Bd_hat<i>_<j>
+        for j in range(trace.n_u):
+            data[f"u_min{j + 1}"] = np.full(K, float(c.u_min[j]))
+            data[f"u_max{j + 1}"] = np.full(K, float(c.u_max[j]))
+            data[f"wu{j + 1}"] = np.full(K, float(trace.wu[j]))
     for i in range(trace.X.shape[2]):
         data[f"x_min{i + 1}"] = np.full(K, float(c.x_min[i]))
         data[f"x_max{i + 1}"] = np.full(K, float(c.x_max[i]))
         data[f"wxc_lo{i + 1}"] = trace.wxc_lo[r, :, i]
         data[f"wxc_hi{i + 1}"] = trace.wxc_hi[r, :, i]
-        data[f"Bd_hat{i + 1}"] = trace.Bd_hat[r, :, i]
+        if trace.n_u == 1:
+            data[f"Bd_hat{i + 1}"] = trace.Bd_hat[r, :, i]
+        else:
+            for j in range(trace.n_u):
+                data[f"Bd_hat{i + 1}_{j + 1}"] = trace.Bd_hat[r, :, i, j]
     return pd.DataFrame(data)

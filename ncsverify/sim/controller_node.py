@@ -606,6 +606,17 @@ def design_controller(
     entry = CONTROLLERS.get("controller.kind", kind)
     options = check_settings("controller.settings", dict(settings or {}), entry.settings)
     cfg = {**settings_defaults(entry.settings), **options}
+    if model.n_u > 1:
+        # Several inputs: the method of docs/method.md §6.1.2 (ncsverify.sim.vector_node).
+        from ncsverify.sim.vector_node import check_vector_assumptions, design_vector_controller
+
+        check_vector_assumptions(model, kind=entry.name, solver=solver, settings=cfg,
+                                 feedback_set=feedback_set)  # fmt: skip
+        lqr_q, lqr_r = _lqr_weights(model, cfg)
+        return design_vector_controller(
+            model, Ts_s=Ts_s, design_reference=design_reference, tau_max_sc_s=tau_max_sc_s,
+            tau_max_ca_s=tau_max_ca_s, cfg=cfg, lqr_q=lqr_q, lqr_r=lqr_r,
+        )  # fmt: skip
     Ad, Bd, fd = _discretize_pieces(model, Ts_s)
     steady = model.steady_state(design_reference)
     design_piece = steady.piece
@@ -676,23 +687,16 @@ def check_method_assumptions(
     """Refuse, with the reason, a plant the paper's method cannot be designed for
     (docs/method.md §6.1, "Where the method applies").
 
-    ``Ad`` (n, n), ``Bd`` (n,) are the design piece's ZOH model, ``steady`` the design
-    reference's steady state. The method needs one input (Wu (4)/(6) and Problem 2 are
-    scalar-input), a stabilisable design piece (the local LQR and the CLF ``V = ||P x||_∞``
-    with ``ρ_V < 1`` exist only then: every mode with ``|λ| ≥ 1`` must be reachable from the
-    input, the PBH test), and (when ``steady`` is given) a steady state inside the input box
-    and the state bounds (else Problem 2 tracks an unreachable target and λ* cannot converge,
-    I6). :func:`design_controller` checks the first two; a campaign with a user plant is
-    checked for the third when it is read (a shipped campaign may aim outside the bounds on
-    purpose, to see I2 fail).
+    ``Ad`` (n, n), ``Bd`` (n,) (or (n, m) for m inputs) are the design piece's ZOH model,
+    ``steady`` the design reference's steady state. The method needs a stabilisable design
+    piece (the local LQR and the CLF ``V = ||P x||_∞`` with ``ρ_V < 1`` exist only then: every
+    mode with ``|λ| ≥ 1`` must be reachable from the inputs, the PBH test), and (when
+    ``steady`` is given) a steady state inside the input box and the state bounds (else
+    Problem 2 tracks an unreachable target and λ* cannot converge, I6). :func:`design_controller`
+    checks the first; a campaign with a user plant is checked for the second when it is read (a
+    shipped campaign may aim outside the bounds on purpose, to see I2 fail). What several
+    inputs do not support is refused by ``ncsverify.sim.vector_node.check_vector_assumptions``.
     """
-    if model.n_u != 1:
-        raise ConfigError(
-            f"plant: {model.n_u} inputs; a campaign simulates one input (its actuator model, "
-            f"traces and the input invariants I1, I3, I8 are scalar-input, docs/method.md "
-            f"§6.1.1); Problem 2 for several inputs is ncsverify.control.multi_input (cvxpy/"
-            f"Clarabel, docs/method.md §6.1.2)"
-        )
     unreachable = unreachable_modes(Ad, Bd)
     if unreachable:
         lam = unreachable[0]
@@ -705,10 +709,14 @@ def check_method_assumptions(
     if steady is None:
         return
     c = model.constraints
-    if not c.u_min <= steady.u_ss <= c.u_max:
+    u_ss, u_lo, u_hi = (np.atleast_1d(v) for v in (steady.u_ss, c.u_min, c.u_max))
+    outside = np.flatnonzero((u_ss < u_lo) | (u_ss > u_hi))
+    if outside.size:
+        i = int(outside[0])
+        which = f"input {i + 1}" if u_ss.size > 1 else "the input"
         raise ConfigError(
-            f"reference {steady.reference:g}: its steady state needs the input u_ss = "
-            f"{steady.u_ss:.6g}, outside the input box [{c.u_min:g}, {c.u_max:g}]; the method "
+            f"reference {steady.reference:g}: its steady state needs {which} at u_ss = "
+            f"{u_ss[i]:.6g}, outside the input box [{u_lo[i]:g}, {u_hi[i]:g}]; the method "
             f"tracks a steady state the input can hold (docs/method.md §6.3)"
         )
     outside = np.flatnonzero((steady.x_ss < c.x_min) | (steady.x_ss > c.x_max))

@@ -32,6 +32,7 @@ from ncsverify import _kernels
 from ncsverify._validation import check_array, check_choice, check_positive
 from ncsverify.control.base import StepInput
 from ncsverify.errors import ConfigError
+from ncsverify.plant.base import input_shape
 from ncsverify.plant.propagate import Propagator
 from ncsverify.registry import Entry, Registry
 from ncsverify.sim.controller_node import ControllerDesign
@@ -137,7 +138,7 @@ def simulate_loop(
         Exact propagation of the simulated plant (may differ from ``design.model``).
     x0 : (R, n)
         State at ``t = 0``; the loop is taken at rest before (pre-start messages, index −1).
-    u0 : (R,)
+    u0 : (R,), or (R, m) for a plant with m > 1 inputs
         Input applied until the first control arrives, and ``u_{−1}`` for the rate bound.
     reference : (R, K)
         Reference at each sampling instant (drivetrain: km/h).
@@ -155,7 +156,10 @@ def simulate_loop(
     R, K = ref.shape
     n = design.model.n_x
     x = check_array("x0", x0, shape=(R, n)).copy()
-    u_init = check_array("u0", u0, shape=(R,))
+    # One input: u arrays (R, ...) as always; m > 1 inputs add a trailing axis (R, ..., m).
+    n_u = design.model.n_u
+    u_shape = input_shape(n_u)
+    u_init = check_array("u0", u0, shape=(R, *u_shape))
     for name, tau in (("tau_sc_s", tau_sc_s), ("tau_ca_s", tau_ca_s)):
         if np.shape(tau) != (R, K):
             raise ConfigError(f"{name} must have shape {(R, K)}, got {np.shape(tau)}")
@@ -170,13 +174,13 @@ def simulate_loop(
     X = np.empty((R, K + 2, n))  # X[:, j + 1] = x(t_j); X[:, 0] = pre-start state
     X[:, 0] = x
     X[:, 1] = x
-    U = np.empty((R, K + 1))  # U[:, j + 1] = u_j; U[:, 0] = u_{-1} = u0
+    U = np.empty((R, K + 1, *u_shape))  # U[:, j + 1] = u_j; U[:, 0] = u_{-1} = u0
     U[:, 0] = u_init
     x_ss, u_ss = design.steady_table(ref)
     changed = np.zeros((R, K), dtype=bool)
     changed[:, 1:] = ref[:, 1:] != ref[:, :-1]
 
-    recorder = TraceRecorder(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity)
+    recorder = TraceRecorder(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity, n_u=n_u)
     compiled = _compiled_loop(
         design, propagator, recorder, X=X, U=U, meas=meas, ctrl=ctrl, sc_arrival=sc_arrival,
         seg_index=seg_index, seg_len=seg_len, changed=changed, x_ss=x_ss, u_ss=u_ss,
@@ -221,15 +225,15 @@ def simulate_loop(
         U[:, k + 1] = decision.u
 
         # --- actuator and plant over [t_k, t_{k+1}) ---------------------------------------
-        ud_lo = np.full(R, np.inf)
-        ud_hi = np.full(R, -np.inf)
+        ud_lo = np.full((R, *u_shape), np.inf)
+        ud_hi = np.full((R, *u_shape), -np.inf)
         for s in range(seg_index.shape[2]):
             length = seg_len[:, k, s]
             u_applied = U[rows, seg_index[:, k, s] + 1]
             if s == 0 or np.any(length > 0):
                 x, piece = propagator.advance(x, u_applied, length, piece)
             # (2) u^d = applied − computed; every value applied inside the step counts.
-            active = (length > 0) | (s == 0)
+            active = ((length > 0) | (s == 0)).reshape((R,) + (1,) * len(u_shape))
             ud = u_applied - decision.u
             ud_lo = np.where(active, np.minimum(ud_lo, ud), ud_lo)
             ud_hi = np.where(active, np.maximum(ud_hi, ud), ud_hi)
@@ -280,11 +284,14 @@ def _compiled_loop(
     sub-steps (:meth:`~ncsverify.plant.propagate.Propagator.kernel_maps`), and numpy's
     summation order for the model's products is the kernel's
     (:func:`~ncsverify.sim._loop_numba.einsum_order_holds`), the dead-zone band
-    (docs/method.md §6.6, applied by ``prediction_inputs`` only) is off, and the feedback box is
-    (11)'s (``feedback_set = "paper"``; docs/method.md §5.1).
+    (docs/method.md §6.6, applied by ``prediction_inputs`` only) is off, the feedback box is
+    (11)'s (``feedback_set = "paper"``; docs/method.md §5.1), and the plant has one input (the
+    kernels are scalar-input: several inputs, docs/method.md §6.1.2, take the numpy loop).
     """
     # The compiled loop builds (11)'s box; a feedback set that widens it takes the numpy loop.
     if not _kernels.use_numba() or design.dead_zone_band > 0.0 or design.switching is not None:
+        return False
+    if design.model.n_u != 1:
         return False
     Ts = design.Ts_s
     R, K = meas.shape

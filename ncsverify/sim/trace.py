@@ -8,20 +8,23 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ncsverify.control.base import DecisionRecord
 from ncsverify.errors import ConfigError
-from ncsverify.plant.base import Plant
+from ncsverify.plant.base import Plant, input_shape
 
 __all__ = [
     "CHUNK_MEMORY_BUDGET_BYTES",
+    "INPUT_ARRAYS",
     "VERIFICATION_VECTORS",
     "BatchTrace",
     "TraceRecorder",
     "trace_bytes",
+    "worst_input",
 ]
 
 #: Trace memory one worker may hold for a chunk of runs (bytes). A run's full trace takes ~530
@@ -45,11 +48,20 @@ _STEP_SCALARS = {
     "piece_hat": np.int64, "piece": np.int64, "frozen": bool,
 }  # fmt: skip
 _STEP_VECTORS = ("x_hat", "xd", "wxc_lo", "wxc_hi", "x_ss", "Bd_hat")
+#: Per-step arrays with one value per input: (R, K) for one input, (R, K, m) for m > 1
+#: (:func:`~ncsverify.plant.base.input_shape`); ``Bd_hat`` is (R, K, n) or (R, K, n, m).
+INPUT_ARRAYS = ("u", "u_applied", "ud_lo", "ud_hi", "u_ss")
 #: Whole-run arrays, stored when the loop ends.
 _RUN_ARRAYS = ("X", "reference", "tau_sc_s", "tau_ca_s", "u0")
 #: Per-step vectors only the verifier needs: derived from the recorded loop afterwards
 #: (:func:`ncsverify.sim.verification.add_verification`), never by the loop itself.
 VERIFICATION_VECTORS = ("wx_lo", "wx_hi", "pred_error")
+def worst_input(values: np.ndarray, n_u: int) -> np.ndarray:
+    """Per-input margins reduced to the worst input: ``values`` unchanged for one input, the
+    minimum over the trailing input axis for m > 1 (docs/method.md §6.1.2)."""
+    return values if n_u == 1 else values.min(axis=-1)
+
+
 _DECISION_FIELDS = {
     "lam": "lam", "ramp": "ramp", "lam_w": "lam_w", "cost": "cost",
     "status": "status", "fallback": "fallback", "ramp_k": "k", "solver_work": "work",
@@ -79,11 +91,15 @@ class BatchTrace:
     ``X`` (R, K+1, n): states at t_0..t_K. ``reference`` (R, K). ``tau_sc_s``,
     ``tau_ca_s`` (R, K) realised delays (inf = lost). ``u0`` (R,) the pre-start input u_{-1}.
     ``wu`` the half-width of Wu.
+
+    With m > 1 inputs the :data:`INPUT_ARRAYS` and ``u0`` have a trailing input axis
+    ((R, K, m), (R, m)), ``Bd_hat`` is (R, K, n, m) and ``wu`` the (m,) half-widths of the box
+    Wu (docs/method.md §6.1.2).
     """
 
     Ts_s: float
     fidelity: str
-    wu: float
+    wu: Any
     u: np.ndarray
     u_applied: np.ndarray
     ud_lo: np.ndarray
@@ -120,7 +136,7 @@ class BatchTrace:
 
     @classmethod
     def from_arrays(
-        cls, *, Ts_s: float, fidelity: str, wu: float, arrays: Mapping[str, np.ndarray]
+        cls, *, Ts_s: float, fidelity: str, wu: Any, arrays: Mapping[str, np.ndarray]
     ) -> BatchTrace:
         """A trace of named arrays (every field; the :data:`VERIFICATION_VECTORS` optional)."""
         unknown = sorted(set(arrays) - set(_ARRAYS))
@@ -154,6 +170,11 @@ class BatchTrace:
     @property
     def n_steps(self) -> int:
         return self.u.shape[1]
+
+    @property
+    def n_u(self) -> int:
+        """Number of inputs (the trailing axis of ``u`` when there are several)."""
+        return 1 if self.u.ndim == 2 else int(self.u.shape[2])
 
     @property
     def t_s(self) -> np.ndarray:
@@ -205,7 +226,12 @@ class BatchTrace:
         X = a["X"][run]
         data: dict[str, np.ndarray] = {"t_s": self.t_s, "reference": a["reference"][run]}
         for name in _STEP_SCALARS:
-            data[name] = a[name][run]
+            if name in INPUT_ARRAYS and self.n_u > 1:
+                # One column per input, numbered from 1 as the states are.
+                for i in range(self.n_u):
+                    data[f"{name}{i + 1}"] = a[name][run][:, i]
+            else:
+                data[name] = a[name][run]
         n = X.shape[1]
         for i in range(n):
             data[f"x{i + 1}"] = X[:-1, i]
@@ -230,11 +256,17 @@ class TraceRecorder:
     per-step arrays, allocated once; :meth:`finish` adds the whole-run arrays and gives the
     :class:`BatchTrace` (without the :data:`VERIFICATION_VECTORS`)."""
 
-    def __init__(self, *, R: int, K: int, n: int, Ts_s: float, fidelity: str) -> None:
+    def __init__(
+        self, *, R: int, K: int, n: int, Ts_s: float, fidelity: str, n_u: int = 1
+    ) -> None:
         self.Ts_s = float(Ts_s)
         self.fidelity = fidelity
         self.arrays = {name: np.empty((R, K), dtype=dtype) for name, dtype in _STEP_SCALARS.items()}
         self.arrays.update({name: np.empty((R, K, n)) for name in _STEP_VECTORS})
+        if n_u > 1:
+            shape = input_shape(n_u)
+            self.arrays.update({name: np.empty((R, K, *shape)) for name in INPUT_ARRAYS})
+            self.arrays["Bd_hat"] = np.empty((R, K, n, *shape))
 
     def record(self, k: int, *, decision: DecisionRecord, **values: np.ndarray) -> None:
         """Store step ``k``: the controller's decision record and the loop's quantities."""
@@ -251,11 +283,12 @@ class TraceRecorder:
         tau_sc_s: np.ndarray,
         tau_ca_s: np.ndarray,
         u0: np.ndarray,
-        wu: float,
+        wu: Any,
     ) -> BatchTrace:
-        """The recorded trace with the whole-run arrays."""
+        """The recorded trace with the whole-run arrays (``wu`` a float, or (m,))."""
         return BatchTrace.from_arrays(
-            Ts_s=self.Ts_s, fidelity=self.fidelity, wu=float(wu),
+            Ts_s=self.Ts_s, fidelity=self.fidelity,
+            wu=float(wu) if np.ndim(wu) == 0 else np.asarray(wu, dtype=float),
             arrays={
                 **self.arrays, "X": np.asarray(X), "u0": np.asarray(u0, dtype=float),
                 "reference": np.asarray(reference, dtype=float),

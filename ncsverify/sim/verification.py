@@ -24,6 +24,7 @@ import numpy as np
 from ncsverify import _kernels
 from ncsverify.sim.controller_node import ControllerDesign
 from ncsverify.sim.trace import BatchTrace
+from ncsverify.sim.vector_node import VectorControllerDesign
 
 __all__ = ["add_verification"]
 
@@ -39,16 +40,19 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
     design : ControllerDesign
         The controller node the loop ran with (prediction models, ``a``, ``b``, ``Wu``).
     """
-    R, K = trace.u.shape
+    R, K = trace.u.shape[:2]
     n = trace.X.shape[2]
     # The loop's histories, shifted by one: slot 0 is index −1 (x0 and u0, which the controller
     # knows), so the window of (11) may reach before the first sample as it does in the loop.
     X = np.empty((R, K + 2, n))
     X[:, 0] = trace.X[:, 0]
     X[:, 1:] = trace.X
-    U = np.empty((R, K + 1))
+    U = np.empty((R, K + 1, *trace.u.shape[2:]))
     U[:, 0] = trace.u0
     U[:, 1:] = trace.u
+    if isinstance(design, VectorControllerDesign):
+        trace.wx_lo, trace.wx_hi, trace.pred_error = _reference_inputs(trace, design, X, U)
+        return trace
     pieces = trace.piece_hat
     # The kernel reads its tables unchecked: a piece outside the design takes the reference
     # loop, which raises.
@@ -101,5 +105,28 @@ def _reference(
         )  # fmt: skip
         x_hat = design.prediction_state(trace.x_hat[:, k], frozen)
         prediction = np.einsum("rij,rj->ri", Ad, x_hat) + Bd * U[:, k + 1, None] + fd
+        pred_error[:, k] = X[:, k + 2] - prediction
+    return wx_lo, wx_hi, pred_error
+
+
+def _reference_inputs(
+    trace: BatchTrace, design: VectorControllerDesign, X: np.ndarray, U: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``add_verification``'s three arrays for m > 1 inputs (docs/method.md §6.1.2): the box
+    (11) by :meth:`~ncsverify.sim.vector_node.VectorControllerDesign.feedback_box_runs` from
+    the true history, the prediction with ``B_d u_k`` (R, n, m) @ (R, m)."""
+    R, K = trace.u.shape[:2]
+    n = X.shape[2]
+    reach = design.a_max + design.b_max
+    wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
+    for k in range(K):
+        piece = trace.piece_hat[:, k]
+        Ad, Bd, fd = design.Ad[piece], design.Bd[piece], design.fd[piece]
+        lo = max(0, k - reach)  # history slots lo..k hold indices lo−1..k−1
+        wx_lo[:, k], wx_hi[:, k] = design.feedback_box_runs(
+            Ad, Bd, fd, X[:, lo : k + 1], U[:, lo : k + 1], k - lo + 1
+        )
+        prediction = (np.einsum("rij,rj->ri", Ad, trace.x_hat[:, k])
+                      + np.einsum("rij,rj->ri", Bd, U[:, k + 1]) + fd)  # fmt: skip
         pred_error[:, k] = X[:, k + 2] - prediction
     return wx_lo, wx_hi, pred_error
