@@ -187,7 +187,8 @@ def plot_run_panels(
     """The paper's Fig. 7/9 panels for one run, sharing the time axis, in the plant's terms.
 
     Panels: (a) the output against the reference, (b) the input computed by the controller and
-    applied at the plant, (c) axle wrap ωe/(g_t g_f) − ωw (rad/s, the drivetrain's), (d) λ*_k
+    applied at the plant (one panel per input for a plant with several, columns ``u<j>``),
+    (c) axle wrap ωe/(g_t g_f) − ωw (rad/s, the drivetrain's), (d) λ*_k
     of Problem 2 with its ramp bound (18) (symmetric-log scale: λ* is often 0), (e) the mode.
     Names and units come from ``signals`` (default: the drivetrain's, vehicle speed in km/h,
     engine torque in Nm, the clutch modes (27)–(28)). Panels without data are left out: absent
@@ -220,6 +221,14 @@ def plot_run_panels(
         panels.append("speed")
     if "u" in frame.columns or "u_applied" in frame.columns:
         panels.append("torque")
+    # Several inputs (docs/method.md §6.1.2): one panel per input, columns u<j>, u_applied<j>.
+    n_inputs = 0
+    while f"u{n_inputs + 1}" in frame.columns:
+        n_inputs += 1
+    panels.extend(f"input{j}" for j in range(n_inputs))
+    input_labels = sig.input_labels() if n_inputs else []
+    if len(input_labels) != n_inputs:
+        input_labels = [f"u{j + 1}" for j in range(n_inputs)]
     if "axle_wrap" in frame.columns:
         panels.append("wrap")
     if "lam" in frame.columns and np.isfinite(frame["lam"].to_numpy(dtype=float)).any():
@@ -249,6 +258,16 @@ def plot_run_panels(
             line(ax, "u_applied", color=_PASS, lw=1.0, drawstyle="steps-post", label="applied")
             ax.set_ylabel(sig.label("input"))
             ax.set_title(f"(b) {sig.input}: computed and applied")
+        elif panel.startswith("input"):
+            j = int(panel[len("input"):])
+            line(ax, f"u{j + 1}", color=_BOUND, lw=1.0, drawstyle="steps-post",
+                 label="computed u_k")  # fmt: skip
+            line(ax, f"u_applied{j + 1}", color=_PASS, lw=1.0, drawstyle="steps-post",
+                 label="applied")  # fmt: skip
+            name = (sig.input_names[j] if len(sig.input_names) == n_inputs
+                    else f"input {j + 1}")  # fmt: skip
+            ax.set_ylabel(input_labels[j])
+            ax.set_title(f"(b{j + 1}) {name}: computed and applied")
         elif panel == "wrap":
             line(ax, "axle_wrap", color=_PASS, lw=1.0)
             ax.set_ylabel("axle wrap (rad/s)")
