@@ -334,7 +334,7 @@ def lti_from_config(
     A, B = A.copy(), B.copy()
     for name, value in (overrides or {}).items():
         m = _ENTRY.match(name)
-        if m is None or bool(m.group(4)) == (B.ndim == 2):
+        if m is None or (m.group(4) and B.ndim == 2) or (m.group(6) and B.ndim == 1):
             want = "'B[i,j]'" if B.ndim == 2 else "'B[i]'"
             raise ConfigError(f"plant.parameters.{name}: expected 'A[i,j]' or {want}")
         v = check_finite(f"plant.parameters.{name}", value)

@@ -341,8 +341,9 @@ class ControllerDesign:
         :class:`~ncsverify.control.baseline.SaturatedLqr`.
     a_max, b_max : int
         Design delay bounds in samples, ``⌈τmax/Ts⌉`` per channel.
-    wu : float
-        Half-width of ``Wu`` (4)/(6), input units.
+    wu : float, or (m,) for a plant with m > 1 inputs
+        Half-width of ``Wu`` (4)/(6), input units (per input: the box of docs/method.md
+        §6.1.2, :class:`ncsverify.sim.vector_node.VectorControllerDesign`).
     open_mode_reset : bool
         docs/method.md §6.5: predict from ``x1 := 0`` (frozen) while the measured mode is open.
     kind : str
@@ -369,7 +370,7 @@ class ControllerDesign:
     controller: Controller
     a_max: int
     b_max: int
-    wu: float
+    wu: float | np.ndarray
     open_mode_reset: bool
     kind: str
     design_piece: int = -1

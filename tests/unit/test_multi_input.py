@@ -320,11 +320,8 @@ def test_the_box_11_equals_its_brute_force_and_the_scalar_box(seed):
     assert np.allclose(one[0], slo, atol=1e-12) and np.allclose(one[1], shi, atol=1e-12)
 
 
-def test_a_campaign_refuses_a_two_input_plant_naming_the_library_path():
-    from types import SimpleNamespace
-
+def test_a_campaign_takes_a_two_input_plant_with_the_cvxpy_solver_only():
     from ncsverify.campaign import parse_campaign
-    from ncsverify.sim.controller_node import check_method_assumptions
 
     campaign = {
         "name": "two-inputs", "seed": 1, "runs": 1,
@@ -335,16 +332,11 @@ def test_a_campaign_refuses_a_two_input_plant_naming_the_library_path():
                     "controller_to_actuator": {"kind": "uniform", "tau_max_s": 0.005}},
         "reference": {"kind": "step", "start": 0.0, "end": 1.0, "at_s": 0.05, "duration_s": 0.3},
     }  # fmt: skip
-    with pytest.raises(ConfigError) as info:
+    # the default solver is the exact one, whose interval is of one input (docs/method.md §6.2)
+    with pytest.raises(ConfigError, match=r"^controller\.solver = 'exact': the plant has 2 "):
         parse_campaign(campaign)
-    text = str(info.value)
-    assert text.startswith("plant.model.B has 2 input columns; a campaign simulates one input")
-    assert "ncsverify.control.multi_input" in text
-    # a user plant class declaring two inputs is refused by the method check
-    d = discretize_zoh(A, B, np.zeros(2), TS)
-    with pytest.raises(ConfigError, match=r"plant: 2 inputs; a campaign simulates one input.*"
-                                          r"ncsverify\.control\.multi_input"):
-        check_method_assumptions(SimpleNamespace(n_u=2), d.Ad, d.Bd)
+    spec = parse_campaign({**campaign, "controller": {"kind": "mpc", "solver": "cvxpy"}})
+    assert spec.controller.solver == "cvxpy"
 
 
 def test_the_design_refuses_where_an_assumption_fails():

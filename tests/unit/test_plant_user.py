@@ -53,7 +53,10 @@ def test_a_discrete_model_becomes_the_continuous_plant_whose_zoh_it_is():
     [
         ({"A": np.diag([-0.5, 0.9]), "B": [1.0, 1.0], "dt_s": 0.1}, "negative real axis"),
         ({"A": np.diag([0.0, 0.9]), "B": [1.0, 1.0], "dt_s": 0.1}, "negative real axis"),
-        ({"A": A, "B": np.ones((2, 2))}, "2 input columns"),
+        ({"A": A, "B": np.ones((3, 2))}, r"B must have shape \(2,\) or \(2, 1\)"),
+        ({"A": A, "B": np.ones((2, 2)), "input_names": ["a"]}, "input_names must list 2"),
+        ({"A": A, "B": np.ones((2, 2)), "u_min": [-1.0, -1.0, -1.0]}, "list of 2 entries"),
+        ({"A": A, "B": B, "input_units": ["V"]}, "input_units is for several inputs"),
         ({"A": A, "B": B, "C": np.eye(2)}, "2 rows"),
         ({"A": np.ones((2, 3)), "B": B}, "square"),
         ({"A": A, "B": B, "u_min": 13.0}, "u_max must exceed"),
@@ -85,8 +88,10 @@ def test_python_control_statespace_gives_the_same_plant():
     assert np.allclose(back.piece.A, A, atol=1e-9) and np.allclose(back.piece.B[:, 0], B)
     with pytest.raises(ConfigError, match="D must be zero"):
         from_statespace(control.ss(A, B[:, None], C[None, :], 1.0), **BOX)
-    with pytest.raises(ConfigError, match="2 input columns; a campaign simulates one input"):
-        from_statespace(control.ss(A, np.ones((2, 2)), C[None, :], np.zeros((1, 2))), **BOX)
+    two = from_statespace(control.ss(A, np.ones((2, 2)), C[None, :], np.zeros((1, 2)),
+                                     inputs=["left", "right"]), **BOX)  # fmt: skip
+    assert two.n_u == 2 and two.input_names == ("left", "right")
+    assert np.array_equal(two.piece.B, np.ones((2, 2)))
 
 
 def test_matrix_entries_are_the_sampled_parameters():
