@@ -86,9 +86,12 @@ def check_plant(
     n = plant.n_x
     if not isinstance(n, (int, np.integer)) or n < 1:
         _fail(what, f"n_x must be an int >= 1, got {n!r}")
-    if plant.n_u != 1:
-        _fail(what, f"n_u must be 1 (the simulator and Problem 2 are scalar-input), got "
-                    f"{plant.n_u!r}")  # fmt: skip
+    m = plant.n_u
+    if not isinstance(m, (int, np.integer)) or m < 1:
+        _fail(what, f"n_u must be an int >= 1, got {m!r}")
+    if m > 1 and getattr(plant.constraints, "n_u", 1) != m:
+        _fail(what, f"constraints must bound n_u = {m} inputs (u_min, u_max, du_max_per_s of "
+                    f"shape ({m},)), got {np.shape(plant.constraints.u_min)}")  # fmt: skip
     if len(plant.state_names) != n:
         _fail(what, f"state_names must have n_x = {n} names, got {tuple(plant.state_names)}")
     pieces = plant.pieces
@@ -97,8 +100,8 @@ def check_plant(
     for i, p in enumerate(pieces):
         if not isinstance(p, AffinePiece):
             _fail(what, f"pieces[{i}] must be an AffinePiece, got {type(p).__name__}")
-        if p.A.shape != (n, n) or p.B.shape != (n, 1) or p.f.shape != (n,):
-            _fail(what, f"pieces[{i}] must have A ({n}, {n}), B ({n}, 1), f ({n},), got "
+        if p.A.shape != (n, n) or p.B.shape != (n, m) or p.f.shape != (n,):
+            _fail(what, f"pieces[{i}] must have A ({n}, {n}), B ({n}, {m}), f ({n},), got "
                         f"{p.A.shape}, {p.B.shape}, {p.f.shape}")  # fmt: skip
     modes = np.asarray(plant.mode_of_piece)
     if modes.shape != (len(pieces),) or not np.issubdtype(modes.dtype, np.integer):
@@ -166,16 +169,20 @@ def _check_steady_state(what: str, plant: Any, ref: float) -> None:
     if piece != ss.piece:
         _fail(what, f"steady_state({ref}) says piece {ss.piece}, but piece_of(x_ss) = {piece}")
     p = plant.pieces[ss.piece]
-    dx = p.A @ ss.x_ss + p.B[:, 0] * ss.u_ss + p.f
+    u_ss = np.atleast_1d(np.asarray(ss.u_ss, dtype=float))
+    if u_ss.shape != (plant.n_u,):
+        _fail(what, f"steady_state({ref}).u_ss must have {plant.n_u} entries (a float for one "
+                    f"input), got shape {np.shape(ss.u_ss)}")  # fmt: skip
+    dx = p.A @ ss.x_ss + p.B @ u_ss + p.f
     dx[list(ss.drifting_states)] = 0.0
-    tol = 1e-8 * max(1.0, float(np.abs(ss.x_ss).max()), abs(ss.u_ss))
+    tol = 1e-8 * max(1.0, float(np.abs(ss.x_ss).max()), float(np.abs(u_ss).max()))
     if np.abs(dx).max() > tol * max(1.0, float(np.abs(p.A).max())):
         _fail(what, f"steady_state({ref}) is not an equilibrium of its piece: ẋ = {dx.tolist()}")
     y = float(np.asarray(plant.output(ss.x_ss[None, :]))[0])
     if abs(y - ref) > 1e-8 * max(1.0, abs(ref)):
         _fail(what, f"steady_state({ref}) has output {y}, not the reference")
     c = plant.constraints
-    if not c.u_min <= ss.u_ss <= c.u_max:
+    if not np.all((c.u_min <= u_ss) & (u_ss <= c.u_max)):
         _fail(what, f"steady_state({ref}).u_ss = {ss.u_ss} is outside the input box "
                     f"[{c.u_min}, {c.u_max}]")  # fmt: skip
 
@@ -186,8 +193,10 @@ def _step_inputs(plant: Any, n_runs: int, n_steps: int, seed: int, ts_s: float) 
     from ncsverify.control.base import StepInput
     from ncsverify.sim.controller_node import design_controller
 
+    # Several inputs: the several-input node (its design is the MPC's, docs/method.md §6.1.2).
+    kind, solver = ("baseline", "exact") if plant.n_u == 1 else ("mpc", "cvxpy")
     design = design_controller(plant, Ts_s=ts_s, design_reference=0.5, tau_max_sc_s=ts_s,
-                               tau_max_ca_s=ts_s, kind="baseline")  # fmt: skip
+                               tau_max_ca_s=ts_s, kind=kind, solver=solver)  # fmt: skip
     rng = np.random.default_rng(seed)
     n = plant.n_x
     refs = rng.uniform(-1.0, 1.0, size=n_runs)
@@ -199,7 +208,7 @@ def _step_inputs(plant: Any, n_runs: int, n_steps: int, seed: int, ts_s: float) 
         x_hat = x_ss + rng.normal(scale=0.1, size=(n_runs, n))
         pred = design.prediction_inputs(
             x_hat=x_hat, x_known=np.full((n_runs, 0, n), np.nan),
-            u_known=np.zeros((n_runs, 0)), k_local=0, x_ss=x_ss,
+            u_known=np.zeros((n_runs, 0, *np.shape(u_ss)[1:])), k_local=0, x_ss=x_ss,
         )  # fmt: skip
         out.append(StepInput(
             k=k, x_hat=pred.x_hat, meas_index=np.full(n_runs, k - 1), reference=refs,
@@ -217,7 +226,9 @@ def _one_run(inputs: Any, r: int) -> Any:
     sliced = {}
     for f in fields(inputs):
         value = getattr(inputs, f.name)
-        if f.name not in ("x_min", "x_max") and isinstance(value, np.ndarray) and value.ndim:
+        # The bounds are per state or per input, not per run.
+        bounds = ("x_min", "x_max", "u_min", "u_max", "du_max")
+        if f.name not in bounds and isinstance(value, np.ndarray) and value.ndim:
             sliced[f.name] = value[r : r + 1]
     return replace(inputs, **sliced)
 
@@ -241,8 +252,10 @@ def _rollout(controller: Any, u0: np.ndarray, inputs: list, what: str) -> np.nda
             _fail(what, f"step's record must be a DecisionRecord, got {type(record).__name__}")
         for name in _RECORD_FIELDS:
             value = np.asarray(getattr(record, name))
-            if value.shape != (r,):
-                _fail(what, f"DecisionRecord.{name} of {r} runs must have shape ({r},), got "
+            # u has one value per input: (R,) for one input, (R, m) for m > 1.
+            want = (r, *u0.shape[1:]) if name == "u" else (r,)
+            if value.shape != want:
+                _fail(what, f"DecisionRecord.{name} of {r} runs must have shape {want}, got "
                             f"{value.shape}")  # fmt: skip
         if not np.issubdtype(np.asarray(record.u).dtype, np.floating):
             _fail(what, f"DecisionRecord.u must be floats, got {np.asarray(record.u).dtype}")
@@ -263,7 +276,8 @@ def check_controller(
     bounds: bool = True,
 ) -> None:
     """Raise ConformanceError unless ``controller`` keeps the Controller protocol: step
-    returns (state, DecisionRecord) with (R,) fields, finite float controls, the same bits
+    returns (state, DecisionRecord) with (R,) fields (``u`` (R, m) for a plant with m > 1
+    inputs), finite float controls, the same bits
     twice for the same inputs (deterministic), the same bits for a run alone and inside the
     batch (batch-independent), and (``bounds``) controls inside the input box and the rate
     bound (else I1 fails on every run).
@@ -287,7 +301,7 @@ def check_controller(
     for r in range(n_runs):
         alone = _rollout(controller, u_ss[r : r + 1], [_one_run(s, r) for s in inputs], what)
         if not np.array_equal(alone[0], u[r], equal_nan=True):
-            step = int(np.flatnonzero(alone[0] != u[r])[0])
+            step = int(np.argwhere(alone[0] != u[r])[0][0])
             _fail(what, f"run {r} alone got u = {alone[0][step]!r} at step {step}, in a batch of "
                         f"{n_runs} {u[r][step]!r}: a run's control must not depend on the other "
                         f"runs (sum rows in order, avoid BLAS products across runs)")  # fmt: skip
@@ -296,12 +310,12 @@ def check_controller(
         prev = np.concatenate([u_ss[:, None], u[:, :-1]], axis=1)
         out_box = (u < c.u_min - 1e-9) | (u > c.u_max + 1e-9)
         if out_box.any():
-            r, k = map(int, np.argwhere(out_box)[0])
+            r, k = map(int, np.argwhere(out_box)[0][:2])
             _fail(what, f"u = {u[r, k]} at run {r}, step {k} is outside the input box "
                         f"[{c.u_min}, {c.u_max}] (I1 would fail)")  # fmt: skip
         rate = np.abs(u - prev) > design.du_max + 1e-9
         if rate.any():
-            r, k = map(int, np.argwhere(rate)[0])
+            r, k = map(int, np.argwhere(rate)[0][:2])
             _fail(what, f"u moves by {abs(u[r, k] - prev[r, k])} at run {r}, step {k}, beyond "
                         f"the rate bound {design.du_max} per sample (I1 would fail)")  # fmt: skip
 

@@ -54,7 +54,7 @@ class DesignInfo:
     ----------
     Ts_s : float
         Sampling period, seconds.
-    K : (n,) array
+    K : (n,) array, or (m, n) for a plant with m > 1 inputs
         The local LQR gain of the design piece (``u = u_ss + K (x − x_ss)``).
     P : (p, n) array
         The CLF matrix ``V(x) = ||P x||_∞`` (docs/method.md §6.1).
@@ -74,8 +74,9 @@ class UserState(ControllerState):
 
 
 def decision_record(u: np.ndarray, k: np.ndarray, solve_time_s: float = 0.0) -> DecisionRecord:
-    """The record of a controller without the CLF relaxation or a solver: ``u`` (R,) sent,
-    λ*/ramp/cost NaN (I5 and I6 do not apply), status optimal (I7 holds: nothing to solve)."""
+    """The record of a controller without the CLF relaxation or a solver: ``u`` (R,) sent
+    ((R, m) for m > 1 inputs), λ*/ramp/cost NaN (I5 and I6 do not apply), status optimal (I7
+    holds: nothing to solve)."""
     r = u.shape[0]
     nan = np.full(r, np.nan)
     return DecisionRecord(
@@ -107,6 +108,9 @@ class RunView:
         The control this controller sent at the previous sample.
     u_min, u_max, du_max : float
         Input box and rate bound per sample.
+
+    With m > 1 inputs ``u_ss``, ``u_prev``, ``u_min``, ``u_max`` and ``du_max`` are (m,) arrays
+    and the callable returns u as m numbers (docs/method.md §6.1.2).
     """
 
     k: int
@@ -115,11 +119,11 @@ class RunView:
     reference: float
     reference_changed: bool
     x_ss: np.ndarray
-    u_ss: float
-    u_prev: float
-    u_min: float
-    u_max: float
-    du_max: float
+    u_ss: Any
+    u_prev: Any
+    u_min: Any
+    u_max: Any
+    du_max: Any
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -129,19 +133,22 @@ class CallableController:
     Parameters
     ----------
     fn : callable
-        ``fn(view: RunView, memory) -> (u: float, memory)``; must not keep state of its own
-        (the memory it returns is its state).
+        ``fn(view: RunView, memory) -> (u: float, memory)`` (u: m numbers for m > 1 inputs);
+        must not keep state of its own (the memory it returns is its state).
     init : callable
         ``init() -> memory`` before the first sample (default: ``None``).
     """
 
-    fn: Callable[[RunView, Any], tuple[float, Any]]
+    fn: Callable[[RunView, Any], tuple[Any, Any]]
     init: Callable[[], Any] = field(default=lambda: None)
 
     def initial_state(self, n_runs: int, u0: float | np.ndarray) -> UserState:
         r = check_int("n_runs", n_runs, minimum=1)
+        u = np.asarray(u0, dtype=float)
+        # One value per run (R,), or per run and input (R, m) for several inputs.
+        shape = (r, *u.shape[1:]) if u.ndim == 2 else (r,)
         return UserState(
-            u_prev=np.broadcast_to(np.asarray(u0, dtype=float), (r,)).copy(),
+            u_prev=np.broadcast_to(u, shape).copy(),
             lam_prev=np.full(r, np.nan), k=np.ones(r, dtype=np.int64),
             memory=tuple(self.init() for _ in range(r)),
         )  # fmt: skip
@@ -154,23 +161,51 @@ class CallableController:
         r = inputs.x_hat.shape[0]
         if memory is None or len(memory) != r:
             raise ConfigError(f"CallableController: the state holds no memory for {r} runs")
-        u = np.empty(r)
+        several = state.u_prev.ndim == 2
+        u = np.empty(state.u_prev.shape)
         new = []
         changed = np.broadcast_to(np.asarray(inputs.reference_changed, dtype=bool), (r,))
         for i in range(r):
+            if several:  # m inputs: (m,) arrays, docs/method.md §6.1.2
+                per_input = {
+                    "u_ss": np.array(inputs.u_ss[i]), "u_prev": state.u_prev[i].copy(),
+                    **{name: np.broadcast_to(np.asarray(getattr(inputs, name), dtype=float),
+                                             u.shape[1:]).copy()
+                       for name in ("u_min", "u_max", "du_max")},
+                }  # fmt: skip
+            else:
+                per_input = {
+                    "u_ss": float(inputs.u_ss[i]), "u_prev": float(state.u_prev[i]),
+                    "u_min": float(inputs.u_min), "u_max": float(inputs.u_max),
+                    "du_max": float(inputs.du_max),
+                }  # fmt: skip
             view = RunView(
                 k=int(inputs.k), x_hat=inputs.x_hat[i], meas_index=int(inputs.meas_index[i]),
                 reference=float(inputs.reference[i]), reference_changed=bool(changed[i]),
-                x_ss=inputs.x_ss[i], u_ss=float(inputs.u_ss[i]), u_prev=float(state.u_prev[i]),
-                u_min=float(inputs.u_min), u_max=float(inputs.u_max),
-                du_max=float(inputs.du_max),
+                x_ss=inputs.x_ss[i], **per_input,
             )  # fmt: skip
             value, mem = self.fn(view, memory[i])
-            u[i] = check_finite("CallableController: the callable's u", value)
+            u[i] = self._control(value, u.shape[1:])
             new.append(mem)
         k = np.where(changed, 1, state.k)
         record = decision_record(u, k, (time.perf_counter() - t0) / r)
         return UserState(u_prev=u, lam_prev=record.lam, k=k + 1, memory=tuple(new)), record
+
+
+    @staticmethod
+    def _control(value: Any, shape: tuple[int, ...]) -> Any:
+        """The callable's u: a finite float, or ``shape`` = (m,) finite floats."""
+        if not shape:
+            return check_finite("CallableController: the callable's u", value)
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"CallableController: the callable's u must be {shape[0]} numbers "
+                              f"(one per input), got {value!r}") from exc  # fmt: skip
+        if arr.shape != shape or not np.all(np.isfinite(arr)):
+            raise ConfigError(f"CallableController: the callable's u must be {shape[0]} finite "
+                              f"numbers (one per input), got {value!r}")  # fmt: skip
+        return arr
 
 
 def settings_of(factory: Any) -> dict[str, float]:

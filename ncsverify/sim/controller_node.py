@@ -614,9 +614,11 @@ def design_controller(
         check_vector_assumptions(model, kind=entry.name, solver=solver, settings=cfg,
                                  feedback_set=feedback_set)  # fmt: skip
         lqr_q, lqr_r = _lqr_weights(model, cfg)
+        mpc_cfg = {**settings_defaults(_MPC_SETTINGS), **cfg}
         return design_vector_controller(
             model, Ts_s=Ts_s, design_reference=design_reference, tau_max_sc_s=tau_max_sc_s,
-            tau_max_ca_s=tau_max_ca_s, cfg=cfg, lqr_q=lqr_q, lqr_r=lqr_r,
+            tau_max_ca_s=tau_max_ca_s, cfg=mpc_cfg, lqr_q=lqr_q, lqr_r=lqr_r, kind=kind,
+            user=None if entry.name == "mpc" else entry.factory,
         )  # fmt: skip
     Ad, Bd, fd = _discretize_pieces(model, Ts_s)
     steady = model.steady_state(design_reference)

@@ -15,18 +15,19 @@ and the support of W (12) :func:`~ncsverify.control.multi_input.support_w` in th
 What is not derived for several inputs is refused with the key and the reason
 (:func:`check_vector_assumptions`): the ``pwa`` feedback set (§5.1 enumerates the scalar
 input's pieces), the dead-zone band (§6.6, the drivetrain's), the switching CLF (§6.1.3), the
-baseline and user controllers (their contract is scalar-input), the exact solver (§6.2: an
-interval of the scalar ``u``), and plants of several pieces.
+saturated-LQR baseline, the exact solver (§6.2: an interval of the scalar ``u``), and plants
+of several pieces. A user controller (``ncsverify.usercontrol``) runs with the input axis.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from ncsverify.control.base import Controller
 from ncsverify.control.clf import ClfDesign, contraction_factor
 from ncsverify.control.multi_input import (
     VectorCvxpySolver,
@@ -122,13 +123,13 @@ def check_vector_assumptions(
             f"plant: {m} inputs and {len(model.pieces)} affine pieces; the method for several "
             f"inputs is derived for one piece (an LTI plant, docs/method.md §6.1.2)"
         )
-    if kind != "mpc":
+    if kind == "baseline":
         raise ConfigError(
-            f"controller.kind = {kind!r}: the plant has {m} inputs and only the robust "
-            f"one-step MPC is designed for several inputs (the baseline's and user "
-            f"controllers' contract is one input, docs/method.md §6.1.2)"
+            f"controller.kind = {kind!r}: the plant has {m} inputs; the saturated-LQR "
+            f"baseline is built for one input (use \"mpc\" or a user controller, "
+            f"docs/method.md §6.1.2)"
         )
-    if solver != "cvxpy":
+    if kind == "mpc" and solver != "cvxpy":
         raise ConfigError(
             f"controller.solver = {solver!r}: the plant has {m} inputs; the exact solver works "
             f"on an interval of the one input (docs/method.md §6.2), several inputs are solved "
@@ -162,9 +163,14 @@ def design_vector_controller(
     cfg: Mapping[str, Any],
     lqr_q: np.ndarray | None,
     lqr_r: float,
+    kind: str = "mpc",
+    user: Callable[[ClfDesign, Mapping[str, Any], str], Controller] | None = None,
 ) -> VectorControllerDesign:
     """The design of the module docstring, from the resolved MPC settings ``cfg`` and the
-    local LQR weights (``R`` a scalar times identity)."""
+    local LQR weights (``R`` a scalar times identity). ``user``: the factory of a user
+    controller of ``kind`` (``ControllerEntry.factory``), built with this design's ``K``
+    (m, n) and ``P`` in place of the MPC; it gets vector inputs (R, m)
+    (``ncsverify.usercontrol``)."""
     piece = model.pieces[0]
     zoh = discretize_zoh(piece.A, piece.B, piece.f, Ts_s)
     Ad, Bd, fd = zoh.Ad[None], zoh.Bd[None], zoh.fd[None]
@@ -186,12 +192,14 @@ def design_vector_controller(
         P=clf.P, px=cfg["Px"] * np.eye(model.n_x), qx=cfg["Qx"] * np.eye(model.n_x),
         r_weight=cfg["R"], lam_weight=cfg["Lambda"], lam_bar_weight=cfg["Lambda_bar"],
     )  # fmt: skip
-    controller = VectorMpcController(
+    controller: Controller = VectorMpcController(
         weights=weights, rho=cfg["rho"], delta=cfg["Delta"], m_horizon=int(cfg["M"]),
         q=cfg["q"], solver=VectorCvxpySolver(),
     )  # fmt: skip
+    if user is not None:
+        controller = user(clf, {**cfg, "Ts_s": float(Ts_s)}, "cvxpy")
     model.steady_state(design_reference)  # refuses a reference without an equilibrium
     return VectorControllerDesign(
         model=model, Ts_s=float(Ts_s), Ad=Ad, Bd=Bd, fd=fd, clf=clf, controller=controller,
-        a_max=a_max, b_max=b_max, wu=wu, open_mode_reset=False, kind="mpc", design_piece=0,
+        a_max=a_max, b_max=b_max, wu=wu, open_mode_reset=False, kind=kind, design_piece=0,
     )  # fmt: skip

@@ -326,3 +326,70 @@ def test_the_shipped_two_input_campaign_runs_to_a_report_the_same_for_any_jobs(t
         assert table["error"].isna().all()
         tables.append(table.drop(columns=[c for c in table.columns if "time" in c]))
     pd.testing.assert_frame_equal(tables[0], tables[1])
+
+
+# --------------------------------------------------------------------------- user controllers
+def _proportional(view, memory):
+    """Both motors push by the output error, inside the box and the rate bound: u (2,)."""
+    u = view.u_ss + 2.0 * (view.reference - view.x_hat[2])
+    u = np.clip(np.clip(u, view.u_prev - view.du_max, view.u_prev + view.du_max), view.u_min,
+                view.u_max)  # fmt: skip
+    return u, memory
+
+
+def test_a_per_run_callable_gets_and_returns_one_value_per_input(carts_design):
+    from ncsverify.errors import ConfigError
+    from ncsverify.testing import check_controller
+    from ncsverify.usercontrol import CallableController
+
+    plant, design = carts_design
+    controller = CallableController(fn=_proportional)
+    check_controller(controller, plant=plant, ts_s=TS)
+    user = dataclasses.replace(design, controller=controller)
+    rng = np.random.default_rng(3)
+    reference = np.full((2, 40), 0.5)
+    trace = _simulate(user, plant, rng.uniform(0, TAU, (2, 40)), rng.uniform(0, TAU, (2, 40)),
+                      reference)  # fmt: skip
+    assert trace.u.shape == (2, 40, 2) and np.isnan(trace.lam).all()
+    res = check_invariants(trace, _context(plant, user, trace), enabled=("I1", "I3"))
+    assert res["I1"].passed.all() and res["I3"].passed.all()
+    # a callable that returns one number for two inputs is refused, naming what it returned
+    with pytest.raises(ConfigError, match="must be 2 finite numbers"):
+        _simulate(dataclasses.replace(design, controller=CallableController(
+            fn=lambda view, memory: (float(view.u_ss[0]), memory))), plant,
+            np.zeros((1, 5)), np.zeros((1, 5)), np.full((1, 5), 0.5))  # fmt: skip
+
+
+def test_check_controller_takes_several_inputs_and_catches_a_wrong_shape():
+    from ncsverify.control.base import DecisionRecord
+    from ncsverify.errors import ConformanceError
+    from ncsverify.testing import check_controller
+    from ncsverify.usercontrol import CallableController
+
+    class OneValue:
+        """Sends one value per run although the plant has two inputs."""
+
+        def __init__(self):
+            self.inner = CallableController(fn=_proportional)
+
+        def initial_state(self, n_runs, u0):
+            return self.inner.initial_state(n_runs, u0)
+
+        def step(self, state, inputs):
+            state, record = self.inner.step(state, inputs)
+            return state, dataclasses.replace(record, u=record.u[:, 0])
+
+    assert isinstance(OneValue().inner, CallableController) and DecisionRecord
+    with pytest.raises(ConformanceError, match=r"DecisionRecord\.u of 6 runs must have shape "
+                                               r"\(6, 2\)"):
+        check_controller(OneValue(), plant=_carts(), ts_s=TS)
+
+
+def test_check_plant_takes_a_two_input_plant_and_its_least_norm_steady_state():
+    from ncsverify.errors import ConformanceError
+    from ncsverify.testing import check_plant
+
+    check_plant(_carts(), references=(0.0, 0.5))
+    # a box that cannot hold the steady state of 0.5 m (u_ss = (0.4, 0.8) N) is caught
+    with pytest.raises(ConformanceError, match=r"u_ss = \[0\.4 0\.8\] is outside the input box"):
+        check_plant(_carts(u_max=[5.0, 0.5]), references=(0.5,))
