@@ -62,6 +62,9 @@ class StepInput:
     w_vertices : (R, E, n) or None
         Vertices of ``W`` when known (the cvxpy vertex form and tests; the simulator passes
         ``None``).
+
+    With m > 1 inputs (docs/method.md §6.1.2) ``u_ss`` is (R, m), ``Bd`` (R, n, m) and
+    ``u_min``, ``u_max``, ``du_max`` are (m,) arrays; a controller returns ``u`` (R, m).
     """
 
     k: int

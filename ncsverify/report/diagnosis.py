@@ -414,8 +414,19 @@ def _margin_itself(rs: ResultsSet, name: str, frame: pd.DataFrame, run: int,
                     hi=np.full(n, np.nan), note=note)  # fmt: skip
 
 
+def _n_inputs(frame: pd.DataFrame) -> int:
+    """Inputs of a trace with several (columns ``u1..um``, docs/method.md §6.1.2); 0 for one."""
+    return sum(1 for c in frame.columns if c.startswith("u_min") and c[5:].isdigit())
+
+
 @_signal_of("I1")
 def _input_in_its_box(rs: ResultsSet, frame: pd.DataFrame, run: int, k: int) -> Quantity | None:
+    m = _n_inputs(frame)
+    if m and _cols(frame, *(f"u{j + 1}" for j in range(m)), *(f"u_max{j + 1}" for j in range(m))):
+        v, lo, hi = (_columns(frame, name, m) for name in ("u", "u_min", "u_max"))
+        i = _binding(v, lo, hi, k)  # the input nearest to (or beyond) its box at the worst row
+        return Quantity(label=f"u{i + 1}_k (input {i + 1})", value=v[:, i], lo=lo[:, i],
+                        hi=hi[:, i])  # fmt: skip
     if not _cols(frame, "u", "u_min", "u_max"):
         return None
     return Quantity(label=f"u_k ({rs.info('I1').unit})", value=frame["u"].to_numpy(float),
@@ -439,6 +450,14 @@ def _state_in_its_bounds(rs: ResultsSet, frame: pd.DataFrame, run: int, k: int) 
 
 @_signal_of("I3")
 def _input_disturbance(rs: ResultsSet, frame: pd.DataFrame, run: int, k: int) -> Quantity | None:
+    m = _n_inputs(frame)
+    if m and _cols(frame, *(f"ud_hi{j + 1}" for j in range(m)), *(f"wu{j + 1}" for j in range(m))):
+        w = _columns(frame, "wu", m)
+        v_lo, v_hi = _columns(frame, "ud_lo", m), _columns(frame, "ud_hi", m)
+        worst = np.where(np.abs(v_lo) > np.abs(v_hi), v_lo, v_hi)
+        i = _binding(worst, -w, w, k)
+        return Quantity(label=f"u^d of input {i + 1} over the interval", value=v_lo[:, i],
+                        value_hi=v_hi[:, i], lo=-w[:, i], hi=w[:, i])  # fmt: skip
     if not _cols(frame, "ud_lo", "ud_hi", "wu"):
         return None
     w = frame["wu"].to_numpy(float)

@@ -393,3 +393,23 @@ def test_check_plant_takes_a_two_input_plant_and_its_least_norm_steady_state():
     # a box that cannot hold the steady state of 0.5 m (u_ss = (0.4, 0.8) N) is caught
     with pytest.raises(ConformanceError, match=r"u_ss = \[0\.4 0\.8\] is outside the input box"):
         check_plant(_carts(u_max=[5.0, 0.5]), references=(0.5,))
+
+
+def test_the_report_draws_the_binding_input_of_a_violation(carts_design):
+    from ncsverify.report.diagnosis import _input_disturbance, _input_in_its_box
+    from ncsverify.runner.batch import verification_columns
+
+    plant, design = carts_design
+    rng = np.random.default_rng(4)
+    trace = _simulate(design, plant, rng.uniform(0, TAU, (1, 40)), rng.uniform(0, TAU, (1, 40)),
+                      np.full((1, 40), 0.5))  # fmt: skip
+    broken = dataclasses.replace(trace, u=trace.u.copy(), ud_lo=trace.ud_lo.copy())
+    broken.u[0, 20, 1] = 6.0
+    broken.ud_lo[0, 30, 0] = -design.wu[0] - 1.0
+    res = check_invariants(broken, _context(plant, design, broken), enabled=("I1", "I3"))
+    frame = pd.concat([broken.run_frame(0, plant=plant),
+                       verification_columns(broken, design, res, 0)], axis=1)  # fmt: skip
+    i1 = _input_in_its_box(None, frame, 0, 20)
+    assert i1.label.startswith("u2_k") and i1.value[20] == 6.0 and i1.hi[20] == 5.0
+    i3 = _input_disturbance(None, frame, 0, 30)
+    assert "input 1" in i3.label and i3.value[30] == -design.wu[0] - 1.0
