@@ -517,7 +517,12 @@ class VectorCvxpySolver:
         iters = int(lp.problem.solver_stats.num_iters or 0)
         if status != Status.OPTIMAL:
             return status, nan, iters
-        return status, np.asarray(lp.u.value, dtype=float).reshape(d.n_inputs), iters
+        u = np.asarray(lp.u.value, dtype=float).reshape(d.n_inputs)
+        # The interior-point answer meets (20) to Clarabel's feasibility tolerance only; the
+        # box (3) and the rate bound (5) are hard (I1), so u is projected on them (a move
+        # within that tolerance; the box wins where the two conflict, as in §6.4's fallback).
+        u = np.clip(np.clip(u, d.u_prev - d.du_max, d.u_prev + d.du_max), d.u_min, d.u_max)
+        return status, u, iters
 
     def solve(self, problem: VectorProblem2) -> VectorSolution:
         """Solve Problem 2; when it is not solved to optimality, the same problem without the
