@@ -207,7 +207,9 @@ class InvariantDeclaration:
 REGISTRY: tuple[InvariantDeclaration, ...] = (
     # I1 holds by construction of Problem 2 whatever the network does (the input box and rate
     # bound are constraints of every LP and every fallback keeps the box, docs/method.md §6):
-    # any violation is a bug, so one counterexample fails it.
+    # any violation is a bug, so one counterexample fails it. With several inputs I1 and I3
+    # are per input, the worst input's margin in the inputs' common unit, else as a fraction of
+    # each input's range (module docstring; the unit comes from the plant's Signals).
     InvariantDeclaration(name="I1", role="guarantee", unit="input units", hard=True,
                          signal_unit="input_unit",
                          label="input within the box (30) and rate bound (5)",
