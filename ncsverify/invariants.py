@@ -523,11 +523,12 @@ def _worst_input(tr: BatchTrace, ctx: InvariantContext, per_input: np.ndarray) -
     """(R, K) margins from per-input ones: unchanged for one input; for m > 1 each input's
     margin over ``ctx.input_scale`` and the worst input (docs/method.md §6.1.2). A NaN of any
     input stays NaN (a violation of unknown size, :func:`_masked`)."""
-    if tr.n_u == 1:
+    if per_input.ndim == 2:  # (R, K): one input
         return per_input
-    scale = np.ones(tr.n_u) if ctx.input_scale is None else ctx.input_scale
+    n_u = per_input.shape[-1]
+    scale = np.ones(n_u) if ctx.input_scale is None else ctx.input_scale
     scaled = per_input / scale
-    return np.where(np.isnan(scaled).any(axis=-1), np.nan, worst_input(scaled, tr.n_u))
+    return np.where(np.isnan(scaled).any(axis=-1), np.nan, worst_input(scaled, n_u))
 
 
 def _i1(tr: BatchTrace, ctx: InvariantContext) -> np.ndarray:
@@ -653,7 +654,7 @@ def _i8(tr: BatchTrace, shared: _Shared) -> np.ndarray:
     e, lo, hi = tr.verification_vectors()[2], tr.wxc_lo, tr.wxc_hi
     Bd = tr.Bd_hat
     w = tr.wu
-    if tr.n_u > 1:
+    if np.ndim(w) > 0:  # the box Wu of several inputs, (m,)
         return _i8_inputs(tr, shared)
     if _kernels.use_numba():
         kernel = _kernels.load(_KERNEL_MODULE)
