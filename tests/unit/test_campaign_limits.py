@@ -37,7 +37,9 @@ def _campaign(**sections) -> dict:
 @pytest.mark.parametrize("path", CAMPAIGNS, ids=lambda p: p.stem)
 def test_shipped_campaigns_resolve_their_plant_at_5_ms(path):
     spec = load_campaign(path)
-    assert spec.simulation.Ts_s == 0.005
+    # The drivetrain campaigns run at the paper's 5 ms; a user plant at its own Ts, checked
+    # against its own fastest mode below.
+    assert spec.simulation.Ts_s == 0.005 or spec.plant.kind != "drivetrain"
     mode = limits.binding_mode(spec)
     samples = 2 * math.pi / (abs(mode.lam) * spec.simulation.Ts_s)
     assert samples >= limits.MIN_SAMPLES_PER_PERIOD
