@@ -175,6 +175,9 @@ class ControllerEntry:
         (``ncsverify.invariants.CLF_ONLY``) cannot apply to the others.
     solver : bool
         Whether it solves Problem 2 (``controller.solver`` applies).
+    several_inputs : bool
+        Whether it takes a plant with several inputs (docs/method.md §6.1.2: the MPC, designed
+        by ``ncsverify.sim.vector_node``, and user controllers, which get vector inputs).
     """
 
     name: str
@@ -184,6 +187,7 @@ class ControllerEntry:
     settings: tuple[Setting, ...] = ()
     clf: bool = False
     solver: bool = False
+    several_inputs: bool = False
 
 
 def _user_controller(where: str, name: str) -> ControllerEntry | None:
@@ -213,7 +217,7 @@ def _user_controller(where: str, name: str) -> ControllerEntry | None:
     # The node's settings (the MPC's and the local LQR's) are accepted and not used, so a user
     # controller can be compared with the MPC in one campaign under the MPC's settings.
     return ControllerEntry(name=name, label=f"user controller {name}", factory=factory,
-                           settings=(*_MPC_SETTINGS, *own))  # fmt: skip
+                           settings=(*_MPC_SETTINGS, *own), several_inputs=True)  # fmt: skip
 
 
 #: Controller kinds: what ``controller.kind`` accepts, in the CLI's and the report's order.
@@ -221,7 +225,7 @@ CONTROLLERS: Registry[ControllerEntry] = Registry(
     "controller kind",
     (
         ControllerEntry(name="mpc", label="robust one-step MPC (Problem 2)", factory=_mpc,
-                        settings=_MPC_SETTINGS, clf=True, solver=True),
+                        settings=_MPC_SETTINGS, clf=True, solver=True, several_inputs=True),
         ControllerEntry(name="baseline", label="saturated LQR baseline", factory=_baseline,
                         settings=_LQR_SETTINGS),
     ),
@@ -611,14 +615,14 @@ def design_controller(
         # Several inputs: the method of docs/method.md §6.1.2 (ncsverify.sim.vector_node).
         from ncsverify.sim.vector_node import check_vector_assumptions, design_vector_controller
 
-        check_vector_assumptions(model, kind=entry.name, solver=solver, settings=cfg,
+        check_vector_assumptions(model, entry=entry, solver=solver, settings=cfg,
                                  feedback_set=feedback_set)  # fmt: skip
         lqr_q, lqr_r = _lqr_weights(model, cfg)
         mpc_cfg = {**settings_defaults(_MPC_SETTINGS), **cfg}
         return design_vector_controller(
             model, Ts_s=Ts_s, design_reference=design_reference, tau_max_sc_s=tau_max_sc_s,
             tau_max_ca_s=tau_max_ca_s, cfg=mpc_cfg, lqr_q=lqr_q, lqr_r=lqr_r, kind=kind,
-            user=None if entry.name == "mpc" else entry.factory,
+            user=None if entry.solver else entry.factory,
         )  # fmt: skip
     Ad, Bd, fd = _discretize_pieces(model, Ts_s)
     steady = model.steady_state(design_reference)

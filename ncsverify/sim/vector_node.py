@@ -37,12 +37,18 @@ from ncsverify.control.multi_input import (
     support_w,
     synthesize_clf_inputs,
 )
-from ncsverify.control.problem2 import Problem2Weights
+from ncsverify.control.problem2 import SOLVERS, CvxpySolver, Problem2Weights
 from ncsverify.disturbance import FeedbackGains, delay_steps
+from ncsverify.disturbance_pwa import FEEDBACK_SETS
 from ncsverify.errors import ConfigError
 from ncsverify.plant.affine import discretize_zoh
 from ncsverify.plant.base import Plant
-from ncsverify.sim.controller_node import ControllerDesign, PredictionInputs
+from ncsverify.sim.controller_node import (
+    CLF_DESIGNS,
+    ControllerDesign,
+    ControllerEntry,
+    PredictionInputs,
+)
 
 __all__ = ["VectorControllerDesign", "check_vector_assumptions", "design_vector_controller"]
 
@@ -113,43 +119,47 @@ class VectorControllerDesign(ControllerDesign):
 
 
 def check_vector_assumptions(
-    model: Plant, *, kind: str, solver: str, settings: Mapping[str, Any], feedback_set: str
-) -> None:
+    model: Plant, *, entry: ControllerEntry, solver: str, settings: Mapping[str, Any],
+    feedback_set: str,
+) -> None:  # fmt: skip
     """Refuse, naming the key, what the method is not derived for with several inputs
-    (module docstring, docs/method.md §6.1.2)."""
+    (module docstring, docs/method.md §6.1.2): the controller ``entry`` must declare
+    ``several_inputs``, the MPC (the entry that solves Problem 2) needs the cvxpy solver, and
+    the feedback set and the CLF synthesis must be the defaults (the paper's)."""
     m = model.n_u
     if len(model.pieces) != 1:
         raise ConfigError(
             f"plant: {m} inputs and {len(model.pieces)} affine pieces; the method for several "
             f"inputs is derived for one piece (an LTI plant, docs/method.md §6.1.2)"
         )
-    if kind == "baseline":
+    if not entry.several_inputs:
         raise ConfigError(
-            f"controller.kind = {kind!r}: the plant has {m} inputs; the saturated-LQR "
-            f"baseline is built for one input (use \"mpc\" or a user controller, "
-            f"docs/method.md §6.1.2)"
+            f"controller.kind = {entry.name!r}: the plant has {m} inputs and this controller "
+            f"is built for one (the MPC and user controllers take several, docs/method.md "
+            f"§6.1.2)"
         )
-    if kind == "mpc" and solver != "cvxpy":
+    if entry.solver and SOLVERS.get("controller.solver", solver).factory is not CvxpySolver:
         raise ConfigError(
-            f"controller.solver = {solver!r}: the plant has {m} inputs; the exact solver works "
-            f"on an interval of the one input (docs/method.md §6.2), several inputs are solved "
-            f"by cvxpy/Clarabel: set controller.solver = \"cvxpy\""
+            f"controller.solver = {solver!r}: the plant has {m} inputs; this solver works on an "
+            f"interval of the one input (docs/method.md §6.2), several inputs are solved by "
+            f"cvxpy/Clarabel: set controller.solver = \"cvxpy\""
         )
-    if feedback_set != "paper":
+    if feedback_set != FEEDBACK_SETS.default:
         raise ConfigError(
             f"controller.feedback_set = {feedback_set!r}: not derived for {m} inputs (the set "
-            f"of docs/method.md §5.1 is built for one input and PWA pieces); use \"paper\""
+            f"of docs/method.md §5.1 is built for one input and PWA pieces); use "
+            f"{FEEDBACK_SETS.default!r}"
         )
     if float(settings.get("dead_zone_band", 0.0)) > 0.0:
         raise ConfigError(
             f"controller.settings.dead_zone_band = {settings['dead_zone_band']:g}: the band of "
             f"docs/method.md §6.6 is the drivetrain's; not derived for {m} inputs"
         )
-    if settings.get("clf", "paper") != "paper":
+    clf = settings.get("clf", CLF_DESIGNS.default)
+    if clf != CLF_DESIGNS.default:
         raise ConfigError(
-            f"controller.settings.clf = {settings['clf']!r}: the switching CLF "
-            f"(docs/method.md §6.1.3) is for one input and PWA pieces; not derived for {m} "
-            f"inputs"
+            f"controller.settings.clf = {clf!r}: the switching CLF (docs/method.md §6.1.3) is "
+            f"for one input and PWA pieces; not derived for {m} inputs"
         )
 
 
