@@ -413,3 +413,24 @@ def test_the_report_draws_the_binding_input_of_a_violation(carts_design):
     assert i1.label.startswith("u2_k") and i1.value[20] == 6.0 and i1.hi[20] == 5.0
     i3 = _input_disturbance(None, frame, 0, 30)
     assert "input 1" in i3.label and i3.value[30] == -design.wu[0] - 1.0
+
+
+def test_a_python_control_object_with_two_inputs_gives_the_matrix_plant(tmp_path, monkeypatch):
+    """``statespace = "module:SYS"`` with two inputs resolves to the same table as the matrices
+    (its input labels become ``input_names``) and builds the same plant."""
+    control = pytest.importorskip("control")
+    from ncsverify.plant.lti import lti_from_config, resolve_statespace
+
+    (tmp_path / "user_carts.py").write_text(
+        "import control\n"
+        f"SYS = control.ss({CARTS_A.tolist()}, {CARTS_B.tolist()}, [{CARTS_C.tolist()}], 0.0,\n"
+        "                 inputs=['left motor', 'right motor'])\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert control is not None
+    model = resolve_statespace({"statespace": "user_carts:SYS", "u_min": -5.0, "u_max": 5.0})
+    assert model["input_names"] == ["left motor", "right motor"]
+    assert np.array_equal(model["B"], CARTS_B.tolist())
+    plant = lti_from_config(model)
+    assert plant.n_u == 2 and np.array_equal(plant.piece.B, CARTS_B)
+    assert plant.signals.input_labels() == ["left motor", "right motor"]
