@@ -55,6 +55,11 @@ def _use_fork() -> bool:
     return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
 
 
+def will_fork(fork: bool) -> bool:
+    """Whether a pool asked for ``fork`` would fork its workers here (Linux) or spawn them."""
+    return fork and _use_fork()
+
+
 # ------------------------------------------------------------------------------------------
 # Inside a worker.
 def _exit_with_parent(parent_pid: int) -> None:
@@ -161,7 +166,7 @@ class WorkerPool:
 
     def __init__(self, n_jobs: int, *, fork: bool = True) -> None:
         self.n_jobs = n_jobs
-        self._ctx = multiprocessing.get_context("fork" if fork and _use_fork() else "spawn")
+        self._ctx = multiprocessing.get_context("fork" if will_fork(fork) else "spawn")
         self._threads = str(max(1, (os.cpu_count() or 1) // n_jobs))
         self._workers: list[_Worker] = []
 

@@ -21,13 +21,19 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 from ncsverify._malloc import reuse_freed_memory
-from ncsverify._pool import StopRequest, deferred_interrupts, local_pool
+from ncsverify._pool import StopRequest, deferred_interrupts, local_pool, will_fork
 from ncsverify._preflight import SCHEDULER_TIMEOUT_S, check_scheduler
 from ncsverify.campaign import RunSpec
 from ncsverify.errors import EnvironmentProblem, Param
 from ncsverify.plant.registry import PLANTS, state_count
-from ncsverify.runner.batch import compatible_groups, simulate_runs, trace_runs
-from ncsverify.runner.build import n_steps
+from ncsverify.runner.batch import (
+    check_group,
+    compatible_groups,
+    simulate_group,
+    simulate_runs,
+    trace_runs,
+)
+from ncsverify.runner.build import design_key, n_steps
 from ncsverify.runner.process import process_settings
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 
@@ -38,7 +44,9 @@ __all__ = [
     "execute",
     "make_chunks",
     "simulate_chunk",
+    "tagged_call",
     "trace_chunk",
+    "warm_before_fork",
 ]
 
 BACKENDS = ("loky", "dask")
@@ -100,6 +108,47 @@ def trace_chunk(
         frame.to_parquet(buffer, index=False)
         out.append((run.index, buffer.getvalue()))
     return out
+
+
+_WARMED: set[str] = set()
+
+
+def warm_before_fork(
+    runs: Sequence[RunSpec], invariants: Mapping[str, Mapping[str, Any]], *, n_tasks: int,
+    n_jobs: int, backend: str, scheduler: str | None = None,
+) -> None:
+    """Before :func:`execute` forks local workers for ``n_tasks`` tasks: simulate and check the
+    first of ``runs`` here, once per controller design, so this process holds its design, the
+    compiled kernels and I10's reach times (:mod:`ncsverify.sim.reachability`) and every
+    forked worker inherits them instead of building them itself (~1 s of CPU per worker: the
+    design, importing numba, loading the cached kernels).
+
+    Nothing else is kept: the workers simulate every run themselves, and a design or kernel
+    is the same object whichever process built it (they are pure functions of the run). Does
+    nothing when the tasks run here, on dask, or on spawned workers (which inherit nothing),
+    and when the first run fails to build or simulate (its worker records the error row).
+    """
+    del scheduler  # the keyword arguments are execute's
+    if backend != "loky" or min(n_jobs, n_tasks) <= 1 or not runs:
+        return
+    if not will_fork(process_settings().fork_workers):
+        return
+    try:
+        key = design_key(runs[0])
+        if key in _WARMED:
+            return
+        _WARMED.add(key)
+        first = [runs[0]]
+        trace, design, plants = simulate_group(first)
+        check_group(trace, design, plants, first, invariants)
+    except Exception:  # a worker meets the same error and records it
+        return
+
+
+def tagged_call(tag: Any, fn: Callable[..., Any], *args: Any) -> tuple[Any, Any]:
+    """Worker entry point for tasks of several kinds in one :func:`execute`: ``(tag,
+    fn(*args))``, so the caller knows what each result (in completion order) is."""
+    return tag, fn(*args)
 
 
 def _in_worker(fn: Callable[..., Any], *args: Any) -> Any:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pickle
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -50,7 +51,13 @@ from ncsverify.results import (
     write_manifest,
 )
 from ncsverify.runner import backends
-from ncsverify.runner.backends import DEFAULT_CHUNK_RUNS, execute, make_chunks, trace_chunk
+from ncsverify.runner.backends import (
+    DEFAULT_CHUNK_RUNS,
+    execute,
+    make_chunks,
+    tagged_call,
+    trace_chunk,
+)
 from ncsverify.runner.batch import invariant_options
 from ncsverify.runner.folder import (
     check_run_options,
@@ -58,7 +65,14 @@ from ncsverify.runner.folder import (
     open_results_folder,
     preflight,
 )
-from ncsverify.runner.latency import LATENCY_FILE, measure_latency
+from ncsverify.runner.latency import (
+    LATENCY_FILE,
+    RecordedRun,
+    latency_plan,
+    record_runs,
+    record_runs_pickled,
+    time_recorded,
+)
 from ncsverify.runner.progress import Progress, say
 from ncsverify.runner.records import (
     DELAY_FEATURES_FILE,
@@ -68,7 +82,9 @@ from ncsverify.runner.records import (
 )
 from ncsverify.stats import campaign_stats
 
-__all__ = ["CampaignOutcome", "keep_traces", "reuse_complete_results", "run_campaign"]
+__all__ = [
+    "CampaignOutcome", "keep_traces", "kept_runs", "reuse_complete_results", "run_campaign",
+]
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
@@ -143,12 +159,9 @@ def _lost_traces(task: tuple, cause: str) -> list[tuple[int, bytes]]:
     return []
 
 
-def keep_traces(
-    spec: CampaignSpec, table: pd.DataFrame, out: Path, pool: Mapping[str, Any]
-) -> list[int]:
-    """Write full traces of the K worst runs per invariant and N random runs, re-simulated on
-    the campaign's workers (``pool``: the keyword arguments of
-    :func:`~ncsverify.runner.backends.execute`)."""
+def kept_runs(spec: CampaignSpec, table: pd.DataFrame) -> list[int]:
+    """The runs whose full traces are kept: the K worst runs per invariant and N random runs
+    (``spec.keep``), in run order."""
     ok = table[table["outcome"] != "error"]
     chosen: list[int] = []
     for inv in spec.invariants:
@@ -160,24 +173,109 @@ def keep_traces(
         rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(2,)))
         n = min(spec.keep.random_sample, len(ok))
         chosen.extend(int(i) for i in rng.choice(ok["run_index"].to_numpy(), n, replace=False))
-    chosen = sorted(set(chosen))
+    return sorted(set(chosen))
+
+
+def _trace_tasks(
+    spec: CampaignSpec, table: pd.DataFrame, chosen: Sequence[int], n_tasks: int
+) -> list[tuple]:
+    """``trace_chunk`` arguments for the ``chosen`` runs, dealt round-robin into at most
+    ``n_tasks`` tasks."""
+    specs = table.set_index("run_index")["run_spec_json"]
+    dicts = [json.loads(specs.loc[i]) for i in chosen]
+    options = invariant_options(spec)
+    n = max(1, n_tasks)
+    return [(dicts[i::n], options) for i in range(n) if dicts[i::n]]
+
+
+def _write_trace(folder: Path, index: int, data: bytes) -> None:
+    target = folder / f"run_{index:06d}.parquet"
+    tmp = target.with_name(f".{target.name}{TEMP_SUFFIX}")
+    tmp.write_bytes(data)
+    os.replace(tmp, target)
+
+
+def keep_traces(
+    spec: CampaignSpec, table: pd.DataFrame, out: Path, pool: Mapping[str, Any]
+) -> list[int]:
+    """Write full traces of the K worst runs per invariant and N random runs
+    (:func:`kept_runs`), re-simulated on the campaign's workers (``pool``: the keyword
+    arguments of :func:`~ncsverify.runner.backends.execute`)."""
+    chosen = kept_runs(spec, table)
     if not chosen:
         return []
-    specs = ok.set_index("run_index")["run_spec_json"]
-    dicts = [json.loads(specs.loc[i]) for i in chosen]
-    n_jobs = max(1, int(pool["n_jobs"]))
-    options = invariant_options(spec)
-    tasks = [(dicts[i::n_jobs], options) for i in range(n_jobs) if dicts[i::n_jobs]]
+    tasks = _trace_tasks(spec, table, chosen, int(pool["n_jobs"]))
     folder = out / "traces"
     folder.mkdir(parents=True, exist_ok=True)
     say(f"re-simulating the {len(chosen)} kept runs for their full traces")
     for traces in execute(trace_chunk, tasks, on_lost=_lost_traces, **pool):
         for index, data in traces:
-            target = folder / f"run_{index:06d}.parquet"
-            tmp = target.with_name(f".{target.name}{TEMP_SUFFIX}")
-            tmp.write_bytes(data)
-            os.replace(tmp, target)
+            _write_trace(folder, index, data)
     return chosen
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class _AfterRuns:
+    """What :func:`_after_runs` produced besides the trace files."""
+
+    kept: list[int]
+    latency: list[RecordedRun] | None
+    design: dict[str, Any]
+    delays: pd.DataFrame
+
+
+def _lost_tagged(task: tuple, cause: str) -> tuple[Any, None]:
+    """``on_lost`` of :func:`_after_runs`: the task's tag and no result (made good by the
+    caller, except a kept trace, which is only warned about)."""
+    tag = task[0]
+    if tag[0] == "trace":
+        _lost_traces(task[2:], cause)
+    return tag, None
+
+
+def _after_runs(
+    spec: CampaignSpec, table: pd.DataFrame, out: Path, pool: Mapping[str, Any]
+) -> _AfterRuns:
+    """Everything after the runs that needs no timing, as one batch of tasks on the campaign's
+    workers, longest first: the latency pass's re-simulations (:func:`record_runs`; only the
+    timing, :func:`time_recorded`, is left for afterwards), the design record and the delay
+    features (on local workers; on dask, which may not see the campaign's files, here), and
+    the kept traces, written as they come. Each result equals what this process would compute
+    (they are functions of the run specs); a task whose worker died is done here instead."""
+    runs_recorded = recorded_runs(table)
+    plan = latency_plan(spec, table)
+    chosen = kept_runs(spec, table)
+    local = pool["backend"] != "dask"
+    n_jobs = int(pool["n_jobs"])
+    tasks: list[tuple] = [(("latency",), record_runs_pickled, plan)] if plan else []
+    if local:
+        tasks += [(("design",), design_record, runs_recorded, spec),
+                  (("delays",), delay_feature_table, runs_recorded)]  # fmt: skip
+    tasks += [(("trace",), trace_chunk, *args)
+              for args in _trace_tasks(spec, table, chosen, 2 * n_jobs)]  # fmt: skip
+    folder = out / "traces"
+    if chosen:
+        folder.mkdir(parents=True, exist_ok=True)
+    parts = [f"the {len(chosen)} kept runs for their full traces"] if chosen else []
+    parts += [f"the {len(plan)} runs the latency pass times"] if plan else []
+    if parts:
+        say(f"re-simulating {' and '.join(parts)}")
+    results: dict[str, Any] = {}
+    for tag, value in execute(tagged_call, tasks, on_lost=_lost_tagged, **pool):
+        if tag[0] == "trace":
+            for index, data in value or ():
+                _write_trace(folder, index, data)
+        elif value is not None:
+            results[tag[0]] = value
+    recorded: list[RecordedRun] | None = None
+    if plan is not None:  # a lost or unpicklable record is made here
+        recorded = pickle.loads(results["latency"]) if "latency" in results else record_runs(plan)
+    return _AfterRuns(
+        kept=chosen,
+        latency=recorded,
+        design=results["design"] if "design" in results else design_record(runs_recorded, spec),
+        delays=results["delays"] if "delays" in results else delay_feature_table(runs_recorded),
+    )
 
 
 def run_campaign(
@@ -211,8 +309,9 @@ def run_campaign(
     simulating is checked first (:func:`preflight`). With signal handling opted in (below), the
     first SIGINT or SIGTERM while simulating saves the chunks in flight, then raises
     KeyboardInterrupt. After the runs, the
-    controller's latency is measured apart (:func:`measure_latency`) and written beside the
-    verdict.
+    controller's latency is measured apart (:mod:`~ncsverify.runner.latency`: the chosen runs
+    re-simulated on the workers with the kept traces, their steps timed here once the workers
+    have stopped) and written beside the verdict.
 
     The calling process is left as it is unless it opted in with
     :func:`~ncsverify.runner.process.configure_process` (as the CLI does): without it the
@@ -280,6 +379,7 @@ def _run_in_folder(
             # and write_chunk refuses to replace a finished chunk.
             next_id = 1 + max((chunk_id(p) for p in chunk_files(out)), default=-1)
             worker = backends.simulate_chunk  # looked up now: the seam tests replace
+            backends.warm_before_fork(pending, invariants, n_tasks=len(tasks), **pool)
             for rows in execute(worker, tasks, on_lost=_lost_rows, tick=bar.tick, **pool):
                 write_chunk(out, next_id, results_frame(
                     rows, sampled_paths=sampled,
@@ -297,15 +397,17 @@ def _run_in_folder(
                 break
         t_sim = time.perf_counter() - t_start
         table = _prefix(read_results(out), planned)
-        kept = keep_traces(spec, table, out, pool)
+        after = _after_runs(spec, table, out, pool)
     finally:
         stop_workers()  # every chunk is on disk by now, or the campaign is being interrupted
-    runs_recorded = recorded_runs(table)
-    write_summary_json(out / DESIGN_FILE, design_record(runs_recorded, spec))
-    delay_feature_table(runs_recorded).to_parquet(out / DELAY_FEATURES_FILE, index=False)
-    t_latency = time.perf_counter()
+    t_after = time.perf_counter()
+    write_summary_json(out / DESIGN_FILE, after.design)
+    after.delays.to_parquet(out / DELAY_FEATURES_FILE, index=False)
+    # Timed only now, with the workers stopped: nothing else of the campaign runs meanwhile.
     say("measuring the controller's latency (wall time, reported beside the verdict)")
-    latency = measure_latency(spec, table)
+    t_latency = time.perf_counter()
+    latency = time_recorded(spec, after.latency)
+    t_latency = time.perf_counter() - t_latency
     write_summary_json(out / LATENCY_FILE, latency)
     say(f"writing {out / 'summary.json'} and {out / MANIFEST}")
     summary = campaign_summary(table, spec, results_dir=out, runs_planned=planned)
@@ -320,13 +422,15 @@ def _run_in_folder(
         campaign_text=spec.text,
         command_line=list(command_line),
         timings={
-            "simulate_s": t_sim, "latency_pass_s": time.perf_counter() - t_latency,
+            "simulate_s": t_sim, "after_runs_s": t_after - t_start - t_sim,
+            "latency_timing_s": t_latency,
             "total_s": time.perf_counter() - t_start,
         },
         extra={
             "runs": spec.runs, "runs_planned": planned, "stopping": spec.statistics.stopping,
             "n_jobs": n_jobs, "backend": backend, "chunk_runs": chunk_runs,
-            "resumed_runs": len(done) - bar.done, "kept_traces": kept, "invariants": invariants,
+            "resumed_runs": len(done) - bar.done, "kept_traces": after.kept,
+            "invariants": invariants,
         },
         started_utc=started_utc,
     )  # fmt: skip

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import platform
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -23,6 +24,9 @@ import numpy as np
 from ncsverify.control.base import Controller, ControllerState, DecisionRecord, StepInput
 
 __all__ = ["RecordingController", "StepLatency", "machine_description", "time_steps"]
+
+
+_Call = tuple[ControllerState, StepInput]
 
 
 @dataclass(slots=True)
@@ -62,13 +66,14 @@ class StepLatency:
 
 def time_steps(
     controller: Controller,
-    calls: list[tuple[ControllerState, StepInput]],
+    calls: Sequence[_Call] | Mapping[int, _Call],
     steps: list[tuple[int, int, str]],
     *,
     run: int,
     repeats: int,
 ) -> list[StepLatency]:
-    """Re-run ``controller.step`` on the recorded inputs of each ``(step, work, chosen)``."""
+    """Re-run ``controller.step`` on the recorded inputs of each ``(step, work, chosen)``
+    (``calls[step]``: all of a run's recorded calls, or only those of the chosen steps)."""
     out = []
     for k, work, chosen in steps:
         state, inputs = calls[k]
