@@ -78,7 +78,6 @@ from ncsverify.runner.records import (
     DELAY_FEATURES_FILE,
     delay_feature_table,
     design_record,
-    recorded_runs,
 )
 from ncsverify.stats import campaign_stats
 
@@ -242,17 +241,17 @@ def _after_runs(
     features (on local workers; on dask, which may not see the campaign's files, here), and
     the kept traces, written as they come. Each result equals what this process would compute
     (they are functions of the run specs); a task whose worker died is done here instead."""
-    runs_recorded = recorded_runs(table)
     plan = latency_plan(spec, table)
     chosen = kept_runs(spec, table)
-    local = pool["backend"] != "dask"
-    n_jobs = int(pool["n_jobs"])
+    # The run specs go to the workers as their JSON text (pickled ~10x faster than the dicts).
+    texts = table["run_spec_json"].tolist()
     tasks: list[tuple] = [(("latency",), record_runs_pickled, plan)] if plan else []
-    if local:
-        tasks += [(("design",), design_record, runs_recorded, spec),
-                  (("delays",), delay_feature_table, runs_recorded)]  # fmt: skip
+    if pool["backend"] != "dask":
+        tasks.append((("design",), _design_record_json, texts, spec))
     tasks += [(("trace",), trace_chunk, *args)
-              for args in _trace_tasks(spec, table, chosen, 2 * n_jobs)]  # fmt: skip
+              for args in _trace_tasks(spec, table, chosen, 2 * int(pool["n_jobs"]))]  # fmt: skip
+    if pool["backend"] != "dask":
+        tasks.append((("delays",), _delay_features_json, texts))
     folder = out / "traces"
     if chosen:
         folder.mkdir(parents=True, exist_ok=True)
@@ -273,9 +272,19 @@ def _after_runs(
     return _AfterRuns(
         kept=chosen,
         latency=recorded,
-        design=results["design"] if "design" in results else design_record(runs_recorded, spec),
-        delays=results["delays"] if "delays" in results else delay_feature_table(runs_recorded),
+        design=results["design"] if "design" in results else _design_record_json(texts, spec),
+        delays=results["delays"] if "delays" in results else _delay_features_json(texts),
     )
+
+
+def _design_record_json(texts: Sequence[str], spec: CampaignSpec) -> dict[str, Any]:
+    """:func:`~ncsverify.runner.records.design_record` of the run specs' JSON texts."""
+    return design_record([json.loads(t) for t in texts], spec)
+
+
+def _delay_features_json(texts: Sequence[str]) -> pd.DataFrame:
+    """:func:`~ncsverify.runner.records.delay_feature_table` of the run specs' JSON texts."""
+    return delay_feature_table([json.loads(t) for t in texts])
 
 
 def run_campaign(
