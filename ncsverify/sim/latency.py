@@ -2,10 +2,10 @@
 
 The results table and the verdict must not depend on the machine or its load, so the solver's
 wall time is never recorded during a campaign. Instead, after the runs, a few runs are
-re-simulated one at a time with a :class:`RecordingController` that keeps every step's inputs;
-chosen steps are then re-solved, unbatched, ``repeats`` times each, and the median (robust to a
-preempted repeat) and the minimum of each step's times are reported with the machine they were
-measured on. A controller step is pure (state in, state and decision out), so repeating it with
+re-simulated with a :class:`RecordingController` that keeps every step's inputs
+(:mod:`ncsverify.runner.latency`); chosen steps are then re-solved, unbatched, ``repeats`` times
+each, and the median (robust to a preempted repeat) and the minimum of each step's times are
+reported with the machine they were measured on. A controller step is pure (state in, state and decision out), so repeating it with
 the recorded inputs repeats exactly the computation the loop did (the paper's "< 2 ms per
 sample" covers building and solving Problem 2).
 """
