@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pickle
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +22,7 @@ from ncsverify.runner import design_for_key, design_key, run_campaign, simulate_
 from ncsverify.runner.latency import LATENCY_FILE, latency_plan, record_runs
 from ncsverify.sim.latency import RecordingController
 
+ROOT = Path(__file__).resolve().parents[2]
 EXTRA = ("[invariants]\nI7_latency = { worst_runs = 2, random_runs = 2, worst_steps = 3, "
          "random_steps = 4, repeats = 2 }\n")  # fmt: skip
 
@@ -128,3 +133,29 @@ def test_no_plan_when_disabled_or_no_run_is_ok(campaign):
     assert latency_plan(off, one.table) is None
     errored = one.table.assign(outcome="error")
     assert latency_plan(spec, errored) is None
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forked workers: Linux")
+def test_the_cli_with_forked_warm_workers_writes_the_same_files(campaign):
+    # The CLI forks its workers after simulating the first run here (warm_before_fork) and
+    # does everything after the runs on them: the same table, traces and records.
+    _, one, tmp = campaign
+    out = tmp / "cli"
+    env = {**os.environ, "CI": "true", "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "ncsverify", "run", str(tmp / "latency.toml"), "--jobs", "2",
+         "--out", str(out), "--no-report"], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=600,
+    )  # fmt: skip
+    assert proc.returncode in (0, 1, 3), proc.stderr
+    assert read_results(out).equals(read_results(one.results_dir))
+    for name in ("design.json", "delay_features.parquet"):
+        assert (out / name).read_bytes() == (one.results_dir / name).read_bytes()
+    for trace in (one.results_dir / "traces").iterdir():
+        assert (out / "traces" / trace.name).read_bytes() == trace.read_bytes()
+    keys = ("run", "step", "work", "chosen")
+    chosen = [[tuple(m[k] for k in keys) for m in json.loads((d / LATENCY_FILE).read_text())
+               ["steps"]] for d in (out, one.results_dir)]  # fmt: skip
+    assert chosen[0] == chosen[1] and len(chosen[0]) == 4 * 7
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert {"after_runs_s", "latency_timing_s"} <= set(manifest["timings_s"])
