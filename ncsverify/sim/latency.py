@@ -5,9 +5,9 @@ wall time is never recorded during a campaign. Instead, after the runs, a few ru
 re-simulated with a :class:`RecordingController` that keeps every step's inputs
 (:mod:`ncsverify.runner.latency`); chosen steps are then re-solved, unbatched, ``repeats`` times
 each, and the median (robust to a preempted repeat) and the minimum of each step's times are
-reported with the machine they were measured on. A controller step is pure (state in, state and decision out), so repeating it with
-the recorded inputs repeats exactly the computation the loop did (the paper's "< 2 ms per
-sample" covers building and solving Problem 2).
+reported with the machine they were measured on. A controller step is pure (state in, state
+and decision out), so repeating it with the recorded inputs repeats exactly the computation the
+loop did (the paper's "< 2 ms per sample" covers building and solving Problem 2).
 """
 
 from __future__ import annotations
