@@ -227,7 +227,7 @@ def _lost_tagged(task: tuple, cause: str) -> tuple[Any, None]:
     """``on_lost`` of :func:`_after_runs`: the task's tag and no result (made good by the
     caller, except a kept trace, which is only warned about)."""
     tag = task[0]
-    if tag[0] == "trace":
+    if tag[0] == "kept":
         _lost_traces(task[2:], cause)
     return tag, None
 
@@ -248,7 +248,7 @@ def _after_runs(
     tasks: list[tuple] = [(("latency",), record_runs_pickled, plan)] if plan else []
     if pool["backend"] != "dask":
         tasks.append((("design",), _design_record_json, texts, spec))
-    tasks += [(("trace",), trace_chunk, *args)
+    tasks += [(("kept",), trace_chunk, *args)
               for args in _trace_tasks(spec, table, chosen, 2 * int(pool["n_jobs"]))]  # fmt: skip
     if pool["backend"] != "dask":
         tasks.append((("delays",), _delay_features_json, texts))
@@ -261,7 +261,7 @@ def _after_runs(
         say(f"re-simulating {' and '.join(parts)}")
     results: dict[str, Any] = {}
     for tag, value in execute(tagged_call, tasks, on_lost=_lost_tagged, **pool):
-        if tag[0] == "trace":
+        if tag[0] == "kept":
             for index, data in value or ():
                 _write_trace(folder, index, data)
         elif value is not None:
