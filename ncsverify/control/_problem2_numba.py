@@ -41,15 +41,14 @@ def _sum4(a0, a1, a2, a3):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _terms_at(S, C, cnt, u, out):
-    """out[t] = max_l S[t, l] u + C[t, l] (the four ε's at u)."""
-    for t in range(4):
-        m = S[t, 0] * u + C[t, 0]
-        for j in range(1, cnt[t]):
-            v = S[t, j] * u + C[t, j]
-            if v > m:
-                m = v
-        out[t] = m
+def _term_max(S, C, n_t, t, u):
+    """max_l S[t, l] u + C[t, l] over the ``n_t`` lines of term ``t`` (its ε at u)."""
+    m = S[t, 0] * u + C[t, 0]
+    for j in range(1, n_t):
+        v = S[t, j] * u + C[t, j]
+        if v > m:
+            m = v
+    return m
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -70,73 +69,56 @@ def _update_active(s, c, smax, smin, cmax, cmin):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _evaluate_at(S, C, cnt, x, abc):
-    """``(f, f'(x+), f'(x−), c+, c−)`` at ``x``: the four terms' maxima summed, and the slopes
-    and intercepts of their supporting lines (per term over the lines attaining the maximum).
-
-    One pass per term: the state restarts (as from no line) whenever a line exceeds the
-    maximum so far, and takes every line equal to it, in index order; that is the reference's
-    second pass over the lines equal to the final maximum, without recomputing them. A NaN
-    first line is a NaN maximum that no line equals (no active line), as in the reference."""
-    a4, b4, c4, d4, e4 = abc[:4], abc[4:8], abc[8:12], abc[12:16], abc[16:20]
-    for t in range(4):
-        m = S[t, 0] * x + C[t, 0]
-        smax = -_INF
-        smin = _INF
-        cmax = -_INF
-        cmin = -_INF
-        if m == m:
-            smax, smin, cmax, cmin = _update_active(S[t, 0], C[t, 0], smax, smin, cmax, cmin)
-        for j in range(1, cnt[t]):
-            v = S[t, j] * x + C[t, j]
-            if v > m:
-                m = v
-                smax, smin, cmax, cmin = _update_active(S[t, j], C[t, j], -_INF, _INF, -_INF,
-                                                        -_INF)  # fmt: skip
-            elif v == m:
-                smax, smin, cmax, cmin = _update_active(S[t, j], C[t, j], smax, smin, cmax,
-                                                        cmin)  # fmt: skip
-        a4[t] = m
-        b4[t] = smax
-        c4[t] = smin
-        d4[t] = cmax
-        e4[t] = cmin
-    return (_sum4(a4[0], a4[1], a4[2], a4[3]), _sum4(b4[0], b4[1], b4[2], b4[3]),
-            _sum4(c4[0], c4[1], c4[2], c4[3]), _sum4(d4[0], d4[1], d4[2], d4[3]),
-            _sum4(e4[0], e4[1], e4[2], e4[3]))  # fmt: skip
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
 def _same_bits(x, y):
     """``x`` and ``y`` are the same float, signed zeros told apart (NaN never)."""
     return x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
-    """Scalar version of minimize_pwl_sum for one run: (u, f, converged, rounds). ``f, dp, dm,
-    cp, cm, pts`` (grid + 1) and ``abc`` (20) are scratch. ``cp``, ``cm``: intercept sums of the
-    supporting lines (per term the active line of largest / smallest slope, ties to the largest
-    intercept), gathered in the same pass as the slopes.
+def _minimize(L, nl, lo, hi, frac, max_rounds, pv):
+    """Scalar version of minimize_pwl_sum for one run: (u, f, converged, rounds).
+
+    ``L`` (2, 2, 4, width): ``L[0, 0]``, ``L[0, 1]`` the slopes and intercepts of the four
+    terms' lines, ``nl[0]`` their counts (the problem); ``L[1]``, ``nl[1]`` and ``pv``
+    (3, width) are scratch for the kept lines (below). Per point ``x`` the values are
+    ``(f, f'(x+), f'(x−), c+, c−)``: the four terms' maxima summed, and the slopes and
+    intercepts of their supporting lines (per term the active line of largest / smallest
+    slope, ties to the largest intercept), all in one pass over the lines.
 
     A round uses the points up to the first with ``f'(+) ≥ 0`` and that point's predecessor
     only, so the points after it are not evaluated; the next round's bracket ends are this
     round's two points, so their values are carried over (when the new end is the same float:
-    the values are a function of the point). Same answers as evaluating every point."""
+    the values are a function of the point). Same answers as evaluating every point.
+
+    From the second round on, each round's bracket ``[a, b]`` first drops into ``L[1]`` the
+    lines no value in it needs. A line ``l`` is left out when another line ``k`` (a maximiser
+    of its term at ``a`` or at ``b``) lies above it at both ends by more than
+    ``4 (err_k + err_l)``, so its *computed* value ``fl(fl(s u) + c)`` is strictly below line
+    ``k``'s at every ``u`` in ``[a, b]``: a computed value is within ``E = eps (|s| U + |c|)``
+    (``U = max(|a|, |b|)``, 1e-300 added for underflow) of the exact line, ``err = 2 E``; the
+    exact difference of two lines is linear in ``u``, so on ``[a, b]`` it is at least its
+    smaller end value, which exceeds the computed difference's less ``E_k + E_l`` (and its
+    rounding): more than ``E_k + E_l``. So each term's maximum is the same float, attained by
+    the same lines in the same order, with the kept lines as with all of them, and every value
+    formed is the same. A bracket inside the last pruned one prunes the kept lines further;
+    points outside the last pruned bracket, a bracket with a non-finite end and lines of
+    non-finite or huge (> 1e300, overflow) magnitude use all the lines.
+
+    The functions this evaluates inline (no calls taking arrays in the round loop: numba
+    counts references of every array passed to a call, an atomic operation each)."""
     grid = frac.shape[0] - 1
-    a4, b4 = abc[:4], abc[4:8]
+    s_mag = c_mag = 0.0
     for t in range(4):
-        ms = abs(S[t, 0])
-        mc = abs(C[t, 0])
-        for j in range(1, cnt[t]):
-            if abs(S[t, j]) > ms:
-                ms = abs(S[t, j])
-            if abs(C[t, j]) > mc:
-                mc = abs(C[t, j])
-        a4[t] = ms
-        b4[t] = mc
-    s_mag = _sum4(a4[0], a4[1], a4[2], a4[3])
-    c_mag = _sum4(b4[0], b4[1], b4[2], b4[3])
+        ms = abs(L[0, 0, t, 0])
+        mc = abs(L[0, 1, t, 0])
+        for j in range(1, nl[0, t]):
+            if abs(L[0, 0, t, j]) > ms:
+                ms = abs(L[0, 0, t, j])
+            if abs(L[0, 1, t, j]) > mc:
+                mc = abs(L[0, 1, t, j])
+        # Summed over the terms as _sum4 sums them: ((t0 + t1) + t2) + t3.
+        s_mag = ms if t == 0 else s_mag + ms
+        c_mag = mc if t == 0 else c_mag + mc
     c_mag = c_mag + _EPS * (s_mag * max(abs(lo), abs(hi)))
     a = lo
     b = hi
@@ -145,39 +127,115 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
     # The previous round's evaluations at the new bracket's ends (x, f, f'+, f'−, c+, c−).
     lo_x = hi_x = np.nan
     lo_v = hi_v = (0.0, 0.0, 0.0, 0.0, 0.0)
+    # The bracket [pa, pb] the kept lines L[1] are valid on (none before the first pruning).
+    pruned = False
+    pa = pb = np.nan
     for rnd in range(max_rounds):
-        for g in range(grid + 1):
-            pts[g] = a + (b - a) * frac[g]
-        pts[grid] = b
+        if rnd > 0:
+            # --- prune: L[src] -> L[1] on [a, b] (in place when src = 1: entry m <= j) -----
+            src = 1 if (pruned and pa <= a and b <= pb) else 0
+            pruned = np.isfinite(a) and np.isfinite(b)
+            um = max(abs(a), abs(b))
+            for t in range(4):
+                if not pruned:
+                    break
+                n_t = nl[src, t]
+                ka = 0
+                kb = 0
+                for j in range(n_t):
+                    sl = L[src, 0, t, j]
+                    ic = L[src, 1, t, j]
+                    mag = abs(sl) * um + abs(ic)
+                    if not mag <= 1e300:  # no overflow in [a, b]; also a NaN or inf line
+                        pruned = False
+                        break
+                    pv[0, j] = sl * a + ic
+                    pv[1, j] = sl * b + ic
+                    pv[2, j] = 2.0 * _EPS * mag + 1e-300
+                    if pv[0, j] > pv[0, ka]:
+                        ka = j
+                    if pv[1, j] > pv[1, kb]:
+                        kb = j
+                if not pruned:
+                    break
+                m = 0
+                for j in range(n_t):
+                    gap = 4.0 * (pv[2, ka] + pv[2, j])
+                    out = ka != j and pv[0, ka] - pv[0, j] > gap and pv[1, ka] - pv[1, j] > gap
+                    if not out and kb != j:
+                        gap = 4.0 * (pv[2, kb] + pv[2, j])
+                        out = pv[0, kb] - pv[0, j] > gap and pv[1, kb] - pv[1, j] > gap
+                    if not out:
+                        L[1, 0, t, m] = L[src, 0, t, j]
+                        L[1, 1, t, m] = L[src, 1, t, j]
+                        m += 1
+                nl[1, t] = m
+            pa = a
+            pb = b
         ir = grid
         found = False
+        # The point before the current one (il's values when the current is ir).
+        x_l = f_l = dp_l = dm_l = cp_l = cm_l = 0.0
+        x = fx = dpx = dmx = cpx = cmx = 0.0
         for g in range(grid + 1):
-            x = pts[g]
+            # The grid point, the last one the bracket's end exactly.
+            x = a + (b - a) * frac[g] if g < grid else b
             if g == 0 and _same_bits(x, lo_x):
-                v = lo_v
+                fx, dpx, dmx, cpx, cmx = lo_v
             elif g == grid and _same_bits(x, hi_x):
-                v = hi_v
+                fx, dpx, dmx, cpx, cmx = hi_v
             else:
-                v = _evaluate_at(S, C, cnt, x, abc)
-            f[g], dp[g], dm[g], cp[g], cm[g] = v
-            if dp[g] >= 0:
+                # --- f and its one-sided slopes at x (see the docstring) ---------------------
+                src = 1 if (pruned and pa <= x and x <= pb) else 0
+                for t in range(4):
+                    m = L[src, 0, t, 0] * x + L[src, 1, t, 0]
+                    smax = -_INF
+                    smin = _INF
+                    cmax = -_INF
+                    cmin = -_INF
+                    if m == m:
+                        smax, smin, cmax, cmin = _update_active(
+                            L[src, 0, t, 0], L[src, 1, t, 0], smax, smin, cmax, cmin
+                        )
+                    for j in range(1, nl[src, t]):
+                        v = L[src, 0, t, j] * x + L[src, 1, t, j]
+                        if v > m:
+                            # A new maximum: the state restarts (as from no line).
+                            m = v
+                            smax, smin, cmax, cmin = _update_active(
+                                L[src, 0, t, j], L[src, 1, t, j], -_INF, _INF, -_INF, -_INF
+                            )
+                        elif v == m:
+                            smax, smin, cmax, cmin = _update_active(
+                                L[src, 0, t, j], L[src, 1, t, j], smax, smin, cmax, cmin
+                            )
+                    # The terms summed as _sum4 sums them: ((t0 + t1) + t2) + t3.
+                    if t == 0:
+                        fx, dpx, dmx, cpx, cmx = m, smax, smin, cmax, cmin
+                    else:
+                        fx, dpx, dmx, cpx, cmx = fx + m, dpx + smax, dmx + smin, cpx + cmax, \
+                            cmx + cmin  # fmt: skip
+            if dpx >= 0:
                 ir = g
                 found = True
                 break
-        il = max(ir - 1, 0)
-        kink = (dm[ir] <= 0) or (ir == 0) or (not found)
-        ua = pts[il]
-        ub = pts[ir]
-        fa = f[il]
-        fb = f[ir]
-        sa = dp[il]
-        sb = dm[ir]
+            if g < grid:
+                x_l, f_l, dp_l, dm_l, cp_l, cm_l = x, fx, dpx, dmx, cpx, cmx
+        if ir == 0:
+            x_l, f_l, dp_l, dm_l, cp_l, cm_l = x, fx, dpx, dmx, cpx, cmx
+        kink = (dmx <= 0) or (ir == 0) or (not found)
+        ua = x_l
+        ub = x
+        fa = f_l
+        fb = fx
+        sa = dp_l
+        sb = dmx
         if kink:
             uc = ub
             lower = 0.0  # not used: a kink is a minimiser
         else:
-            ca = cp[il]
-            cb = cm[ir]
+            ca = cp_l
+            cb = cmx
             den = sa - sb
             uc = (cb - ca) / den if den != 0.0 else np.nan
             if not np.isfinite(uc):
@@ -186,8 +244,14 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
             lower = min(sa * uc + ca, sb * uc + cb)
         f_c = fb  # a kink needs no f(u_c) (it is f(u_b)): done, and f_best = f_b
         if not kink:
-            _terms_at(S, C, cnt, uc, a4)
-            f_c = _sum4(a4[0], a4[1], a4[2], a4[3])
+            src = 1 if (pruned and pa <= uc and uc <= pb) else 0
+            for t in range(4):
+                m = L[src, 0, t, 0] * uc + L[src, 1, t, 0]
+                for j in range(1, nl[src, t]):
+                    v = L[src, 0, t, j] * uc + L[src, 1, t, j]
+                    if v > m:
+                        m = v
+                f_c = m if t == 0 else f_c + m
         tol = 16.0 * _EPS * (s_mag * abs(uc) + c_mag)
         done = (
             kink
@@ -204,8 +268,8 @@ def _minimize(S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc):
         if done:
             return u_best, f_best, True, rnd + 1
         lo_x, hi_x = ua, ub
-        lo_v = (f[il], dp[il], dm[il], cp[il], cm[il])
-        hi_v = (f[ir], dp[ir], dm[ir], cp[ir], cm[ir])
+        lo_v = (f_l, dp_l, dm_l, cp_l, cm_l)
+        hi_v = (fx, dpx, dmx, cpx, cmx)
         a = ua
         b = ub
     return u_best, f_best, False, max_rounds
@@ -252,39 +316,37 @@ def _row_products(vec, k, m, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def scratch(p, nx, g1):
-    """The work arrays of :func:`solve_run` for ``p`` CLF rows, ``nx`` rows of ``Px`` and
-    ``g1`` grid points: one allocation cut into views (at R = 1 each allocation is a visible
-    cost), reused for every run and step."""
+def scratch(p, nx):
+    """The work arrays of :func:`solve_run` for ``p`` CLF rows and ``nx`` rows of ``Px``,
+    allocated once per call and reused for every run and step: ``L`` (2, 2, 4, width) and
+    ``nl`` (2, 4) the lines of the four terms and their counts (:func:`_minimize`), ``tmp``
+    (7, width) the products ``P z, P B, Px z, Px B`` (rows 3–6) and the minimiser's scratch
+    (rows 0–2). Three arrays, not one per use: numba counts the references of every array
+    passed to a call, at an atomic operation each."""
     width = max(2 * nx, 2 * p + 1, 2)
-    cnt = np.empty(4, dtype=np.int64)
-    cnt[0] = 2 * nx
-    cnt[1] = 2
-    cnt[2] = 2 * p + 1
-    cnt[3] = 2 * p + 1
-    work = np.empty(8 * width + 6 * g1 + 2 * p + 2 * nx + 24)
-    S = work[: 4 * width].reshape((4, width))
-    C = work[4 * width : 8 * width].reshape((4, width))
-    at = 8 * width
-    f, dp, dm = work[at : at + g1], work[at + g1 : at + 2 * g1], work[at + 2 * g1 : at + 3 * g1]
-    cp, cm = work[at + 3 * g1 : at + 4 * g1], work[at + 4 * g1 : at + 5 * g1]
-    pts = work[at + 5 * g1 : at + 6 * g1]
-    at += 6 * g1
-    pz, pb, pxz, pxb = work[at : at + p], work[at + p : at + 2 * p], \
-        work[at + 2 * p : at + 2 * p + nx], work[at + 2 * p + nx : at + 2 * p + 2 * nx]  # fmt: skip
-    at += 2 * p + 2 * nx
-    terms, abc = work[at : at + 4], work[at + 4 :]
-    return cnt, S, C, f, dp, dm, cp, cm, pts, pz, pb, pxz, pxb, terms, abc
+    nl = np.empty((2, 4), dtype=np.int64)
+    nl[0, 0] = 2 * nx
+    nl[0, 1] = 2
+    nl[0, 2] = 2 * p + 1
+    nl[0, 3] = 2 * p + 1
+    return np.empty((2, 2, 4, width)), nl, np.empty((7, width))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def solve_run(vec, pr, ws, P, px, rw, lw, lb, frac, max_rounds, buf):
+def solve_run(vec, pr, ws, P, px, rw, lw, lb, frac, max_rounds, L, nl, tmp):
     """Exact Problem 2 for one run: ``vec`` (5, n), ``pr`` (9,) and ``ws`` (2p,) are that
-    run's rows of the packed tables (see :func:`solve_batch`), ``buf`` is :func:`scratch`.
+    run's rows of the packed tables (see :func:`solve_batch`), ``L, nl, tmp`` are
+    :func:`scratch`.
 
     Returns ``(u, cost, lam, lam_w, status, fallback, work)``.
     """
-    cnt, S, C, f, dp, dm, cp, cm, pts, pz, pb, pxz, pxb, terms, abc = buf
+    S = L[0, 0]
+    C = L[0, 1]
+    cnt = nl[0]
+    pz = tmp[3]
+    pb = tmp[4]
+    pxz = tmp[5]
+    pxb = tmp[6]
     n = vec.shape[1]
     p = P.shape[0]
     nx = px.shape[0]
@@ -366,25 +428,24 @@ def solve_run(vec, pr, ws, P, px, rw, lw, lb, frac, max_rounds, buf):
     rounds = 0
     if ok_ramp:
         fb = _NONE
-        u, cost, conv, rounds = _minimize(
-            S, C, cnt, lo_r, hi_r, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
-        )
+        u, cost, conv, rounds = _minimize(L, nl, lo_r, hi_r, frac, max_rounds, tmp)
     elif ok_n:
         fb = _NO_RAMP
-        u, cost, conv, rounds = _minimize(
-            S, C, cnt, lo, hi, frac, max_rounds, f, dp, dm, cp, cm, pts, abc
-        )
+        u, cost, conv, rounds = _minimize(L, nl, lo, hi, frac, max_rounds, tmp)
     else:
         fb = _HOLD_SS
         u = min(max(u_ss, u_prev - du_max), u_prev + du_max)
         u = min(max(u, u_min), u_max)
         cost = 0.0
-    _terms_at(S, C, cnt, u, terms)
+    e0 = _term_max(S, C, cnt[0], 0, u)
+    e1 = _term_max(S, C, cnt[1], 1, u)
+    e2 = _term_max(S, C, cnt[2], 2, u)
+    e3 = _term_max(S, C, cnt[3], 3, u)
     if fb == _HOLD_SS:
-        cost = _sum4(terms[0], terms[1], terms[2], terms[3])
+        cost = _sum4(e0, e1, e2, e3)
     # With a zero weight λ is not a term of the cost: the caller computes it (reference).
-    lam = terms[3] / lb if lb > 0 else np.nan
-    lam_w = terms[2] / lw if lw > 0 else np.nan
+    lam = e3 / lb if lb > 0 else np.nan
+    lam_w = e2 / lw if lw > 0 else np.nan
     # λ where (18) binds: report the ramp, not ramp + a few ulp (as the reference does).
     over = lam - ramp
     if fb == _NONE and over > 0:
@@ -421,13 +482,13 @@ def solve_batch(vectors, per_run, w_support, P, px, rw, lw, lb, frac, max_rounds
         The work measure of ``Problem2Solution.work``.
     """
     r = vectors.shape[0]
-    buf = scratch(P.shape[0], px.shape[0], frac.shape[0])
+    L, nl, tmp = scratch(P.shape[0], px.shape[0])
     out = np.empty((5, r))
     codes = np.empty((2, r), dtype=np.int8)
     work = np.empty(r, dtype=np.int64)
     for i in range(r):
         u, cost, lam, lam_w, status, fb, wk = solve_run(
-            vectors[i], per_run[i], w_support[i], P, px, rw, lw, lb, frac, max_rounds, buf
+            vectors[i], per_run[i], w_support[i], P, px, rw, lw, lb, frac, max_rounds, L, nl, tmp
         )
         out[0, i] = u
         out[1, i] = cost

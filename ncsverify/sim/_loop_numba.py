@@ -221,7 +221,7 @@ def run_loop(
     vec = np.empty((5, n))
     pr = np.empty(9)
     ws = np.empty(2 * p)
-    buf = scratch(p, px.shape[0], frac.shape[0])
+    L, nl, tmp = scratch(p, px.shape[0])
     for i in range(R):
         ckey[:] = -1
         u_prev = U[i, 0]
@@ -275,7 +275,7 @@ def run_loop(
             pr[7] = u_prev
             pr[8] = rmp
             u, c, lm, lmw, st, fb, wk = solve_run(vec, pr, ws, P, px, rw, lw, lb, frac,
-                                                  max_rounds, buf)  # fmt: skip
+                                                  max_rounds, L, nl, tmp)  # fmt: skip
             U[i, k + 1] = u
             u_prev = u
             lam_prev = lm

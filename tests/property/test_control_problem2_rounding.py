@@ -141,11 +141,11 @@ def test_cost_error_on_wide_intervals_scales_with_the_solution(seed, width):
     assert abs(cost[0] - float(f_star)) <= 16 * EPS * scale
     # The compiled scalar version: the same bits and rounds.
     kernel = pytest.importorskip("ncsverify.control._problem2_numba")
-    g1 = 5
-    got = kernel._minimize(
-        np.ascontiguousarray(S[0]), np.ascontiguousarray(C[0]), np.full(4, 2), -width, width,
-        np.linspace(0.0, 1.0, g1), 200, *(np.empty(g1) for _ in range(6)), np.empty(20),
-    )  # fmt: skip
+    L, nl, tmp = kernel.scratch(1, 1)  # width 3: room for the two lines of each term
+    L[0, 0, :, :2] = S[0]
+    L[0, 1, :, :2] = C[0]
+    nl[0] = 2
+    got = kernel._minimize(L, nl, -width, width, np.linspace(0.0, 1.0, 5), 200, tmp)
     assert got == (u[0], cost[0], True, rounds[0])
     # The same through the solver on a Problem 2 of one term-set: HiGHS agrees on the optimum.
     res = _linprog_terms(S[0], C[0], -width, width)
