@@ -15,6 +15,37 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def pair_valid(x, r, u, last, bp):
+    """Whether the pair with ``b' = bp`` whose state is ``x[r]`` and whose newest control is
+    ``u[last]`` has a finite state and finite controls ``u[last − bp + 1 .. last]``."""
+    for q in range(x.shape[1]):
+        if not np.isfinite(x[r, q]):
+            return False
+    for lag in range(bp):
+        if not np.isfinite(u[last - lag]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def pair_center(x, r, u, last, bp, b, imp, g, f_cum, q):
+    """Coordinate ``q`` of the centre of the box (11) of the pair with ``b' = bp``: state
+    ``x[r]``, controls ``u[last − lag]`` for ``lag < b'`` and zero for ``b' ≤ lag < b``:
+    ``(I − A_d^b') x − Σ_lag g_lag u_lag − f_cum``, each sum from its first term, left to right
+    (the reference's order). Inlined where it is called (numba counts the references of the
+    arrays passed to a call)."""
+    n = x.shape[1]
+    s = imp[bp - 1, q, 0] * x[r, 0]
+    for j in range(1, n):
+        s = s + imp[bp - 1, q, j] * x[r, j]
+    t = g[0, q] * u[last]
+    for lag in range(1, b):
+        uu = u[last - lag] if lag < bp else 0.0
+        t = t + g[lag, q] * uu
+    return s - t - f_cum[bp - 1, q]
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def feedback_box_run(x, u, k, a, b, w, imp, g, f_cum, rad_cum, lo, hi, center):
     """:func:`feedback_box_batch` for one run: ``x`` (N, n), ``u`` (N,), ``w`` a float, the
@@ -29,24 +60,11 @@ def feedback_box_run(x, u, k, a, b, w, imp, g, f_cum, rad_cum, lo, hi, center):
             m = k - ap - bp
             if m < 0:
                 continue  # an index before 0 (its controls are then before 0 too)
-            valid = True
-            for q in range(n):
-                if not np.isfinite(x[m, q]):
-                    valid = False
-            for lag in range(bp):
-                if not np.isfinite(u[k - ap - lag - 1]):
-                    valid = False
-            if not valid:
+            last = k - ap - 1  # u_{k−a'−1}, the pair's newest control
+            if not pair_valid(x, m, u, last, bp):
                 continue
             for q in range(n):
-                s = imp[bp - 1, q, 0] * x[m, 0]
-                for j in range(1, n):
-                    s = s + imp[bp - 1, q, j] * x[m, j]
-                t = g[0, q] * u[k - ap - 1]
-                for lag in range(1, b):
-                    uu = u[k - ap - lag - 1] if lag < bp else 0.0
-                    t = t + g[lag, q] * uu
-                center[q] = s - t - f_cum[bp - 1, q]
+                center[q] = pair_center(x, m, u, last, bp, b, imp, g, f_cum, q)
             for q in range(n):
                 rad = rad_cum[bp - 1, q] * w
                 v = center[q] - rad

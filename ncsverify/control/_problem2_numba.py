@@ -142,6 +142,8 @@ def _minimize(L, nl, lo, hi, frac, max_rounds, pv):
                 n_t = nl[src, t]
                 ka = 0
                 kb = 0
+                va_max = -_INF
+                vb_max = -_INF
                 for j in range(n_t):
                     sl = L[src, 0, t, j]
                     ic = L[src, 1, t, j]
@@ -149,13 +151,17 @@ def _minimize(L, nl, lo, hi, frac, max_rounds, pv):
                     if not mag <= 1e300:  # no overflow in [a, b]; also a NaN or inf line
                         pruned = False
                         break
-                    pv[0, j] = sl * a + ic
-                    pv[1, j] = sl * b + ic
+                    va = sl * a + ic
+                    vb = sl * b + ic
+                    pv[0, j] = va
+                    pv[1, j] = vb
                     pv[2, j] = 2.0 * _EPS * mag + 1e-300
-                    if pv[0, j] > pv[0, ka]:
+                    if va > va_max:
                         ka = j
-                    if pv[1, j] > pv[1, kb]:
+                        va_max = va
+                    if vb > vb_max:
                         kb = j
+                        vb_max = vb
                 if not pruned:
                     break
                 m = 0

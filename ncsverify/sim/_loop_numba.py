@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ncsverify._disturbance_numba import support_pm_run
+from ncsverify._disturbance_numba import pair_center, pair_valid, support_pm_run
 from ncsverify.control._problem2_numba import scratch, solve_run
 from ncsverify.plant._drivetrain_numba import _piece, substeps_run
 
@@ -113,7 +113,7 @@ def _model_piece(x, regions, single):
     return _piece(x, regions)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _box(X, U, k, a, b, w, arrival, check_known, imp, g, f_cum, rad_cum, mdl, n_models, lo, hi,
          ckey, clo, chi):  # fmt: skip
     """The box (11) at step ``k`` of one run: :func:`ncsverify._disturbance_numba.feedback_box_run`
@@ -148,24 +148,10 @@ def _box(X, U, k, a, b, w, arrival, check_known, imp, g, f_cum, rad_cum, mdl, n_
             key = h * n_models + mdl
             if ckey[bp - 1, ring] != key:
                 last = h + bp - 1  # the slot of u_{k−a'−1}
-                valid = True
-                for q in range(n):
-                    if not np.isfinite(X[h, q]):
-                        valid = False
-                for lag in range(bp):
-                    if not np.isfinite(U[last - lag]):
-                        valid = False
-                if not valid:
+                if not pair_valid(X, h, U, last, bp):
                     continue
                 for q in range(n):
-                    s = imp[bp - 1, q, 0] * X[h, 0]
-                    for j in range(1, n):
-                        s = s + imp[bp - 1, q, j] * X[h, j]
-                    t = g[0, q] * U[last]
-                    for lag in range(1, b):
-                        uu = U[last - lag] if lag < bp else 0.0
-                        t = t + g[lag, q] * uu
-                    center = s - t - f_cum[bp - 1, q]
+                    center = pair_center(X, h, U, last, bp, b, imp, g, f_cum, q)
                     rad = rad_cum[bp - 1, q] * w
                     clo[bp - 1, ring, q] = center - rad
                     chi[bp - 1, ring, q] = center + rad
