@@ -90,7 +90,7 @@ def _minimize(L, nl, lo, hi, frac, max_rounds, pv):
     round's two points, so their values are carried over (when the new end is the same float:
     the values are a function of the point). Same answers as evaluating every point.
 
-    From the second round on, each round's bracket ``[a, b]`` first drops into ``L[1]`` the
+    From the second round on, some rounds' bracket ``[a, b]`` first drops into ``L[1]`` the
     lines no value in it needs. A line ``l`` is left out when another line ``k`` (a maximiser
     of its term at ``a`` or at ``b``) lies above it at both ends by more than
     ``4 (err_k + err_l)``, so its *computed* value ``fl(fl(s u) + c)`` is strictly below line
@@ -104,8 +104,8 @@ def _minimize(L, nl, lo, hi, frac, max_rounds, pv):
     points outside the last pruned bracket, a bracket with a non-finite end and lines of
     non-finite or huge (> 1e300, overflow) magnitude use all the lines.
 
-    The functions this evaluates inline (no calls taking arrays in the round loop: numba
-    counts references of every array passed to a call, an atomic operation each)."""
+    Everything is evaluated inline, with no call taking arrays in the round loop: numba counts
+    the references of every array passed to a call, an atomic operation each."""
     grid = frac.shape[0] - 1
     s_mag = c_mag = 0.0
     for t in range(4):
@@ -131,7 +131,9 @@ def _minimize(L, nl, lo, hi, frac, max_rounds, pv):
     pruned = False
     pa = pb = np.nan
     for rnd in range(max_rounds):
-        if rnd > 0:
+        # Pruned at rounds 1, 4, 16, 64: the kept set hardly shrinks after its first pruning
+        # (each pass over the kept lines costs about a point's evaluation).
+        if rnd > 0 and (rnd & (rnd - 1)) == 0 and (rnd & 0x55555555) != 0:
             # --- prune: L[src] -> L[1] on [a, b] (in place when src = 1: entry m <= j) -----
             src = 1 if (pruned and pa <= a and b <= pb) else 0
             pruned = np.isfinite(a) and np.isfinite(b)
