@@ -12,8 +12,10 @@ fused multiply-adds no scalar loop reproduces), and everything else follows the 
 operation by operation, so a campaign's table does not depend on the kernel switch
 (:mod:`ncsverify._kernels`).
 Tests (``tests/property/test_control_problem2_numba.py``) compare the two on thousands of random
-instances. Each run is computed alone, so a run's result is the same bits whatever batch it is in
-(the property the runner's chunking relies on).
+instances, ``tests/property/test_control_problem2_pruning.py`` the minimiser's bits and rounds
+on line sets made to defeat its pruning (:func:`_minimize`). Each run is computed alone, so a
+run's result is the same bits whatever batch it is in (the property the runner's chunking
+relies on).
 
 Compiled with ``cache=True``: the first import in a fresh environment compiles (a few seconds,
 measured by ``python -m benchmarks``), later processes load the cached machine code.
@@ -76,7 +78,8 @@ def _same_bits(x, y):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _minimize(L, nl, lo, hi, frac, max_rounds, pv):
-    """Scalar version of minimize_pwl_sum for one run: (u, f, converged, rounds).
+    """Scalar version of minimize_pwl_sum for one run: (u, f, converged, rounds)
+    (docs/method.md §6.2).
 
     ``L`` (2, 2, 4, width): ``L[0, 0]``, ``L[0, 1]`` the slopes and intercepts of the four
     terms' lines, ``nl[0]`` their counts (the problem); ``L[1]``, ``nl[1]`` and ``pv``
