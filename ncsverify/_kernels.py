@@ -11,14 +11,22 @@ The choice comes from the environment variable ``NCSVERIFY_KERNELS`` (``numba`` 
 read once, at import; unset, numba is used when it is installed. Worker processes inherit it (the
 variable for spawned workers, the module state for forked ones). :func:`kernels` switches it
 for a block of code (tests).
+
+numba caches each compiled kernel next to its source (``__pycache__``) and checks only that
+source file's time stamp and size, so a kernel that calls into another kernel module would keep
+its old machine code when only the callee changed (after a ``git pull``, say): the first time
+the compiled kernels are chosen, :func:`_drop_stale_caches` compares one digest of every kernel
+module's source with the one the caches were built from and deletes the caches when they differ.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 from ncsverify.errors import EnvironmentProblem
 
@@ -37,17 +45,47 @@ def _numba_installed() -> bool:
 
 
 def _resolve(value: str | None) -> str:
+    global _CACHES_CHECKED
     if value is None or value == "":
-        return "numba" if _numba_installed() else "numpy"
+        value = "numba" if _numba_installed() else "numpy"
     if value not in CHOICES:
         raise EnvironmentProblem(f"{ENV_VAR} must be one of {list(CHOICES)}, got {value!r}")
     if value == "numba" and not _numba_installed():
         raise EnvironmentProblem(f"{ENV_VAR}=numba needs numba: pip install numba")
+    if value == "numba" and not _CACHES_CHECKED:
+        _drop_stale_caches()
+        _CACHES_CHECKED = True
     return value
 
 
 _CHOICE: str | None = None  # resolved on first use, so a bad value is reported where it matters
+_CACHES_CHECKED = False  # _drop_stale_caches runs once per process
 _LOADED: dict[str, object] = {}
+
+
+def _drop_stale_caches(root: Path = Path(__file__).parent) -> bool:
+    """Delete numba's caches of the kernel modules (``_*numba.py`` below ``root``) unless they
+    were built from these sources (module docstring); True when it deleted them.
+
+    The digest is kept in ``root/__pycache__``; where that folder cannot be written numba
+    cannot cache there either, so there is nothing stale to find."""
+    sources = sorted(root.rglob("_*numba.py"))
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in sources)).hexdigest()
+    stamp = root / "__pycache__" / "kernels-source.sha256"
+    try:
+        if stamp.read_text() == digest:
+            return False
+    except OSError:
+        pass
+    for source in sources:
+        for cached in (source.parent / "__pycache__").glob(f"{source.stem}.*.nb[ci]"):
+            cached.unlink(missing_ok=True)
+    try:
+        stamp.parent.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:
+        pass
+    return True
 
 
 def active() -> str:

@@ -108,7 +108,7 @@ def check_delay_process(
     # the Generator passed in) then gives other delays for the same seed.
     state = np.random.get_state()  # noqa: NPY002
     try:
-        np.random.seed(seed + 1)  # noqa: NPY002
+        np.random.seed((seed + 1) % 2**32)  # noqa: NPY002 (the legacy seed is 32-bit)
         again = np.asarray(process.sample(np.random.default_rng(seed), n_runs, n_messages))
     finally:
         np.random.set_state(state)  # noqa: NPY002
