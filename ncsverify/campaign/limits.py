@@ -63,7 +63,7 @@ from ncsverify.campaign.schema import (
     realise_reference_table,
 )
 from ncsverify.errors import ConfigError
-from ncsverify.plant.registry import PLANTS, make_plant, nominal_parameters, state_count
+from ncsverify.plant.registry import PLANTS, dimensions, make_plant, nominal_parameters
 from ncsverify.sim.trace import CHUNK_MEMORY_BUDGET_BYTES, trace_bytes
 from ncsverify.usercode import is_user_kind
 
@@ -275,7 +275,7 @@ def machine_memory_bytes() -> int | None:
 
 def run_trace_bytes(spec: CampaignSpec, steps: int) -> int:
     """Trace memory of one run of ``steps`` samples (the runner's chunk-sizing figures)."""
-    return trace_bytes(steps, state_count(PLANTS[spec.plant.kind], spec.plant.model_table))
+    return trace_bytes(steps, *dimensions(PLANTS[spec.plant.kind], spec.plant.model_table))
 
 
 def memory_estimate_bytes(spec: CampaignSpec, steps: int) -> tuple[int, int]:

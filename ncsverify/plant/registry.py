@@ -10,7 +10,7 @@ instead: ``check_model`` normalises the table when the campaign is parsed (a pyt
 reference becomes its matrices there, so runs need no user code), ``from_model(model,
 overrides)`` builds the plant and ``model_nominal(model)`` names its perturbable parameters.
 Code outside this module builds plants through :func:`make_plant`, :func:`nominal_parameters`
-and :func:`state_count`, which serve both forms.
+and :func:`dimensions`, which serve both forms.
 """
 
 from __future__ import annotations
@@ -33,8 +33,13 @@ from ncsverify.registry import Registry, Setting
 from ncsverify.usercode import has_entry_point, is_reference, load_entry_point, load_object
 
 __all__ = [
-    "PLANTS", "PlantEntry", "make_plant", "nominal_parameters", "parameter_names",
-    "plant_entry_of", "state_count",
+    "PLANTS",
+    "PlantEntry",
+    "dimensions",
+    "make_plant",
+    "nominal_parameters",
+    "parameter_names",
+    "plant_entry_of",
 ]  # fmt: skip
 
 
@@ -60,7 +65,7 @@ class PlantEntry:
         ``nominal(gear)`` -> the nominal parameter set (a dataclass); None: no parameters.
     n_x : int
         State dimension (trace memory is sized from it before any plant is built); a model
-        kind's is its model's (:func:`state_count`).
+        kind's is its model's (:func:`dimensions`).
     check_model : callable, optional
         ``check_model(where, table)`` -> the normalised JSON-able model table; set for the kinds
         built from ``[plant.model]`` (then ``from_model`` is set too).
@@ -227,11 +232,13 @@ def make_plant(
     return entry.factory(gear, overrides)
 
 
-def state_count(entry: PlantEntry, model: Mapping[str, Any] | None = None) -> int:
-    """The state dimension of ``entry``'s plants (a model kind: its model's)."""
+def dimensions(entry: PlantEntry, model: Mapping[str, Any] | None = None) -> tuple[int, int]:
+    """The state and input dimensions ``(n_x, n_u)`` of ``entry``'s plants (a model kind: its
+    model's; the other kinds have one input)."""
     if entry.takes_model:
-        return make_plant(entry, None, model, {}).n_x
-    return entry.n_x
+        plant = make_plant(entry, None, model, {})
+        return plant.n_x, plant.n_u
+    return entry.n_x, 1
 
 
 def _model(entry: PlantEntry, model: Mapping[str, Any] | None) -> Mapping[str, Any]:

@@ -25,7 +25,7 @@ from ncsverify._pool import StopRequest, deferred_interrupts, local_pool, will_f
 from ncsverify._preflight import SCHEDULER_TIMEOUT_S, check_scheduler
 from ncsverify.campaign import RunSpec
 from ncsverify.errors import EnvironmentProblem, Param
-from ncsverify.plant.registry import PLANTS, state_count
+from ncsverify.plant.registry import PLANTS, dimensions
 from ncsverify.runner.batch import (
     check_group,
     compatible_groups,
@@ -63,10 +63,10 @@ def auto_chunk_runs(group: Sequence[RunSpec], n_jobs: int) -> int:
     """
     try:
         steps = n_steps(group[0])
-        n_x = state_count(PLANTS[group[0].plant["kind"]], group[0].plant.get("model"))
+        n_x, n_u = dimensions(PLANTS[group[0].plant["kind"]], group[0].plant.get("model"))
     except Exception:
         return 1
-    per_run = trace_bytes(steps, n_x)
+    per_run = trace_bytes(steps, n_x, n_u)
     cap = max(1, CHUNK_MEMORY_BUDGET_BYTES // max(per_run, 1))
     jobs = max(1, n_jobs)
     n_chunks = max(-(-len(group) // cap), 2 * jobs)

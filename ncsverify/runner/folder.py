@@ -24,7 +24,7 @@ from ncsverify._preflight import (
 from ncsverify._validation import check_choice
 from ncsverify.campaign import CampaignSpec, expand
 from ncsverify.errors import ConfigError, Param
-from ncsverify.plant.registry import PLANTS, state_count
+from ncsverify.plant.registry import PLANTS, dimensions
 from ncsverify.results import (
     MANIFEST,
     chunk_files,
@@ -118,8 +118,8 @@ def _trace_bytes_per_run(spec: CampaignSpec) -> int:
             if spec.runs > _EXPAND_FOR_ESTIMATE_MAX_RUNS:
                 return 0
             first = expand(spec)[0]
-        n_x = state_count(PLANTS[first.plant["kind"]], first.plant.get("model"))
-        return trace_bytes(n_steps(first), n_x)
+        return trace_bytes(n_steps(first), *dimensions(PLANTS[first.plant["kind"]],
+                                                        first.plant.get("model")))
     except Exception:  # an estimate only
         return 0
 

@@ -35,9 +35,12 @@ _BYTES_PER_STATE_STEP = 96  # the (R, K, n) float vectors and X, rounded up
 _BYTES_PER_STEP = 160  # the (R, K) scalars, rounded up
 
 
-def trace_bytes(n_steps: int, n_x: int) -> int:
-    """Memory of one run's :class:`BatchTrace` of ``n_steps`` samples and ``n_x`` states."""
-    return n_steps * (_BYTES_PER_STEP + _BYTES_PER_STATE_STEP * n_x)
+def trace_bytes(n_steps: int, n_x: int, n_u: int = 1) -> int:
+    """Memory of one run's :class:`BatchTrace` of ``n_steps`` samples, ``n_x`` states and
+    ``n_u`` inputs (each input past the first adds the :data:`INPUT_ARRAYS` and a column of
+    ``Bd_hat``)."""
+    per_input = 8 * (len(INPUT_ARRAYS) + n_x)
+    return n_steps * (_BYTES_PER_STEP + _BYTES_PER_STATE_STEP * n_x + (n_u - 1) * per_input)
 
 _STEP_SCALARS = {
     # name: dtype; one value per run and sample
