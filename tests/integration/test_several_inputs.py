@@ -434,3 +434,23 @@ def test_a_python_control_object_with_two_inputs_gives_the_matrix_plant(tmp_path
     plant = lti_from_config(model)
     assert plant.n_u == 2 and np.array_equal(plant.piece.B, CARTS_B)
     assert plant.signals.input_labels() == ["left motor", "right motor"]
+
+
+def test_falsify_searches_the_two_input_campaign_and_its_best_run_replays(tmp_path):
+    out = tmp_path / "falsify"
+    proc = subprocess.run(
+        [sys.executable, "-m", "ncsverify", "falsify", str(CAMPAIGN), "--invariant", "I3",
+         "--budget", "8", "--population", "4", "--trials", "1", "--shrink-budget", "4",
+         "--out", str(out)],
+        capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.returncode in (0, 1), proc.stderr
+    result = json.loads((out / "falsify.json").read_text())
+    assert result["trials"] == 1 and len(result["per_trial"]) == 1
+    replay = subprocess.run(
+        [sys.executable, "-m", "ncsverify", "replay", str(out), "--run", "0", "--out",
+         str(tmp_path / "replay")],
+        capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert replay.returncode == 0, replay.stderr
+    assert "I3: stored" in replay.stdout and "DIFFERS" not in replay.stdout
