@@ -454,3 +454,26 @@ def test_falsify_searches_the_two_input_campaign_and_its_best_run_replays(tmp_pa
     )  # fmt: skip
     assert replay.returncode == 0, replay.stderr
     assert "I3: stored" in replay.stdout and "DIFFERS" not in replay.stdout
+
+
+def test_estimate_runs_on_the_two_input_campaign_and_its_runs_replay(tmp_path):
+    out = tmp_path / "estimate"
+    proc = subprocess.run(
+        [sys.executable, "-m", "ncsverify", "estimate", str(CAMPAIGN), "--invariant",
+         "I6_tracking", "--method", "subset", "--budget", "20", "--per-stage", "10",
+         "--out", str(out)],
+        capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    # So small a budget cannot give an estimate: exit 3 (no estimate), not an error.
+    assert proc.returncode in (0, 3), proc.stderr
+    result = json.loads((out / "estimate.json").read_text())
+    assert result["errored_runs"] == 0 and 0 < result["evaluations"] <= 20
+    assert (out / "estimate.html").is_file()
+    assert len(pd.read_parquet(out / "chunks")) == result["evaluations"]
+    replay = subprocess.run(
+        [sys.executable, "-m", "ncsverify", "replay", str(out), "--run",
+         str(result["most_likely_failure"]), "--out", str(tmp_path / "replay")],
+        capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert replay.returncode == 0, replay.stderr
+    assert "I6_tracking: stored" in replay.stdout and "DIFFERS" not in replay.stdout
