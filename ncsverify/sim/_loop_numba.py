@@ -173,7 +173,8 @@ def run_loop(
     u_min, u_max, du_max, x_min, x_max, frac, max_rounds,
     pA, pB, pf, table_row, plant_regions, region_row, plant_single, n_sub, piece0,
     lam, ramp, lam_w, cost, status, fallback, ramp_k, work, piece_hat, piece, frozen,
-    wxc_lo, wxc_hi, bd_hat,
+    wxc_lo, wxc_hi, bd_hat, x_hat, meas_index, ctrl_index, meas_of_ctrl, u_rec, u_applied,
+    ud_lo, ud_hi, xd, x_ss_rec, u_ss_rec,
 ):  # fmt: skip
     """The closed loop of every run, every sample (the numpy loop of ``simulate_loop`` with
     one control held over each whole sample).
@@ -190,7 +191,9 @@ def run_loop(
     root^{k−1} (numpy's power), ``delta``, the bounds, the solver's grid ``frac`` and
     ``max_rounds``. The plant: sub-step maps ``pA, pB, pf``
     (T, pieces, ...) of table ``table_row[i]``, region rows, ``n_sub`` sub-steps per sample, the
-    initial pieces. Outputs: the trace's (R, K) and (R, K, n) arrays named as in ``BatchTrace``.
+    initial pieces. Outputs: the trace's (R, K) and (R, K, n) arrays named as in ``BatchTrace``
+    (``u_rec``, ``x_ss_rec``, ``u_ss_rec``: its ``u``, ``x_ss``, ``u_ss``), the ones the numpy
+    loop records by indexing as copies and the same subtractions, so with the same bits.
     """
     R = X.shape[0]
     K = meas.shape[1]
@@ -223,6 +226,7 @@ def run_loop(
             m = meas[i, k]
             for q in range(n):
                 xh[q] = X[i, m + 1, q]
+                x_hat[i, k, q] = xh[q]
             mp = _model_piece(xh, model_regions, model_single)
             fz = freeze[mp]
             if fz:
@@ -279,7 +283,23 @@ def run_loop(
             for q in range(n):
                 bd_hat[i, k, q] = mB[mdl, q]
             # --- actuator and plant over [t_k, t_{k+1}) -------------------------------------
-            ua = U[i, ctrl[i, k] + 1]
+            jc = ctrl[i, k]
+            ua = U[i, jc + 1]
+            # The record of the step: (2) u^d = applied − computed, (7) x^d = x_{m_j} − x_j
+            # (every slot up to k + 1 is filled: j_k ≤ k).
+            m_of_j = meas[i, jc] if jc >= 0 else -1
+            meas_index[i, k] = m
+            ctrl_index[i, k] = jc
+            meas_of_ctrl[i, k] = m_of_j
+            u_rec[i, k] = u
+            u_applied[i, k] = ua
+            ud = ua - u
+            ud_lo[i, k] = ud
+            ud_hi[i, k] = ud
+            u_ss_rec[i, k] = u_ss[i, k]
+            for q in range(n):
+                xd[i, k, q] = X[i, m_of_j + 1, q] - X[i, jc + 1, q]
+                x_ss_rec[i, k, q] = x_ss[i, k, q]
             if plant_single:
                 for _ in range(n_sub):
                     for a in range(n):

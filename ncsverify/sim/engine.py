@@ -341,20 +341,7 @@ def _compiled_loop(
         plant_single, n_sub, piece0,
         a["lam"], a["ramp"], a["lam_w"], a["cost"], a["status"], a["fallback"], a["ramp_k"],
         a["solver_work"], a["piece_hat"], a["piece"], a["frozen"], a["wxc_lo"], a["wxc_hi"],
-        a["Bd_hat"],
+        a["Bd_hat"], a["x_hat"], a["meas_index"], a["ctrl_index"], a["meas_of_ctrl"], a["u"],
+        a["u_applied"], a["ud_lo"], a["ud_hi"], a["xd"], a["x_ss"], a["u_ss"],
     )  # fmt: skip
-    # What the numpy loop records by indexing, gathered for all samples at once (copies and
-    # the same subtractions, so the same bits).
-    run = np.arange(R)[:, None]
-    m_of_j = np.where(ctrl >= 0, np.take_along_axis(meas, np.maximum(ctrl, 0), axis=1), -1)
-    u = U[:, 1:]
-    u_applied = U[run, ctrl + 1]
-    ud = u_applied - u
-    values = {
-        "x_hat": X[run, meas + 1], "meas_index": meas, "ctrl_index": ctrl,
-        "meas_of_ctrl": m_of_j, "u": u, "u_applied": u_applied, "ud_lo": ud, "ud_hi": ud,
-        "xd": X[run, m_of_j + 1] - X[run, ctrl + 1], "x_ss": x_ss, "u_ss": u_ss,
-    }  # fmt: skip
-    for name, value in values.items():
-        a[name][...] = value
     return True
