@@ -156,13 +156,15 @@ def _box(X, U, k, a, b, w, arrival, check_known, imp, g, f_cum, rad_cum, mdl, n_
                     clo[bp - 1, ring, q] = center - rad
                     chi[bp - 1, ring, q] = center + rad
                 ckey[bp - 1, ring] = key
+            # Selects, not branches: which box extends the hull is data-dependent (branches
+            # mispredict), and ``v if v < m else m`` is the strict minimum all the same.
             for q in range(n):
                 v = clo[bp - 1, ring, q]
-                if v < lo[q]:
-                    lo[q] = v
+                m = lo[q]
+                lo[q] = v if v < m else m
                 v = chi[bp - 1, ring, q]
-                if v > hi[q]:
-                    hi[q] = v
+                m = hi[q]
+                hi[q] = v if v > m else m
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
