@@ -67,11 +67,16 @@ def newest_index(available_at: np.ndarray, n_steps: int) -> np.ndarray:
         ``max{j : available_at[j] <= k}``, or ``-1`` (the pre-start message) if none yet.
     """
     R = available_at.shape[0]
-    newest = np.full((R, n_steps), -1, dtype=np.int64)
-    rows, cols = np.nonzero((available_at >= 0) & (available_at < n_steps))
-    # Several messages may become available at the same instant: the newest wins.
-    np.maximum.at(newest, (rows, available_at[rows, cols]), cols)
-    return np.maximum.accumulate(newest, axis=1)
+    # First instant each message counts (n_steps: lost, or after the last instant).
+    first = np.where((available_at >= 0) & (available_at < n_steps), available_at, n_steps)
+    # c_j = min over j' >= j of first_j': the first instant some message of index >= j is
+    # received. It does not decrease with j, and the newest index at k is >= j iff c_j <= k,
+    # so the newest index is #{j : c_j <= k} - 1 (several messages available at the same
+    # instant: the newest wins).
+    c = np.minimum.accumulate(first[:, ::-1], axis=1)[:, ::-1]
+    flat = (np.arange(R)[:, None] * (n_steps + 1) + c).ravel()
+    counts = np.bincount(flat, minlength=R * (n_steps + 1)).reshape(R, n_steps + 1)
+    return np.cumsum(counts[:, :n_steps], axis=1, dtype=np.int64) - 1
 
 
 def intra_sample_switches(
