@@ -36,15 +36,14 @@ _MAX_RESET_CHAIN = 4  # as Propagator
 _CODE = _CLUTCH_OF_CODE.astype(np.int64)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _piece(x, reg):
-    """``piece_of_regions`` for one state (5,) and one region row (9,)."""
-    x1 = x[0]
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _piece_of_state(x1, x2, x3, x4, x5, reg):
+    """``piece_of_regions`` for one state ``(x1, .., x5)`` and one region row (9,)."""
     pos = (1 if x1 > reg[_T1D] else 0) + (1 if x1 > reg[_T2D] else 0)
     neg = (1 if x1 < -reg[_T1C] else 0) + (1 if x1 < -reg[_T2C] else 0)
-    clutch = _CODE[3 * pos + neg] if x[2] > reg[_CLOSE] else _OPEN
-    torque = reg[_KS] * x[1] + reg[_CS] * (x[3] / reg[_GF] - x[4])
-    if x[4] > 0.0:
+    clutch = _CODE[3 * pos + neg] if x3 > reg[_CLOSE] else _OPEN
+    torque = reg[_KS] * x2 + reg[_CS] * (x4 / reg[_GF] - x5)
+    if x5 > 0.0:
         wheel = _MOVING
     elif torque > reg[_ROLL]:
         wheel = _BREAKAWAY
@@ -54,21 +53,37 @@ def _piece(x, reg):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg, y):
+def _piece(x, reg):
+    """``piece_of_regions`` for one state (5,) and one region row (9,)."""
+    return _piece_of_state(x[0], x[1], x[2], x[3], x[4], reg)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg):
     """Advance one run's state ``x`` (5,) in place by ``n_sub`` whole sub-steps from piece
     ``p``, with that run's maps ``Ad, Bd, fd`` (P, 5, 5), (P, 5), (P, 5) and region row
-    ``reg`` (9,); ``y`` (5,) is scratch. Returns the piece at the end."""
-    n = x.shape[0]
+    ``reg`` (9,). Returns the piece at the end.
+
+    The five states are scalars rather than an array, so they stay in registers from one
+    sub-step to the next (each sub-step depends on the last); each row's product is the same
+    left-to-right sum, ``((A_a0 x1 + A_a1 x2) + ..) + A_a4 x5``, then ``+ B_a u``, then
+    ``+ f_a``."""
+    x1, x2, x3, x4, x5 = x[0], x[1], x[2], x[3], x[4]
     for _ in range(n_sub):
-        for a in range(n):
-            acc = Ad[p, a, 0] * x[0]
-            for j in range(1, n):
-                acc = acc + Ad[p, a, j] * x[j]
-            y[a] = acc + Bd[p, a] * u + fd[p, a]
-        for a in range(n):
-            x[a] = y[a]
+        A, B, f = Ad[p], Bd[p], fd[p]
+        y1 = ((((A[0, 0] * x1 + A[0, 1] * x2) + A[0, 2] * x3) + A[0, 3] * x4) + A[0, 4] * x5
+              + B[0] * u) + f[0]
+        y2 = ((((A[1, 0] * x1 + A[1, 1] * x2) + A[1, 2] * x3) + A[1, 3] * x4) + A[1, 4] * x5
+              + B[1] * u) + f[1]
+        y3 = ((((A[2, 0] * x1 + A[2, 1] * x2) + A[2, 2] * x3) + A[2, 3] * x4) + A[2, 4] * x5
+              + B[2] * u) + f[2]
+        y4 = ((((A[3, 0] * x1 + A[3, 1] * x2) + A[3, 2] * x3) + A[3, 3] * x4) + A[3, 4] * x5
+              + B[3] * u) + f[3]
+        y5 = ((((A[4, 0] * x1 + A[4, 1] * x2) + A[4, 2] * x3) + A[4, 3] * x4) + A[4, 4] * x5
+              + B[4] * u) + f[4]
+        x1, x2, x3, x4, x5 = y1, y2, y3, y4, y5
         old = p
-        new = _piece(x, reg)
+        new = _piece_of_state(x1, x2, x3, x4, x5, reg)
         for _chain in range(_MAX_RESET_CHAIN):
             if new == old:
                 break
@@ -76,12 +91,13 @@ def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg, y):
             c_from, c_to = old // _N_WHEEL, new // _N_WHEEL
             w_from, w_to = old % _N_WHEEL, new % _N_WHEEL
             if c_from == _OPEN and c_to != _OPEN:
-                x[0] = 0.0
+                x1 = 0.0
             if w_to != _MOVING and w_from != w_to:
-                x[4] = 0.0
+                x5 = 0.0
             old = new
-            new = _piece(x, reg)
+            new = _piece_of_state(x1, x2, x3, x4, x5, reg)
         p = new
+    x[0], x[1], x[2], x[3], x[4] = x1, x2, x3, x4, x5
     return p
 
 
@@ -98,10 +114,8 @@ def substeps(x, u, piece, n_sub, Ad, Bd, fd, table_row, regions, region_row):
     regions : (T2, 9)
         Region parameters; run ``i`` uses row ``region_row[i]``.
     """
-    r, n = x.shape
-    y = np.empty(n)
-    for i in range(r):
+    for i in range(x.shape[0]):
         t = table_row[i]
         piece[i] = substeps_run(
-            x[i], u[i], piece[i], n_sub[i], Ad[t], Bd[t], fd[t], regions[region_row[i]], y
+            x[i], u[i], piece[i], n_sub[i], Ad[t], Bd[t], fd[t], regions[region_row[i]]
         )
