@@ -10,10 +10,11 @@ Modes:
 
 * ``batch``: ``{"R": runs, "repeats": n}``: the first R runs of ``paper-acceleration`` (10 s,
   2,000 steps) simulated and checked as one group in this process (one core), timed ``repeats``
-  times after a warm-up group of 2 runs (design, kernel loads); medians of the simulation
-  (``simulate_group``: plants, delays, the loop and its verification vectors), of the check
-  (``check_group``: reachability and invariants) and of ``check_invariants`` alone, and the
-  process's CPU time of the whole (what a shared machine's load does not inflate).
+  times after a warm-up group of 2 runs (design, kernel loads), in a process that keeps freed
+  memory as every simulating command of the CLI does (``configure_process``); medians of the
+  simulation (``simulate_group``: plants, delays, the loop and its verification vectors), of
+  the check (``check_group``: reachability and invariants) and of ``check_invariants`` alone,
+  and the process's CPU time of the whole (what a shared machine's load does not inflate).
 * ``solve``: ``{"R": runs, "repeats": n}``: the exact Problem 2 solve per run-step on ``R``
   Problem 2 instances taken from a closed-loop trajectory (``bench_control``'s), median.
 * ``profile``: ``{"R": runs, "groups": g}``: cProfile of ``g`` groups of ``R`` runs (simulate
@@ -61,8 +62,10 @@ def _check_parts(trace, design, plants, runs, invariants):
 
 
 def batch(R: int, repeats: int) -> dict:
+    from ncsverify.runner import configure_process
     from ncsverify.runner.batch import simulate_group
 
+    configure_process(fork_workers=False, handle_signals=False)  # as the CLI's commands do
     warm, invariants = _runs(2, offset=R)
     tr, design, plants = simulate_group(warm)
     _check_parts(tr, design, plants, warm, invariants)
@@ -170,8 +173,10 @@ def _cum(raw, func: str, where: str, caller: str | None) -> float:
 
 
 def profile(R: int, groups: int, top: int = 30) -> dict:
+    from ncsverify.runner import configure_process
     from ncsverify.runner.batch import simulate_group
 
+    configure_process(fork_workers=False, handle_signals=False)
     warm, invariants = _runs(2, offset=R * groups)
     tr, design, plants = simulate_group(warm)
     _check_parts(tr, design, plants, warm, invariants)

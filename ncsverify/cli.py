@@ -598,8 +598,10 @@ def _add_estimate(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from ncsverify.campaign import load_campaign
         from ncsverify.estimate.campaign import EstimateSettings, estimate_campaign
-        from ncsverify.runner import default_results_dir
+        from ncsverify.runner import configure_process, default_results_dir
 
+        # The CLI owns its process: freed memory is kept for the next stage's arrays.
+        configure_process(fork_workers=False, handle_signals=False)
         settings = EstimateSettings(
             invariant=args.invariant, method=args.method, budget=args.budget,
             target_cov=args.target_cov, seed=args.seed, per_stage=args.per_stage,
@@ -673,7 +675,10 @@ def _add_falsify(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from ncsverify.campaign import load_campaign
         from ncsverify.falsify.command import Settings, default_out, main
+        from ncsverify.runner import configure_process
 
+        # The CLI owns its process: freed memory is kept for the next population's arrays.
+        configure_process(fork_workers=False, handle_signals=False)
         settings = Settings(
             invariant=args.invariant, budget=args.budget, optimizer=args.optimizer,
             encoding=args.encoding, trials=args.trials, seed=args.seed,

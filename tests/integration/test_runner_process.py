@@ -97,3 +97,42 @@ def test_run_campaign_leaves_the_callers_process_alone_and_the_cli_opts_in(campa
             read_results(f"{tmp_path / 'library'}{folder}"),
             read_results(f"{tmp_path / 'cli'}{folder}"),
         )
+
+
+#: The search commands' process: the allocator setting only (they simulate their populations
+#: here; their pools, if any, keep spawning and Python's own SIGINT handling).
+SEARCH_SCRIPT = """
+import json, sys
+from ncsverify import _malloc
+from ncsverify.cli import main
+from ncsverify.runner import process_settings
+import ncsverify.falsify.command as falsify_command
+import ncsverify.estimate.campaign as estimate_campaign
+seen = {}
+def stop(name):
+    def record(*args, **kwargs):
+        seen[name] = [list(_malloc._TUNED), process_settings().fork_workers,
+                      process_settings().handle_signals]
+        raise SystemExit(0)
+    return record
+falsify_command.main = stop(sys.argv[2])
+estimate_campaign.estimate_campaign = stop(sys.argv[2])
+try:
+    main([sys.argv[2], sys.argv[1], "--out", sys.argv[3], "--invariant", "I4"])
+except SystemExit:
+    pass
+print(json.dumps(seen))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc: Linux")
+@pytest.mark.parametrize("command", ["falsify", "estimate"])
+def test_search_commands_keep_freed_memory_only(campaign, tmp_path, command):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, "-c", SEARCH_SCRIPT, str(campaign), command, str(tmp_path / "out")],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    seen = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert seen == {command: [[True], False, False]}
