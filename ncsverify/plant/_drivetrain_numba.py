@@ -43,10 +43,9 @@ def _piece(x, reg):
     pos = (1 if x1 > reg[_T1D] else 0) + (1 if x1 > reg[_T2D] else 0)
     neg = (1 if x1 < -reg[_T1C] else 0) + (1 if x1 < -reg[_T2C] else 0)
     clutch = _CODE[3 * pos + neg] if x[2] > reg[_CLOSE] else _OPEN
-    torque = reg[_KS] * x[1] + reg[_CS] * (x[3] / reg[_GF] - x[4])
     if x[4] > 0.0:
         wheel = _MOVING
-    elif torque > reg[_ROLL]:
+    elif reg[_KS] * x[1] + reg[_CS] * (x[3] / reg[_GF] - x[4]) > reg[_ROLL]:  # the shaft torque
         wheel = _BREAKAWAY
     else:
         wheel = _STUCK
@@ -54,19 +53,30 @@ def _piece(x, reg):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg, y):
+def _row(A, a, x0, x1, x2, x3, x4, b, f, u):
+    """Row ``a`` of ``A x + b u + f``, the dot product summed left to right."""
+    return ((((A[a, 0] * x0 + A[a, 1] * x1) + A[a, 2] * x2) + A[a, 3] * x3) + A[a, 4] * x4
+            + b[a] * u + f[a])  # fmt: skip
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg):
     """Advance one run's state ``x`` (5,) in place by ``n_sub`` whole sub-steps from piece
     ``p``, with that run's maps ``Ad, Bd, fd`` (P, 5, 5), (P, 5), (P, 5) and region row
-    ``reg`` (9,); ``y`` (5,) is scratch. Returns the piece at the end."""
-    n = x.shape[0]
+    ``reg`` (9,). Returns the piece at the end.
+
+    The drivetrain's five states are held in registers across a sub-step's product (written
+    out for ``_piece`` and the resets), which halves the sub-step's cost against a loop over
+    rows and columns; the sums are the same, in the same order."""
+    x0, x1, x2, x3, x4 = x[0], x[1], x[2], x[3], x[4]
     for _ in range(n_sub):
-        for a in range(n):
-            acc = Ad[p, a, 0] * x[0]
-            for j in range(1, n):
-                acc = acc + Ad[p, a, j] * x[j]
-            y[a] = acc + Bd[p, a] * u + fd[p, a]
-        for a in range(n):
-            x[a] = y[a]
+        A, b, f = Ad[p], Bd[p], fd[p]
+        y0 = _row(A, 0, x0, x1, x2, x3, x4, b, f, u)
+        y1 = _row(A, 1, x0, x1, x2, x3, x4, b, f, u)
+        y2 = _row(A, 2, x0, x1, x2, x3, x4, b, f, u)
+        y3 = _row(A, 3, x0, x1, x2, x3, x4, b, f, u)
+        y4 = _row(A, 4, x0, x1, x2, x3, x4, b, f, u)
+        x[0], x[1], x[2], x[3], x[4] = y0, y1, y2, y3, y4
         old = p
         new = _piece(x, reg)
         for _chain in range(_MAX_RESET_CHAIN):
@@ -82,6 +92,7 @@ def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg, y):
             old = new
             new = _piece(x, reg)
         p = new
+        x0, x1, x2, x3, x4 = x[0], x[1], x[2], x[3], x[4]
     return p
 
 
@@ -98,10 +109,8 @@ def substeps(x, u, piece, n_sub, Ad, Bd, fd, table_row, regions, region_row):
     regions : (T2, 9)
         Region parameters; run ``i`` uses row ``region_row[i]``.
     """
-    r, n = x.shape
-    y = np.empty(n)
-    for i in range(r):
+    for i in range(x.shape[0]):
         t = table_row[i]
         piece[i] = substeps_run(
-            x[i], u[i], piece[i], n_sub[i], Ad[t], Bd[t], fd[t], regions[region_row[i]], y
+            x[i], u[i], piece[i], n_sub[i], Ad[t], Bd[t], fd[t], regions[region_row[i]]
         )

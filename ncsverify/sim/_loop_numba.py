@@ -290,7 +290,7 @@ def run_loop(
                     for a in range(n):
                         xs[a] = y[a]
             else:
-                pc = substeps_run(xs, ua, pc, n_sub, pA[t], pB[t], pf[t], reg, y)
+                pc = substeps_run(xs, ua, pc, n_sub, pA[t], pB[t], pf[t], reg)
             for q in range(n):
                 X[i, k + 2, q] = xs[q]
             piece[i, k] = pc
