@@ -32,6 +32,7 @@ workers on 200 runs x 2 s.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import re
@@ -94,8 +95,9 @@ def _tree_rss_bytes(pid: int) -> int:
 
 
 def run_cli(text: str, *, jobs: int, root: Path = ROOT) -> dict:
-    """Run one campaign through the CLI; wall time (s), peak tree RSS (bytes), exit code, and
-    the CPU time (s, user + system) of the command and the workers it waited for.
+    """Run one campaign through the CLI; wall time (s), peak tree RSS (bytes), exit code, the
+    CPU time (s, user + system) of the command and the workers it waited for, and the
+    manifest's phase timings (``timings_s``; empty if the tree's manifest has none).
 
     ``root``: the source tree whose ncsverify runs (another one, e.g. a baseline's checkout, is
     put first on ``PYTHONPATH`` and made the working directory; this interpreter's packages)."""
@@ -121,8 +123,13 @@ def run_cli(text: str, *, jobs: int, root: Path = ROOT) -> dict:
         cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
         if proc.returncode not in (0, 1):  # 1 = a gated invariant failed: a verdict
             raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{err.decode()}")
+        try:
+            manifest = json.loads((Path(tmp) / "out" / "manifest.json").read_text())
+            timings = dict(manifest.get("timings_s") or {})
+        except (OSError, ValueError):
+            timings = {}
         return {"wall_s": wall, "peak_rss_bytes": peak, "exit_code": proc.returncode,
-                "cpu_s": cpu}  # fmt: skip
+                "cpu_s": cpu, "timings_s": timings}  # fmt: skip
 
 
 def _fit_exponent(xs, ys) -> float:

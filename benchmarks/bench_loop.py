@@ -24,6 +24,11 @@ Figures (``--quick``: campaigns of 200 runs instead of 1,000, one pair, one repe
   ``loop_over_exact_solve``: it ÷ the exact solve per run-step (target ≤ 3).
 * ``paper_1000_jobs1_wall`` and ``speedup_jobs2_over_jobs1``: the ratio of the medians of 1-
   and 2-worker runs alternating in pairs (target ≥ 1.8), and the worst pair.
+* ``*_jobs1_serial`` and ``*_jobs2_serial``: the command's wall time outside its simulation
+  and after-runs phases (manifest ``timings_s``: start-up and imports, reading the results,
+  the summary); from them Amdahl's ``*_speedup_jobs2_over_jobs1_bound`` (the most two workers
+  could give if both phases halved) and ``*_loop_over_exact_solve_floor`` (the ratio if every
+  run-step cost only its solve).
 * ``batch32x2000_total``: the first 32 runs simulated and checked as one group in one process
   (target ≤ 0.25 s per core), split into ``_simulate`` (plants, delays, loop, verification
   vectors), ``_context`` (outputs, reachability I10) and ``_invariants`` (``check_invariants``);
@@ -139,11 +144,16 @@ def run(*, quick: bool = False) -> list[dict]:
     pairs = 1 if quick else PAIRS
     walls: dict[str, list[float]] = {"base2": [], "head2": [], "head1": []}
     cpus: dict[str, list[float]] = {"base2": [], "head2": [], "head1": []}
+    serial: dict[str, list[float]] = {"head2": [], "head1": []}
 
     def campaign(tree: Path, key: str, jobs: int) -> float:
         res = run_cli(campaign_text(runs=runs, root=tree), jobs=jobs, root=tree)
         walls[key].append(res["wall_s"])
         cpus[key].append(res["cpu_s"])
+        phases = res["timings_s"]
+        if key in serial and {"simulate_s", "after_runs_s"} <= phases.keys():
+            # What the workers do not run: start-up, reading the results, the summary.
+            serial[key].append(res["wall_s"] - phases["simulate_s"] - phases["after_runs_s"])
         return res["wall_s"]
 
     for i in range(pairs):
@@ -177,6 +187,16 @@ def run(*, quick: bool = False) -> list[dict]:
     if pairs > 1:
         worst = min(a / b for a, b in zip(walls["head1"], walls["head2"], strict=True))
         add(f"{tag}_speedup_jobs2_over_jobs1_worst_pair", worst, "x")
+    if serial["head1"] and serial["head2"]:
+        # Amdahl's bounds from the serial part: the 2-worker speed-up if the simulation and
+        # after-runs phases of the 1-worker run halved exactly (at most), and the loop ÷ solve
+        # ratio if every run-step cost only its exact solve (at least).
+        s1, s2 = med(serial["head1"]), med(serial["head2"])
+        add(f"{tag}_jobs1_serial", s1, "s")
+        add(f"{tag}_jobs2_serial", s2, "s")
+        add(f"{tag}_speedup_jobs2_over_jobs1_bound", w_one / (s1 + (w_one - s1) / CORES), "x")
+        add(f"{tag}_loop_over_exact_solve_floor", s2 * CORES / run_steps / solve_head + 1.0,
+            "x", "lower")  # fmt: skip
 
     rss = run_cli(campaign_text(runs=10_000, duration_s=2.0), jobs=2)
     add("peak_rss_10000x2s", rss["peak_rss_bytes"] / 2**20, "MB")
