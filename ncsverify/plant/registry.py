@@ -40,7 +40,7 @@ __all__ = [
     "nominal_parameters",
     "parameter_names",
     "plant_entry_of",
-]  # fmt: skip
+]
 
 
 def _check_gear(name: str, value: Any) -> int:
