@@ -53,6 +53,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "startup:numba_cold_compile": ("<=", 60.0),
     # The whole loop against its solver and the baseline (bench_loop: both trees in one run).
     "loop:paper_1000_loop_over_exact_solve": ("<=", 3.0),
+    "loop:paper_1000_loop_over_exact_solve_campaign": ("<=", 3.0),
     "loop:paper_1000_speedup_over_base_jobs2": (">=", 3.0),
     "loop:paper_1000_speedup_jobs2_over_jobs1": (">=", 1.8),
     "loop:batch32x2000_total": ("<=", 0.25),
@@ -62,6 +63,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "loop:peak_rss_10000x2s": ("<=", 2048.0),
     # The same targets from CPU time, what a shared machine can measure (bench_loop docstring).
     "loop:paper_1000_cpu_over_exact_solve": ("<=", 3.0),
+    "loop:paper_1000_cpu_over_exact_solve_campaign": ("<=", 3.0),
     "loop:paper_1000_cpu_speedup_over_base_jobs2": (">=", 3.0),
     "loop:batch32x2000_total_cpu": ("<=", 0.25),
     "loop:single2000_total_cpu": ("<=", 0.1),

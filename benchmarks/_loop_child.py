@@ -17,6 +17,9 @@ Modes:
   and the process's CPU time of the whole (what a shared machine's load does not inflate).
 * ``solve``: ``{"R": runs, "repeats": n}``: the exact Problem 2 solve per run-step on ``R``
   Problem 2 instances taken from a closed-loop trajectory (``bench_control``'s), median.
+* ``solve_campaign``: ``{"R": runs, "runs": n, "repeats": k}``: the same on every step of the
+  first ``n`` runs of ``paper-acceleration`` (the instances the campaign's loop solves), in calls
+  of ``R``.
 * ``profile``: ``{"R": runs, "groups": g}``: cProfile of ``g`` groups of ``R`` runs (simulate
   and check), the time split into the loop's stages in µs per run-step.
 """
@@ -134,6 +137,55 @@ def solve(R: int, repeats: int) -> dict:
     return {"R": R, "exact_per_run_step_s": exact_batched(bench_control, R, repeats)}
 
 
+def solve_campaign(R: int, runs: int, repeats: int) -> dict:
+    """Seconds per run-step of the exact solve on the campaign's own Problem 2 instances:
+    every step of the first ``runs`` runs of ``paper-acceleration``, as the numpy loop builds
+    them (a recording controller takes the loop off the compiled path), solved in calls of
+    ``R`` instances; the median over repeats of the total ÷ the instances."""
+    import dataclasses
+
+    import numpy as np
+
+    from ncsverify.control import problem2
+    from ncsverify.runner.batch import simulate_group
+    from ncsverify.runner.build import design_for_key, design_key
+    from ncsverify.sim.latency import RecordingController
+
+    group, _ = _runs(runs)
+    seen = []
+    exact = problem2.get_solver("exact")
+    original = type(exact).solve
+
+    def recording(self, data):
+        seen.append(data)
+        return original(self, data)
+
+    type(exact).solve = recording
+    try:
+        simulate_group(group, controller=RecordingController(
+            design_for_key(design_key(group[0])).controller))  # fmt: skip
+    finally:
+        type(exact).solve = original
+    steps = [d for d in seen if d.vectors.shape[0] == runs]  # the loop's calls, not a warm-up
+    per_run = ("vectors", "per_run", "w_support")
+    stacked = {k: np.concatenate([getattr(d, k) for d in steps]) for k in per_run}
+    n = len(stacked["vectors"])
+    calls = []
+    for i in range(0, n - R + 1, R):
+        part = {k: np.ascontiguousarray(v[i : i + R]) for k, v in stacked.items()}
+        calls.append(dataclasses.replace(steps[0], **part))
+    for data in calls[:2]:
+        exact.solve(data)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for data in calls:
+            exact.solve(data)
+        times.append(time.perf_counter() - t0)
+    return {"R": R, "instances": len(calls) * R,
+            "exact_per_run_step_s": statistics.median(times) / (len(calls) * R)}  # fmt: skip
+
+
 #: Stages of a group, by the functions that do them: (label, function name, module path part,
 #: caller name or None). A stage's time is the function's cumulative time (from that caller).
 STAGES = (
@@ -242,7 +294,8 @@ def profile(R: int, groups: int, top: int = 30) -> dict:
 
 def main() -> None:
     mode, args = sys.argv[1], json.loads(sys.argv[2])
-    out = {"batch": batch, "solve": solve, "profile": profile}[mode](**args)
+    modes = {"batch": batch, "solve": solve, "solve_campaign": solve_campaign, "profile": profile}
+    out = modes[mode](**args)
     import ncsverify
 
     out["ncsverify"] = str(Path(ncsverify.__file__).resolve().parent)

@@ -17,6 +17,10 @@ Figures (``--quick``: campaigns of 200 runs instead of 1,000, one pair, one repe
 
 * ``exact_solve_per_run_step_R1000``: the exact Problem 2 solve on 1,000 instances in one call,
   per run-step (median of repeats).
+* ``exact_solve_campaign_per_run_step_R1000``: the same solver on the instances the campaign's
+  loop solves (every step of its first 8 runs, recorded from the numpy loop, in calls of 1,000),
+  and ``*_loop_over_exact_solve_campaign``: the whole loop ÷ that (the loop against its own
+  solver; ``bench_control``'s trajectory, one 10 → 30 km/h step without delays, is easier).
 * ``paper_1000_jobs2_wall``: ``paper-acceleration`` (1,000 runs x 10 s), ``--jobs 2``, median
   of ``PAIRS`` runs alternating with the baseline's; ``speedup_over_base_jobs2`` = baseline's
   median / HEAD's median (target ≥ 3).
@@ -123,6 +127,14 @@ def run(*, quick: bool = False) -> list[dict]:
     solve_base = med(r["exact_per_run_step_s"] for r in sb)
     add("exact_solve_per_run_step_R1000", solve_head * 1e6, "us")
     add("base_exact_solve_per_run_step_R1000", solve_base * 1e6, "us")
+    # The same solver on the instances the campaign's own loop solves (every step of 8 runs).
+    own = dict(R=1000, runs=8, repeats=3)
+    cb, ch = _alternate(1, lambda: child(base_root, "solve_campaign", **own),
+                        lambda: child(ROOT, "solve_campaign", **own))  # fmt: skip
+    own_head = ch[0]["exact_per_run_step_s"]
+    own_base = cb[0]["exact_per_run_step_s"]
+    add("exact_solve_campaign_per_run_step_R1000", own_head * 1e6, "us")
+    add("base_exact_solve_campaign_per_run_step_R1000", own_base * 1e6, "us")
 
     # Small batches in one process (one core): 32 runs and 1 run of 2,000 steps.
     repeats = 2 if quick else 3
@@ -171,6 +183,8 @@ def run(*, quick: bool = False) -> list[dict]:
     add(f"base_{tag}_loop_per_run_step", loop_base * 1e6, "us")
     add(f"{tag}_loop_over_exact_solve", loop_head / solve_head, "x", "lower")
     add(f"base_{tag}_loop_over_exact_solve", loop_base / solve_base, "x", "lower")
+    add(f"{tag}_loop_over_exact_solve_campaign", loop_head / own_head, "x", "lower")
+    add(f"base_{tag}_loop_over_exact_solve_campaign", loop_base / own_base, "x", "lower")
     # The same from the CPU time of the command and its workers: what the run-steps cost on
     # cores the campaign had to itself, which wall x cores overstates on a loaded machine.
     c_base, c_head = med(cpus["base2"]), med(cpus["head2"])
@@ -181,6 +195,7 @@ def run(*, quick: bool = False) -> list[dict]:
     add(f"base_{tag}_cpu_per_run_step", c_base / run_steps * 1e6, "us")
     add(f"{tag}_cpu_over_exact_solve", c_head / run_steps / solve_head, "x", "lower")
     add(f"base_{tag}_cpu_over_exact_solve", c_base / run_steps / solve_base, "x", "lower")
+    add(f"{tag}_cpu_over_exact_solve_campaign", c_head / run_steps / own_head, "x", "lower")
     add(f"{tag}_jobs1_wall", w_one, "s")
     add(f"{tag}_jobs1_cpu", med(cpus["head1"]), "s")
     add(f"{tag}_speedup_jobs2_over_jobs1", w_one / w_head, "x")
