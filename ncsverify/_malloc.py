@@ -5,9 +5,15 @@ invariant checks above all). With glibc's default, dynamically adjusted threshol
 are mmapped or trimmed back to the kernel when freed, and the next one is faulted in (and zeroed)
 page by page again, which costs system time on every run. Raising the mmap and trim thresholds
 keeps that memory in the heap for the next temporary (figures: docs/performance.md); peak RSS is
-unchanged, because what is kept is what the chunk needs anyway. A process-wide setting, so the
-runner applies it only in its own worker processes and in the process that runs a campaign
-in-process.
+unchanged, because what is kept is what the chunk needs anyway.
+
+The same call asks numpy not to advise the kernel to back its large arrays (4 MB and more) with
+transparent huge pages: where the kernel's THP policy is ``madvise``, the first chunk of a
+process faults its arrays in as huge pages, which measured ~0.3–0.4 s of system time per
+process for a chunk of 167 ten-second runs against ~0.1 s with ordinary pages, and no
+difference in the computation's own time (docs/performance.md). Both are process-wide settings,
+so the runner applies them only in its own worker processes and in the process that runs a
+campaign in-process; neither changes a result.
 """
 
 from __future__ import annotations
@@ -42,4 +48,17 @@ def reuse_freed_memory() -> bool:
                 and mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1
             )
     _TUNED.append(ok)
+    _no_huge_pages_for_arrays()
     return ok
+
+
+def _no_huge_pages_for_arrays() -> None:
+    """numpy's switch for ``madvise(MADV_HUGEPAGE)`` on large arrays (what its
+    ``NUMPY_MADVISE_HUGEPAGE=0`` sets at import), turned off where numpy has it."""
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray  # type: ignore[no-redef]
+    switch = getattr(multiarray, "_set_madvise_hugepage", None)
+    if switch is not None:
+        switch(False)

@@ -1,8 +1,8 @@
 """A library caller's process is left as it is: run_campaign from Python changes neither the
-allocator (glibc's mmap/trim thresholds), nor the multiprocessing start method, nor the signal
-handlers, and spawns its workers; ``configure_process`` (which the CLI calls) opts in to all
-three, with the same results table. Each case runs in a fresh interpreter, since the allocator
-setting cannot be undone."""
+allocator (glibc's mmap/trim thresholds, numpy's huge-page advice), nor the multiprocessing start
+method, nor the signal handlers, and spawns its workers; ``configure_process`` (which the CLI
+calls) opts in to all three, with the same results table. Each case runs in a fresh
+interpreter, since the allocator setting cannot be undone."""
 
 from __future__ import annotations
 
@@ -25,7 +25,13 @@ ROOT = Path(__file__).resolve().parents[2]
 #: method of the worker pool and the SIGINT handler while a chunk ran in this process.
 SCRIPT = """
 import json, multiprocessing, signal, sys
+from numpy._core import multiarray
 from ncsverify import _malloc, _pool
+def huge_pages():  # numpy's madvise switch (the setter returns the old value)
+    old = multiarray._set_madvise_hugepage(False)
+    multiarray._set_madvise_hugepage(old)
+    return old
+huge_pages_at_start = huge_pages()
 import ncsverify.runner.backends as backends
 from ncsverify.campaign import load_campaign
 from ncsverify.runner import run_campaign
@@ -55,6 +61,7 @@ else:
     run_campaign(spec, out_dir=out + "-1", progress=False)
     run_campaign(spec, out_dir=out + "-2", n_jobs=2, chunk_runs=1, progress=False)
 seen["tuned"] = list(_malloc._TUNED)
+seen["huge_pages"] = [huge_pages_at_start, huge_pages()]
 seen["start_method"] = multiprocessing.get_start_method(allow_none=True)
 print(json.dumps(seen))
 """
@@ -81,12 +88,14 @@ def _run(campaign: Path, out: Path, mode: str) -> dict:
 def test_run_campaign_leaves_the_callers_process_alone_and_the_cli_opts_in(campaign, tmp_path):
     library = _run(campaign, tmp_path / "library", "python")
     assert library["tuned"] == []  # glibc's thresholds were never touched
+    assert library["huge_pages"][1] == library["huge_pages"][0]  # numpy's switch neither
     assert library["start_method"] is None  # the global start method was never set
     assert library["pools"] == ["spawn"]  # workers are fresh interpreters, not forks
     assert set(library["sigint_in_chunk"]) == {True}  # Python's own handler while simulating
 
     cli = _run(campaign, tmp_path / "cli", "cli")
     assert cli["tuned"] == [True]
+    assert cli["huge_pages"][1] is False  # no transparent huge pages for large arrays
     assert cli["start_method"] is None  # the pool's own fork context, not a global setting
     assert cli["pools"] == ["fork"]
     assert set(cli["sigint_in_chunk"]) == {False}  # the deferred-interrupt handler
