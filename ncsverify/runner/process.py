@@ -3,9 +3,9 @@
 Three things a campaign can do to the process it runs in, each only after
 :func:`configure_process` (the CLI calls it; a script may):
 
-- ``reuse_freed_memory``: raise glibc's mmap and trim thresholds in this process
-  (:mod:`ncsverify._malloc`), which makes chunks simulated here (``n_jobs=1``) faster. It cannot
-  be undone for the life of the process.
+- ``reuse_freed_memory``: raise glibc's mmap and trim thresholds in this process and keep
+  numpy from advising huge pages for its large arrays (:mod:`ncsverify._malloc`), which makes
+  chunks simulated here (``n_jobs=1``) faster. It cannot be undone for the life of the process.
 - ``fork_workers``: start the local worker pool by forking this process (Linux), which is fast
   (the workers inherit the imported libraries) but safe only in a process that has started no
   threads of its own; otherwise the workers are spawned (a fresh interpreter each).
