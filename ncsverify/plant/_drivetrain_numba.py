@@ -65,9 +65,8 @@ def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg):
     ``p``, with that run's maps ``Ad, Bd, fd`` (P, 5, 5), (P, 5), (P, 5) and region row
     ``reg`` (9,). Returns the piece at the end.
 
-    The drivetrain's five states are held in registers across a sub-step's product (written
-    out for ``_piece`` and the resets), which halves the sub-step's cost against a loop over
-    rows and columns; the sums are the same, in the same order."""
+    The drivetrain's five states are held as scalars across a sub-step's product (written out
+    for ``_piece`` and the resets), the rows written out: the same sums in the same order."""
     x0, x1, x2, x3, x4 = x[0], x[1], x[2], x[3], x[4]
     for _ in range(n_sub):
         A, b, f = Ad[p], Bd[p], fd[p]
