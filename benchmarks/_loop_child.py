@@ -10,12 +10,16 @@ Modes:
 
 * ``batch``: ``{"R": runs, "repeats": n}``: the first R runs of ``paper-acceleration`` (10 s,
   2,000 steps) simulated and checked as one group in this process (one core), timed ``repeats``
-  times after a warm-up group of 2 runs (design, kernel loads); medians of the simulation
-  (``simulate_group``: plants, delays, the loop and its verification vectors), of the check
-  (``check_group``: reachability and invariants) and of ``check_invariants`` alone, and the
-  process's CPU time of the whole (what a shared machine's load does not inflate).
+  times after a warm-up group of 2 runs (design, kernel loads), in a process that keeps freed
+  memory as every simulating command of the CLI does (``configure_process``); medians of the
+  simulation (``simulate_group``: plants, delays, the loop and its verification vectors), of
+  the check (``check_group``: reachability and invariants) and of ``check_invariants`` alone,
+  and the process's CPU time of the whole (what a shared machine's load does not inflate).
 * ``solve``: ``{"R": runs, "repeats": n}``: the exact Problem 2 solve per run-step on ``R``
   Problem 2 instances taken from a closed-loop trajectory (``bench_control``'s), median.
+* ``solve_campaign``: ``{"R": runs, "runs": n, "repeats": k}``: the same on every step of the
+  first ``n`` runs of ``paper-acceleration`` (the instances the campaign's loop solves), in calls
+  of ``R``.
 * ``profile``: ``{"R": runs, "groups": g}``: cProfile of ``g`` groups of ``R`` runs (simulate
   and check), the time split into the loop's stages in µs per run-step.
 """
@@ -61,8 +65,10 @@ def _check_parts(trace, design, plants, runs, invariants):
 
 
 def batch(R: int, repeats: int) -> dict:
+    from ncsverify.runner import configure_process
     from ncsverify.runner.batch import simulate_group
 
+    configure_process(fork_workers=False, handle_signals=False)  # as the CLI's commands do
     warm, invariants = _runs(2, offset=R)
     tr, design, plants = simulate_group(warm)
     _check_parts(tr, design, plants, warm, invariants)
@@ -131,6 +137,55 @@ def solve(R: int, repeats: int) -> dict:
     return {"R": R, "exact_per_run_step_s": exact_batched(bench_control, R, repeats)}
 
 
+def solve_campaign(R: int, runs: int, repeats: int) -> dict:
+    """Seconds per run-step of the exact solve on the campaign's own Problem 2 instances:
+    every step of the first ``runs`` runs of ``paper-acceleration``, as the numpy loop builds
+    them (a recording controller takes the loop off the compiled path), solved in calls of
+    ``R`` instances; the median over repeats of the total ÷ the instances."""
+    import dataclasses
+
+    import numpy as np
+
+    from ncsverify.control import problem2
+    from ncsverify.runner.batch import simulate_group
+    from ncsverify.runner.build import design_for_key, design_key
+    from ncsverify.sim.latency import RecordingController
+
+    group, _ = _runs(runs)
+    seen = []
+    exact = problem2.get_solver("exact")
+    original = type(exact).solve
+
+    def recording(self, data):
+        seen.append(data)
+        return original(self, data)
+
+    type(exact).solve = recording
+    try:
+        simulate_group(group, controller=RecordingController(
+            design_for_key(design_key(group[0])).controller))  # fmt: skip
+    finally:
+        type(exact).solve = original
+    steps = [d for d in seen if d.vectors.shape[0] == runs]  # the loop's calls, not a warm-up
+    per_run = ("vectors", "per_run", "w_support")
+    stacked = {k: np.concatenate([getattr(d, k) for d in steps]) for k in per_run}
+    n = len(stacked["vectors"])
+    calls = []
+    for i in range(0, n - R + 1, R):
+        part = {k: np.ascontiguousarray(v[i : i + R]) for k, v in stacked.items()}
+        calls.append(dataclasses.replace(steps[0], **part))
+    for data in calls[:2]:
+        exact.solve(data)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for data in calls:
+            exact.solve(data)
+        times.append(time.perf_counter() - t0)
+    return {"R": R, "instances": len(calls) * R,
+            "exact_per_run_step_s": statistics.median(times) / (len(calls) * R)}  # fmt: skip
+
+
 #: Stages of a group, by the functions that do them: (label, function name, module path part,
 #: caller name or None). A stage's time is the function's cumulative time (from that caller).
 STAGES = (
@@ -170,8 +225,10 @@ def _cum(raw, func: str, where: str, caller: str | None) -> float:
 
 
 def profile(R: int, groups: int, top: int = 30) -> dict:
+    from ncsverify.runner import configure_process
     from ncsverify.runner.batch import simulate_group
 
+    configure_process(fork_workers=False, handle_signals=False)
     warm, invariants = _runs(2, offset=R * groups)
     tr, design, plants = simulate_group(warm)
     _check_parts(tr, design, plants, warm, invariants)
@@ -237,7 +294,8 @@ def profile(R: int, groups: int, top: int = 30) -> dict:
 
 def main() -> None:
     mode, args = sys.argv[1], json.loads(sys.argv[2])
-    out = {"batch": batch, "solve": solve, "profile": profile}[mode](**args)
+    modes = {"batch": batch, "solve": solve, "solve_campaign": solve_campaign, "profile": profile}
+    out = modes[mode](**args)
     import ncsverify
 
     out["ncsverify"] = str(Path(ncsverify.__file__).resolve().parent)

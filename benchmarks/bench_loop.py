@@ -17,6 +17,10 @@ Figures (``--quick``: campaigns of 200 runs instead of 1,000, one pair, one repe
 
 * ``exact_solve_per_run_step_R1000``: the exact Problem 2 solve on 1,000 instances in one call,
   per run-step (median of repeats).
+* ``exact_solve_campaign_per_run_step_R1000``: the same solver on the instances the campaign's
+  loop solves (every step of its first 8 runs, recorded from the numpy loop, in calls of 1,000),
+  and ``*_loop_over_exact_solve_campaign``: the whole loop ÷ that (the loop against its own
+  solver; ``bench_control``'s trajectory, one 10 → 30 km/h step without delays, is easier).
 * ``paper_1000_jobs2_wall``: ``paper-acceleration`` (1,000 runs x 10 s), ``--jobs 2``, median
   of ``PAIRS`` runs alternating with the baseline's; ``speedup_over_base_jobs2`` = baseline's
   median / HEAD's median (target ≥ 3).
@@ -24,6 +28,11 @@ Figures (``--quick``: campaigns of 200 runs instead of 1,000, one pair, one repe
   ``loop_over_exact_solve``: it ÷ the exact solve per run-step (target ≤ 3).
 * ``paper_1000_jobs1_wall`` and ``speedup_jobs2_over_jobs1``: the ratio of the medians of 1-
   and 2-worker runs alternating in pairs (target ≥ 1.8), and the worst pair.
+* ``*_jobs1_serial`` and ``*_jobs2_serial``: the command's wall time outside its simulation
+  and after-runs phases (manifest ``timings_s``: start-up and imports, reading the results,
+  the summary); from them Amdahl's ``*_speedup_jobs2_over_jobs1_bound`` (the most two workers
+  could give if both phases halved) and ``*_loop_over_exact_solve_floor`` (the ratio if every
+  run-step cost only its solve).
 * ``batch32x2000_total``: the first 32 runs simulated and checked as one group in one process
   (target ≤ 0.25 s per core), split into ``_simulate`` (plants, delays, loop, verification
   vectors), ``_context`` (outputs, reachability I10) and ``_invariants`` (``check_invariants``);
@@ -118,6 +127,14 @@ def run(*, quick: bool = False) -> list[dict]:
     solve_base = med(r["exact_per_run_step_s"] for r in sb)
     add("exact_solve_per_run_step_R1000", solve_head * 1e6, "us")
     add("base_exact_solve_per_run_step_R1000", solve_base * 1e6, "us")
+    # The same solver on the instances the campaign's own loop solves (every step of 8 runs).
+    own = dict(R=1000, runs=8, repeats=3)
+    cb, ch = _alternate(1, lambda: child(base_root, "solve_campaign", **own),
+                        lambda: child(ROOT, "solve_campaign", **own))  # fmt: skip
+    own_head = ch[0]["exact_per_run_step_s"]
+    own_base = cb[0]["exact_per_run_step_s"]
+    add("exact_solve_campaign_per_run_step_R1000", own_head * 1e6, "us")
+    add("base_exact_solve_campaign_per_run_step_R1000", own_base * 1e6, "us")
 
     # Small batches in one process (one core): 32 runs and 1 run of 2,000 steps.
     repeats = 2 if quick else 3
@@ -139,11 +156,16 @@ def run(*, quick: bool = False) -> list[dict]:
     pairs = 1 if quick else PAIRS
     walls: dict[str, list[float]] = {"base2": [], "head2": [], "head1": []}
     cpus: dict[str, list[float]] = {"base2": [], "head2": [], "head1": []}
+    serial: dict[str, list[float]] = {"head2": [], "head1": []}
 
     def campaign(tree: Path, key: str, jobs: int) -> float:
         res = run_cli(campaign_text(runs=runs, root=tree), jobs=jobs, root=tree)
         walls[key].append(res["wall_s"])
         cpus[key].append(res["cpu_s"])
+        phases = res["timings_s"]
+        if key in serial and {"simulate_s", "after_runs_s"} <= phases.keys():
+            # What the workers do not run: start-up, reading the results, the summary.
+            serial[key].append(res["wall_s"] - phases["simulate_s"] - phases["after_runs_s"])
         return res["wall_s"]
 
     for i in range(pairs):
@@ -161,6 +183,8 @@ def run(*, quick: bool = False) -> list[dict]:
     add(f"base_{tag}_loop_per_run_step", loop_base * 1e6, "us")
     add(f"{tag}_loop_over_exact_solve", loop_head / solve_head, "x", "lower")
     add(f"base_{tag}_loop_over_exact_solve", loop_base / solve_base, "x", "lower")
+    add(f"{tag}_loop_over_exact_solve_campaign", loop_head / own_head, "x", "lower")
+    add(f"base_{tag}_loop_over_exact_solve_campaign", loop_base / own_base, "x", "lower")
     # The same from the CPU time of the command and its workers: what the run-steps cost on
     # cores the campaign had to itself, which wall x cores overstates on a loaded machine.
     c_base, c_head = med(cpus["base2"]), med(cpus["head2"])
@@ -171,12 +195,23 @@ def run(*, quick: bool = False) -> list[dict]:
     add(f"base_{tag}_cpu_per_run_step", c_base / run_steps * 1e6, "us")
     add(f"{tag}_cpu_over_exact_solve", c_head / run_steps / solve_head, "x", "lower")
     add(f"base_{tag}_cpu_over_exact_solve", c_base / run_steps / solve_base, "x", "lower")
+    add(f"{tag}_cpu_over_exact_solve_campaign", c_head / run_steps / own_head, "x", "lower")
     add(f"{tag}_jobs1_wall", w_one, "s")
     add(f"{tag}_jobs1_cpu", med(cpus["head1"]), "s")
     add(f"{tag}_speedup_jobs2_over_jobs1", w_one / w_head, "x")
     if pairs > 1:
         worst = min(a / b for a, b in zip(walls["head1"], walls["head2"], strict=True))
         add(f"{tag}_speedup_jobs2_over_jobs1_worst_pair", worst, "x")
+    if serial["head1"] and serial["head2"]:
+        # Amdahl's bounds from the serial part: the 2-worker speed-up if the simulation and
+        # after-runs phases of the 1-worker run halved exactly (at most), and the loop ÷ solve
+        # ratio if every run-step cost only its exact solve (at least).
+        s1, s2 = med(serial["head1"]), med(serial["head2"])
+        add(f"{tag}_jobs1_serial", s1, "s")
+        add(f"{tag}_jobs2_serial", s2, "s")
+        add(f"{tag}_speedup_jobs2_over_jobs1_bound", w_one / (s1 + (w_one - s1) / CORES), "x")
+        add(f"{tag}_loop_over_exact_solve_floor", s2 * CORES / run_steps / solve_head + 1.0,
+            "x", "lower")  # fmt: skip
 
     rss = run_cli(campaign_text(runs=10_000, duration_s=2.0), jobs=2)
     add("peak_rss_10000x2s", rss["peak_rss_bytes"] / 2**20, "MB")

@@ -36,16 +36,16 @@ _MAX_RESET_CHAIN = 4  # as Propagator
 _CODE = _CLUTCH_OF_CODE.astype(np.int64)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _piece_of_state(x1, x2, x3, x4, x5, reg):
-    """``piece_of_regions`` for one state ``(x1, .., x5)`` and one region row (9,)."""
+@njit(cache=True, nogil=True, error_model="numpy")
+def _piece(x, reg):
+    """``piece_of_regions`` for one state (5,) and one region row (9,)."""
+    x1 = x[0]
     pos = (1 if x1 > reg[_T1D] else 0) + (1 if x1 > reg[_T2D] else 0)
     neg = (1 if x1 < -reg[_T1C] else 0) + (1 if x1 < -reg[_T2C] else 0)
-    clutch = _CODE[3 * pos + neg] if x3 > reg[_CLOSE] else _OPEN
-    torque = reg[_KS] * x2 + reg[_CS] * (x4 / reg[_GF] - x5)
-    if x5 > 0.0:
+    clutch = _CODE[3 * pos + neg] if x[2] > reg[_CLOSE] else _OPEN
+    if x[4] > 0.0:
         wheel = _MOVING
-    elif torque > reg[_ROLL]:
+    elif reg[_KS] * x[1] + reg[_CS] * (x[3] / reg[_GF] - x[4]) > reg[_ROLL]:  # the shaft torque
         wheel = _BREAKAWAY
     else:
         wheel = _STUCK
@@ -53,9 +53,10 @@ def _piece_of_state(x1, x2, x3, x4, x5, reg):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _piece(x, reg):
-    """``piece_of_regions`` for one state (5,) and one region row (9,)."""
-    return _piece_of_state(x[0], x[1], x[2], x[3], x[4], reg)
+def _row(A, a, x0, x1, x2, x3, x4, b, f, u):
+    """Row ``a`` of ``A x + b u + f``, the dot product summed left to right."""
+    return ((((A[a, 0] * x0 + A[a, 1] * x1) + A[a, 2] * x2) + A[a, 3] * x3) + A[a, 4] * x4
+            + b[a] * u + f[a])  # fmt: skip
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -64,26 +65,19 @@ def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg):
     ``p``, with that run's maps ``Ad, Bd, fd`` (P, 5, 5), (P, 5), (P, 5) and region row
     ``reg`` (9,). Returns the piece at the end.
 
-    The five states are scalars rather than an array, so they stay in registers from one
-    sub-step to the next (each sub-step depends on the last); each row's product is the same
-    left-to-right sum, ``((A_a0 x1 + A_a1 x2) + ..) + A_a4 x5``, then ``+ B_a u``, then
-    ``+ f_a``."""
-    x1, x2, x3, x4, x5 = x[0], x[1], x[2], x[3], x[4]
+    The drivetrain's five states are held as scalars across a sub-step's product (written out
+    for ``_piece`` and the resets), the rows written out: the same sums in the same order."""
+    x0, x1, x2, x3, x4 = x[0], x[1], x[2], x[3], x[4]
     for _ in range(n_sub):
-        A, B, f = Ad[p], Bd[p], fd[p]
-        y1 = ((((A[0, 0] * x1 + A[0, 1] * x2) + A[0, 2] * x3) + A[0, 3] * x4) + A[0, 4] * x5
-              + B[0] * u) + f[0]
-        y2 = ((((A[1, 0] * x1 + A[1, 1] * x2) + A[1, 2] * x3) + A[1, 3] * x4) + A[1, 4] * x5
-              + B[1] * u) + f[1]
-        y3 = ((((A[2, 0] * x1 + A[2, 1] * x2) + A[2, 2] * x3) + A[2, 3] * x4) + A[2, 4] * x5
-              + B[2] * u) + f[2]
-        y4 = ((((A[3, 0] * x1 + A[3, 1] * x2) + A[3, 2] * x3) + A[3, 3] * x4) + A[3, 4] * x5
-              + B[3] * u) + f[3]
-        y5 = ((((A[4, 0] * x1 + A[4, 1] * x2) + A[4, 2] * x3) + A[4, 3] * x4) + A[4, 4] * x5
-              + B[4] * u) + f[4]
-        x1, x2, x3, x4, x5 = y1, y2, y3, y4, y5
+        A, b, f = Ad[p], Bd[p], fd[p]
+        y0 = _row(A, 0, x0, x1, x2, x3, x4, b, f, u)
+        y1 = _row(A, 1, x0, x1, x2, x3, x4, b, f, u)
+        y2 = _row(A, 2, x0, x1, x2, x3, x4, b, f, u)
+        y3 = _row(A, 3, x0, x1, x2, x3, x4, b, f, u)
+        y4 = _row(A, 4, x0, x1, x2, x3, x4, b, f, u)
+        x[0], x[1], x[2], x[3], x[4] = y0, y1, y2, y3, y4
         old = p
-        new = _piece_of_state(x1, x2, x3, x4, x5, reg)
+        new = _piece(x, reg)
         for _chain in range(_MAX_RESET_CHAIN):
             if new == old:
                 break
@@ -91,13 +85,13 @@ def substeps_run(x, u, p, n_sub, Ad, Bd, fd, reg):
             c_from, c_to = old // _N_WHEEL, new // _N_WHEEL
             w_from, w_to = old % _N_WHEEL, new % _N_WHEEL
             if c_from == _OPEN and c_to != _OPEN:
-                x1 = 0.0
+                x[0] = 0.0
             if w_to != _MOVING and w_from != w_to:
-                x5 = 0.0
+                x[4] = 0.0
             old = new
-            new = _piece_of_state(x1, x2, x3, x4, x5, reg)
+            new = _piece(x, reg)
         p = new
-    x[0], x[1], x[2], x[3], x[4] = x1, x2, x3, x4, x5
+        x0, x1, x2, x3, x4 = x[0], x[1], x[2], x[3], x[4]
     return p
 
 
