@@ -319,36 +319,47 @@ def run_loop(
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def verify(X, U, x_hat, piece_hat, frozen, n_model_pieces, mA, mB, mf, imp, g, f_cum,
+def verify(X, u, u0, x_hat, piece_hat, frozen, n_model_pieces, mA, mB, mf, imp, g, f_cum,
            rad_cum, a_max, b_max, wu, wx_lo, wx_hi, pred_error):  # fmt: skip
     """``add_verification`` for every run and sample: the box (11) from the true history and
     the one-step prediction error, into ``wx_lo``, ``wx_hi``, ``pred_error`` (R, K, n).
 
-    ``X`` (R, K+2, n), ``U`` (R, K+1): the histories shifted by one (slot 0 = index −1);
-    ``x_hat``, ``piece_hat``, ``frozen``: the record; the models and gains as in
-    :func:`run_loop`.
+    ``X`` (R, K+1, n), ``u`` (R, K), ``u0`` (R,): the recorded states, controls and pre-start
+    input, read per run into the histories shifted by one (slot 0 = index −1: ``x_0`` and
+    ``u0``, as the loop holds them); ``x_hat``, ``piece_hat``, ``frozen``: the record; the
+    models and gains as in :func:`run_loop`.
     """
     R, K = piece_hat.shape
     n = X.shape[2]
     xh = np.empty(n)
+    Xi = np.empty((K + 2, n))
+    Ui = np.empty(K + 1)
     n_models = mA.shape[0]
     ckey = np.empty((max(b_max, 1), a_max + 1), dtype=np.int64)
     clo = np.empty((max(b_max, 1), a_max + 1, n))
     chi = np.empty((max(b_max, 1), a_max + 1, n))
     none = np.empty(0, dtype=np.int64)
     for i in range(R):
+        for q in range(n):
+            Xi[0, q] = X[i, 0, q]
+        for j in range(K + 1):
+            for q in range(n):
+                Xi[j + 1, q] = X[i, j, q]
+        Ui[0] = u0[i]
+        for j in range(K):
+            Ui[j + 1] = u[i, j]
         ckey[:] = -1
         for k in range(K):
             fz = frozen[i, k]
             mdl = piece_hat[i, k] + n_model_pieces if fz else piece_hat[i, k]
-            _box(X[i], U[i], k, a_max, b_max, wu, none, False, imp[mdl], g[mdl], f_cum[mdl],
+            _box(Xi, Ui, k, a_max, b_max, wu, none, False, imp[mdl], g[mdl], f_cum[mdl],
                  rad_cum[mdl], mdl, n_models, wx_lo[i, k], wx_hi[i, k], ckey, clo,
                  chi)  # fmt: skip
             for q in range(n):
                 xh[q] = x_hat[i, k, q]
             if fz:
                 xh[0] = 0.0
-            u = U[i, k + 1]
+            uk = Ui[k + 1]
             for a in range(n):
-                pred = (dot_einsum_order(mA[mdl, a], xh) + mB[mdl, a] * u) + mf[mdl, a]
-                pred_error[i, k, a] = X[i, k + 2, a] - pred
+                pred = (dot_einsum_order(mA[mdl, a], xh) + mB[mdl, a] * uk) + mf[mdl, a]
+                pred_error[i, k, a] = Xi[k + 2, a] - pred

@@ -40,18 +40,11 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
     design : ControllerDesign
         The controller node the loop ran with (prediction models, ``a``, ``b``, ``Wu``).
     """
-    R, K = trace.u.shape[:2]
     n = trace.X.shape[2]
-    # The loop's histories, shifted by one: slot 0 is index −1 (x0 and u0, which the controller
-    # knows), so the window of (11) may reach before the first sample as it does in the loop.
-    X = np.empty((R, K + 2, n))
-    X[:, 0] = trace.X[:, 0]
-    X[:, 1:] = trace.X
-    U = np.empty((R, K + 1, *trace.u.shape[2:]))
-    U[:, 0] = trace.u0
-    U[:, 1:] = trace.u
     if isinstance(design, VectorControllerDesign):
-        trace.wx_lo, trace.wx_hi, trace.pred_error = _reference_inputs(trace, design, X, U)
+        trace.wx_lo, trace.wx_hi, trace.pred_error = _reference_inputs(
+            trace, design, *_histories(trace)
+        )
         return trace
     pieces = trace.piece_hat
     # The kernel reads its tables unchecked: a piece outside the design takes the reference
@@ -62,24 +55,39 @@ def add_verification(trace: BatchTrace, design: ControllerDesign) -> BatchTrace:
         loop = _kernels.load("ncsverify.sim._loop_numba")
         if loop.einsum_order_holds(n):
             # The reference's operations per run and sample, compiled with the loop's own box
-            # (ncsverify.sim._loop_numba.verify).
-            trace.wx_lo, trace.wx_hi, trace.pred_error = _compiled(loop, trace, design, X, U)
+            # (ncsverify.sim._loop_numba.verify, which shifts each run's history itself).
+            trace.wx_lo, trace.wx_hi, trace.pred_error = _compiled(loop, trace, design)
             return trace
-    trace.wx_lo, trace.wx_hi, trace.pred_error = _reference(trace, design, X, U)
+    trace.wx_lo, trace.wx_hi, trace.pred_error = _reference(trace, design, *_histories(trace))
     return trace
 
 
+def _histories(trace: BatchTrace) -> tuple[np.ndarray, np.ndarray]:
+    """The loop's histories, shifted by one: ``X`` (R, K+2, n), ``U`` (R, K+1, ...), slot 0
+    index −1 (x0 and u0, which the controller knows), so the window of (11) may reach before
+    the first sample as it does in the loop."""
+    R, K = trace.u.shape[:2]
+    X = np.empty((R, K + 2, trace.X.shape[2]))
+    X[:, 0] = trace.X[:, 0]
+    X[:, 1:] = trace.X
+    U = np.empty((R, K + 1, *trace.u.shape[2:]))
+    U[:, 0] = trace.u0
+    U[:, 1:] = trace.u
+    return X, U
+
+
 def _compiled(
-    loop, trace: BatchTrace, design: ControllerDesign, X: np.ndarray, U: np.ndarray
+    loop, trace: BatchTrace, design: ControllerDesign
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``add_verification``'s three arrays in one compiled pass over every run and step."""
     R, K = trace.u.shape
-    n = X.shape[2]
+    n = trace.X.shape[2]
     wx_lo, wx_hi, pred_error = (np.empty((R, K, n)) for _ in range(3))
     A, B, f, gains = design.prediction_tables()
     c = np.ascontiguousarray
     loop.verify(
-        X, U, c(trace.x_hat, dtype=float), c(trace.piece_hat, dtype=np.int64),
+        np.asarray(trace.X, dtype=float), c(trace.u, dtype=float), c(trace.u0, dtype=float),
+        c(trace.x_hat, dtype=float), c(trace.piece_hat, dtype=np.int64),
         c(trace.frozen, dtype=bool), len(design.Ad), c(A), c(B), c(f),
         c(gains.i_minus_power), c(gains.g), c(gains.f_cum), c(gains.rad_cum),
         design.a_max, design.b_max, float(design.wu), wx_lo, wx_hi, pred_error,
