@@ -169,14 +169,14 @@ def _box(X, U, k, a, b, w, arrival, check_known, imp, g, f_cum, rad_cum, mdl, n_
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def run_loop(
-    X, U, meas, ctrl, sc_arrival, changed, x_ss, u_ss,
+    X, U, meas, ctrl, sc_arrival, changed, x_tab, u_tab, steady,
     model_regions, model_single, freeze, n_model_pieces, mA, mB, mf, imp, g, f_cum, rad_cum,
     a_max, b_max, wu, P_w, P, px, qx, q_alpha, rw, lw, lb, root, root_pow, delta,
     u_min, u_max, du_max, x_min, x_max, frac, max_rounds,
     pA, pB, pf, table_row, plant_regions, region_row, plant_single, n_sub, piece0,
     lam, ramp, lam_w, cost, status, fallback, ramp_k, work, piece_hat, piece, frozen,
     wxc_lo, wxc_hi, bd_hat, x_hat, meas_index, ctrl_index, meas_of_ctrl, u_rec, u_applied,
-    ud_lo, ud_hi, xd, x_ss_rec, u_ss_rec,
+    ud_lo, ud_hi, xd, x_ss, u_ss,
 ):  # fmt: skip
     """The closed loop of every run, every sample (the numpy loop of ``simulate_loop`` with
     one control held over each whole sample).
@@ -184,18 +184,20 @@ def run_loop(
     Inputs: ``X`` (R, K+2, n) with slots 0 and 1 set to x0 (slot j+1 = x(t_j), filled here),
     ``U`` (R, K+1) with slot 0 = u0 (slot j+1 = u_j, filled here); ``meas``, ``ctrl``,
     ``sc_arrival`` (R, K) the precomputed timing (m_k, j_k, the sensor messages' arrival
-    samples); ``changed`` (R, K) where the reference changes; ``x_ss``, ``u_ss`` its steady
-    states. The controller node: the nominal model's ``model_regions`` (or ``model_single``),
-    ``freeze`` (pieces read open-mode), its prediction models ``mA, mB, mf`` and their gains
-    (11) (models ``0..n_model_pieces-1`` as is, the next as frozen), ``a_max``, ``b_max``,
-    ``wu``, the CLF matrix ``P_w`` of the support of W (12). Problem 2: ``P``, ``px``, ``qx``,
+    samples); ``changed`` (R, K) where the reference changes; ``x_tab``, ``u_tab`` the steady
+    states of its distinct values and ``steady`` (R, K) each sample's row of them
+    (``ControllerDesign.steady_index``). The controller node: the nominal model's
+    ``model_regions`` (or ``model_single``), ``freeze`` (pieces read open-mode), its
+    prediction models ``mA, mB, mf`` and their gains (11) (models ``0..n_model_pieces-1`` as
+    is, the next as frozen), ``a_max``, ``b_max``, ``wu``, the CLF matrix ``P_w`` of the
+    support of W (12). Problem 2: ``P``, ``px``, ``qx``,
     ``q_alpha`` (α3 = q V), the weights, the ramp's ``root`` = ρ^{1/M} and ``root_pow[k]`` =
     root^{k−1} (numpy's power), ``delta``, the bounds, the solver's grid ``frac`` and
     ``max_rounds``. The plant: sub-step maps ``pA, pB, pf``
     (T, pieces, ...) of table ``table_row[i]``, region rows, ``n_sub`` sub-steps per sample, the
     initial pieces. Outputs: the trace's (R, K) and (R, K, n) arrays named as in ``BatchTrace``
-    (``u_rec``, ``x_ss_rec``, ``u_ss_rec``: its ``u``, ``x_ss``, ``u_ss``), the ones the numpy
-    loop records by indexing as copies and the same subtractions, so with the same bits.
+    (``u_rec``: its ``u``), the ones the numpy loop records by indexing as copies and the same
+    subtractions, so with the same bits.
     """
     R = X.shape[0]
     K = meas.shape[1]
@@ -226,6 +228,7 @@ def run_loop(
         for k in range(K):
             # --- controller node at t_k (prediction_inputs) --------------------------------
             m = meas[i, k]
+            ss = steady[i, k]
             for q in range(n):
                 xh[q] = X[i, m + 1, q]
                 x_hat[i, k, q] = xh[q]
@@ -248,11 +251,11 @@ def run_loop(
                 lp = lam_prev
             rmp = root * (lp + root_pow[kk] * delta)  # (18)
             for q in range(n):
-                dev[q] = xh[q] - x_ss[i, k, q]
+                dev[q] = xh[q] - x_tab[ss, q]
             v_now = _abs_max_rows(dev, P)
             for a in range(n):
                 x_pred = mf[mdl, a] + dot_einsum_order(mA[mdl, a], xh)
-                vec[0, a] = x_pred - x_ss[i, k, a]
+                vec[0, a] = x_pred - x_tab[ss, a]
                 vec[1, a] = mB[mdl, a]
                 vec[2, a] = x_pred
                 vec[3, a] = x_min[a]
@@ -260,7 +263,7 @@ def run_loop(
             pr[0] = _abs_max_rows(dev, qx)
             pr[1] = v_now
             pr[2] = q_alpha * v_now
-            pr[3] = u_ss[i, k]
+            pr[3] = u_tab[ss]
             pr[4] = u_min
             pr[5] = u_max
             pr[6] = du_max
@@ -298,10 +301,10 @@ def run_loop(
             ud = ua - u
             ud_lo[i, k] = ud
             ud_hi[i, k] = ud
-            u_ss_rec[i, k] = u_ss[i, k]
+            u_ss[i, k] = u_tab[ss]
             for q in range(n):
                 xd[i, k, q] = X[i, m_of_j + 1, q] - X[i, jc + 1, q]
-                x_ss_rec[i, k, q] = x_ss[i, k, q]
+                x_ss[i, k, q] = x_tab[ss, q]
             if plant_single:
                 for _ in range(n_sub):
                     for a in range(n):

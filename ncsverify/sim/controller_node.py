@@ -421,12 +421,18 @@ class ControllerDesign:
 
     def steady_table(self, references: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Steady states for a table of references (R, K): ``x_ss`` (R, K, n), ``u_ss`` (R, K)."""
+        x_tab, u_tab, index = self.steady_index(references)
+        return x_tab[index], u_tab[index]
+
+    def steady_index(self, references: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`steady_table` as tables and indices: the steady states of the distinct
+        references, ``x_tab`` (V, n) and ``u_tab`` (V, ...), and each reference's row of them
+        (R, K) int64 (for compiled loops that look the states up themselves)."""
         values, inverse = np.unique(references, return_inverse=True)
         states = [self.steady_state(v) for v in values]
         x_tab = np.stack([s.x_ss for s in states])
         u_tab = np.array([s.u_ss for s in states])
-        inverse = inverse.reshape(references.shape)
-        return x_tab[inverse], u_tab[inverse]
+        return x_tab, u_tab, inverse.reshape(np.shape(references)).astype(np.int64, copy=False)
 
     def prediction_inputs(
         self,

@@ -176,20 +176,22 @@ def simulate_loop(
     X[:, 1] = x
     U = np.empty((R, K + 1, *u_shape))  # U[:, j + 1] = u_j; U[:, 0] = u_{-1} = u0
     U[:, 0] = u_init
-    x_ss, u_ss = design.steady_table(ref)
+    x_tab, u_tab, steady = design.steady_index(ref)
     changed = np.zeros((R, K), dtype=bool)
     changed[:, 1:] = ref[:, 1:] != ref[:, :-1]
 
     recorder = TraceRecorder(R=R, K=K, n=n, Ts_s=Ts, fidelity=settings.fidelity, n_u=n_u)
     compiled = _compiled_loop(
         design, propagator, recorder, X=X, U=U, meas=meas, ctrl=ctrl, sc_arrival=sc_arrival,
-        seg_index=seg_index, seg_len=seg_len, changed=changed, x_ss=x_ss, u_ss=u_ss,
+        seg_index=seg_index, seg_len=seg_len, changed=changed, x_tab=x_tab, u_tab=u_tab,
+        steady=steady,
     )  # fmt: skip
     if compiled:
         return recorder.finish(
             X=X[:, 1:], reference=ref, tau_sc_s=tau_sc_s, tau_ca_s=tau_ca_s, u0=u_init,
             wu=design.wu,
         )  # fmt: skip
+    x_ss, u_ss = x_tab[steady], u_tab[steady]  # as design.steady_table(ref)
     c = design.model.constraints
     du_max = design.du_max
     # (11) needs x and u back to index k − a − b; the window may reach the pre-start slot 0
@@ -269,8 +271,9 @@ def _compiled_loop(
     seg_index: np.ndarray,
     seg_len: np.ndarray,
     changed: np.ndarray,
-    x_ss: np.ndarray,
-    u_ss: np.ndarray,
+    x_tab: np.ndarray,
+    u_tab: np.ndarray,
+    steady: np.ndarray,
 ) -> bool:
     """Run the whole loop as one compiled call (:func:`ncsverify.sim._loop_numba.run_loop`),
     filling ``X``, ``U`` and ``recorder``'s arrays, where it gives the numpy loop's bits;
@@ -327,7 +330,8 @@ def _compiled_loop(
     a = recorder.arrays
     contiguous = np.ascontiguousarray
     loop.run_loop(
-        X, U, meas, ctrl, sc_arrival, changed, contiguous(x_ss), contiguous(u_ss),
+        X, U, meas, ctrl, sc_arrival, changed, contiguous(x_tab, dtype=float),
+        contiguous(u_tab, dtype=float), steady,
         contiguous(model_regions if model_regions is not None else np.zeros(1), dtype=float),
         model_single, freeze, len(design.Ad), contiguous(mA), contiguous(mB), contiguous(mf),
         contiguous(gains.i_minus_power), contiguous(gains.g), contiguous(gains.f_cum),
