@@ -9,11 +9,10 @@ unchanged, because what is kept is what the chunk needs anyway.
 
 The same call asks numpy not to advise the kernel to back its large arrays (4 MB and more) with
 transparent huge pages: where the kernel's THP policy is ``madvise``, the first chunk of a
-process faults its arrays in as huge pages, which measured ~0.3–0.4 s of system time per
-process for a chunk of 167 ten-second runs against ~0.1 s with ordinary pages, and no
-difference in the computation's own time (docs/performance.md). Both are process-wide settings,
-so the runner applies them only in its own worker processes and in the process that runs a
-campaign in-process; neither changes a result.
+process then faults its arrays in as huge pages, at several times the system time of ordinary
+pages and with no gain in the computation's own time (figures: docs/performance.md). Both are
+process-wide settings, so the runner applies them only in its own worker processes and in the
+process that runs a campaign in-process; neither changes a result.
 """
 
 from __future__ import annotations
